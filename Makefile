@@ -1,0 +1,46 @@
+# mpic_fenicsx: `make demo` and `make test` each set up .venv from nothing.
+SHELL := /bin/bash
+VENV ?= .venv
+PY := $(VENV)/bin/python
+MPIEXEC := $(VENV)/bin/mpiexec
+NP ?= 2
+DEMO ?= demos/swarm_flow.py
+PYTEST := -m mpi4py -m pytest -q --strict-markers
+STAMP := $(VENV)/.installed
+
+.PHONY: venv demo test test-serial test-mpi bench docs clean
+
+venv: $(STAMP)
+
+# Re-install only when the package metadata changes; a second run takes seconds.
+$(STAMP): pyproject.toml
+	@set -e; \
+	if [ ! -x "$(PY)" ]; then \
+	  pybin=$$(./.ci/find_python); \
+	  echo "creating $(VENV) with $$pybin"; \
+	  "$$pybin" -m venv "$(VENV)"; \
+	fi; \
+	"$(PY)" -m pip install -q --upgrade pip; \
+	"$(PY)" -m pip install -q -e ".[wheel,demos,test]"; \
+	touch "$(STAMP)"
+
+demo: venv
+	$(MPIEXEC) -n $(NP) $(PY) $(DEMO)
+
+test: venv
+	$(PY) $(PYTEST) tests
+	$(MPIEXEC) -n 2 $(PY) $(PYTEST) tests
+	$(MPIEXEC) -n 3 $(PY) $(PYTEST) tests
+
+test-serial: venv
+	$(PY) $(PYTEST) tests
+
+bench: venv
+	@set -e; for b in benchmarks/*.py; do echo "== $$b"; $(PY) $$b --quick; done
+
+docs: venv
+	$(PY) -m pip install -q -e ".[docs]"
+	$(VENV)/bin/sphinx-build -q -b html docs docs/_build/html
+
+clean:
+	rm -rf output docs/_build

@@ -1,0 +1,24 @@
+"""mpic_fenicsx: material particles as the integration points of DOLFINx assembly.
+
+The particle-in-cell finite element method of Moresi, Dufour & Muhlhaus (2003) and its
+multiscale extension by Asgari & Moresi (2012), built on DOLFINx 0.11.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+
+from mpi4py import MPI  # noqa: F401  (MPI must be initialised before dolfinx/petsc4py)
+
+from mpic_fenicsx.compat import check_versions
+
+check_versions()
+
+from mpic_fenicsx.swarm import Swarm  # noqa: E402
+
+try:
+    __version__ = importlib.metadata.version("mpic_fenicsx")
+except importlib.metadata.PackageNotFoundError:  # pragma: no cover
+    __version__ = "0+unknown"
+
+__all__ = ["Swarm", "__version__"]

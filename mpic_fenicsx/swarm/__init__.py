@@ -1,0 +1,5 @@
+"""Particles as data: who they are and where."""
+
+from mpic_fenicsx.swarm.swarm import POLICIES, RelocationCounts, Swarm
+
+__all__ = ["POLICIES", "RelocationCounts", "Swarm"]

@@ -1,0 +1,334 @@
+"""Incremental point location and MPI migration of particles.
+
+Location is tried in order of cost: the particle's current cell, then the cells sharing
+a vertex with it, then a bounding-box search of the rank's local cells, and only for the
+rest a collective global search (``dolfinx.geometry.determine_point_ownership``).
+Particles found in ghost cells travel to the owning rank by neighbourhood communication;
+only particles found by the global search use a general all-to-all.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import dolfinx
+import numpy as np
+import numpy.typing as npt
+from mpi4py import MPI
+
+from mpic_fenicsx.swarm.geometry import CellGeometry, clamp_to_reference_cell, inside_reference_cell
+
+__all__ = ["Locator", "pack_rows", "unpack_rows", "expand_csr"]
+
+#: Tolerance on reference coordinates for a point to count as inside a cell.
+INSIDE_TOL = 1e-10
+
+
+def expand_csr(
+    offsets: npt.NDArray, data: npt.NDArray, rows: npt.NDArray
+) -> tuple[npt.NDArray[np.int64], npt.NDArray]:
+    """All (i, data[j]) pairs for j in the CSR row rows[i], vectorised.
+
+    Returns:
+        (position in rows, entry) arrays, grouped by position in rows.
+    """
+    starts = offsets[rows]
+    counts = offsets[rows + 1] - starts
+    pos = np.repeat(np.arange(len(rows), dtype=np.int64), counts)
+    first = np.cumsum(counts) - counts
+    idx = np.arange(int(counts.sum()), dtype=np.int64) - np.repeat(first, counts) + np.repeat(starts, counts)
+    return pos, data[idx]
+
+
+def pack_rows(arrays: list[np.ndarray]) -> np.ndarray:
+    """Pack per-particle arrays (same leading length) into one (n, nbytes) uint8 array."""
+    n = len(arrays[0])
+    cols = []
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        width = a.dtype.itemsize * int(np.prod(a.shape[1:], dtype=np.int64))
+        cols.append(a.reshape(n, -1).view(np.uint8) if n else np.zeros((0, width), np.uint8))
+    return np.concatenate(cols, axis=1)
+
+
+def unpack_rows(buf: np.ndarray, templates: list[np.ndarray]) -> list[np.ndarray]:
+    """Inverse of :func:`pack_rows`, given arrays with the wanted dtypes/row shapes."""
+    n = len(buf)
+    out, col = [], 0
+    for t in templates:
+        rowshape = t.shape[1:]
+        nb = t.dtype.itemsize * int(np.prod(rowshape, dtype=np.int64))
+        chunk = np.ascontiguousarray(buf[:, col : col + nb])
+        out.append(chunk.view(t.dtype).reshape((n, *rowshape)))
+        col += nb
+    return out
+
+
+@dataclass
+class Found:
+    """Result of a location attempt: local cell (-1 if not found) and reference coords."""
+
+    cells: npt.NDArray[np.int32]
+    X: npt.NDArray[np.float64]
+
+
+class Locator:
+    """Point location and migration for one mesh.
+
+    Args:
+        mesh: The DOLFINx mesh (any cell type, any geometry degree).
+    """
+
+    def __init__(self, mesh: dolfinx.mesh.Mesh):
+        self.mesh = mesh
+        self.comm: MPI.Intracomm = mesh.comm
+        self.rank = self.comm.rank
+        self.geom = CellGeometry(mesh)
+        tdim = mesh.topology.dim
+        imap = mesh.topology.index_map(tdim)
+        self.num_owned = imap.size_local
+        self.num_local = imap.size_local + imap.num_ghosts
+        self.cell_range = imap.local_range
+        self.ghost_owners = np.asarray(imap.owners, dtype=np.int32)
+        self.ghost_global = np.asarray(imap.ghosts, dtype=np.int64)
+        self.num_cells_global = imap.size_global
+        self._build_neighbours()
+        self._build_graph_comm()
+        self._trees: dict[str, object] = {}
+
+    # ------------------------------------------------------------------ set-up
+    def _build_neighbours(self) -> None:
+        """CSR of the local cells that share a vertex with each local cell (itself first)."""
+        top = self.mesh.topology
+        tdim = top.dim
+        top.create_connectivity(tdim, 0)
+        top.create_connectivity(0, tdim)
+        c2v = top.connectivity(tdim, 0)
+        v2c = top.connectivity(0, tdim)
+        nc = self.num_local
+        cv_off, cv = np.asarray(c2v.offsets), np.asarray(c2v.array)
+        vc_off, vc = np.asarray(v2c.offsets), np.asarray(v2c.array)
+        pos, verts = expand_csr(cv_off, cv, np.arange(nc))
+        cpos, nbr = expand_csr(vc_off, vc, verts)
+        owner = pos[cpos]
+        pairs = np.unique(owner.astype(np.int64) * nc + nbr)
+        a, b = pairs // nc, pairs % nc
+        # Put the cell itself first in its row so a walk tests it before the others.
+        key = a * (nc + 1) + np.where(a == b, 0, b + 1)
+        order = np.argsort(key, kind="stable")
+        a, b = a[order], b[order]
+        self.nbr_offsets = np.zeros(nc + 1, dtype=np.int64)
+        np.add.at(self.nbr_offsets, a + 1, 1)
+        self.nbr_offsets = np.cumsum(self.nbr_offsets)
+        self.nbr = b.astype(np.int32)
+
+    def _build_graph_comm(self) -> None:
+        """Neighbourhood communicator between ranks that share ghost cells."""
+        size = self.comm.size
+        dest = np.unique(self.ghost_owners)
+        flags = np.zeros(size, dtype=np.int32)
+        flags[dest] = 1
+        incoming = np.asarray(self.comm.alltoall(list(flags)), dtype=np.int32)
+        nbrs = np.union1d(dest, np.nonzero(incoming)[0]).astype(np.int32)
+        self.nbr_ranks = nbrs
+        self.graph = self.comm.Create_dist_graph_adjacent(list(nbrs), list(nbrs), reorder=False)
+
+    def _tree(self, kind: str):
+        if kind not in self._trees:
+            tdim = self.mesh.topology.dim
+            if kind == "local":
+                cells = np.arange(self.num_local, dtype=np.int32)
+                self._trees[kind] = dolfinx.geometry.bb_tree(self.mesh, tdim, entities=cells, padding=1e-12 * self.geom.h)
+            elif kind == "owned":
+                cells = np.arange(self.num_owned, dtype=np.int32)
+                self._trees[kind] = dolfinx.geometry.bb_tree(self.mesh, tdim, entities=cells, padding=1e-12 * self.geom.h)
+        return self._trees[kind]
+
+    def geometry_changed(self) -> None:
+        """Refresh cached geometry after the mesh nodes moved."""
+        self.geom.update()
+        self._trees.clear()
+
+    # ---------------------------------------------------------------- location
+    def test_pairs(
+        self, x: npt.NDArray[np.float64], cells: npt.NDArray[np.int32], tol: float = INSIDE_TOL
+    ) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.float64]]:
+        """Whether each point x[i] lies in cells[i], and its reference coordinates."""
+        X = np.zeros((len(cells), self.geom.tdim))
+        ok = np.zeros(len(cells), dtype=bool)
+        if len(cells) == 0:
+            return ok, X
+        bb = self.geom.bbox[cells]
+        pad = 1e-8 * self.geom.h
+        cand = np.all((x >= bb[:, 0] - pad) & (x <= bb[:, 1] + pad), axis=1)
+        idx = np.nonzero(cand)[0]
+        if len(idx):
+            Xi = self.geom.pull_back(cells[idx], x[idx])
+            X[idx] = Xi
+            ok[idx] = inside_reference_cell(self.geom.basix_cell, Xi, tol)
+        return ok, X
+
+    def _first_hit(self, x, pos, cand, n, tol=INSIDE_TOL) -> Found:
+        """For candidate pairs (pos -> cell), the first cell that contains each point."""
+        cells = np.full(n, -1, dtype=np.int32)
+        X = np.zeros((n, self.geom.tdim))
+        if len(pos) == 0:
+            return Found(cells, X)
+        ok, Xp = self.test_pairs(x[pos], cand.astype(np.int32), tol)
+        hit = np.nonzero(ok)[0]
+        first_pos, first = np.unique(pos[hit], return_index=True)
+        cells[first_pos] = cand[hit[first]]
+        X[first_pos] = Xp[hit[first]]
+        return Found(cells, X)
+
+    def walk(self, x: npt.NDArray[np.float64], guess: npt.NDArray[np.int32]) -> Found:
+        """Locate points among local cells, starting from a guess cell per point.
+
+        Tries the guess cell, then its vertex neighbours, then a bounding-box search of
+        all local (owned and ghost) cells. Points with guess -1 go straight to the search.
+
+        Returns:
+            Local cell (owned or ghost; -1 if not on this rank) and reference coordinates.
+        """
+        n = len(x)
+        res = Found(np.full(n, -1, dtype=np.int32), np.zeros((n, self.geom.tdim)))
+        has = np.nonzero(guess >= 0)[0]
+        if len(has):
+            ok, X = self.test_pairs(x[has], guess[has])
+            res.cells[has[ok]] = guess[has[ok]]
+            res.X[has[ok]] = X[ok]
+            rest = has[~ok]
+            if len(rest):
+                pos, cand = expand_csr(self.nbr_offsets, self.nbr, guess[rest].astype(np.int64))
+                f = self._first_hit(x[rest], pos, cand, len(rest))
+                res.cells[rest] = f.cells
+                res.X[rest] = f.X
+        todo = np.nonzero(res.cells < 0)[0]
+        if len(todo):
+            f = self.search(x[todo], "local")
+            res.cells[todo] = f.cells
+            res.X[todo] = f.X
+        return res
+
+    def search(self, x: npt.NDArray[np.float64], kind: str = "local", tol: float = INSIDE_TOL) -> Found:
+        """Bounding-box tree search among this rank's local ('local') or owned cells."""
+        n = len(x)
+        if n == 0:
+            return Found(np.zeros(0, np.int32), np.zeros((0, self.geom.tdim)))
+        coll = dolfinx.geometry.compute_collisions_points(self._tree(kind), self._pad3(x))
+        off = np.asarray(coll.offsets, dtype=np.int64)
+        pos, cand = expand_csr(off, np.asarray(coll.array), np.arange(n))
+        return self._first_hit(x, pos, cand, n, tol)
+
+    def _pad3(self, x: np.ndarray) -> np.ndarray:
+        out = np.zeros((len(x), 3))
+        out[:, : x.shape[1]] = x
+        return out
+
+    def global_owners(self, x: npt.NDArray[np.float64]) -> npt.NDArray[np.int32]:
+        """Collective: the rank owning each point (-1 if no rank does)."""
+        pad = 1e-10 * self.geom.h
+        owned = np.arange(self.num_owned, dtype=np.int32)
+        data = dolfinx.geometry.determine_point_ownership(self.mesh, self._pad3(x), pad, cells=owned)
+        return np.asarray(data.src_owner, dtype=np.int32)
+
+    def closest_boundary_points(self, x: npt.NDArray[np.float64]) -> tuple[np.ndarray, np.ndarray]:
+        """Collective: clamp points onto the closest owned boundary cell of any rank.
+
+        Every rank receives all the points (they are few: particles that left the
+        domain), projects each onto its closest owned boundary cell, and the rank with
+        the smallest distance (lowest rank on ties) wins.
+
+        Returns:
+            (clamped points, winning rank) for the calling rank's points.
+        """
+        counts = self.comm.allgather(len(x))
+        allx = np.concatenate(self.comm.allgather(x)) if sum(counts) else np.zeros((0, self.geom.gdim))
+        tdim = self.mesh.topology.dim
+        if "bcells" not in self._trees:
+            top = self.mesh.topology
+            top.create_connectivity(tdim - 1, tdim)
+            facets = dolfinx.mesh.exterior_facet_indices(top)
+            f2c = top.connectivity(tdim - 1, tdim)
+            pos, bc = expand_csr(np.asarray(f2c.offsets), np.asarray(f2c.array), facets.astype(np.int64))
+            bcells = np.unique(bc[bc < self.num_owned]).astype(np.int32)
+            self._trees["bcells"] = bcells
+            if len(bcells):
+                self._trees["btree"] = dolfinx.geometry.bb_tree(self.mesh, tdim, entities=bcells)
+                self._trees["bmid"] = dolfinx.geometry.create_midpoint_tree(self.mesh, tdim, bcells)
+        bcells = self._trees["bcells"]
+        dist = np.full(len(allx), np.inf)
+        clamped = np.zeros_like(allx)
+        if len(bcells) and len(allx):
+            cells = dolfinx.geometry.compute_closest_entity(
+                self._trees["btree"], self._trees["bmid"], self.mesh, self._pad3(allx)
+            ).astype(np.int32)
+            X = self.geom.pull_back(cells, allx)
+            Xc = clamp_to_reference_cell(self.geom.basix_cell, X)
+            clamped = self.geom.push_forward(cells, Xc)
+            dist = np.linalg.norm(clamped - allx, axis=1)
+        # Min-location over ranks with deterministic tie-breaking (lowest rank).
+        best = np.empty_like(dist)
+        self.comm.Allreduce(dist, best, op=MPI.MIN)
+        mine = np.where(dist == best, self.rank, self.comm.size).astype(np.int32)
+        winner = np.empty_like(mine)
+        self.comm.Allreduce(mine, winner, op=MPI.MIN)
+        # The winner's clamped point travels back to the rank that asked.
+        contrib = np.where((winner == self.rank)[:, None], clamped, 0.0)
+        total = np.empty_like(contrib)
+        self.comm.Allreduce(contrib, total, op=MPI.SUM)
+        start = int(np.sum(counts[: self.rank]))
+        sl = slice(start, start + len(x))
+        return total[sl], winner[sl]
+
+    # --------------------------------------------------------------- migration
+    def to_global_cell(self, cells: npt.NDArray[np.int32]) -> npt.NDArray[np.int64]:
+        """Global index of local cells (owned or ghost)."""
+        out = cells.astype(np.int64) + self.cell_range[0]
+        g = cells >= self.num_owned
+        out[g] = self.ghost_global[cells[g] - self.num_owned]
+        return out
+
+    def owner_of(self, cells: npt.NDArray[np.int32]) -> npt.NDArray[np.int32]:
+        """Owning rank of local cells."""
+        out = np.full(len(cells), self.rank, dtype=np.int32)
+        g = cells >= self.num_owned
+        out[g] = self.ghost_owners[cells[g] - self.num_owned]
+        return out
+
+    def exchange_neighbours(self, rows: np.ndarray, dest: npt.NDArray[np.int32]) -> np.ndarray:
+        """Send packed rows to neighbour ranks (dest must be neighbours); collective."""
+        nn = len(self.nbr_ranks)
+        if nn == 0:
+            return rows[:0]
+        lut = np.full(self.comm.size, -1, dtype=np.int64)
+        lut[self.nbr_ranks] = np.arange(nn)
+        d = lut[dest]
+        order = np.argsort(d, kind="stable")
+        send = np.ascontiguousarray(rows[order])
+        width = rows.shape[1]
+        scount = np.bincount(d, minlength=nn).astype(np.int64)
+        rcount = np.zeros(nn, dtype=np.int64)
+        self.graph.Neighbor_alltoall(scount, rcount)
+        recv = np.empty((int(rcount.sum()), width), dtype=np.uint8)
+        sdispl = (np.cumsum(scount) - scount) * width
+        rdispl = (np.cumsum(rcount) - rcount) * width
+        self.graph.Neighbor_alltoallv(
+            [send, (scount * width, sdispl), MPI.BYTE], [recv, (rcount * width, rdispl), MPI.BYTE]
+        )
+        return recv
+
+    def exchange_global(self, rows: np.ndarray, dest: npt.NDArray[np.int32]) -> np.ndarray:
+        """Send packed rows to arbitrary ranks; collective over the mesh communicator."""
+        size = self.comm.size
+        order = np.argsort(dest, kind="stable")
+        send = np.ascontiguousarray(rows[order])
+        width = rows.shape[1]
+        scount = np.bincount(dest, minlength=size).astype(np.int64)
+        rcount = np.zeros(size, dtype=np.int64)
+        self.comm.Alltoall(scount, rcount)
+        recv = np.empty((int(rcount.sum()), width), dtype=np.uint8)
+        sdispl = (np.cumsum(scount) - scount) * width
+        rdispl = (np.cumsum(rcount) - rcount) * width
+        self.comm.Alltoallv([send, (scount * width, sdispl), MPI.BYTE], [recv, (rcount * width, rdispl), MPI.BYTE])
+        return recv

@@ -1,0 +1,598 @@
+"""The Swarm: material particles living in a DOLFINx mesh.
+
+A swarm owns, per local particle, its position ``x``, its owning local cell ``cells``
+(always a cell owned by this rank), its reference coordinates ``X`` in that cell, a
+global id, and any number of named fields. Particles are kept sorted by (cell, id), so
+the particles of owned cell c are ``[cell_offsets[c], cell_offsets[c + 1])``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass
+from types import MappingProxyType
+from typing import Any
+
+import basix
+import dolfinx
+import numpy as np
+import numpy.typing as npt
+from mpi4py import MPI
+
+from mpic_fenicsx.swarm import seeding
+from mpic_fenicsx.swarm.geometry import clamp_to_reference_cell
+from mpic_fenicsx.swarm.locate import Locator, pack_rows, unpack_rows
+
+__all__ = ["Swarm", "RelocationCounts", "POLICIES"]
+
+POLICIES = ("remove", "error", "clamp")
+_FIELD_DTYPES = (np.dtype(np.float64), np.dtype(np.int32))
+
+
+@dataclass(frozen=True)
+class RelocationCounts:
+    """Global counts of one relocation (summed over all ranks).
+
+    Attributes:
+        moved: Particles whose owning cell changed (including migrated ones).
+        migrated: Particles that changed rank.
+        removed: Particles that left the domain and were removed.
+        clamped: Particles that left the domain and were clamped onto its boundary.
+    """
+
+    moved: int = 0
+    migrated: int = 0
+    removed: int = 0
+    clamped: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        """The counts as a plain dict."""
+        return asdict(self)
+
+
+def _check_policy(policy: str) -> None:
+    if policy not in POLICIES:
+        raise ValueError(f"unknown policy={policy!r}; expected one of {POLICIES}")
+
+
+class Swarm:
+    """Particles in a DOLFINx mesh, with named per-particle fields.
+
+    Construction is collective: each rank passes its own points (global coordinates,
+    anywhere in the domain); they are located and sent to the ranks owning their cells.
+
+    Args:
+        mesh: The DOLFINx mesh (triangles, quadrilaterals, tetrahedra, hexahedra;
+            affine or higher-degree geometry).
+        points: This rank's particle positions, shape (n, gdim) (or (n, 3) with
+            trailing zero coordinates).
+        policy: What to do with points outside the mesh: ``"error"`` (default) raises
+            ``ValueError``, ``"remove"`` drops and counts them, ``"clamp"`` moves them
+            onto the closest boundary point.
+
+    Raises:
+        ValueError: non-finite points, wrong shape, points outside the mesh (policy
+            ``"error"``), unknown policy.
+    """
+
+    def __init__(self, mesh: dolfinx.mesh.Mesh, points: npt.ArrayLike, policy: str = "error"):
+        _check_policy(policy)
+        self._init_empty(mesh)
+        x = self._check_points(points, "points")
+        ids = self._new_ids(len(x))
+        #: Counts of the creation (outside points removed or clamped).
+        self.creation_counts = self._place(x, np.full(len(x), -1, np.int32), ids, {}, policy, keep=False)
+
+    # ---------------------------------------------------------------- creation
+    def _init_empty(self, mesh: dolfinx.mesh.Mesh) -> None:
+        if not isinstance(mesh, dolfinx.mesh.Mesh):
+            raise TypeError(f"mesh must be a dolfinx.mesh.Mesh, got {type(mesh).__name__}")
+        self.mesh = mesh
+        self.comm: MPI.Intracomm = mesh.comm
+        self._loc = Locator(mesh)
+        tdim, gdim = mesh.topology.dim, mesh.geometry.dim
+        self._x = np.zeros((0, gdim))
+        self._X = np.zeros((0, tdim))
+        self._cells = np.zeros(0, dtype=np.int32)
+        self._ids = np.zeros(0, dtype=np.int64)
+        self._fields: dict[str, np.ndarray] = {}
+        self._defaults: dict[str, Any] = {}
+        self._next_id = 0
+        self._offsets = np.zeros(self._loc.num_owned + 1, dtype=np.int64)
+        #: Incremented after every change of positions, cells, particle set or fields.
+        self.version = 0
+        #: Callables f(swarm) run after every change (used by bound forms).
+        self._listeners: list[Callable[[Swarm], None]] = []
+        #: Population control applied after every relocation, or None.
+        self.population_control = None
+        #: Total particles removed so far (all ranks), by any operation.
+        self.removed_total = 0
+        #: Attributes that other modules attach (weight scheme, bound data, ...).
+        self._attached: dict[str, Any] = {}
+
+    @classmethod
+    def _from_layout(cls, mesh, X_ref: np.ndarray, ids: np.ndarray, cells: np.ndarray) -> Swarm:
+        self = cls.__new__(cls)
+        self._init_empty(mesh)
+        x = self._loc.geom.push_forward(cells, X_ref)
+        self._set_state(x, cells, X_ref, ids, {})
+        self.creation_counts = RelocationCounts()
+        self._next_id = int(self.comm.allreduce(int(ids.max()) + 1 if len(ids) else 0, op=MPI.MAX))
+        return self
+
+    @classmethod
+    def fill(cls, mesh: dolfinx.mesh.Mesh, per_cell: int, layout: str = "random", seed: int = 0) -> Swarm:
+        """Seed per_cell particles in every cell.
+
+        The layout does not depend on the number of ranks: random draws are keyed by
+        the original (input) cell index.
+
+        Args:
+            mesh: The mesh.
+            per_cell: Particles per cell (>= 1; a perfect power k**tdim for
+                ``layout="regular"``).
+            layout: ``"random"`` (uniform in the reference cell) or ``"regular"``
+                (a sub-grid, see :func:`seeding.regular_reference_points`).
+            seed: Random seed.
+
+        Returns:
+            The new swarm.
+        """
+        if isinstance(per_cell, bool) or not isinstance(per_cell, (int, np.integer)):
+            raise TypeError(f"per_cell must be an int, got {per_cell!r}")
+        if per_cell < 1:
+            raise ValueError(f"per_cell must be >= 1, got per_cell={per_cell}")
+        if layout not in seeding.LAYOUTS:
+            raise ValueError(f"unknown layout={layout!r}; expected one of {seeding.LAYOUTS}")
+        tdim = mesh.topology.dim
+        nown = mesh.topology.index_map(tdim).size_local
+        orig = np.asarray(mesh.topology.original_cell_index[:nown], dtype=np.int64)
+        cells = np.repeat(np.arange(nown, dtype=np.int32), per_cell)
+        ids = (orig[:, None] * per_cell + np.arange(per_cell)).reshape(-1)
+        cell_type = basix.CellType[dolfinx.cpp.mesh.to_string(mesh.topology.cell_type)]
+        if layout == "random":
+            X = seeding.random_reference_points(cell_type, tdim, int(seed), ids)
+        else:
+            X = np.tile(seeding.regular_reference_points(cell_type, tdim, per_cell), (nown, 1))
+        swarm = cls._from_layout(mesh, X, ids, cells)
+        swarm._next_id = int(mesh.topology.index_map(tdim).size_global) * per_cell
+        return swarm
+
+    @classmethod
+    def gauss(cls, mesh: dolfinx.mesh.Mesh, degree: int) -> Swarm:
+        """Particles exactly at the points of basix's default quadrature rule of a degree.
+
+        The points are those DOLFINx/FFCx use for ``dx(degree=degree)``, in basix's
+        order within each cell; the reference weight of each point is stored in the
+        float64 field ``"gauss_weight"``.
+
+        Args:
+            mesh: The mesh.
+            degree: Polynomial degree the rule integrates exactly (>= 0).
+        """
+        if isinstance(degree, bool) or not isinstance(degree, (int, np.integer)) or degree < 0:
+            raise ValueError(f"degree must be a non-negative int, got degree={degree!r}")
+        tdim = mesh.topology.dim
+        cell_type = basix.CellType[dolfinx.cpp.mesh.to_string(mesh.topology.cell_type)]
+        pts, wts = basix.make_quadrature(cell_type, int(degree))
+        nq = len(wts)
+        nown = mesh.topology.index_map(tdim).size_local
+        orig = np.asarray(mesh.topology.original_cell_index[:nown], dtype=np.int64)
+        cells = np.repeat(np.arange(nown, dtype=np.int32), nq)
+        ids = (orig[:, None] * nq + np.arange(nq)).reshape(-1)
+        swarm = cls._from_layout(mesh, np.tile(pts, (nown, 1)), ids, cells)
+        swarm._next_id = int(mesh.topology.index_map(tdim).size_global) * nq
+        swarm.add_field("gauss_weight", value=0.0)
+        swarm._fields["gauss_weight"][:] = np.tile(wts, nown)
+        swarm._attached["weight_scheme"] = "gauss"
+        return swarm
+
+    # ------------------------------------------------------------- properties
+    @property
+    def x(self) -> np.ndarray:
+        """Positions, shape (num_local, gdim). Call :meth:`relocate` after changing them."""
+        return self._x
+
+    @x.setter
+    def x(self, value: npt.ArrayLike) -> None:
+        value = np.asarray(value, dtype=np.float64)
+        if value.shape != self._x.shape:
+            raise ValueError(f"x must have shape {self._x.shape}, got {value.shape}")
+        self._x[:] = value
+
+    @property
+    def cells(self) -> np.ndarray:
+        """Owning local cell of each particle (always an owned cell), shape (num_local,)."""
+        return self._cells
+
+    @property
+    def X(self) -> np.ndarray:
+        """Reference coordinates in the owning cell, shape (num_local, tdim)."""
+        return self._X
+
+    @property
+    def ids(self) -> np.ndarray:
+        """Global particle ids (unique over all ranks), shape (num_local,)."""
+        return self._ids
+
+    @property
+    def num_local(self) -> int:
+        """Particles on this rank."""
+        return len(self._x)
+
+    @property
+    def num_global(self) -> int:
+        """Particles on all ranks (collective)."""
+        return int(self.comm.allreduce(self.num_local, op=MPI.SUM))
+
+    @property
+    def cell_offsets(self) -> np.ndarray:
+        """CSR offsets over owned cells, shape (num_owned_cells + 1,)."""
+        return self._offsets
+
+    @property
+    def particles_per_cell(self) -> np.ndarray:
+        """Particle count of every owned cell."""
+        return np.diff(self._offsets)
+
+    @property
+    def fields(self) -> Mapping[str, np.ndarray]:
+        """Read-only mapping of field name to array (n, *shape); values may be written."""
+        return MappingProxyType(self._fields)
+
+    @property
+    def locator(self) -> Locator:
+        """The point locator (geometry, neighbours, migration) of the mesh."""
+        return self._loc
+
+    # ---------------------------------------------------------------- fields
+    def add_field(self, name: str, shape: tuple[int, ...] | int = (), dtype: npt.DTypeLike = np.float64, value=0) -> np.ndarray:
+        """Add a per-particle field.
+
+        Args:
+            name: Field name (a Python identifier, not already used).
+            shape: Shape of the value at one particle (``()`` scalar, ``(3,)``,
+                ``(3, 3)``, ...).
+            dtype: ``np.float64`` or ``np.int32``.
+            value: Initial value (broadcast to every particle); also the value given
+                to particles added later without this field.
+
+        Returns:
+            The field array, shape (num_local, *shape).
+        """
+        if not isinstance(name, str) or not name.isidentifier():
+            raise ValueError(f"field name must be a Python identifier, got {name!r}")
+        if name in self._fields:
+            raise ValueError(f"field {name!r} already exists")
+        shape = (shape,) if isinstance(shape, (int, np.integer)) else tuple(shape)
+        if any((not isinstance(s, (int, np.integer))) or s < 1 for s in shape):
+            raise ValueError(f"field shape must be a tuple of positive ints, got shape={shape!r}")
+        dt = np.dtype(dtype)
+        if dt not in _FIELD_DTYPES:
+            raise TypeError(f"field dtype must be float64 or int32, got dtype={dt}")
+        default = np.broadcast_to(np.asarray(value, dtype=dt), shape).copy()
+        self._fields[name] = np.broadcast_to(default, (self.num_local, *shape)).copy()
+        self._defaults[name] = default
+        self._changed()
+        return self._fields[name]
+
+    def remove_field(self, name: str) -> None:
+        """Delete a field."""
+        if name not in self._fields:
+            raise KeyError(f"no field {name!r}; fields are {sorted(self._fields)}")
+        del self._fields[name], self._defaults[name]
+        self._changed()
+
+    def _check_field_values(self, name: str, values: npt.ArrayLike, n: int) -> np.ndarray:
+        if name not in self._fields:
+            raise ValueError(f"unknown field {name!r}; fields are {sorted(self._fields)}")
+        ref = self._fields[name]
+        arr = np.asarray(values)
+        want = (n, *ref.shape[1:])
+        if arr.shape != want:
+            raise ValueError(f"field {name!r} needs shape {want}, got {arr.shape}")
+        if arr.dtype != ref.dtype and not np.can_cast(arr.dtype, ref.dtype, casting="same_kind"):
+            raise TypeError(f"field {name!r} has dtype {ref.dtype}, got values of dtype {arr.dtype}")
+        return arr.astype(ref.dtype, copy=False)
+
+    # ------------------------------------------------------- adding / removing
+    def add_particles(self, x: npt.ArrayLike, policy: str = "error", **fields: npt.ArrayLike) -> RelocationCounts:
+        """Add particles at positions x (collective; ranks may pass none).
+
+        Args:
+            x: Positions, shape (m, gdim).
+            policy: Outside-the-mesh policy, as for the constructor.
+            **fields: Values of existing fields for the new particles, each of shape
+                (m, *field_shape); fields not given take their default value.
+
+        Returns:
+            Relocation counts of the new particles.
+        """
+        _check_policy(policy)
+        x = self._check_points(x, "x")
+        vals = {k: self._check_field_values(k, v, len(x)) for k, v in fields.items()}
+        ids = self._new_ids(len(x))
+        return self._place(x, np.full(len(x), -1, np.int32), ids, vals, policy, keep=True)
+
+    def remove(self, mask: npt.ArrayLike) -> int:
+        """Remove the local particles where mask is True.
+
+        Returns:
+            Number of particles removed on this rank.
+        """
+        mask = np.asarray(mask)
+        if mask.dtype != np.bool_ or mask.shape != (self.num_local,):
+            raise ValueError(f"mask must be a bool array of shape ({self.num_local},), got {mask.dtype} {mask.shape}")
+        keep = ~mask
+        n = int(mask.sum())
+        self._set_state(
+            self._x[keep], self._cells[keep], self._X[keep], self._ids[keep], {k: v[keep] for k, v in self._fields.items()}
+        )
+        self.removed_total += int(self.comm.allreduce(n, op=MPI.SUM))
+        return n
+
+    def _append_located(self, x, cells, X, ids, fields: dict[str, np.ndarray]) -> None:
+        """Append particles already known to lie in owned cells (no communication)."""
+        m = len(x)
+        new_fields = {}
+        for k, v in self._fields.items():
+            add = fields[k] if k in fields else np.broadcast_to(self._defaults[k], (m, *v.shape[1:]))
+            new_fields[k] = np.concatenate([v, add])
+        self._set_state(
+            np.concatenate([self._x, x]),
+            np.concatenate([self._cells, cells.astype(np.int32)]),
+            np.concatenate([self._X, X]),
+            np.concatenate([self._ids, ids]),
+            new_fields,
+        )
+
+    def _new_ids(self, n: int) -> np.ndarray:
+        """Globally unique ids for n new local particles (collective)."""
+        offset = self.comm.exscan(n) or 0
+        total = self.comm.allreduce(n)
+        ids = self._next_id + offset + np.arange(n, dtype=np.int64)
+        self._next_id += total
+        return ids
+
+    # -------------------------------------------------------------- relocation
+    def relocate(self, policy: str = "remove") -> RelocationCounts:
+        """Find owning cells and reference coordinates after positions changed (collective).
+
+        Each particle is looked for in its current cell, then in the cells sharing a
+        vertex with it, then among all local cells, then by a global search. Particles
+        that now belong to another rank are sent there with all their fields.
+
+        Args:
+            policy: For particles that left the domain: ``"remove"`` (counted),
+                ``"error"`` (``ValueError`` with the position), ``"clamp"`` (moved
+                onto the closest boundary point).
+
+        Returns:
+            Global counts (moved, migrated, removed, clamped).
+        """
+        _check_policy(policy)
+        self._check_points(self._x, "swarm.x")
+        counts = self._place(self._x, self._cells, self._ids, dict(self._fields), policy, keep=False)
+        if self.population_control is not None:
+            self.population_control.apply(self)
+        return counts
+
+    def _place(self, x, guess, ids, fields: dict[str, np.ndarray], policy: str, keep: bool) -> RelocationCounts:
+        """Locate particles, route them to their owners and store them (collective).
+
+        With keep=True they are added to the current particles, otherwise they replace
+        them. Fields missing from `fields` take their defaults.
+        """
+        loc = self._loc
+        n = len(x)
+        names = sorted(self._fields)
+        full = {}
+        for k in names:
+            full[k] = fields[k] if k in fields else np.broadcast_to(self._defaults[k], (n, *self._fields[k].shape[1:]))
+        found = loc.walk(x, guess)
+        cell_owner = np.where(found.cells >= 0, loc.owner_of(np.maximum(found.cells, 0)), -1)
+        stay = cell_owner == loc.rank
+        to_nbr = (cell_owner >= 0) & ~stay
+        lost = cell_owner < 0
+        nlost = int(self.comm.allreduce(int(lost.sum()), op=MPI.SUM))
+
+        # Global search for the particles no local cell contains.
+        g_dest = np.zeros(0, np.int32)
+        g_idx = np.nonzero(lost)[0]
+        xg = x[g_idx].copy()
+        removed = clamped = 0
+        if nlost:
+            owners = loc.global_owners(x[g_idx])
+            outside = owners < 0
+            nout = int(self.comm.allreduce(int(outside.sum()), op=MPI.SUM))
+            if nout and policy == "error":
+                first = x[g_idx[outside][0]].tolist() if outside.any() else None
+                firsts = [f for f in self.comm.allgather(first) if f is not None]
+                raise ValueError(
+                    f"{nout} particle(s) outside the mesh, e.g. at position {firsts[0]}; "
+                    f"use policy='remove' or policy='clamp' to drop or clamp them"
+                )
+            if nout and policy == "clamp":
+                xc, winner = loc.closest_boundary_points(x[g_idx[outside]])
+                xg[outside] = xc
+                owners[outside] = winner
+                clamped = nout
+            elif nout:
+                removed = nout
+            keepg = owners >= 0
+            g_idx, xg, g_dest = g_idx[keepg], xg[keepg], owners[keepg]
+
+        templates = [x[:0], ids[:0]] + [full[k][:0] for k in names]
+        # Neighbour route: cell known (a ghost here), send its global index and X.
+        ni = np.nonzero(to_nbr)[0]
+        nbr_rows = pack_rows(
+            [x[ni], found.X[ni], ids[ni], loc.to_global_cell(found.cells[ni])] + [full[k][ni] for k in names]
+        )
+        recv = loc.exchange_neighbours(nbr_rows, cell_owner[ni])
+        r = unpack_rows(recv, [x[:0], found.X[:0], ids[:0], np.zeros(0, np.int64)] + [full[k][:0] for k in names])
+        rx, rX, rids, rgc, rf = r[0], r[1], r[2], r[3], r[4:]
+        rcells = (rgc - loc.cell_range[0]).astype(np.int32)
+
+        # Global route: only x, id and fields travel; the receiver locates them itself.
+        migrated_global = 0
+        gx = np.zeros((0, x.shape[1]))
+        gids, gcells, gX, gf = ids[:0], np.zeros(0, np.int32), found.X[:0], [full[k][:0] for k in names]
+        if nlost:
+            grows = pack_rows([xg, ids[g_idx]] + [full[k][g_idx] for k in names])
+            grecv = loc.exchange_global(grows, g_dest)
+            gr = unpack_rows(grecv, templates)
+            gx, gids, gf = gr[0], gr[1], gr[2:]
+            gcells, gX = self._locate_owned(gx)
+            migrated_global = int((g_dest != loc.rank).sum())
+
+        st = np.nonzero(stay)[0]
+        new = {
+            "x": [x[st], rx, gx],
+            "cells": [found.cells[st], rcells, gcells],
+            "X": [found.X[st], rX, gX],
+            "ids": [ids[st], rids, gids],
+        }
+        nf = {k: np.concatenate([full[k][st], rf[i], gf[i]]) for i, k in enumerate(names)}
+        cat = {k: np.concatenate(v) for k, v in new.items()}
+        moved_local = int((found.cells[st] != guess[st]).sum()) + len(ni) + migrated_global
+        if keep:
+            self._append_located(cat["x"], cat["cells"], cat["X"], cat["ids"], nf)
+        else:
+            self._set_state(cat["x"], cat["cells"], cat["X"], cat["ids"], nf)
+        tot = self.comm.allreduce(np.array([moved_local, len(ni) + migrated_global]), op=MPI.SUM)
+        self.removed_total += removed
+        return RelocationCounts(moved=int(tot[0]), migrated=int(tot[1]), removed=removed, clamped=clamped)
+
+    def _locate_owned(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Cells and reference coordinates of points known to be in this rank's cells."""
+        loc = self._loc
+        f = loc.search(x, "owned")
+        miss = np.nonzero(f.cells < 0)[0]
+        if len(miss):
+            # Points on the boundary within the global search's padding: accept them in
+            # the closest owned cell, with reference coordinates clamped into it.
+            g = loc.search(x[miss], "owned", tol=1e-6)
+            still = g.cells < 0
+            if still.any():
+                raise RuntimeError(f"particle at {x[miss[still][0]].tolist()} was routed to rank {loc.rank} but no owned cell contains it")
+            f.cells[miss] = g.cells
+            f.X[miss] = clamp_to_reference_cell(loc.geom.basix_cell, g.X)
+        return f.cells, f.X
+
+    def _set_state(self, x, cells, X, ids, fields: dict[str, np.ndarray]) -> None:
+        """Store particles sorted by (cell, id) and rebuild the cell offsets."""
+        order = np.lexsort((ids, cells))
+        self._x = np.ascontiguousarray(x[order], dtype=np.float64)
+        self._cells = np.ascontiguousarray(cells[order], dtype=np.int32)
+        self._X = np.ascontiguousarray(X[order], dtype=np.float64)
+        self._ids = np.ascontiguousarray(ids[order], dtype=np.int64)
+        self._fields = {k: np.ascontiguousarray(v[order]) for k, v in fields.items()}
+        counts = np.bincount(self._cells, minlength=self._loc.num_owned)
+        self._offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        self._changed()
+
+    def _changed(self) -> None:
+        self.version += 1
+        for f in list(self._listeners):
+            f(self)
+
+    def _check_points(self, points: npt.ArrayLike, name: str) -> np.ndarray:
+        try:
+            x = np.asarray(points, dtype=np.float64)
+        except (TypeError, ValueError) as e:
+            raise TypeError(f"{name} must be an array of floats, got {type(points).__name__}") from e
+        gdim = self.mesh.geometry.dim
+        if x.ndim == 1 and x.size == 0:
+            x = x.reshape(0, gdim)
+        if x.ndim != 2 or x.shape[1] not in (gdim, 3):
+            raise ValueError(f"{name} must have shape (n, {gdim}), got {x.shape}")
+        if x.shape[1] == 3 and gdim < 3:
+            x = np.ascontiguousarray(x[:, :gdim])
+        bad = ~np.isfinite(x).all(axis=1)
+        if bad.any():
+            i = int(np.nonzero(bad)[0][0])
+            raise ValueError(f"{name} has {int(bad.sum())} non-finite position(s), e.g. {name}[{i}] = {x[i].tolist()}")
+        return x
+
+    # ---------------------------------------------------------------- geometry
+    def geometry_changed(self, follow: bool = False) -> RelocationCounts | None:
+        """Tell the swarm that the mesh nodes moved.
+
+        Args:
+            follow: If True the particles move with the mesh (their reference
+                coordinates stay, positions are pushed forward). Otherwise positions
+                stay and the particles are relocated in the moved mesh.
+        """
+        self._loc.geometry_changed()
+        if follow:
+            self._x = self._loc.geom.push_forward(self._cells, self._X)
+            self._changed()
+            return None
+        return self.relocate()
+
+    # --------------------------------------------------- delegated operations
+    def advect(self, u, dt: float, order: int = 4, t: float = 0.0, policy: str = "remove") -> RelocationCounts:
+        """Move particles by explicit Runge-Kutta in a velocity field and relocate.
+
+        See :func:`mpic_fenicsx.swarm.advect.advect`.
+        """
+        from mpic_fenicsx.swarm.advect import advect
+
+        return advect(self, u, dt, order=order, t=t, policy=policy)
+
+    def write(self, path: str, t: float = 0.0) -> None:
+        """Write particles and fields for ParaView. See :mod:`mpic_fenicsx.swarm.io`."""
+        from mpic_fenicsx.swarm.io import write
+
+        write(self, path, t)
+
+    def checkpoint(self, path: str) -> None:
+        """Save every particle and field exactly. See :mod:`mpic_fenicsx.swarm.io`."""
+        from mpic_fenicsx.swarm.io import checkpoint
+
+        checkpoint(self, path)
+
+    @classmethod
+    def restart(cls, path: str, mesh: dolfinx.mesh.Mesh) -> Swarm:
+        """Restore a checkpoint on a mesh (any number of ranks)."""
+        from mpic_fenicsx.swarm.io import restart
+
+        return restart(path, mesh)
+
+    @property
+    def dx(self):
+        """UFL measure integrating at the particles with their weights."""
+        from mpic_fenicsx.quadrature.measure import swarm_measure
+
+        return swarm_measure(self)
+
+    def ufl_field(self, name: str):
+        """UFL coefficient standing for a per-particle field."""
+        from mpic_fenicsx.quadrature.measure import particle_field
+
+        return particle_field(self, name)
+
+    def evaluate(self, expr) -> np.ndarray:
+        """Values of a UFL expression at every local particle, (num_local, *shape)."""
+        from mpic_fenicsx.quadrature.evaluate import evaluate
+
+        return evaluate(self, expr)
+
+    def set_weights(self, scheme: str) -> None:
+        """Select the integration weight scheme (``volume``, ``voronoi``, ``moment:k``)."""
+        from mpic_fenicsx.quadrature.weights import set_weights
+
+        set_weights(self, scheme)
+
+    @property
+    def weights(self) -> np.ndarray:
+        """Physical integration weight of every local particle."""
+        from mpic_fenicsx.quadrature.weights import physical_weights
+
+        return physical_weights(self)
+
+    def __repr__(self) -> str:
+        return (
+            f"Swarm(num_local={self.num_local}, fields={sorted(self._fields)}, "
+            f"cell={self._loc.geom.cell_type}, version={self.version})"
+        )
