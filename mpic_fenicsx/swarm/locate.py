@@ -230,7 +230,7 @@ class Locator:
         pad = 1e-10 * self.geom.h
         owned = np.arange(self.num_owned, dtype=np.int32)
         data = dolfinx.geometry.determine_point_ownership(self.mesh, self._pad3(x), pad, cells=owned)
-        return np.asarray(data.src_owner, dtype=np.int32)
+        return np.array(data.src_owner, dtype=np.int32)  # a writable copy
 
     def closest_boundary_points(self, x: npt.NDArray[np.float64]) -> tuple[np.ndarray, np.ndarray]:
         """Collective: clamp points onto the closest owned boundary cell of any rank.
