@@ -1,0 +1,571 @@
+"""Integration weights of the particles: volume, discrete Voronoi, moment fitting, Gauss.
+
+A particle ``p`` in cell ``K`` carries a physical weight ``w_p`` such that
+
+    ∫_K f dx ≈ Σ_{p in K} w_p f(x_p).
+
+Schemes (selected per swarm with :func:`set_weights`, stored in
+``swarm._attached["weight_scheme"]``):
+
+``"volume"``
+    ``w_p = |K| / n_K`` (``n_K`` particles in the cell). ``|K|`` is exact for affine
+    cells and computed by a Gauss rule of ``|det J|`` otherwise.
+``"voronoi"`` / ``"voronoi:n"``
+    Discrete Voronoi cells (as Underworld's DVC): a regular sub-grid of ``n**tdim``
+    equal-volume reference sub-cells (default ``n = 10``) is sampled at their centroids;
+    each sample belongs to the nearest particle of the same cell in *physical* distance,
+    and carries the physical volume ``|ΔK_ref| |det J(X_s)|``. The sample volumes of a
+    cell are scaled to its exact volume, so the weights of a cell sum to ``|K|``.
+``"moment:k"``
+    Non-negative weights reproducing the moments of the cell up to total degree ``k``
+    of polynomials in reference coordinates, ``Σ_p w_p q_j(X_p) = ∫_K q_j(X(x)) dx``
+    for an orthonormal basis ``q_j`` of ``P_k`` on the reference cell, closest in the
+    Euclidean norm to the volume weights. On affine cells these are exactly the
+    physical polynomials of degree ``k``. Cells where no such weights exist (fewer
+    particles than moments, or a layout that forces a negative weight) fall back to
+    Voronoi weights; the number of such cells is counted
+    (``swarm._attached["weight_fallbacks"]``, and :func:`weight_report`).
+``"gauss"``
+    Only for swarms made by :meth:`Swarm.gauss`: ``w_p = ŵ_p |det J(X_p)|`` with the
+    basix reference weights ``ŵ_p`` of field ``"gauss_weight"``.
+
+The weights are *not* a swarm field: they are derived data, cached on the swarm per
+``(swarm.version, scheme)`` and recomputed automatically after any change of the swarm
+(relocation, population control, moved mesh). Read them with ``swarm.weights``
+(:func:`physical_weights`) or :func:`reference_weights` (``w_p / |det J(X_p)|``, the
+weights FFCx kernels need since they multiply by ``|det J|`` themselves). The returned
+arrays are read-only views of the cache.
+
+Everything here is local to a rank (each cell's particles live on the rank owning the
+cell) except :func:`weight_report`, which is collective.
+"""
+
+from __future__ import annotations
+
+import itertools
+from typing import Any
+
+import basix
+import numpy as np
+import numpy.typing as npt
+from mpi4py import MPI
+from scipy.optimize import nnls
+
+__all__ = [
+    "SCHEMES",
+    "DEFAULT_VORONOI_RESOLUTION",
+    "MOMENT_TOLERANCE",
+    "set_weights",
+    "weight_scheme",
+    "physical_weights",
+    "reference_weights",
+    "weight_report",
+    "cell_volumes",
+    "volume_weights",
+    "voronoi_weights",
+    "moment_weights",
+    "moment_basis",
+    "voronoi_samples",
+]
+
+#: Valid scheme spellings (``n`` and ``k`` are integers).
+SCHEMES = ("volume", "voronoi", "voronoi:n", "moment:k", "gauss")
+#: Sub-cells per direction of the discrete Voronoi sub-grid.
+DEFAULT_VORONOI_RESOLUTION = 10
+#: Relative moment residual ||M w - b|| / ||b|| above which a cell falls back.
+MOMENT_TOLERANCE = 1e-12
+
+_SIMPLICES = (basix.CellType.interval, basix.CellType.triangle, basix.CellType.tetrahedron)
+# Float budget of one vectorised block (samples x particles x gdim); keeps memory small.
+_BLOCK = 2_000_000
+# Batched active-set rounds before the per-cell least-distance solve.
+_ACTIVE_SET_ITERATIONS = 12
+
+
+# ----------------------------------------------------------------- scheme handling
+def _parse(scheme: Any) -> tuple[str, int | None]:
+    """Split a scheme string into (name, integer parameter) and validate it."""
+    valid = f"valid schemes are {', '.join(repr(s) for s in SCHEMES)}"
+    if not isinstance(scheme, str):
+        raise ValueError(f"unknown weight scheme {scheme!r}; {valid}")
+    name, _, arg = scheme.strip().partition(":")
+    if name in ("volume", "gauss") and not arg:
+        return name, None
+    if name == "voronoi" and not arg:
+        return name, DEFAULT_VORONOI_RESOLUTION
+    if name in ("voronoi", "moment") and arg:
+        try:
+            val = int(arg)
+        except ValueError:
+            val = None
+        lo = 1 if name == "voronoi" else 0
+        if val is None or val < lo:
+            what = "n" if name == "voronoi" else "k"
+            raise ValueError(f"weight scheme {scheme!r}: {what} must be an integer >= {lo}; {valid}")
+        return name, val
+    if name == "moment":
+        raise ValueError(f"weight scheme {scheme!r} needs a degree, e.g. 'moment:2'; {valid}")
+    raise ValueError(f"unknown weight scheme {scheme!r}; {valid}")
+
+
+def _canonical(name: str, arg: int | None) -> str:
+    return name if arg is None else f"{name}:{arg}"
+
+
+def set_weights(swarm, scheme: str) -> None:
+    """Select the integration weight scheme of a swarm.
+
+    If the scheme differs from the current one, the swarm's ``version`` is advanced
+    (its listeners run) so that data bound to the old weights is refreshed.
+
+    Args:
+        swarm: The :class:`~mpic_fenicsx.swarm.swarm.Swarm`.
+        scheme: ``"volume"``, ``"voronoi"`` (``"voronoi:n"`` for an ``n**tdim``
+            sub-grid), ``"moment:k"`` (``k >= 0``) or ``"gauss"`` (swarms from
+            :meth:`Swarm.gauss` only).
+
+    Raises:
+        ValueError: unknown or malformed scheme; ``"gauss"`` on a swarm without the
+            ``"gauss_weight"`` field.
+    """
+    name, arg = _parse(scheme)
+    if name == "gauss" and "gauss_weight" not in swarm.fields:
+        raise ValueError(
+            "weight scheme 'gauss' needs the 'gauss_weight' field of a swarm made by "
+            "Swarm.gauss(mesh, degree); use 'volume', 'voronoi' or 'moment:k' for this swarm"
+        )
+    new = _canonical(name, arg)
+    old = swarm._attached.get("weight_scheme")
+    swarm._attached["weight_scheme"] = new
+    if old is not None and old != new:
+        swarm._changed()
+
+
+def weight_scheme(swarm) -> str:
+    """The swarm's weight scheme (default ``"volume"``; ``"gauss"`` for Gauss swarms)."""
+    s = swarm._attached.get("weight_scheme")
+    if s is None:
+        s = "gauss" if "gauss_weight" in swarm.fields else "volume"
+    return s
+
+
+def _cache(swarm) -> dict:
+    scheme = weight_scheme(swarm)
+    c = swarm._attached.get("weight_cache")
+    if c is not None and c["version"] == swarm.version and c["scheme"] == scheme:
+        return c
+    name, arg = _parse(scheme)
+    fallbacks = 0
+    if name == "volume":
+        w = volume_weights(swarm)
+    elif name == "voronoi":
+        w = voronoi_weights(swarm, arg)
+    elif name == "moment":
+        w, fallbacks = moment_weights(swarm, arg)
+    else:
+        if "gauss_weight" not in swarm.fields:
+            raise ValueError("weight scheme 'gauss' set but the swarm has no 'gauss_weight' field")
+        geom = swarm.locator.geom
+        w = swarm.fields["gauss_weight"] * geom.abs_det_jacobian(swarm.cells, swarm.X)
+    w = np.ascontiguousarray(w, dtype=np.float64)
+    w.flags.writeable = False
+    c = {"version": swarm.version, "scheme": scheme, "physical": w, "reference": None}
+    swarm._attached["weight_cache"] = c
+    swarm._attached["weight_fallbacks"] = int(fallbacks)
+    return c
+
+
+def physical_weights(swarm) -> np.ndarray:
+    """Physical integration weight of every local particle (also ``swarm.weights``).
+
+    ``∫_K f dx ≈ Σ_p w_p f(x_p)``. Cached per swarm version and scheme.
+
+    Returns:
+        Read-only float64 array, shape (num_local,).
+    """
+    return _cache(swarm)["physical"]
+
+
+def reference_weights(swarm) -> np.ndarray:
+    """Reference weights ``w_p / |det J(X_p)|`` (what FFCx kernels multiply by ``|det J|``).
+
+    Returns:
+        Read-only float64 array, shape (num_local,).
+    """
+    c = _cache(swarm)
+    if c["reference"] is None:
+        r = c["physical"] / swarm.locator.geom.abs_det_jacobian(swarm.cells, swarm.X)
+        r.flags.writeable = False
+        c["reference"] = r
+    return c["reference"]
+
+
+def weight_report(swarm) -> dict[str, Any]:
+    """Summary of the current weights (collective).
+
+    Returns:
+        dict with ``scheme``, ``fallbacks`` (cells where ``moment:k`` fell back to
+        Voronoi, all ranks), ``empty_cells`` (cells without particles, whose integral
+        is lost), ``num_particles``, ``min`` / ``max`` weight, ``total`` (sum of all
+        weights) and ``volume`` (mesh volume).
+    """
+    w = physical_weights(swarm)
+    comm = swarm.comm
+    empty = int(np.count_nonzero(swarm.particles_per_cell == 0))
+    ints = comm.allreduce(np.array([swarm._attached.get("weight_fallbacks", 0), empty, len(w)], np.int64), op=MPI.SUM)
+    sums = comm.allreduce(np.array([w.sum(), cell_volumes(swarm).sum()]), op=MPI.SUM)
+    wmin = comm.allreduce(float(w.min()) if len(w) else np.inf, op=MPI.MIN)
+    wmax = comm.allreduce(float(w.max()) if len(w) else -np.inf, op=MPI.MAX)
+    return {
+        "scheme": weight_scheme(swarm),
+        "fallbacks": int(ints[0]),
+        "empty_cells": int(ints[1]),
+        "num_particles": int(ints[2]),
+        "min": wmin,
+        "max": wmax,
+        "total": float(sums[0]),
+        "volume": float(sums[1]),
+    }
+
+
+# ------------------------------------------------------------------ cell volumes
+def _geometry_degree_rule(geom, extra: int = 0):
+    """A basix rule exact for |det J| times a polynomial of degree ``extra``."""
+    p = geom.degree
+    d = 0 if geom.affine else (geom.tdim * p if geom.basix_cell not in _SIMPLICES else geom.tdim * (p - 1))
+    return basix.make_quadrature(geom.basix_cell, int(d + extra))
+
+
+def cell_volumes(swarm) -> np.ndarray:
+    """Volume of every owned cell, shape (num_owned_cells,).
+
+    Exact for affine cells; a Gauss rule exact for polynomial ``|det J|`` otherwise.
+    Cached until the mesh geometry changes.
+    """
+    geom = swarm.locator.geom
+    nown = swarm.locator.num_owned
+    c = swarm._attached.get("cell_volume_cache")
+    if c is not None and c[0] is geom.nodes:
+        return c[1]
+    ref = basix.cell.volume(geom.basix_cell)
+    if geom.affine:
+        vol = geom.detJ[:nown] * ref
+    else:
+        pts, wts = _geometry_degree_rule(geom)
+        nq = len(wts)
+        cells = np.repeat(np.arange(nown, dtype=np.int32), nq)
+        dj = geom.abs_det_jacobian(cells, np.tile(pts, (nown, 1))).reshape(nown, nq)
+        vol = dj @ wts
+    vol = np.ascontiguousarray(vol, dtype=np.float64)
+    swarm._attached["cell_volume_cache"] = (geom.nodes, vol)
+    return vol
+
+
+def volume_weights(swarm) -> np.ndarray:
+    """``|K| / n_K`` for every particle."""
+    n = swarm.particles_per_cell
+    vol = cell_volumes(swarm)
+    per = np.divide(vol, n, out=np.zeros_like(vol), where=n > 0)
+    return per[swarm.cells]
+
+
+# ----------------------------------------------------------------------- grouping
+def _groups(swarm, cells: np.ndarray):
+    """Yield (count, cells, particle index (ncells, count)) for cells grouped by count."""
+    off = swarm.cell_offsets
+    counts = np.diff(off)[cells]
+    for c in np.unique(counts):
+        if c == 0:
+            continue
+        sel = cells[counts == c]
+        yield int(c), sel, off[sel][:, None] + np.arange(c)
+
+
+# ---------------------------------------------------------------------- Voronoi
+def voronoi_samples(cell_type: basix.CellType, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Centroids and volumes of a regular subdivision of the reference cell.
+
+    Quadrilaterals/hexahedra: the ``n**tdim`` sub-squares/cubes. Simplices: the
+    Freudenthal (Kuhn) subdivision into ``n**tdim`` congruent-volume sub-simplices.
+
+    Returns:
+        (points (n**tdim, tdim), reference volumes (n**tdim,), summing to the
+        reference cell volume).
+    """
+    tdim = len(basix.topology(cell_type)) - 1
+    g = np.stack(np.meshgrid(*[np.arange(n)] * tdim, indexing="ij"), axis=-1).reshape(-1, tdim).astype(float)
+    if cell_type not in _SIMPLICES or tdim == 1:
+        X = (g + 0.5) / n
+    else:
+        # A Kuhn simplex of a sub-cube has centroid corner + (tdim - rank)/(tdim+1) per
+        # axis; those ordered a_0 < a_1 < ... lie in {0 <= a_0 <= ... <= 1}, which the
+        # unimodular map X_i = a_i - a_{i-1} sends onto the reference simplex (reversed).
+        cents = []
+        for perm in itertools.permutations(range(tdim)):
+            off = np.empty(tdim)
+            off[list(perm)] = np.arange(tdim, 0, -1) / (tdim + 1)
+            a = (g + off) / n
+            keep = np.all(np.diff(a, axis=1) > 0, axis=1)
+            cents.append(a[keep])
+        a = np.concatenate(cents)
+        X = np.diff(np.concatenate([np.zeros((len(a), 1)), a], axis=1), axis=1)[:, ::-1]
+        X = np.ascontiguousarray(X)
+    w = np.full(len(X), basix.cell.volume(cell_type) / len(X))
+    return X, w
+
+
+def voronoi_weights(swarm, n: int = DEFAULT_VORONOI_RESOLUTION, cells: npt.ArrayLike | None = None) -> np.ndarray:
+    """Discrete Voronoi weights (vectorised over cells with the same particle count).
+
+    Args:
+        swarm: The swarm.
+        n: Sub-cells per direction of the sample grid (``n**tdim`` samples per cell).
+        cells: Owned cells to compute (default all); particles of other cells get 0.
+
+    Returns:
+        Physical weights, shape (num_local,).
+    """
+    geom = swarm.locator.geom
+    nown = swarm.locator.num_owned
+    cells = np.arange(nown, dtype=np.int32) if cells is None else np.asarray(cells, dtype=np.int32)
+    Xs, ws = voronoi_samples(geom.basix_cell, int(n))
+    S = len(Xs)
+    vol = cell_volumes(swarm)
+    x = swarm.x
+    out = np.zeros(swarm.num_local)
+    for c, sel, idx in _groups(swarm, cells):
+        if c == 1:
+            out[idx[:, 0]] = vol[sel]
+            continue
+        step = max(1, _BLOCK // (S * c * geom.gdim))
+        for s in range(0, len(sel), step):
+            cs, ids = sel[s : s + step], idx[s : s + step]
+            m = len(cs)
+            crep = np.repeat(cs, S)
+            Xrep = np.tile(Xs, (m, 1))
+            xs = geom.push_forward(crep, Xrep).reshape(m, S, -1)
+            dv = (np.tile(ws, m) * geom.abs_det_jacobian(crep, Xrep)).reshape(m, S)
+            dv *= (vol[cs] / dv.sum(axis=1))[:, None]
+            xp = x[ids]  # (m, c, gdim)
+            # |x_s - x_p|^2 - |x_s|^2: the same argmin over p, one batched matmul.
+            d2 = np.einsum("mpd,mpd->mp", xp, xp)[:, None, :] - 2.0 * (xs @ np.swapaxes(xp, 1, 2))
+            owner = np.take_along_axis(ids, np.argmin(d2, axis=2), axis=1)  # (m, S)
+            out += np.bincount(owner.ravel(), weights=dv.ravel(), minlength=len(out))
+    return out
+
+
+# ---------------------------------------------------------------- moment fitting
+def _legendre01(k: int, t: np.ndarray) -> np.ndarray:
+    """Orthonormal Legendre polynomials on [0, 1], degrees 0..k, shape (k+1, n)."""
+    P = np.polynomial.legendre.legvander(2.0 * t - 1.0, k).T
+    return P * np.sqrt(2.0 * np.arange(k + 1) + 1.0)[:, None]
+
+
+def moment_basis(cell_type: basix.CellType, k: int, X: np.ndarray) -> np.ndarray:
+    """An orthonormal basis of ``P_k`` (total degree) on the reference cell at points X.
+
+    Simplices: basix's orthonormal (Dubiner) set; quadrilaterals/hexahedra: products
+    of orthonormal Legendre polynomials with total degree <= k.
+
+    Returns:
+        Array of shape (dim P_k, len(X)).
+    """
+    X = np.asarray(X, dtype=np.float64)
+    if cell_type in _SIMPLICES:
+        return basix.tabulate_polynomials(basix.PolynomialType.legendre, cell_type, k, X)
+    tdim = X.shape[1]
+    L = [_legendre01(k, X[:, i]) for i in range(tdim)]
+    rows = []
+    for deg in range(k + 1):
+        for a in itertools.product(range(deg + 1), repeat=tdim):
+            if sum(a) == deg:
+                r = L[0][a[0]].copy()
+                for i in range(1, tdim):
+                    r *= L[i][a[i]]
+                rows.append(r)
+    return np.array(rows)
+
+
+def _cell_moments(swarm, k: int) -> np.ndarray:
+    """∫_K q_j(X(x)) dx for every owned cell, shape (num_owned, dim P_k)."""
+    geom = swarm.locator.geom
+    nown = swarm.locator.num_owned
+    pts, wts = _geometry_degree_rule(geom, extra=k)
+    Q = moment_basis(geom.basix_cell, k, pts)  # (m, nq)
+    if geom.affine:
+        return geom.detJ[:nown, None] * (Q @ wts)[None, :]
+    nq = len(wts)
+    cells = np.repeat(np.arange(nown, dtype=np.int32), nq)
+    dj = geom.abs_det_jacobian(cells, np.tile(pts, (nown, 1))).reshape(nown, nq)
+    return (dj * wts) @ Q.T
+
+
+def _ok(V: np.ndarray, w: np.ndarray, b: np.ndarray, tol: float) -> np.ndarray:
+    """Batched acceptance: w >= 0 and relative moment residual <= tol."""
+    res = np.linalg.norm(np.einsum("cmp,cp->cm", V, w) - b, axis=-1)
+    return np.all(w >= 0.0, axis=-1) & (res <= tol * np.linalg.norm(b, axis=-1))
+
+
+def _ldp_cell(V: np.ndarray, b: np.ndarray, w0: np.ndarray, tol: float) -> np.ndarray | None:
+    """min ||w - w0|| s.t. V w = b, w >= 0 for one cell (scaled to O(1) data), or None.
+
+    The equality is eliminated with the SVD of V (w = w0 + d_p + N z, N an orthonormal
+    null-space basis, d_p in the row space), leaving the least-distance problem
+    min ||z|| s.t. N z >= -(w0 + d_p), solved by Lawson & Hanson's reduction to NNLS
+    (Solving Least Squares Problems, ch. 23). The result is polished on its support.
+    """
+    m, c = V.shape
+    U, s, Vt = np.linalg.svd(V, full_matrices=True)
+    r = int(np.sum(s > s[0] * 1e-12)) if len(s) and s[0] > 0 else 0
+    if r == 0:
+        return None
+    rhs = b - V @ w0
+    dp = Vt[:r].T @ ((U[:, :r].T @ rhs) / s[:r])
+    wp = w0 + dp
+    if np.linalg.norm(V @ wp - b) > tol * np.linalg.norm(b):
+        return None  # V w = b has no solution at all
+    if r == c:
+        w = wp
+    else:
+        N = Vt[r:].T  # (c, c - r)
+        h = -wp
+        E = np.vstack([N.T, h[None, :]])
+        f = np.zeros(c - r + 1)
+        f[-1] = 1.0
+        try:
+            u, _ = nnls(E, f, maxiter=50 * c)
+        except RuntimeError:
+            return None
+        rr = E @ u - f
+        if abs(rr[-1]) < 1e-14:
+            return None  # the constraints N z >= h are incompatible
+        z = -rr[:-1] / rr[-1]
+        w = wp + N @ z
+    w = np.maximum(w, 0.0)
+    sup = w > 0
+    if sup.any():
+        delta = np.linalg.lstsq(V[:, sup], b - V @ w, rcond=None)[0]
+        wpol = w.copy()
+        wpol[sup] += delta
+        if np.all(wpol >= 0.0):
+            w = wpol
+    if np.all(w >= 0) and np.linalg.norm(V @ w - b) <= tol * np.linalg.norm(b):
+        return w
+    return None
+
+
+def _solve_batched(A: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Batched solve of A x = r; singular systems give NaN rows instead of an error."""
+    try:
+        return np.linalg.solve(A, r[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        x = np.full_like(r, np.nan)
+        for i in range(len(A)):
+            try:
+                x[i] = np.linalg.solve(A[i], r[i])
+            except np.linalg.LinAlgError:
+                pass
+        return x
+
+
+def _active_set_batched(
+    V: np.ndarray, b: np.ndarray, w0: np.ndarray, tol: float, maxit: int = _ACTIVE_SET_ITERATIONS
+) -> tuple[np.ndarray, np.ndarray]:
+    """Batched active-set iterations for min ||w - w0|| s.t. V w = b, w >= 0.
+
+    For a free set F (weights outside F are 0) the equality-constrained minimiser is
+    ``w_F = w0_F + V_F^T λ``, ``(V_F V_F^T) λ = b - V_F w0_F``. A cell is accepted
+    when that w is non-negative, reproduces the moments, and the bound multipliers
+    ``μ_i = -(w0_i + (V^T λ)_i)`` of the fixed weights are non-negative: then it
+    satisfies the KKT conditions of the strictly convex problem, i.e. it *is* the
+    unique minimiser. Otherwise negative weights are fixed at 0 (or, when there are
+    none, weights with negative multipliers are freed) and the cell is iterated.
+    The first iteration (F = all) is the plain minimum-norm correction.
+
+    Returns:
+        (weights (nc, c), accepted (nc,) bool).
+    """
+    nc, m, c = V.shape
+    w = np.zeros_like(w0)
+    good = np.zeros(nc, dtype=bool)
+    F = np.ones((nc, c), dtype=bool)
+    todo = np.arange(nc)
+    eps = 1e-13 / c
+    for _ in range(maxit):
+        if len(todo) == 0:
+            break
+        Vt, Ft, bt, w0t = V[todo], F[todo], b[todo], w0[todo]
+        Vm = Vt * Ft[:, None, :]
+        w0m = w0t * Ft
+        lam = _solve_batched(Vm @ np.swapaxes(Vm, 1, 2), bt - np.einsum("cmp,cp->cm", Vm, w0m))
+        wt = w0m + np.einsum("cmp,cm->cp", Vm, lam)
+        with np.errstate(invalid="ignore"):
+            mu = np.where(Ft, 0.0, -(w0t + np.einsum("cmp,cm->cp", Vt, lam)))
+            neg_w = Ft & (wt < 0.0)
+            neg_mu = mu < -eps
+            finite = np.isfinite(wt).all(axis=1)
+            ok = finite & ~neg_w.any(axis=1) & ~neg_mu.any(axis=1)
+            ok[ok] = _ok(Vt[ok], np.maximum(wt[ok], 0.0), bt[ok], tol)
+        w[todo[ok]] = np.maximum(wt[ok], 0.0)
+        good[todo[ok]] = True
+        # Next free sets: drop negative weights; if none, free negative multipliers.
+        prim = neg_w.any(axis=1)
+        Fn = np.where(prim[:, None], Ft & ~neg_w, Ft | neg_mu)
+        F[todo] = Fn
+        keep = ~ok & finite & (Fn.sum(axis=1) >= m)
+        todo = todo[keep]
+    return w, good
+
+
+def moment_weights(swarm, k: int, tol: float = MOMENT_TOLERANCE) -> tuple[np.ndarray, int]:
+    """Non-negative moment-fitted weights of degree k, closest to the volume weights.
+
+    Per cell with ``n`` particles and ``m = dim P_k`` moments, ``V[j, p] = q_j(X_p)``
+    and ``b_j = ∫_K q_j dx``: minimise ``||w - w0||`` (``w0 = |K|/n``) subject to
+    ``V w = b`` and ``w >= 0``. First, for all cells with the same ``n`` at once, the
+    unconstrained minimiser ``w = w0 + V^T (V V^T)^{-1} (b - V w0)`` (batched
+    ``np.linalg.solve``); cells where it is non-negative are done. The others go to an
+    exact per-cell least-distance solve (:func:`_ldp_cell`, SciPy NNLS); cells where
+    no non-negative solution exists fall back to Voronoi weights.
+
+    Args:
+        swarm: The swarm.
+        k: Polynomial degree (>= 0).
+        tol: Relative moment residual accepted.
+
+    Returns:
+        (physical weights (num_local,), number of local fallback cells).
+    """
+    geom = swarm.locator.geom
+    nown = swarm.locator.num_owned
+    vol = cell_volumes(swarm)
+    b_all = _cell_moments(swarm, k)  # (nown, m)
+    m = b_all.shape[1]
+    Q = moment_basis(geom.basix_cell, k, swarm.X)  # (m, num_local)
+    out = np.zeros(swarm.num_local)
+    failed: list[np.ndarray] = []
+    for c, sel, idx in _groups(swarm, np.arange(nown, dtype=np.int32)):
+        if c < m:
+            failed.append(sel)
+            continue
+        # Scale every cell to unit volume: weights O(1/c), same tolerances everywhere.
+        scale = vol[sel]
+        b = b_all[sel] / scale[:, None]
+        V = np.transpose(Q[:, idx], (1, 0, 2))  # (nc, m, c)
+        w0 = np.full((len(sel), c), 1.0 / c)
+        w, good = _active_set_batched(V, b, w0, tol)
+        for i in np.nonzero(~good)[0]:
+            wi = _ldp_cell(V[i], b[i], w0[i], tol)
+            if wi is None:
+                continue
+            w[i] = wi
+            good[i] = True
+        out[idx[good]] = w[good] * scale[good, None]
+        if not good.all():
+            failed.append(sel[~good])
+    fb = np.concatenate(failed) if failed else np.zeros(0, np.int32)
+    if len(fb):
+        vw = voronoi_weights(swarm, DEFAULT_VORONOI_RESOLUTION, cells=fb)
+        mask = np.isin(swarm.cells, fb)
+        out[mask] = vw[mask]
+    return out, int(len(fb))
