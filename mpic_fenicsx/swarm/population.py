@@ -1,0 +1,335 @@
+"""Population control: keep the particle count of every cell within [min, max].
+
+One :meth:`PopulationControl.apply` does, in this order (all vectorised):
+
+1. **delete** in crowded cells (count > max): each particle draws a hashed random key
+   from (seed, call number, particle id); in each cell the particles with the
+   ``count - max`` largest keys are removed. Deletion (not merging) keeps every
+   surviving particle's history untouched.
+2. **split** in sparse cells (0 < count < min): ``min - count`` new particles, the j-th
+   a child of the cell's particle number ``j mod count`` (in id order). A child sits at
+   the parent's reference point plus a hashed random jitter of at most ``jitter`` in
+   each reference coordinate, kept inside the reference cell, and copies all of the
+   parent's fields.
+3. **inject** into empty cells: ``min`` particles at hashed random reference points
+   (keyed by the original cell index). Each copies the fields of the nearest particle in
+   the cells sharing a *facet* with the empty cell. Neighbour cells that are ghosts here
+   are asked for their particles from the owning rank (neighbourhood exchange), so the
+   donor is the same whatever the partition. (Facet rather than vertex neighbours:
+   DOLFINx's ``GhostMode.shared_facet`` ghosts every facet neighbour but not the
+   vertex-only neighbours across a partition boundary, so only the facet neighbourhood
+   is partition-independent.) Empty cells whose whole neighbourhood is empty are filled
+   in a later round (up to ``rounds``), from the particles injected before; what is
+   left after that takes the field defaults.
+
+The new particles get ids ``next_id, next_id + 1, ...`` in the global order of
+(kind, parent id or original cell, child number), so that positions, fields and ids
+after ``apply`` depend on the seed and the particles only, not on the number of ranks.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from mpi4py import MPI
+
+from mpic_fenicsx.swarm import seeding
+from mpic_fenicsx.swarm.geometry import clamp_to_reference_cell
+from mpic_fenicsx.swarm.locate import expand_csr, pack_rows, unpack_rows
+
+__all__ = ["PopulationControl"]
+
+_SIMPLEX_CENTROID = {1: 0.5, 2: 1.0 / 3.0, 3: 0.25}
+#: Pull factor towards the cell centroid that keeps new particles strictly inside.
+_SHRINK = 1.0 - 1e-9
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+
+
+class PopulationControl:
+    """Keep between min_per_cell and max_per_cell particles in every cell.
+
+    Args:
+        min_per_cell: Minimum particles per cell (>= 1).
+        max_per_cell: Maximum particles per cell (>= min_per_cell).
+        seed: Seed of all random draws (hashed; rank-independent).
+        jitter: Largest offset of a split child from its parent, in reference
+            coordinates (0 < jitter <= 1).
+        rounds: Injection rounds for empty cells with empty neighbourhoods.
+
+    Attributes:
+        totals: Running global counts over all calls.
+        calls: Number of :meth:`apply` calls so far (part of every random key).
+    """
+
+    def __init__(self, min_per_cell: int, max_per_cell: int, seed: int = 0, jitter: float = 0.1, rounds: int = 3):
+        if not _is_int(min_per_cell) or not _is_int(max_per_cell):
+            raise ValueError(
+                f"min_per_cell and max_per_cell must be ints, got min_per_cell={min_per_cell!r}, "
+                f"max_per_cell={max_per_cell!r}"
+            )
+        if not 1 <= min_per_cell <= max_per_cell:
+            raise ValueError(
+                f"need 1 <= min_per_cell <= max_per_cell, got min_per_cell={min_per_cell}, max_per_cell={max_per_cell}"
+            )
+        if not _is_int(seed) or seed < 0:
+            raise ValueError(f"seed must be a non-negative int, got seed={seed!r}")
+        if not 0.0 < float(jitter) <= 1.0:
+            raise ValueError(f"jitter must be in (0, 1], got jitter={jitter!r}")
+        if not _is_int(rounds) or rounds < 1:
+            raise ValueError(f"rounds must be a positive int, got rounds={rounds!r}")
+        self.min_per_cell = int(min_per_cell)
+        self.max_per_cell = int(max_per_cell)
+        self.seed = int(seed)
+        self.jitter = float(jitter)
+        self.rounds = int(rounds)
+        self.calls = 0
+        self.totals = {"split": 0, "deleted": 0, "injected": 0}
+
+    def __repr__(self) -> str:
+        return f"PopulationControl(min_per_cell={self.min_per_cell}, max_per_cell={self.max_per_cell}, seed={self.seed})"
+
+    def attach(self, swarm) -> PopulationControl:
+        """Run this control after every relocation of swarm (and return self)."""
+        swarm.population_control = self
+        return self
+
+    # ------------------------------------------------------------------ apply
+    def apply(self, swarm) -> dict[str, int]:
+        """Delete, split and inject so every owned cell holds min..max particles (collective).
+
+        Returns:
+            Global counts ``{"split": ..., "deleted": ..., "injected": ...}`` of this call.
+        """
+        comm = swarm.comm
+        stream = 4 * self.calls
+        self.calls += 1
+        deleted = self._delete(swarm, stream)
+        split = self._split(swarm, stream + 1)
+        injected = self._inject(swarm, stream + 2)
+        tot = comm.allreduce(np.array([split, deleted, injected], dtype=np.int64), op=MPI.SUM)
+        out = {"split": int(tot[0]), "deleted": int(tot[1]), "injected": int(tot[2])}
+        for k, v in out.items():
+            self.totals[k] += v
+        return out
+
+    # ----------------------------------------------------------------- delete
+    def _delete(self, swarm, stream: int) -> int:
+        counts = swarm.particles_per_cell
+        crowded = counts > self.max_per_cell
+        if not swarm.comm.allreduce(bool(crowded.any()), op=MPI.LOR):
+            return 0
+        key = seeding.hashed_uniform(self.seed, swarm.ids, 1, stream)[:, 0]
+        cells = swarm.cells
+        # Rank of each particle's key inside its cell (ties broken by id).
+        order = np.lexsort((swarm.ids, key, cells))
+        rank_in_cell = np.empty(len(order), dtype=np.int64)
+        rank_in_cell[order] = np.arange(len(order)) - swarm.cell_offsets[cells[order]]
+        mask = rank_in_cell >= self.max_per_cell
+        return swarm.remove(mask)
+
+    # ------------------------------------------------------------------ split
+    def _split(self, swarm, stream: int) -> int:
+        counts = swarm.particles_per_cell
+        sparse = np.nonzero((counts > 0) & (counts < self.min_per_cell))[0]
+        need = self.min_per_cell - counts[sparse]
+        cells = np.repeat(sparse, need).astype(np.int32)
+        j = np.arange(len(cells)) - np.repeat(np.cumsum(need) - need, need)
+        parent = swarm.cell_offsets[cells] + j % counts[cells]
+        pid = swarm.ids[parent]
+        keys = pid * np.int64(self.min_per_cell) + j
+        U = seeding.hashed_uniform(self.seed, keys, swarm.mesh.topology.dim, stream)
+        X = self._inside(swarm, swarm.X[parent] + self.jitter * (2.0 * U - 1.0))
+        ids = _ordered_ids(swarm, np.zeros(len(cells), np.int64), pid, j)
+        fields = {k: v[parent] for k, v in swarm.fields.items()}
+        x = swarm.locator.geom.push_forward(cells, X)
+        swarm._append_located(x, cells, X, ids, fields)
+        return len(cells)
+
+    # ----------------------------------------------------------------- inject
+    def _inject(self, swarm, stream: int) -> int:
+        loc = swarm.locator
+        comm = swarm.comm
+        tdim = swarm.mesh.topology.dim
+        orig_all = np.asarray(swarm.mesh.topology.original_cell_index, dtype=np.int64)
+        m = self.min_per_cell
+        total = 0
+        for rnd in range(self.rounds + 1):
+            empty = np.nonzero(swarm.particles_per_cell == 0)[0].astype(np.int32)
+            if not comm.allreduce(len(empty) > 0, op=MPI.LOR):
+                break
+            last = rnd == self.rounds
+            epos, enb = _facet_neighbours(swarm, empty)
+            donor_x, donor_f, donor_id, donor_cell = _neighbourhood_particles(swarm, enb)
+            cells = np.repeat(empty, m)
+            j = np.tile(np.arange(m, dtype=np.int64), len(empty))
+            keys = orig_all[cells] * np.int64(m) + j
+            U = seeding.hashed_uniform(self.seed, keys, tdim, stream)
+            X = self._inside(swarm, seeding._simplex_from_cube(loc.geom.basix_cell, U))
+            x = loc.geom.push_forward(cells, X)
+            # Candidate cells of injected particle i = facet neighbours of its cell.
+            pp, pc = expand_csr(
+                np.concatenate([[0], np.cumsum(np.bincount(epos, minlength=len(empty)))]).astype(np.int64),
+                enb,
+                np.repeat(np.arange(len(empty), dtype=np.int64), m),
+            )
+            src = _nearest(loc, len(cells), pp, pc, x, donor_x, donor_id, donor_cell)
+            has = src >= 0
+            # Cells whose neighbourhood is empty wait for a later round (unless last).
+            cell_has = np.zeros(loc.num_owned, dtype=bool)
+            cell_has[cells[has]] = True
+            take = cell_has[cells] if not last else np.ones(len(cells), dtype=bool)
+            cells, j, X, x, src = cells[take], j[take], X[take], x[take], src[take]
+            has = src >= 0
+            fields = {}
+            for k, v in swarm.fields.items():
+                arr = np.broadcast_to(swarm._defaults[k], (len(cells), *v.shape[1:])).copy()
+                arr[has] = donor_f[k][src[has]]
+                fields[k] = arr
+            ids = _ordered_ids(swarm, np.ones(len(cells), np.int64), orig_all[cells], j)
+            swarm._append_located(x, cells, X, ids, fields)
+            total += len(cells)
+        return total
+
+    # ---------------------------------------------------------------- helpers
+    def _inside(self, swarm, X: np.ndarray) -> np.ndarray:
+        """Clamp reference points into the reference cell, a hair inside it."""
+        geom = swarm.locator.geom
+        Xc = clamp_to_reference_cell(geom.basix_cell, X)
+        if geom.basix_cell.name in ("interval", "triangle", "tetrahedron"):
+            c = _SIMPLEX_CENTROID[geom.tdim]
+        else:
+            c = 0.5
+        return c + _SHRINK * (Xc - c)
+
+
+def _ordered_ids(swarm, kind: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """New globally unique ids in the global order of (kind, a, b) (collective).
+
+    The keys must be globally unique; the ids then do not depend on the partition.
+    """
+    comm = swarm.comm
+    keys = np.stack([kind, a, b], axis=1).astype(np.int64)
+    allkeys = comm.allgather(keys)
+    counts = [len(k) for k in allkeys]
+    start = int(np.sum(counts[: comm.rank]))
+    total = int(np.sum(counts))
+    ids = np.zeros(0, np.int64)
+    if total:
+        K = np.concatenate(allkeys)
+        order = np.lexsort((K[:, 2], K[:, 1], K[:, 0]))
+        pos = np.empty(total, dtype=np.int64)
+        pos[order] = np.arange(total)
+        ids = swarm._next_id + pos[start : start + len(keys)]
+    swarm._next_id += total
+    return ids
+
+
+def _facet_neighbours(swarm, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(position in cells, neighbour local cell) pairs of the cells sharing a facet.
+
+    With DOLFINx's default ``GhostMode.shared_facet`` every facet neighbour of an owned
+    cell is present on its rank (owned or ghost), so this neighbourhood is the same
+    for every partition (unlike the vertex neighbourhood, whose vertex-only neighbours
+    across a partition boundary are not ghosted).
+    """
+    top = swarm.mesh.topology
+    tdim = top.dim
+    if "facet_csr" not in swarm._attached:
+        top.create_connectivity(tdim, tdim - 1)
+        top.create_connectivity(tdim - 1, tdim)
+        c2f, f2c = top.connectivity(tdim, tdim - 1), top.connectivity(tdim - 1, tdim)
+        swarm._attached["facet_csr"] = (
+            np.asarray(c2f.offsets, dtype=np.int64),
+            np.asarray(c2f.array, dtype=np.int64),
+            np.asarray(f2c.offsets, dtype=np.int64),
+            np.asarray(f2c.array, dtype=np.int32),
+        )
+    cfo, cfa, fco, fca = swarm._attached["facet_csr"]
+    pos, facets = expand_csr(cfo, cfa, cells.astype(np.int64))
+    p2, nb = expand_csr(fco, fca, facets)
+    q = pos[p2]
+    keep = nb != cells[q]
+    return q[keep], nb[keep]
+
+
+def _neighbourhood_particles(swarm, nb: np.ndarray):
+    """Particles in the given local cells (owned or ghost) (collective).
+
+    Particles of owned cells are read locally; those of ghost cells are requested from
+    their owners with a neighbourhood exchange.
+
+    Returns:
+        (positions, fields dict, ids, local cell index (owned or ghost)) of the donors.
+    """
+    loc = swarm.locator
+    names = list(swarm.fields)
+    nb = np.unique(nb)
+    own_nb = nb[nb < loc.num_owned]
+    ghost_nb = nb[nb >= loc.num_owned]
+    # Local donors.
+    _, pidx = expand_csr(swarm.cell_offsets, np.arange(swarm.num_local, dtype=np.int64), own_nb.astype(np.int64))
+    dx = [swarm.x[pidx]]
+    dfl = {k: [swarm.fields[k][pidx]] for k in names}
+    did = [swarm.ids[pidx]]
+    dcell = [swarm.cells[pidx].astype(np.int32)]
+    # Remote donors: ask the owners of ghost neighbours for their particles.
+    if swarm.comm.size > 1 and len(loc.nbr_ranks):
+        req = pack_rows([loc.to_global_cell(ghost_nb), np.full(len(ghost_nb), loc.rank, np.int32)])
+        got = loc.exchange_neighbours(req, loc.owner_of(ghost_nb))
+        gcell, gsrc = unpack_rows(got, [np.zeros(0, np.int64), np.zeros(0, np.int32)])
+        lcell = (gcell - loc.cell_range[0]).astype(np.int64)
+        rpos, ridx = expand_csr(swarm.cell_offsets, np.arange(swarm.num_local, dtype=np.int64), lcell)
+        reply = pack_rows(
+            [swarm.x[ridx], swarm.ids[ridx], gcell[rpos]] + [swarm.fields[k][ridx] for k in names]
+        )
+        back = loc.exchange_neighbours(reply, gsrc[rpos])
+        tmpl = [swarm.x[:0], swarm.ids[:0], np.zeros(0, np.int64)] + [swarm.fields[k][:0] for k in names]
+        r = unpack_rows(back, tmpl)
+        # Global cell -> local ghost index.
+        order = np.argsort(loc.ghost_global)
+        at = np.searchsorted(loc.ghost_global, r[2], sorter=order)
+        ghost_local = (order[at] + loc.num_owned).astype(np.int32) if len(r[2]) else np.zeros(0, np.int32)
+        dx.append(r[0])
+        did.append(r[1])
+        dcell.append(ghost_local)
+        for i, k in enumerate(names):
+            dfl[k].append(r[3 + i])
+    return (
+        np.concatenate(dx),
+        {k: np.concatenate(v) for k, v in dfl.items()},
+        np.concatenate(did),
+        np.concatenate(dcell),
+    )
+
+
+def _nearest(loc, npts, ppos, pcell, x, dx, did, dcell) -> np.ndarray:
+    """Index of the nearest donor to each point, among the donors in its candidate cells.
+
+    Args:
+        npts: Number of points.
+        ppos, pcell: (point index, candidate local cell) pairs.
+        x: Points, (npts, gdim).
+        dx, did, dcell: Donor positions, ids and local cells.
+
+    Returns:
+        Donor index per point, -1 where no candidate cell holds a donor. Ties go to the
+        smallest id.
+    """
+    src = np.full(npts, -1, dtype=np.int64)
+    if npts == 0 or len(dx) == 0 or len(ppos) == 0:
+        return src
+    order = np.argsort(dcell, kind="stable")
+    off = np.zeros(loc.num_local + 1, dtype=np.int64)
+    np.add.at(off, dcell + 1, 1)
+    off = np.cumsum(off)
+    p2, d = expand_csr(off, order.astype(np.int64), pcell.astype(np.int64))
+    q = ppos[p2]
+    if len(q) == 0:
+        return src
+    dist = np.sum((x[q] - dx[d]) ** 2, axis=1)
+    o = np.lexsort((did[d], dist, q))
+    first_q, first = np.unique(q[o], return_index=True)
+    src[first_q] = d[o[first]]
+    return src
