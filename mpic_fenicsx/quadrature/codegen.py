@@ -165,7 +165,8 @@ class _Access(FFCXBackendAccess):
 class _Definitions(FFCXBackendDefinitions):
     def coefficient(self, mt, tabledata, quadrature_rule, access):
         if isinstance(mt.terminal, ParticleField):
-            return []
+            # read directly in the access; an empty section keeps FFCx's bookkeeping
+            return L.Section(f"Particle field {mt.terminal.mpic_name}", [], [], [], [])
         return super().coefficient(mt, tabledata, quadrature_rule, access)
 
 

@@ -123,23 +123,26 @@ def cell_volumes(mesh) -> np.ndarray:
 
 
 def reference_weights(swarm) -> np.ndarray:
-    """Per-particle weights as the kernels need them: physical weight / |detJ(X_p)|."""
+    """Per-particle weights as the kernels need them: physical weight / |detJ(X_p)|.
+
+    Taken from :mod:`mpic_fenicsx.quadrature.weights` (cached there per swarm version
+    and weight scheme).  Interim fallback if that module is missing: the Gauss
+    reference weights of field ``"gauss_weight"``, else cell volume / particle count.
+    """
     try:
-        from mpic_fenicsx.quadrature.weights import physical_weights
+        from mpic_fenicsx.quadrature import weights as _w
     except ImportError:  # interim, until the weights module exists
-        physical_weights = None
-    mesh = swarm.mesh
-    cells = np.asarray(swarm.cells)
-    if physical_weights is None:
-        if "gauss_weight" in swarm.fields:
-            return np.ascontiguousarray(swarm.fields["gauss_weight"], dtype=np.float64)
-        counts = np.diff(np.asarray(swarm.cell_offsets))
-        vol = cell_volumes(mesh)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            phys = (vol / np.maximum(counts, 1))[cells]
-    else:
-        phys = np.asarray(physical_weights(swarm), dtype=np.float64)
-    return np.ascontiguousarray(phys / abs_detJ(mesh, cells, swarm.X))
+        _w = None
+    if _w is not None:
+        if hasattr(_w, "reference_weights"):
+            return _w.reference_weights(swarm)
+        phys = np.asarray(_w.physical_weights(swarm), dtype=np.float64)
+        return np.ascontiguousarray(phys / abs_detJ(swarm.mesh, swarm.cells, swarm.X))
+    if "gauss_weight" in swarm.fields:
+        return np.ascontiguousarray(swarm.fields["gauss_weight"], dtype=np.float64)
+    counts = np.diff(np.asarray(swarm.cell_offsets))
+    phys = (cell_volumes(swarm.mesh) / np.maximum(counts, 1))[np.asarray(swarm.cells)]
+    return np.ascontiguousarray(phys / abs_detJ(swarm.mesh, swarm.cells, swarm.X))
 
 
 def cell_index_function(mesh) -> dolfinx.fem.Function:
@@ -171,6 +174,7 @@ class _Binding:
         self.empty = np.zeros(0, dtype=np.int32)
         self._arrays: list = []
         self._fields_bound: dict[str, object] = {}
+        self._weights_src = None
         self.block = np.zeros(len(compiled.entries), dtype=np.uintp)
         table = _slots_of(module)
         self.slot = table.acquire()
@@ -212,7 +216,9 @@ class _Binding:
             if entry.kind == "offsets":
                 a = offsets
             elif entry.kind == "weights":
-                a = np.ascontiguousarray(reference_weights(sw), dtype=rdt)
+                src = reference_weights(sw)
+                self._weights_src = src
+                a = np.ascontiguousarray(src, dtype=rdt)
             elif entry.kind == "table":
                 element, avg, ld, fc = entry.spec
                 assert avg is None
@@ -258,6 +264,8 @@ class _Binding:
                 return True
             if src.dtype != self.real_dtype:
                 return True  # converted copy: refresh the values
+        if self._weights_src is not None and reference_weights(sw) is not self._weights_src:
+            return True  # weight scheme changed
         return False
 
     def ensure(self) -> None:
