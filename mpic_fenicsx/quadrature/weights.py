@@ -135,9 +135,9 @@ def set_weights(swarm, scheme: str) -> None:
             "Swarm.gauss(mesh, degree); use 'volume', 'voronoi' or 'moment:k' for this swarm"
         )
     new = _canonical(name, arg)
-    old = swarm._attached.get("weight_scheme")
+    old = weight_scheme(swarm)
     swarm._attached["weight_scheme"] = new
-    if old is not None and old != new:
+    if old != new:
         swarm._changed()
 
 

@@ -260,6 +260,11 @@ def test_set_weights_changes_version_and_listeners_run():
     set_weights(s, "voronoi")
     assert s.version == v + 1 and seen == [v + 1]
     assert s._attached["weight_scheme"] == "voronoi:10"
+    # A first explicit choice that differs from the default also counts as a change.
+    t = Swarm.fill(make_mesh("triangle"), 3)
+    v = t.version
+    set_weights(t, "moment:0")
+    assert t.version == v + 1
 
 
 @pytest.mark.parametrize("bad", ["volumes", "moment", "moment:x", "moment:-1", "voronoi:0", "gauss:2", "", 3])
@@ -277,3 +282,18 @@ def test_swarm_delegation():
     assert s.weights is physical_weights(s)
     rep = weight_report(s)
     assert rep["num_particles"] == 64 and abs(rep["total"] - 1.0) < 1e-13 and abs(rep["volume"] - 1.0) < 1e-13
+
+
+@pytest.mark.parametrize("scheme", ["voronoi:5", "moment:2"])
+def test_weights_do_not_depend_on_the_partition(scheme):
+    def by_id(s, c):
+        ids = np.concatenate(c.allgather(s.ids))
+        w = np.concatenate(c.allgather(np.asarray(s.weights)))
+        return w[np.argsort(ids)]
+
+    out = []
+    for c in (comm, MPI.COMM_SELF):
+        s = Swarm.fill(dolfinx.mesh.create_unit_square(c, 4, 4, CT.triangle), 20, seed=9)
+        set_weights(s, scheme)
+        out.append(by_id(s, c))
+    assert np.allclose(out[0], out[1], rtol=1e-12, atol=1e-16)
