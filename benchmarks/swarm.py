@@ -1,0 +1,127 @@
+"""Swarm benchmark: relocation vs DOLFINx point ownership, one RK4 step, memory.
+
+Usage: ``[mpiexec -n P] python benchmarks/swarm.py [--quick]``
+
+For each particle count N, a unit square of triangles with about 10 particles per
+cell is filled; every particle is moved by a hashed random displacement of up to 0.3 h
+(CFL < 1), and the time of ``Swarm.relocate`` (walk from the current cell, neighbour
+migration) is compared with ``dolfinx.geometry.determine_point_ownership`` on the same
+points in the same run. Then one RK4 step in a P2 velocity Function is timed, and the
+bytes of all per-particle arrays are divided by the particle count.
+
+Prints a table, then as the last line (rank 0) one JSON object for the largest N.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+from mpi4py import MPI
+
+import dolfinx
+import numpy as np
+from dolfinx import fem
+
+from mpic_fenicsx import Swarm
+from mpic_fenicsx.swarm import seeding
+
+PER_CELL = 10
+
+
+def timed(comm, f, repeat=1):
+    best = np.inf
+    out = None
+    for _ in range(repeat):
+        comm.barrier()
+        t0 = time.perf_counter()
+        out = f()
+        comm.barrier()
+        best = min(best, time.perf_counter() - t0)
+    return comm.allreduce(best, op=MPI.MAX), out
+
+
+def swarm_bytes(s: Swarm) -> int:
+    arrays = [s.x, s.X, s.cells, s.ids, s.cell_offsets] + list(s.fields.values())
+    return int(sum(a.nbytes for a in arrays))
+
+
+def run(N: int, comm) -> dict:
+    n = max(2, int(round(np.sqrt(N / (2 * PER_CELL)))))
+    mesh = dolfinx.mesh.create_unit_square(comm, n, n)
+    s = Swarm.fill(mesh, PER_CELL, seed=0)
+    s.add_field("material", dtype=np.int32)
+    s.add_field("strain")
+    npart = s.num_global
+    h = 1.0 / n
+
+    def moved(stream):
+        U = seeding.hashed_uniform(7, s.ids, 2, stream)
+        return np.clip(s.x + 0.3 * h * (2 * U - 1), 1e-12, 1 - 1e-12)
+
+    # Warm-up move (caches, first-touch), then the timed one.
+    s.x = moved(0)
+    s.relocate()
+    x_new = moved(1)
+    s.x = x_new
+    t_reloc, counts = timed(comm, lambda: s.relocate(policy="remove"))
+    lost = npart - s.num_global
+
+    pts = np.zeros((len(x_new), 3))
+    pts[:, :2] = x_new
+    t_dolfinx, data = timed(comm, lambda: dolfinx.geometry.determine_point_ownership(mesh, pts, 1e-10))
+    dolfinx_lost = comm.allreduce(int((np.asarray(data.src_owner) < 0).sum()))
+
+    V = fem.functionspace(mesh, ("Lagrange", 2, (2,)))
+    u = fem.Function(V)
+    u.interpolate(lambda x: np.stack([-(x[1] - 0.5), x[0] - 0.5]) * 2 * np.pi)
+    dt = 0.3 * h / (2 * np.pi * 0.71)
+    s.advect(u, dt, order=4)  # warm-up
+    t_rk4, c_rk4 = timed(comm, lambda: s.advect(u, dt, order=4))
+    nbytes = comm.allreduce(swarm_bytes(s))
+    return {
+        "particles": npart,
+        "cells": int(mesh.topology.index_map(2).size_global),
+        "relocate_s": t_reloc,
+        "dolfinx_locate_s": t_dolfinx,
+        "relocate_speedup_vs_dolfinx": t_dolfinx / t_reloc,
+        "moved": counts.moved,
+        "migrated": counts.migrated,
+        "lost": int(lost + counts.removed),
+        "dolfinx_lost": dolfinx_lost,
+        "rk4_step_s": t_rk4,
+        "rk4_lost": int(c_rk4.removed),
+        "bytes_per_particle": nbytes / max(s.num_global, 1),
+    }
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--quick", action="store_true", help="2e4 and 1e5 particles instead of 1e5 .. 1e6")
+    args = p.parse_args(argv)
+    comm = MPI.COMM_WORLD
+    sizes = [20_000, 100_000] if args.quick else [100_000, 300_000, 1_000_000]
+    rows = [run(N, comm) for N in sizes]
+    if comm.rank == 0:
+        print(f"swarm benchmark on {comm.size} rank(s), {PER_CELL} particles per cell, displacement <= 0.3 h")
+        hdr = f"{'particles':>10} {'cells':>8} {'relocate s':>11} {'dolfinx s':>10} {'speedup':>8} {'migrated':>9} {'lost':>5} {'rk4 step s':>11} {'B/particle':>11}"
+        print(hdr)
+        print("-" * len(hdr))
+        for r in rows:
+            print(
+                f"{r['particles']:>10} {r['cells']:>8} {r['relocate_s']:>11.4f} {r['dolfinx_locate_s']:>10.4f} "
+                f"{r['relocate_speedup_vs_dolfinx']:>8.1f} {r['migrated']:>9} {r['lost']:>5} {r['rk4_step_s']:>11.4f} "
+                f"{r['bytes_per_particle']:>11.1f}"
+            )
+        last = rows[-1]
+        keys = ["particles", "relocate_s", "dolfinx_locate_s", "relocate_speedup_vs_dolfinx", "lost", "rk4_step_s", "bytes_per_particle"]
+        res = {k: last[k] for k in keys}
+        res["ranks"] = comm.size
+        print(json.dumps(res))
+        return res
+    return {}
+
+
+if __name__ == "__main__":
+    main()
