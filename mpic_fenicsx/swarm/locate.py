@@ -158,6 +158,10 @@ class Locator:
         ok = np.zeros(len(cells), dtype=bool)
         if len(cells) == 0:
             return ok, X
+        if self.geom.affine:
+            # The exact pull-back is cheaper than a bounding-box pre-filter here.
+            X = self.geom.pull_back(cells, x)
+            return inside_reference_cell(self.geom.basix_cell, X, tol), X
         bb = self.geom.bbox[cells]
         pad = 1e-8 * self.geom.h
         cand = np.all((x >= bb[:, 0] - pad) & (x <= bb[:, 1] + pad), axis=1)

@@ -481,7 +481,13 @@ class Swarm:
 
     def _set_state(self, x, cells, X, ids, fields: dict[str, np.ndarray]) -> None:
         """Store particles sorted by (cell, id) and rebuild the cell offsets."""
-        order = np.lexsort((ids, cells))
+        # One int64 key (cell, id); a stable sort is fast on the nearly sorted data
+        # of a relocation (most particles keep their cell and order).
+        top = int(ids.max()) + 1 if len(ids) else 1
+        if len(cells) and top * (int(self._loc.num_owned) + 1) < 2**62 and int(ids.min()) >= 0:
+            order = np.argsort(cells.astype(np.int64) * top + ids, kind="stable")
+        else:
+            order = np.lexsort((ids, cells))
         self._x = np.ascontiguousarray(x[order], dtype=np.float64)
         self._cells = np.ascontiguousarray(cells[order], dtype=np.int32)
         self._X = np.ascontiguousarray(X[order], dtype=np.float64)
