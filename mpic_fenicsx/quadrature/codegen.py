@@ -215,6 +215,17 @@ def _runtime_tables(integrand) -> dict[str, tuple[typing.Any, int]]:
     return out
 
 
+def _particle_field_tables(integrand) -> set[str]:
+    """Names of the (placeholder identity) tables FFCx made for particle fields."""
+    out = set()
+    for _, attr in integrand["factorization"].nodes.items():
+        mt = attr.get("mt")
+        tr = attr.get("tr")
+        if mt is not None and tr is not None and isinstance(mt.terminal, ParticleField):
+            out.add(tr.name)
+    return out
+
+
 def _particle_fields_of(integrand) -> list[ParticleField]:
     out = []
     for _, attr in integrand["factorization"].nodes.items():
@@ -362,6 +373,16 @@ _KERNEL_CDEF = (
 )
 
 
+def _format(parts, scalar_type) -> str:
+    """Format FFCx LNodes; drop the section comments listing inputs/outputs, which FFCx
+    builds from Python sets (their order changes between runs and would defeat the
+    source-hash cache)."""
+    body = Formatter(scalar_type)(parts)
+    return "\n".join(
+        ln for ln in body.split("\n") if not ln.lstrip().startswith(("// Inputs:", "// Outputs:"))
+    )
+
+
 def _ctypes(scalar_type):
     scalar_t = dtype_to_c_type(scalar_type)
     real_t = dtype_to_c_type(dtype_to_scalar_dtype(scalar_type))
@@ -436,6 +457,7 @@ def generate_form_module(ufl_form: ufl.Form, scalar_type, form_compiler_options=
         e = integral_ir.expression
         for domain in sorted(set(key[0] for key in e.integrand.keys()), key=int):
             runtime_rules = set()
+            skip_tables: set = set()
             rule_tables: dict = {}
             weights_names = []
             fields: dict = {}
@@ -447,6 +469,7 @@ def generate_form_module(ufl_form: ufl.Form, scalar_type, form_compiler_options=
                         raise ValueError("the swarm measure is a cell measure")
                     runtime_rules.add(rule)
                     rule_tables.update(_runtime_tables(integrand))
+                    skip_tables |= _particle_field_tables(integrand)
                     weights_names.append(f"weights_{rule.id()}")
                     for f in _particle_fields_of(integrand):
                         number = e.coefficient_numbering[f]
@@ -464,9 +487,9 @@ def generate_form_module(ufl_form: ufl.Form, scalar_type, form_compiler_options=
                     layout, rule_tables, weights_names, fields, ci_offset, num_const, real_t, complex_mode
                 )
             backend = _make_backend(integral_ir, options, pf_symbols)
-            gen = SwarmIntegralGenerator(integral_ir, backend, runtime_rules, set(rule_tables))
+            gen = SwarmIntegralGenerator(integral_ir, backend, runtime_rules, set(rule_tables) | skip_tables)
             parts = gen.generate(domain)
-            body = Formatter(options["scalar_type"])(parts)
+            body = _format(parts, options["scalar_type"])
             cname = f"mpic_kernel_{k}_{domain.name}"
             source.append(
                 _KERNEL.format(name=cname, scalar_t=scalar_t, real_t=real_t, prologue=prologue, body=body)
@@ -537,9 +560,9 @@ def generate_expression_module(expr: ufl.core.expr.Expr, cellname: str, scalar_t
         fields[f] = (e.coefficient_numbering[f], int(np.prod(f.ufl_shape, dtype=int)))
     prologue, pf_symbols = _prologue(layout, rule_tables, [], fields, total, num_const, real_t, complex_mode)
     backend = _make_backend(expr_ir, options, pf_symbols)
-    gen = SwarmExpressionGenerator(expr_ir, backend, set(rule_tables))
+    gen = SwarmExpressionGenerator(expr_ir, backend, set(rule_tables) | _particle_field_tables(integrand))
     parts = gen.generate()
-    body = Formatter(options["scalar_type"])(parts)
+    body = _format(parts, options["scalar_type"])
     cname = "mpic_expression"
     source = [_HEADER.format(nslots=NUM_SLOTS)]
     source.append(_KERNEL.format(name=cname, scalar_t=scalar_t, real_t=real_t, prologue=prologue, body=body))

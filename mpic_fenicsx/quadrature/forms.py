@@ -103,7 +103,7 @@ def abs_detJ(mesh, cells: np.ndarray, X: np.ndarray) -> np.ndarray:
     el = _coordinate_element(mesh).sub_elements[0]
     tab = el.tabulate(1, np.ascontiguousarray(X, dtype=np.float64))  # (1+tdim, n, ndofs)
     dphi = tab[1 : 1 + tdim]
-    xg = mesh.geometry.x[mesh.geometry.dofmap[cells]][:, :, :gdim]  # (n, ndofs, gdim)
+    xg = mesh.geometry.x[mesh.geometry.dofmaps[0][cells]][:, :, :gdim]  # (n, ndofs, gdim)
     J = np.einsum("pki,jpk->pij", xg, dphi)
     if gdim == tdim:
         return np.abs(np.linalg.det(J))

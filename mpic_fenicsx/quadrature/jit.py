@@ -29,7 +29,7 @@ import ffcx.codegeneration
 
 __all__ = ["cache_dir", "compile_module", "num_compilations"]
 
-_COMPILE_ARGS = ["-std=c17", "-O2", "-g0"]
+_COMPILE_ARGS = ["-std=c17", "-O2", "-g0", "-Wno-unused-variable", "-Wno-unused-const-variable"]
 
 #: Number of C compilations done by this process (tests use it to check caching).
 _counter = {"compilations": 0, "loads": 0}

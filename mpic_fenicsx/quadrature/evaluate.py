@@ -1,0 +1,132 @@
+"""Values of UFL expressions at the particles.
+
+The expression is compiled by FFCx's :class:`ExpressionGenerator` on the placeholder
+points, with the same runtime substitution as the swarm integrals (tables, loop bound
+and particle fields from the swarm's data block; see :mod:`.codegen`).  A small C
+driver in the same module loops over the owned cells and calls the kernel with the
+coefficients and constants that DOLFINx packs (``dolfinx.fem.pack_coefficients`` of
+a rank-0 Form holding the kernel), writing the values of the particles of each cell
+contiguously (particles are sorted by cell).
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import ufl
+
+import dolfinx
+import dolfinx.fem
+from dolfinx.fem import IntegralType
+from ffcx.naming import compute_signature
+
+from mpic_fenicsx.quadrature.codegen import generate_expression_module
+from mpic_fenicsx.quadrature.forms import _Binding, cell_index_function
+from mpic_fenicsx.quadrature.jit import compile_module
+from mpic_fenicsx.quadrature.measure import ParticleField, _state, placeholder_rule
+
+__all__ = ["evaluate"]
+
+_compiled: dict = {}
+_lock = threading.Lock()
+
+
+def _compile(expr, cellname: str, dtype):
+    pts, _ = placeholder_rule(cellname)
+    key = (compute_signature([(expr, pts)], "mpic_eval"), np.dtype(dtype).name)
+    with _lock:
+        hit = _compiled.get(key)
+        if hit is None:
+            src = generate_expression_module(expr, cellname, dtype)
+            mod = compile_module(None, src.source, src.cdef)
+            hit = (key, src, mod)
+            _compiled[key] = hit
+    return hit
+
+
+def evaluate(swarm, expr, dtype=None) -> np.ndarray:
+    """Values of a UFL expression at every local particle, shape (num_local, *value_shape).
+
+    ``expr`` may contain Functions and their derivatives, Constants, particle fields
+    (``swarm.ufl_field``), ``SpatialCoordinate`` and cell geometry quantities.
+    Not collective.
+    """
+    mesh = swarm.mesh
+    if dtype is None:
+        dtype = dolfinx.default_scalar_type
+    expr = ufl.as_ufl(expr)
+    shape = tuple(expr.ufl_shape)
+    n = swarm.num_local
+    if not ufl.domain.extract_domains(expr):
+        # spatially constant expression: attach the mesh through a zero term
+        x = ufl.SpatialCoordinate(mesh)
+        expr = expr + 0 * x[0] if shape == () else expr + ufl.zero(shape) * x[0]
+    cellname = mesh.ufl_domain().ufl_cell().cellname
+    key, src, mod = _compile(expr, cellname, dtype)
+
+    original = ufl.algorithms.extract_coefficients(expr)
+    coeffs = []
+    field_names = {}
+    for i, p in enumerate(src.original_coefficient_positions):
+        c = original[p]
+        if isinstance(c, ParticleField):
+            if c.mpic_swarm is not swarm:
+                raise ValueError("particle field of another swarm")
+            field_names[i] = c.mpic_name
+            continue
+        if not hasattr(c, "_cpp_object"):
+            raise TypeError(f"coefficient {c} is not a dolfinx.fem.Function")
+        coeffs.append(c._cpp_object)
+    coeffs.append(cell_index_function(mesh)._cpp_object)
+
+    cache = _state(swarm).setdefault("eval", {})
+    bkey = (key, tuple(sorted(field_names.items())))
+    binding = cache.get(bkey)
+    if binding is None:
+        binding = _Binding(swarm, src, mod, field_names, dtype)
+        cache[bkey] = binding
+    elif binding._stale(swarm):
+        binding.rebuild()
+
+    constants = [c._cpp_object for c in ufl.algorithms.analysis.extract_constants(expr)]
+    constants.append(binding.constant._cpp_object)
+    tdim = mesh.topology.dim
+    nown = mesh.topology.index_map(tdim).size_local
+    cells = np.arange(nown, dtype=np.int32)
+    ptr = int(mod.ffi.cast("uintptr_t", getattr(mod.lib, src.kernels[0].cname)))
+    active = np.arange(len(coeffs), dtype=np.int8)
+    cpp = dolfinx.fem.form_cpp_class(dtype)(
+        [], {IntegralType.cell: [(0, ptr, cells, active)]}, coeffs, constants, False, [], mesh._cpp_object
+    )
+    f = dolfinx.fem.Form(cpp)
+    packed = dolfinx.fem.pack_coefficients(f)[(IntegralType.cell, 0)]
+    packed = np.ascontiguousarray(packed, dtype=dtype).reshape(nown, -1)
+    consts = np.ascontiguousarray(dolfinx.fem.pack_constants(f), dtype=dtype)
+    rdt = np.real(np.zeros(1, dtype=dtype)).dtype
+    coords = np.ascontiguousarray(mesh.geometry.x[mesh.geometry.dofmaps[0][:nown]], dtype=rdt)
+    ncd = coords.shape[1]
+    vs = int(np.prod(shape, dtype=int))
+    out = np.zeros((n, vs), dtype=dtype)
+    offsets = np.ascontiguousarray(swarm.cell_offsets, dtype=np.int64)
+    ffi = mod.ffi
+    if consts.size == 0:
+        consts = np.zeros(1, dtype=dtype)
+    if packed.size == 0:
+        packed = np.zeros((nown, 1), dtype=dtype)
+    ctype = {"float64": "double*", "float32": "float*", "complex128": "double _Complex*", "complex64": "float _Complex*"}
+    st = ctype[np.dtype(dtype).name]
+    rt = ctype[rdt.name]
+    mod.lib.mpic_eval_driver(
+        nown,
+        ffi.cast("int32_t*", cells.ctypes.data),
+        ffi.cast(st, out.ctypes.data),
+        vs,
+        ffi.cast("int64_t*", offsets.ctypes.data),
+        ffi.cast(st, packed.ctypes.data),
+        packed.shape[1],
+        ffi.cast(st, consts.ctypes.data),
+        ffi.cast(rt, coords.ctypes.data),
+        ncd,
+    )
+    return out.reshape((n, *shape))
