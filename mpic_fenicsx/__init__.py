@@ -15,10 +15,11 @@ from mpic_fenicsx.compat import check_versions
 check_versions()
 
 from mpic_fenicsx.swarm import PopulationControl, Swarm  # noqa: E402
+from mpic_fenicsx.quadrature.forms import LinearProblem, NonlinearProblem, form  # noqa: E402
 
 try:
     __version__ = importlib.metadata.version("mpic_fenicsx")
 except importlib.metadata.PackageNotFoundError:  # pragma: no cover
     __version__ = "0+unknown"
 
-__all__ = ["PopulationControl", "Swarm", "__version__"]
+__all__ = ["LinearProblem", "NonlinearProblem", "PopulationControl", "Swarm", "__version__", "form"]

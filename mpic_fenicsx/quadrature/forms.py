@@ -450,7 +450,9 @@ def _swarm_form(a: ufl.Form, dtype, form_compiler_options, jit_options, entity_m
         _entity_maps,
         mesh._cpp_object,
     )
-    return SwarmForm(cpp, binding, code=src.source, module=mod)
+    f = SwarmForm(cpp, binding, code=src.source, module=mod)
+    binding.ensure()  # population control / empty-cell error already at creation
+    return f
 
 
 def form(
