@@ -151,15 +151,19 @@ class Locator:
 
     # ---------------------------------------------------------------- location
     def test_pairs(
-        self, x: npt.NDArray[np.float64], cells: npt.NDArray[np.int32], tol: float = INSIDE_TOL
+        self, x: npt.NDArray[np.float64], cells: npt.NDArray[np.int32], tol: float = INSIDE_TOL, prefilter: bool = True
     ) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.float64]]:
-        """Whether each point x[i] lies in cells[i], and its reference coordinates."""
+        """Whether each point x[i] lies in cells[i], and its reference coordinates.
+
+        With prefilter (default) a bounding-box test skips the pull-back of pairs that
+        cannot match (cheaper when most pairs fail); without it, affine cells are
+        pulled back directly (cheaper when most pairs match, as for a guess cell).
+        """
         X = np.zeros((len(cells), self.geom.tdim))
         ok = np.zeros(len(cells), dtype=bool)
         if len(cells) == 0:
             return ok, X
-        if self.geom.affine:
-            # The exact pull-back is cheaper than a bounding-box pre-filter here.
+        if self.geom.affine and not prefilter:
             X = self.geom.pull_back(cells, x)
             return inside_reference_cell(self.geom.basix_cell, X, tol), X
         bb = self.geom.bbox[cells]
@@ -198,7 +202,7 @@ class Locator:
         res = Found(np.full(n, -1, dtype=np.int32), np.zeros((n, self.geom.tdim)))
         has = np.nonzero(guess >= 0)[0]
         if len(has):
-            ok, X = self.test_pairs(x[has], guess[has])
+            ok, X = self.test_pairs(x[has], guess[has], prefilter=not self.geom.affine)
             res.cells[has[ok]] = guess[has[ok]]
             res.X[has[ok]] = X[ok]
             rest = has[~ok]
