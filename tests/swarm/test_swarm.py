@@ -1,0 +1,147 @@
+"""Seeding, fields and bad input of the Swarm."""
+
+import basix
+import dolfinx
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+from mpic_fenicsx import Swarm
+from mpic_fenicsx.meshes import box_mesh
+
+CELLS = ["triangle", "quadrilateral", "tetrahedron", "hexahedron"]
+
+
+def _n(cell):
+    return 3 if cell in ("triangle", "quadrilateral") else 2
+
+
+def _gather_by_id(comm, ids, values):
+    ids = np.concatenate(comm.allgather(ids))
+    values = np.concatenate(comm.allgather(values))
+    order = np.argsort(ids)
+    return ids[order], values[order]
+
+
+@pytest.mark.parametrize("cell", CELLS)
+@pytest.mark.parametrize("layout,per_cell", [("random", 5), ("regular", 8)])
+def test_fill_counts_and_rank_independence(cell, layout, per_cell):
+    comm = MPI.COMM_WORLD
+    tdim = 2 if cell in ("triangle", "quadrilateral") else 3
+    if layout == "regular":
+        per_cell = 4 if tdim == 2 else 8
+    mesh = box_mesh(comm, cell, _n(cell))
+    swarm = Swarm.fill(mesh, per_cell, layout=layout, seed=7)
+    ncells = mesh.topology.index_map(tdim).size_local
+    assert np.all(swarm.particles_per_cell == per_cell)
+    assert swarm.num_local == ncells * per_cell
+    assert swarm.num_global == mesh.topology.index_map(tdim).size_global * per_cell
+    # Every particle lies in its cell.
+    geom = swarm.locator.geom
+    assert np.allclose(geom.push_forward(swarm.cells, swarm.X), swarm.x, atol=1e-14)
+    # The same fill on one rank gives the same particles (keyed by original cell).
+    serial = Swarm.fill(box_mesh(MPI.COMM_SELF, cell, _n(cell)), per_cell, layout=layout, seed=7)
+    ids, x = _gather_by_id(comm, swarm.ids, swarm.x)
+    sids, sx = _gather_by_id(MPI.COMM_SELF, serial.ids, serial.x)
+    assert np.array_equal(ids, sids)
+    assert np.allclose(x, sx, atol=1e-14)
+    # A different seed gives different random points.
+    if layout == "random":
+        other = Swarm.fill(mesh, per_cell, layout=layout, seed=8)
+        assert not np.allclose(other.X, swarm.X)
+
+
+@pytest.mark.parametrize("cell", CELLS)
+@pytest.mark.parametrize("degree", [1, 2, 4])
+def test_gauss_layout_is_basix_rule(cell, degree):
+    mesh = box_mesh(MPI.COMM_WORLD, cell, _n(cell))
+    swarm = Swarm.gauss(mesh, degree)
+    pts, wts = basix.make_quadrature(basix.CellType[cell], degree)
+    nq = len(wts)
+    assert np.all(swarm.particles_per_cell == nq)
+    X = swarm.X.reshape(-1, nq, pts.shape[1])
+    assert np.array_equal(X, np.broadcast_to(pts, X.shape))
+    assert np.array_equal(swarm.fields["gauss_weight"].reshape(-1, nq), np.broadcast_to(wts, (len(X), nq)))
+
+
+def test_fields_views_and_defaults():
+    mesh = box_mesh(MPI.COMM_WORLD, "triangle", 3)
+    swarm = Swarm.fill(mesh, 2, seed=1)
+    a = swarm.add_field("a", value=2.5)
+    t = swarm.add_field("tangent", shape=(3, 3), value=np.eye(3))
+    m = swarm.add_field("material", dtype=np.int32, value=4)
+    assert a.shape == (swarm.num_local,) and t.shape == (swarm.num_local, 3, 3)
+    assert m.dtype == np.int32 and np.all(m == 4)
+    swarm.fields["a"][:] = 1.0  # views are writable
+    assert np.all(swarm.fields["a"] == 1.0)
+    x_new = np.array([[0.5, 0.5]]) if mesh.comm.rank == 0 else np.zeros((0, 2))
+    vals = np.full(len(x_new), 9.0)
+    swarm.add_particles(x_new, a=vals)
+    assert swarm.num_global == 2 * mesh.topology.index_map(2).size_global + 1
+    nine = mesh.comm.allreduce(int(np.sum(swarm.fields["a"] == 9.0)))
+    assert nine == 1
+    # Fields not given take their default.
+    assert mesh.comm.allreduce(int(np.sum(swarm.fields["material"] == 4))) == swarm.num_global
+    assert np.all(np.diff(swarm.ids)[np.diff(swarm.cells) == 0] > 0)
+
+
+def test_remove_counts():
+    mesh = box_mesh(MPI.COMM_WORLD, "quadrilateral", 3)
+    swarm = Swarm.fill(mesh, 3, seed=1)
+    n0 = swarm.num_global
+    mask = swarm.x[:, 0] < 0.5
+    removed = mesh.comm.allreduce(swarm.remove(mask))
+    assert removed == mesh.comm.allreduce(int(mask.sum()))
+    assert swarm.num_global == n0 - removed
+    assert swarm.removed_total == removed
+
+
+def test_bad_input_errors():
+    comm = MPI.COMM_WORLD
+    mesh = box_mesh(comm, "triangle", 3)
+    with pytest.raises(ValueError, match="non-finite"):
+        Swarm(mesh, np.array([[0.5, np.nan]]))
+    with pytest.raises(ValueError, match="non-finite"):
+        Swarm(mesh, np.array([[np.inf, 0.2]]))
+    with pytest.raises(ValueError, match="shape"):
+        Swarm(mesh, np.zeros((3, 4)))
+    # Outside at creation: error (default) names the position; remove reports the count.
+    out = np.array([[1.5, 0.5]]) if comm.rank == 0 else np.zeros((0, 2))
+    with pytest.raises(ValueError, match=r"outside the mesh.*1\.5"):
+        Swarm(mesh, out)
+    s = Swarm(mesh, np.vstack([out, [[0.25, 0.25]]]), policy="remove")
+    assert s.creation_counts.removed == 1 and s.num_global == comm.size
+    with pytest.raises(ValueError, match="per_cell"):
+        Swarm.fill(mesh, 0)
+    with pytest.raises(ValueError, match="layout"):
+        Swarm.fill(mesh, 2, layout="hexagonal")
+    with pytest.raises(ValueError, match="perfect power"):
+        Swarm.fill(mesh, 3, layout="regular")
+    with pytest.raises(ValueError, match="policy"):
+        s.relocate(policy="bounce")
+    with pytest.raises(ValueError, match="policy"):
+        Swarm(mesh, np.zeros((0, 2)), policy="keep")
+    swarm = Swarm.fill(mesh, 2)
+    swarm.add_field("a")
+    with pytest.raises(ValueError, match="already exists"):
+        swarm.add_field("a")
+    with pytest.raises(TypeError, match="dtype"):
+        swarm.add_field("c", dtype=np.complex128)
+    with pytest.raises(ValueError, match="shape"):
+        swarm.add_field("d", shape=(0,))
+    pts = np.array([[0.5, 0.5]])
+    with pytest.raises(ValueError, match=r"field 'a' needs shape \(1,\)"):
+        swarm.add_particles(pts, a=np.zeros(2))
+    with pytest.raises(ValueError, match="unknown field 'b'"):
+        swarm.add_particles(pts, b=np.zeros(1))
+    swarm.add_field("m", dtype=np.int32)
+    with pytest.raises(TypeError, match="dtype int32"):
+        swarm.add_particles(pts, m=np.zeros(1))
+    with pytest.raises(ValueError, match="mask"):
+        swarm.remove(np.zeros(3, dtype=bool))
+    with pytest.raises(TypeError, match="mesh"):
+        Swarm("mesh", pts)
+    swarm.x[0:1] = np.nan if swarm.num_local else swarm.x[0:1]
+    if comm.allreduce(swarm.num_local > 0):
+        with pytest.raises(ValueError, match="non-finite"):
+            swarm.relocate()
