@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import basix
 import dolfinx
 import numpy as np
 import numpy.typing as npt
@@ -93,6 +94,7 @@ class Locator:
         self.ghost_global = np.asarray(imap.ghosts, dtype=np.int64)
         self.num_cells_global = imap.size_global
         self._build_neighbours()
+        self._build_facet_neighbours()
         self._build_graph_comm()
         self._trees: dict[str, object] = {}
 
@@ -121,6 +123,35 @@ class Locator:
         np.add.at(self.nbr_offsets, a + 1, 1)
         self.nbr_offsets = np.cumsum(self.nbr_offsets)
         self.nbr = b.astype(np.int32)
+
+    def _build_facet_neighbours(self) -> None:
+        """Cell across each local facet (-1 on the boundary or off-rank), and facet planes.
+
+        The planes a_f . X <= b_f of the reference cell let a walk pick the facet through
+        which a point left its cell: the one it violates most.
+        """
+        top = self.mesh.topology
+        tdim = top.dim
+        top.create_connectivity(tdim, tdim - 1)
+        top.create_connectivity(tdim - 1, tdim)
+        c2f = top.connectivity(tdim, tdim - 1)
+        f2c = top.connectivity(tdim - 1, tdim)
+        nc = self.num_local
+        c2f_arr = np.asarray(c2f.array).reshape(nc, -1)
+        nf = c2f_arr.shape[1]
+        f_off, f_cells = np.asarray(f2c.offsets), np.asarray(f2c.array)
+        f = c2f_arr.reshape(-1)
+        first = f_cells[f_off[f]]
+        last = f_cells[f_off[f + 1] - 1]
+        me = np.repeat(np.arange(nc), nf)
+        other = np.where(first == me, last, first)
+        self.facet_nbr = np.where(other == me, -1, other).astype(np.int32).reshape(nc, nf)
+        cell = self.geom.basix_cell
+        normals = np.asarray(basix.cell.facet_outward_normals(cell))
+        verts = np.asarray(basix.geometry(cell))
+        facet_v0 = np.array([fv[0] for fv in basix.topology(cell)[tdim - 1]])
+        self.facet_a = normals
+        self.facet_b = np.einsum("fi,fi->f", normals, verts[facet_v0])
 
     def _build_graph_comm(self) -> None:
         """Neighbourhood communicator between ranks that share ghost cells."""
@@ -202,10 +233,13 @@ class Locator:
         res = Found(np.full(n, -1, dtype=np.int32), np.zeros((n, self.geom.tdim)))
         has = np.nonzero(guess >= 0)[0]
         if len(has):
-            ok, X = self.test_pairs(x[has], guess[has], prefilter=not self.geom.affine)
+            X = self.geom.pull_back(guess[has], x[has])
+            ok = inside_reference_cell(self.geom.basix_cell, X, INSIDE_TOL)
             res.cells[has[ok]] = guess[has[ok]]
             res.X[has[ok]] = X[ok]
             rest = has[~ok]
+            if len(rest):
+                rest = self._facet_walk(x, guess[rest], X[~ok], rest, res)
             if len(rest):
                 pos, cand = expand_csr(self.nbr_offsets, self.nbr, guess[rest].astype(np.int64))
                 f = self._first_hit(x[rest], pos, cand, len(rest))
@@ -217,6 +251,28 @@ class Locator:
             res.cells[todo] = f.cells
             res.X[todo] = f.X
         return res
+
+    def _facet_walk(self, x, cur, X, idx, res: Found, max_hops: int = 8) -> np.ndarray:
+        """Step from cell to cell across the facet each point violates most.
+
+        Fills ``res`` for the points found; returns the indices (into x) of the points
+        the walk could not place (it reached the boundary, left the rank, or cycled).
+        """
+        stuck = []
+        for _ in range(max_hops):
+            if len(idx) == 0:
+                break
+            viol = X @ self.facet_a.T - self.facet_b
+            nxt = self.facet_nbr[cur, np.argmax(viol, axis=1)]
+            go = nxt >= 0
+            stuck.append(idx[~go])
+            idx, cur = idx[go], nxt[go]
+            X = self.geom.pull_back(cur, x[idx])
+            ok = inside_reference_cell(self.geom.basix_cell, X, INSIDE_TOL)
+            res.cells[idx[ok]] = cur[ok]
+            res.X[idx[ok]] = X[ok]
+            idx, cur, X = idx[~ok], cur[~ok], X[~ok]
+        return np.sort(np.concatenate(stuck + [idx]))
 
     def search(self, x: npt.NDArray[np.float64], kind: str = "local", tol: float = INSIDE_TOL) -> Found:
         """Bounding-box tree search among this rank's local ('local') or owned cells."""
