@@ -28,9 +28,38 @@ def _swarm_flow(s: dict) -> None:
         assert s["migrated"] > 0
 
 
+def _particle_poisson(s: dict) -> None:
+    # Measured (tiny: 8x8 P1 triangles, k = 100 in a disc, reference P2 on 32x32)
+    # identically (to 1e-12) on 1, 2 and 3 ranks: DG0 midpoint energy error 0.8284,
+    # DG0 cell average 0.4430; particles 0.4454-0.5269 (4 and 16 per cell, volume /
+    # voronoi / moment:1).  Margins: 1e-3 relative on the regression values (room for
+    # refinements of the weight schemes), physics relations with wide margins.
+    assert s["cells"] == 128 and s["cut_cells"] == 30
+    mid, avg = s["baselines"]["DG0 midpoint"], s["baselines"]["DG0 average"]
+    assert math.isclose(mid["energy_rel_err"], 0.82835, rel_tol=1e-3)
+    assert math.isclose(avg["energy_rel_err"], 0.44304, rel_tol=1e-3)
+    expected = {  # (per_cell, scheme): (L2, energy), measured
+        (4, "volume"): (0.20825, 0.50304),
+        (4, "voronoi"): (0.19414, 0.52693),
+        (4, "moment:1"): (0.19309, 0.52427),
+        (16, "volume"): (0.22334, 0.44613),
+        (16, "voronoi"): (0.21832, 0.44537),
+        (16, "moment:1"): (0.22126, 0.44702),
+    }
+    rows = {(r["per_cell"], r["scheme"]): r for r in s["particles"]}
+    assert set(rows) == set(expected)
+    for key, (l2, en) in expected.items():
+        assert math.isclose(rows[key]["l2_rel_err"], l2, rel_tol=1e-3), key
+        assert math.isclose(rows[key]["energy_rel_err"], en, rel_tol=1e-3), key
+        # particles resolve the cut cells: far better than one material per cell
+        assert rows[key]["energy_rel_err"] < 0.7 * mid["energy_rel_err"], key
+    for scheme in ("volume", "voronoi", "moment:1"):  # 16/cell is near the cell-average limit
+        assert abs(rows[(16, scheme)]["energy_rel_err"] / avg["energy_rel_err"] - 1) < 0.02
+
+
 #: Per-demo checks of the summary, by demo name; demos without an entry get the
 #: generic checks only.
-CHECKS = {"swarm_flow": _swarm_flow}
+CHECKS = {"swarm_flow": _swarm_flow, "particle_poisson": _particle_poisson}
 
 
 def _load(path: Path):
