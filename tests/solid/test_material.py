@@ -1,0 +1,171 @@
+"""Finite-strain J2 material: tangent, objectivity, elastic limit, bad input."""
+
+import numpy as np
+import pytest
+
+from mpic_fenicsx.materials.hardening import LinearHardening, SwiftHardening, VoceHardening
+from mpic_fenicsx.materials.j2 import J2Material, J2Phase, elastic_tangent, von_mises
+
+from j2_reference import integrate
+
+E, NU = 200.0, 0.3
+
+
+def _rot(axis, angle):
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    W = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(angle) * W + (1 - np.cos(angle)) * W @ W
+
+
+def _path(n=8, seed=0):
+    rng = np.random.default_rng(seed)
+    Fs = [np.eye(3)]
+    for _ in range(n):
+        Fs.append((np.eye(3) + 0.02 * rng.standard_normal((3, 3))) @ Fs[-1])
+    return Fs
+
+
+def _run(mat, Fs, phase=None, n=1):
+    st = mat.initial_state(n)
+    be, ep = st["be"], st["eps_p"]
+    out = []
+    for Fa, Fb in zip(Fs[:-1], Fs[1:]):
+        f = np.tile(Fb @ np.linalg.inv(Fa), (n, 1, 1))
+        r = mat.update(f, be, ep, phase)
+        be, ep = r.be, r.eps_p
+        out.append(r)
+    return out
+
+
+@pytest.mark.parametrize(
+    "hardening",
+    [LinearHardening(0.5, 3.0), VoceHardening(0.5, 0.9, 20.0, 0.5), SwiftHardening(0.5, 20.0, 0.2), 0.5],
+    ids=["linear", "voce", "swift", "perfect"],
+)
+def test_tangent_finite_differences(hardening):
+    """c : l = L_v tau by central differences, plastic and elastic particles."""
+    mat = J2Material(J2Phase(E, NU, hardening))
+    rng = np.random.default_rng(1)
+    n = 12
+    f = np.eye(3) + 0.01 * rng.standard_normal((n, 3, 3))
+    f[:3] = np.eye(3) + 1e-4 * rng.standard_normal((3, 3, 3))  # elastic
+    f[3] = np.diag([1.02, 0.99, 0.99])  # repeated eigenvalues
+    st = mat.initial_state(n)
+    be_n = st["be"].copy()
+    be_n[6:] = np.diag([1.01, 0.98, 1.0])  # a pre-stretched state
+    ep_n = np.full(n, 0.01)
+    r = mat.update(f, be_n, ep_n)
+    assert r.yielded[3:].any() and not r.yielded[:3].any()
+    h = 1e-6
+    err = 0.0
+    for _ in range(3):
+        l = rng.standard_normal((n, 3, 3))
+        rp = mat.update((np.eye(3) + h * l) @ f, be_n, ep_n, tangent=False)
+        rm = mat.update((np.eye(3) - h * l) @ f, be_n, ep_n, tangent=False)
+        lie = (rp.tau - rm.tau) / (2 * h) - l @ r.tau - r.tau @ np.swapaxes(l, 1, 2)
+        pred = np.einsum("pijkl,pkl->pij", r.tangent, l)
+        err = max(err, np.abs(lie - pred).max() / np.abs(pred).max())
+    assert err < 1e-6
+    # minor symmetries (the skew part of l does not load)
+    c = r.tangent
+    assert np.abs(c - c.transpose(0, 2, 1, 3, 4)).max() < 1e-9 * np.abs(c).max()
+    assert np.abs(c - c.transpose(0, 1, 2, 4, 3)).max() < 1e-9 * np.abs(c).max()
+
+
+def test_against_pointwise_reference():
+    mat = J2Material(J2Phase(E, NU, LinearHardening(0.4, 2.0)))
+    Fs = _path(10)
+    ref = integrate(Fs, E, NU, 0.4, 2.0)
+    res = _run(mat, Fs)
+    for k, (r, (sig, ep)) in enumerate(zip(res, ref)):
+        J = np.linalg.det(Fs[k + 1])
+        assert np.abs(r.tau[0] / J - sig).max() <= 1e-10 * np.abs(sig).max()
+        assert abs(r.eps_p[0] - ep) <= 1e-10 * max(ep, 1e-3)
+    assert ref[-1][1] > 0.02
+
+
+def test_objectivity():
+    """F* = Q(t) F: tau* = Q tau Q^T, equal plastic strain and invariants."""
+    mat = J2Material(J2Phase(E, NU, VoceHardening(0.5, 0.8, 10.0)))
+    Fs = _path(8, seed=3)
+    Qs = [_rot([1, 2, 0.5], 0.4 * k) for k in range(len(Fs))]
+    Fs_r = [Q @ F for Q, F in zip(Qs, Fs)]
+    a = _run(mat, Fs)
+    b = _run(mat, Fs_r)
+    for k, (ra, rb) in enumerate(zip(a, b)):
+        Q = Qs[k + 1]
+        s = np.abs(ra.tau).max()
+        assert np.abs(Q @ ra.tau[0] @ Q.T - rb.tau[0]).max() < 1e-12 * s
+        assert abs(ra.eps_p[0] - rb.eps_p[0]) < 1e-13
+        assert abs(np.trace(ra.tau[0]) - np.trace(rb.tau[0])) < 1e-12 * s
+        assert abs(von_mises(ra.tau)[0] - von_mises(rb.tau)[0]) < 1e-12 * s
+    assert a[-1].eps_p[0] > 0
+
+
+def test_elastic_limit():
+    """Huge yield stress: small strain -> linear elasticity; tangent = elastic."""
+    ph = J2Phase(E, NU, 1e12)
+    mat = J2Material(ph)
+    st = mat.initial_state(1)
+    r0 = mat.update(np.eye(3)[None], st["be"], st["eps_p"])
+    C = elastic_tangent(ph.K, ph.G)
+    assert np.abs(r0.tangent[0] - C).max() < 1e-12 * E
+    H = np.random.default_rng(4).standard_normal((3, 3)) * 1e-7
+    r = mat.update((np.eye(3) + H)[None], st["be"], st["eps_p"])
+    lin = np.einsum("ijkl,kl->ij", C, 0.5 * (H + H.T))
+    assert np.abs(r.tau[0] - lin).max() < 1e-5 * np.abs(lin).max()
+    assert not r.yielded.any()
+
+
+def test_phases():
+    """Two phases in one call equal two single-phase calls."""
+    p0 = J2Phase(E, NU, LinearHardening(0.3, 1.0))
+    p1 = J2Phase(3 * E, 0.2, SwiftHardening(0.9, 10.0, 0.3))
+    mat = J2Material([p0, p1])
+    rng = np.random.default_rng(5)
+    f = np.eye(3) + 0.02 * rng.standard_normal((6, 3, 3))
+    phase = np.array([0, 1, 1, 0, 1, 0], dtype=np.int32)
+    st = mat.initial_state(6)
+    r = mat.update(f, st["be"], st["eps_p"], phase)
+    for k, p in enumerate((p0, p1)):
+        m = phase == k
+        rk = J2Material(p).update(f[m], st["be"][m], st["eps_p"][m])
+        assert np.allclose(r.tau[m], rk.tau, rtol=0, atol=1e-14 * 3 * E)
+        assert np.allclose(r.tangent[m], rk.tangent, rtol=0, atol=1e-12 * 3 * E)
+    with pytest.raises(ValueError, match="material index 2"):
+        mat.update(f, st["be"], st["eps_p"], np.full(6, 2))
+
+
+def test_hardening_laws():
+    e = np.linspace(0, 0.5, 7)
+    for h in (LinearHardening(0.5, 3.0), VoceHardening(0.5, 0.9, 20.0, 0.5), SwiftHardening(0.5, 93.0, 0.21)):
+        d_fd = (h.value(e + 1e-7) - h.value(e - 1e-7)) / 2e-7
+        assert np.allclose(h.derivative(e + 0 * 1e-7), d_fd, rtol=1e-6)
+        assert h.value(0.0) == pytest.approx(0.5)
+    sw = SwiftHardening(500.0, 93.0, 0.21)
+    assert sw.value(0.1) == pytest.approx(500.0 * (1 + 9.3) ** 0.21)
+
+
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        (lambda: J2Phase(E, NU, LinearHardening(0.0, 1.0)), "sigma_y0=0.0"),
+        (lambda: J2Phase(E, NU, -2.0), "sigma_y0=-2.0"),
+        (lambda: J2Phase(E, 0.5, 1.0), "nu=0.5"),
+        (lambda: J2Phase(E, -1.0, 1.0), "nu=-1.0"),
+        (lambda: J2Phase(E, 0.7, 1.0), "nu=0.7"),
+        (lambda: J2Phase(-1.0, NU, 1.0), "E=-1.0"),
+        (lambda: J2Phase(E, NU, LinearHardening(1.0, -3 * E)), "-600"),
+        (lambda: J2Phase(E, NU, VoceHardening(1.0, 0.5, 1e4)), "-5000"),
+        (lambda: SwiftHardening(1.0, -2.0, 0.2), "H=-2.0"),
+        (lambda: VoceHardening(1.0, -0.5, 2.0), "sigma_inf=-0.5"),
+    ],
+)
+def test_bad_input(make, match):
+    with pytest.raises(ValueError, match=match):
+        make()
+
+
+def test_softening_above_limit_is_accepted():
+    ph = J2Phase(E, NU, LinearHardening(1.0, -0.5 * E))
+    assert ph.hardening.H == -0.5 * E
