@@ -24,7 +24,8 @@ right-hand side.
 Per particle of material ``m`` (``c = 1/mu``, 0 for a non-elastic material)::
 
     eta_ve  = eta / (1 + eta c / dt_e)                 (seed eq. 21)
-    D_eff   = D + c tau_hat / (2 dt_e)                 (seed eq. 22)
+    D_eff   = D + c tau_hat / (2 dt_e)                 (seed eq. 22; tau_hat rotated
+                                                        over the step with W)
     edot_II = sqrt(1/2 dev(D_eff):dev(D_eff) + floor^2)          (plastic only)
     tau_y   = max(max(C(eps_p), 0) + mu_f(eps_p) p, tau_min)      (plastic only)
     eta_eff = tau_y / (2 edot_II) if 2 eta_ve edot_II > tau_y else eta_ve
@@ -298,7 +299,9 @@ class Rheology:
         if D.ndim != 3 or D.shape[0] != n or D.shape[1] != D.shape[2] or D.shape[1] not in (2, 3):
             raise ValueError(f"D must have shape ({n}, d, d) with d in (2, 3), got {D.shape}")
         dt_e = self._dt_e(dt_e)
-        eta = lookup(mat, self._eta, "eta")
+        eta = lookup(mat, self._eta, "eta")  # validates the indices
+        if not np.issubdtype(mat.dtype, np.integer):
+            mat = np.rint(mat).astype(np.intp)
         if self.elastic:
             comp = self._comp[mat]
             tau_hat = np.asarray(fields["tau_hat"], dtype=np.float64)
@@ -354,6 +357,11 @@ class Rheology:
         }
 
     @staticmethod
+    def _index(fields) -> np.ndarray:
+        mat = np.asarray(fields["material"])
+        return mat if np.issubdtype(mat.dtype, np.integer) else np.rint(mat).astype(np.intp)
+
+    @staticmethod
     def _stats(ev: dict, mat: np.ndarray) -> dict[str, Any]:
         n = mat.shape[0]
         eta = ev["eta_eff"]
@@ -386,7 +394,7 @@ class Rheology:
             ``tau_II_max`` (local).
         """
         ev = self.evaluate(fields, D, p, dt_e, W, dt)
-        mat = np.asarray(fields["material"])
+        mat = self._index(fields)
         fields["eta_eff"][:] = ev["eta_eff"]
         if "rho" in fields:
             fields["rho"][:] = self._rho[mat]
@@ -425,7 +433,7 @@ class Rheology:
         if not (float(dt) > 0):
             raise ValueError(f"dt must be > 0, got dt={dt!r}")
         ev = self.evaluate(fields, D, p, dt_e, W, dt)
-        mat = np.asarray(fields["material"])
+        mat = self._index(fields)
         stats = self._stats(ev, mat)
         if self.elastic:
             phi = history_weight(dt, self._dt_e(dt_e))
