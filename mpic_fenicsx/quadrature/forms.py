@@ -253,6 +253,9 @@ class _Binding:
         self._fields_bound = fields_bound
         self.module.lib.mpic_set_slot(self.slot, int(block.ctypes.data))
         self.empty = np.flatnonzero(counts == 0).astype(np.int32)
+        # Rebuilds follow swarm changes, which are collective: agree on empty cells here
+        # so that every rank raises (or repopulates) together instead of one rank alone.
+        self.num_empty_global = int(sw.comm.allreduce(len(self.empty)))
         self.version = sw.version
 
     def _stale(self, sw) -> bool:
@@ -271,21 +274,25 @@ class _Binding:
     def ensure(self) -> None:
         """Rebind if the swarm changed; raise for empty cells."""
         sw = self.swarm
-        pc = getattr(sw, "population_control", None)
-        if pc is not None and np.any(np.diff(np.asarray(sw.cell_offsets)) == 0):
-            pc.apply(sw)
         if self._stale(sw):
             self.rebuild()
-        if self.empty.size:
-            raise_empty_cells(sw, self.empty)
+        if self.num_empty_global:
+            pc = getattr(sw, "population_control", None)
+            if pc is not None:
+                pc.apply(sw)
+                if self._stale(sw):
+                    self.rebuild()
+            if self.num_empty_global:
+                raise_empty_cells(sw, self.empty, self.num_empty_global)
 
 
-def raise_empty_cells(swarm, empty) -> None:
+def raise_empty_cells(swarm, empty, num_global: int) -> None:
     cells = ", ".join(str(int(c)) for c in empty[:8])
     more = "" if len(empty) <= 8 else f" (and {len(empty) - 8} more)"
+    here = f"local cells {cells}{more} on rank {swarm.mesh.comm.rank}" if len(empty) else "none on this rank"
     raise ValueError(
-        f"{len(empty)} owned cell(s) of the swarm measure have no particles: local cells "
-        f"{cells}{more} on rank {swarm.mesh.comm.rank}. Integration at the particles would "
+        f"{num_global} owned cell(s) of the swarm measure have no particles ({here}). "
+        "Integration at the particles would "
         "be singular there; add particles or attach population control "
         "(swarm.population_control)."
     )

@@ -164,3 +164,28 @@ def test_linear_and_nonlinear_problem():
     ref.solve()
     assert np.allclose(w.x.array, w_ref.x.array, rtol=0, atol=1e-10)
     assert isinstance(PETSc.ScalarType(1.0), (float, np.floating))
+
+
+def test_empty_cell_on_one_rank_raises_on_every_rank():
+    from mpic_fenicsx import PopulationControl
+
+    comm = MPI.COMM_WORLD
+    msh = mesh.create_unit_square(comm, 4, 4)
+    sw = Swarm.fill(msh, 3, seed=0)
+    V = fem.functionspace(msh, ("Lagrange", 1))
+    u, v = ufl.TrialFunction(V), ufl.TestFunction(V)
+    a = pform(u * v * sw.dx)
+    sw.remove((sw.cells == 1) if comm.rank == 0 else np.zeros(sw.num_local, dtype=bool))
+    # every rank raises (no rank is left waiting in a collective), naming the count
+    with pytest.raises(ValueError, match="1 owned cell"):
+        fem.assemble_matrix(a)
+    # with the real population control attached the cell is refilled and assembly works
+    sw.population_control = PopulationControl(2, 6, seed=1)
+    A = fem.assemble_matrix(a)
+    A.scatter_reverse()
+    assert comm.allreduce(int(np.sum(np.diff(sw.cell_offsets) == 0))) == 0
+    ref = fem.assemble_matrix(fem.form(u * v * ufl.dx))
+    ref.scatter_reverse()
+    # P1 mass with volume weights is not exact, but all cells contribute: the total mass is
+    total = comm.allreduce(fem.assemble_scalar(pform(fem.Constant(msh, 1.0) * sw.dx)))
+    assert np.isclose(total, 1.0)
