@@ -64,11 +64,40 @@ def random_reference_points(cell: basix.CellType, tdim: int, seed: int, keys: np
     return _simplex_from_cube(cell, hashed_uniform(seed, keys, tdim))
 
 
+def _kuhn_centroids(tdim: int, k: int) -> np.ndarray:
+    """Centroids of the k**tdim equal-volume simplices of the reference simplex.
+
+    The reference simplex is the affine image X = (y1 - y2, ..., y_{d-1} - y_d, y_d) of
+    the Kuhn simplex 1 >= y1 >= ... >= yd >= 0, which Freudenthal's triangulation of the
+    k-refined unit cube splits into k**d congruent-volume simplices.
+    """
+    import itertools
+
+    corners = np.stack(np.meshgrid(*([np.arange(k)] * tdim), indexing="ij"), axis=-1).reshape(-1, tdim)
+    pts = []
+    for perm in itertools.permutations(range(tdim)):
+        # vertices corner + e_{p1}, corner + e_{p1} + e_{p2}, ...: centroid offset
+        off = np.zeros(tdim)
+        for j, axis in enumerate(perm):
+            off[axis] = (tdim - j) / (tdim + 1)
+        c = (corners + off) / k
+        keep = np.all(np.diff(c, axis=1) < 0, axis=1)  # strictly inside y1 > y2 > ...
+        pts.append(c[keep])
+    y = np.concatenate(pts)
+    X = np.empty_like(y)
+    X[:, :-1] = y[:, :-1] - y[:, 1:]
+    X[:, -1] = y[:, -1]
+    order = np.lexsort(X.T[::-1])
+    return X[order]
+
+
 def regular_reference_points(cell: basix.CellType, tdim: int, per_cell: int) -> np.ndarray:
-    """A regular sub-grid of per_cell = k**tdim points in the reference cell.
+    """A regular layout of per_cell = k**tdim points in the reference cell.
 
     Quadrilaterals and hexahedra get the k**tdim cell-centred grid points; simplices
-    get the same grid mapped by the collapsed (Duffy) coordinate map.
+    get the centroids of the k**tdim equal-volume sub-simplices of Freudenthal's
+    subdivision. In both cases every point stands for the same reference volume, so
+    volume weights are the natural weights of a regular layout.
 
     Raises:
         ValueError: if per_cell is not a perfect tdim-th power.
@@ -80,12 +109,7 @@ def regular_reference_points(cell: basix.CellType, tdim: int, per_cell: int) -> 
             f"layout='regular' needs per_cell to be a perfect power k**{tdim}, got per_cell={per_cell}; "
             f"use e.g. {lo**tdim} or {(lo + 1) ** tdim}, or layout='random'"
         )
+    if cell in (basix.CellType.triangle, basix.CellType.tetrahedron):
+        return _kuhn_centroids(tdim, k)
     g = (np.arange(k) + 0.5) / k
-    U = np.stack(np.meshgrid(*([g] * tdim), indexing="ij"), axis=-1).reshape(-1, tdim)
-    if cell == basix.CellType.triangle:
-        u, v = U[:, 0], U[:, 1]
-        return np.stack([u * (1 - v), v], axis=1)
-    if cell == basix.CellType.tetrahedron:
-        u, v, w = U[:, 0], U[:, 1], U[:, 2]
-        return np.stack([u * (1 - v) * (1 - w), v * (1 - w), w], axis=1)
-    return U
+    return np.stack(np.meshgrid(*([g] * tdim), indexing="ij"), axis=-1).reshape(-1, tdim)

@@ -145,3 +145,18 @@ def test_bad_input_errors():
     if comm.allreduce(swarm.num_local > 0):
         with pytest.raises(ValueError, match="non-finite"):
             swarm.relocate()
+
+
+@pytest.mark.parametrize("cell,per_cell", [("triangle", 9), ("tetrahedron", 8), ("quadrilateral", 9), ("hexahedron", 8)])
+def test_regular_layout_points_stand_for_equal_volumes(cell, per_cell):
+    """The mean of a regular layout is the cell centroid: volume weights integrate linears exactly."""
+    comm = MPI.COMM_WORLD
+    mesh = box_mesh(comm, cell, _n(cell))
+    swarm = Swarm.fill(mesh, per_cell, layout="regular")
+    w = np.full(swarm.num_local, 1.0 / (swarm.num_global))  # unit volume, equal cells
+    for d in range(mesh.geometry.dim):
+        integral = comm.allreduce(float(np.sum(w * swarm.x[:, d])))
+        assert abs(integral - 0.5) < 1e-13
+    # and no two particles of a cell coincide
+    X = swarm.X[: per_cell]
+    assert len(np.unique(np.round(X, 12), axis=0)) == per_cell
