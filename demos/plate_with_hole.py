@@ -151,7 +151,7 @@ def run(kind: str, p: dict, stretch: float, weights: str = "moment:2", seed: int
         "force": force,
         "iterations": [r.iterations for r in conv],
         "cutbacks": sum(1 for r in solver.history if not r.converged),
-        "seconds_per_increment": wall / len(conv),
+        "seconds_per_increment": wall / p["steps"],  # per requested increment, cut-backs included
         "newton_rate": float(np.median([q[-1] for q in rates if q])) if any(rates) else float("nan"),
         "max_eps_p": float(comm.allreduce(float(sw.fields["eps_p"].max(initial=0.0)), op=MPI.MAX)),
         "particles": sw.num_global,
