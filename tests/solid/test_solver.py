@@ -179,3 +179,23 @@ def test_cutback_failure_names_increment():
     assert len(failed) == 3 and failed[-1].t1 == pytest.approx(0.25)
     with pytest.raises(ValueError, match="mode="):
         SolidSolver(sw, J2Material(J2Phase(E, NU, SY)), mode="eulerian")
+
+
+def test_homogeneous_3d_tension_shear():
+    msh = mesh.create_unit_cube(comm, 2, 2, 2, mesh.CellType.tetrahedron)
+    sw = Swarm.fill(msh, 5, seed=2)
+    sw.set_weights("moment:1")
+    keys = [np.eye(3), np.diag([1.05, 0.985, 0.99]), np.array([[1.05, 0.04, 0.0], [0.0, 0.985, 0.02], [0.0, 0.0, 0.99]])]
+
+    def bnd(x):
+        return np.any([np.isclose(x[i], 0) | np.isclose(x[i], 1) for i in range(3)], axis=0)
+
+    mat = J2Material(J2Phase(E, NU, LinearHardening(SY, H)))
+    s = SolidSolver(sw, mat, bcs=[DisplacementBC(bnd, affine_increment(lambda t: _interp(keys, t)))])
+    times = np.linspace(0, 2, 9)
+    s.solve(times[1:])
+    assert all(r.converged for r in s.history)
+    sig_ref, ep_ref = integrate([_interp(keys, t) for t in times], E, NU, SY, H)[-1]
+    assert ep_ref > 0.01
+    err = comm.allreduce(np.abs(sw.fields["stress"] - sig_ref).max(initial=0.0), op=MPI.MAX) / np.abs(sig_ref).max()
+    assert err <= 1e-8, err
