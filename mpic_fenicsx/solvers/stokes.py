@@ -1,0 +1,753 @@
+"""Incompressible Stokes flow at infinite Prandtl number with particle quadrature.
+
+Seed paper eqs. (11)-(12): ``-div(2 eta_eff D(u)) + grad p = rho g (+ div tau_e)``,
+``div u = 0``. The material data are PARTICLE FIELDS read at the integration points
+(the particles) through ``swarm.dx``:
+
+* ``eta_eff`` (required) - effective viscosity;
+* ``rho`` (optional) - density, buoyancy ``rho g``;
+* ``tau_e`` (optional, gdim x gdim) - elastic history stress; the total deviatoric
+  stress is ``tau = 2 eta_eff D(u) + tau_e``, so ``tau_e`` enters the right-hand side
+  as ``-int tau_e : D(v)``.
+
+Weak form: ``a(u, p; v, q) = int 2 eta D(u):D(v) - p div v - q div u dx_p``.
+
+Matrix layout (choice): one monolithic PETSc AIJ matrix in DOLFINx's block layout of
+``[V, Q]`` (``kind="mpi"``), because every boundary condition (Dirichlet, free slip,
+periodicity) is a linear constraint u = P u_r + g reduced with ``MatPtAP``
+(:mod:`~mpic_fenicsx.solvers.constraints`); the reduced system is monolithic and the
+fields are split by index sets of the reduced dofs (PCFieldSplit with IS). The
+preconditioner matrix is ``diag(A_uu, M_p[1/eta])`` with the pressure mass matrix
+weighted by ``1/eta_eff`` integrated at the particles; the Schur complement is
+preconditioned by its A11 block (``-pc_fieldsplit_schur_precondition a11``), GAMG
+on the velocity block with the rigid body modes as near-null space.
+
+Pressure null space: in a closed box (the normal velocity is constrained or
+periodic on the whole boundary; no stress boundary condition) the constant pressure
+is attached as null space and the pressure is returned with zero mean. The constant
+is an exact null vector of the particle-quadrature operator only if the weights
+integrate div v (degree k_u - 1) exactly: use ``swarm.set_weights("moment:1")`` or
+higher for P2 velocity.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import ufl
+from mpi4py import MPI
+from petsc4py import PETSc
+
+import basix.ufl
+import dolfinx
+import dolfinx.fem
+import dolfinx.fem.petsc
+
+from mpic_fenicsx.quadrature.forms import form as _form
+from mpic_fenicsx.solvers.bcs import BoundaryCondition, Periodic
+from mpic_fenicsx.solvers.constraints import LinearConstraint, periodic_constraint
+
+__all__ = ["ELEMENT_PAIRS", "StokesSolver", "reason_name"]
+
+#: Named velocity/pressure element pairs: ((family, degree), (family, degree)).
+ELEMENT_PAIRS = {
+    "P2-P1": (("Lagrange", 2), ("Lagrange", 1)),  # Taylor-Hood (Q2-Q1 on quadrilaterals)
+    "taylor-hood": (("Lagrange", 2), ("Lagrange", 1)),
+    "P3-P2": (("Lagrange", 3), ("Lagrange", 2)),
+    "P2-P0": (("Lagrange", 2), ("DG", 0)),
+    "Q2-P1disc": (("Lagrange", 2), ("DPC", 1)),  # quadrilaterals / hexahedra only
+}
+
+
+def reason_name(reason: int, kind: str = "KSP") -> str:
+    cls = PETSc.KSP.ConvergedReason if kind == "KSP" else PETSc.SNES.ConvergedReason
+    for k in dir(cls):
+        if not k.startswith("_") and getattr(cls, k) == reason:
+            return k
+    return str(reason)
+
+
+def _default_fieldsplit_options() -> dict:
+    return {
+        "ksp_type": "fgmres",
+        "ksp_rtol": 1e-9,
+        "ksp_atol": 1e-14,
+        "ksp_max_it": 500,
+        "ksp_gmres_restart": 200,
+        "pc_type": "fieldsplit",
+        "pc_fieldsplit_type": "schur",
+        "pc_fieldsplit_schur_fact_type": "upper",
+        "pc_fieldsplit_schur_precondition": "a11",
+        "fieldsplit_u_ksp_type": "preonly",
+        "fieldsplit_u_pc_type": "gamg",
+        "fieldsplit_u_pc_gamg_threshold": 0.02,
+        "fieldsplit_u_mg_levels_ksp_type": "chebyshev",
+        "fieldsplit_u_mg_levels_pc_type": "jacobi",
+        "fieldsplit_u_mg_levels_ksp_max_it": 3,
+        "fieldsplit_p_ksp_type": "preonly",
+        "fieldsplit_p_pc_type": "jacobi",
+    }
+
+
+def _default_direct_options() -> dict:
+    return {
+        "ksp_type": "preonly",
+        "pc_type": "lu",
+        "pc_factor_mat_solver_type": "mumps",
+        "mat_mumps_icntl_24": 1,  # null-pivot detection (closed-box pressure)
+        "mat_mumps_icntl_25": 0,
+    }
+
+
+class StokesSolver:
+    """Stokes flow whose coefficients are particle fields of a swarm.
+
+    Args:
+        swarm: The swarm (integration points); must carry the field ``eta_eff``.
+        bcs: Specs from :mod:`mpic_fenicsx.solvers.bcs` (a list, nested lists allowed).
+        elements: A key of :data:`ELEMENT_PAIRS` (default Taylor-Hood ``"P2-P1"``) or
+            ``((family, degree), (family, degree))``.
+        gravity: Gravity vector g (length gdim) multiplying the particle density
+            ``rho``; default ``(0, ..., -1)``. Ignored when the swarm has no ``rho``.
+        body_force: Extra UFL vector f (integrated with the standard ``dx``).
+        solver: ``"fieldsplit"`` (Schur complement, GAMG) or ``"direct"`` (MUMPS).
+        petsc_options: Options overriding the defaults (without the prefix).
+        options_prefix: PETSc options prefix of the KSP.
+        pressure_nullspace: ``None`` (detect a closed box), ``True`` or ``False``.
+        fields: Names of the particle fields, keys ``eta``, ``rho``, ``tau``.
+    """
+
+    def __init__(
+        self,
+        swarm,
+        bcs: Sequence = (),
+        elements: str | tuple = "P2-P1",
+        gravity: Sequence[float] | None = None,
+        body_force=None,
+        solver: str = "fieldsplit",
+        petsc_options: dict | None = None,
+        options_prefix: str = "mpic_stokes_",
+        pressure_nullspace: bool | None = None,
+        fields: dict | None = None,
+    ):
+        if solver not in ("fieldsplit", "direct"):
+            raise ValueError(f"solver={solver!r}: expected 'fieldsplit' or 'direct'")
+        names = {"eta": "eta_eff", "rho": "rho", "tau": "tau_e"}
+        if fields:
+            bad = set(fields) - set(names)
+            if bad:
+                raise ValueError(f"fields={fields!r}: unknown keys {sorted(bad)}; valid keys are {sorted(names)}")
+            names.update(fields)
+        if names["eta"] not in swarm.fields:
+            raise ValueError(
+                f"the swarm has no viscosity field {names['eta']!r} (fields: {sorted(swarm.fields)}); "
+                f"add it with swarm.add_field({names['eta']!r}) and fill it (e.g. by the rheology)"
+            )
+        self.swarm = swarm
+        self.mesh = msh = swarm.mesh
+        self.comm = msh.comm
+        self.solver_type = solver
+        self.field_names = names
+        gdim = msh.geometry.dim
+        self.gdim = gdim
+        cell = msh.basix_cell()
+        if isinstance(elements, str):
+            if elements not in ELEMENT_PAIRS:
+                raise ValueError(f"elements={elements!r}: expected one of {sorted(ELEMENT_PAIRS)} or a pair")
+            (fu, ku), (fp, kp) = ELEMENT_PAIRS[elements]
+        else:
+            try:
+                (fu, ku), (fp, kp) = elements
+            except (TypeError, ValueError) as e:
+                raise ValueError(f"elements={elements!r}: expected ((family, degree), (family, degree))") from e
+        Ve = basix.ufl.element(fu, cell, ku, shape=(gdim,))
+        Qe = basix.ufl.element(fp, cell, kp, discontinuous=fp in ("DG", "DPC"))
+        self.V = dolfinx.fem.functionspace(msh, Ve)
+        self.Q = dolfinx.fem.functionspace(msh, Qe)
+        self.u = dolfinx.fem.Function(self.V, name="velocity")
+        self.p = dolfinx.fem.Function(self.Q, name="pressure")
+
+        # --------------------------------------------------------- forms
+        dxp = swarm.dx
+        u, v = ufl.TrialFunction(self.V), ufl.TestFunction(self.V)
+        p, q = ufl.TrialFunction(self.Q), ufl.TestFunction(self.Q)
+        eta = swarm.ufl_field(names["eta"])
+        self.eta = eta
+        D = lambda w: ufl.sym(ufl.grad(w))  # noqa: E731
+        self._D = D
+        a = [
+            [2 * eta * ufl.inner(D(u), D(v)) * dxp, -p * ufl.div(v) * dxp],
+            [-q * ufl.div(u) * dxp, None],
+        ]
+        pre = [[a[0][0], None], [None, (1.0 / eta) * p * q * dxp]]
+        g = np.zeros(gdim)
+        g[-1] = -1.0
+        if gravity is not None:
+            g = np.asarray(gravity, dtype=np.float64)
+            if g.shape != (gdim,) or not np.all(np.isfinite(g)):
+                raise ValueError(f"gravity={gravity!r}: expected {gdim} finite numbers")
+        self.gravity = dolfinx.fem.Constant(msh, g)
+        zero = dolfinx.fem.Constant(msh, np.zeros(gdim))
+        L0 = ufl.inner(zero, v) * ufl.dx(domain=msh)
+        self.has_buoyancy = names["rho"] in swarm.fields
+        self.has_elastic = names["tau"] in swarm.fields
+        rhs = self._rhs_terms(v)
+        for t in rhs:
+            L0 = L0 + t
+        if body_force is not None:
+            L0 = L0 + ufl.inner(body_force, v) * ufl.dx(domain=msh)
+        self.body_force = body_force
+        L1 = dolfinx.fem.Constant(msh, 0.0) * q * ufl.dx(domain=msh)
+        self._a_ufl, self._L_ufl, self._pre_ufl = a, [L0, L1], pre
+        self.a = _form(a)
+        self.L = _form([L0, L1])
+        self.a_pre = _form(pre) if solver == "fieldsplit" else None
+
+        # ------------------------------------------------- constraints
+        self.constraint = LinearConstraint([self.V, self.Q])
+        self.bcs = _flatten(bcs)
+        covered = self._apply_bcs(self.bcs)
+        if pressure_nullspace is None:
+            pressure_nullspace = self._closed(covered)
+        self.pressure_nullspace = bool(pressure_nullspace)
+        self.velocity_null_modes = self._find_velocity_null_modes()
+        self.has_nullspace = self.pressure_nullspace or bool(self.velocity_null_modes)
+
+        # ------------------------------------------------------ PETSc
+        self.A = dolfinx.fem.petsc.create_matrix(self.a, kind="mpi")
+        self.Apre = dolfinx.fem.petsc.create_matrix(self.a_pre, kind="mpi") if self.a_pre else None
+        self.b = dolfinx.fem.petsc.create_vector([self.V, self.Q], kind="mpi")
+        self.options_prefix = options_prefix
+        opts = _default_fieldsplit_options() if solver == "fieldsplit" else _default_direct_options()
+        opts.update(petsc_options or {})
+        self.petsc_options = opts
+        self.ksp = None
+        self.x_r = None
+        self.last_info: dict = {}
+        self._Ar = self._Pr = None
+        self._Pre_r_src = None
+        self._P_pre_reuse = None
+
+    # ------------------------------------------------------------- pieces
+    def _rhs_terms(self, v) -> list:
+        dxp = self.swarm.dx
+        out = []
+        if self.has_buoyancy:
+            rho = self.swarm.ufl_field(self.field_names["rho"])
+            out.append(rho * ufl.inner(self.gravity, v) * dxp)
+        if self.has_elastic:
+            tau = self.swarm.ufl_field(self.field_names["tau"])
+            if tau.ufl_shape != (self.gdim, self.gdim):
+                raise ValueError(
+                    f"particle field {self.field_names['tau']!r} has shape {tau.ufl_shape}; "
+                    f"expected ({self.gdim}, {self.gdim})"
+                )
+            out.append(-ufl.inner(tau, self._D(v)) * dxp)
+        return out
+
+    def _apply_bcs(self, bcs) -> list:
+        covered = []
+        for bc in bcs:
+            if isinstance(bc, BoundaryCondition):
+                covered += bc.apply(self.constraint, self.V, block=0)
+            elif isinstance(bc, Periodic):
+                periodic_constraint(self.constraint, axis=bc.axis, bounds=bc.bounds, tol=bc.tol)
+                covered.append(("periodic", bc.axis))
+            else:
+                raise ValueError(f"bcs: {bc!r} is not a boundary condition from mpic_fenicsx.solvers.bcs")
+        return covered
+
+    def _closed(self, covered) -> bool:
+        """Is the normal velocity constrained (or periodic) on every exterior facet?"""
+        msh = self.mesh
+        fdim = msh.topology.dim - 1
+        msh.topology.create_connectivity(fdim, msh.topology.dim)
+        ext = dolfinx.mesh.exterior_facet_indices(msh.topology)
+        ok = np.zeros(msh.topology.index_map(fdim).size_local + msh.topology.index_map(fdim).num_ghosts, dtype=bool)
+        from mpic_fenicsx.solvers.bcs import wall_facets
+
+        for item in covered:
+            if isinstance(item[0], str) and item[0] == "periodic":
+                ax = item[1]
+                for w in ("left", "right") if ax == 0 else (("bottom", "top") if self.gdim == 2 else ("front", "back")):
+                    for f, _ in wall_facets(msh, w):
+                        ok[f] = True
+                continue
+            facets, comps, ax = item
+            if len(comps) == self.gdim or (ax is not None and ax in comps):
+                ok[facets] = True
+        nown = msh.topology.index_map(fdim).size_local
+        ext = ext[ext < nown]
+        closed = int(np.all(ok[ext])) if len(ext) else 1
+        return bool(self.comm.allreduce(closed, op=MPI.MIN))
+
+    def _nullspace(self):
+        """Null space of the reduced operator: the rigid body modes admitted by the
+        constraints (e.g. the x translation of a periodic free-slip box) and, in a
+        closed box, the constant pressure (orthonormal reduced vectors)."""
+        c = self.constraint
+        vecs = []
+        if self.pressure_nullspace:
+            v = c.create_reduced_vector()
+            v.set(0.0)
+            isp = c.reduced_is(1)
+            r0 = v.getOwnershipRange()[0]
+            v.array[isp.getIndices() - r0] = 1.0
+            v.normalize()
+            vecs.append(v)
+        for w in self.velocity_null_modes:
+            vecs.append(self._reduced_of(w, None))
+        for i, vi in enumerate(vecs):
+            for vj in vecs[:i]:
+                vi.axpy(-vi.dot(vj), vj)
+            vi.normalize()
+        return PETSc.NullSpace().create(vectors=vecs, comm=self.comm)
+
+    def _reduced_of(self, w, pfun):
+        lay = self.constraint.layout
+        full = lay.create_vector()
+        nV = lay.block_offsets[1]
+        full.array[:nV] = w.x.array[:nV]
+        if pfun is not None:
+            full.array[nV:] = pfun.x.array[: lay.n_owned - nV]
+        return self.constraint.restrict(full)
+
+    def _find_velocity_null_modes(self) -> list:
+        """Rigid body modes that satisfy the homogeneous constraints (P R m = m); they
+        have D(m) = 0, so they are in the kernel of the velocity operator."""
+        c = self.constraint
+        lay = c.layout
+        nV = lay.block_offsets[1]
+        out = []
+        for k, f in enumerate(_rigid_modes(self.gdim)):
+            w = dolfinx.fem.Function(self.V)
+            w.interpolate(f)
+            full = lay.create_vector()
+            full.array[:nV] = w.x.array[:nV]
+            red = c.restrict(full)
+            back = lay.create_vector()
+            c.P.mult(red, back)
+            back.axpy(-1.0, full)
+            if back.norm() <= 1e-10 * max(full.norm(), 1.0):
+                out.append(w)
+        # L2-orthonormalise (used to remove the null components after a solve)
+        ortho = []
+        for w in out:
+            for z in ortho:
+                w.x.array[:] -= self._l2(w, z) * z.x.array
+            nrm = np.sqrt(self._l2(w, w))
+            if nrm > 1e-12:
+                w.x.array[:] /= nrm
+                ortho.append(w)
+        return ortho
+
+    def _l2(self, a, b) -> float:
+        return float(self.comm.allreduce(dolfinx.fem.assemble_scalar(dolfinx.fem.form(ufl.inner(a, b) * ufl.dx(domain=self.mesh)))))
+
+    def _near_nullspace(self, is_u):
+        """Rigid body modes on the free velocity dofs (orthonormalised)."""
+        c = self.constraint
+        gdim = self.gdim
+        modes = []
+
+        lay = c.layout
+        idx = is_u.getIndices()
+        full = lay.create_vector()
+        red = c.create_reduced_vector()
+        r0 = red.getOwnershipRange()[0]
+        w = dolfinx.fem.Function(self.V)
+        for f in _rigid_modes(gdim):
+            w.interpolate(f)
+            full.set(0.0)
+            nV = lay.block_offsets[1]
+            full.array[:nV] = w.x.array[:nV]
+            c.restrict(full, red)
+            vk = PETSc.Vec().createMPI((len(idx), PETSc.DECIDE), comm=self.comm)
+            vk.array[:] = red.array[idx - r0]
+            modes.append(vk)
+        # Gram-Schmidt
+        for i, vi in enumerate(modes):
+            for vj in modes[:i]:
+                vi.axpy(-vi.dot(vj), vj)
+            nrm = vi.norm()
+            if nrm > 0:
+                vi.scale(1.0 / nrm)
+        modes = [m for m in modes if m.norm() > 0.5]
+        return PETSc.NullSpace().create(vectors=modes, comm=self.comm)
+
+    # ----------------------------------------------------------- assembly
+    def assemble(self):
+        """Assemble A (and the preconditioner) and b with the current particle fields;
+        reduce them. Returns (A_r, b_r)."""
+        A = self.A
+        A.zeroEntries()
+        dolfinx.fem.petsc.assemble_matrix(A, self.a)
+        A.assemble()
+        with self.b.localForm() as bl:
+            bl.set(0.0)
+        dolfinx.fem.petsc.assemble_vector(self.b, self.L)
+        self.b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+        c = self.constraint
+        self._Ar = c.reduce_matrix(A)
+        self._br = c.reduce_vector(A, self.b, out=getattr(self, "_br", None))
+        if self.Apre is not None:
+            Pm = self.Apre
+            Pm.zeroEntries()
+            dolfinx.fem.petsc.assemble_matrix(Pm, self.a_pre)
+            Pm.assemble()
+            if self._Pr is None:
+                self._Pr = Pm.PtAP(c.P)
+            else:
+                Pm.PtAP(c.P, result=self._Pr)
+        return self._Ar, self._br
+
+    def _setup_ksp(self):
+        c = self.constraint
+        ksp = PETSc.KSP().create(self.comm)
+        ksp.setOptionsPrefix(self.options_prefix)
+        Pmat = self._Pr if self._Pr is not None else self._Ar
+        ksp.setOperators(self._Ar, Pmat)
+        opts = PETSc.Options()
+        for k, val in self.petsc_options.items():
+            opts[self.options_prefix + k] = val
+        if self.solver_type == "fieldsplit":
+            pc = ksp.getPC()
+            pc.setType("fieldsplit")
+            is_u, is_p = c.reduced_is(0), c.reduced_is(1)
+            is_u.compose("nearnullspace", self._near_nullspace(is_u))
+            pc.setFieldSplitIS(("u", is_u), ("p", is_p))
+            self._is = (is_u, is_p)
+            if self.velocity_null_modes:
+                vn = [self._reduced_of(w, None) for w in self.velocity_null_modes]
+                idx = is_u.getIndices() - vn[0].getOwnershipRange()[0]
+                sub = []
+                for v in vn:
+                    s_ = PETSc.Vec().createMPI((len(idx), PETSc.DECIDE), comm=self.comm)
+                    s_.array[:] = v.array[idx]
+                    sub.append(s_)
+                for i, vi in enumerate(sub):
+                    for vj in sub[:i]:
+                        vi.axpy(-vi.dot(vj), vj)
+                    vi.normalize()
+                is_u.compose("nullspace", PETSc.NullSpace().create(vectors=sub, comm=self.comm))
+        ksp.setFromOptions()
+        _clear_options(self.options_prefix, self.petsc_options)
+        if self.has_nullspace:
+            ns = self._nullspace()
+            self._Ar.setNullSpace(ns)
+            self._ns = ns
+        self.ksp = ksp
+        self.x_r = c.create_reduced_vector()
+        self.x_r.set(0.0)
+
+    # -------------------------------------------------------------- solve
+    def solve_linear(self):
+        """One linear solve with the current particle fields; updates ``u``, ``p``."""
+        t0 = time.perf_counter()
+        Ar, br = self.assemble()
+        if self.ksp is None:
+            self._setup_ksp()
+        else:
+            self.ksp.setOperators(Ar, self._Pr if self._Pr is not None else Ar)
+        if self.has_nullspace:
+            Ar.setNullSpace(self._ns)
+            self._ns.remove(br)
+        self.ksp.solve(br, self.x_r)
+        reason = self.ksp.getConvergedReason()
+        info = {
+            "ksp_iterations": int(self.ksp.getIterationNumber()),
+            "reason": reason_name(reason),
+            "residual_norm": float(self.ksp.getResidualNorm()),
+            "time": time.perf_counter() - t0,
+            "solver": self.solver_type,
+            "num_dofs": int(self.constraint.layout.n_global),
+            "num_reduced": int(self.constraint.num_reduced),
+        }
+        self.last_info = info
+        if reason < 0:
+            raise RuntimeError(
+                f"Stokes linear solve ({self.solver_type}) did not converge: {info['reason']} after "
+                f"{info['ksp_iterations']} iterations (residual {info['residual_norm']:.3e})"
+            )
+        self._expand()
+        return info
+
+    def _expand(self):
+        self.constraint.expand_to_functions(self.x_r, [self.u, self.p])
+        self._remove_null_components()
+
+    def _remove_null_components(self):
+        """Zero-mean pressure (closed box); no component along admitted rigid modes."""
+        if self.pressure_nullspace:
+            self._zero_mean_pressure()
+        for w in self.velocity_null_modes:
+            self.u.x.array[:] -= self._l2(self.u, w) * w.x.array
+
+    def _zero_mean_pressure(self):
+        msh = self.mesh
+        if not hasattr(self, "_pmean_forms"):
+            one = dolfinx.fem.Constant(msh, 1.0)
+            self._pmean_forms = (
+                dolfinx.fem.form(self.p * ufl.dx(domain=msh)),
+                msh.comm.allreduce(dolfinx.fem.assemble_scalar(dolfinx.fem.form(one * ufl.dx(domain=msh)))),
+            )
+        fp, vol = self._pmean_forms
+        mean = msh.comm.allreduce(dolfinx.fem.assemble_scalar(fp)) / vol
+        self.p.x.array[:] -= mean
+
+    def residual(self) -> float:
+        """Relative residual ||P^T (A(fields) x - b)|| / ||P^T b_eff|| of the current
+        state (u, p) with the current particle fields (re-assembled)."""
+        Ar, br = self.assemble()
+        x = self._state_reduced()
+        r = br.duplicate()
+        Ar.mult(x, r)
+        r.axpy(-1.0, br)
+        if self.has_nullspace and hasattr(self, "_ns"):
+            self._ns.remove(r)
+        nb = br.norm()
+        return float(r.norm() / (nb if nb > 0 else 1.0))
+
+    def _state_reduced(self) -> PETSc.Vec:
+        lay = self.constraint.layout
+        full = lay.create_vector()
+        nV = lay.block_offsets[1]
+        full.array[:nV] = self.u.x.array[:nV]
+        full.array[nV:] = self.p.x.array[: lay.n_owned - nV]
+        return self.constraint.restrict(full)
+
+    def solve(
+        self,
+        update_viscosity: Callable | None = None,
+        rtol: float = 1e-6,
+        max_it: int = 50,
+    ) -> dict:
+        """Solve; with ``update_viscosity`` run Picard iterations.
+
+        ``update_viscosity(u, p)`` refreshes the particle fields (e.g. ``eta_eff`` from
+        the strain rate at the particles). After each linear solve the fields are
+        updated and the residual of the current state is assembled with them; the
+        iteration stops when it is below ``rtol``.
+
+        Returns:
+            ``last_info``, with ``picard_iterations`` and ``residual_history`` added.
+
+        Raises:
+            RuntimeError: a linear solve diverged, or Picard did not converge.
+        """
+        if update_viscosity is None:
+            info = self.solve_linear()
+            info["picard_iterations"] = 1
+            info["residual_history"] = []
+            return info
+        if not callable(update_viscosity):
+            raise ValueError(f"update_viscosity={update_viscosity!r} must be a callable (u, p) -> None")
+        if not (max_it >= 1):
+            raise ValueError(f"max_it={max_it!r} must be >= 1")
+        hist = []
+        ksp_its = []
+        t0 = time.perf_counter()
+        for k in range(1, max_it + 1):
+            info = self.solve_linear()
+            ksp_its.append(info["ksp_iterations"])
+            update_viscosity(self.u, self.p)
+            res = self.residual()
+            hist.append(res)
+            if res < rtol:
+                break
+        info = dict(self.last_info)
+        info.update(
+            picard_iterations=k,
+            residual_history=hist,
+            ksp_iterations_per_picard=ksp_its,
+            time=time.perf_counter() - t0,
+        )
+        self.last_info = info
+        if hist[-1] >= rtol:
+            raise RuntimeError(
+                f"Picard iterations did not converge in max_it={max_it}: residual {hist[-1]:.3e} >= rtol={rtol:g}"
+            )
+        return info
+
+    # ------------------------------------------------------------- Newton
+    def solve_newton(
+        self,
+        viscosity: Callable,
+        rtol: float = 1e-9,
+        atol: float = 1e-12,
+        max_it: int = 30,
+        linear_solver: str = "direct",
+        petsc_options: dict | None = None,
+    ) -> dict:
+        """Newton (PETSc SNES) on the reduced system for a strain-rate dependent viscosity.
+
+        Args:
+            viscosity: ``D -> eta`` returning a UFL expression of the strain-rate tensor D
+                (and particle fields via ``swarm.ufl_field``).
+            linear_solver: ``"direct"`` (MUMPS) or ``"fieldsplit"``.
+
+        The residual ``F(u, p) = int 2 eta(D(u)) D(u):D(v) - p div v - q div u - rhs``
+        is integrated at the particles; ``J = ufl.derivative(F)``; both are reduced with
+        the constraint: F_r = P^T F(P x_r + g), J_r = P^T J P. (``NonlinearProblem``
+        cannot impose the P-constraints, hence an own SNES.) The current (u, p) is
+        the initial guess.
+        """
+        if linear_solver not in ("direct", "fieldsplit"):
+            raise ValueError(f"linear_solver={linear_solver!r}: expected 'direct' or 'fieldsplit'")
+        dxp = self.swarm.dx
+        v, q = ufl.TestFunction(self.V), ufl.TestFunction(self.Q)
+        du, dp = ufl.TrialFunction(self.V), ufl.TrialFunction(self.Q)
+        u, p = self.u, self.p
+        D = self._D
+        eta = viscosity(D(u))
+        F0 = 2 * eta * ufl.inner(D(u), D(v)) * dxp - p * ufl.div(v) * dxp
+        for t in self._rhs_terms(v):
+            F0 = F0 - t
+        if self.body_force is not None:
+            F0 = F0 - ufl.inner(self.body_force, v) * ufl.dx(domain=self.mesh)
+        F1 = -q * ufl.div(u) * dxp
+        J = [
+            [ufl.derivative(F0, u, du), ufl.derivative(F0, p, dp)],
+            [ufl.derivative(F1, u, du), None],
+        ]
+        Fc = _form([F0, F1])
+        Jc = _form(J)
+        Pc = _form([[J[0][0], None], [None, (1.0 / eta) * dp * q * dxp]]) if linear_solver == "fieldsplit" else None
+        c = self.constraint
+        lay = c.layout
+        Jm = dolfinx.fem.petsc.create_matrix(Jc, kind="mpi")
+        Pm = dolfinx.fem.petsc.create_matrix(Pc, kind="mpi") if Pc else None
+        Fv = dolfinx.fem.petsc.create_vector([self.V, self.Q], kind="mpi")
+        nV = lay.block_offsets[1]
+        state = {"Jr": None, "Pr": None}
+
+        def set_state(x_r):
+            c.expand_to_functions(x_r, [u, p])
+
+        def fn(snes, x_r, F_r):
+            set_state(x_r)
+            with Fv.localForm() as fl:
+                fl.set(0.0)
+            dolfinx.fem.petsc.assemble_vector(Fv, Fc)
+            Fv.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+            t = lay.create_vector()
+            with Fv.localForm() as fl:
+                t.array[:] = fl.array[: lay.n_owned]
+            c.P.multTranspose(t, F_r)
+            t.destroy()
+
+        def jac(snes, x_r, Jr, Pr):
+            set_state(x_r)
+            Jm.zeroEntries()
+            dolfinx.fem.petsc.assemble_matrix(Jm, Jc)
+            Jm.assemble()
+            Jm.PtAP(c.P, result=Jr)
+            if Pm is not None:
+                Pm.zeroEntries()
+                dolfinx.fem.petsc.assemble_matrix(Pm, Pc)
+                Pm.assemble()
+                Pm.PtAP(c.P, result=Pr)
+            if self.has_nullspace:
+                Jr.setNullSpace(self._nullspace())
+
+        # initial matrices (symbolic PtAP once, reused by every Newton step)
+        x0 = self._state_reduced()
+        set_state(x0)
+        Jm.zeroEntries()
+        dolfinx.fem.petsc.assemble_matrix(Jm, Jc)
+        Jm.assemble()
+        Jr = Jm.PtAP(c.P)
+        Pr = Jr
+        if Pm is not None:
+            Pm.zeroEntries()
+            dolfinx.fem.petsc.assemble_matrix(Pm, Pc)
+            Pm.assemble()
+            Pr = Pm.PtAP(c.P)
+        snes = PETSc.SNES().create(self.comm)
+        prefix = self.options_prefix + "newton_"
+        snes.setOptionsPrefix(prefix)
+        Fr = c.create_reduced_vector()
+        snes.setFunction(fn, Fr)
+        snes.setJacobian(jac, Jr, Pr)
+        snes.setTolerances(rtol=rtol, atol=atol, max_it=max_it)
+        opts = PETSc.Options()
+        lopts = _default_fieldsplit_options() if linear_solver == "fieldsplit" else _default_direct_options()
+        lopts["ksp_rtol"] = min(1e-10, lopts.get("ksp_rtol", 1e-10))
+        lopts.update(petsc_options or {})
+        for k, val in lopts.items():
+            opts[prefix + k] = val
+        opts[prefix + "snes_type"] = opts.getString(prefix + "snes_type", "newtonls")
+        opts[prefix + "snes_linesearch_type"] = opts.getString(prefix + "snes_linesearch_type", "basic")
+        ksp = snes.getKSP()
+        if linear_solver == "fieldsplit":
+            pc = ksp.getPC()
+            pc.setType("fieldsplit")
+            is_u, is_p = c.reduced_is(0), c.reduced_is(1)
+            is_u.compose("nearnullspace", self._near_nullspace(is_u))
+            pc.setFieldSplitIS(("u", is_u), ("p", is_p))
+        snes.setFromOptions()
+        _clear_options(prefix, lopts)
+        _clear_options(prefix, {"snes_type": 0, "snes_linesearch_type": 0})
+        if self.has_nullspace:
+            Jr.setNullSpace(self._nullspace())
+        snes.setConvergenceHistory()
+        t0 = time.perf_counter()
+        x = x0.copy()
+        snes.solve(None, x)
+        reason = snes.getConvergedReason()
+        hist = snes.getConvergenceHistory()[0]
+        lits = snes.getConvergenceHistory()[1]
+        set_state(x)
+        self._remove_null_components()
+        info = {
+            "newton_iterations": int(snes.getIterationNumber()),
+            "reason": reason_name(reason, "SNES"),
+            "residual_history": [float(h) for h in hist],
+            "ksp_iterations_per_newton": [int(i) for i in lits],
+            "time": time.perf_counter() - t0,
+            "solver": f"newton+{linear_solver}",
+        }
+        self.last_info = info
+        for o in (snes, Jm, Jr, Fr, Fv):
+            pass
+        if reason < 0:
+            raise RuntimeError(f"Newton (SNES) did not converge: {info['reason']} after {info['newton_iterations']} its")
+        return info
+
+
+def _rigid_modes(gdim: int) -> list:
+    """Rigid body velocity fields x -> (gdim, n): translations, then rotations."""
+
+    def rbm(k):
+        def f(x):
+            out = np.zeros((gdim, x.shape[1]))
+            if k < gdim:
+                out[k] = 1.0
+            elif gdim == 2:
+                out[0], out[1] = -x[1], x[0]
+            else:
+                i, j = [(0, 1), (1, 2), (2, 0)][k - 3]
+                out[i], out[j] = -x[j], x[i]
+            return out
+
+        return f
+
+    return [rbm(k) for k in range(3 if gdim == 2 else 6)]
+
+
+def _clear_options(prefix: str, opts: dict) -> None:
+    """Remove the options this solver set (they must not leak into other solvers)."""
+    db = PETSc.Options()
+    for k in opts:
+        db.delValue(prefix + k)
+
+
+def _flatten(bcs) -> list:
+    if isinstance(bcs, (BoundaryCondition, Periodic)):
+        return [bcs]
+    out = []
+    for b in bcs:
+        out += _flatten(b) if isinstance(b, (list, tuple)) else [b]
+    return out
