@@ -31,7 +31,7 @@ from mpi4py import MPI
 from mpic_fenicsx.swarm.geometry import clamp_to_reference_cell
 from mpic_fenicsx.swarm.locate import pack_rows, unpack_rows
 
-__all__ = ["advect", "TABLEAUS"]
+__all__ = ["advect", "wrap_periodic", "TABLEAUS"]
 
 #: Butcher tableaus (A, b, c) of the explicit schemes, by order.
 TABLEAUS: dict[int, tuple[list[list[float]], list[float], list[float]]] = {
@@ -44,6 +44,41 @@ TABLEAUS: dict[int, tuple[list[list[float]], list[float], list[float]]] = {
     # classic RK4
     4: ([[], [0.5], [0.0, 0.5], [0.0, 0.0, 1.0]], [1 / 6, 1 / 3, 1 / 3, 1 / 6], [0.0, 0.5, 0.5, 1.0]),
 }
+
+
+def _check_periodic(periodic, gdim: int) -> dict[int, tuple[float, float]]:
+    """Normalise ``periodic`` to {axis: (lo, hi)} (empty for None)."""
+    if periodic is None:
+        return {}
+    try:
+        items = dict(periodic).items()
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"periodic={periodic!r}: expected a mapping {{axis: (lo, hi)}}, e.g. {{0: (0.0, 8.0)}}") from e
+    out = {}
+    for ax, bounds in items:
+        if isinstance(ax, bool) or not isinstance(ax, (int, np.integer)) or not 0 <= int(ax) < gdim:
+            raise ValueError(f"periodic={periodic!r}: axis {ax!r} must be an int in 0..{gdim - 1}")
+        try:
+            lo, hi = (float(b) for b in bounds)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"periodic={periodic!r}: bounds of axis {ax} must be (lo, hi)") from e
+        if not (np.isfinite(lo) and np.isfinite(hi) and hi > lo):
+            raise ValueError(f"periodic={periodic!r}: bounds of axis {ax} must be finite with lo < hi")
+        out[int(ax)] = (lo, hi)
+    return out
+
+
+def wrap_periodic(x: np.ndarray, periodic) -> np.ndarray:
+    """Wrap the coordinates of ``x`` (n, gdim) into ``[lo, hi)`` along each periodic axis
+    (in place; returns ``x``). ``periodic``: ``{axis: (lo, hi)}`` or None."""
+    for ax, (lo, hi) in _check_periodic(periodic, x.shape[1]).items():
+        c = x[:, ax]
+        out = (c < lo) | (c >= hi)
+        if out.any():
+            w = lo + np.mod(c[out] - lo, hi - lo)
+            w[w >= hi] = lo  # round-off of mod for c just below lo
+            c[out] = w
+    return x
 
 
 def _check(order, dt, t) -> tuple[int, float, float]:
@@ -149,7 +184,7 @@ class _CallableVelocity:
         return v
 
 
-def advect(swarm, u, dt: float, order: int = 4, t: float = 0.0, policy: str = "remove"):
+def advect(swarm, u, dt: float, order: int = 4, t: float = 0.0, policy: str = "remove", periodic=None):
     """Move the particles one explicit Runge-Kutta step in a velocity field, then relocate.
 
     Collective over the swarm's communicator.
@@ -165,6 +200,11 @@ def advect(swarm, u, dt: float, order: int = 4, t: float = 0.0, policy: str = "r
             Function is taken as frozen over the step).
         policy: What :meth:`Swarm.relocate` does with particles that end outside the
             domain: ``"remove"``, ``"error"`` or ``"clamp"``.
+        periodic: ``{axis: (lo, hi)}`` for a periodic box (e.g. ``{0: (0.0, 8.0)}``):
+            every stage point and the final position are wrapped into ``[lo, hi)``
+            along that axis, so particles leaving through one side re-enter through
+            the other. The velocity must be periodic too (e.g. a Stokes solution
+            with :func:`~mpic_fenicsx.solvers.bcs.periodic_x`). Default None: no wrap.
 
     Returns:
         The :class:`~mpic_fenicsx.swarm.RelocationCounts` of the final relocation.
@@ -176,6 +216,7 @@ def advect(swarm, u, dt: float, order: int = 4, t: float = 0.0, policy: str = "r
 
     order, dt, t = _check(order, dt, t)
     _check_policy(policy)
+    periodic = _check_periodic(periodic, swarm.mesh.geometry.dim)
     if isinstance(u, dolfinx.fem.Function):
         vel = _FunctionVelocity(swarm, u)
     elif callable(u):
@@ -191,10 +232,14 @@ def advect(swarm, u, dt: float, order: int = 4, t: float = 0.0, policy: str = "r
         for j, a in enumerate(A[i]):
             if a != 0.0:
                 xs += (dt * a) * k[j]
+        if periodic:
+            wrap_periodic(xs, periodic)
         k.append(vel(xs, guess, t + c[i] * dt))
     x1 = x0.copy()
     for j, bj in enumerate(b):
         if bj != 0.0:
             x1 += (dt * bj) * k[j]
+    if periodic:
+        wrap_periodic(x1, periodic)
     swarm.x = x1
     return swarm.relocate(policy)

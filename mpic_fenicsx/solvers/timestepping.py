@@ -1,0 +1,636 @@
+"""Time loop of the particle-in-cell Stokes method: solve, advance, advect, output.
+
+One :meth:`TimeLoop.step` of length ``dt`` (seed paper §3.4; Moresi et al. 2003):
+
+1. ``dt = min(C h_min / max|u|, dt_max, dt_e, t_next_output - t)`` from the velocity of
+   the previous solve (``C`` the Courant number, ``h_min`` the shortest mesh edge,
+   ``max|u|`` over the velocity nodes); the very first step solves once with ``dt_max``
+   to get a velocity to measure;
+2. Stokes with Picard iterations: the rheology writes ``eta_eff``/``tau_e`` from
+   ``D = sym(grad u)``, ``W = skew(grad u)`` and ``p`` of the latest iterate, evaluated
+   at the particles (:meth:`Swarm.evaluate`), then ``StokesSolver.solve`` alternates
+   linear solves and updates until the residual is below ``picard_rtol``;
+3. ``rheology.advance`` with the converged ``D, W, p`` (stress history rotation and
+   moving-window average, plastic strain);
+4. advection of the particles with explicit Runge-Kutta (``order``) in the converged
+   velocity, with a wrap into ``[x0, x1)`` along periodic axes, and relocation;
+5. population control (unless the control is attached to the swarm, in which case the
+   relocation already applied it);
+6. output at a cadence (every ``output_every`` steps and at ``output_times``, which the
+   time step is clipped to hit): particles with :meth:`Swarm.write`, u and p with
+   ``dolfinx.io.VTXWriter``, then the ``on_output`` callbacks.
+
+Every step appends a record (time, dt, Picard and Krylov iterations, residuals, wall
+times, relocation and population counts, rheology statistics) to :attr:`TimeLoop.records`.
+
+Checkpoint / restart: :meth:`TimeLoop.checkpoint` writes the swarm
+(:meth:`Swarm.checkpoint`), the velocity and pressure keyed by their dof coordinates
+(independent of the partition), the time, the step count, the population-control
+counters (they key its random draws) and the records. Rebuild the scene on the restored
+swarm (:func:`restart_swarm`), construct a new loop and call :meth:`TimeLoop.restore`:
+the continued run equals the uninterrupted one to round-off.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+import warnings
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import ufl
+from mpi4py import MPI
+
+import dolfinx
+import dolfinx.fem
+import dolfinx.mesh
+
+from mpic_fenicsx.solvers.bcs import Periodic
+
+__all__ = ["TimeLoop", "restart_swarm", "function_by_coordinates", "set_function_by_coordinates"]
+
+_STATE_VERSION = 1
+
+
+def _finite_positive(name: str, v, allow_inf: bool = False) -> float:
+    try:
+        f = float(v)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{name}={v!r} must be a positive number") from e
+    if not (f > 0) or (not allow_inf and not math.isfinite(f)) or math.isnan(f):
+        raise ValueError(f"{name}={v!r} must be a positive {'number' if allow_inf else 'finite number'}")
+    return f
+
+
+# ------------------------------------------------------------ mesh functions
+def _coordinate_keys(coords: np.ndarray, scale: float) -> np.ndarray:
+    """Integer keys of dof coordinates (rounded to 1e-9 of the domain size)."""
+    return np.round(coords / (scale * 1e-9)).astype(np.int64)
+
+
+def function_by_coordinates(f: dolfinx.fem.Function) -> dict[str, np.ndarray] | None:
+    """Owned dof coordinates and values of ``f``, gathered on rank 0 (collective).
+
+    Returns:
+        On rank 0 ``{"coords": (N, 3), "values": (N, bs)}`` sorted by coordinates
+        (independent of the partition); ``None`` on the other ranks.
+    """
+    V = f.function_space
+    bs = V.dofmap.index_map_bs
+    nown = V.dofmap.index_map.size_local
+    x = V.tabulate_dof_coordinates()[:nown]
+    vals = f.x.array.reshape(-1, bs)[:nown]
+    comm = V.mesh.comm
+    gx = comm.gather(x, root=0)
+    gv = comm.gather(vals, root=0)
+    if comm.rank != 0:
+        return None
+    x, vals = np.concatenate(gx), np.concatenate(gv)
+    order = np.lexsort(tuple(x[:, i] for i in range(x.shape[1] - 1, -1, -1)))
+    return {"coords": x[order], "values": vals[order]}
+
+
+def set_function_by_coordinates(f: dolfinx.fem.Function, data: dict[str, np.ndarray] | None) -> None:
+    """Inverse of :func:`function_by_coordinates` on any partition (collective).
+
+    ``data`` is read on rank 0 and broadcast; every local (owned and ghost) dof of ``f``
+    takes the value saved at its coordinates.
+
+    Raises:
+        ValueError: a local dof has no saved value (another mesh or element).
+    """
+    V = f.function_space
+    comm = V.mesh.comm
+    data = comm.bcast(data, root=0)
+    bs = V.dofmap.index_map_bs
+    x = V.tabulate_dof_coordinates()
+    scale = max(1.0, float(np.abs(data["coords"]).max()) if len(data["coords"]) else 1.0)
+    ks = _coordinate_keys(data["coords"], scale)
+    kl = _coordinate_keys(x, scale)
+    allk = np.concatenate([ks, kl])
+    _, inv = np.unique(allk, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    ids_s, ids_l = inv[: len(ks)], inv[len(ks) :]
+    lookup = np.full(int(inv.max()) + 1 if len(inv) else 0, -1, dtype=np.int64)
+    lookup[ids_s] = np.arange(len(ks))
+    src = lookup[ids_l]
+    bad = int(comm.allreduce(int((src < 0).sum()), op=MPI.SUM))
+    if bad:
+        raise ValueError(
+            f"{bad} dof(s) of {f.name!r} have no saved value at their coordinates: the checkpoint "
+            "was written for another mesh or element"
+        )
+    if data["values"].shape[1] != bs:
+        raise ValueError(f"saved values of {f.name!r} have block size {data['values'].shape[1]}, the space has {bs}")
+    f.x.array.reshape(-1, bs)[: len(src)] = data["values"][src]
+
+
+def restart_swarm(path: str | os.PathLike, mesh: dolfinx.mesh.Mesh):
+    """Restore the swarm of a :meth:`TimeLoop.checkpoint` directory on ``mesh``.
+
+    Set the swarm's weight scheme and rebuild the solver on it before
+    :meth:`TimeLoop.restore` (the weight scheme is not part of the swarm checkpoint).
+    """
+    from mpic_fenicsx.swarm import Swarm
+
+    return Swarm.restart(str(Path(path) / "swarm"), mesh)
+
+
+# -------------------------------------------------------------------- loop
+class TimeLoop:
+    """Time stepping of a :class:`~mpic_fenicsx.solvers.stokes.StokesSolver` scene.
+
+    Args:
+        solver: The Stokes solver (its swarm carries the particles).
+        rheology: A :class:`~mpic_fenicsx.materials.composite.Rheology` (allocated on
+            the swarm), or None for fixed particle fields (one linear solve a step).
+        courant: Courant number ``C`` in ``dt = C h_min / max|u|`` (> 0).
+        dt_max: Largest time step (default inf).
+        dt_e: Elastic time step (required if the rheology is elastic; also caps dt).
+        order: Runge-Kutta order of the advection (1-4; default 2).
+        periodic: ``{axis: (lo, hi)}`` to wrap particles in; default: detected from the
+            solver's :class:`~mpic_fenicsx.solvers.bcs.Periodic` conditions.
+        population: A :class:`~mpic_fenicsx.swarm.PopulationControl` applied after each
+            advection (if it is attached to the swarm, the relocation applies it).
+        picard_rtol, picard_max_it: Picard tolerance and iteration limit.
+        picard_norm: Stopping measure of the Picard iterations: ``"solution"`` (default;
+            relative max-norm change of u and of p between iterates) or ``"residual"``
+            (``StokesSolver.solve``: the relative residual re-assembled with the updated
+            fields). The residual has a floor of 1e-3..1e-1 in a closed box with the
+            pressure null space when the particle weights do not integrate ``div v``
+            exactly (the zero-mean shift of p changes ``A x``), so it is not the default.
+        on_picard_fail: ``"warn"`` (record ``picard_converged=False``, continue with the
+            last iterate) or ``"raise"``. A diverged linear solve always raises.
+        output: Output directory (None: no files).
+        output_every: Write every this many steps (0: only at ``output_times``).
+        output_times: Times at which to write; the time step is clipped to hit them.
+        write_particles, write_fields: What to write at an output.
+        on_output: Callables ``f(loop)`` run at every output (after the files).
+        relocate_policy: Policy for particles leaving a non-periodic domain.
+        progress: tqdm progress bar on rank 0 in :meth:`run`.
+    """
+
+    def __init__(
+        self,
+        solver,
+        rheology=None,
+        *,
+        courant: float = 0.5,
+        dt_max: float = math.inf,
+        dt_e: float | None = None,
+        order: int = 2,
+        periodic: Mapping[int, tuple[float, float]] | None = None,
+        population=None,
+        picard_rtol: float = 1e-3,
+        picard_max_it: int = 25,
+        picard_norm: str = "solution",
+        on_picard_fail: str = "warn",
+        output: str | os.PathLike | None = None,
+        output_every: int = 0,
+        output_times: Sequence[float] = (),
+        write_particles: bool = True,
+        write_fields: bool = True,
+        on_output: Sequence[Callable] = (),
+        relocate_policy: str = "remove",
+        progress: bool = True,
+    ):
+        from mpic_fenicsx.swarm.advect import TABLEAUS, _check_periodic
+
+        self.solver = solver
+        self.swarm = solver.swarm
+        self.mesh = solver.mesh
+        self.comm = self.mesh.comm
+        self.rheology = rheology
+        self.courant = _finite_positive("courant", courant)
+        self.dt_max = _finite_positive("dt_max", dt_max, allow_inf=True)
+        if rheology is not None and getattr(rheology, "elastic", False):
+            if dt_e is None:
+                raise ValueError("dt_e is required: the rheology has an elastic material (choose dt_e, e.g. eta/mu)")
+        self.dt_e = None if dt_e is None else _finite_positive("dt_e", dt_e)
+        if isinstance(order, bool) or order not in TABLEAUS:
+            raise ValueError(f"order={order!r} must be one of {sorted(TABLEAUS)}")
+        self.order = int(order)
+        gdim = self.mesh.geometry.dim
+        if periodic is None:
+            periodic = self._detect_periodic()
+        self.periodic = _check_periodic(periodic, gdim)
+        self.population = population
+        self.picard_rtol = _finite_positive("picard_rtol", picard_rtol)
+        if isinstance(picard_max_it, bool) or not isinstance(picard_max_it, (int, np.integer)) or picard_max_it < 1:
+            raise ValueError(f"picard_max_it={picard_max_it!r} must be an int >= 1")
+        self.picard_max_it = int(picard_max_it)
+        if on_picard_fail not in ("warn", "raise"):
+            raise ValueError(f"on_picard_fail={on_picard_fail!r}: expected 'warn' or 'raise'")
+        self.on_picard_fail = on_picard_fail
+        if picard_norm not in ("solution", "residual"):
+            raise ValueError(f"picard_norm={picard_norm!r}: expected 'solution' or 'residual'")
+        self.picard_norm = picard_norm
+        self.output = None if output is None else Path(output)
+        if isinstance(output_every, bool) or not isinstance(output_every, (int, np.integer)) or output_every < 0:
+            raise ValueError(f"output_every={output_every!r} must be an int >= 0")
+        self.output_every = int(output_every)
+        ot = np.asarray(sorted(float(t) for t in output_times), dtype=np.float64)
+        if ot.size and not np.all(np.isfinite(ot)):
+            raise ValueError(f"output_times={output_times!r} must be finite")
+        self.output_times = ot
+        self.write_particles = bool(write_particles)
+        self.write_fields = bool(write_fields)
+        self.on_output = list(on_output)
+        self.relocate_policy = relocate_policy
+        self.progress = bool(progress)
+
+        self.t = 0.0
+        self.step_count = 0
+        self.records: list[dict[str, Any]] = []
+        self.outputs: list[dict[str, Any]] = []
+        self._solved = False
+        self._writers: dict[str, Any] = {}
+        u, p = solver.u, solver.p
+        self._D = ufl.sym(ufl.grad(u))
+        self._W = ufl.skew(ufl.grad(u))
+        self._p = p
+        self.h_min = self._h_min()
+
+    # ----------------------------------------------------------- helpers
+    def _detect_periodic(self) -> dict[int, tuple[float, float]]:
+        out = {}
+        x = self.mesh.geometry.x
+        for bc in getattr(self.solver, "bcs", []):
+            if isinstance(bc, Periodic):
+                if bc.bounds is not None:
+                    lo, hi = bc.bounds
+                else:
+                    a = bc.axis
+                    lo = self.comm.allreduce(float(x[:, a].min()) if len(x) else math.inf, op=MPI.MIN)
+                    hi = self.comm.allreduce(float(x[:, a].max()) if len(x) else -math.inf, op=MPI.MAX)
+                out[int(bc.axis)] = (float(lo), float(hi))
+        return out
+
+    def _h_min(self) -> float:
+        msh = self.mesh
+        msh.topology.create_entities(1)
+        ne = msh.topology.index_map(1).size_local
+        h = math.inf
+        if ne:
+            g = dolfinx.mesh.entities_to_geometry(msh, 1, np.arange(ne, dtype=np.int32))
+            xe = msh.geometry.x[g]  # (ne, nodes per edge, 3); the first two are the vertices
+            h = float(np.linalg.norm(xe[:, 1] - xe[:, 0], axis=1).min())
+        return float(self.comm.allreduce(h, op=MPI.MIN))
+
+    def max_velocity(self) -> float:
+        """Global max of |u| over the velocity nodes."""
+        u = self.solver.u
+        bs = u.function_space.dofmap.index_map_bs
+        n = u.function_space.dofmap.index_map.size_local
+        a = u.x.array.reshape(-1, bs)[:n]
+        m = float(np.sqrt((a**2).sum(axis=1)).max()) if n else 0.0
+        return float(self.comm.allreduce(m, op=MPI.MAX))
+
+    def _next_output_time(self) -> float | None:
+        tol = 1e-12 * max(1.0, abs(self.t))
+        later = self.output_times[self.output_times > self.t + tol]
+        return float(later[0]) if later.size else None
+
+    def choose_dt(self) -> float:
+        """Courant time step from the current velocity, with the caps (see module doc)."""
+        vmax = self.max_velocity()
+        dt = self.courant * self.h_min / vmax if vmax > 0 else math.inf
+        dt = min(dt, self.dt_max)
+        if self.dt_e is not None:
+            dt = min(dt, self.dt_e)
+        tn = self._next_output_time()
+        if tn is not None:
+            dt = min(dt, tn - self.t)
+        if not math.isfinite(dt):
+            raise ValueError(
+                "no finite time step: the velocity is zero and dt_max, dt_e and output_times give no bound; "
+                "set dt_max"
+            )
+        return dt
+
+    def particle_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(D, W, p) of the current velocity/pressure at the particles."""
+        sw = self.swarm
+        return sw.evaluate(self._D), sw.evaluate(self._W), sw.evaluate(self._p).reshape(-1)
+
+    # ------------------------------------------------------------- solve
+    def solve(self, dt: float) -> dict[str, Any]:
+        """Picard-converged Stokes solve for a step of length ``dt`` (no advance)."""
+        st, rh, sw = self.solver, self.rheology, self.swarm
+        t0 = time.perf_counter()
+        if rh is None:
+            info = dict(st.solve())
+            info["picard_converged"] = True
+        else:
+
+            def update(u, p):
+                D, W, pp = self.particle_state()
+                rh.update(sw.fields, D, W, pp, dt, self.dt_e)
+
+            update(st.u, st.p)
+            if self.picard_norm == "residual":
+                try:
+                    info = dict(st.solve(update_viscosity=update, rtol=self.picard_rtol, max_it=self.picard_max_it))
+                    info["picard_converged"] = True
+                except RuntimeError:
+                    info = dict(st.last_info)
+                    linear_failed = "residual_history" not in info or str(info.get("reason", "")).startswith("DIVERGED")
+                    if linear_failed or self.on_picard_fail == "raise":
+                        raise
+                    info["picard_converged"] = False
+            else:
+                info = self._picard_velocity(update)
+            if not info["picard_converged"]:
+                if self.on_picard_fail == "raise":
+                    raise RuntimeError(
+                        f"step {self.step_count}: Picard did not reach rtol={self.picard_rtol:g} in "
+                        f"{self.picard_max_it} iterations (history {info['residual_history']})"
+                    )
+                if self.comm.rank == 0:
+                    warnings.warn(
+                        f"step {self.step_count}: Picard did not reach rtol={self.picard_rtol:g} in "
+                        f"{self.picard_max_it} iterations ({self.picard_norm} {info['residual_history'][-1]:.3e}); "
+                        "continuing with the last iterate",
+                        RuntimeWarning,
+                        stacklevel=3,
+                    )
+        info["solve_time"] = time.perf_counter() - t0
+        self._solved = True
+        return info
+
+    def _picard_velocity(self, update) -> dict[str, Any]:
+        """Picard iterations stopped by the relative change of the solution,
+        ``max(||u_k - u_{k-1}||_inf / ||u_k||_inf, ||p_k - p_{k-1}||_inf / ||p_k||_inf)``
+        (collective); the rheology fields are updated after each linear solve."""
+        st = self.solver
+        hist, its = [], []
+        converged = False
+        u_old = st.u.x.array.copy()
+        p_old = st.p.x.array.copy()
+        for k in range(1, self.picard_max_it + 1):
+            info = st.solve_linear()  # raises on a diverged linear solve
+            its.append(int(info["ksp_iterations"]))
+            update(st.u, st.p)
+            ch = []
+            for new, old in ((st.u.x.array, u_old), (st.p.x.array, p_old)):
+                num = self.comm.allreduce(float(np.abs(new - old).max()) if new.size else 0.0, op=MPI.MAX)
+                den = self.comm.allreduce(float(np.abs(new).max()) if new.size else 0.0, op=MPI.MAX)
+                ch.append(num / den if den > 0 else 0.0)
+            # the first iterate is measured against the previous step's solution
+            hist.append(max(ch))
+            u_old[:] = st.u.x.array
+            p_old[:] = st.p.x.array
+            if hist[-1] < self.picard_rtol:
+                converged = True
+                break
+        out = dict(st.last_info)
+        out.update(
+            picard_iterations=k,
+            residual_history=hist,
+            ksp_iterations_per_picard=its,
+            picard_converged=converged,
+        )
+        return out
+
+    # -------------------------------------------------------------- step
+    def step(self, dt: float | None = None) -> dict[str, Any]:
+        """One time step (collective). Returns its record (also in :attr:`records`)."""
+        from mpic_fenicsx.swarm.advect import advect
+
+        t_start = time.perf_counter()
+        pre = None
+        if not self._solved:
+            pre = self.solve(self.dt_max if math.isfinite(self.dt_max) else (self.dt_e or 1.0))
+        if dt is None:
+            dt = self.choose_dt()
+        dt = _finite_positive("dt", dt)
+        info = self.solve(dt)
+        rec: dict[str, Any] = {"step": self.step_count + 1, "t_start": self.t, "dt": dt}
+        t1 = time.perf_counter()
+        if self.rheology is not None:
+            D, W, pp = self.particle_state()
+            stats = self.rheology.advance(self.swarm.fields, D, W, pp, dt, self.dt_e)
+            rec.update(self._reduce_stats(stats))
+        t2 = time.perf_counter()
+        counts = advect(self.swarm, self.solver.u, dt, order=self.order, policy=self.relocate_policy,
+                        periodic=self.periodic or None)
+        t3 = time.perf_counter()
+        pop = None
+        pc = self.population
+        if pc is not None and self.swarm.population_control is not pc:
+            pop = pc.apply(self.swarm)
+        t4 = time.perf_counter()
+        self.t += dt
+        self.step_count += 1
+        ksp = info.get("ksp_iterations_per_picard", [info.get("ksp_iterations", 0)])
+        rec.update(
+            t=self.t,
+            picard_iterations=int(info.get("picard_iterations", 1)),
+            picard_converged=bool(info["picard_converged"]),
+            ksp_iterations=[int(k) for k in ksp],
+            ksp_iterations_total=int(sum(ksp)),
+            ksp_reason=str(info.get("reason", "")),
+            residual_history=[float(r) for r in info.get("residual_history", [])],
+            residual=float(info["residual_history"][-1]) if info.get("residual_history") else None,
+            relocation=counts.as_dict(),
+            population=pop,
+            num_particles=int(self.swarm.num_global),
+            max_velocity=self.max_velocity(),
+            time_solve=info["solve_time"] + (pre["solve_time"] if pre else 0.0),
+            time_advance=t2 - t1,
+            time_advect=t3 - t2,
+            time_population=t4 - t3,
+        )
+        t5 = time.perf_counter()
+        wrote = self._maybe_output()
+        rec["output"] = wrote
+        rec["time_output"] = time.perf_counter() - t5
+        rec["wall_time"] = time.perf_counter() - t_start
+        self.records.append(rec)
+        return rec
+
+    def _reduce_stats(self, stats: Mapping[str, Any]) -> dict[str, Any]:
+        comm = self.comm
+        out = {
+            "n_yielding": int(comm.allreduce(int(stats.get("n_yielding", 0)), op=MPI.SUM)),
+            "eta_eff_min": float(comm.allreduce(float(stats.get("eta_eff_min", math.inf)), op=MPI.MIN)),
+            "eta_eff_max": float(comm.allreduce(float(stats.get("eta_eff_max", -math.inf)), op=MPI.MAX)),
+            "tau_II_max": float(comm.allreduce(float(stats.get("tau_II_max", 0.0)), op=MPI.MAX)),
+        }
+        if "plastic_strain_max" in stats:
+            out["plastic_strain_max"] = float(comm.allreduce(float(stats["plastic_strain_max"]), op=MPI.MAX))
+        return out
+
+    def run(self, t_end: float | None = None, steps: int | None = None, desc: str = "time loop") -> list[dict]:
+        """Step until ``t >= t_end`` (to round-off) or ``steps`` more steps (collective).
+
+        Returns:
+            The records of these steps.
+        """
+        if t_end is None and steps is None:
+            raise ValueError("run: give t_end and/or steps")
+        if steps is not None and (isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0):
+            raise ValueError(f"steps={steps!r} must be an int >= 0")
+        t_end = None if t_end is None else float(t_end)
+        if t_end is not None and self.t < t_end and not np.any(np.isclose(self.output_times, t_end)):
+            self.output_times = np.sort(np.append(self.output_times, t_end))
+        bar = None
+        if self.progress and self.comm.rank == 0:
+            from tqdm import tqdm
+
+            bar = tqdm(total=steps if t_end is None else None, desc=desc, unit="step", leave=False)
+        recs = []
+        try:
+            while True:
+                if steps is not None and len(recs) >= steps:
+                    break
+                if t_end is not None and self.t >= t_end - 1e-12 * max(1.0, abs(t_end)):
+                    break
+                r = self.step()
+                recs.append(r)
+                if bar is not None:
+                    bar.set_postfix(t=f"{self.t:.4g}", dt=f"{r['dt']:.2e}", picard=r["picard_iterations"],
+                                    ksp=r["ksp_iterations_total"])
+                    bar.update()
+        finally:
+            if bar is not None:
+                bar.close()
+        return recs
+
+    # ------------------------------------------------------------ output
+    def _maybe_output(self) -> bool:
+        tol = 1e-12 * max(1.0, abs(self.t))
+        hit = bool(self.output_times.size and np.any(np.abs(self.output_times - self.t) <= tol))
+        if self.output_every and self.step_count % self.output_every == 0:
+            hit = True
+        if hit:
+            self.write()
+        return hit
+
+    def write(self) -> None:
+        """Write the output files now and run the ``on_output`` callbacks."""
+        if self.output is not None:
+            if self.comm.rank == 0:
+                self.output.mkdir(parents=True, exist_ok=True)
+            self.comm.barrier()
+            if self.write_particles:
+                self.swarm.write(str(self.output / "particles"), self.t)
+            if self.write_fields:
+                from dolfinx.io import VTXWriter
+
+                for name, f in (("velocity", self.solver.u), ("pressure", self.solver.p)):
+                    if name not in self._writers:
+                        self._writers[name] = VTXWriter(self.comm, str(self.output / f"{name}.bp"), [f], engine="BP4")
+                    self._writers[name].write(self.t)
+        self.outputs.append({"step": self.step_count, "t": self.t})
+        for cb in self.on_output:
+            cb(self)
+
+    def close(self) -> None:
+        """Close the VTX writers."""
+        for w in self._writers.values():
+            w.close()
+        self._writers = {}
+
+    # ------------------------------------------------- checkpoint/restart
+    def _pc(self):
+        return self.population if self.population is not None else self.swarm.population_control
+
+    def checkpoint(self, path: str | os.PathLike) -> Path:
+        """Save the whole state to directory ``path`` (collective; rank 0 writes).
+
+        Files: ``swarm.npz`` (every particle and field, exactly), ``state.npz`` (u and p
+        keyed by dof coordinates, time, step count, population-control counters,
+        records).
+        """
+        path = Path(path)
+        if self.comm.rank == 0:
+            path.mkdir(parents=True, exist_ok=True)
+        self.comm.barrier()
+        self.swarm.checkpoint(str(path / "swarm"))
+        du = function_by_coordinates(self.solver.u)
+        dp = function_by_coordinates(self.solver.p)
+        pc = self._pc()
+        if self.comm.rank == 0:
+            from mpic_fenicsx.compat import versions
+
+            meta = {
+                "state_version": _STATE_VERSION,
+                "t": self.t,
+                "step_count": self.step_count,
+                "solved": self._solved,
+                "population": None if pc is None else {"calls": pc.calls, "totals": dict(pc.totals)},
+                "records": self.records,
+                "outputs": self.outputs,
+                "ranks": self.comm.size,
+                "versions": versions(),
+            }
+            tmp = path / "state.tmp.npz"
+            np.savez(
+                tmp,
+                meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8),
+                u_coords=du["coords"],
+                u_values=du["values"],
+                p_coords=dp["coords"],
+                p_values=dp["values"],
+            )
+            os.replace(tmp, path / "state.npz")
+        self.comm.barrier()
+        return path
+
+    def restore(self, path: str | os.PathLike) -> None:
+        """Load u, p, time, step count, population counters and records saved by
+        :meth:`checkpoint` into this loop (built on the restored swarm; collective)."""
+        path = Path(path)
+        data = None
+        err = None
+        if self.comm.rank == 0:
+            try:
+                with np.load(path / "state.npz") as f:
+                    data = {k: f[k] for k in f.files}
+            except FileNotFoundError as e:
+                err = e
+        err = self.comm.bcast(err, root=0)
+        if err is not None:
+            raise FileNotFoundError(f"no time-loop checkpoint at {path / 'state.npz'}") from err
+        meta = json.loads(data.pop("meta").tobytes().decode()) if self.comm.rank == 0 else None
+        meta = self.comm.bcast(meta, root=0)
+        if meta.get("state_version") != _STATE_VERSION:
+            raise ValueError(f"checkpoint state_version={meta.get('state_version')}, this code reads {_STATE_VERSION}")
+        r0 = self.comm.rank == 0
+        set_function_by_coordinates(self.solver.u, {"coords": data["u_coords"], "values": data["u_values"]} if r0 else None)
+        set_function_by_coordinates(self.solver.p, {"coords": data["p_coords"], "values": data["p_values"]} if r0 else None)
+        self.solver.u.x.scatter_forward()
+        self.solver.p.x.scatter_forward()
+        self.t = float(meta["t"])
+        self.step_count = int(meta["step_count"])
+        self._solved = bool(meta["solved"])
+        self.records = list(meta["records"])
+        self.outputs = list(meta["outputs"])
+        pc = self._pc()
+        if meta["population"] is not None:
+            if pc is None:
+                raise ValueError("the checkpoint has population-control counters but this loop has no population control")
+            pc.calls = int(meta["population"]["calls"])
+            pc.totals = dict(meta["population"]["totals"])
+
+    # ------------------------------------------------------------ summary
+    def summary(self) -> dict[str, Any]:
+        """Totals over :attr:`records`."""
+        R = self.records
+        if not R:
+            return {"steps": 0}
+        return {
+            "steps": len(R),
+            "t": self.t,
+            "picard_iterations_total": int(sum(r["picard_iterations"] for r in R)),
+            "ksp_iterations_total": int(sum(r["ksp_iterations_total"] for r in R)),
+            "picard_unconverged_steps": int(sum(not r["picard_converged"] for r in R)),
+            "wall_time_total": float(sum(r["wall_time"] for r in R)),
+            "wall_time_per_step": float(np.mean([r["wall_time"] for r in R])),
+        }
