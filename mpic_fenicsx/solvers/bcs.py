@@ -200,6 +200,11 @@ class Periodic:
 def _check_where_arg(where, name):
     if where is None:
         raise ValueError(f"{name}: where=None; give a wall name, marker or (meshtags, value)")
+    names = set(_WALLS_3D) | {"all"}
+    lst = [where] if isinstance(where, str) else (list(where) if isinstance(where, list) else [])
+    for w in lst:
+        if not isinstance(w, str) or w not in names:
+            raise ValueError(f"{name}: where={where!r}: {w!r} is not a wall name; use one of {sorted(names)}")
 
 
 def no_slip(where="all") -> BoundaryCondition:

@@ -96,8 +96,6 @@ def _default_direct_options() -> dict:
         "ksp_type": "preonly",
         "pc_type": "lu",
         "pc_factor_mat_solver_type": "mumps",
-        "mat_mumps_icntl_24": 1,  # null-pivot detection (closed-box pressure)
-        "mat_mumps_icntl_25": 0,
     }
 
 
@@ -214,6 +212,11 @@ class StokesSolver:
         self.pressure_nullspace = bool(pressure_nullspace)
         self.velocity_null_modes = self._find_velocity_null_modes()
         self.has_nullspace = self.pressure_nullspace or bool(self.velocity_null_modes)
+        # direct solver: pin one dof per null vector instead of a singular factorisation
+        # (MUMPS null-pivot detection proved unreliable here); the null components are
+        # removed after the solve in both cases.
+        self.pinned = self._pin_null_dofs() if (solver == "direct" and self.has_nullspace) else []
+        self._attach_ns = self.has_nullspace and not self.pinned
 
         # ------------------------------------------------------ PETSc
         self.A = dolfinx.fem.petsc.create_matrix(self.a, kind="mpi")
@@ -343,6 +346,49 @@ class StokesSolver:
                 ortho.append(w)
         return ortho
 
+    def _pin_null_dofs(self) -> list[int]:
+        """Prescribe 0 at one dof per null vector (global full indices)."""
+        c = self.constraint
+        lay = c.layout
+        comm = self.comm
+        r0 = lay.rank_offset
+        nV = lay.block_offsets[1]
+        slaves = c.slaves
+        vecs = []
+        if self.pressure_nullspace:
+            a = np.zeros(lay.n_owned)
+            a[nV:] = 1.0
+            vecs.append(a)
+        for w in self.velocity_null_modes:
+            a = np.zeros(lay.n_owned)
+            a[:nV] = w.x.array[:nV]
+            vecs.append(a)
+        is_sl = np.zeros(lay.n_owned, dtype=bool)
+        own = slaves[(slaves >= r0) & (slaves < r0 + lay.n_owned)]
+        is_sl[own - r0] = True
+        pins: list[int] = []
+        done: list[tuple[int, np.ndarray]] = []
+        for a in vecs:
+            a = a.copy()
+            for gidx, b in done:  # make a vanish at earlier pins
+                loc = gidx - r0
+                val_a = comm.allreduce(a[loc] if 0 <= loc < lay.n_owned else 0.0)
+                val_b = comm.allreduce(b[loc] if 0 <= loc < lay.n_owned else 0.0)
+                a -= val_a / val_b * b
+            cand = np.where(is_sl, 0.0, np.abs(a))
+            i = int(np.argmax(cand)) if len(cand) else 0
+            best = (float(cand[i]) if len(cand) else -1.0, r0 + i)
+            val, gidx = comm.allreduce(best, op=MPI.MAXLOC)
+            if val <= 1e-12:
+                continue
+            pins.append(int(gidx))
+            done.append((int(gidx), a))
+            is_sl[gidx - r0] = True if 0 <= gidx - r0 < lay.n_owned else False
+        if pins:
+            mine = [g for g in pins if r0 <= g < r0 + lay.n_owned]
+            c.add_affine(mine, np.zeros(len(mine) + 1, dtype=np.int64), [], [], 0.0, priority=1)
+        return pins
+
     def _l2(self, a, b) -> float:
         return float(self.comm.allreduce(dolfinx.fem.assemble_scalar(dolfinx.fem.form(ufl.inner(a, b) * ufl.dx(domain=self.mesh)))))
 
@@ -433,11 +479,12 @@ class StokesSolver:
                     vi.normalize()
                 is_u.compose("nullspace", PETSc.NullSpace().create(vectors=sub, comm=self.comm))
         ksp.setFromOptions()
-        _clear_options(self.options_prefix, self.petsc_options)
-        if self.has_nullspace:
+        if self._attach_ns:
             ns = self._nullspace()
             self._Ar.setNullSpace(ns)
             self._ns = ns
+        ksp.setUp()  # creates the sub-solvers, which read their (prefixed) options now
+        _clear_options(self.options_prefix, self.petsc_options)
         self.ksp = ksp
         self.x_r = c.create_reduced_vector()
         self.x_r.set(0.0)
@@ -451,7 +498,7 @@ class StokesSolver:
             self._setup_ksp()
         else:
             self.ksp.setOperators(Ar, self._Pr if self._Pr is not None else Ar)
-        if self.has_nullspace:
+        if self._attach_ns:
             Ar.setNullSpace(self._ns)
             self._ns.remove(br)
         self.ksp.solve(br, self.x_r)
@@ -498,14 +545,16 @@ class StokesSolver:
         self.p.x.array[:] -= mean
 
     def residual(self) -> float:
-        """Relative residual ||P^T (A(fields) x - b)|| / ||P^T b_eff|| of the current
-        state (u, p) with the current particle fields (re-assembled)."""
+        """Relative residual ||A_r(fields) x_r - b_r|| / ||b_r|| of the last solution with
+        the current particle fields (re-assembled)."""
         Ar, br = self.assemble()
-        x = self._state_reduced()
+        # the reduced solution as solved (before the null components were removed from
+        # u, p: with pinned dofs or inexact null vectors the shifted state differs)
+        x = self.x_r if self.x_r is not None else self._state_reduced()
         r = br.duplicate()
         Ar.mult(x, r)
         r.axpy(-1.0, br)
-        if self.has_nullspace and hasattr(self, "_ns"):
+        if self._attach_ns and hasattr(self, "_ns"):
             self._ns.remove(r)
         nb = br.norm()
         return float(r.norm() / (nb if nb > 0 else 1.0))
@@ -578,7 +627,7 @@ class StokesSolver:
         rtol: float = 1e-9,
         atol: float = 1e-12,
         max_it: int = 30,
-        linear_solver: str = "direct",
+        linear_solver: str | None = None,
         petsc_options: dict | None = None,
     ) -> dict:
         """Newton (PETSc SNES) on the reduced system for a strain-rate dependent viscosity.
@@ -586,7 +635,8 @@ class StokesSolver:
         Args:
             viscosity: ``D -> eta`` returning a UFL expression of the strain-rate tensor D
                 (and particle fields via ``swarm.ufl_field``).
-            linear_solver: ``"direct"`` (MUMPS) or ``"fieldsplit"``.
+            linear_solver: ``"direct"`` (MUMPS) or ``"fieldsplit"``; default: the
+                solver type this StokesSolver was built with.
 
         The residual ``F(u, p) = int 2 eta(D(u)) D(u):D(v) - p div v - q div u - rhs``
         is integrated at the particles; ``J = ufl.derivative(F)``; both are reduced with
@@ -594,8 +644,14 @@ class StokesSolver:
         cannot impose the P-constraints, hence an own SNES.) The current (u, p) is
         the initial guess.
         """
+        linear_solver = self.solver_type if linear_solver is None else linear_solver
         if linear_solver not in ("direct", "fieldsplit"):
             raise ValueError(f"linear_solver={linear_solver!r}: expected 'direct' or 'fieldsplit'")
+        if linear_solver == "direct" and self._attach_ns:
+            raise ValueError(
+                "linear_solver='direct' needs a StokesSolver built with solver='direct' when the "
+                "problem has a null space (its dofs are pinned at construction)"
+            )
         dxp = self.swarm.dx
         v, q = ufl.TestFunction(self.V), ufl.TestFunction(self.Q)
         du, dp = ufl.TrialFunction(self.V), ufl.TrialFunction(self.Q)
@@ -649,7 +705,7 @@ class StokesSolver:
                 dolfinx.fem.petsc.assemble_matrix(Pm, Pc)
                 Pm.assemble()
                 Pm.PtAP(c.P, result=Pr)
-            if self.has_nullspace:
+            if self._attach_ns:
                 Jr.setNullSpace(self._nullspace())
 
         # initial matrices (symbolic PtAP once, reused by every Newton step)
@@ -688,14 +744,16 @@ class StokesSolver:
             is_u.compose("nearnullspace", self._near_nullspace(is_u))
             pc.setFieldSplitIS(("u", is_u), ("p", is_p))
         snes.setFromOptions()
-        _clear_options(prefix, lopts)
-        _clear_options(prefix, {"snes_type": 0, "snes_linesearch_type": 0})
-        if self.has_nullspace:
+        if self._attach_ns:
             Jr.setNullSpace(self._nullspace())
         snes.setConvergenceHistory()
         t0 = time.perf_counter()
         x = x0.copy()
-        snes.solve(None, x)
+        try:
+            snes.solve(None, x)
+        finally:  # sub-solver options are read during the solve
+            _clear_options(prefix, lopts)
+            _clear_options(prefix, {"snes_type": 0, "snes_linesearch_type": 0})
         reason = snes.getConvergedReason()
         hist = snes.getConvergenceHistory()[0]
         lits = snes.getConvergenceHistory()[1]

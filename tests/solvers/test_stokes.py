@@ -1,0 +1,256 @@
+"""StokesSolver: particle-field viscosity, constraints (periodicity), solvers, Picard/Newton."""
+
+from mpi4py import MPI
+
+import numpy as np
+import pytest
+import ufl
+
+from dolfinx import fem, mesh
+
+from mpic_fenicsx import Swarm
+from mpic_fenicsx.solvers import StokesSolver, bcs
+
+COMM = MPI.COMM_WORLD
+
+# ----------------------------------------------------------- layered channel
+Y0, E1, E2 = 0.53, 1.0, 10.0  # interface at y = 0.53: on no facet of the 8/16/32 meshes
+_C = (Y0**2 / (2 * E1) + (1 - Y0**2) / (2 * E2)) / (Y0 / E1 + (1 - Y0) / E2)
+
+
+def _u_exact(y):
+    """Channel flow -d/dy(eta du/dy) = 1, u(0) = u(1) = 0, eta = E1 below Y0, E2 above."""
+    lo = (_C * y - y**2 / 2) / E1
+    hi = (_C * Y0 - Y0**2 / 2) / E1 + (_C * (y - Y0) - (y**2 - Y0**2) / 2) / E2
+    return ufl.conditional(ufl.lt(y, Y0), lo, hi)
+
+
+def _l2(msh, a):
+    dxh = ufl.dx(domain=msh, metadata={"quadrature_degree": 10})
+    return np.sqrt(msh.comm.allreduce(fem.assemble_scalar(fem.form(ufl.inner(a, a) * dxh))))
+
+
+def _channel(n, aligned, scheme="moment:1", per_cell=20, solver="direct"):
+    msh = mesh.create_unit_square(COMM, n, n)
+    if aligned:  # map y so that the interface lies on facets; Gauss points
+        x = msh.geometry.x
+        y = x[:, 1].copy()
+        x[:, 1] = np.where(y < 0.5, y * Y0 / 0.5, Y0 + (y - 0.5) * (1 - Y0) / 0.5)
+        sw = Swarm.gauss(msh, 4)
+    else:
+        sw = Swarm.fill(msh, per_cell, layout="random", seed=3)
+        sw.set_weights(scheme)
+    sw.add_field("eta_eff")
+    sw.add_field("rho", value=1.0)
+    sw.fields["eta_eff"][:] = np.where(sw.x[:, 1] < Y0, E1, E2)
+    S = StokesSolver(
+        sw, bcs=[bcs.periodic_x(), bcs.no_slip("top"), bcs.no_slip("bottom")], gravity=(1.0, 0.0), solver=solver
+    )
+    S.solve()
+    X = ufl.SpatialCoordinate(msh)
+    ue = ufl.as_vector([_u_exact(X[1]), 0.0])
+    return _l2(msh, S.u - ue) / _l2(msh, ue), S
+
+
+def test_layered_channel_viscosity_jump_convergence():
+    """Jump of 10 across y = 0.53: Gauss points on a mesh aligned with the interface are
+    exact (piecewise quadratic flow is in P2); random particles with moment weights on
+    meshes that the interface cuts converge at about O(h) in L2 (the mixed cells are a
+    band of O(1/h) cells; their particle-averaged viscosity has an O(1) relative error
+    that does not shrink with h, so the velocity error is O(h); the kink inside cells
+    alone would give O(h^1.5))."""
+    ns = (8, 16, 32)
+    e_gauss = [_channel(n, True)[0] for n in ns]
+    assert max(e_gauss) < 1e-9, e_gauss
+    e_part = [_channel(n, False)[0] for n in ns]
+    rates = np.log2(np.array(e_part[:-1]) / np.array(e_part[1:]))
+    mean_rate = np.log2(e_part[0] / e_part[-1]) / 2
+    if COMM.rank == 0:
+        print(f"channel jump: particle L2 errors {e_part}, rates {rates}, mean {mean_rate:.2f}")
+    assert e_part[-1] < e_part[0]
+    assert 0.7 < mean_rate < 2.0, (e_part, rates)
+    assert e_part[-1] < 2e-2
+
+
+def test_picard_matches_linear_and_reports():
+    """A Picard loop whose update leaves eta unchanged stops after one solve."""
+    err, S = _channel(8, False)
+    eta0 = S.swarm.fields["eta_eff"].copy()
+
+    def update(u, p):
+        S.swarm.fields["eta_eff"][:] = eta0
+
+    info = S.solve(update_viscosity=update, rtol=1e-8)
+    assert info["picard_iterations"] == 1
+    assert info["residual_history"][0] < 1e-8
+
+
+# --------------------------------------------------------------- periodic box
+def _buoyancy_box(width, n):
+    msh = mesh.create_rectangle(COMM, [[0.0, 0.0], [float(width), 1.0]], [n * width, n], mesh.CellType.quadrilateral)
+    sw = Swarm.gauss(msh, 4)  # symmetric tensor rule: the same points in every cell
+    sw.add_field("eta_eff")
+    sw.add_field("rho")
+    x = sw.x
+    sw.fields["eta_eff"][:] = 1.0 + 0.5 * np.sin(2 * np.pi * x[:, 0]) ** 2
+    sw.fields["rho"][:] = np.cos(2 * np.pi * x[:, 0] + 0.4) * np.sin(np.pi * x[:, 1]) + 0.3 * np.sin(4 * np.pi * x[:, 0])
+    S = StokesSolver(sw, bcs=[bcs.periodic_x(), bcs.free_slip("top"), bcs.free_slip("bottom")], solver="direct")
+    S.solve()
+    return S
+
+
+def _gather_nodal(S, xmax):
+    """(x, y) -> (u_x, u_y) of the owned velocity nodes with x <= xmax (all ranks)."""
+    V = S.V
+    xs = V.tabulate_dof_coordinates()
+    nown = V.dofmap.index_map.size_local
+    xs = xs[:nown]
+    val = S.u.x.array[: 2 * nown].reshape(-1, 2)
+    sel = xs[:, 0] <= xmax + 1e-12
+    parts = COMM.allgather((np.round(xs[sel, :2], 10), val[sel]))
+    return {tuple(k): v for xk, vk in parts for k, v in zip(xk, vk)}
+
+
+def test_periodic_box_equals_double_width():
+    n = 4
+    S1 = _buoyancy_box(1, n)
+    S2 = _buoyancy_box(2, n)
+    assert S1.pressure_nullspace and len(S1.velocity_null_modes) == 1  # p const, u_x translation
+    a = _gather_nodal(S1, 1.0)
+    b = _gather_nodal(S2, 1.0)
+    assert set(a) == set(b)
+    scale = max(np.abs(v).max() for v in a.values())
+    diff = max(np.abs(a[k] - b[k]).max() for k in a)
+    assert scale > 1e-3
+    assert diff < 1e-10 * scale, diff
+    # and the second half repeats the first
+    c = _gather_nodal(S2, 2.0)
+    d2 = max(np.abs(c[(round(x + 1.0, 10), y)] - v).max() for (x, y), v in a.items())
+    assert d2 < 1e-10 * scale
+
+
+# ----------------------------------------------------------- solver variants
+def _sinker(solver, contrast=100.0, n=8, options=None, closed=False, elements="P2-P1"):
+    msh = mesh.create_unit_square(COMM, n, n)
+    sw = Swarm.gauss(msh, 4) if closed else Swarm.fill(msh, 12, seed=5)
+    if not closed:
+        sw.set_weights("moment:1")
+    sw.add_field("eta_eff")
+    sw.add_field("rho")
+    inside = (sw.x[:, 0] - 0.5) ** 2 + (sw.x[:, 1] - 0.6) ** 2 < 0.2**2
+    sw.fields["eta_eff"][:] = np.where(inside, contrast, 1.0)
+    sw.fields["rho"][:] = np.where(inside, 1.0, 0.0)
+    walls = "all" if closed else ["left", "right", "bottom"]  # open: stress-free top
+    S = StokesSolver(sw, bcs=[bcs.free_slip(walls)], solver=solver, petsc_options=options, elements=elements)
+    info = S.solve()
+    return S, info
+
+
+@pytest.mark.parametrize("closed", [False, True])
+def test_fieldsplit_equals_direct(closed):
+    Sd, _ = _sinker("direct", closed=closed)
+    Sf, info = _sinker("fieldsplit", closed=closed, options={"ksp_rtol": 1e-11})
+    assert info["reason"].startswith("CONVERGED") and info["ksp_iterations"] > 1
+    assert Sf.pressure_nullspace == closed
+    for a, b in ((Sf.u, Sd.u), (Sf.p, Sd.p)):  # same mesh construction: same dof numbering
+        d = COMM.allreduce(float(np.sum((a.x.array - b.x.array) ** 2)))
+        nb = COMM.allreduce(float(np.sum(b.x.array**2)))
+        assert np.sqrt(d) < 1e-7 * np.sqrt(nb)
+    for key in ("ksp_iterations", "reason", "residual_norm", "time"):
+        assert key in info
+
+
+def test_p2p0_pair_runs():
+    S, info = _sinker("direct", elements="P2-P0")
+    assert S.Q.element.basix_element.degree == 0
+    assert _l2(S.mesh, S.u) > 0
+
+
+def test_divergence_raises_with_reason():
+    with pytest.raises(RuntimeError, match="DIVERGED_ITS|DIVERGED_MAX_IT"):
+        _sinker("fieldsplit", options={"ksp_max_it": 1, "ksp_rtol": 1e-14})
+
+
+# ---------------------------------------------------------- elastic history
+def test_elastic_history_term():
+    """tau_e = c 2 eta D(u1) at the particles: u2 = u1 and p2 = (1 + c) p1."""
+    msh = mesh.create_unit_square(COMM, 6, 6)
+    sw = Swarm.fill(msh, 12, seed=7)
+    sw.set_weights("moment:2")
+    sw.add_field("eta_eff")
+    sw.fields["eta_eff"][:] = 1.0 + sw.x[:, 1] ** 2
+    shear = [bcs.simple_shear(1.0), bcs.no_slip("left"), bcs.prescribed_velocity("right", (0.0, 0.0))]
+    S1 = StokesSolver(sw, bcs=shear, solver="direct", pressure_nullspace=True)
+    S1.solve()
+    c = 0.7
+    D = ufl.sym(ufl.grad(S1.u))
+    tau = sw.evaluate(2 * c * sw.ufl_field("eta_eff") * D)
+    sw.add_field("tau_e", shape=(2, 2))
+    sw.fields["tau_e"][:] = tau
+    S2 = StokesSolver(sw, bcs=shear, solver="direct", pressure_nullspace=True)
+    assert S2.has_elastic
+    S2.solve()
+    assert _l2(msh, S2.u - S1.u) < 1e-9 * _l2(msh, S1.u)
+    assert _l2(msh, S2.p - (1 + c) * S1.p) < 1e-8 * _l2(msh, S2.p)
+
+
+# ----------------------------------------------------------- Picard / Newton
+def test_picard_and_newton_power_law():
+    msh = mesh.create_unit_square(COMM, 6, 6)
+    sw = Swarm.fill(msh, 12, seed=11)
+    sw.set_weights("moment:1")
+    sw.add_field("eta0")
+    sw.add_field("eta_eff", value=1.0)
+    sw.add_field("rho")
+    sw.fields["eta0"][:] = np.where(sw.x[:, 1] < 0.37, 1.0, 5.0)
+    sw.fields["rho"][:] = np.sin(np.pi * sw.x[:, 0])
+    nexp, eps = 0.5, 1e-2
+    eta0 = sw.ufl_field("eta0")
+
+    def viscosity(D):
+        return eta0 * (eps + ufl.inner(D, D)) ** ((nexp - 1) / 2)
+
+    shear = [bcs.simple_shear(1.0), bcs.free_slip("left"), bcs.free_slip("right")]
+    Sp = StokesSolver(sw, bcs=shear, solver="direct")
+
+    def update(u, p):
+        sw.fields["eta_eff"][:] = sw.evaluate(viscosity(ufl.sym(ufl.grad(u))))
+
+    ip = Sp.solve(update_viscosity=update, rtol=1e-7, max_it=60)
+    Sn = StokesSolver(sw, bcs=shear, solver="direct")
+    sw.fields["eta_eff"][:] = 1.0
+    Sn.solve()  # Newton from the Newtonian solution
+    inn = Sn.solve_newton(viscosity, rtol=1e-10)
+    if COMM.rank == 0:
+        print(f"power law n={nexp}: Picard {ip['picard_iterations']} its, Newton {inn['newton_iterations']} its")
+    assert inn["newton_iterations"] < ip["picard_iterations"]
+    assert np.all(np.diff(ip["residual_history"][-3:]) < 0)
+    assert _l2(msh, Sn.u - Sp.u) < 1e-5 * _l2(msh, Sp.u)
+    with pytest.raises(RuntimeError, match="Picard"):
+        sw.fields["eta_eff"][:] = 1.0
+        Sp.solve(update_viscosity=update, rtol=1e-12, max_it=2)
+
+
+# ------------------------------------------------------------------ inputs
+def test_bad_input():
+    msh = mesh.create_unit_square(COMM, 2, 2)
+    sw = Swarm.fill(msh, 3, seed=1)
+    with pytest.raises(ValueError, match="eta_eff"):
+        StokesSolver(sw)
+    sw.add_field("eta_eff", value=1.0)
+    with pytest.raises(ValueError, match="solver"):
+        StokesSolver(sw, solver="magic")
+    with pytest.raises(ValueError, match="elements"):
+        StokesSolver(sw, elements="P7-P9")
+    with pytest.raises(ValueError, match="gravity"):
+        StokesSolver(sw, gravity=(1.0,))
+    with pytest.raises(ValueError, match="where"):
+        bcs.no_slip("upstairs")
+    with pytest.raises(ValueError, match="value"):
+        bcs.prescribed_velocity("top", [[1.0]])
+    with pytest.raises(ValueError, match="velocity"):
+        bcs.simple_shear("fast")
+    with pytest.raises(ValueError, match="bounds"):
+        bcs.periodic_x(bounds=(1.0, 0.0))
+    with pytest.raises(ValueError, match="bcs"):
+        StokesSolver(sw, bcs=["no-slip"])
