@@ -1,0 +1,238 @@
+r"""FE²: a macro particle material whose every particle owns an RVE (section 4 of the seed text).
+
+:class:`FE2Material` has the interface of :class:`~mpic_fenicsx.materials.j2.J2Material`
+that :class:`~mpic_fenicsx.solvers.solid.SolidSolver` calls
+(``initial_state(n)``, ``update(f, be_n, eps_p_n, phase)`` returning Kirchhoff stress and
+the spatial tangent per particle).  For a macro particle with committed
+:math:`F_n` and incremental :math:`f`, the RVE is loaded with the particle's committed
+micro state, deformed to :math:`F_{n+1} = f F_n` (:meth:`RVE.solve`), and returns
+:math:`P_M` and :math:`\mathbb A = \partial P_M/\partial F_M`; the macro solver gets
+:math:`\tau = P_M F^T` and :math:`c = F A F^T - \delta\tau` (minor-symmetrised,
+:func:`~mpic_fenicsx.multiscale.rve.first_pk_tangent_to_spatial`).
+
+State.  Each macro particle stores, as swarm fields (so they move with relocate /
+migration and are written by ``Swarm.checkpoint``):
+
+* ``rve_state`` - the flat RVE state (:meth:`RVE.get_state`: F_macro, micro mesh
+  geometry, micro F/b_e/eps_p/stress, the last micro increment as initial guess);
+* ``rve_F``, ``rve_P``, ``rve_A`` - F, P, A of the last committed solve;
+* ``rve_plastic`` - 1.0 once any micro particle of the RVE has yielded.
+
+Trial states of the current macro iteration live in memory and are copied into the
+fields by :meth:`FE2Material.commit`, which :class:`FE2Solver` calls before the
+macro solver moves the particles.  Each rank solves the RVEs of its own particles (the
+RVE is on ``MPI.COMM_SELF``); nothing is communicated besides the macro solver's own
+reductions.
+
+Reuse policies (each switchable; cost counters in :attr:`FE2Material.stats`):
+
+* ``skip_tol`` (a) - no RVE solve while :math:`\lVert F_{n+1}-F_{solved}\rVert <` tol and
+  the RVE has never yielded: :math:`P = P_s + \mathbb A_s:(F-F_s)`, tangent
+  :math:`\mathbb A_s`;
+* ``shared_elastic_tangent`` (b) - not-yet-yielded particles solve for the stress only
+  and use one elastic homogenized tangent (computed once at F = I);
+* ``modified_newton`` (c) - the RVE tangent is computed at the first macro iteration
+  of a step and reused by the later iterations (stress-only RVE solves).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from mpic_fenicsx.multiscale.rve import RVE, first_pk_tangent_to_spatial
+from mpic_fenicsx.solvers.solid import SolidSolver
+
+__all__ = ["FE2Material", "FE2Solver", "FE2Update"]
+
+
+@dataclass
+class FE2Update:
+    """What :meth:`FE2Material.update` returns (the fields SolidSolver reads)."""
+
+    tau: np.ndarray
+    be: np.ndarray
+    eps_p: np.ndarray
+    dgamma: np.ndarray
+    tangent: np.ndarray
+    yielded: np.ndarray
+    P: np.ndarray
+
+
+class FE2Material:
+    """Macro material backed by one RVE per macro particle.
+
+    Args:
+        rve: the RVE template (its virgin state seeds every macro particle).
+        swarm: the macro swarm; the ``rve_*`` fields are added to it.
+        skip_tol: policy (a) threshold on ||F - F_solved||_max, or None (off).
+        shared_elastic_tangent: policy (b).
+        modified_newton: policy (c).
+        nsteps: RVE increments per macro update.
+    """
+
+    def __init__(
+        self,
+        rve: RVE,
+        swarm,
+        skip_tol: float | None = None,
+        shared_elastic_tangent: bool = False,
+        modified_newton: bool = False,
+        nsteps: int = 1,
+    ):
+        self.rve = rve
+        self.swarm = swarm
+        self.skip_tol = None if skip_tol is None else float(skip_tol)
+        self.shared_elastic_tangent = bool(shared_elastic_tangent)
+        self.modified_newton = bool(modified_newton)
+        self.nsteps = int(nsteps)
+        self.d = d = rve.solver.gdim
+        rve.reset()
+        S = rve.state_size
+        virgin = rve.get_state()
+        el = rve.solve(np.eye(3), commit=False)
+        self.A_elastic = el.A
+        fields = {
+            "rve_state": ((S,), virgin),
+            "rve_F": ((3, 3), np.eye(3)),
+            "rve_P": ((3, 3), np.zeros((3, 3))),
+            "rve_A": ((d, d, d, d), el.A),
+            "rve_plastic": ((), 0.0),
+            "rve_eps_p": ((), 0.0),
+        }
+        for name, (shape, val) in fields.items():
+            if name not in swarm.fields:
+                swarm.add_field(name, shape=shape)
+                swarm.fields[name][:] = val
+        self._trial = None
+        self._iteration = 0  # macro iterations since the last commit
+        self.last_failure = ""
+        self.stats = {"solves": 0, "tangents": 0, "skipped": 0, "rve_seconds": 0.0, "updates": 0}
+
+    # ------------------------------------------------------ material API
+    def initial_state(self, n: int) -> dict[str, np.ndarray]:
+        return {"be": np.tile(np.eye(3), (n, 1, 1)), "eps_p": np.zeros(n)}
+
+    def update(self, f, be_n, eps_p_n, phase=None, tangent: bool = True) -> FE2Update:
+        sw = self.swarm
+        d = self.d
+        f = np.asarray(f, dtype=np.float64)
+        n = f.shape[0]
+        if n != sw.num_local:
+            raise ValueError(f"FE2Material.update got {n} particles, the bound swarm has {sw.num_local}")
+        F1 = f @ sw.fields["F"]
+        st = sw.fields["rve_state"]
+        trial_state = st.copy()
+        P = np.zeros((n, 3, 3))
+        A = np.zeros((n, d, d, d, d))
+        yielded = np.zeros(n, dtype=bool)
+        eps = np.zeros(n)
+        first = self._iteration == 0
+        solved = np.zeros(n, dtype=bool)
+        prev = self._trial
+        ids = sw.ids
+        tic = time.perf_counter()
+        for p in range(n):
+            Fs, Ps, As = sw.fields["rve_F"][p], sw.fields["rve_P"][p], sw.fields["rve_A"][p]
+            plastic = sw.fields["rve_plastic"][p] > 0
+            eps[p] = sw.fields["rve_eps_p"][p]
+            dF = F1[p] - Fs
+            if self.skip_tol is not None and not plastic and np.abs(dF).max() < self.skip_tol:
+                P[p] = Ps
+                P[p][:d, :d] += np.einsum("iJkL,kL->iJ", As, dF[:d, :d])
+                A[p] = As
+                self.stats["skipped"] += 1
+                continue
+            want_A = True
+            if self.shared_elastic_tangent and not plastic:
+                want_A = False
+            if self.modified_newton and not first and prev is not None:
+                want_A = False
+            self.rve.set_state(st[p])
+            label = f"macro particle id {int(ids[p])}"
+            try:
+                res = self.rve.solve(F1[p], nsteps=self.nsteps, tangent=want_A, commit=True, label=label)
+                if not want_A and self.shared_elastic_tangent and res.yielded and not (self.modified_newton and not first):
+                    self.rve.set_state(st[p])
+                    res = self.rve.solve(F1[p], nsteps=self.nsteps, tangent=True, commit=True, label=label)
+            except RuntimeError as e:
+                self.last_failure = str(e)
+                raise
+            self.stats["solves"] += 1
+            solved[p] = True
+            if res.A is not None:
+                self.stats["tangents"] += 1
+                A[p] = res.A
+            elif self.modified_newton and not first and prev is not None:
+                A[p] = prev["A"][p]
+            else:
+                A[p] = self.A_elastic
+            P[p] = res.P
+            yielded[p] = res.yielded
+            eps[p] = self._mean_eps_p()
+            trial_state[p] = self.rve.get_state()
+            # the micro increment is the initial guess of the next iteration from the committed state
+            if res.increments == 1:
+                g = self.rve.solver.last_du
+                st[p][-len(g):] = g
+        self.stats["rve_seconds"] += time.perf_counter() - tic
+        self.stats["updates"] += 1
+        self._iteration += 1
+        tau = np.einsum("pij,pkj->pik", P, F1)
+        c = np.zeros((n, 3, 3, 3, 3))
+        for p in range(n):
+            c[p, :d, :d, :d, :d] = first_pk_tangent_to_spatial(A[p], P[p], F1[p])
+        self._trial = {"state": trial_state, "F": F1, "P": P, "A": A, "yielded": yielded, "eps": eps, "solved": solved}
+        return FE2Update(
+            tau=tau, be=np.asarray(be_n).copy(), eps_p=eps, dgamma=np.zeros(n), tangent=c, yielded=yielded, P=P
+        )
+
+    def _mean_eps_p(self) -> float:
+        sw = self.rve.swarm
+        w = sw.weights
+        return float(np.dot(w, sw.fields["eps_p"]) / w.sum())
+
+    def commit(self) -> None:
+        """Make the trial RVE states of the last update the committed ones."""
+        t = self._trial
+        if t is None:
+            return
+        sw = self.swarm
+        solved = t["solved"]
+        sw.fields["rve_state"][:] = t["state"]
+        sw.fields["rve_F"][solved] = t["F"][solved]
+        sw.fields["rve_P"][solved] = t["P"][solved]
+        sw.fields["rve_A"][solved] = t["A"][solved]
+        sw.fields["rve_plastic"][:] = np.maximum(sw.fields["rve_plastic"], t["yielded"].astype(np.float64))
+        sw.fields["rve_eps_p"][:] = t["eps"]
+        self._trial = None
+        self._iteration = 0
+
+
+class FE2Solver(SolidSolver):
+    """:class:`SolidSolver` with an :class:`FE2Material`: commits the RVE states of the
+    converged iterate before the particles move (so they migrate with them)."""
+
+    def __init__(self, swarm, material: FE2Material, **kwargs):
+        if not isinstance(material, FE2Material):
+            raise TypeError(f"FE2Solver needs an FE2Material, got {type(material).__name__}")
+        super().__init__(swarm, material, **kwargs)
+
+    def _commit(self) -> None:
+        self.material.commit()
+        super()._commit()
+
+    def step(self, t1: float):
+        try:
+            return super().step(t1)
+        except RuntimeError as e:
+            self.material._trial, self.material._iteration = None, 0
+            extra = f"; last RVE failure: {self.material.last_failure}" if self.material.last_failure else ""
+            raise RuntimeError(f"{e}{extra}") from None
+
+    def _increment(self, t0, t1, rec):
+        # a failed (cut-back) attempt starts the next one from the committed RVE states
+        self.material._trial, self.material._iteration = None, 0
+        return super()._increment(t0, t1, rec)
