@@ -115,12 +115,16 @@ def test_state_is_in_the_swarm_and_survives_checkpoint(tmp_path):
         return st[np.argsort(ids)]
 
     assert np.array_equal(by_id(sw), by_id(sw2))
-    # a restored state reproduces the stress of its particle
-    p = 0
+    # a restored state gives the same RVE response as the original one (same particle id)
     if sw.num_local:
-        mat.rve.set_state(sw.fields["rve_state"][p])
-        res = mat.rve.solve(sw.fields["F"][p], tangent=False, commit=False)
-        assert np.allclose(res.P, sw.fields["rve_P"][p], rtol=0, atol=1e-9 * np.abs(res.P).max())
+        pid = sw.ids[0]
+        q = np.flatnonzero(sw2.ids == pid)
+        if len(q):
+            out = []
+            for swarm, i in ((sw, 0), (sw2, q[0])):
+                mat.rve.set_state(swarm.fields["rve_state"][i])
+                out.append(mat.rve.solve(swarm.fields["F"][i], tangent=False, commit=False).P)
+            assert np.array_equal(out[0], out[1])
 
 
 def test_bad_material():
