@@ -383,7 +383,8 @@ class StokesSolver:
                 continue
             pins.append(int(gidx))
             done.append((int(gidx), a))
-            is_sl[gidx - r0] = True if 0 <= gidx - r0 < lay.n_owned else False
+            if 0 <= gidx - r0 < lay.n_owned:
+                is_sl[gidx - r0] = True
         if pins:
             mine = [g for g in pins if r0 <= g < r0 + lay.n_owned]
             c.add_affine(mine, np.zeros(len(mine) + 1, dtype=np.int64), [], [], 0.0, priority=1)
