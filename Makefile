@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 MPIEXEC := $(VENV)/bin/mpiexec
 NP ?= 2
-DEMO ?= demos/swarm_flow.py
+DEMO ?= demos/shear_bands.py
 PYTEST := -m mpi4py -m pytest -q --strict-markers
 STAMP := $(VENV)/.installed
 

@@ -52,7 +52,7 @@ import dolfinx.mesh
 
 from mpic_fenicsx.solvers.bcs import Periodic
 
-__all__ = ["TimeLoop", "restart_swarm", "function_by_coordinates", "set_function_by_coordinates"]
+__all__ = ["TimeLoop", "configure_fieldsplit", "restart_swarm", "function_by_coordinates", "set_function_by_coordinates"]
 
 _STATE_VERSION = 1
 
@@ -128,6 +128,41 @@ def set_function_by_coordinates(f: dolfinx.fem.Function, data: dict[str, np.ndar
     if data["values"].shape[1] != bs:
         raise ValueError(f"saved values of {f.name!r} have block size {data['values'].shape[1]}, the space has {bs}")
     f.x.array.reshape(-1, bs)[: len(src)] = data["values"][src]
+
+
+def configure_fieldsplit(solver) -> None:
+    """Set up the KSP of a fieldsplit ``StokesSolver`` with its sub-solver options applied
+    (collective; idempotent).
+
+    Workaround: ``StokesSolver._setup_ksp`` removes its options from the PETSc database
+    right after ``KSP.setFromOptions``, but PCFieldSplit creates and configures its
+    sub-KSPs only at ``PCSetUp`` (the first solve), so the ``fieldsplit_u_*`` /
+    ``fieldsplit_p_*`` options never reach them and the velocity block is solved with
+    PETSc's defaults (GMRES + ILU to rtol 1e-5 inside every outer iteration). This
+    assembles, creates the KSP, puts the options back, calls ``KSP.setUp`` and removes
+    them again. A no-op for the direct solver.
+    """
+    from petsc4py import PETSc
+
+    if getattr(solver, "solver_type", None) != "fieldsplit" or getattr(solver, "_fieldsplit_configured", False):
+        return
+    solver.assemble()
+    if solver.ksp is None:
+        solver._setup_ksp()
+    opts = PETSc.Options()
+    pre = solver.options_prefix
+    for k, v in solver.petsc_options.items():
+        opts[pre + k] = v
+    try:
+        solver.ksp.setFromOptions()
+        solver.ksp.setUp()
+        for sub in solver.ksp.getPC().getFieldSplitSubKSP():
+            sub.setFromOptions()
+            sub.getPC().setFromOptions()
+    finally:
+        for k in solver.petsc_options:
+            opts.delValue(pre + k)
+    solver._fieldsplit_configured = True
 
 
 def restart_swarm(path: str | os.PathLike, mesh: dolfinx.mesh.Mesh):
@@ -323,6 +358,7 @@ class TimeLoop:
         """Picard-converged Stokes solve for a step of length ``dt`` (no advance)."""
         st, rh, sw = self.solver, self.rheology, self.swarm
         t0 = time.perf_counter()
+        configure_fieldsplit(st)
         if rh is None:
             info = dict(st.solve())
             info["picard_converged"] = True

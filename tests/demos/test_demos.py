@@ -57,9 +57,34 @@ def _particle_poisson(s: dict) -> None:
         assert abs(rows[(16, scheme)]["energy_rel_err"] / avg["energy_rel_err"] - 1) < 0.02
 
 
+def _shear_bands(s: dict) -> None:
+    # tiny: 32 x 8 squares x 4 P2-P1 triangles, 16 particles per triangle, 10 steps of
+    # dt = 0.003 to 3 % strain.
+    assert s["steps"] == 10 and abs(s["strain_end"] - 0.03) < 1e-12
+    assert s["particles_initial"] == 32 * 8 * 4 * 16
+    assert s["removed"] == 0  # periodic wrap: no particle leaves the box
+    snaps = s["snapshots"]
+    assert [sn["strain"] for sn in snaps] == [0.006, 0.03]
+    eps = [sn["max_plastic_strain"] for sn in snaps]
+    # seeds start at plastic strain 1; measured EPS_TINY on 1, 2 and 3 ranks (they agree
+    # to 1.4e-5 relative: Picard stops at a solution change of 1e-2)
+    for got, ref in zip(eps, SHEAR_BANDS_EPS_TINY):
+        assert math.isclose(got, ref, rel_tol=2e-3), (got, ref)
+    assert eps[1] > eps[0] > 1.0
+    for sn in snaps:
+        assert 1 <= sn["picard_iterations_per_step"] <= s["parameters"]["picard_max_it"]
+        assert sn["krylov_iterations_per_step"] >= sn["picard_iterations_per_step"]
+        assert sn["ridge_pixels"] > 50
+        assert sn["picard_unconverged_steps"] == 0
+        # a dominant band family sub-parallel to the shear direction (paper: ~5 deg)
+        assert any(abs(a) <= 10.0 for a in sn["dominant_angles_deg"]), sn["dominant_angles_deg"]
+
+
+SHEAR_BANDS_EPS_TINY = (1.00797, 1.04665)
+
 #: Per-demo checks of the summary, by demo name; demos without an entry get the
 #: generic checks only.
-CHECKS = {"swarm_flow": _swarm_flow, "particle_poisson": _particle_poisson}
+CHECKS = {"swarm_flow": _swarm_flow, "particle_poisson": _particle_poisson, "shear_bands": _shear_bands}
 
 
 def _load(path: Path):
