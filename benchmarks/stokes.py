@@ -28,7 +28,8 @@ Findings (1 rank, ``--quick``, n = 16 for the contrast sweep):
   sub-KSPs exist (they are created at ``PCSetUp``), so without
   :func:`~mpic_fenicsx.solvers.timestepping.configure_fieldsplit` the velocity block is
   solved by GMRES + ILU to 1e-5 inside every outer iteration (about 900 inner iterations
-  per outer one); the benchmark applies the workaround.
+  per outer one); the benchmark applies the workaround (``StokesSolver`` itself now
+  calls ``KSP.setUp`` before clearing them; the numbers below are the same either way).
 * With the intended defaults (FGMRES, Schur upper, A11 = M_p[1/eta] with Jacobi, one
   GAMG V-cycle on the velocity): 98 iterations at contrast 1, 165 at 1e2, and no
   convergence in 300 iterations from 1e4 on (the solve raises ``DIVERGED_MAX_IT``; the

@@ -140,7 +140,9 @@ def configure_fieldsplit(solver) -> None:
     ``fieldsplit_p_*`` options never reach them and the velocity block is solved with
     PETSc's defaults (GMRES + ILU to rtol 1e-5 inside every outer iteration). This
     assembles, creates the KSP, puts the options back, calls ``KSP.setUp`` and removes
-    them again. A no-op for the direct solver.
+    them again. A no-op for the direct solver. ``StokesSolver`` now calls
+    ``KSP.setUp`` before removing its options itself; this stays harmless (the options
+    are applied again, unchanged) for solvers built before that fix.
     """
     from petsc4py import PETSc
 
@@ -196,9 +198,10 @@ class TimeLoop:
         picard_norm: Stopping measure of the Picard iterations: ``"solution"`` (default;
             relative max-norm change of u and of p between iterates) or ``"residual"``
             (``StokesSolver.solve``: the relative residual re-assembled with the updated
-            fields). The residual has a floor of 1e-3..1e-1 in a closed box with the
-            pressure null space when the particle weights do not integrate ``div v``
-            exactly (the zero-mean shift of p changes ``A x``), so it is not the default.
+            fields). The solution measure does not depend on how the solver fixes the
+            pressure level in a closed box (before commit bb886e6 the re-assembled
+            residual had a floor of 1e-3..1e-1 there, from the zero-mean shift of p
+            with particle weights that do not integrate ``div v`` exactly).
         on_picard_fail: ``"warn"`` (record ``picard_converged=False``, continue with the
             last iterate) or ``"raise"``. A diverged linear solve always raises.
         output: Output directory (None: no files).
