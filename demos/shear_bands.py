@@ -72,8 +72,11 @@ SIZES = {
     # squares in x and y (each cut into 4 triangles), particles per triangle, largest time step (= strain step), final strain
     "tiny": {"nx": 32, "ny": 8, "per_cell": 16, "dt_max": 0.003, "strain": 0.03, "solver": "direct"},
     "small": {"nx": 96, "ny": 24, "per_cell": 16, "dt_max": 0.003, "strain": 0.04, "solver": "direct"},
-    "paper": {"nx": 1024, "ny": 256, "per_cell": 16, "dt_max": 0.002, "strain": 1.3, "solver": "fieldsplit"},
+    "paper": {"nx": 1024, "ny": 256, "per_cell": 16, "dt_max": 0.002, "strain": 1.3, "solver": "direct"},
 }
+# The fieldsplit solver (Schur complement with the 1/eta pressure mass) does not converge
+# for this scene (plates 1e4 against a yielded sample; `--size tiny --solver fieldsplit`
+# stops with DIVERGED_MAX_IT after 500 iterations), so every size uses MUMPS.
 
 
 def parse(argv=None) -> argparse.Namespace:
