@@ -80,9 +80,14 @@ class CellGeometry:
         #: Node coordinates per local cell, shape (num_cells, num_nodes, gdim).
         self.nodes = self.mesh.geometry.x[dofmap][:, :, : self.gdim].copy()
         lo, hi = self.nodes.min(axis=1), self.nodes.max(axis=1)
-        #: Axis-aligned bounding box of each cell.
-        self.bbox = np.stack([lo, hi], axis=1)
         self.h = float(np.max(hi - lo)) if len(lo) else 1.0
+        #: Padding of node bounding boxes: a curved (degree >= 2) cell bulges beyond the
+        #: box of its nodes, by a fraction of its size.
+        self.bbox_padding = 0.25 * self.h if self.degree > 1 else 1e-12 * self.h
+        ext = (hi - lo).max(axis=1, keepdims=True) if len(lo) else np.zeros((0, 1))
+        pad = 0.25 * ext if self.degree > 1 else 0.0
+        #: Axis-aligned bounding box of each cell (padded for curved cells).
+        self.bbox = np.stack([lo - pad, hi + pad], axis=1)
         if self.affine:
             x0 = self.nodes[:, 0, :]
             J = np.swapaxes(self.nodes[:, 1 : self.tdim + 1, :] - x0[:, None, :], 1, 2)

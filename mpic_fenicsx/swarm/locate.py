@@ -169,10 +169,10 @@ class Locator:
             tdim = self.mesh.topology.dim
             if kind == "local":
                 cells = np.arange(self.num_local, dtype=np.int32)
-                self._trees[kind] = dolfinx.geometry.bb_tree(self.mesh, tdim, entities=cells, padding=1e-12 * self.geom.h)
+                self._trees[kind] = dolfinx.geometry.bb_tree(self.mesh, tdim, entities=cells, padding=self.geom.bbox_padding)
             elif kind == "owned":
                 cells = np.arange(self.num_owned, dtype=np.int32)
-                self._trees[kind] = dolfinx.geometry.bb_tree(self.mesh, tdim, entities=cells, padding=1e-12 * self.geom.h)
+                self._trees[kind] = dolfinx.geometry.bb_tree(self.mesh, tdim, entities=cells, padding=self.geom.bbox_padding)
         return self._trees[kind]
 
     def geometry_changed(self) -> None:

@@ -443,6 +443,7 @@ class Swarm:
             gr = unpack_rows(grecv, templates)
             gx, gids, gf = gr[0], gr[1], gr[2:]
             gcells, gX = self._locate_owned(gx)
+            gx, gids, gcells, gX, gf = self._reroute_misses(gx, gids, gcells, gX, gf, templates)
             migrated_global = int((g_dest != loc.rank).sum())
 
         st = np.nonzero(stay)[0]
@@ -472,12 +473,44 @@ class Swarm:
             # Points on the boundary within the global search's padding: accept them in
             # the closest owned cell, with reference coordinates clamped into it.
             g = loc.search(x[miss], "owned", tol=1e-6)
-            still = g.cells < 0
-            if still.any():
-                raise RuntimeError(f"particle at {x[miss[still][0]].tolist()} was routed to rank {loc.rank} but no owned cell contains it")
-            f.cells[miss] = g.cells
-            f.X[miss] = clamp_to_reference_cell(loc.geom.basix_cell, g.X)
+            hit = g.cells >= 0
+            f.cells[miss[hit]] = g.cells[hit]
+            f.X[miss[hit]] = clamp_to_reference_cell(loc.geom.basix_cell, g.X[hit])
         return f.cells, f.X
+
+    def _reroute_misses(self, x, ids, cells, X, fields, templates):
+        """Collective second chance for particles the global search sent to the wrong rank.
+
+        ``determine_point_ownership`` tests the convex hull of a cell's nodes, which
+        for curved (degree-2) cells is not the cell: a point can be given to a rank
+        none of whose cells contains it. Those few points are shown to every rank,
+        the lowest rank that contains one exactly takes it.
+        """
+        loc = self._loc
+        miss = np.nonzero(cells < 0)[0]
+        if int(self.comm.allreduce(len(miss), op=MPI.SUM)) == 0:
+            return x, ids, cells, X, fields
+        allx = np.concatenate(self.comm.allgather(x[miss]))
+        f = loc.search(allx, "owned", tol=1e-6)
+        mine = np.where(f.cells >= 0, loc.rank, self.comm.size).astype(np.int32)
+        winner = np.empty_like(mine)
+        self.comm.Allreduce(mine, winner, op=MPI.MIN)
+        start = int(self.comm.exscan(len(miss)) or 0)
+        dest = winner[start : start + len(miss)]
+        if np.any(dest == self.comm.size):
+            i = miss[np.nonzero(dest == self.comm.size)[0][0]]
+            raise RuntimeError(f"no rank has a cell containing the particle at {x[i].tolist()}")
+        rows = pack_rows([x[miss], ids[miss]] + [a[miss] for a in fields])
+        got = unpack_rows(loc.exchange_global(rows, dest), templates)
+        keep = cells >= 0
+        gcells, gX = self._locate_owned(got[0])
+        return (
+            np.concatenate([x[keep], got[0]]),
+            np.concatenate([ids[keep], got[1]]),
+            np.concatenate([cells[keep], gcells]),
+            np.concatenate([X[keep], gX]),
+            [np.concatenate([a[keep], b]) for a, b in zip(fields, got[2:])],
+        )
 
     def _set_state(self, x, cells, X, ids, fields: dict[str, np.ndarray]) -> None:
         """Store particles sorted by (cell, id) and rebuild the cell offsets."""

@@ -42,7 +42,7 @@ def test_location_matches_brute_force(cell, degree):
     geom = swarm.locator.geom
     for p in range(swarm.num_local):
         c = swarm.cells[p]
-        X = cmap.pull_back(swarm.x[p : p + 1], nodes[c])
+        X = cmap.pull_back(swarm.x[p : p + 1], nodes[c], tol=1e-14, maxit=50)
         assert np.allclose(X, swarm.X[p], atol=1e-9)
     assert np.all(inside_reference_cell(geom.basix_cell, swarm.X, 1e-10))
     assert np.all(swarm.cells < mesh.topology.index_map(mesh.topology.dim).size_local)
