@@ -18,6 +18,8 @@ return equation is ``-(3 G + H')``, so ``3 G + H'(eps_p) > 0`` is required for e
 
 from __future__ import annotations
 
+import abc
+
 import numpy as np
 
 __all__ = ["Hardening", "LinearHardening", "SwiftHardening", "VoceHardening"]
@@ -37,20 +39,22 @@ def _finite(name: str, value: float) -> float:
     return value
 
 
-class Hardening:
+class Hardening(abc.ABC):
     """Base class: ``value(eps_p)``, ``derivative(eps_p)``, ``min_slope()``."""
 
     sigma_y0: float
 
-    def value(self, eps_p):  # pragma: no cover - interface
-        raise NotImplementedError
+    @abc.abstractmethod
+    def value(self, eps_p):
+        """Yield stress sigma_y(eps_p)."""
 
-    def derivative(self, eps_p):  # pragma: no cover - interface
-        raise NotImplementedError
+    @abc.abstractmethod
+    def derivative(self, eps_p):
+        """Hardening slope H'(eps_p) = d sigma_y / d eps_p."""
 
+    @abc.abstractmethod
     def min_slope(self) -> float:
         """Infimum of H'(eps_p) over eps_p >= 0."""
-        raise NotImplementedError  # pragma: no cover
 
     def check(self, shear_modulus: float) -> None:
         """Raise ValueError if 3 G + H'(eps_p) <= 0 for some eps_p >= 0."""
