@@ -101,7 +101,8 @@ def evaluate(swarm, expr, dtype=None) -> np.ndarray:
     )
     f = dolfinx.fem.Form(cpp)
     packed = dolfinx.fem.pack_coefficients(f)[(IntegralType.cell, 0)]
-    packed = np.ascontiguousarray(packed, dtype=dtype).reshape(nown, -1)
+    packed = np.ascontiguousarray(packed, dtype=dtype)
+    packed = packed.reshape(nown, packed.size // nown if nown else 0)
     consts = np.ascontiguousarray(dolfinx.fem.pack_constants(f), dtype=dtype)
     rdt = np.real(np.zeros(1, dtype=dtype)).dtype
     coords = np.ascontiguousarray(mesh.geometry.x[mesh.geometry.dofmaps[0][:nown]], dtype=rdt)

@@ -219,6 +219,8 @@ class _Binding:
                 src = reference_weights(sw)
                 self._weights_src = src
                 a = np.ascontiguousarray(src, dtype=rdt)
+            elif entry.kind == "table" and n == 0:
+                a = np.zeros((0, entry.width), dtype=rdt)  # basix.ufl cannot tabulate at no points
             elif entry.kind == "table":
                 element, avg, ld, fc = entry.spec
                 assert avg is None
@@ -236,7 +238,7 @@ class _Binding:
                     raise KeyError(f"the swarm has no field {name!r} any more")
                 src = sw.fields[name]
                 fields_bound[name] = src
-                a = np.asarray(src).reshape(n, -1)
+                a = np.asarray(src).reshape(n, int(np.prod(src.shape[1:], dtype=np.int64)))
                 if a.dtype != rdt or not a.flags.c_contiguous:
                     a = np.ascontiguousarray(a, dtype=rdt)
                 if a.shape[1] != entry.width:

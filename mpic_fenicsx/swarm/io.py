@@ -59,7 +59,7 @@ def _point_arrays(swarm) -> list[tuple[str, np.ndarray]]:
         if v.ndim == 2 and v.shape[1] == 2:
             v = np.concatenate([v, np.zeros((n, 1), v.dtype)], axis=1)
         elif v.ndim > 2:
-            v = v.reshape(n, -1)
+            v = v.reshape(n, int(np.prod(v.shape[1:])))
         out.append((k, np.ascontiguousarray(v)))
     return out
 

@@ -137,8 +137,8 @@ class Locator:
         c2f = top.connectivity(tdim, tdim - 1)
         f2c = top.connectivity(tdim - 1, tdim)
         nc = self.num_local
-        c2f_arr = np.asarray(c2f.array).reshape(nc, -1)
-        nf = c2f_arr.shape[1]
+        nf = len(basix.topology(self.geom.basix_cell)[tdim - 1])
+        c2f_arr = np.asarray(c2f.array).reshape(nc, nf)
         f_off, f_cells = np.asarray(f2c.offsets), np.asarray(f2c.array)
         f = c2f_arr.reshape(-1)
         first = f_cells[f_off[f]]

@@ -160,3 +160,24 @@ def test_regular_layout_points_stand_for_equal_volumes(cell, per_cell):
     # and no two particles of a cell coincide
     X = swarm.X[: per_cell]
     assert len(np.unique(np.round(X, 12), axis=0)) == per_cell
+
+
+def test_rank_without_cells():
+    """A mesh with fewer cells than ranks leaves some ranks empty; everything still works."""
+    comm = MPI.COMM_WORLD
+    mesh = dolfinx.mesh.create_rectangle(comm, [[0.0, 0.0], [2.0, 1.0]], [2, 1], dolfinx.mesh.CellType.quadrilateral)
+    swarm = Swarm.gauss(mesh, 1)
+    assert swarm.num_global == 2
+    s2 = Swarm.fill(mesh, 3, seed=0)
+    s2.x[:] = s2.x[::-1] if s2.num_local else s2.x
+    s2.relocate()
+    assert s2.num_global == 6
+    # particle quadrature and evaluation on ranks without cells
+    import ufl
+
+    from mpic_fenicsx import form
+
+    x = swarm.evaluate(ufl.SpatialCoordinate(mesh))
+    assert np.allclose(x, swarm.x)
+    area = comm.allreduce(dolfinx.fem.assemble_scalar(form(dolfinx.fem.Constant(mesh, 1.0) * swarm.dx)))
+    assert np.isclose(area, 2.0)
