@@ -22,9 +22,9 @@ from dolfinx.fem import IntegralType
 from ffcx.naming import compute_signature
 
 from mpic_fenicsx.quadrature.codegen import generate_expression_module
-from mpic_fenicsx.quadrature.forms import _Binding, cell_index_function
+from mpic_fenicsx.quadrature.forms import _Binding, kernel_coefficients
 from mpic_fenicsx.quadrature.jit import compile_module
-from mpic_fenicsx.quadrature.measure import ParticleField, _state, placeholder_rule
+from mpic_fenicsx.quadrature.measure import _state, placeholder_rule
 
 __all__ = ["evaluate"]
 
@@ -66,19 +66,7 @@ def evaluate(swarm, expr, dtype=None) -> np.ndarray:
     key, src, mod = _compile(expr, cellname, dtype)
 
     original = ufl.algorithms.extract_coefficients(expr)
-    coeffs = []
-    field_names = {}
-    for i, p in enumerate(src.original_coefficient_positions):
-        c = original[p]
-        if isinstance(c, ParticleField):
-            if c.mpic_swarm is not swarm:
-                raise ValueError("particle field of another swarm")
-            field_names[i] = c.mpic_name
-            continue
-        if not hasattr(c, "_cpp_object"):
-            raise TypeError(f"coefficient {c} is not a dolfinx.fem.Function")
-        coeffs.append(c._cpp_object)
-    coeffs.append(cell_index_function(mesh)._cpp_object)
+    coeffs, field_names = kernel_coefficients(swarm, original, src.original_coefficient_positions)
 
     cache = _state(swarm).setdefault("eval", {})
     bkey = (key, tuple(sorted(field_names.items())))

@@ -396,6 +396,34 @@ def _entities(mesh, itype: IntegralType, sid: int, data) -> np.ndarray:
     return np.asarray(ents, dtype=np.int32)
 
 
+def kernel_coefficients(swarm, original, positions) -> tuple[list, dict[int, str]]:
+    """The packed coefficients of a compiled swarm kernel, and its particle fields.
+
+    Args:
+        swarm: The swarm the kernel integrates or evaluates over.
+        original: The UFL coefficients in their original order.
+        positions: For each FFCx coefficient number, its original position.
+
+    Returns:
+        The C++ Functions DOLFINx packs (the cell-index Function last) and a map from
+        FFCx coefficient number to particle-field name.
+    """
+    coeffs = []
+    field_names = {}
+    for i, p in enumerate(positions):
+        c = original[p]
+        if isinstance(c, ParticleField):
+            if c.mpic_swarm is not swarm:
+                raise ValueError("particle field of another swarm")
+            field_names[i] = c.mpic_name
+            continue
+        if not hasattr(c, "_cpp_object"):
+            raise TypeError(f"coefficient {c} is not a dolfinx.fem.Function")
+        coeffs.append(c._cpp_object)
+    coeffs.append(cell_index_function(swarm.mesh)._cpp_object)
+    return coeffs, field_names
+
+
 def _swarm_form(a: ufl.Form, dtype, form_compiler_options, jit_options, entity_maps) -> SwarmForm:
     swarm = _swarm_of_form(a)
     (domain,) = a.ufl_domains()
@@ -406,19 +434,7 @@ def _swarm_form(a: ufl.Form, dtype, form_compiler_options, jit_options, entity_m
     src, mod = _compile(a, dtype, form_compiler_options, mesh.comm)
 
     original = a.coefficients()
-    coeffs = []
-    field_names = {}
-    for i, p in enumerate(src.original_coefficient_positions):
-        c = original[p]
-        if isinstance(c, ParticleField):
-            if c.mpic_swarm is not swarm:
-                raise ValueError("particle field of another swarm")
-            field_names[i] = c.mpic_name
-            continue
-        if not hasattr(c, "_cpp_object"):
-            raise TypeError(f"coefficient {c} is not a dolfinx.fem.Function")
-        coeffs.append(c._cpp_object)
-    coeffs.append(cell_index_function(mesh)._cpp_object)
+    coeffs, field_names = kernel_coefficients(swarm, original, src.original_coefficient_positions)
     ncoeffs = len(coeffs)
     binding = _Binding(swarm, src, mod, field_names, dtype)
     constants = [c._cpp_object for c in a.constants()] + [binding.constant._cpp_object]
