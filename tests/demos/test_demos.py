@@ -87,6 +87,17 @@ SHEAR_BANDS_EPS_TINY = (1.00797, 1.04665)
 CHECKS = {"swarm_flow": _swarm_flow, "particle_poisson": _particle_poisson, "shear_bands": _shear_bands}
 
 
+def _check_for(stem: str):
+    """The summary check of a demo: an entry of CHECKS, or ``check(summary)`` from
+    ``tests/demos/check_<stem>.py`` (one file per demo keeps demo checks independent)."""
+    if stem in CHECKS:
+        return CHECKS[stem]
+    path = Path(__file__).with_name(f"check_{stem}.py")
+    if path.exists():
+        return _load(path).check
+    return lambda s: None
+
+
 def _load(path: Path):
     spec = importlib.util.spec_from_file_location(f"demo_{path.stem}", path)
     mod = importlib.util.module_from_spec(spec)
@@ -110,7 +121,7 @@ def test_demo_tiny(path, tmp_path):
             assert math.isfinite(v)
     if comm.rank == 0:
         assert (out / "summary.json").exists()
-    CHECKS.get(path.stem, lambda s: None)(summary)
+    _check_for(path.stem)(summary)
 
 
 def test_demos_found():
