@@ -59,7 +59,7 @@ from dolfinx import fem
 
 from mpic_fenicsx.quadrature.forms import form as pform
 
-__all__ = ["DisplacementBC", "SolidSolver", "Traction", "affine_increment", "newton_rates"]
+__all__ = ["DisplacementBC", "IncrementDiverged", "SolidSolver", "Traction", "affine_increment", "newton_rates"]
 
 
 # ------------------------------------------------------------ loading
@@ -147,8 +147,12 @@ class IncrementRecord:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
 
-class _Diverged(Exception):
-    pass
+class IncrementDiverged(Exception):
+    """Raised inside an increment (by :meth:`SolidSolver.increment` or the material
+    update) to make :meth:`SolidSolver.step` halve the increment and retry."""
+
+
+_Diverged = IncrementDiverged  # former private name
 
 
 class SolidSolver:
@@ -334,6 +338,39 @@ class SolidSolver:
         sw.fields["mpic_ctan"][:] = (res.tangent / J[:, None, None, None, None])[:, :d, :d, :d, :d]
         self._trial = (res, Fn1, sigma)
 
+    # ---------------------------------------------------------- public hooks
+    def update_material(self) -> None:
+        """Material update at the current iterate ``du``: refreshes the particle stress
+        and tangent fields of the forms and the trial state (:attr:`trial_state`).
+
+        Raises:
+            IncrementDiverged: inverted or non-finite particle state (on any rank).
+        """
+        self._update_material()
+
+    def assemble_residual(self) -> tuple[float, float, dict]:
+        """Assemble the residual F_int - F_ext into :attr:`b` (zero on the Dirichlet dofs
+        of ``bcs``); returns (||F_int||, ||F_ext||, reactions by BC name)."""
+        return self._assemble_residual()
+
+    @property
+    def trial_state(self):
+        """(material result, F_{n+1} (n, 3, 3), Cauchy stress (n, 3, 3)) of the last
+        :meth:`update_material`, or None before the first one."""
+        return self._trial
+
+    def increment(self, t0: float, t1: float, rec: IncrementRecord) -> None:
+        """Newton iterations of one (sub-)increment t0 -> t1, filling ``rec``; the override
+        point for solvers with other constraints.  Raise :class:`IncrementDiverged` to make
+        :meth:`step` cut back."""
+        self._increment(t0, t1, rec)
+
+    def commit_increment(self) -> None:
+        """Accept the converged iterate: particle state from :attr:`trial_state`, then move
+        the mesh (``"follow"``) or the particles (``"reset"``); the override point for
+        state that must be committed before particles move."""
+        self._commit()
+
     def _set_loads(self, t: float) -> None:
         for tr, c in self._tractions:
             c.value[:] = tr.at(t)
@@ -478,8 +515,8 @@ class SolidSolver:
             rec = IncrementRecord(index=index, t0=t0, t1=te, converged=False, iterations=0, cutbacks=cuts)
             tic = time.perf_counter()
             try:
-                self._increment(t0, te, rec)
-            except _Diverged as e:
+                self.increment(t0, te, rec)
+            except IncrementDiverged as e:
                 rec.seconds = time.perf_counter() - tic
                 rec.reason = str(e)
                 self.history.append(rec)
@@ -494,7 +531,7 @@ class SolidSolver:
                     ) from None
                 dt *= 0.5
                 continue
-            self._commit()
+            self.commit_increment()
             rec.converged = True
             rec.seconds = time.perf_counter() - tic
             self.history.append(rec)
