@@ -30,7 +30,8 @@ Reuse policies (each switchable; cost counters in :attr:`FE2Material.stats`):
   the RVE has never yielded: :math:`P = P_s + \mathbb A_s:(F-F_s)`, tangent
   :math:`\mathbb A_s`;
 * ``shared_elastic_tangent`` (b) - not-yet-yielded particles solve for the stress only
-  and use one elastic homogenized tangent (computed once at F = I);
+  and use one elastic homogenized tangent (computed once at F = I); a solve that
+  yields computes its own tangent at the converged state (``tangent="if_yielded"``);
 * ``modified_newton`` (c) - the RVE tangent is computed at the first macro iteration
   of a step and reused by the later iterations (stress-only RVE solves).
 """
@@ -88,7 +89,7 @@ class FE2Material:
         self.shared_elastic_tangent = bool(shared_elastic_tangent)
         self.modified_newton = bool(modified_newton)
         self.nsteps = int(nsteps)
-        self.d = d = rve.solver.gdim
+        self.d = d = rve.dim
         rve.reset()
         S = rve.state_size
         virgin = rve.get_state()
@@ -145,18 +146,17 @@ class FE2Material:
                 A[p] = As
                 self.stats["skipped"] += 1
                 continue
-            want_A = True
-            if self.shared_elastic_tangent and not plastic:
+            reuse_A = self.modified_newton and not first and prev is not None
+            if reuse_A:
                 want_A = False
-            if self.modified_newton and not first and prev is not None:
-                want_A = False
+            elif self.shared_elastic_tangent and not plastic:
+                want_A = "if_yielded"  # the tangent only where this solve yields
+            else:
+                want_A = True
             self.rve.set_state(st[p])
             label = f"macro particle id {int(ids[p])}"
             try:
                 res = self.rve.solve(F1[p], nsteps=self.nsteps, tangent=want_A, commit=True, label=label)
-                if not want_A and self.shared_elastic_tangent and res.yielded and not (self.modified_newton and not first):
-                    self.rve.set_state(st[p])
-                    res = self.rve.solve(F1[p], nsteps=self.nsteps, tangent=True, commit=True, label=label)
             except RuntimeError as e:
                 self.last_failure = str(e)
                 raise
@@ -165,7 +165,7 @@ class FE2Material:
             if res.A is not None:
                 self.stats["tangents"] += 1
                 A[p] = res.A
-            elif self.modified_newton and not first and prev is not None:
+            elif reuse_A:
                 A[p] = prev["A"][p]
             else:
                 A[p] = self.A_elastic
@@ -175,7 +175,7 @@ class FE2Material:
             trial_state[p] = self.rve.get_state()
             # the micro increment is the initial guess of the next iteration from the committed state
             if res.increments == 1:
-                g = self.rve.solver.last_du
+                g = self.rve.last_increment
                 st[p][-len(g):] = g
         self.stats["rve_seconds"] += time.perf_counter() - tic
         self.stats["updates"] += 1
@@ -207,6 +207,10 @@ class FE2Material:
         sw.fields["rve_A"][solved] = t["A"][solved]
         sw.fields["rve_plastic"][:] = np.maximum(sw.fields["rve_plastic"], t["yielded"].astype(np.float64))
         sw.fields["rve_eps_p"][:] = t["eps"]
+        self.discard_trial()
+
+    def discard_trial(self) -> None:
+        """Forget the trial RVE states (a failed or restarted macro increment)."""
         self._trial = None
         self._iteration = 0
 
@@ -220,19 +224,19 @@ class FE2Solver(SolidSolver):
             raise TypeError(f"FE2Solver needs an FE2Material, got {type(material).__name__}")
         super().__init__(swarm, material, **kwargs)
 
-    def _commit(self) -> None:
+    def commit_increment(self) -> None:
         self.material.commit()
-        super()._commit()
+        super().commit_increment()
 
     def step(self, t1: float):
         try:
             return super().step(t1)
         except RuntimeError as e:
-            self.material._trial, self.material._iteration = None, 0
+            self.material.discard_trial()
             extra = f"; last RVE failure: {self.material.last_failure}" if self.material.last_failure else ""
             raise RuntimeError(f"{e}{extra}") from None
 
-    def _increment(self, t0, t1, rec):
+    def increment(self, t0, t1, rec):
         # a failed (cut-back) attempt starts the next one from the committed RVE states
-        self.material._trial, self.material._iteration = None, 0
-        return super()._increment(t0, t1, rec)
+        self.material.discard_trial()
+        return super().increment(t0, t1, rec)

@@ -1,0 +1,203 @@
+"""Unit-cell phase layouts for RVEs: simplified DP and TRIP cells, image maps, gmsh cells.
+
+Phases live on the micro particles (int32 field ``"material"``) and are a function of
+the reference particle position only: ``phase(X) -> int32`` with X of shape (n, 3).
+Refining the background mesh therefore leaves the phase layout untouched, and one cell
+may hold several phases (seed text Fig. 7).  The body-fitted FEM variants of the same
+cells (Fig. 9) are meshed by gmsh from the ``.geo`` sources in ``meshes/``
+(:func:`mesh_from_geo`); there the phase is a per-cell tag.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+from mpi4py import MPI
+
+import numpy as np
+
+import dolfinx
+
+__all__ = [
+    "DP_FRACTIONS",
+    "MESHES_DIR",
+    "TRIP_FRACTIONS",
+    "dp_unit_cell",
+    "mesh_from_geo",
+    "phase_fractions",
+    "phase_from_image",
+    "trip_unit_cell",
+]
+
+#: Fig. 8a: ferrite, martensite
+DP_FRACTIONS = (0.7676, 0.2324)
+#: Fig. 8b: ferrite, austenite, martensite
+TRIP_FRACTIONS = (0.7712, 0.1475, 0.0813)
+#: the gmsh sources of the repository (``meshes/``; may be absent in an installed package)
+MESHES_DIR = Path(__file__).resolve().parents[2] / "meshes"
+
+
+def dp_unit_cell(L: float = 1.0) -> Callable[[np.ndarray], np.ndarray]:
+    """Simplified DP unit cell (Fig. 8a).
+
+    A centred square martensite inclusion (phase 1, area fraction 23.24 %) in ferrite
+    (phase 0); in 3D the inclusion is a prism along z.
+
+    Args:
+        L: side of the cell [0, L]^2.
+
+    Returns:
+        ``phase(X) -> int32`` (the inclusion box is in ``phase.boxes``).
+    """
+    a = np.sqrt(DP_FRACTIONS[1]) * L
+    lo, hi = 0.5 * (L - a), 0.5 * (L + a)
+
+    def phase(X):
+        X = np.asarray(X)
+        inside = (X[:, 0] >= lo) & (X[:, 0] < hi) & (X[:, 1] >= lo) & (X[:, 1] < hi)
+        return inside.astype(np.int32)
+
+    phase.boxes = [(1, lo, lo, hi, hi)]
+    return phase
+
+
+def trip_unit_cell(L: float = 1.0) -> Callable[[np.ndarray], np.ndarray]:
+    """Simplified TRIP unit cell (Fig. 8b).
+
+    Ferrite matrix (0), a square austenite inclusion (1, 14.75 %) centred at
+    (0.3, 0.3) L and a square martensite inclusion (2, 8.13 %) centred at (0.7, 0.7) L.
+
+    Args:
+        L: side of the cell [0, L]^2.
+
+    Returns:
+        ``phase(X) -> int32`` (inclusion boxes in ``phase.boxes``).
+    """
+    boxes = []
+    for ph, frac, c in ((1, TRIP_FRACTIONS[1], 0.3), (2, TRIP_FRACTIONS[2], 0.7)):
+        a = np.sqrt(frac) * L
+        boxes.append((ph, c * L - a / 2, c * L - a / 2, c * L + a / 2, c * L + a / 2))
+
+    def phase(X):
+        X = np.asarray(X)
+        out = np.zeros(len(X), dtype=np.int32)
+        for ph, x0, y0, x1, y1 in boxes:
+            m = (X[:, 0] >= x0) & (X[:, 0] < x1) & (X[:, 1] >= y0) & (X[:, 1] < y1)
+            out[m] = ph
+        return out
+
+    phase.boxes = boxes
+    return phase
+
+
+def phase_from_image(image: np.ndarray, L: float = 1.0) -> Callable[[np.ndarray], np.ndarray]:
+    """Phase map from an integer image (e.g. a segmented micrograph).
+
+    Args:
+        image: 2D integer array of phase indices; rows from the top (y = L) to the
+            bottom (y = 0), covering [0, L]^2.
+        L: side of the cell.
+
+    Returns:
+        ``phase(X) -> int32``, nearest-pixel lookup at the particle positions.
+
+    Raises:
+        ValueError: not a non-empty 2D integer array, or a negative phase index.
+    """
+    img = np.asarray(image)
+    if img.ndim != 2 or img.size == 0 or not np.issubdtype(img.dtype, np.integer):
+        raise ValueError(f"image must be a non-empty 2D integer array, got shape {img.shape}, dtype {img.dtype}")
+    if img.min() < 0:
+        raise ValueError(f"image holds a negative phase index {int(img.min())}")
+    ny, nx = img.shape
+
+    def phase(X):
+        X = np.asarray(X)
+        col = np.clip(np.floor(X[:, 0] / L * nx).astype(np.int64), 0, nx - 1)
+        row = np.clip(np.floor((1.0 - X[:, 1] / L) * ny).astype(np.int64), 0, ny - 1)
+        return img[row, col].astype(np.int32)
+
+    return phase
+
+
+def phase_fractions(swarm, nphases: int) -> np.ndarray:
+    """Weighted (volume) fractions of the phases of a swarm's particles (all ranks).
+
+    Args:
+        swarm: a :class:`~mpic_fenicsx.swarm.Swarm` with an int field ``"material"``.
+        nphases: number of phases.
+
+    Returns:
+        (nphases,) fractions summing to 1.
+    """
+    w = swarm.weights
+    ph = swarm.fields["material"]
+    loc = np.array([w[ph == k].sum() for k in range(nphases)])
+    tot = swarm.comm.allreduce(loc)
+    return tot / tot.sum()
+
+
+def mesh_from_geo(
+    geo: str | Path,
+    h: float = 0.1,
+    quad: bool = False,
+    comm: MPI.Comm = MPI.COMM_SELF,
+    **numbers: float,
+) -> tuple[dolfinx.mesh.Mesh, np.ndarray]:
+    """Mesh a body-fitted unit cell with gmsh and return it with its per-cell phases.
+
+    The ``.geo`` file defines physical surfaces 1, 2, ... (phase index + 1) and its
+    parameters with ``DefineConstant`` (``h``, ``quad``, ``L``, ...; see ``meshes/``).
+
+    Args:
+        geo: path of the ``.geo`` file, or a bare name looked up in :data:`MESHES_DIR`
+            (``"dp_unit_cell"``, ``"trip_unit_cell"``).
+        h: target element size.
+        quad: recombine into quadrilaterals.
+        comm: communicator of the mesh (RVEs use ``MPI.COMM_SELF``).
+        **numbers: further ``DefineConstant`` values (e.g. ``L=2.0``).
+
+    Returns:
+        (mesh, cell_phase): ``cell_phase[c]`` is the phase of local cell c (int32).
+
+    Raises:
+        ValueError: unknown file, non-positive ``h``, or cells without a physical surface.
+        ImportError: the ``gmsh`` module is missing (``pip install gmsh``, extra ``demos``).
+    """
+    import gmsh
+
+    from dolfinx.io import gmsh as dgmsh
+
+    path = Path(geo)
+    if not path.suffix:
+        path = MESHES_DIR / f"{path.name}.geo"
+    if not path.is_file():
+        raise ValueError(f"no gmsh source at geo={str(path)!r}")
+    if not h > 0:
+        raise ValueError(f"element size h must be positive, got h={h}")
+    owner = gmsh.isInitialized()
+    if not owner:
+        gmsh.initialize(["-noenv"], readConfigFiles=False)
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.clear()
+        gmsh.parser.setNumber("h", [float(h)])
+        gmsh.parser.setNumber("quad", [1.0 if quad else 0.0])
+        for k, v in numbers.items():
+            gmsh.parser.setNumber(k, [float(v)])
+        gmsh.merge(str(path))  # (open would reset the parser numbers)
+        gmsh.model.mesh.generate(2)
+        data = dgmsh.model_to_mesh(gmsh.model, comm, 0, gdim=2)
+    finally:
+        gmsh.parser.clear()
+        gmsh.clear()
+        if not owner:
+            gmsh.finalize()
+    msh, tags = data.mesh, data.cell_tags
+    ncell = msh.topology.index_map(2).size_local + msh.topology.index_map(2).num_ghosts
+    phase = np.full(ncell, -1, dtype=np.int32)
+    phase[tags.indices] = tags.values - 1
+    if np.any(phase < 0):
+        raise ValueError(f"{path.name}: {int(np.sum(phase < 0))} cells lie in no physical surface")
+    return msh, phase

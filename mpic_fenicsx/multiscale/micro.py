@@ -1,0 +1,229 @@
+r"""The micro (RVE) solver: :class:`~mpic_fenicsx.solvers.solid.SolidSolver` with
+``u = P u_r`` constraints, prescribed reduced dofs and homogenization (eqs. 30-46).
+
+Used by :class:`mpic_fenicsx.multiscale.rve.RVE`, which builds the constraint and sets
+``F_of``, ``V0`` and ``force_floor``.  The increment (:meth:`MicroSolver.increment`)
+replaces SolidSolver's Dirichlet-BC Newton loop by one on the free reduced dofs *d*:
+:math:`K_{r,dd}\,\delta u_d = -f_{r,d}`, the prescribed dofs *b* carrying
+:math:`(F_M - I)X_b` exactly.  At convergence it stores the homogenized stress and, on
+request, the Schur-complement tangent in :attr:`MicroSolver.homog`.
+"""
+
+from __future__ import annotations
+
+import time
+
+from mpi4py import MPI
+from petsc4py import PETSc
+
+import numpy as np
+
+import dolfinx
+import dolfinx.fem.petsc
+
+from mpic_fenicsx.solvers.constraints import LinearConstraint
+from mpic_fenicsx.solvers.solid import IncrementDiverged, IncrementRecord, SolidSolver
+
+__all__ = ["MicroSolver"]
+
+
+class MicroSolver(SolidSolver):
+    """SolidSolver whose increment imposes u = P u_r with prescribed reduced dofs b.
+
+    Attributes set by the owner (:class:`~mpic_fenicsx.multiscale.rve.RVE`):
+        F_of: ``F_of(t) -> (3, 3)`` macroscopic deformation gradient at load time t.
+        V0: reference volume of the cell.
+        force_floor: absolute residual floor (round-off of the nodal forces).
+        guess: full-dof initial guess of a one-increment solve, or None.
+        want_tangent: True, False or ``"if_yielded"``.
+    """
+
+    def setup_constraints(self, constraint: LinearConstraint, b_full: np.ndarray, Xb: np.ndarray, cb: np.ndarray):
+        """Reduced dofs of ``constraint``; b_full (full indices), their reference
+        positions Xb and components cb are the prescribed set *b*."""
+        self.constraint = C = constraint
+        C.finalize()
+        self.P = C.P
+        lay = C.layout
+        idx = lay.create_vector()
+        idx.array[:] = np.arange(lay.n_owned, dtype=np.float64)
+        self.red_full = np.rint(C.restrict(idx).array).astype(np.int64)  # full index of reduced dofs
+        pos = {int(j): k for k, j in enumerate(self.red_full)}
+        missing = [int(j) for j in b_full if int(j) not in pos]
+        if missing:  # pragma: no cover - construction guarantees it
+            raise RuntimeError(f"prescribed dofs {missing[:5]} are constrained")
+        self.rb = np.array([pos[int(j)] for j in b_full], dtype=np.int32)
+        nr = len(self.red_full)
+        mask = np.ones(nr, dtype=bool)
+        mask[self.rb] = False
+        self.rd = np.flatnonzero(mask).astype(np.int32)
+        self.is_b = PETSc.IS().createGeneral(self.rb, comm=MPI.COMM_SELF)
+        self.is_d = PETSc.IS().createGeneral(self.rd, comm=MPI.COMM_SELF)
+        self.Xb, self.cb = Xb, cb
+        self.ur = C.create_reduced_vector()
+        self.fr = C.create_reduced_vector()
+        self.full = lay.create_vector()
+        self.Kdd = None
+        self.kspd = PETSc.KSP().create(MPI.COMM_SELF)
+        self.kspd.setType("preonly")
+        pc = self.kspd.getPC()
+        pc.setType("lu")
+        pc.setFactorSolverType("mumps")
+        self.guess = None
+        self.F_of = None
+        self.x_dofs = None  # current dof coordinates (n_nodes, d), refreshed by the RVE
+        self.want_tangent: bool | str = True  # or "if_yielded"
+        self.homog = None
+        self.timing = {"assemble": 0.0, "factor_solve": 0.0, "material": 0.0, "iterations": 0}
+
+    # helpers ---------------------------------------------------------------
+    def _set_du_from_reduced(self):
+        self.P.mult(self.ur, self.full)
+        n = len(self.full.array)
+        self.du.x.array[:n] = self.full.array
+        self.du.x.scatter_forward()
+
+    def _reduced_forces(self):
+        self.full.array[:] = self.b.array_r[: len(self.full.array)]
+        self.P.multTranspose(self.full, self.fr)
+        return self.fr.array
+
+    def _assemble_K(self):
+        A = self.A
+        A.zeroEntries()
+        dolfinx.fem.petsc.assemble_matrix(A, self.a, bcs=[])
+        A.assemble()
+        return self.constraint.reduce_matrix(A)
+
+    def _factor(self, Kr):
+        if self.Kdd is None:
+            self.Kdd = Kr.createSubMatrix(self.is_d, self.is_d)
+        else:
+            Kr.createSubMatrix(self.is_d, self.is_d, submat=self.Kdd)
+        self.kspd.setOperators(self.Kdd)
+        self.kspd.setUp()
+
+    def increment(self, t0: float, t1: float, rec: IncrementRecord) -> None:
+
+
+        F0, F1 = self.F_of(t0), self.F_of(t1)
+        d = self.gdim
+        self.x_dofs = self.V.tabulate_dof_coordinates()[:, :d]
+        dF = (F1 - F0)[:d, :d]
+        target = np.einsum("nL,nL->n", dF[self.cb], self.Xb)  # (dF X_b)_{c_b}
+        if self.guess is not None and t0 == 0.0 and t1 == 1.0:
+            self.full.array[:] = self.guess
+            self.constraint.restrict(self.full, self.ur)
+        else:
+            # affine (Taylor) predictor on the configuration at t_n: du = (F1 F0^-1 - I) x_n
+            G = (F1 @ np.linalg.inv(F0) - np.eye(3))[:d, :d]
+            self.full.array[:] = (self.x_dofs @ G.T).reshape(-1)
+            self.constraint.restrict(self.full, self.ur)
+        ura = self.ur.array
+        ura[self.rb] = target
+        self._set_du_from_reduced()
+        r0 = None
+        for it in range(self.max_iterations + 1):
+            tic = time.perf_counter()
+            self.update_material()
+            self.assemble_residual()
+            fr = self._reduced_forces()
+            self.timing["material"] += time.perf_counter() - tic
+            rdn = float(np.linalg.norm(fr[self.rd]))
+            rec.residuals.append(rdn)
+            rec.iterations = it
+            if not np.isfinite(rdn):
+                raise IncrementDiverged("non-finite residual")
+            ref = max(r0 if r0 is not None else rdn, float(np.linalg.norm(fr[self.rb])))
+            if r0 is None:
+                r0 = rdn
+            small = rdn <= self.rtol * ref + self.atol + self.force_floor or rdn == 0.0
+            if it >= 2 and rdn > 0.5 * rec.residuals[-2] and rdn <= 1e-8 * ref:
+                small = True
+            if small:
+                self._homogenize(fr, t1)
+                return
+            if it == self.max_iterations:
+                raise IncrementDiverged(f"no convergence in {self.max_iterations} iterations")
+            tic = time.perf_counter()
+            Kr = self._assemble_K()
+            self.timing["assemble"] += time.perf_counter() - tic
+            tic = time.perf_counter()
+            self._factor(Kr)
+            rhs = PETSc.Vec().createWithArray(-fr[self.rd].copy(), comm=MPI.COMM_SELF)
+            sol = rhs.duplicate()
+            self.kspd.solve(rhs, sol)
+            if self.kspd.getConvergedReason() < 0:
+                raise IncrementDiverged(f"linear solver failed (reason {self.kspd.getConvergedReason()})")
+            self.timing["factor_solve"] += time.perf_counter() - tic
+            self.timing["iterations"] += 1
+            ura = self.ur.array
+            ura[self.rd] += sol.array
+            self._set_du_from_reduced()
+
+    def _homogenize(self, fr, t1):
+
+
+        d = self.gdim
+        V0 = self.V0
+        F = self.F_of(t1)
+        P = np.zeros((3, 3))
+        fb = fr[self.rb]
+        for k in range(d):
+            m = self.cb == k
+            P[k, :d] = fb[m] @ self.Xb[m] / V0
+        # particle volume average (reference volume dV0 = w_n / J_n)
+        res, Fn1, sigma = self.trial_state
+        sw = self.swarm
+        w0 = sw.weights / np.linalg.det(sw.fields["F"])
+        Pp = np.einsum("pij,pkj->pik", res.tau, np.linalg.inv(Fn1))
+        Pv = np.einsum("p,pij->ij", w0, Pp) / V0
+        if d == 2:
+            P[2, 2] = Pv[2, 2]
+        A = None
+        tt = 0.0
+        yielded = bool(np.any(res.yielded))
+        if self.want_tangent is True or (self.want_tangent == "if_yielded" and yielded):
+            tic = time.perf_counter()
+            A = self._tangent()
+            tt = time.perf_counter() - tic
+        self.homog = dict(
+            F=F, P=P, P_volume=Pv, A=A, tangent_seconds=tt,
+            yielded=yielded, eps_p_max=float(res.eps_p.max()) if len(res.eps_p) else 0.0,
+        )
+        self.last_du = self.du.x.array[: len(self.full.array)].copy()
+
+    def _tangent(self) -> np.ndarray:
+        d = self.gdim
+        Kr = self._assemble_K()
+        self._factor(Kr)
+        Kbb = Kr.createSubMatrix(self.is_b, self.is_b)
+        Kbd = Kr.createSubMatrix(self.is_b, self.is_d)
+        Kdb = Kr.createSubMatrix(self.is_d, self.is_b)
+        nb, nd = len(self.rb), len(self.rd)
+        U = np.zeros((nb, d * d))
+        for k in range(d):
+            for L in range(d):
+                m = self.cb == k
+                U[m, k * d + L] = self.Xb[m, L]
+        Um = PETSc.Mat().createDense((nb, d * d), array=U.copy(), comm=MPI.COMM_SELF)
+        Um.assemble()
+        Bd = Kdb.matMult(Um)  # dense (nd, d*d)
+        Bd.convert(PETSc.Mat.Type.SEQDENSE)
+        X = PETSc.Mat().createDense((nd, d * d), comm=MPI.COMM_SELF)
+        X.setUp()
+        X.assemble()
+        self.kspd.matSolve(Bd, X)
+        Z = Kbb.matMult(Um)
+        Z.convert(PETSc.Mat.Type.SEQDENSE)
+        Y = Kbd.matMult(X)
+        Y.convert(PETSc.Mat.Type.SEQDENSE)
+        Zt = Z.getDenseArray().copy() - Y.getDenseArray()
+        for M in (Kbb, Kbd, Kdb, Um, Bd, X, Z, Y):
+            M.destroy()
+        A = np.zeros((d, d, d, d))
+        for i in range(d):
+            m = self.cb == i
+            # A_iJkL = 1/V0 sum_a X_aJ Zt_a,(kL)
+            A[i] = np.einsum("aJ,akl->Jkl", self.Xb[m], Zt[m].reshape(-1, d, d)) / self.V0
+        return A
