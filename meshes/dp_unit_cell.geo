@@ -4,7 +4,7 @@
 // edge copies the left one and the top edge the bottom one, so periodic RVE boundary
 // conditions find matching node pairs.  Parameters (gmsh -setnumber NAME VALUE, or
 // gmsh.parser.setNumber before gmsh.open):
-//   L  side of the cell, h  target element size, quad  1 = recombine into quadrilaterals.
+//   L  side of the cell, h  target element size, quad  1 = quadrilaterals only.
 DefineConstant[ L = 1.0, h = 0.1, quad = 0 ];
 
 f = 0.2324;            // martensite area fraction
@@ -43,6 +43,10 @@ Physical Surface("ferrite", 1) = {1};
 Physical Surface("martensite", 2) = {2};
 
 If (quad)
-  Mesh.Algorithm = 8;  // frontal-Delaunay for quadrilaterals
+  // all quadrilaterals: recombine, then split every element (quads into 4, leftover
+  // triangles into 3); the doubled size factor keeps the final size near h
+  Mesh.Algorithm = 8;
+  Mesh.MeshSizeFactor = 2;
   Recombine Surface {1, 2};
+  Mesh.SubdivisionAlgorithm = 1;
 EndIf

@@ -4,7 +4,7 @@
 // inclusion (physical surface 3, 8.13 %) centred at (0.7, 0.7) L.  Periodic mesh (right
 // edge = left edge, top = bottom).  Parameters (gmsh -setnumber NAME VALUE, or
 // gmsh.parser.setNumber before gmsh.open):
-//   L  side of the cell, h  target element size, quad  1 = recombine into quadrilaterals.
+//   L  side of the cell, h  target element size, quad  1 = quadrilaterals only.
 DefineConstant[ L = 1.0, h = 0.1, quad = 0 ];
 
 fa = 0.1475;   // austenite area fraction
@@ -56,6 +56,10 @@ Physical Surface("austenite", 2) = {2};
 Physical Surface("martensite", 3) = {3};
 
 If (quad)
-  Mesh.Algorithm = 8;  // frontal-Delaunay for quadrilaterals
+  // all quadrilaterals: recombine, then split every element (quads into 4, leftover
+  // triangles into 3); the doubled size factor keeps the final size near h
+  Mesh.Algorithm = 8;
+  Mesh.MeshSizeFactor = 2;
   Recombine Surface {1, 2, 3};
+  Mesh.SubdivisionAlgorithm = 1;
 EndIf

@@ -154,7 +154,7 @@ def mesh_from_geo(
         geo: path of the ``.geo`` file, or a bare name looked up in :data:`MESHES_DIR`
             (``"dp_unit_cell"``, ``"trip_unit_cell"``).
         h: target element size.
-        quad: recombine into quadrilaterals.
+        quad: quadrilaterals only (the sources recombine and then split every element).
         comm: communicator of the mesh (RVEs use ``MPI.COMM_SELF``).
         **numbers: further ``DefineConstant`` values (e.g. ``L=2.0``).
 
@@ -162,7 +162,8 @@ def mesh_from_geo(
         (mesh, cell_phase): ``cell_phase[c]`` is the phase of local cell c (int32).
 
     Raises:
-        ValueError: unknown file, non-positive ``h``, or cells without a physical surface.
+        ValueError: unknown file, non-positive ``h``, surfaces without a physical
+            surface, or mixed cell types.
         ImportError: the ``gmsh`` module is missing (``pip install gmsh``, extra ``demos``).
     """
     import gmsh
@@ -188,6 +189,13 @@ def mesh_from_geo(
             gmsh.parser.setNumber(k, [float(v)])
         gmsh.merge(str(path))  # (open would reset the parser numbers)
         gmsh.model.mesh.generate(2)
+        untagged = [t for _, t in gmsh.model.getEntities(2) if len(gmsh.model.getPhysicalGroupsForEntity(2, t)) == 0]
+        if untagged:
+            raise ValueError(f"{path.name}: surfaces {untagged} lie in no physical surface (phase)")
+        types = gmsh.model.mesh.getElementTypes(2)
+        if len(types) != 1:
+            names = [gmsh.model.mesh.getElementProperties(t)[0] for t in types]
+            raise ValueError(f"{path.name}: mixed cell types {names} (quad={quad}, h={h})")
         data = dgmsh.model_to_mesh(gmsh.model, comm, 0, gdim=2)
     finally:
         gmsh.parser.clear()
@@ -198,6 +206,4 @@ def mesh_from_geo(
     ncell = msh.topology.index_map(2).size_local + msh.topology.index_map(2).num_ghosts
     phase = np.full(ncell, -1, dtype=np.int32)
     phase[tags.indices] = tags.values - 1
-    if np.any(phase < 0):
-        raise ValueError(f"{path.name}: {int(np.sum(phase < 0))} cells lie in no physical surface")
     return msh, phase
