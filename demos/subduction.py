@@ -1,0 +1,664 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: py:percent
+# ---
+
+# %% [markdown]
+# # Viscoelastic free subduction (paper §5.2, Figs. 5-6)
+#
+# An isolated oceanic plate founders into the upper mantle (the free-slab set-up of
+# OzBench et al. 2008). The plate has a Maxwell **viscoelastic core** (viscosity contrast
+# Δη = 2 × 10⁴ to the mantle) between two **viscoplastic outer layers** that yield (von
+# Mises); the mantle is viscous; all walls are free slip; buoyancy comes from the particle
+# density; the plate's leading end is bent into the mantle so that it sinks on its own.
+# The stress history travels with the particles through the hinge, which is where the
+# Lagrangian integration points earn their keep.
+#
+# ## Scaling
+#
+# Lengths in units of the depth of the box ``L0 = 670 km`` (box 6 × 1), stresses in units
+# of the reference stress ``sigma0 = 48 MPa`` (Fig. 6), viscosities in units of the mantle
+# viscosity ``eta0``, times in ``t0 = eta0 / sigma0``, velocities in ``L0 / t0``. The core
+# viscosity follows from the caption's relaxation times, ``eta_core = mu alpha =
+# 8.64e15 Pa yr`` (cases c, e, f; see *Parameter consistency*), so ``eta0 = eta_core /
+# 2e4 = 1.36e19 Pa s`` and ``t0 = 9.0 kyr``; the observation time ``dt_e = 2e4 yr`` is
+# ``2.22 t0``; the shear moduli become ``mu / sigma0``; the plate's density excess
+# ``80 kg/m^3`` gives the buoyancy ``drho g L0 / sigma0 = 10.95`` (gravity ``(0, -1)``).
+#
+# ## Parameter consistency
+#
+# The caption of Fig. 5 lists relaxation times alpha = 21, 108, 194, 1080, 2160 (the
+# units are kyr: Fig. 6 and the text say 21 kyr, 2160 kyr and "20,000 years through to 2
+# million years"; the "Myr" of the Fig. 5 caption is a unit typo). With one core viscosity,
+# ``mu alpha`` must be the same in every case: c (8e10 Pa × 108 kyr), e (8e9 × 1080) and f
+# (4e9 × 2160) all give 8.64e15 Pa yr, while b (2e11 × 21 = 4.2e15) and d (4e10 × 194 =
+# 7.8e15) do not. We keep the viscosity contrast and the moduli and treat **b's 21 kyr and
+# d's 194 kyr as typos**: the consistent relaxation times are 43.2, 108, 216, 1080 and 2160
+# kyr.
+#
+# ## Geometry and materials (nondimensional)
+#
+# Plate of thickness ``H = 0.15`` (100 km) from ``x = 1`` to the trench at ``x = 4``; its
+# leading end is bent down along a circle of radius ``R = 0.4`` through 55°, so the tip
+# starts at a depth of 0.26 (172 km). Layers: upper and lower quarters of the plate
+# viscoplastic (``eta = 2e3``, von Mises yield stress 1, i.e. 48 MPa, viscosity floor 1),
+# the middle half the core (``eta = 2e4``, shear modulus ``mu / sigma0`` or viscous in
+# case a). Mantle ``eta = 1``. The whole plate is 80 kg/m³ denser than the mantle.
+#
+# Run with ``mpiexec -n 2 python demos/subduction.py [--size tiny|small|paper]
+# [--case a..f | --sweep]``; output in ``output/subduction/<case>/``.
+
+# %%
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+import warnings
+from pathlib import Path
+
+from mpi4py import MPI
+
+import dolfinx
+import numpy as np
+
+import mpic_fenicsx
+from mpic_fenicsx import PopulationControl, Swarm
+from mpic_fenicsx.compat import versions
+from mpic_fenicsx.materials.composite import Material, Rheology
+from mpic_fenicsx.materials.tensors import invariant_II
+from mpic_fenicsx.solvers.bcs import free_slip
+from mpic_fenicsx.solvers.stokes import StokesSolver
+from mpic_fenicsx.solvers.timestepping import TimeLoop, restart_swarm
+
+# ------------------------------------------------------------------ scaling
+KM0 = 670.0  #: length unit [km]
+SIGMA0 = 48e6  #: stress unit [Pa]
+YEAR = 365.25 * 24 * 3600.0  #: [s]
+DELTA_ETA = 2e4  #: core / mantle viscosity contrast
+ETA_CORE_PA_YR = 8.64e15  #: mu alpha of cases c, e, f [Pa yr]
+ETA0 = ETA_CORE_PA_YR * YEAR / DELTA_ETA  #: mantle viscosity [Pa s]
+T0_YR = ETA0 / SIGMA0 / YEAR  #: time unit [yr] (9000)
+DT_E_YR = 2e4  #: observation time [yr]
+DRHO, G = 80.0, 9.81  #: plate density excess [kg/m^3], gravity [m/s^2]
+BUOYANCY = DRHO * G * KM0 * 1e3 / SIGMA0  #: nondimensional plate density (10.95)
+CM_PER_YR = KM0 * 1e5 / T0_YR  #: velocity unit [cm/yr]
+
+#: Fig. 5 panels: shear modulus of the core [Pa] (None: viscous core) and the caption's
+#: relaxation time [kyr]; b and d differ from mu alpha = 8.64e15 Pa yr (typos).
+CASES = {
+    "a": {"mu_pa": None, "caption_alpha_kyr": None},
+    "b": {"mu_pa": 2e11, "caption_alpha_kyr": 21.0},
+    "c": {"mu_pa": 8e10, "caption_alpha_kyr": 108.0},
+    "d": {"mu_pa": 4e10, "caption_alpha_kyr": 194.0},
+    "e": {"mu_pa": 8e9, "caption_alpha_kyr": 1080.0},
+    "f": {"mu_pa": 4e9, "caption_alpha_kyr": 2160.0},
+}
+
+# ----------------------------------------------------------------- geometry
+LX, LY = 6.0, 1.0
+H_PLATE, X_LEFT, X_TRENCH, R_BEND, BEND_DEG = 0.15, 1.0, 4.0, 0.4, 55.0
+MANTLE, OUTER, CORE = 0, 1, 2
+
+SIZES = {
+    # squares in x and y (each cut into 4 triangles), particles per triangle, step cap, time cap
+    "tiny": {"nx": 36, "ny": 6, "per_cell": 8, "max_steps": 4, "t_end": 1e9, "solver": "direct"},
+    "small": {"nx": 72, "ny": 12, "per_cell": 8, "max_steps": 1500, "t_end": 2000.0, "solver": "direct"},
+    "paper": {"nx": 288, "ny": 48, "per_cell": 16, "max_steps": 20000, "t_end": 4000.0, "solver": "direct"},
+}
+
+
+def parse(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description="Viscoelastic free subduction (paper §5.2)")
+    p.add_argument("--size", choices=sorted(SIZES), default="small")
+    p.add_argument("--case", choices=sorted(CASES), default="f")
+    p.add_argument("--sweep", action="store_true", help="run the six cases and assemble panel figures")
+    p.add_argument("--mu", type=float, default=None, help="override the core shear modulus [Pa]")
+    p.add_argument("--nx", type=int, default=None)
+    p.add_argument("--ny", type=int, default=None)
+    p.add_argument("--per-cell", type=int, default=None)
+    p.add_argument("--max-steps", type=int, default=None)
+    p.add_argument("--t-end", type=float, default=None, help="time cap [t0]")
+    p.add_argument("--solver", choices=["direct", "fieldsplit"], default=None)
+    p.add_argument("--courant", type=float, default=0.25)
+    p.add_argument("--picard-rtol", type=float, default=1e-2)
+    p.add_argument("--picard-max-it", type=int, default=8)
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--output-every", type=int, default=0, help="ParaView output cadence in steps (0: auto)")
+    p.add_argument("--rate-tol", type=float, default=0.05, help="steady state: relative rate change over the window")
+    p.add_argument("--window", type=float, default=None, help="steady-state window [t0] (default 25 dt_e)")
+    p.add_argument("--checkpoint-at", type=int, default=None, help="write a checkpoint after this step")
+    p.add_argument("--restart", default=None, help="continue from a checkpoint directory")
+    p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--output", default="output/subduction")
+    p.add_argument("--no-progress", action="store_true")
+    return p.parse_args(argv)
+
+
+# %% [markdown]
+# ## The scene
+#
+# Each particle's material comes from its position: the flat plate is the strip
+# ``1 - H < y < 1`` for ``X_LEFT < x < X_TRENCH``; the bent part is the ring sector of
+# outer radius ``R`` about ``(X_TRENCH, 1 - R)`` between the vertical and 55°. The depth
+# below the plate's top surface ``d`` (``1 - y`` in the strip, ``R - r`` in the ring) picks
+# the layer: outer for ``d < H/4`` or ``d > 3H/4``, core in between.
+
+
+# %%
+def plate_layers(x: np.ndarray) -> np.ndarray:
+    """Material index (MANTLE, OUTER, CORE) of points ``x`` (n, >=2) in the initial scene."""
+    X, Y = x[:, 0], x[:, 1]
+    d = np.full(len(X), np.inf)
+    flat = (X >= X_LEFT) & (X <= X_TRENCH)
+    d[flat] = 1.0 - Y[flat]
+    cx, cy = X_TRENCH, 1.0 - R_BEND
+    r = np.hypot(X - cx, Y - cy)
+    ang = np.degrees(np.arctan2(X - cx, Y - cy))  # 0 at the top, positive towards +x
+    ring = (X > X_TRENCH) & (ang >= 0.0) & (ang <= BEND_DEG)
+    d[ring] = R_BEND - r[ring]
+    mat = np.full(len(X), MANTLE, np.int32)
+    inside = (d >= 0.0) & (d <= H_PLATE)
+    mat[inside] = OUTER
+    mat[inside & (d > 0.25 * H_PLATE) & (d < 0.75 * H_PLATE)] = CORE
+    return mat
+
+
+def materials(mu_nd: float | None) -> list[Material]:
+    """Mantle, viscoplastic outer layers, (visco)elastic core (nondimensional)."""
+    return [
+        Material("mantle", eta=1.0, rho=0.0),
+        Material("outer", eta=0.1 * DELTA_ETA, rho=BUOYANCY, cohesion=1.0, friction=0.0, eta_min=1.0),
+        Material("core", eta=DELTA_ETA, rho=BUOYANCY, mu=mu_nd),
+    ]
+
+
+def case_parameters(case: str, mu_pa: float | None = None) -> dict:
+    """Nondimensional and physical parameters of a Fig. 5 case (``mu_pa`` overrides mu)."""
+    mu = CASES[case]["mu_pa"] if mu_pa is None else float(mu_pa)
+    out = {"case": case, "mu_pa": mu, "caption_alpha_kyr": CASES[case]["caption_alpha_kyr"],
+           "dt_e_yr": DT_E_YR, "dt_e": DT_E_YR / T0_YR, "eta_core_pa_s": ETA_CORE_PA_YR * YEAR,
+           "eta_mantle_pa_s": ETA0, "t0_yr": T0_YR, "velocity_unit_cm_per_yr": CM_PER_YR,
+           "buoyancy": BUOYANCY, "sigma0_pa": SIGMA0, "length_unit_km": KM0}
+    if mu is None:
+        out.update(mu_nd=None, alpha_kyr=None, alpha=None, eta_eff_core=DELTA_ETA)
+    else:
+        mu_nd = mu / SIGMA0
+        alpha = DELTA_ETA / mu_nd
+        out.update(mu_nd=mu_nd, alpha=alpha, alpha_kyr=alpha * T0_YR / 1e3,
+                   eta_eff_core=DELTA_ETA / (1.0 + alpha / out["dt_e"]))
+    return out
+
+
+def make_mesh(comm, cfg):
+    """P2-P1 triangles, four per square (no preferred diagonal)."""
+    return dolfinx.mesh.create_rectangle(comm, [[0.0, 0.0], [LX, LY]], [cfg["nx"], cfg["ny"]],
+                                         dolfinx.mesh.CellType.triangle, diagonal=dolfinx.mesh.DiagonalType.crossed)
+
+
+class Scene:
+    """Mesh, swarm, rheology, Stokes solver and time loop of one case.
+
+    Args:
+        comm: Communicator.
+        cfg: Size configuration (``nx, ny, per_cell, solver``).
+        par: :func:`case_parameters`.
+        args: Parsed options (Courant number, Picard tolerance, seed).
+        out: Output directory of the case (or None).
+        restart: Checkpoint directory to continue from (or None).
+    """
+
+    def __init__(self, comm, cfg: dict, par: dict, args, out: Path | None, restart: str | None = None):
+        self.cfg, self.par = cfg, par
+        self.mesh = make_mesh(comm, cfg)
+        self.rheology = Rheology(materials(par["mu_nd"]))
+        if restart is None:
+            sw = Swarm.fill(self.mesh, cfg["per_cell"], layout="random", seed=args.seed)
+            sw.add_field("material", dtype=np.int32)
+            sw.fields["material"][:] = plate_layers(sw.x)
+            self.rheology.allocate(sw)
+        else:
+            sw = restart_swarm(restart, self.mesh)
+        sw.set_weights("moment:1")
+        self.swarm = sw
+        self.solver = StokesSolver(sw, [free_slip("all")], elements="P2-P1", solver=cfg["solver"])
+        self.pc = PopulationControl(max(2, cfg["per_cell"] // 2), 2 * cfg["per_cell"], seed=args.seed)
+        elastic = par["mu_nd"] is not None
+        self.loop = TimeLoop(
+            self.solver, self.rheology, courant=args.courant,
+            dt_e=par["dt_e"] if elastic else None, dt_max=par["dt_e"],
+            order=2, population=self.pc, picard_rtol=args.picard_rtol, picard_max_it=args.picard_max_it,
+            output=out, output_every=0, relocate_policy="clamp", progress=False,
+        )
+        if restart is not None:
+            self.loop.restore(restart)
+
+
+# %% [markdown]
+# ## Diagnostics and steady state
+#
+# After every step (collective): the **tip depth** (deepest plate particle), the
+# **trench** position ``x_T`` (largest x of plate particles within ``H/10`` of the
+# surface, i.e. where the plate's top leaves the surface), the **plate velocity** ``v_P``
+# (mean ``u_x`` of the plate particles more than 0.5 behind the trench) and the largest
+# Weissenberg number in the core. Rates are least-squares slopes over a sliding window
+# ``W`` (default 25 dt_e): trench retreat ``v_T = dx_T/dt`` (positive away from the plate),
+# tip sinking ``v_tip``, and the subduction rate ``v_S = v_P + v_T`` (plate consumed per
+# unit time, in the trench frame).
+#
+# **Steady state**: the tip lies within ``H/2`` of the bottom (the slab is supported) and
+# the subduction rate, averaged over the last window, differs from the average over the
+# window before by less than ``rate_tol`` (5 %) of its value. The run stops there (or at
+# the step / time cap, reported as not steady).
+
+
+# %%
+def particle_velocity(loop) -> np.ndarray:
+    return loop.swarm.evaluate(loop.solver.u).reshape(loop.swarm.num_local, -1)
+
+
+def weissenberg(sw, D: np.ndarray, rheology: Rheology, mu_nd: float | None) -> np.ndarray:
+    """``Wi = (eta / mu) edot_II`` per particle with the material viscosity ``eta``
+    (the Maxwell time of the core for its particles; the same modulus is used for every
+    material, so outside the core Wi shows how far from elastic it is)."""
+    eta = np.array([m.eta for m in rheology.materials])[sw.fields["material"]]
+    e = invariant_II(D) if len(D) else np.zeros(0)
+    mu = mu_nd if mu_nd is not None else CASES["b"]["mu_pa"] / SIGMA0
+    return eta / mu * e
+
+
+def diagnostics(scene: Scene) -> dict:
+    """Tip depth, trench position, plate velocity, max Wi in the core (collective)."""
+    loop, sw = scene.loop, scene.swarm
+    comm = sw.comm
+    x, mat = sw.x, sw.fields["material"]
+    plate = mat != MANTLE
+    tip = comm.allreduce(float((1.0 - x[plate, 1]).max()) if plate.any() else -np.inf, op=MPI.MAX)
+    surf = plate & (x[:, 1] > 1.0 - 0.1 * H_PLATE)
+    xt = comm.allreduce(float(x[surf, 0].max()) if surf.any() else -np.inf, op=MPI.MAX)
+    u = particle_velocity(loop)
+    behind = plate & (x[:, 0] < xt - 0.5) & (x[:, 1] > 1.0 - H_PLATE)
+    s = comm.allreduce(np.array([float(u[behind, 0].sum()) if behind.any() else 0.0, float(behind.sum())]), op=MPI.SUM)
+    vp = s[0] / s[1] if s[1] > 0 else 0.0
+    D, _, _ = loop.particle_state()
+    wi = weissenberg(sw, D, scene.rheology, scene.par["mu_nd"])
+    core = mat == CORE
+    wmax = comm.allreduce(float(wi[core].max()) if core.any() else 0.0, op=MPI.MAX)
+    return {"t": loop.t, "step": loop.step_count, "tip_depth": tip, "trench_x": xt, "v_plate": vp, "wi_core_max": wmax}
+
+
+def _slope(t: np.ndarray, y: np.ndarray) -> float:
+    if len(t) < 2 or np.ptp(t) <= 0:
+        return 0.0
+    return float(np.polyfit(t - t.mean(), y, 1)[0])
+
+
+def rates(history: list[dict], window: float) -> list[dict]:
+    """Windowed rates at every record: ``v_T``, ``v_tip``, ``v_S = v_P + v_T``."""
+    t = np.array([h["t"] for h in history])
+    xt = np.array([h["trench_x"] for h in history])
+    tip = np.array([h["tip_depth"] for h in history])
+    out = []
+    for i, h in enumerate(history):
+        sel = (t >= t[i] - window - 1e-12) & (t <= t[i])
+        vt, vtip = _slope(t[sel], xt[sel]), _slope(t[sel], tip[sel])
+        vp = float(np.mean([history[j]["v_plate"] for j in np.flatnonzero(sel)]))
+        out.append({"t": h["t"], "v_trench": vt, "v_tip": vtip, "v_plate": vp, "v_subduction": vp + vt})
+    return out
+
+
+def steady_state(history: list[dict], window: float, rate_tol: float) -> dict | None:
+    """The first record at which the slab is supported and v_S is steady, or None."""
+    if not history:
+        return None
+    R = rates(history, window)
+    t = np.array([h["t"] for h in history])
+    for i, h in enumerate(history):
+        if h["tip_depth"] < 1.0 - 0.5 * H_PLATE or t[i] - t[0] < 2 * window:
+            continue
+        last = (t > t[i] - window) & (t <= t[i])
+        prev = (t > t[i] - 2 * window) & (t <= t[i] - window)
+        if last.sum() < 3 or prev.sum() < 3:
+            continue
+        a = np.mean([R[j]["v_subduction"] for j in np.flatnonzero(last)])
+        b = np.mean([R[j]["v_subduction"] for j in np.flatnonzero(prev)])
+        if a > 0 and abs(a - b) <= rate_tol * abs(a):
+            return {"step": h["step"], "t": h["t"], "v_subduction": float(a), "v_plate": R[i]["v_plate"],
+                    "v_trench": R[i]["v_trench"], "index": i}
+    return None
+
+
+# %% [markdown]
+# ## Pictures
+#
+# Rank 0 bins the particle values onto pixels of half a square. **Fig. 5**: log10 Wi with
+# contours of the viscoplastic viscosity (the material viscosity capped by yielding,
+# without the elastic reduction) at 10 (mantle | lithosphere) and 6.3e3 (plastic layers |
+# core). **Fig. 6**: the deviatoric stress invariant ``tau_II / sigma0`` with the principal
+# axes of the core stress (cell averages), extension red, compression blue, one scale for
+# all cases.
+
+
+# %%
+def gather_particles(scene: Scene) -> dict | None:
+    """Positions and plotting fields of all particles on rank 0 (collective)."""
+    loop, sw = scene.loop, scene.swarm
+    D, W, p = loop.particle_state()
+    ev = scene.rheology.evaluate(sw.fields, D, p, scene.loop.dt_e, W, scene.loop.records[-1]["dt"] if loop.records else None)
+    tau = ev["tau"]
+    eta_vp = np.minimum(np.array([m.eta for m in scene.rheology.materials])[sw.fields["material"]],
+                        np.where(np.isfinite(ev["tau_y"]), ev["tau_y"] / (2 * np.maximum(invariant_II(D), 1e-300)), np.inf))
+    eta_vp = np.where(ev["yielding"], ev["eta_eff"], eta_vp)
+    wi = weissenberg(sw, D, scene.rheology, scene.par["mu_nd"])
+    parts = sw.comm.gather((sw.x, sw.fields["material"], wi, tau, eta_vp, ev["eta_eff"]), root=0)
+    if sw.comm.rank != 0:
+        return None
+    cat = lambda k: np.concatenate([q[k] for q in parts])  # noqa: E731
+    return {"x": cat(0), "material": cat(1), "wi": cat(2), "tau": cat(3), "eta_vp": cat(4), "eta_eff": cat(5)}
+
+
+def bin_image(x, v, nx, ny, reduce="mean"):
+    ix = np.clip((x[:, 0] / LX * nx).astype(int), 0, nx - 1)
+    iy = np.clip((x[:, 1] / LY * ny).astype(int), 0, ny - 1)
+    flat = iy * nx + ix
+    cnt = np.bincount(flat, minlength=nx * ny)
+    v = np.asarray(v, dtype=float)
+    if v.ndim == 1:
+        s = np.bincount(flat, weights=v, minlength=nx * ny)
+        img = np.where(cnt > 0, s / np.maximum(cnt, 1), np.nan).reshape(ny, nx)
+    else:
+        cols = [np.bincount(flat, weights=v[:, k], minlength=nx * ny) for k in range(v.shape[1])]
+        img = np.stack([np.where(cnt > 0, c / np.maximum(cnt, 1), np.nan) for c in cols], -1).reshape(ny, nx, -1)
+    return img, cnt.reshape(ny, nx)
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def field_figures(data: dict, cfg: dict, par: dict, out: Path, xt: float, tag: str = "") -> dict:
+    """Weissenberg map and stress map of one case (rank 0); returns the panel images."""
+    plt = _plt()
+    nx, ny = 2 * cfg["nx"], 2 * cfg["ny"]
+    x = data["x"]
+    wi, _ = bin_image(x, np.log10(np.maximum(data["wi"], 1e-6)), nx, ny)
+    eta, _ = bin_image(x, np.log10(data["eta_vp"]), nx, ny)
+    tII, _ = bin_image(x, invariant_II(data["tau"]), nx, ny)
+    ext = (0, LX, 0, LY)
+    name = "viscous core" if par["mu_pa"] is None else f"mu = {par['mu_pa']:.2g} Pa, alpha = {par['alpha_kyr']:.4g} kyr"
+    fig, ax = plt.subplots(figsize=(11, 2.6), dpi=110)
+    im = ax.imshow(np.clip(wi, -3, 1), origin="lower", extent=ext, cmap="viridis", vmin=-3, vmax=1, interpolation="nearest")
+    xc = (np.arange(nx) + 0.5) * LX / nx
+    yc = (np.arange(ny) + 0.5) * LY / ny
+    ax.contour(xc, yc, np.nan_to_num(eta, nan=0.0), levels=[1.0, math.log10(6.3e3)], colors=["w", "k"], linewidths=0.8)
+    fig.colorbar(im, ax=ax, label="log10 Wi", fraction=0.02)
+    ax.set_title(f"case {par['case']} ({name}): Weissenberg number, t = {data['t']:.4g} t0{tag}")
+    ax.set_aspect("equal")
+    fig.tight_layout()
+    fig.savefig(out / "weissenberg.png")
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(11, 2.6), dpi=110)
+    im = ax.imshow(tII, origin="lower", extent=ext, cmap="magma", vmin=0, interpolation="nearest")
+    fig.colorbar(im, ax=ax, label=r"$\tau_{II}/\sigma_0$ ($\sigma_0$ = 48 MPa)", fraction=0.02)
+    core = data["material"] == CORE
+    gx, gy = cfg["nx"], cfg["ny"]
+    T, cnt = bin_image(x[core], data["tau"][core].reshape(-1, 4), gx, gy)
+    ok = cnt >= 2
+    px, py = np.meshgrid((np.arange(gx) + 0.5) * LX / gx, (np.arange(gy) + 0.5) * LY / gy)
+    if ok.any():
+        Tm = T[ok].reshape(-1, 2, 2)
+        Tm = 0.5 * (Tm + Tm.transpose(0, 2, 1))
+        lam, vec = np.linalg.eigh(Tm)
+        scale = 0.35 * LX / gx  # one scale (per unit stress) for every case
+        for k, col in ((1, "r"), (0, "b")):  # largest eigenvalue: extension; smallest: compression
+            a = np.abs(lam[:, k]) * scale
+            for s in (1, -1):
+                ax.quiver(px[ok], py[ok], s * vec[:, 0, k] * a, s * vec[:, 1, k] * a, color=col, angles="xy",
+                          scale_units="xy", scale=1, headwidth=0, headlength=0, headaxislength=0, width=0.0015, pivot="tail")
+    ax.set_title(f"case {par['case']}: deviatoric stress invariant, core principal axes (red extension, blue compression)")
+    ax.set_aspect("equal")
+    ax.set_xlim(0, LX)
+    ax.set_ylim(0, LY)
+    fig.tight_layout()
+    fig.savefig(out / "stress.png")
+    plt.close(fig)
+    return {"wi": wi, "eta": eta, "tII": tII, "xt": xt, "par": par, "t": data["t"]}
+
+
+def history_figures(history: list[dict], R: list[dict], ss: dict | None, out: Path, par: dict) -> None:
+    plt = _plt()
+    t = np.array([h["t"] for h in history]) * T0_YR / 1e6
+    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=110)
+    ax.plot(t, [h["tip_depth"] * KM0 for h in history], "k-")
+    ax.axhline((1 - 0.5 * H_PLATE) * KM0, color="0.6", ls=":", lw=0.8)
+    if ss:
+        ax.axvline(ss["t"] * T0_YR / 1e6, color="r", ls="--", lw=0.8, label="steady state")
+        ax.legend(fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlabel("time [Myr]")
+    ax.set_ylabel("slab tip depth [km]")
+    ax.set_title(f"case {par['case']}")
+    fig.tight_layout()
+    fig.savefig(out / "tip_depth.png")
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=110)
+    for k, lab in (("v_subduction", "subduction $v_S$"), ("v_plate", "plate $v_P$"), ("v_trench", "trench retreat $v_T$")):
+        ax.plot(t, [r[k] * CM_PER_YR for r in R], label=lab)
+    if ss:
+        ax.axvline(ss["t"] * T0_YR / 1e6, color="r", ls="--", lw=0.8)
+    ax.set_xlabel("time [Myr]")
+    ax.set_ylabel("rate [cm/yr]")
+    ax.legend(fontsize=8)
+    ax.set_title(f"case {par['case']}")
+    fig.tight_layout()
+    fig.savefig(out / "rates.png")
+    plt.close(fig)
+
+
+def sweep_figure(panels: list[dict], out: Path) -> None:
+    """The six Weissenberg and stress panels stacked, shifted so the trenches align."""
+    plt = _plt()
+    for key, cmap, lab, fn in (("wi", "viridis", "log10 Wi", "sweep_weissenberg.png"),
+                               ("tII", "magma", "tau_II / sigma0", "sweep_stress.png")):
+        fig, axs = plt.subplots(len(panels), 1, figsize=(9, 1.7 * len(panels)), dpi=110, squeeze=False)
+        ref = np.mean([p["xt"] for p in panels])
+        for a, p in zip(axs[:, 0], panels):
+            sh = ref - p["xt"]
+            img = np.clip(p[key], -3, 1) if key == "wi" else p[key]
+            im = a.imshow(img, origin="lower", extent=(sh, LX + sh, 0, LY), cmap=cmap, interpolation="nearest",
+                          vmin=-3 if key == "wi" else 0, vmax=1 if key == "wi" else None)
+            ny, nx = p["eta"].shape
+            a.contour((np.arange(nx) + 0.5) * LX / nx + sh, (np.arange(ny) + 0.5) * LY / ny, np.nan_to_num(p["eta"]),
+                      levels=[1.0, math.log10(6.3e3)], colors=["w", "k"], linewidths=0.6)
+            par = p["par"]
+            a.set_title(f"({par['case']}) " + ("viscous core" if par["mu_pa"] is None else
+                        f"mu = {par['mu_pa']:.2g} Pa, alpha = {par['alpha_kyr']:.4g} kyr") + f", t = {p['t'] * T0_YR / 1e6:.3g} Myr",
+                        fontsize=8)
+            a.set_xlim(ref - 2.5, ref + 1.8)
+            a.set_ylim(0, LY)
+            a.set_aspect("equal")
+            fig.colorbar(im, ax=a, label=lab, fraction=0.02)
+        fig.tight_layout()
+        fig.savefig(out / fn)
+        plt.close(fig)
+
+
+# %% [markdown]
+# ## One case
+#
+# The time step is the Courant step (number 0.25) capped by ``dt_e``; the moving-window
+# history (``tau_hat`` relaxed towards the current stress with weight ``dt/dt_e``) keeps
+# one tensor per particle. Particles that an advection step would carry through a wall
+# are clamped onto it (none is removed), and population control keeps ``n/2..2n`` per
+# cell.
+
+
+# %%
+def run_case(case: str, cfg: dict, args, out: Path, comm=MPI.COMM_WORLD) -> dict:
+    """Run one case to steady state (or the caps); write figures and summary.json."""
+    par = case_parameters(case, args.mu)
+    if comm.rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+    comm.barrier()
+    t0 = time.perf_counter()
+    scene = Scene(comm, cfg, par, args, out, restart=args.restart)
+    loop, sw = scene.loop, scene.swarm
+    history: list[dict] = []
+    if args.restart:
+        history = json.loads((Path(args.restart) / "diagnostics.json").read_text()) if comm.rank == 0 else None
+        history = comm.bcast(history, root=0)
+    n0 = sw.num_global if not args.restart else history[0]["num_particles"]
+    window = args.window if args.window is not None else 25 * par["dt_e"]
+    if not history:
+        d0 = diagnostics(scene)
+        d0["num_particles"] = n0
+        history.append(d0)
+    every = args.output_every or max(1, cfg["max_steps"] // 10)
+    ss = None
+    bar = None
+    if not args.no_progress and comm.rank == 0 and cfg["max_steps"] > 20:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg["max_steps"], initial=loop.step_count, desc=f"subduction {case}", unit="step", leave=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # unconverged Picard steps are counted
+        while loop.step_count < cfg["max_steps"] and loop.t < cfg["t_end"] * (1 - 1e-12):
+            rec = loop.step()
+            d = diagnostics(scene)
+            d["num_particles"] = rec["num_particles"]
+            history.append(d)
+            if loop.step_count % every == 0:
+                loop.write()
+            if bar is not None:
+                bar.update()
+                bar.set_postfix(t=f"{loop.t:.4g}", tip=f"{d['tip_depth']:.3f}", picard=rec["picard_iterations"])
+            if args.checkpoint_at is not None and loop.step_count == args.checkpoint_at:
+                ck = out / "checkpoint"
+                loop.checkpoint(ck)
+                if comm.rank == 0:
+                    (ck / "diagnostics.json").write_text(json.dumps(history))
+                comm.barrier()
+            ss = steady_state(history, window, args.rate_tol)
+            if ss is not None:
+                break
+    if bar is not None:
+        bar.close()
+    if not loop.outputs or loop.outputs[-1]["step"] != loop.step_count:
+        loop.write()
+    loop.close()
+    runtime = time.perf_counter() - t0
+    R = rates(history, window)
+    data = gather_particles(scene)
+    panel = None
+    if comm.rank == 0 and not args.no_figures:
+        data["t"] = loop.t
+        panel = field_figures(data, cfg, par, out, history[-1]["trench_x"])
+        history_figures(history, R, ss, out, par)
+    recs = loop.records
+    relo = {k: int(sum(r["relocation"][k] for r in recs)) for k in ("moved", "migrated", "removed", "clamped")}
+    timing = {k: float(sum(r[k] for r in recs)) for k in ("time_solve", "time_advance", "time_advect", "time_population",
+                                                          "time_output", "wall_time")}
+    last = R[-1]
+    summary = {
+        "demo": "subduction",
+        "case": case,
+        "steps": loop.step_count,
+        "t_end": loop.t,
+        "t_end_myr": loop.t * T0_YR / 1e6,
+        "steady_state": None if ss is None else {**{k: v for k, v in ss.items() if k != "index"},
+                                                 "t_myr": ss["t"] * T0_YR / 1e6,
+                                                 "v_subduction_cm_yr": ss["v_subduction"] * CM_PER_YR,
+                                                 "v_plate_cm_yr": ss["v_plate"] * CM_PER_YR,
+                                                 "v_trench_cm_yr": ss["v_trench"] * CM_PER_YR},
+        "reached_steady_state": ss is not None,
+        "tip_depth_initial": history[0]["tip_depth"],
+        "tip_depth_final": history[-1]["tip_depth"],
+        "trench_x_initial": history[0]["trench_x"],
+        "trench_x_final": history[-1]["trench_x"],
+        "rates_final": last,
+        "rates_final_cm_yr": {k: v * CM_PER_YR for k, v in last.items() if k != "t"},
+        "wi_core_max": float(max(h["wi_core_max"] for h in history)),
+        "wi_core_max_final": history[-1]["wi_core_max"],
+        "tip_depth_curve": [[h["t"], h["tip_depth"]] for h in history],
+        "history": history,
+        "rates": R,
+        "particles_initial": int(n0),
+        "particles_final": int(sw.num_global),
+        "population": dict(scene.pc.totals),
+        "relocation": relo,
+        "removed": int(relo["removed"]),
+        "timing_s": timing,
+        "loop": loop.summary(),
+        "picard_iterations_per_step": float(np.mean([r["picard_iterations"] for r in recs])) if recs else 0.0,
+        "picard_unconverged_steps": int(sum(not r["picard_converged"] for r in recs)),
+        "runtime_s": runtime,
+        "ranks": comm.size,
+        "cells": int(scene.mesh.topology.index_map(2).size_global),
+        "case_parameters": par,
+        "parameters": {**{k: v for k, v in vars(args).items()}, **cfg, "window": window,
+                       "materials": [m.__dict__ for m in scene.rheology.materials],
+                       "geometry": {"H": H_PLATE, "x_left": X_LEFT, "x_trench": X_TRENCH, "R": R_BEND,
+                                    "bend_deg": BEND_DEG, "box": [LX, LY]}},
+        "versions": versions(),
+        "mpic_fenicsx": mpic_fenicsx.__version__,
+    }
+    if comm.rank == 0:
+        (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    summary["_panel"] = panel
+    return summary
+
+
+# %% [markdown]
+# ## The run
+
+
+# %%
+def main(argv=None) -> dict:
+    args = parse(argv)
+    comm = MPI.COMM_WORLD
+    cfg = dict(SIZES[args.size])
+    for k in ("nx", "ny", "max_steps", "t_end", "solver"):
+        v = getattr(args, k)
+        if v is not None:
+            cfg[k] = v
+    if args.per_cell is not None:
+        cfg["per_cell"] = args.per_cell
+    base = Path(args.output)
+    cases = sorted(CASES) if args.sweep else [args.case]
+    results = {}
+    for c in cases:
+        results[c] = run_case(c, cfg, args, base / c if (args.sweep or True) else base, comm)
+    panels = [results[c].pop("_panel") for c in cases]
+    if args.sweep and comm.rank == 0 and not args.no_figures:
+        sweep_figure(panels, base)
+    if len(cases) == 1:
+        summary = results[cases[0]]
+    else:
+        summary = {"demo": "subduction", "sweep": {c: {k: results[c][k] for k in (
+            "steps", "t_end", "reached_steady_state", "steady_state", "tip_depth_final", "rates_final_cm_yr",
+            "wi_core_max", "runtime_s")} for c in cases},
+            "parameters": results[cases[0]]["parameters"], "ranks": comm.size, "versions": versions()}
+        if comm.rank == 0:
+            (base / "summary.json").write_text(json.dumps(summary, indent=1))
+    if comm.rank == 0:
+        s = summary
+        brief = {c: {k: results[c][k] for k in ("steps", "t_end", "reached_steady_state", "tip_depth_final",
+                                                 "wi_core_max", "runtime_s")} | {"rates_cm_yr": results[c]["rates_final_cm_yr"]}
+                 for c in cases}
+        print(json.dumps(brief))
+        del s
+    return summary
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    main()
