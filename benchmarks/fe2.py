@@ -6,10 +6,14 @@
 * ``tangent_fd_rel_err``: tangent vs central differences of P_macro(F_macro);
 * FE² macro step time vs number of macro particles (strip in tension);
 * reuse policies (a) skip-elastic, (b) shared elastic tangent, (c) modified Newton:
-  speed-up and reaction error vs the full FE² run;
-* RVE resolution table (cells per side -> P11, time);
-* parallel efficiency of the RVE stage (the same RVE solves spread over 1 and 2 ranks,
-  measured in subprocesses under mpiexec): T1 / (2 T2).
+  speed-up (CPU time, best of 2) and reaction error vs the full FE² run, with the counts
+  that explain it (RVE solves, tangents, micro and macro Newton iterations), on a plastic
+  and an elastic-dominated strip;
+* RVE resolution table (cells per side, particles per cell -> P11, its error against a
+  fine body-fitted Gauss FEM RVE from ``meshes/dp_unit_cell.geo``, time);
+* parallel efficiency of the RVE stage (``FE2Material.update`` on a macro strip whose
+  particles are spread over 1 and 2 ranks, in subprocesses under mpiexec with one BLAS
+  thread per rank, timed between barriers, best of several runs): T1 / (2 T2).
 
 Usage: ``python benchmarks/fe2.py [--quick]``.  Last stdout line: one JSON object.
 """
@@ -17,7 +21,9 @@ Usage: ``python benchmarks/fe2.py [--quick]``.  Last stdout line: one JSON objec
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
+import os
 import subprocess
 import sys
 import time
@@ -31,7 +37,7 @@ from dolfinx import mesh
 
 from mpic_fenicsx import Swarm
 from mpic_fenicsx.materials.j2 import J2Material, J2Phase, SwiftHardening
-from mpic_fenicsx.multiscale import RVE, dp_unit_cell
+from mpic_fenicsx.multiscale import DP_FRACTIONS, RVE, dp_unit_cell
 from mpic_fenicsx.multiscale.fe2 import FE2Material, FE2Solver
 from mpic_fenicsx.solvers.solid import DisplacementBC
 
@@ -91,47 +97,108 @@ def strip(nx, n_rve=4, strains=(0.001, 0.004), **policy):
     ]
     s = FE2Solver(sw, mat, degree=1, mode="follow", bcs=bcs, rtol=1e-9)
     times, R = [], []
+    c0 = time.process_time()
     for e in strains:
         tic = time.perf_counter()
         s.step(e)
         times.append(time.perf_counter() - tic)
         R.append(s.history[-1].reactions["right"][0])
+    cpu = time.process_time() - c0
+    macro_its = sum(r.iterations for r in s.history if r.converged)
     return {"particles": sw.num_global, "step_s": float(np.mean(times)), "total_s": float(sum(times)),
-            "reaction": R, "stats": mat.stats}
+            "cpu_s": cpu, "reaction": R, "stats": dict(mat.stats), "macro_iterations": macro_its}
 
 
-def rve_stage(nsolves):
-    """The RVE stage alone: nsolves RVE solves split over the ranks; prints max time."""
+def resolution_table(quick):
+    """MPIC RVE (random or regular particles, moment:2 weights, phases per particle) on
+    n x n grids with k particles per cell vs a fine body-fitted Gauss FEM RVE (gmsh, meshes/):
+    relative error of P11 at F_PL (periodic BCs) and the solve time (best of 2)."""
+    from mpic_fenicsx.multiscale import mesh_from_geo
+
+    mat = J2Material(PHASES)
+    h_ref = 0.04 if quick else 0.025
+    msh, ph = mesh_from_geo("dp_unit_cell", h=h_ref)
+    P_ref = RVE(mat, mesh=msh, cell_phase=ph, bc="periodic", particles="gauss", per_cell=2).solve(
+        F_PL, tangent=False).P[0, 0]
+    ref = {"h": h_ref, "cells": msh.topology.index_map(2).size_local, "P11": float(P_ref)}
+    rows = []
+    for layout, n, k in itertools.product(("random", "regular"), (4, 8, 12) if quick else (4, 8, 12, 16, 24), (4, 9)):
+        rve = RVE(mat, phase=dp_unit_cell(), n=n, bc="periodic", particles=layout, per_cell=k, seed=1)
+        ts = []
+        for _ in range(2):
+            tic = time.perf_counter()
+            P = rve.solve(F_PL, tangent=False, commit=False).P
+            ts.append(time.perf_counter() - tic)
+        rows.append({"layout": layout, "cells_per_side": n, "per_cell": k, "particles": rve.swarm.num_local,
+                     "martensite_fraction_err": float(rve.fractions[1] - DP_FRACTIONS[1]), "P11": float(P[0, 0]),
+                     "rel_err": float(abs(P[0, 0] / P_ref - 1)), "seconds": min(ts)})
+    return ref, rows
+
+
+def rve_stage(nmacro, reps):
+    """The RVE stage of FE² alone: ``FE2Material.update`` on a macro strip of ``nmacro``
+    particles distributed over the ranks (each rank solves its own particles' RVEs).
+    Timed between barriers, best of ``reps``; prints one JSON line (rank 0)."""
     comm = MPI.COMM_WORLD
-    rve = dp_rve(4)
-    rve.solve(np.eye(2), tangent=False)
-    mine = range(comm.rank, nsolves, comm.size)
-    comm.Barrier()
-    tic = time.perf_counter()
-    for k in mine:
-        rve.solve(np.array([[1.0 + 0.002 * (1 + k % 5), 0.0], [0.0, 0.995]]), commit=False)
-    t = comm.allreduce(time.perf_counter() - tic, op=MPI.MAX)
+    msh = mesh.create_rectangle(comm, [[0, 0], [nmacro // 2, 1]], [nmacro // 2, 1], mesh.CellType.triangle)
+    sw = Swarm.gauss(msh, 1)
+    sw.add_field("F", shape=(3, 3))  # committed macro F (SolidSolver creates it otherwise)
+    sw.fields["F"][:] = np.eye(3)
+    mat = FE2Material(dp_rve(4), sw)
+    n = sw.num_local
+    f = np.tile(np.eye(3), (n, 1, 1))
+    f[:, 0, 0] += 0.003 + 0.0005 * (sw.ids % 4)  # plastic for all, a few micro iterations each
+    f[:, 1, 1] -= 0.003
+    st = mat.initial_state(n)
+    mat.update(f, st["be"], st["eps_p"])  # warm-up (first factorizations, caches)
+    best, cpu = np.inf, np.inf
+    for _ in range(reps):
+        mat.discard_trial()
+        comm.Barrier()
+        tic, c0 = time.perf_counter(), time.process_time()
+        mat.update(f, st["be"], st["eps_p"])
+        c = time.process_time() - c0
+        comm.Barrier()
+        best, cpu = min(best, time.perf_counter() - tic), min(cpu, c)
+    counts = comm.gather(n, root=0)
+    cpu = comm.allreduce(cpu, op=MPI.MAX)
     if comm.rank == 0:
-        print(json.dumps({"seconds": t}))
+        print(json.dumps({"seconds": best, "cpu_seconds": cpu, "particles_per_rank": counts}))
 
 
-def parallel_efficiency(nsolves):
+#: one BLAS/OpenMP thread per rank: threaded BLAS in 2 processes on 2 cores
+#: oversubscribes them (measured: efficiency 0.73 with default threads)
+SINGLE_THREAD = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def parallel_efficiency(nmacro, reps=5, rounds=3):
+    """T1 / (2 T2) of :func:`rve_stage` in subprocesses under mpiexec -n 1 and -n 2,
+    alternated ``rounds`` times, best time of each."""
     mpiexec = str(Path(sys.executable).with_name("mpiexec"))
-    out = {}
-    for n in (1, 2):
-        r = subprocess.run([mpiexec, "-n", str(n), sys.executable, __file__, "--rve-stage", str(nsolves)],
-                           capture_output=True, text=True, check=True)
-        out[n] = json.loads(r.stdout.strip().splitlines()[-1])["seconds"]
-    return out[1] / (2 * out[2]), out
+    env = {**os.environ, **SINGLE_THREAD}
+    runs = {1: [], 2: []}
+    for _ in range(rounds):
+        for n in (1, 2):
+            r = subprocess.run([mpiexec, "-n", str(n), sys.executable, __file__, "--rve-stage", str(nmacro),
+                                "--reps", str(reps)], capture_output=True, text=True, check=True, env=env)
+            runs[n].append(json.loads(r.stdout.strip().splitlines()[-1]))
+    best = {n: min(runs[n], key=lambda x: x["seconds"]) for n in runs}
+    eff = best[1]["seconds"] / (2 * best[2]["seconds"])
+    cpu_eff = best[1]["cpu_seconds"] / (2 * min(x["cpu_seconds"] for x in runs[2]))
+    counts = best[2]["particles_per_rank"]
+    return {"efficiency": eff, "cpu_efficiency": cpu_eff, "t1_s": best[1]["seconds"], "t2_s": best[2]["seconds"],
+            "all_t1_s": [x["seconds"] for x in runs[1]], "all_t2_s": [x["seconds"] for x in runs[2]],
+            "particles_per_rank_2": counts, "balance_bound": float(np.mean(counts) / max(counts))}
 
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--rve-stage", type=int, default=0, help=argparse.SUPPRESS)
+    ap.add_argument("--reps", type=int, default=5, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.rve_stage:
-        rve_stage(args.rve_stage)
+        rve_stage(args.rve_stage, args.reps)
         return {}
     rank0 = MPI.COMM_WORLD.rank == 0
     say = print if rank0 else (lambda *a, **k: None)
@@ -145,28 +212,44 @@ def main(argv=None) -> dict:
         r = strip(nx, strains=(0.001, 0.004))
         scaling.append({"macro_particles": r["particles"], "step_s": r["step_s"]})
         say(f"FE2 strip {nx}x1 ({r['particles']} macro particles): {r['step_s']:.3f} s per macro step")
-    full = strip(2)
     reuse = {}
-    for key, pol in (("a_skip_elastic", dict(skip_tol=2e-3)), ("b_shared_elastic_tangent", dict(shared_elastic_tangent=True)),
-                     ("c_modified_newton", dict(modified_newton=True))):
-        r = strip(2, **pol)
-        err = float(np.abs(np.array(r["reaction"]) - full["reaction"]).max() / np.abs(full["reaction"]).max())
-        reuse[key] = {"speedup": full["total_s"] / r["total_s"], "reaction_rel_err": err,
-                      "rve_solves": r["stats"]["solves"], "tangents": r["stats"]["tangents"], "skipped": r["stats"]["skipped"]}
-        say(f"reuse {key}: speed-up {reuse[key]['speedup']:.2f}, reaction error {err:.2e}, "
-            f"solves {r['stats']['solves']} (full {full['stats']['solves']}), tangents {r['stats']['tangents']} "
-            f"(full {full['stats']['tangents']})")
-    table = []
-    for n in ((4, 6) if args.quick else (4, 6, 8, 12)):
-        rve = dp_rve(n)
-        tic = time.perf_counter()
-        P = rve.solve(F_PL, tangent=False, commit=False).P
-        table.append({"cells_per_side": n, "P11": float(P[0, 0]), "seconds": time.perf_counter() - tic})
-        say(f"RVE {n}x{n}: P11 = {P[0, 0]:.6f} GPa, {table[-1]['seconds']:.3f} s")
-    eff, raw = (float("nan"), {})
+    # two scenes: the plastic tension of the tests (elastic step, then yield), and an
+    # elastic-dominated one (4 steps below yield: where (b) and (c) save the most)
+    cases = {"plastic": (0.001, 0.004), "elastic": (0.0004, 0.0008, 0.0012, 0.0016)}
+    policies = (("a_skip_elastic", dict(skip_tol=2e-3)), ("b_shared_elastic_tangent", dict(shared_elastic_tangent=True)),
+                ("c_modified_newton", dict(modified_newton=True)))
+    for case, strains in cases.items():
+        # best of two runs (CPU time of this process: the shared machine's load inflates wall time)
+        full = min((strip(2, strains=strains) for _ in range(2)), key=lambda r: r["cpu_s"])
+        for key, pol in policies:
+            r = min((strip(2, strains=strains, **pol) for _ in range(2)), key=lambda r: r["cpu_s"])
+            err = float(np.abs(np.array(r["reaction"]) - full["reaction"]).max() / np.abs(full["reaction"]).max())
+            st, fs = r["stats"], full["stats"]
+            entry = {"speedup": full["cpu_s"] / r["cpu_s"], "wall_speedup": full["total_s"] / r["total_s"],
+                     "reaction_rel_err": err, "rve_solves": st["solves"], "tangents": st["tangents"],
+                     "skipped": st["skipped"], "micro_iterations": st["micro_iterations"],
+                     "macro_iterations": r["macro_iterations"], "full_rve_solves": fs["solves"],
+                     "full_tangents": fs["tangents"], "full_micro_iterations": fs["micro_iterations"],
+                     "full_macro_iterations": full["macro_iterations"]}
+            reuse[key if case == "plastic" else f"{key}_elastic"] = entry
+            say(f"reuse {key} ({case}): speed-up {entry['speedup']:.2f} (CPU; wall {entry['wall_speedup']:.2f}), "
+                f"reaction error {err:.2e}, solves {st['solves']}/{fs['solves']}, tangents {st['tangents']}/"
+                f"{fs['tangents']}, micro its {st['micro_iterations']}/{fs['micro_iterations']}, macro its "
+                f"{r['macro_iterations']}/{full['macro_iterations']}")
+    ref, table = resolution_table(args.quick)
+    say(f"reference: body-fitted Gauss FEM (gmsh h = {ref['h']}, {ref['cells']} cells), P11 = {ref['P11']:.6f} GPa")
+    for row in table:
+        say(f"RVE {row['layout']:7s} {row['cells_per_side']:2d}x{row['cells_per_side']:<2d} {row['per_cell']} particles/cell: "
+            f"martensite fraction error {row['martensite_fraction_err']:+.4f}, P11 = {row['P11']:.6f} GPa, "
+            f"error {row['rel_err']:.2e}, {row['seconds']:.3f} s")
+    eff, par = float("nan"), {}
     if MPI.COMM_WORLD.size == 1:
-        eff, raw = parallel_efficiency(8 if args.quick else 16)
-        say(f"RVE stage: 1 rank {raw[1]:.3f} s, 2 ranks {raw[2]:.3f} s -> efficiency {eff:.2f}")
+        par = parallel_efficiency(16 if args.quick else 32, reps=5, rounds=3 if args.quick else 5)
+        eff = par["efficiency"]
+        say(f"RVE stage ({16 if args.quick else 32} macro particles, one thread per rank, best of "
+            f"{len(par['all_t1_s'])} runs x 5): 1 rank {par['t1_s']:.3f} s, 2 ranks {par['t2_s']:.3f} s "
+            f"(particles per rank {par['particles_per_rank_2']}) -> efficiency {eff:.2f} "
+            f"(CPU-time efficiency {par['cpu_efficiency']:.2f})")
     summary = {
         "rve_solve_s": costs["rve_solve_s"],
         "tangent_cost_ratio": costs["tangent_cost_ratio"],
@@ -174,7 +257,10 @@ def main(argv=None) -> dict:
         "macro_step_scaling": scaling,
         "reuse": reuse,
         "rve_resolution_table": table,
+        "rve_resolution_reference": ref,
         "rve_parallel_efficiency_2": eff,
+        "rve_parallel": par,
+        "load_average": list(os.getloadavg()),
     }
     say(json.dumps(summary))
     return summary

@@ -110,7 +110,7 @@ class FE2Material:
         self._trial = None
         self._iteration = 0  # macro iterations since the last commit
         self.last_failure = ""
-        self.stats = {"solves": 0, "tangents": 0, "skipped": 0, "rve_seconds": 0.0, "updates": 0}
+        self.stats = {"solves": 0, "tangents": 0, "skipped": 0, "micro_iterations": 0, "rve_seconds": 0.0, "updates": 0}
 
     # ------------------------------------------------------ material API
     def initial_state(self, n: int) -> dict[str, np.ndarray]:
@@ -161,6 +161,7 @@ class FE2Material:
                 self.last_failure = str(e)
                 raise
             self.stats["solves"] += 1
+            self.stats["micro_iterations"] += res.iterations
             solved[p] = True
             if res.A is not None:
                 self.stats["tangents"] += 1
