@@ -14,17 +14,24 @@
 # elastic constants, so all phases take steel's E = 210 GPa, nu = 0.3.  Stresses are in GPa.
 #
 # For both RVE boundary conditions (linear displacement, periodic) the effective von
-# Mises stress-strain curves of the material-point (MPIC: random particles, moment
-# weights, phases per particle) RVE are compared with the Gauss-point FEM RVE on the
-# same regular grid (phases evaluated at the Gauss points).  A tiny macro FE² strip in
-# tension closes the loop.  Outputs in ``output/ahss_rve/``: ``summary.json`` and, for
-# sizes above tiny, PNG von Mises maps.
+# Mises stress-strain curves of the material-point RVE (MPIC: random particles, moment
+# weights, phases per particle, on a regular background grid) are compared with the
+# body-fitted FEM RVE (Gauss points on a periodic gmsh mesh of ``meshes/dp_unit_cell.geo``
+# and ``meshes/trip_unit_cell.geo``, phases per cell): Fig. 9.  Without the ``gmsh``
+# module (extra ``demos``) the FEM RVE falls back to Gauss points on the regular grid
+# (phases evaluated at the Gauss points); ``summary["fem_mesh"]`` says which.
+# A macro FE² strip in tension, whose macro particles each own a DP RVE, closes the
+# loop: macro von Mises stress and effective plastic strain per macro particle, and the
+# time per macro increment without and with the reuse policies.  Outputs in
+# ``output/ahss_rve/``: ``summary.json`` and, for sizes above tiny, the PNG figures
+# (``fig9_curves.png``, ``fig8_von_mises.png``, ``fe2_strip.png``).
 
 # %%
 from __future__ import annotations
 
 import argparse
 import json
+import time
 from pathlib import Path
 
 from mpi4py import MPI
@@ -36,7 +43,15 @@ from dolfinx import mesh
 from mpic_fenicsx import Swarm
 from mpic_fenicsx.compat import versions
 from mpic_fenicsx.materials.j2 import J2Material, J2Phase, SwiftHardening, von_mises
-from mpic_fenicsx.multiscale import DP_FRACTIONS, RVE, TRIP_FRACTIONS, dp_unit_cell, trip_unit_cell
+from mpic_fenicsx.multiscale import (
+    DP_FRACTIONS,
+    MESHES_DIR,
+    RVE,
+    TRIP_FRACTIONS,
+    dp_unit_cell,
+    mesh_from_geo,
+    trip_unit_cell,
+)
 from mpic_fenicsx.multiscale.fe2 import FE2Material, FE2Solver
 from mpic_fenicsx.solvers.solid import DisplacementBC
 
@@ -45,10 +60,14 @@ FERRITE = J2Phase(E, NU, SwiftHardening(0.500, 93.0, 0.21))
 AUSTENITE = J2Phase(E, NU, SwiftHardening(0.780, 50.0, 0.22))
 MARTENSITE = J2Phase(E, NU, SwiftHardening(2.550, 800.0, 0.20))
 SIZES = {
-    "tiny": dict(n=4, per_cell=4, strains=[0.002, 0.01, 0.02], strip=1),
-    "small": dict(n=8, per_cell=9, strains=list(np.linspace(0.002, 0.05, 8)), strip=2),
-    "paper": dict(n=16, per_cell=16, strains=list(np.linspace(0.002, 0.1, 20)), strip=4),
+    "tiny": dict(n=4, per_cell=4, h=0.25, strains=[0.002, 0.01, 0.02], strip=1, strip_strains=[0.001, 0.004]),
+    "small": dict(n=8, per_cell=9, h=0.1, strains=list(np.linspace(0.002, 0.05, 8)), strip=4,
+                  strip_strains=[0.001, 0.002, 0.004, 0.006]),
+    "paper": dict(n=16, per_cell=16, h=0.05, strains=list(np.linspace(0.002, 0.1, 20)), strip=8,
+                  strip_strains=list(np.linspace(0.001, 0.01, 8))),
 }
+POLICIES = {"none": {}, "a_skip_elastic": dict(skip_tol=2e-3), "b_shared_elastic_tangent": dict(shared_elastic_tangent=True),
+            "c_modified_newton": dict(modified_newton=True)}
 
 
 def parse(argv=None) -> argparse.Namespace:
@@ -62,6 +81,15 @@ def parse(argv=None) -> argparse.Namespace:
 # ## Effective curves of one unit cell
 
 # %%
+def body_fitted() -> bool:
+    """Whether the FEM RVE uses the body-fitted gmsh cells (gmsh importable, sources present)."""
+    try:
+        import gmsh  # noqa: F401
+    except ImportError:
+        return False
+    return (MESHES_DIR / "dp_unit_cell.geo").is_file()
+
+
 def curve(steel, bc, method, prm):
     mat, phase, fr = (
         (J2Material([FERRITE, MARTENSITE]), dp_unit_cell(), DP_FRACTIONS)
@@ -70,6 +98,9 @@ def curve(steel, bc, method, prm):
     )
     if method == "MPIC":
         rve = RVE(mat, phase=phase, n=prm["n"], bc=bc, particles="random", per_cell=prm["per_cell"], seed=2)
+    elif body_fitted():
+        msh, cell_phase = mesh_from_geo(f"{steel.lower()}_unit_cell", h=prm["h"])
+        rve = RVE(mat, mesh=msh, cell_phase=cell_phase, bc=bc, particles="gauss", per_cell=2)
     else:
         rve = RVE(mat, phase=phase, n=prm["n"], bc=bc, particles="gauss", per_cell=2)
     out = []
@@ -82,15 +113,19 @@ def curve(steel, bc, method, prm):
 
 # %% [markdown]
 # ## Macro FE² strip in tension (each macro particle owns a DP RVE)
+#
+# Plane-strain strip [0, nx] x [0, 1], left edge fixed in x, right edge pulled; one
+# Gauss point per triangle is a macro particle whose RVE (periodic DP cell, 4 x 4 grid)
+# supplies P and dP/dF.  The same loading runs without and with each reuse policy.
 
 # %%
-def fe2_strip(prm):
+def fe2_strip(prm, policy=None):
     comm = MPI.COMM_WORLD
     nx = prm["strip"]
     msh = mesh.create_rectangle(comm, [[0, 0], [nx, 1]], [nx, 1], mesh.CellType.triangle)
     sw = Swarm.gauss(msh, 1)
     rve = RVE(J2Material([FERRITE, MARTENSITE]), phase=dp_unit_cell(), n=4, bc="periodic", per_cell=4, seed=1)
-    mat = FE2Material(rve, sw)
+    mat = FE2Material(rve, sw, **POLICIES[policy or "none"])
     bcs = [
         DisplacementBC(lambda x: np.isclose(x[0], 0.0), None, components=[0], name="left"),
         DisplacementBC(lambda x: np.isclose(x[0], 0.0) & np.isclose(x[1], 0.0), None, components=[1]),
@@ -99,11 +134,75 @@ def fe2_strip(prm):
                        components=[0], name="right"),
     ]
     s = FE2Solver(sw, mat, degree=1, mode="follow", bcs=bcs, rtol=1e-9)
-    R = []
-    for e in (0.001, 0.004):
+    R, secs = [], []
+    for e in prm["strip_strains"]:
+        comm.Barrier()
+        tic = time.perf_counter()
         s.step(e)
+        secs.append(comm.allreduce(time.perf_counter() - tic, op=MPI.MAX))
         R.append(s.history[-1].reactions["right"][0])
-    return {"strain": [0.001, 0.004], "reaction": R, "macro_particles": sw.num_global}
+    vm = von_mises(sw.fields["stress"])
+    gather = lambda a: np.concatenate(comm.allgather(np.asarray(a)))  # noqa: E731
+    order = np.argsort(gather(sw.ids))
+    stats = {k: comm.allreduce(v) for k, v in mat.stats.items()}
+    return {"strain": list(prm["strip_strains"]), "reaction": R, "macro_particles": sw.num_global,
+            "seconds_per_increment": float(np.mean(secs)), "stats": stats,
+            "macro_iterations": sum(r.iterations for r in s.history if r.converged),
+            "x": gather(sw.x[:, :2])[order].tolist(), "von_mises": gather(vm)[order].tolist(),
+            "eps_p": gather(sw.fields["rve_eps_p"])[order].tolist()}
+
+
+# %% [markdown]
+# ## Figures: effective curves (Fig. 9), von Mises maps (Fig. 8c,d), macro strip
+
+# %%
+def plot(out: Path, curves: dict, rves: dict, strip: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.6), sharey=True)
+    for ax, steel in zip(axes, ("DP", "TRIP")):
+        for bc, color in (("linear", "C0"), ("periodic", "C3")):
+            for method, style in (("FEM", "-"), ("MPIC", "o--")):
+                c = curves[f"{steel}/{bc}/{method}"]
+                ax.plot(c["strain"], c["von_mises"], style, color=color, ms=4, label=f"{method}, {bc} BC")
+        ax.set_title(f"{steel} unit cell")
+        ax.set_xlabel("macro log strain")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("effective von Mises stress (GPa)")
+    axes[1].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "fig9_curves.png", dpi=90)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(2, 2, figsize=(7, 6.4))
+    for row, steel in enumerate(("DP", "TRIP")):
+        for col, method in enumerate(("MPIC", "FEM")):
+            rve = rves[f"{steel}/periodic/{method}"]
+            x = rve.swarm.x
+            ax = axes[row, col]
+            sc = ax.scatter(x[:, 0], x[:, 1], c=rve.von_mises(), s=4 if method == "MPIC" else 3, cmap="viridis")
+            fig.colorbar(sc, ax=ax, shrink=0.8, label="von Mises (GPa)")
+            ax.set_aspect("equal")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            ax.set_title(f"{steel}, {method}, periodic BC", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out / "fig8_von_mises.png", dpi=80)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(2, 1, figsize=(7, 3.6))
+    x = np.array(strip["x"])
+    for ax, key, label in zip(axes, ("von_mises", "eps_p"), ("macro von Mises (GPa)", "RVE mean eff. plastic strain")):
+        sc = ax.scatter(x[:, 0], x[:, 1], c=strip[key], s=60, marker="s", cmap="magma")
+        fig.colorbar(sc, ax=ax, label=label)
+        ax.set_aspect("equal")
+    axes[0].set_title(f"FE2 strip at strain {strip['strain'][-1]:g} ({strip['macro_particles']} macro particles)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out / "fe2_strip.png", dpi=80)
+    plt.close(fig)
 
 
 # %%
@@ -124,27 +223,24 @@ def main(argv=None) -> dict:
             a = np.array(curves[f"{steel}/{bc}/MPIC"]["von_mises"])
             b = np.array(curves[f"{steel}/{bc}/FEM"]["von_mises"])
             diff[f"{steel}/{bc}"] = float(np.abs(a - b).max() / np.abs(b).max())
-    strip = fe2_strip(prm)
+    strips = {name: fe2_strip(prm, name) for name in POLICIES}
+    strip = strips["none"]
+    R0 = np.array(strip["reaction"])
+    reuse = {name: {"seconds_per_increment": r["seconds_per_increment"],
+                    "speedup": strip["seconds_per_increment"] / r["seconds_per_increment"],
+                    "reaction_rel_err": float(np.abs(np.array(r["reaction"]) - R0).max() / np.abs(R0).max()),
+                    "rve_solves": r["stats"]["solves"], "tangents": r["stats"]["tangents"],
+                    "skipped": r["stats"]["skipped"], "macro_iterations": r["macro_iterations"]}
+             for name, r in strips.items()}
     if comm.rank == 0 and args.size != "tiny":
         out.mkdir(parents=True, exist_ok=True)
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        for key, rve in rves.items():
-            fig, ax = plt.subplots(figsize=(4, 4))
-            x = rve.swarm.x
-            sc = ax.scatter(x[:, 0], x[:, 1], c=rve.von_mises(), s=6, cmap="viridis")
-            fig.colorbar(sc, label="von Mises (GPa)")
-            ax.set_aspect("equal")
-            ax.set_title(key)
-            fig.savefig(out / (key.replace("/", "_") + ".png"), dpi=120)
-            plt.close(fig)
+        plot(out, curves, rves, strip)
     summary = {
         "curves": curves,
         "mpic_vs_fem_rel_diff": diff,
         "fe2_strip": strip,
+        "fe2_reuse": reuse,
+        "fem_mesh": "body-fitted gmsh" if body_fitted() else "regular grid",
         "parameters": {"size": args.size, **{k: v for k, v in prm.items() if k != "strains"},
                        "strains": [float(e) for e in prm["strains"]], "E_GPa": E, "nu": NU},
         "ranks": comm.size,
@@ -153,6 +249,9 @@ def main(argv=None) -> dict:
     if comm.rank == 0:
         out.mkdir(parents=True, exist_ok=True)
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
+        for name, r in reuse.items():
+            print(f"FE2 strip, policy {name}: {r['seconds_per_increment']:.3f} s per macro increment "
+                  f"(speed-up {r['speedup']:.2f}), reaction error {r['reaction_rel_err']:.1e}")
         print(json.dumps({"mpic_vs_fem_rel_diff": diff, "fe2_reaction": strip["reaction"]}))
     return summary
 
