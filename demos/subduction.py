@@ -106,7 +106,7 @@ MANTLE, OUTER, CORE = 0, 1, 2
 SIZES = {
     # squares in x and y (each cut into 4 triangles), particles per triangle, step cap, time cap
     "tiny": {"nx": 36, "ny": 6, "per_cell": 8, "max_steps": 4, "t_end": 1e9, "solver": "direct"},
-    "small": {"nx": 72, "ny": 12, "per_cell": 8, "max_steps": 1500, "t_end": 2000.0, "solver": "direct"},
+    "small": {"nx": 72, "ny": 12, "per_cell": 8, "max_steps": 800, "t_end": 2000.0, "solver": "direct"},
     "paper": {"nx": 288, "ny": 48, "per_cell": 16, "max_steps": 20000, "t_end": 4000.0, "solver": "direct"},
 }
 
@@ -129,7 +129,7 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--output-every", type=int, default=0, help="ParaView output cadence in steps (0: auto)")
     p.add_argument("--rate-tol", type=float, default=0.05, help="steady state: relative rate change over the window")
-    p.add_argument("--window", type=float, default=None, help="steady-state window [t0] (default 25 dt_e)")
+    p.add_argument("--window", type=float, default=None, help="shortest steady-state window and rate-fit window [t0] (default 5 dt_e)")
     p.add_argument("--checkpoint-at", type=int, default=None, help="write a checkpoint after this step")
     p.add_argument("--restart", default=None, help="continue from a checkpoint directory")
     p.add_argument("--no-figures", action="store_true")
@@ -245,13 +245,14 @@ class Scene:
 # surface, i.e. where the plate's top leaves the surface), the **plate velocity** ``v_P``
 # (mean ``u_x`` of the plate particles more than 0.5 behind the trench) and the largest
 # Weissenberg number in the core. Rates are least-squares slopes over a sliding window
-# ``W`` (default 25 dt_e): trench retreat ``v_T = dx_T/dt`` (positive away from the plate),
+# ``w`` (default 5 dt_e = 100 kyr): trench retreat ``v_T = dx_T/dt`` (positive away from the plate),
 # tip sinking ``v_tip``, and the subduction rate ``v_S = v_P + v_T`` (plate consumed per
 # unit time, in the trench frame).
 #
-# **Steady state**: the tip lies within ``H/2`` of the bottom (the slab is supported) and
-# the subduction rate, averaged over the last window, differs from the average over the
-# window before by less than ``rate_tol`` (5 %) of its value. The run stops there (or at
+# **Steady state**: the tip reached ``H/2`` above the bottom (the slab is supported) at
+# least two windows ago, and the subduction rate, averaged over the last window ``W``, differs from the average over
+# the window before by less than ``rate_tol`` (5 %) of its value; ``W`` is the time the
+# plate takes to subduct 0.1 (67 km) at the current rate, at least ``w``. The run stops there (or at
 # the step / time cap, reported as not steady).
 
 
@@ -296,38 +297,70 @@ def _slope(t: np.ndarray, y: np.ndarray) -> float:
     return float(np.polyfit(t - t.mean(), y, 1)[0])
 
 
+def rate_at(history: list[dict], i: int, window: float) -> dict:
+    """Windowed rates at record ``i``: ``v_T``, ``v_tip``, ``v_P`` and ``v_S = v_P + v_T``."""
+    ti = history[i]["t"]
+    j = i
+    while j > 0 and history[j - 1]["t"] >= ti - window - 1e-12:
+        j -= 1
+    sel = history[j : i + 1]
+    t = np.array([h["t"] for h in sel])
+    vt = _slope(t, np.array([h["trench_x"] for h in sel]))
+    vtip = _slope(t, np.array([h["tip_depth"] for h in sel]))
+    vp = float(np.mean([h["v_plate"] for h in sel]))
+    return {"t": ti, "v_trench": vt, "v_tip": vtip, "v_plate": vp, "v_subduction": vp + vt}
+
+
 def rates(history: list[dict], window: float) -> list[dict]:
-    """Windowed rates at every record: ``v_T``, ``v_tip``, ``v_S = v_P + v_T``."""
-    t = np.array([h["t"] for h in history])
-    xt = np.array([h["trench_x"] for h in history])
-    tip = np.array([h["tip_depth"] for h in history])
-    out = []
-    for i, h in enumerate(history):
-        sel = (t >= t[i] - window - 1e-12) & (t <= t[i])
-        vt, vtip = _slope(t[sel], xt[sel]), _slope(t[sel], tip[sel])
-        vp = float(np.mean([history[j]["v_plate"] for j in np.flatnonzero(sel)]))
-        out.append({"t": h["t"], "v_trench": vt, "v_tip": vtip, "v_plate": vp, "v_subduction": vp + vt})
-    return out
+    """:func:`rate_at` at every record."""
+    return [rate_at(history, i, window) for i in range(len(history))]
 
 
-def steady_state(history: list[dict], window: float, rate_tol: float) -> dict | None:
-    """The first record at which the slab is supported and v_S is steady, or None."""
+def window_at(v_s: float, w_min: float, advance: float) -> float:
+    """Steady-state window: the time to subduct ``advance`` of plate at rate ``v_s``,
+    at least ``w_min``."""
+    return max(w_min, advance / abs(v_s)) if v_s != 0 else w_min
+
+
+def steady_state(history: list[dict], R: list[dict], w_min: float, rate_tol: float, advance: float = 0.1,
+                 only_last: bool = False) -> dict | None:
+    """The first record at which the slab is supported and v_S is steady, or None.
+
+    At record ``i`` the window ``W`` is :func:`window_at` of the rate there; steady
+    means: the tip has reached a depth of 1 - H/2 at least 2W before, and the mean v_S over ``(t_i - W, t_i]`` differs from
+    the mean over ``(t_i - 2W, t_i - W]`` by at most ``rate_tol`` of its value (both
+    windows holding at least 3 records).
+
+    Args:
+        history: Per-record diagnostics (:func:`diagnostics`).
+        R: :func:`rates` of ``history`` with the window ``w_min``.
+        w_min: Shortest window.
+        rate_tol: Relative tolerance on the rate change.
+        advance: Plate length whose subduction time defines the window.
+        only_last: Test the last record only (the time loop tests every new record).
+    """
     if not history:
         return None
-    R = rates(history, window)
     t = np.array([h["t"] for h in history])
-    for i, h in enumerate(history):
-        if h["tip_depth"] < 1.0 - 0.5 * H_PLATE or t[i] - t[0] < 2 * window:
+    vs = np.array([r["v_subduction"] for r in R])
+    down = np.flatnonzero(np.array([h["tip_depth"] for h in history]) >= 1.0 - 0.5 * H_PLATE)
+    if not len(down):
+        return None
+    t_support = t[down[0]]
+    for i in [len(history) - 1] if only_last else range(down[0], len(history)):
+        h = history[i]
+        w = window_at(vs[i], w_min, advance)
+        if t[i] - 2 * w < t_support - 1e-12:
             continue
-        last = (t > t[i] - window) & (t <= t[i])
-        prev = (t > t[i] - 2 * window) & (t <= t[i] - window)
+        last = (t > t[i] - w) & (t <= t[i])
+        prev = (t > t[i] - 2 * w) & (t <= t[i] - w)
         if last.sum() < 3 or prev.sum() < 3:
             continue
-        a = np.mean([R[j]["v_subduction"] for j in np.flatnonzero(last)])
-        b = np.mean([R[j]["v_subduction"] for j in np.flatnonzero(prev)])
+        a, b = float(vs[last].mean()), float(vs[prev].mean())
         if a > 0 and abs(a - b) <= rate_tol * abs(a):
-            return {"step": h["step"], "t": h["t"], "v_subduction": float(a), "v_plate": R[i]["v_plate"],
-                    "v_trench": R[i]["v_trench"], "index": i}
+            sel = np.flatnonzero(last)
+            return {"step": h["step"], "t": h["t"], "v_subduction": a, "v_plate": float(np.mean([R[j]["v_plate"] for j in sel])),
+                    "v_trench": float(np.mean([R[j]["v_trench"] for j in sel])), "window": w, "index": i}
     return None
 
 
@@ -517,11 +550,12 @@ def run_case(case: str, cfg: dict, args, out: Path, comm=MPI.COMM_WORLD) -> dict
         history = json.loads((Path(args.restart) / "diagnostics.json").read_text()) if comm.rank == 0 else None
         history = comm.bcast(history, root=0)
     n0 = sw.num_global if not args.restart else history[0]["num_particles"]
-    window = args.window if args.window is not None else 25 * par["dt_e"]
+    window = args.window if args.window is not None else 5 * par["dt_e"]
     if not history:
         d0 = diagnostics(scene)
         d0["num_particles"] = n0
         history.append(d0)
+    R = rates(history, window)
     every = args.output_every or max(1, cfg["max_steps"] // 10)
     ss = None
     bar = None
@@ -536,6 +570,7 @@ def run_case(case: str, cfg: dict, args, out: Path, comm=MPI.COMM_WORLD) -> dict
             d = diagnostics(scene)
             d["num_particles"] = rec["num_particles"]
             history.append(d)
+            R.append(rate_at(history, len(history) - 1, window))
             if loop.step_count % every == 0:
                 loop.write()
             if bar is not None:
@@ -547,7 +582,7 @@ def run_case(case: str, cfg: dict, args, out: Path, comm=MPI.COMM_WORLD) -> dict
                 if comm.rank == 0:
                     (ck / "diagnostics.json").write_text(json.dumps(history))
                 comm.barrier()
-            ss = steady_state(history, window, args.rate_tol)
+            ss = steady_state(history, R, window, args.rate_tol, only_last=True)
             if ss is not None:
                 break
     if bar is not None:
@@ -556,7 +591,6 @@ def run_case(case: str, cfg: dict, args, out: Path, comm=MPI.COMM_WORLD) -> dict
         loop.write()
     loop.close()
     runtime = time.perf_counter() - t0
-    R = rates(history, window)
     data = gather_particles(scene)
     panel = None
     if comm.rank == 0 and not args.no_figures:
@@ -636,12 +670,14 @@ def main(argv=None) -> dict:
     cases = sorted(CASES) if args.sweep else [args.case]
     results = {}
     for c in cases:
-        results[c] = run_case(c, cfg, args, base / c if (args.sweep or True) else base, comm)
+        results[c] = run_case(c, cfg, args, base / c, comm)
     panels = [results[c].pop("_panel") for c in cases]
     if args.sweep and comm.rank == 0 and not args.no_figures:
         sweep_figure(panels, base)
     if len(cases) == 1:
         summary = results[cases[0]]
+        if comm.rank == 0:  # the run's summary also at the top of the output folder
+            (base / "summary.json").write_text(json.dumps(summary, indent=1))
     else:
         summary = {"demo": "subduction", "sweep": {c: {k: results[c][k] for k in (
             "steps", "t_end", "reached_steady_state", "steady_state", "tip_depth_final", "rates_final_cm_yr",

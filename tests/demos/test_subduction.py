@@ -103,3 +103,32 @@ def test_no_particle_lost_at_walls():
     assert np.all((x[:, 0] >= -1e-12) & (x[:, 0] <= sub.LX + 1e-12) & (x[:, 1] >= -1e-12) & (x[:, 1] <= sub.LY + 1e-12))
     ids = np.concatenate(comm.allgather(scene.swarm.ids))
     assert len(np.unique(ids)) == n0
+
+
+def _synthetic(rate, n=200, dt=1.0, tip=lambda t: 0.99):
+    """History with trench fixed, plate velocity rate(t), tip depth tip(t)."""
+    return [{"t": k * dt, "step": k, "tip_depth": tip(k * dt), "trench_x": 4.0, "v_plate": rate(k * dt)} for k in range(n)]
+
+
+def test_steady_state_detection():
+    """Steady only with the slab at the bottom and a constant subduction rate."""
+    w = 5.0
+    def det(h):
+        return sub.steady_state(h, sub.rates(h, w), w, 0.05)
+
+    const = det(_synthetic(lambda t: 0.01))
+    assert const is not None and math.isclose(const["v_subduction"], 0.01, rel_tol=1e-12)
+    # window: 0.1 / 0.01 = 10 time units; two windows of history are needed
+    assert math.isclose(const["window"], 10.0) and 20.0 <= const["t"] <= 21.0
+    assert det(_synthetic(lambda t: 0.01, tip=lambda t: 0.5)) is None  # not supported yet
+    # accelerating by 2 % per time unit: >= 10 % per window (W >= w = 5)
+    assert det(_synthetic(lambda t: 0.01 * math.exp(0.02 * t))) is None
+    late = det(_synthetic(lambda t: 0.01, tip=lambda t: min(0.99, 0.3 + 0.01 * t)))
+    # the tip reaches 1 - H/2 at t = 62.5 (record 63); both windows must follow it
+    assert late is not None and late["t"] == 83.0
+    # the trench retreat counts: v_S = v_P + dx_T/dt
+    h = _synthetic(lambda t: 0.01)
+    for r in h:
+        r["trench_x"] = 4.0 + 0.005 * r["t"]
+    got = det(h)
+    assert math.isclose(got["v_subduction"], 0.015, rel_tol=1e-9) and math.isclose(got["v_trench"], 0.005, rel_tol=1e-9)

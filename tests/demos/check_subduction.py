@@ -1,0 +1,40 @@
+"""Regression numbers of ``demos/subduction.py --size tiny`` (case f, 4 steps)."""
+
+import math
+
+# Measured on 1, 2 and 3 ranks (36 x 6 squares x 4 P2-P1 triangles, 8 particles per
+# triangle, dt = dt_e = 2.22 t0). 1 and 3 ranks agree to 1e-12; 2 ranks differ by 8e-6
+# (tip depth), 7e-6 (trench), 5e-4 (Wi) and 5e-3 (plate velocity, a mean of particle
+# velocities) relative: single particles at the yield stress flip state with round-off
+# and Picard stops at a solution change of 1e-2.
+TIP_DEPTH = (0.2511514, 0.2739419)  # initial, after 4 steps
+TRENCH_X = (4.0089319, 4.0171329)
+WI_CORE_MAX = 2.41849
+V_PLATE = 9.068e-4  # mean over the window (4 steps)
+V_SUBDUCTION = 1.8176e-3
+
+
+def check(s: dict) -> None:
+    """Assert the tiny summary of the subduction demo."""
+    assert s["case"] == "f" and s["steps"] == 4
+    assert math.isclose(s["t_end"], 4 * 2e4 / 9000.0, rel_tol=1e-12)  # dt = dt_e, not Courant-limited yet
+    assert s["particles_initial"] == 36 * 6 * 4 * 8
+    pop = s["population"]
+    assert s["removed"] == 0
+    assert s["particles_final"] == s["particles_initial"] + pop["split"] + pop["injected"] - pop["deleted"]
+    assert s["picard_unconverged_steps"] == 0
+    assert not s["reached_steady_state"] and s["steady_state"] is None
+    assert math.isclose(s["tip_depth_initial"], TIP_DEPTH[0], rel_tol=1e-6)
+    assert math.isclose(s["tip_depth_final"], TIP_DEPTH[1], rel_tol=5e-5)
+    assert math.isclose(s["trench_x_initial"], TRENCH_X[0], rel_tol=1e-6)
+    assert math.isclose(s["trench_x_final"], TRENCH_X[1], rel_tol=5e-5)
+    assert math.isclose(s["wi_core_max"], WI_CORE_MAX, rel_tol=3e-3)
+    r = s["rates_final"]
+    assert math.isclose(r["v_plate"], V_PLATE, rel_tol=2e-2)
+    assert math.isclose(r["v_subduction"], V_SUBDUCTION, rel_tol=2e-2)
+    assert math.isclose(r["v_subduction"], r["v_plate"] + r["v_trench"], rel_tol=1e-12)
+    # physics: the slab sinks, the plate moves towards the trench
+    assert r["v_tip"] > 0 and r["v_plate"] > 0
+    depths = [d for _, d in s["tip_depth_curve"]]
+    assert all(b > a for a, b in zip(depths, depths[1:]))
+    assert math.isclose(s["case_parameters"]["alpha_kyr"], 2160.0)
