@@ -114,7 +114,8 @@ def curve(steel, bc, method, prm):
 # %% [markdown]
 # ## Macro FE² strip in tension (each macro particle owns a DP RVE)
 #
-# Plane-strain strip [0, nx] x [0, 1], left edge fixed in x, right edge pulled; one
+# Plane-strain strip [0, nx] x [0, 1], left edge clamped (so that the field is not
+# homogeneous near it), right edge pulled in x (free in y); one
 # Gauss point per triangle is a macro particle whose RVE (periodic DP cell, 4 x 4 grid)
 # supplies P and dP/dF.  The same loading runs without and with each reuse policy.
 
@@ -127,8 +128,7 @@ def fe2_strip(prm, policy=None):
     rve = RVE(J2Material([FERRITE, MARTENSITE]), phase=dp_unit_cell(), n=4, bc="periodic", per_cell=4, seed=1)
     mat = FE2Material(rve, sw, **POLICIES[policy or "none"])
     bcs = [
-        DisplacementBC(lambda x: np.isclose(x[0], 0.0), None, components=[0], name="left"),
-        DisplacementBC(lambda x: np.isclose(x[0], 0.0) & np.isclose(x[1], 0.0), None, components=[1]),
+        DisplacementBC(lambda x: np.isclose(x[0], 0.0), None, name="left"),  # clamped
         DisplacementBC(lambda x: np.isclose(x[0], nx),
                        lambda x, t0, t1: np.vstack([np.full(x.shape[1], (t1 - t0) * nx), np.zeros(x.shape[1])]),
                        components=[0], name="right"),
@@ -183,20 +183,23 @@ def plot(out: Path, curves: dict, rves: dict, strip: dict) -> None:
             rve = rves[f"{steel}/periodic/{method}"]
             x = rve.swarm.x
             ax = axes[row, col]
-            sc = ax.scatter(x[:, 0], x[:, 1], c=rve.von_mises(), s=4 if method == "MPIC" else 3, cmap="viridis")
+            sc = ax.scatter(x[:, 0], x[:, 1], c=rve.von_mises(), s=5 if method == "MPIC" else 3, cmap="viridis",
+                            edgecolors="none")
             fig.colorbar(sc, ax=ax, shrink=0.8, label="von Mises (GPa)")
             ax.set_aspect("equal")
             ax.set_xticks([])
             ax.set_yticks([])
             ax.set_title(f"{steel}, {method}, periodic BC", fontsize=9)
     fig.tight_layout()
-    fig.savefig(out / "fig8_von_mises.png", dpi=80)
+    fig.savefig(out / "fig8_von_mises.png", dpi=64)
     plt.close(fig)
 
-    fig, axes = plt.subplots(2, 1, figsize=(7, 3.6))
+    fig, axes = plt.subplots(2, 1, figsize=(7, 3.8))
     x = np.array(strip["x"])
-    for ax, key, label in zip(axes, ("von_mises", "eps_p"), ("macro von Mises (GPa)", "RVE mean eff. plastic strain")):
-        sc = ax.scatter(x[:, 0], x[:, 1], c=strip[key], s=60, marker="s", cmap="magma")
+    for ax, key, label in zip(axes, ("von_mises", "eps_p"), ("von Mises (GPa)", "RVE mean plastic strain")):
+        sc = ax.scatter(x[:, 0], x[:, 1], c=strip[key], s=90, marker="o", cmap="magma")
+        ax.set_xlim(0, x[:, 0].max() + x[:, 0].min())
+        ax.set_ylim(0, 1)
         fig.colorbar(sc, ax=ax, label=label)
         ax.set_aspect("equal")
     axes[0].set_title(f"FE2 strip at strain {strip['strain'][-1]:g} ({strip['macro_particles']} macro particles)", fontsize=9)

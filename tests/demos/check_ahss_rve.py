@@ -21,8 +21,8 @@ VON_MISES_TINY = {
     "TRIP/periodic/MPIC": (0.488915, 0.710585, 0.879723),
     "TRIP/periodic/FEM": (0.507066, 0.650298, 0.756861),
 }
-#: reaction of the FE² strip (GPa x unit length) at 0.1 % and 0.4 %, measured
-STRIP_REACTION_TINY = (0.2256459, 0.6386508)
+#: reaction of the clamped FE² strip (GPa x unit length) at 0.1 % and 0.4 %, measured
+STRIP_REACTION_TINY = (0.2528178, 0.8380887)
 
 
 def check(s: dict) -> None:
@@ -54,17 +54,20 @@ def check(s: dict) -> None:
     assert strip["macro_particles"] == 2
     for got, want in zip(strip["reaction"], STRIP_REACTION_TINY):
         assert math.isclose(got, want, rel_tol=1e-4), (got, want)
-    assert max(strip["eps_p"]) > 0 and len(strip["von_mises"]) == 2
+    assert len(strip["von_mises"]) == 2 and min(strip["eps_p"]) > 0
+    # clamped end: the particle nearer the clamp flows more (measured 1.2e-3 vs 5.4e-4)
+    near = min(range(2), key=lambda i: strip["x"][i][0])
+    assert strip["eps_p"][near] > 1.5 * strip["eps_p"][1 - near]
     reuse = s["fe2_reuse"]
     none = reuse["none"]
     assert none["rve_solves"] == none["tangents"] == 20 and none["macro_iterations"] == 8
-    # (a): measured error 5.3e-4, 10 solves, 8 skipped
+    # (a): measured error 4.6e-4, 10 solves, 8 skipped
     a = reuse["a_skip_elastic"]
     assert a["skipped"] > 0 and a["rve_solves"] < none["rve_solves"] and a["reaction_rel_err"] < 2e-3
-    # (b): exact response (3.6e-11), half the tangents (the elastic step's)
+    # (b): exact response (2.5e-12), half the tangents (the elastic step's)
     b = reuse["b_shared_elastic_tangent"]
     assert b["rve_solves"] == none["rve_solves"] and b["tangents"] == 10 and b["reaction_rel_err"] < 1e-8
-    # (c): more macro iterations (19 vs 8), few tangents, converged response (3.8e-10)
+    # (c): more macro iterations (21 vs 8), few tangents, converged response (3.3e-10)
     c = reuse["c_modified_newton"]
     assert c["tangents"] < none["tangents"] and c["macro_iterations"] > none["macro_iterations"]
     assert c["reaction_rel_err"] < 1e-6
