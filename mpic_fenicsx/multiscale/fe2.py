@@ -33,7 +33,9 @@ Reuse policies (each switchable; cost counters in :attr:`FE2Material.stats`):
   and use one elastic homogenized tangent (computed once at F = I); a solve that
   yields computes its own tangent at the converged state (``tangent="if_yielded"``);
 * ``modified_newton`` (c) - the RVE tangent is computed at the first macro iteration
-  of a step and reused by the later iterations (stress-only RVE solves).
+  of a step and reused by the later iterations (stress-only RVE solves); a particle
+  gets a fresh tangent when its reused one is elastic and it yields, or when its F
+  contracts slowly (:math:`|\Delta F_k| >` ``refresh_ratio`` :math:`|\Delta F_{k-1}|`).
 """
 
 from __future__ import annotations
@@ -72,6 +74,8 @@ class FE2Material:
         shared_elastic_tangent: policy (b).
         modified_newton: policy (c).
         nsteps: RVE increments per macro update.
+        refresh_ratio: policy (c): a particle's tangent is recomputed when its F changed
+            by more than this fraction of its previous change (slow contraction).
     """
 
     def __init__(
@@ -82,6 +86,7 @@ class FE2Material:
         shared_elastic_tangent: bool = False,
         modified_newton: bool = False,
         nsteps: int = 1,
+        refresh_ratio: float = 0.25,
     ):
         self.rve = rve
         self.swarm = swarm
@@ -89,6 +94,9 @@ class FE2Material:
         self.shared_elastic_tangent = bool(shared_elastic_tangent)
         self.modified_newton = bool(modified_newton)
         self.nsteps = int(nsteps)
+        if not 0.0 < refresh_ratio:
+            raise ValueError(f"refresh_ratio must be positive, got refresh_ratio={refresh_ratio}")
+        self.refresh_ratio = float(refresh_ratio)
         self.d = d = rve.dim
         rve.reset()
         S = rve.state_size
@@ -148,7 +156,14 @@ class FE2Material:
                 continue
             reuse_A = self.modified_newton and not first and prev is not None
             if reuse_A:
-                want_A = False
+                # keep the stored tangent while the particle's F contracts fast enough;
+                # refresh it if it was elastic and the particle yields now, or if the
+                # iteration stalls (|dF_k| > refresh_ratio |dF_k-1|)
+                want_A = False if prev["yielded"][p] else "if_yielded"
+                dFk = np.abs(F1[p] - prev["F"][p]).max()
+                dFp = prev["dF"][p]
+                if np.isfinite(dFp) and dFk > self.refresh_ratio * dFp:
+                    want_A = True
             elif self.shared_elastic_tangent and not plastic:
                 want_A = "if_yielded"  # the tangent only where this solve yields
             else:
@@ -185,7 +200,9 @@ class FE2Material:
         c = np.zeros((n, 3, 3, 3, 3))
         for p in range(n):
             c[p, :d, :d, :d, :d] = first_pk_tangent_to_spatial(A[p], P[p], F1[p])
-        self._trial = {"state": trial_state, "F": F1, "P": P, "A": A, "yielded": yielded, "eps": eps, "solved": solved}
+        dF = np.full(n, np.inf) if prev is None else np.abs(F1 - prev["F"]).max(axis=(1, 2))
+        self._trial = {"state": trial_state, "F": F1, "P": P, "A": A, "yielded": yielded, "eps": eps, "solved": solved,
+                       "dF": dF}
         return FE2Update(
             tau=tau, be=np.asarray(be_n).copy(), eps_p=eps, dgamma=np.zeros(n), tangent=c, yielded=yielded, P=P
         )

@@ -66,7 +66,7 @@ def check(s: dict) -> None:
     # (b): exact response (2.5e-12), half the tangents (the elastic step's)
     b = reuse["b_shared_elastic_tangent"]
     assert b["rve_solves"] == none["rve_solves"] and b["tangents"] == 10 and b["reaction_rel_err"] < 1e-8
-    # (c): more macro iterations (21 vs 8), few tangents, converged response (3.3e-10)
+    # (c): more macro iterations (11 vs 8), 6 tangents, converged response (5.5e-11)
     c = reuse["c_modified_newton"]
     assert c["tangents"] < none["tangents"] and c["macro_iterations"] > none["macro_iterations"]
     assert c["reaction_rel_err"] < 1e-6

@@ -132,3 +132,5 @@ def test_bad_material():
     sw = Swarm.gauss(msh, 1)
     with pytest.raises(TypeError, match="FE2Material"):
         FE2Solver(sw, J2Material([FERRITE]))
+    with pytest.raises(ValueError, match="refresh_ratio"):
+        dp_fe2(sw, modified_newton=True, refresh_ratio=0.0)
