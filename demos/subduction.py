@@ -133,6 +133,8 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--checkpoint-at", type=int, default=None, help="write a checkpoint after this step")
     p.add_argument("--restart", default=None, help="continue from a checkpoint directory")
     p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--assemble", action="store_true",
+                   help="with --sweep: only assemble the panel figures from the cases' saved panel.npz")
     p.add_argument("--output", default="output/subduction")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
@@ -250,8 +252,8 @@ class Scene:
 # unit time, in the trench frame).
 #
 # **Steady state**: the tip reached ``H/2`` above the bottom (the slab is supported) at
-# least two windows ago, and the subduction rate, averaged over the last window ``W``, differs from the average over
-# the window before by less than ``rate_tol`` (5 %) of its value; ``W`` is the time the
+# least two windows ago, and the subduction rate averaged over each quarter (W/2) of the
+# last two windows ``2W`` lies within ``rate_tol`` (5 %) of its mean there; ``W`` is the time the
 # plate takes to subduct 0.1 (67 km) at the current rate, at least ``w``. The run stops there (or at
 # the step / time cap, reported as not steady).
 
@@ -328,8 +330,9 @@ def steady_state(history: list[dict], R: list[dict], w_min: float, rate_tol: flo
 
     At record ``i`` the window ``W`` is :func:`window_at` of the rate there; steady
     means: the tip has reached a depth of 1 - H/2 at least 2W before, and the mean v_S over ``(t_i - W, t_i]`` differs from
-    the mean over ``(t_i - 2W, t_i - W]`` by at most ``rate_tol`` of its value (both
-    windows holding at least 3 records).
+    the mean over ``(t_i - 2W, t_i - W]`` by at most ``rate_tol`` of its value, and the
+    least-squares trend of v_S across the last window changes it by at most ``rate_tol``
+    of its value as well (both windows holding at least 3 records).
 
     Args:
         history: Per-record diagnostics (:func:`diagnostics`).
@@ -353,11 +356,13 @@ def steady_state(history: list[dict], R: list[dict], w_min: float, rate_tol: flo
         if t[i] - 2 * w < t_support - 1e-12:
             continue
         last = (t > t[i] - w) & (t <= t[i])
-        prev = (t > t[i] - 2 * w) & (t <= t[i] - w)
-        if last.sum() < 3 or prev.sum() < 3:
+        quarters = [(t > t[i] - (k + 1) * w / 2) & (t <= t[i] - k * w / 2) for k in range(4)]
+        if min(int(q.sum()) for q in quarters) < 2:
             continue
-        a, b = float(vs[last].mean()), float(vs[prev].mean())
-        if a > 0 and abs(a - b) <= rate_tol * abs(a):
+        both = (t > t[i] - 2 * w) & (t <= t[i])
+        a, m = float(vs[last].mean()), float(vs[both].mean())
+        spread = max(abs(float(vs[q].mean()) - m) for q in quarters)
+        if a > 0 and m > 0 and spread <= rate_tol * m:
             sel = np.flatnonzero(last)
             return {"step": h["step"], "t": h["t"], "v_subduction": a, "v_plate": float(np.mean([R[j]["v_plate"] for j in sel])),
                     "v_trench": float(np.mean([R[j]["v_trench"] for j in sel])), "window": w, "index": i}
@@ -372,7 +377,7 @@ def steady_state(history: list[dict], R: list[dict], w_min: float, rate_tol: flo
 # without the elastic reduction) at 10 (mantle | lithosphere) and 6.3e3 (plastic layers |
 # core). **Fig. 6**: the deviatoric stress invariant ``tau_II / sigma0`` with the principal
 # axes of the core stress (cell averages), extension red, compression blue, one scale for
-# all cases.
+# all cases (a half axis of half a square per 10 sigma0, clipped at one square).
 
 
 # %%
@@ -451,9 +456,9 @@ def field_figures(data: dict, cfg: dict, par: dict, out: Path, xt: float, tag: s
         Tm = T[ok].reshape(-1, 2, 2)
         Tm = 0.5 * (Tm + Tm.transpose(0, 2, 1))
         lam, vec = np.linalg.eigh(Tm)
-        scale = 0.35 * LX / gx  # one scale (per unit stress) for every case
+        cellw = LX / gx  # one scale for every case: 10 sigma0 is half a cell, longer axes clipped at one cell
         for k, col in ((1, "r"), (0, "b")):  # largest eigenvalue: extension; smallest: compression
-            a = np.abs(lam[:, k]) * scale
+            a = np.minimum(np.abs(lam[:, k]) / 10.0, 2.0) * 0.5 * cellw
             for s in (1, -1):
                 ax.quiver(px[ok], py[ok], s * vec[:, 0, k] * a, s * vec[:, 1, k] * a, color=col, angles="xy",
                           scale_units="xy", scale=1, headwidth=0, headlength=0, headaxislength=0, width=0.0015, pivot="tail")
@@ -596,6 +601,8 @@ def run_case(case: str, cfg: dict, args, out: Path, comm=MPI.COMM_WORLD) -> dict
     if comm.rank == 0 and not args.no_figures:
         data["t"] = loop.t
         panel = field_figures(data, cfg, par, out, history[-1]["trench_x"])
+        np.savez(out / "panel.npz", wi=panel["wi"], eta=panel["eta"], tII=panel["tII"], xt=panel["xt"], t=panel["t"],
+                 par=json.dumps(par))
         history_figures(history, R, ss, out, par)
     recs = loop.records
     relo = {k: int(sum(r["relocation"][k] for r in recs)) for k in ("moved", "migrated", "removed", "clamped")}
@@ -651,6 +658,25 @@ def run_case(case: str, cfg: dict, args, out: Path, comm=MPI.COMM_WORLD) -> dict
     return summary
 
 
+def assemble_sweep(base: Path, cases: list[str], comm=MPI.COMM_WORLD) -> dict:
+    """Panel figures and a sweep summary from the cases' saved outputs (cases run
+    separately, e.g. several at once on a multi-core machine)."""
+    out = {"demo": "subduction", "sweep": {}, "ranks": comm.size, "versions": versions(), "parameters": {"base": str(base)}}
+    if comm.rank == 0:
+        panels = []
+        for c in cases:
+            with np.load(base / c / "panel.npz") as f:
+                panels.append({"wi": f["wi"], "eta": f["eta"], "tII": f["tII"], "xt": float(f["xt"]), "t": float(f["t"]),
+                               "par": json.loads(str(f["par"]))})
+            s = json.loads((base / c / "summary.json").read_text())
+            out["sweep"][c] = {k: s[k] for k in ("steps", "t_end", "t_end_myr", "reached_steady_state", "steady_state",
+                                                 "tip_depth_final", "trench_x_initial", "trench_x_final", "rates_final_cm_yr",
+                                                 "wi_core_max", "runtime_s", "ranks", "cells", "particles_initial")}
+        sweep_figure(panels, base)
+        (base / "summary.json").write_text(json.dumps(out, indent=1))
+    return comm.bcast(out, root=0)
+
+
 # %% [markdown]
 # ## The run
 
@@ -668,6 +694,8 @@ def main(argv=None) -> dict:
         cfg["per_cell"] = args.per_cell
     base = Path(args.output)
     cases = sorted(CASES) if args.sweep else [args.case]
+    if args.sweep and args.assemble:
+        return assemble_sweep(base, cases, comm)
     results = {}
     for c in cases:
         results[c] = run_case(c, cfg, args, base / c, comm)

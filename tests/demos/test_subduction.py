@@ -123,6 +123,8 @@ def test_steady_state_detection():
     assert det(_synthetic(lambda t: 0.01, tip=lambda t: 0.5)) is None  # not supported yet
     # accelerating by 2 % per time unit: >= 10 % per window (W >= w = 5)
     assert det(_synthetic(lambda t: 0.01 * math.exp(0.02 * t))) is None
+    # oscillating with period W: consecutive window means agree, the trend does not
+    assert det(_synthetic(lambda t: 0.01 * (1 + 0.3 * math.sin(2 * math.pi * t / 10.0)))) is None
     late = det(_synthetic(lambda t: 0.01, tip=lambda t: min(0.99, 0.3 + 0.01 * t)))
     # the tip reaches 1 - H/2 at t = 62.5 (record 63); both windows must follow it
     assert late is not None and late["t"] == 83.0
