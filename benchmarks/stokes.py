@@ -8,7 +8,8 @@ Usage: ``[mpiexec -n P] python benchmarks/stokes.py [--quick]``
    bottom, a stress-free top, so no pressure null space) with a dense disc of radius 0.2
    (particle-carried: its boundary cuts cells) of viscosity ``eta_inc`` in a matrix of
    viscosity 1, ``eta_inc`` = 1, 1e2, 1e4, 1e6, 1e8; the default fieldsplit solver
-   (FGMRES, Schur upper, A11 = M_p[1/eta], GAMG on the velocity block, rtol 1e-9).
+   (FGMRES, Schur upper, A11 = M_p[1/eta_K] with the cell-mean viscosity, GMRES +
+   GAMG to 1e-3 on the velocity block, rtol 1e-9).
    A solve that fails raises with PETSc's reason; the benchmark records the reason.
 2. *Mesh*: the same at contrast 1 (and 1e4) on n, 2n, 4n cells per side.
 3. *Maxwell*: simple shear (rate 1, periodic in x) of one Maxwell material for three
@@ -22,30 +23,15 @@ Usage: ``[mpiexec -n P] python benchmarks/stokes.py [--quick]``
 
 Prints a table, then as the last line (rank 0) one JSON object.
 
-Findings (1 rank, ``--quick``, n = 16 for the contrast sweep):
-
-* ``StokesSolver`` drops its ``fieldsplit_u_*``/``fieldsplit_p_*`` options before the
-  sub-KSPs exist (they are created at ``PCSetUp``), so without
-  :func:`~mpic_fenicsx.solvers.timestepping.configure_fieldsplit` the velocity block is
-  solved by GMRES + ILU to 1e-5 inside every outer iteration (about 900 inner iterations
-  per outer one); the benchmark applies the workaround (``StokesSolver`` itself now
-  calls ``KSP.setUp`` before clearing them; the numbers below are the same either way).
-* With the intended defaults (FGMRES, Schur upper, A11 = M_p[1/eta] with Jacobi, one
-  GAMG V-cycle on the velocity): 98 iterations at contrast 1, 165 at 1e2, and no
-  convergence in 300 iterations from 1e4 on (the solve raises ``DIVERGED_MAX_IT``; the
-  residual stalls near 1e-3..1e-2 relative). Mesh growth at contrast 1: 79, 98, 115
-  (h, h/2, h/4).
-* Tried, all at contrast 1e4 on n = 16 (none converged to 1e-9, or to 1e-6, in 300):
-  exact sub-solves (MUMPS on A00, LU on M_p) with Schur fact upper/full/lower/diag;
-  CG + GAMG on A00 to 1e-3 with CG on M_p; Schur fact full with an FGMRES Schur solve
-  to 1e-4; GAMG threshold 0 and SOR smoothing; Q2-P1disc on quadrilaterals; a Gauss
-  (degree 4) swarm instead of particles. LSC (BFBt) fails at setup ("matrix is missing
-  diagonal entries"). With exact sub-solves the true residual drifts away from the
-  FGMRES residual after ~40 iterations at 5e-6 relative: a conditioning floor of the
-  particle operator at high contrast, or a Schur approximation far from
-  spectrally equivalent; either way, contrast >= 1e4 needs a better Schur
-  preconditioner (BFBt with a diagonal scaling, or an assembled B diag(A)^-1 B^T)
-  in ``StokesSolver``.
+Findings (1 rank, ``--quick``): see ``docs/theory_stokes.md`` ("Solver") for the
+table. The previous default (Schur preconditioned by ``M_p[1/eta]`` at the particles,
+one GAMG V-cycle on the velocity, classical Gram-Schmidt FGMRES) needed 98 iterations
+at contrast 1 and did not converge from 1e4 on, even with exact sub-solves. Three
+causes, each measured with exact sub-solves on n = 16: classical Gram-Schmidt loses
+orthogonality (FGMRES stalls at 1e-5; modified Gram-Schmidt converges), the particle
+``1/eta`` weight leaves a dozen eigenvalues of ``M_p^{-1} S`` of order 1/contrast at
+cut cells (the cell-mean weight: 25 to 68 iterations from contrast 1 to 1e6), and a
+single V-cycle is not robust to the jump (an inner GMRES to 1e-3 is).
 """
 
 from __future__ import annotations
@@ -69,7 +55,7 @@ from mpic_fenicsx import Swarm
 from mpic_fenicsx.materials.composite import Material, Rheology
 from mpic_fenicsx.solvers.bcs import free_slip, periodic_x, simple_shear
 from mpic_fenicsx.solvers.stokes import StokesSolver
-from mpic_fenicsx.solvers.timestepping import TimeLoop, configure_fieldsplit
+from mpic_fenicsx.solvers.timestepping import TimeLoop
 
 comm = MPI.COMM_WORLD
 PER_CELL = 16  # random particles per triangle: moment:1 weights fit in every cell (no fallback)
@@ -100,7 +86,6 @@ def inclusion(n: int, contrast: float, petsc_options: dict | None = None, elemen
     comm.barrier()
     t0 = time.perf_counter()
     try:
-        configure_fieldsplit(st)  # workaround: sub-solver options are dropped otherwise
         info = st.solve()
         ok, reason = True, info["reason"]
         its = info["ksp_iterations"]

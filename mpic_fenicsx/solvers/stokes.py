@@ -17,10 +17,22 @@ Matrix layout (choice): one monolithic PETSc AIJ matrix in DOLFINx's block layou
 periodicity) is a linear constraint u = P u_r + g reduced with ``MatPtAP``
 (:mod:`~mpic_fenicsx.solvers.constraints`); the reduced system is monolithic and the
 fields are split by index sets of the reduced dofs (PCFieldSplit with IS). The
-preconditioner matrix is ``diag(A_uu, M_p[1/eta])`` with the pressure mass matrix
-weighted by ``1/eta_eff`` integrated at the particles; the Schur complement is
-preconditioned by its A11 block (``-pc_fieldsplit_schur_precondition a11``), GAMG
-on the velocity block with the rigid body modes as near-null space.
+preconditioner matrix is ``diag(A_uu, M_p[1/eta_K])``: the pressure mass matrix
+weighted by the inverse of the cell-wise mean viscosity ``eta_K`` (the particle
+weights' average of ``eta_eff`` in each cell, ``schur_weight="cell_mean"``). The Schur
+complement is preconditioned by that block (``-pc_fieldsplit_schur_precondition
+a11``); GMRES + GAMG on the velocity block with the rigid body modes as near-null space.
+
+Why the cell mean: a particle-carried viscosity jump that cuts a cell locks the
+continuous P2 velocity of the whole cell, so the cut cell behaves like the stiff
+material. Weighting the mass by ``1/eta`` at the particles (``schur_weight=
+"particle"``) treats it as mostly soft, and ``M_p[1/eta]^{-1} S`` has a dozen
+eigenvalues of order 1/contrast: FGMRES needs 19, 45 and 135 iterations at contrasts
+1, 1e2, 1e4 and does not converge at 1e6 even with exact sub-solves (inclusion of
+``benchmarks/stokes.py``, 16 x 16 cells). With the cell mean: 25, 37, 51, 68 (and 230
+at 1e8). A scaled BFBt approximation (``C = diag(A)``) was contrast-robust (61 to 84
+iterations for 1 to 1e8) but grew with refinement (61, 93, 143 for 16, 32, 64 cells
+per side: its outliers sit at the corner pressure dofs), so it is not offered.
 
 Pressure null space: in a closed box (the normal velocity is constrained or
 periodic on the whole boundary; no stress boundary condition) the constant pressure
@@ -70,23 +82,35 @@ def reason_name(reason: int, kind: str = "KSP") -> str:
 
 
 def _default_fieldsplit_options() -> dict:
+    # Measured on benchmarks/stokes.py (particle-carried inclusion, 16 x 16 P2-P1):
+    # classical Gram-Schmidt loses orthogonality at contrast >= 1e4 (FGMRES stalls at
+    # 1e-5 even with exact sub-solves), hence modified Gram-Schmidt; one GAMG V-cycle
+    # is not robust to viscosity jumps, hence a right-preconditioned GMRES + GAMG (SOR
+    # smoothing: Chebyshev's eigenvalue estimates fail at high contrast; CG stops with
+    # DIVERGED_INDEFINITE_PC at 1e6) to a relative true residual of 1e-3.
     return {
         "ksp_type": "fgmres",
         "ksp_rtol": 1e-9,
         "ksp_atol": 1e-14,
         "ksp_max_it": 500,
         "ksp_gmres_restart": 200,
+        "ksp_gmres_modifiedgramschmidt": None,
         "pc_type": "fieldsplit",
         "pc_fieldsplit_type": "schur",
         "pc_fieldsplit_schur_fact_type": "upper",
         "pc_fieldsplit_schur_precondition": "a11",
-        "fieldsplit_u_ksp_type": "preonly",
+        "fieldsplit_u_ksp_type": "gmres",
+        "fieldsplit_u_ksp_pc_side": "right",
+        "fieldsplit_u_ksp_gmres_restart": 100,
+        "fieldsplit_u_ksp_rtol": 1e-3,
+        "fieldsplit_u_ksp_max_it": 1000,
         "fieldsplit_u_pc_type": "gamg",
         "fieldsplit_u_pc_gamg_threshold": 0.02,
-        "fieldsplit_u_mg_levels_ksp_type": "chebyshev",
-        "fieldsplit_u_mg_levels_pc_type": "jacobi",
-        "fieldsplit_u_mg_levels_ksp_max_it": 3,
-        "fieldsplit_p_ksp_type": "preonly",
+        "fieldsplit_u_mg_levels_ksp_type": "richardson",
+        "fieldsplit_u_mg_levels_pc_type": "sor",
+        "fieldsplit_u_mg_levels_ksp_max_it": 2,
+        "fieldsplit_p_ksp_type": "cg",
+        "fieldsplit_p_ksp_rtol": 1e-3,
         "fieldsplit_p_pc_type": "jacobi",
     }
 
@@ -115,6 +139,16 @@ class StokesSolver:
         options_prefix: PETSc options prefix of the KSP.
         pressure_nullspace: ``None`` (detect a closed box), ``True`` or ``False``.
         fields: Names of the particle fields, keys ``eta``, ``rho``, ``tau``.
+        schur_weight: Viscosity of the Schur-complement preconditioner (fieldsplit
+            only): ``"cell_mean"`` (weighted mean of the particles' viscosity in each
+            cell) or ``"particle"`` (``1/eta`` at the particles).
+        true_residual_tol: After every linear solve the true relative residual
+            ``||b_r - A_r x_r|| / ||b_r||`` is computed; above this value the solve
+            raises (a Krylov estimate or a factorisation can be wrong at extreme
+            viscosity contrasts).
+
+    PETSc options: ``petsc_options`` override the options database, which overrides
+    the defaults, so ``-mpic_stokes_ksp_rtol 1e-6`` on the command line works.
     """
 
     def __init__(
@@ -129,9 +163,17 @@ class StokesSolver:
         options_prefix: str = "mpic_stokes_",
         pressure_nullspace: bool | None = None,
         fields: dict | None = None,
+        schur_weight: str = "cell_mean",
+        true_residual_tol: float = 1e-6,
     ):
         if solver not in ("fieldsplit", "direct"):
             raise ValueError(f"solver={solver!r}: expected 'fieldsplit' or 'direct'")
+        if schur_weight not in ("cell_mean", "particle"):
+            raise ValueError(f"schur_weight={schur_weight!r}: expected 'cell_mean' or 'particle'")
+        if not (np.isfinite(true_residual_tol) and true_residual_tol > 0):
+            raise ValueError(f"true_residual_tol={true_residual_tol!r} must be a positive number")
+        self.schur_weight = schur_weight
+        self.true_residual_tol = float(true_residual_tol)
         names = {"eta": "eta_eff", "rho": "rho", "tau": "tau_e"}
         if fields:
             bad = set(fields) - set(names)
@@ -179,7 +221,13 @@ class StokesSolver:
             [2 * eta * ufl.inner(D(u), D(v)) * dxp, -p * ufl.div(v) * dxp],
             [-q * ufl.div(u) * dxp, None],
         ]
-        pre = [[a[0][0], None], [None, (1.0 / eta) * p * q * dxp]]
+        if schur_weight == "cell_mean":
+            self.eta_cell = dolfinx.fem.Function(dolfinx.fem.functionspace(msh, ("DG", 0)), name="eta_cell")
+            mq = (1.0 / self.eta_cell) * p * q * ufl.dx(domain=msh, degree=2 * kp)
+        else:
+            self.eta_cell = None
+            mq = (1.0 / eta) * p * q * dxp
+        pre = [[a[0][0], None], [None, mq]]
         g = np.zeros(gdim)
         g[-1] = -1.0
         if gravity is not None:
@@ -223,9 +271,11 @@ class StokesSolver:
         self.Apre = dolfinx.fem.petsc.create_matrix(self.a_pre, kind="mpi") if self.a_pre else None
         self.b = dolfinx.fem.petsc.create_vector([self.V, self.Q], kind="mpi")
         self.options_prefix = options_prefix
-        opts = _default_fieldsplit_options() if solver == "fieldsplit" else _default_direct_options()
-        opts.update(petsc_options or {})
-        self.petsc_options = opts
+        self.petsc_options = _merge_options(
+            options_prefix,
+            _default_fieldsplit_options() if solver == "fieldsplit" else _default_direct_options(),
+            petsc_options,
+        )
         self.ksp = None
         self.x_r = None
         self.last_info: dict = {}
@@ -440,6 +490,8 @@ class StokesSolver:
         self._Ar = c.reduce_matrix(A)
         self._br = c.reduce_vector(A, self.b, out=getattr(self, "_br", None))
         if self.Apre is not None:
+            if self.eta_cell is not None:
+                self._update_eta_cell()
             Pm = self.Apre
             Pm.zeroEntries()
             dolfinx.fem.petsc.assemble_matrix(Pm, self.a_pre)
@@ -449,6 +501,24 @@ class StokesSolver:
             else:
                 Pm.PtAP(c.P, result=self._Pr)
         return self._Ar, self._br
+
+    def _update_eta_cell(self) -> None:
+        """eta_K = sum_p w_p eta_p / sum_p w_p over the particles of each owned cell."""
+        sw = self.swarm
+        f = self.eta_cell
+        ncell = f.function_space.dofmap.index_map.size_local
+        eta = sw.fields[self.field_names["eta"]]
+        w = sw.weights
+        cells = sw.cells
+        num = np.bincount(cells, weights=w * eta, minlength=ncell)[:ncell]
+        den = np.bincount(cells, weights=w, minlength=ncell)[:ncell]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            val = num / den
+        bad = ~(np.isfinite(val) & (val > 0))
+        if bad.any():  # an empty cell or zero weights: the binding reports it; keep the mass finite
+            val[bad] = 1.0
+        f.x.array[:ncell] = val
+        f.x.scatter_forward()
 
     def _setup_ksp(self):
         c = self.constraint
@@ -519,8 +589,25 @@ class StokesSolver:
                 f"Stokes linear solve ({self.solver_type}) did not converge: {info['reason']} after "
                 f"{info['ksp_iterations']} iterations (residual {info['residual_norm']:.3e})"
             )
+        true = self._true_residual(Ar, br)
+        info["true_residual"] = true
+        if not (true <= self.true_residual_tol):
+            raise RuntimeError(
+                f"Stokes linear solve ({self.solver_type}) reported {info['reason']}, but the true relative "
+                f"residual is {true:.3e} > true_residual_tol={self.true_residual_tol:g} (an ill-conditioned "
+                "system: extreme viscosity contrast?)"
+            )
         self._expand()
         return info
+
+    def _true_residual(self, Ar, br) -> float:
+        r = br.duplicate()
+        Ar.mult(self.x_r, r)
+        r.aypx(-1.0, br)
+        if self._attach_ns:
+            self._ns.remove(r)
+        nb = br.norm()
+        return float(r.norm() / (nb if nb > 0 else 1.0))
 
     def _expand(self):
         self.constraint.expand_to_functions(self.x_r, [self.u, self.p])
@@ -794,6 +881,18 @@ def _rigid_modes(gdim: int) -> list:
         return f
 
     return [rbm(k) for k in range(3 if gdim == 2 else 6)]
+
+
+def _merge_options(prefix: str, defaults: dict, user: dict | None) -> dict:
+    """Defaults, then what the options database already holds under ``prefix`` (the
+    command line), then ``user``."""
+    db = PETSc.Options()
+    out = {}
+    for k, v in defaults.items():
+        if not db.hasName(prefix + k):
+            out[k] = v
+    out.update(user or {})
+    return out
 
 
 def _clear_options(prefix: str, opts: dict) -> None:

@@ -160,6 +160,55 @@ def test_fieldsplit_equals_direct(closed):
         assert key in info
 
 
+@pytest.mark.parametrize("contrast", [1e4, 1e6])
+def test_fieldsplit_high_contrast_equals_direct(contrast):
+    """A particle-carried inclusion 1e4 / 1e6 times stiffer than its matrix: the cell-mean
+    Schur weight converges (the 1/eta particle weight did not at >= 1e4) to the MUMPS
+    solution, and the iteration count stays within 3x of the isoviscous one."""
+    Sd, _ = _sinker("direct", contrast=contrast)
+    Sf, info = _sinker("fieldsplit", contrast=contrast)
+    _, info1 = _sinker("fieldsplit", contrast=1.0)
+    assert info["reason"].startswith("CONVERGED") and info["true_residual"] < 1e-6
+    assert info["ksp_iterations"] <= 3 * info1["ksp_iterations"], (info["ksp_iterations"], info1["ksp_iterations"])
+    for a, b in ((Sf.u, Sd.u), (Sf.p, Sd.p)):
+        d = COMM.allreduce(float(np.sum((a.x.array - b.x.array) ** 2)))
+        nb = COMM.allreduce(float(np.sum(b.x.array**2)))
+        assert np.sqrt(d) < 1e-5 * np.sqrt(nb), np.sqrt(d / nb)
+
+
+def test_true_residual_check_raises():
+    """A solve whose true residual exceeds true_residual_tol raises, naming it."""
+    msh = mesh.create_unit_square(COMM, 4, 4)
+    sw = Swarm.gauss(msh, 4)
+    sw.add_field("eta_eff", value=1.0)
+    sw.add_field("rho", value=1.0)
+    S = StokesSolver(sw, bcs=[bcs.free_slip(["left", "right", "bottom"])], solver="fieldsplit",
+                     petsc_options={"ksp_rtol": 1e-3}, true_residual_tol=1e-12)
+    with pytest.raises(RuntimeError, match="true relative residual"):
+        S.solve()
+
+
+def test_command_line_options_override_defaults():
+    """Options already in the PETSc database (the command line) win over the defaults;
+    petsc_options win over both."""
+    from petsc4py import PETSc
+
+    db = PETSc.Options()
+    db["mpic_stokes_ksp_rtol"] = 1e-5
+    db["mpic_stokes_ksp_max_it"] = 77
+    try:
+        msh = mesh.create_unit_square(COMM, 4, 4)
+        sw = Swarm.gauss(msh, 4)
+        sw.add_field("eta_eff", value=1.0)
+        S = StokesSolver(sw, bcs=[bcs.no_slip("all")], solver="fieldsplit", petsc_options={"ksp_max_it": 55})
+        S.solve()
+        rtol, _, _, max_it = S.ksp.getTolerances()
+        assert rtol == 1e-5 and max_it == 55
+    finally:
+        db.delValue("mpic_stokes_ksp_rtol")
+        db.delValue("mpic_stokes_ksp_max_it")
+
+
 def test_p2p0_pair_runs():
     S, info = _sinker("direct", elements="P2-P0")
     assert S.Q.element.basix_element.degree == 0
