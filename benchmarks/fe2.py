@@ -166,8 +166,8 @@ def rve_stage(nmacro, reps):
         print(json.dumps({"seconds": best, "cpu_seconds": cpu, "particles_per_rank": counts}))
 
 
-#: one BLAS/OpenMP thread per rank: threaded BLAS in 2 processes on 2 cores
-#: oversubscribes them (measured: efficiency 0.73 with default threads)
+#: one BLAS/OpenMP thread per rank, so that 2 ranks cannot oversubscribe 2 cores with
+#: BLAS threads (a precaution: at 2x1 RVEs of 4x4 cells no difference was measurable)
 SINGLE_THREAD = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
