@@ -165,9 +165,25 @@ class Rheology:
             ``D = 0``).  Choose it far below the problem's strain rates.
         rotation: Jaumann rotation of the history, ``"exact"`` (``R = exp(dt W)``) or
             ``"euler"`` (first order).
+        integrator: ``"moresi"`` (seed eqs. 16-23: backward difference over the elastic
+            time step ``dt_e``, moving-window history with ``phi = min(dt/dt_e, 1)``;
+            relaxes with ``eta/mu + dt_e``) or ``"exponential"`` (the Maxwell equation
+            integrated exactly over the step ``dt`` for a constant strain rate:
+            ``tau = exp(-dt/t_M) R tau_hat R^T + 2 eta (1 - exp(-dt/t_M)) D``,
+            ``t_M = eta/mu``; the history is the stress of the last step). The
+            exponential form is the Moresi form with the per-material elastic step
+            ``h = t_M expm1(dt/t_M)`` and ``phi = 1``, so plasticity caps it the same
+            way; ``dt_e`` then only bounds the time step (see
+            ``docs/elastic_time_step.md``).
     """
 
-    def __init__(self, materials: Sequence[Material], strain_rate_floor: float = 1e-30, rotation: str = "exact"):
+    def __init__(
+        self,
+        materials: Sequence[Material],
+        strain_rate_floor: float = 1e-30,
+        rotation: str = "exact",
+        integrator: str = "moresi",
+    ):
         materials = list(materials)
         if not materials:
             raise ValueError("Rheology needs at least one Material")
@@ -176,6 +192,9 @@ class Rheology:
                 raise TypeError(f"materials[{i}] must be a Material, got {type(m).__name__}")
         if rotation not in ("exact", "euler"):
             raise ValueError(f"rotation must be 'exact' or 'euler', got rotation={rotation!r}")
+        if integrator not in ("moresi", "exponential"):
+            raise ValueError(f"integrator must be 'moresi' or 'exponential', got integrator={integrator!r}")
+        self.integrator = integrator
         if not (strain_rate_floor >= 0):
             raise ValueError(f"strain_rate_floor must be >= 0, got {strain_rate_floor!r}")
         self.materials = tuple(materials)
@@ -311,8 +330,9 @@ class Rheology:
                 if dt is None or not (float(dt) > 0):
                     raise ValueError(f"dt must be a positive time step when W is given, got dt={dt!r}")
                 tau_hat = jaumann_rotate(tau_hat, W, float(dt), method=self.rotation)
-            eta_ve = eta / (1.0 + eta * comp / dt_e)
-            D_eff = D + (comp / (2.0 * dt_e))[:, None, None] * tau_hat
+            h = self.elastic_step(mat, dt_e, dt)
+            eta_ve = eta / (1.0 + eta * comp / h)
+            D_eff = D + (comp / (2.0 * h))[:, None, None] * tau_hat
         else:
             eta_ve = eta
             D_eff = D
@@ -343,7 +363,7 @@ class Rheology:
         tau_e = None
         tau = 2.0 * eta_eff[:, None, None] * D
         if self.elastic:
-            tau_e = (eta_eff * comp / dt_e)[:, None, None] * tau_hat
+            tau_e = (eta_eff * comp / h)[:, None, None] * tau_hat
             tau = tau + tau_e
         return {
             "tau_hat_rot": tau_hat if self.elastic else None,
@@ -355,6 +375,33 @@ class Rheology:
             "yielding": yielding,
             "tau": tau,
         }
+
+    def elastic_step(self, mat: np.ndarray, dt_e: float, dt: float | None) -> np.ndarray | float:
+        """The elastic step ``h`` of the Maxwell update (``tau_e = eta_eff/(mu h) tau_hat``).
+
+        ``"moresi"``: ``h = dt_e``. ``"exponential"``: ``h = t_M expm1(dt/t_M)`` per
+        particle (``t_M = eta/mu``; ``inf`` where ``dt >> t_M``: viscous), which makes
+        the update exact for a constant strain rate over ``dt``.
+        """
+        if self.integrator == "moresi":
+            return dt_e
+        if dt is None or not (np.isfinite(float(dt)) and float(dt) > 0):
+            raise ValueError(f"dt (the time step) is required by integrator='exponential', got dt={dt!r}")
+        tm = self._eta[mat] * self._comp[mat]
+        with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+            h = np.where(tm > 0, tm * np.expm1(float(dt) / np.where(tm > 0, tm, 1.0)), np.inf)
+        return h
+
+    def _elastic_step_ufl(self, i: int, dt_e, dt):
+        if self.integrator == "moresi":
+            return dt_e
+        if dt is None:
+            raise ValueError("dt (the time step) is required by integrator='exponential'")
+        tm = float(self._eta[i] * self._comp[i])
+        if isinstance(dt, (int, float)):
+            s = float(dt) / tm
+            return ufl.as_ufl(tm * float(np.expm1(s))) if s < 700 else None
+        return tm * (ufl.exp(dt / tm) - 1.0)
 
     @staticmethod
     def _index(fields) -> np.ndarray:
@@ -436,7 +483,7 @@ class Rheology:
         mat = self._index(fields)
         stats = self._stats(ev, mat)
         if self.elastic:
-            phi = history_weight(dt, self._dt_e(dt_e))
+            phi = history_weight(dt, self._dt_e(dt_e)) if self.integrator == "moresi" else 1.0
             el = self._elastic[mat][:, None, None]
             # (1 - phi) R tau_hat R^T + phi tau, the rotation already done in evaluate
             fields["tau_hat"][:] = np.where(el, (1.0 - phi) * ev["tau_hat_rot"] + phi * ev["tau"], 0.0)
@@ -460,14 +507,19 @@ class Rheology:
             raise ValueError("dt is required to rotate the history with coefficients['W']")
         return _ufl_rotate(th, coefficients["W"], dt, self.rotation)
 
-    def _ufl_branch(self, i: int, D, coefficients: Mapping[str, Any], dt_e, tau_hat):
+    def _ufl_branch(self, i: int, D, coefficients: Mapping[str, Any], dt_e, tau_hat, dt=None):
         """(eta_eff, history coefficient k) of material i as UFL expressions."""
         m = self.materials[i]
         eta = float(m.eta)
         c = self._comp[i]
-        if m.elastic:
-            eta_ve = eta / (1.0 + eta * c / dt_e)
-            D_eff = D + (c / (2.0 * dt_e)) * tau_hat
+        h = self._elastic_step_ufl(i, dt_e, dt) if m.elastic else None
+        if m.elastic and h is None:  # exponential, dt >> t_M: viscous
+            m_elastic = False
+        else:
+            m_elastic = m.elastic
+        if m_elastic:
+            eta_ve = eta / (1.0 + eta * c / h)
+            D_eff = D + (c / (2.0 * h)) * tau_hat
         else:
             eta_ve = ufl.as_ufl(eta)
             D_eff = D
@@ -487,7 +539,7 @@ class Rheology:
             eta_eff = ufl.conditional(ufl.gt(2.0 * eta_ve * edot, ty), ty / (2.0 * edot), eta_ve)
         if m.eta_min > 0:
             eta_eff = ufl.max_value(eta_eff, float(m.eta_min))
-        k = eta_eff * (c / dt_e) if m.elastic else ufl.as_ufl(0.0)
+        k = eta_eff * (c / h) if m_elastic else ufl.as_ufl(0.0)
         return eta_eff, k
 
     def _ufl_dispatch(self, values: list, coefficients):
@@ -535,7 +587,7 @@ class Rheology:
         """
         self._ufl_check(D, coefficients, dt_e)
         th = self._ufl_tau_hat(coefficients, dt) if self.elastic else None
-        vals = [self._ufl_branch(i, D, coefficients, dt_e, th)[0] for i in range(len(self.materials))]
+        vals = [self._ufl_branch(i, D, coefficients, dt_e, th, dt)[0] for i in range(len(self.materials))]
         return self._ufl_dispatch(vals, coefficients)
 
     def ufl_history_term(self, D, coefficients: Mapping[str, Any], dt_e=None, dt=None):
@@ -546,7 +598,7 @@ class Rheology:
         if not self.elastic:
             return ufl.zero(sh)
         th = self._ufl_tau_hat(coefficients, dt)
-        ks = [self._ufl_branch(i, D, coefficients, dt_e, th)[1] for i in range(len(self.materials))]
+        ks = [self._ufl_branch(i, D, coefficients, dt_e, th, dt)[1] for i in range(len(self.materials))]
         return self._ufl_dispatch(ks, coefficients) * th
 
     def ufl_stress(self, D, coefficients: Mapping[str, Any], dt_e=None, dt=None):

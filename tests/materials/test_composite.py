@@ -110,10 +110,11 @@ MATS_ND = [
 ]
 
 
+@pytest.mark.parametrize("integrator", ["moresi", "exponential"])
 @pytest.mark.parametrize("d", [2, 3])
-def test_ufl_viscosity_equals_array_viscosity(d):
+def test_ufl_viscosity_equals_array_viscosity(d, integrator):
     msh, sw, u, p = _problem(d)
-    rh = Rheology(MATS_ND)
+    rh = Rheology(MATS_ND, integrator=integrator)
     sw.add_field("material", (), np.int32)
     sw.fields["material"][:] = sw.ids % len(MATS_ND)
     f = rh.allocate(sw)

@@ -145,3 +145,69 @@ def test_history_rotation_in_shear_is_small_and_objective():
     tau, th = integrate(eta, mu, dt_e, dt_e / 2, gdot, 2000, W=True)
     assert abs(tau[-1] / (eta * gdot) - 1) < 1e-3
     assert np.allclose(th, th.transpose(0, 2, 1)) and abs(np.trace(th[0])) < 1e-12
+
+
+# ------------------------------------------------------- exponential integrator
+def _rheology_point(eta, mu, dt_e, dt, gdot, nsteps, integrator, tau_hat=None):
+    """One particle of a Maxwell material in simple shear through Rheology.update/advance."""
+    from mpic_fenicsx.materials.composite import Material, Rheology
+
+    rh = Rheology([Material("m", eta=eta, mu=mu)], integrator=integrator)
+    fields = {
+        "material": np.zeros(1, dtype=np.int32),
+        "eta_eff": np.zeros(1),
+        "tau_e": np.zeros((1, 2, 2)),
+        "tau_hat": np.zeros((1, 2, 2)) if tau_hat is None else tau_hat.copy(),
+        "tau": np.zeros((1, 2, 2)),
+    }
+    D = np.array([[[0.0, gdot / 2], [gdot / 2, 0.0]]])
+    out = []
+    for _ in range(nsteps):
+        rh.update(fields, D, None, None, dt, dt_e)
+        rh.advance(fields, D, None, None, dt, dt_e)
+        out.append(fields["tau"][0, 0, 1])
+    return np.array(out), fields["tau_hat"]
+
+
+@pytest.mark.parametrize("s", [1e-4, 1e-2, 1.0, 3.0, 10.0, 1e2, 1e4])
+def test_exponential_buildup_and_relaxation_within_1_percent(s):
+    """integrator='exponential': build-up tau_xy = eta gdot (1 - exp(-mu t/eta)) and the
+    relaxation after the shear stops match the analytic curves at t = 5 eta/mu to 1 %
+    (to round-off, in fact) for mu dt_e/eta from 1e-4 to 1e4, with dt = min(dt_e, t_M/200)
+    as in test_buildup_sweep; the Moresi scheme is up to 5 % off there."""
+    eta, mu, gdot = 1e3, 1e2, 1.0
+    tM = eta / mu
+    dt_e = s * tM
+    n = int(round(5 * tM / min(dt_e, tM / 200)))
+    dt = 5 * tM / n
+    tau, th = _rheology_point(eta, mu, dt_e, dt, gdot, n, "exponential")
+    exact = eta * gdot * (1 - np.exp(-mu * dt * np.arange(1, n + 1) / eta))
+    assert abs(tau[-1] / exact[-1] - 1) < 1e-10
+    assert np.allclose(tau, exact, rtol=1e-9, atol=0)
+    moresi, _ = _rheology_point(eta, mu, dt_e, dt, gdot, n, "moresi")
+    if 0.3 < s < 100:
+        assert abs(moresi[-1] / exact[-1] - 1) > 0.01  # the first-order lag the option removes
+    nr = int(round(3 * tM / dt))
+    tau_r, _ = _rheology_point(eta, mu, dt_e, dt, 0.0, nr, "exponential", tau_hat=th)
+    t = dt * np.arange(1, nr + 1)
+    assert np.allclose(tau_r, tau[-1] * np.exp(-mu * t / eta), rtol=1e-9, atol=1e-12 * eta)
+
+
+def test_exponential_limits():
+    """Viscous (dt >> t_M: eta_eff = eta, no history) and elastic (dt << t_M: eta_eff ->
+    mu dt) limits; bad input."""
+    from mpic_fenicsx.materials.composite import Material, Rheology
+
+    rh = Rheology([Material("m", eta=1e3, mu=1.0)], integrator="exponential")
+    mat = np.zeros(1, dtype=np.int32)
+    assert np.isinf(rh.elastic_step(mat, 1.0, 1e6))  # expm1 overflow -> viscous
+    fields = {"material": mat, "tau_hat": np.zeros((1, 2, 2))}
+    D = np.zeros((1, 2, 2))
+    ev = rh.evaluate(fields, D, None, 1.0, None, 1e6)
+    assert ev["eta_eff"][0] == 1e3 and np.all(ev["tau_e"] == 0)
+    ev = rh.evaluate(fields, D, None, 1.0, None, 1e-6)
+    assert np.isclose(ev["eta_eff"][0], 1.0 * 1e-6, rtol=1e-8)
+    with pytest.raises(ValueError, match="integrator"):
+        Rheology([Material("m", eta=1.0, mu=1.0)], integrator="rk4")
+    with pytest.raises(ValueError, match="dt"):
+        rh.evaluate(fields, D, None, 1.0, None, None)
