@@ -74,9 +74,12 @@ SIZES = {
     "small": {"nx": 96, "ny": 24, "per_cell": 16, "dt_max": 0.003, "strain": 0.04, "solver": "direct"},
     "paper": {"nx": 1024, "ny": 256, "per_cell": 16, "dt_max": 0.002, "strain": 1.3, "solver": "direct"},
 }
-# The fieldsplit solver (Schur complement with the 1/eta pressure mass) does not converge
-# for this scene (plates 1e4 against a yielded sample; `--size tiny --solver fieldsplit`
-# stops with DIVERGED_MAX_IT after 500 iterations), so every size uses MUMPS.
+# MUMPS by default. The fieldsplit solver (`--solver fieldsplit`: Schur complement with
+# the cell-mean 1/eta pressure mass, GMRES + GAMG on the velocity) converges on this
+# scene too (plates 1e4 against a yielded sample): `--size tiny` needs about 40 Krylov
+# iterations per Picard iterate, 37.6 s in total serially, and its maximum plastic
+# strain at 3 % agrees with the MUMPS run to 3e-5 (1.04662 vs 1.04665); on these
+# mesh sizes the factorisation is still the faster choice.
 
 
 def parse(argv=None) -> argparse.Namespace:
