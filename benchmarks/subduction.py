@@ -121,8 +121,8 @@ def main(argv=None) -> dict:
     tmp = comm.bcast(tempfile.mkdtemp(prefix="bench_subduction_") if comm.rank == 0 else None, root=0)
     ppc_rows = []
     for k, ppc in enumerate((8, 16, 32, 64)):
-        ppc_rows.append(measure(comm, *base, ppc, t_fix, timed, Path(tmp) / f"ppc{ppc}" if k == 0 else None))
-    mesh_rows = [next(r for r in ppc_rows if r["per_cell"] == 8) if (nx, ny) == base else measure(comm, nx, ny, 8, t_fix, timed, None)
+        ppc_rows.append(measure(comm, *base, ppc, t_fix, timed, Path(tmp) / f"ppc{ppc}"))
+    mesh_rows = [next(r for r in ppc_rows if r["per_cell"] == 8) if (nx, ny) == base else measure(comm, nx, ny, 8, t_fix, timed, Path(tmp) / f"mesh{nx}x{ny}")
                  for nx, ny in meshes]
     split = dict(ppc_rows[0]["per_step_s"])
     ref_p, ref_m = ppc_rows[-1]["tip_depth"], mesh_rows[-1]["tip_depth"]
