@@ -186,7 +186,7 @@ def picard_vs_newton() -> dict:
     coeffs = {"material": sw.ufl_field("material"), "tau_hat": sw.ufl_field("tau_hat"),
               "plastic_strain": sw.ufl_field("plastic_strain"), "p": st.p}
     try:
-        info = st.solve_newton(lambda Du: rh.ufl_viscosity(Du, coeffs, dt_e=dt_e), rtol=1e-8, max_it=50)
+        info = st.solve_newton(stress=lambda Du: rh.ufl_stress(Du, coeffs, dt_e=dt_e), rtol=1e-8, max_it=50)
         out["newton_iterations"] = info["newton_iterations"]
         out["newton_reason"] = info["reason"]
         out["newton_converged"] = True

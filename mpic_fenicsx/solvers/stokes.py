@@ -711,18 +711,25 @@ class StokesSolver:
     # ------------------------------------------------------------- Newton
     def solve_newton(
         self,
-        viscosity: Callable,
+        viscosity: Callable | None = None,
         rtol: float = 1e-9,
         atol: float = 1e-12,
         max_it: int = 30,
         linear_solver: str | None = None,
         petsc_options: dict | None = None,
+        stress: Callable | None = None,
     ) -> dict:
         """Newton (PETSc SNES) on the reduced system for a strain-rate dependent viscosity.
 
         Args:
             viscosity: ``D -> eta`` returning a UFL expression of the strain-rate tensor D
-                (and particle fields via ``swarm.ufl_field``).
+                (and particle fields via ``swarm.ufl_field``); the stress is
+                ``2 eta(D) D + tau_e`` with the particle field ``tau_e`` held fixed.
+            stress: ``D -> tau`` returning the whole deviatoric stress as a UFL
+                expression (e.g. ``rheology.ufl_stress``): use it when the elastic
+                history term depends on D as well (a yielding viscoelastic material,
+                ``tau_e = eta_eff(D) tau_hat / (mu dt_e)``), so that the residual is the
+                one Picard converges to. Exactly one of ``viscosity`` and ``stress``.
             linear_solver: ``"direct"`` (MUMPS) or ``"fieldsplit"``; default: the
                 solver type this StokesSolver was built with.
 
@@ -740,14 +747,27 @@ class StokesSolver:
                 "linear_solver='direct' needs a StokesSolver built with solver='direct' when the "
                 "problem has a null space (its dofs are pinned at construction)"
             )
+        if (viscosity is None) == (stress is None):
+            raise ValueError("solve_newton needs exactly one of viscosity= and stress=")
         dxp = self.swarm.dx
         v, q = ufl.TestFunction(self.V), ufl.TestFunction(self.Q)
         du, dp = ufl.TrialFunction(self.V), ufl.TrialFunction(self.Q)
         u, p = self.u, self.p
         D = self._D
-        eta = viscosity(D(u))
-        F0 = 2 * eta * ufl.inner(D(u), D(v)) * dxp - p * ufl.div(v) * dxp
-        for t in self._rhs_terms(v):
+        if stress is None:
+            eta = viscosity(D(u))
+            F0 = 2 * eta * ufl.inner(D(u), D(v)) * dxp - p * ufl.div(v) * dxp
+            rhs = self._rhs_terms(v)
+        else:
+            eta = self.eta
+            F0 = ufl.inner(stress(D(u)), D(v)) * dxp - p * ufl.div(v) * dxp
+            keep = self.has_elastic
+            self.has_elastic = False  # the history term is part of stress(D)
+            try:
+                rhs = self._rhs_terms(v)
+            finally:
+                self.has_elastic = keep
+        for t in rhs:
             F0 = F0 - t
         if self.body_force is not None:
             F0 = F0 - ufl.inner(self.body_force, v) * ufl.dx(domain=self.mesh)
@@ -823,7 +843,7 @@ class StokesSolver:
         for k, val in lopts.items():
             opts[prefix + k] = val
         opts[prefix + "snes_type"] = opts.getString(prefix + "snes_type", "newtonls")
-        opts[prefix + "snes_linesearch_type"] = opts.getString(prefix + "snes_linesearch_type", "basic")
+        opts[prefix + "snes_linesearch_type"] = opts.getString(prefix + "snes_linesearch_type", "bt")
         ksp = snes.getKSP()
         if linear_solver == "fieldsplit":
             pc = ksp.getPC()

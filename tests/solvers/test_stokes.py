@@ -241,6 +241,17 @@ def test_elastic_history_term():
     S2.solve()
     assert _l2(msh, S2.u - S1.u) < 1e-9 * _l2(msh, S1.u)
     assert _l2(msh, S2.p - (1 + c) * S1.p) < 1e-8 * _l2(msh, S2.p)
+    # Newton with the whole stress as a function of D (the history term inside it, the
+    # tau_e field not added again) reproduces the same solution from a zero guess
+    S2.u.x.array[:] = 0.0
+    S2.p.x.array[:] = 0.0
+    eta, tau_e = sw.ufl_field("eta_eff"), sw.ufl_field("tau_e")
+    info = S2.solve_newton(stress=lambda Du: 2 * eta * Du + tau_e, rtol=1e-10)
+    assert info["newton_iterations"] >= 1
+    assert _l2(msh, S2.u - S1.u) < 1e-8 * _l2(msh, S1.u)
+    assert _l2(msh, S2.p - (1 + c) * S1.p) < 1e-7 * _l2(msh, S2.p)
+    with pytest.raises(ValueError, match="exactly one"):
+        S2.solve_newton()
 
 
 # ----------------------------------------------------------- Picard / Newton
