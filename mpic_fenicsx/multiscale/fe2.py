@@ -76,6 +76,9 @@ class FE2Material:
         nsteps: RVE increments per macro update.
         refresh_ratio: policy (c): a particle's tangent is recomputed when its F changed
             by more than this fraction of its previous change (slow contraction).
+
+    Raises:
+        ValueError: RVE and macro mesh of different dimension, or ``refresh_ratio`` <= 0.
     """
 
     def __init__(
@@ -98,6 +101,11 @@ class FE2Material:
             raise ValueError(f"refresh_ratio must be positive, got refresh_ratio={refresh_ratio}")
         self.refresh_ratio = float(refresh_ratio)
         self.d = d = rve.dim
+        if swarm.mesh.geometry.dim != d:
+            raise ValueError(
+                f"the RVE is {d}D but the macro mesh is {swarm.mesh.geometry.dim}D (plane-strain macro "
+                "problems need 2D RVEs, 3D ones 3D RVEs)"
+            )
         rve.reset()
         S = rve.state_size
         virgin = rve.get_state()

@@ -134,3 +134,6 @@ def test_bad_material():
         FE2Solver(sw, J2Material([FERRITE]))
     with pytest.raises(ValueError, match="refresh_ratio"):
         dp_fe2(sw, modified_newton=True, refresh_ratio=0.0)
+    rve3 = RVE(J2Material([FERRITE]), n=1, cell="hexahedron", particles="gauss", per_cell=1)
+    with pytest.raises(ValueError, match="3D but the macro mesh is 2D"):
+        FE2Material(rve3, sw)

@@ -183,3 +183,14 @@ def test_bad_input():
     stiff = RVE(mat, phase=dp_unit_cell(), n=4, per_cell=4, max_iterations=1, max_cutbacks=0)
     with pytest.raises(RuntimeError, match=r"macro particle 7.*F_macro"):
         stiff.solve(np.diag([1.2, 0.9]), label="macro particle 7")
+
+
+def test_tangent_if_yielded():
+    """tangent="if_yielded": no tangent for an elastic solve, the full one for a plastic one."""
+    mat = J2Material([FERRITE, MARTENSITE])
+    rve = RVE(mat, phase=dp_unit_cell(), n=4, bc="periodic", per_cell=4, seed=3)
+    el = rve.solve(F_EL, tangent="if_yielded", commit=False)
+    assert not el.yielded and el.A is None
+    pl = rve.solve(F_PL, tangent="if_yielded", commit=False)
+    full = rve.solve(F_PL, tangent=True, commit=False)
+    assert pl.yielded and np.array_equal(pl.A, full.A) and np.array_equal(pl.P, full.P)
