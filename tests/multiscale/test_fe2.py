@@ -137,3 +137,43 @@ def test_bad_material():
     rve3 = RVE(J2Material([FERRITE]), n=1, cell="hexahedron", particles="gauss", per_cell=1)
     with pytest.raises(ValueError, match="3D but the macro mesh is 2D"):
         FE2Material(rve3, sw)
+
+
+def test_restart_mid_run_equals_uninterrupted(tmp_path):
+    """PIC mode (the grid stays, particles move): checkpoint after the first step, restart
+    the swarm on a fresh mesh with a new material and solver, take the second step; the
+    reactions and particle stresses equal the uninterrupted run's.  The first step
+    already yields, so the second depends on the restored RVE history."""
+    strains = [0.004, 0.006]
+
+    def run(swarm, msh, steps, t0=0.0):
+        solver = FE2Solver(swarm, dp_fe2(swarm), degree=1, mode="reset", bcs=_bcs(3.0), rtol=1e-9)
+        solver.t = t0
+        R = []
+        for s in steps:
+            solver.step(s)
+            R.append(solver.history[-1].reactions["right"][0])
+        return R
+
+    def by_id(swarm, name):
+        ids = np.concatenate(comm.allgather(swarm.ids))
+        return np.concatenate(comm.allgather(swarm.fields[name]))[np.argsort(ids)]
+
+    def fresh():
+        msh = mesh.create_rectangle(comm, [[0, 0], [3, 1]], [3, 1], mesh.CellType.triangle)
+        return msh, Swarm.gauss(msh, 1)
+
+    msh, sw = fresh()
+    R_full = run(sw, msh, strains)
+    msh1, sw1 = fresh()
+    R_first = run(sw1, msh1, strains[:1])
+    assert comm.allreduce(int(np.any(sw1.fields["rve_plastic"] > 0)), op=MPI.MAX) == 1
+    path = comm.bcast(str(tmp_path / "fe2_restart") if comm.rank == 0 else None, root=0)
+    sw1.checkpoint(path)
+    msh2, _ = fresh()
+    sw2 = Swarm.restart(path, msh2)
+    R_second = run(sw2, msh2, strains[1:], t0=strains[0])
+    assert np.allclose(R_first + R_second, R_full, rtol=1e-12, atol=0)
+    S, S2 = by_id(sw, "stress"), by_id(sw2, "stress")
+    assert np.allclose(S2, S, rtol=0, atol=1e-12 * np.abs(S).max())
+    assert np.array_equal(by_id(sw2, "rve_plastic"), by_id(sw, "rve_plastic"))
