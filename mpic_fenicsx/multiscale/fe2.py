@@ -130,9 +130,30 @@ class FE2Material:
 
     # ------------------------------------------------------ material API
     def initial_state(self, n: int) -> dict[str, np.ndarray]:
+        """Macro state of n particles (identity b_e, zero plastic strain)."""
         return {"be": np.tile(np.eye(3), (n, 1, 1)), "eps_p": np.zeros(n)}
 
-    def update(self, f, be_n, eps_p_n, phase=None, tangent: bool = True) -> FE2Update:
+    def update(
+        self,
+        f: np.ndarray,
+        be_n: np.ndarray,
+        eps_p_n: np.ndarray,
+        phase: np.ndarray | None = None,
+        tangent: bool = True,
+    ) -> FE2Update:
+        """Homogenized stress and tangent of every local macro particle at F = f F_n.
+
+        Args:
+            f: (n, 3, 3) incremental deformation gradients of the bound swarm's particles.
+            be_n, eps_p_n: the macro solver's committed state (returned unchanged: the
+                history lives in the RVE states).
+            phase: unused (the phases are in the RVEs).
+            tangent: unused (the policies decide which tangents are computed).
+
+        Raises:
+            ValueError: ``f`` does not match the bound swarm.
+            RuntimeError: an RVE did not converge (names the macro particle and its F).
+        """
         sw = self.swarm
         d = self.d
         f = np.asarray(f, dtype=np.float64)
@@ -254,7 +275,7 @@ class FE2Solver(SolidSolver):
         self.material.commit()
         super().commit_increment()
 
-    def step(self, t1: float):
+    def step(self, t1: float) -> list:
         try:
             return super().step(t1)
         except RuntimeError as e:
@@ -262,7 +283,7 @@ class FE2Solver(SolidSolver):
             extra = f"; last RVE failure: {self.material.last_failure}" if self.material.last_failure else ""
             raise RuntimeError(f"{e}{extra}") from None
 
-    def increment(self, t0, t1, rec):
+    def increment(self, t0: float, t1: float, rec) -> None:
         # a failed (cut-back) attempt starts the next one from the committed RVE states
         self.material.discard_trial()
         return super().increment(t0, t1, rec)

@@ -80,7 +80,7 @@ __all__ = [
 ]
 
 # ------------------------------------------------------------ kinematics
-def embed(F) -> np.ndarray:
+def embed(F: np.ndarray) -> np.ndarray:
     """A 2x2 or 3x3 deformation gradient as 3x3 (plane strain: F33 = 1)."""
     F = np.asarray(F, dtype=np.float64)
     if F.shape == (2, 2):
@@ -92,7 +92,7 @@ def embed(F) -> np.ndarray:
     return F.copy()
 
 
-def check_deformation_gradient(F, name: str = "F_macro") -> np.ndarray:
+def check_deformation_gradient(F: np.ndarray, name: str = "F_macro") -> np.ndarray:
     """Validate a macroscopic deformation gradient (finite, det F > 0); returns it 3x3."""
     F3 = embed(F)
     if not np.all(np.isfinite(F3)):
@@ -197,7 +197,7 @@ class RVE:
 
     def __init__(
         self,
-        material,
+        material: object,
         phase: Callable | int | None = None,
         n: int = 4,
         bc: str = "periodic",
@@ -380,7 +380,7 @@ class RVE:
     # -------------------------------------------------------- solve
     def solve(
         self,
-        F_macro,
+        F_macro: np.ndarray,
         nsteps: int = 1,
         tangent: bool | str = True,
         commit: bool = True,
