@@ -718,13 +718,14 @@ class StokesSolver:
         linear_solver: str | None = None,
         petsc_options: dict | None = None,
         stress: Callable | None = None,
+        tangent: float = 1.0,
     ) -> dict:
         """Newton (PETSc SNES) on the reduced system; see
         :func:`mpic_fenicsx.solvers.stokes_newton.solve_newton` for the arguments."""
         from mpic_fenicsx.solvers.stokes_newton import solve_newton
 
         return solve_newton(self, viscosity, rtol=rtol, atol=atol, max_it=max_it, linear_solver=linear_solver,
-                            petsc_options=petsc_options, stress=stress)
+                            petsc_options=petsc_options, stress=stress, tangent=tangent)
 
 
 def _rigid_modes(gdim: int) -> list:

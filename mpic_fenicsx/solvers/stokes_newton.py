@@ -34,6 +34,7 @@ def solve_newton(
     linear_solver: str | None = None,
     petsc_options: dict | None = None,
     stress: Callable | None = None,
+    tangent: float = 1.0,
 ) -> dict:
     """Newton (PETSc SNES) on the reduced system for a strain-rate dependent viscosity.
 
@@ -48,6 +49,11 @@ def solve_newton(
             one Picard converges to. Exactly one of ``viscosity`` and ``stress``.
         linear_solver: ``"direct"`` (MUMPS) or ``"fieldsplit"``; default: the
             solver type this StokesSolver was built with.
+        tangent: ``beta`` in ``J = beta J_Newton + (1 - beta) J_Picard``: 1 is Newton,
+            0 is Picard written as a defect correction (``J_Picard`` freezes the
+            viscosity at the current iterate), values between damp the part of the
+            tangent that the yield cap makes nearly singular. With ``stress=`` and
+            ``beta < 1``, ``viscosity=`` must also be given (the frozen viscosity).
 
     The residual ``F(u, p) = int 2 eta(D(u)) D(u):D(v) - p div v - q div u - rhs``
     is integrated at the particles; ``J = ufl.derivative(F)``; both are reduced with
@@ -63,8 +69,15 @@ def solve_newton(
             "linear_solver='direct' needs a StokesSolver built with solver='direct' when the "
             "problem has a null space (its dofs are pinned at construction)"
         )
-    if (viscosity is None) == (stress is None):
-        raise ValueError("solve_newton needs exactly one of viscosity= and stress=")
+    if stress is None and viscosity is None:
+        raise ValueError("solve_newton needs exactly one of viscosity= and stress= (both only with tangent < 1)")
+    beta = float(tangent)
+    if not (0.0 <= beta <= 1.0):
+        raise ValueError(f"tangent={tangent!r} must lie in [0, 1]")
+    if stress is not None and viscosity is not None and beta == 1.0:
+        raise ValueError("solve_newton needs exactly one of viscosity= and stress= (both only with tangent < 1)")
+    if stress is not None and viscosity is None and beta < 1.0:
+        raise ValueError(f"tangent={tangent!r} < 1 with stress= needs viscosity= too (the frozen Picard viscosity)")
     dxp = solver.swarm.dx
     v, q = ufl.TestFunction(solver.V), ufl.TestFunction(solver.Q)
     du, dp = ufl.TrialFunction(solver.V), ufl.TrialFunction(solver.Q)
@@ -75,7 +88,7 @@ def solve_newton(
         F0 = 2 * eta * ufl.inner(D(u), D(v)) * dxp - p * ufl.div(v) * dxp
         rhs = solver._rhs_terms(v)
     else:
-        eta = solver.eta
+        eta = solver.eta if viscosity is None else viscosity(D(u))
         F0 = ufl.inner(stress(D(u)), D(v)) * dxp - p * ufl.div(v) * dxp
         keep = solver.has_elastic
         solver.has_elastic = False  # the history term is part of stress(D)
@@ -92,6 +105,9 @@ def solve_newton(
         [ufl.derivative(F0, u, du), ufl.derivative(F0, p, dp)],
         [ufl.derivative(F1, u, du), None],
     ]
+    if beta < 1.0:
+        J_picard = [2 * eta * ufl.inner(D(du), D(v)) * dxp, -dp * ufl.div(v) * dxp]
+        J[0] = [beta * J[0][k] + (1.0 - beta) * J_picard[k] for k in range(2)]
     Fc = _form([F0, F1])
     Jc = _form(J)
     Pc = _form([[J[0][0], None], [None, (1.0 / eta) * dp * q * dxp]]) if linear_solver == "fieldsplit" else None

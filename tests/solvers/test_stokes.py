@@ -286,6 +286,16 @@ def test_picard_and_newton_power_law():
     assert inn["newton_iterations"] < ip["picard_iterations"]
     assert np.all(np.diff(ip["residual_history"][-3:]) < 0)
     assert _l2(msh, Sn.u - Sp.u) < 1e-5 * _l2(msh, Sp.u)
+    # a blended tangent (half Newton, half frozen viscosity) reaches the same solution,
+    # converging linearly: more iterations than Newton
+    Sb = StokesSolver(sw, bcs=shear, solver="direct")
+    sw.fields["eta_eff"][:] = 1.0
+    Sb.solve()
+    ib = Sb.solve_newton(viscosity, rtol=1e-10, max_it=60, tangent=0.5)
+    assert ib["newton_iterations"] > inn["newton_iterations"]
+    assert _l2(msh, Sb.u - Sn.u) < 1e-7 * _l2(msh, Sn.u)
+    with pytest.raises(ValueError, match="tangent"):
+        Sb.solve_newton(viscosity, tangent=1.5)
     with pytest.raises(RuntimeError, match="Picard"):
         sw.fields["eta_eff"][:] = 1.0
         Sp.solve(update_viscosity=update, rtol=1e-12, max_it=2)
