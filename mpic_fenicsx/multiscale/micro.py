@@ -38,7 +38,9 @@ class MicroSolver(SolidSolver):
         want_tangent: True, False or ``"if_yielded"``.
     """
 
-    def setup_constraints(self, constraint: LinearConstraint, b_full: np.ndarray, Xb: np.ndarray, cb: np.ndarray):
+    def setup_constraints(
+        self, constraint: LinearConstraint, b_full: np.ndarray, Xb: np.ndarray, cb: np.ndarray
+    ) -> None:
         """Reduced dofs of ``constraint``; b_full (full indices), their reference
         positions Xb and components cb are the prescribed set *b*."""
         self.constraint = C = constraint
