@@ -194,3 +194,38 @@ def test_bad_arguments():
     loop = TimeLoop(solver, RHEOLOGY, dt_e=0.1, progress=False)
     with pytest.raises(ValueError, match="t_end and/or steps"):
         loop.run()
+
+
+@pytest.mark.parametrize("s", [0.1, 1.0, 1e2])
+def test_maxwell_simple_shear_through_the_time_loop(s):
+    """A Maxwell box in simple shear (rate 1, periodic in x) through StokesSolver +
+    TimeLoop: with integrator='exponential' tau_xy at every particle matches
+    eta (1 - exp(-mu t/eta)) at t = 5 eta/mu to 1 %, for mu dt_e/eta = s; the moresi
+    scheme's lag (relaxation time eta/mu + dt_e) puts it off by more than 1 % at s = 1.
+    The Weissenberg number shear rate x eta/mu is 0.01, so the Jaumann rotation of the
+    history (which the 1D curve ignores) changes tau_xy by O(1e-4) only."""
+    eta, mu = 1.0, 100.0
+    tM = eta / mu
+    dt_e = s * tM
+    dt = min(dt_e, tM / 5)
+    nsteps = int(round(5 * tM / dt))
+    err = {}
+    for integrator in ("exponential", "moresi"):
+        mesh = dolfinx.mesh.create_rectangle(comm, [[0.0, 0.0], [L, H]], [4, 2], dolfinx.mesh.CellType.triangle)
+        sw = Swarm.fill(mesh, 16, layout="regular")
+        sw.set_weights("moment:1")
+        rh = Rheology([Material("maxwell", eta=eta, mu=mu)], integrator=integrator)
+        sw.add_field("material", dtype=np.int32)
+        rh.allocate(sw)
+        sw.add_field("tau", shape=(2, 2))  # Rheology.advance stores the stress of the step
+        st = StokesSolver(sw, [simple_shear(0.5), periodic_x()], solver="direct")
+        loop = TimeLoop(st, rh, dt_max=dt, dt_e=dt_e, progress=False, picard_rtol=1e-8, picard_max_it=2)
+        loop.run(steps=nsteps)
+        assert math.isclose(loop.t, 5 * tM, rel_tol=1e-12)
+        exact = eta * (1.0 - math.exp(-mu * loop.t / eta))
+        txy = sw.fields["tau"][:, 0, 1]
+        local = float(np.abs(txy / exact - 1).max()) if txy.size else 0.0
+        err[integrator] = comm.allreduce(local, op=MPI.MAX)
+    assert err["exponential"] < 0.01, err
+    if s == 1.0:
+        assert err["moresi"] > 0.01, err
