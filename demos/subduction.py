@@ -243,8 +243,8 @@ class Scene:
 # ## Diagnostics and steady state
 #
 # After every step (collective): the **tip depth** (deepest plate particle), the
-# **trench** position ``x_T`` (largest x of plate particles within ``H/10`` of the
-# surface, i.e. where the plate's top leaves the surface), the **plate velocity** ``v_P``
+# **trench** position ``x_T`` (a proxy: the mean x of the slab at 125 km depth, weighted
+# with a tent in depth so that it moves continuously; see :func:`trench_position`), the **plate velocity** ``v_P``
 # (mean ``u_x`` of the plate particles more than 0.5 behind the trench) and the largest
 # Weissenberg number in the core. Rates are least-squares slopes over a sliding window
 # ``w`` (default 5 dt_e = 100 kyr): trench retreat ``v_T = dx_T/dt`` (positive away from the plate),
@@ -273,6 +273,20 @@ def weissenberg(sw, D: np.ndarray, rheology: Rheology, mu_nd: float | None) -> n
     return eta / mu * e
 
 
+def trench_position(comm, x: np.ndarray, plate: np.ndarray) -> float:
+    """Trench proxy: the mean x of the slab at 1.25 H (125 km) depth (collective).
+
+    Plate particles are weighted with a tent in depth, 1 at ``1.25 H`` and 0 at ``H``
+    and ``1.5 H`` (just below the plate at the surface, so only the slab below the hinge
+    counts). Particles enter and leave the band with zero weight, so the position moves
+    continuously with the particles (the outermost surface particle jumps).
+    """
+    d = 1.0 - x[:, 1]
+    w = np.where(plate, np.maximum(0.0, 1.0 - np.abs(d - 1.25 * H_PLATE) / (0.25 * H_PLATE)), 0.0)
+    s = comm.allreduce(np.array([float((w * x[:, 0]).sum()), float(w.sum())]), op=MPI.SUM)
+    return float(s[0] / s[1]) if s[1] > 0 else float("nan")
+
+
 def diagnostics(scene: Scene) -> dict:
     """Tip depth, trench position, plate velocity, max Wi in the core (collective)."""
     loop, sw = scene.loop, scene.swarm
@@ -280,8 +294,7 @@ def diagnostics(scene: Scene) -> dict:
     x, mat = sw.x, sw.fields["material"]
     plate = mat != MANTLE
     tip = comm.allreduce(float((1.0 - x[plate, 1]).max()) if plate.any() else -np.inf, op=MPI.MAX)
-    surf = plate & (x[:, 1] > 1.0 - 0.1 * H_PLATE)
-    xt = comm.allreduce(float(x[surf, 0].max()) if surf.any() else -np.inf, op=MPI.MAX)
+    xt = trench_position(comm, x, plate)
     u = particle_velocity(loop)
     behind = plate & (x[:, 0] < xt - 0.5) & (x[:, 1] > 1.0 - H_PLATE)
     s = comm.allreduce(np.array([float(u[behind, 0].sum()) if behind.any() else 0.0, float(behind.sum())]), op=MPI.SUM)
