@@ -4,14 +4,14 @@ import math
 
 # Measured on 1, 2 and 3 ranks (36 x 6 squares x 4 P2-P1 triangles, 8 particles per
 # triangle, dt = dt_e = 2.22 t0). 1 and 3 ranks agree to 1e-12; 2 ranks differ by 8e-6
-# (tip depth), 7e-6 (trench), 5e-4 (Wi) and 5e-3 (plate velocity, a mean of particle
-# velocities) relative: single particles at the yield stress flip state with round-off
+# (tip depth), 2e-6 (trench), 5e-4 (Wi), 5e-3 (plate velocity, a mean of particle
+# velocities) and 3e-3 (trench rate) relative: single particles at the yield stress flip state with round-off
 # and Picard stops at a solution change of 1e-2.
 TIP_DEPTH = (0.2511514, 0.2739419)  # initial, after 4 steps
-TRENCH_X = (4.0089319, 4.0171329)
+TRENCH_X = (4.2294566, 4.2151944)  # slab at 125 km depth: the bent tip steepens first
 WI_CORE_MAX = 2.41849
-V_PLATE = 9.068e-4  # mean over the window (4 steps)
-V_SUBDUCTION = 1.8176e-3
+V_PLATE = 8.9028e-4  # mean over the window (4 steps)
+V_TRENCH = -1.54776e-3  # least-squares slope over the window
 
 
 def check(s: dict) -> None:
@@ -31,7 +31,7 @@ def check(s: dict) -> None:
     assert math.isclose(s["wi_core_max"], WI_CORE_MAX, rel_tol=3e-3)
     r = s["rates_final"]
     assert math.isclose(r["v_plate"], V_PLATE, rel_tol=2e-2)
-    assert math.isclose(r["v_subduction"], V_SUBDUCTION, rel_tol=2e-2)
+    assert math.isclose(r["v_trench"], V_TRENCH, rel_tol=2e-2)
     assert math.isclose(r["v_subduction"], r["v_plate"] + r["v_trench"], rel_tol=1e-12)
     # physics: the slab sinks, the plate moves towards the trench
     assert r["v_tip"] > 0 and r["v_plate"] > 0
