@@ -103,7 +103,11 @@ def _default_fieldsplit_options() -> dict:
         "fieldsplit_u_ksp_pc_side": "right",
         "fieldsplit_u_ksp_gmres_restart": 100,
         "fieldsplit_u_ksp_rtol": 1e-3,
-        "fieldsplit_u_ksp_max_it": 1000,
+        # at most 100 inner iterations, then the (inexact) result is used: FGMRES
+        # tolerates it, and a velocity solve that GAMG cannot finish (contrast 1e6 on
+        # 32 x 32 cells) no longer aborts the outer solve
+        "fieldsplit_u_ksp_max_it": 100,
+        "fieldsplit_u_ksp_converged_maxits": None,
         "fieldsplit_u_pc_type": "gamg",
         "fieldsplit_u_pc_gamg_threshold": 0.02,
         "fieldsplit_u_mg_levels_ksp_type": "richardson",
