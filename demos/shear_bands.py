@@ -397,6 +397,7 @@ def main(argv=None) -> dict:
         dt_e=cfg["dt_max"],
         order=2,
         population=pc,
+        relocate_policy="clamp",  # a particle that an RK stage carries across a wall stays in the box
         picard_rtol=args.picard_rtol,
         picard_max_it=args.picard_max_it,
         output=out,
@@ -458,6 +459,7 @@ def main(argv=None) -> dict:
         "particles_final": int(swarm.num_global),
         "population": dict(pc.totals),
         "removed": int(swarm.removed_total),
+        "clamped": int(sum(r["relocation"]["clamped"] for r in loop.records)),
         "reference_angles_deg": {
             "friction_angle_asin_0.3": phi,
             "coulomb_from_horizontal": -phi / 2,
