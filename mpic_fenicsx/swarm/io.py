@@ -193,6 +193,10 @@ def _npz_path(path) -> Path:
 def checkpoint(swarm, path: str | os.PathLike) -> Path:
     """Save every particle and field exactly to one ``.npz`` (collective; rank 0 writes).
 
+    The weight scheme (:meth:`Swarm.set_weights`) and an attached population control
+    (its parameters and its call counter, which keys its random draws) are saved too,
+    so that a restarted swarm integrates and repopulates as the saved one would.
+
     Returns:
         The file written (``path`` with ``.npz`` appended unless present).
     """
@@ -219,6 +223,8 @@ def checkpoint(swarm, path: str | os.PathLike) -> Path:
             "mesh": fp,
             "versions": versions(),
             "ranks": comm.size,
+            "weight_scheme": swarm._attached.get("weight_scheme"),
+            "population_control": _population_spec(swarm.population_control),
         }
         arrays = {"x": cols[0], "X": cols[1], "orig_cell": cols[2], "ids": cols[3]}
         for i, k in enumerate(names):
@@ -302,4 +308,22 @@ def restart(path: str | os.PathLike, mesh: dolfinx.mesh.Mesh):
     from mpic_fenicsx.swarm.swarm import RelocationCounts
 
     swarm.creation_counts = RelocationCounts()
+    if meta.get("weight_scheme"):
+        swarm._attached["weight_scheme"] = str(meta["weight_scheme"])
+    spec = meta.get("population_control")
+    if spec:
+        from mpic_fenicsx.swarm.population import PopulationControl
+
+        pc = PopulationControl(spec["min_per_cell"], spec["max_per_cell"], seed=spec["seed"], jitter=spec["jitter"],
+                               rounds=spec["rounds"])
+        pc.calls = int(spec["calls"])
+        pc.totals = {k: int(v) for k, v in spec["totals"].items()}
+        pc.attach(swarm)
     return swarm
+
+
+def _population_spec(pc) -> dict | None:
+    if pc is None:
+        return None
+    return {"min_per_cell": pc.min_per_cell, "max_per_cell": pc.max_per_cell, "seed": pc.seed, "jitter": pc.jitter,
+            "rounds": pc.rounds, "calls": int(pc.calls), "totals": {k: int(v) for k, v in pc.totals.items()}}

@@ -109,6 +109,31 @@ def test_checkpoint_roundtrip_same_ranks(shared_tmp, cell_type):
     assert np.all(r.fields["v"][new] == [1.0, -1.0]) and np.all(r.fields["mat"][new] == 3)
 
 
+def test_checkpoint_keeps_weight_scheme_and_population_control(shared_tmp):
+    """The restarted swarm integrates with the saved weight scheme and repopulates with
+    the same control (same bounds, same next random draws)."""
+    from mpic_fenicsx import PopulationControl
+    from mpic_fenicsx.quadrature.weights import weight_scheme
+
+    s = make_swarm(comm)
+    s.set_weights("moment:1")
+    PopulationControl(3, 9, seed=4).attach(s)
+    s.population_control.apply(s)
+    f = checkpoint(s, shared_tmp / "ck_pc")
+    r = restart(f, s.mesh)
+    assert weight_scheme(r) == "moment:1"
+    assert np.array_equal(np.concatenate(comm.allgather(r.weights[np.argsort(r.ids)])),
+                          np.concatenate(comm.allgather(s.weights[np.argsort(s.ids)])))
+    pc, rc = s.population_control, r.population_control
+    assert rc is not None and (rc.min_per_cell, rc.max_per_cell, rc.seed, rc.calls) == (3, 9, 4, pc.calls)
+    # the same move and relocation gives the same particles
+    for sw in (s, r):
+        sw.x[:] = sw.x + 0.3 * (sw.x - 0.5) ** 2
+        sw.relocate()
+    for a, b in zip(all_by_id(s), all_by_id(r)):
+        assert np.array_equal(a, b)
+
+
 def test_checkpoint_one_rank_restart_all_ranks(shared_tmp):
     path = shared_tmp / "serial_ck.npz"
     ref = None
