@@ -189,3 +189,45 @@ def test_empty_cell_on_one_rank_raises_on_every_rank():
     # P1 mass with volume weights is not exact, but all cells contribute: the total mass is
     total = comm.allreduce(fem.assemble_scalar(pform(fem.Constant(msh, 1.0) * sw.dx)))
     assert np.isclose(total, 1.0)
+
+
+def test_interior_facet_terms_with_particle_volume_terms():
+    """A DG2 symmetric interior-penalty operator: the volume term at Gauss particles plus
+    dS and ds terms, in one form, equals the same form with a Gauss dx, applied to a
+    random vector (the two matrices may differ in their sparsity patterns) and as a
+    functional; serial and on several ranks (interior facets shared between ranks)."""
+    msh = mesh.create_unit_square(MPI.COMM_WORLD, 6, 5, ghost_mode=mesh.GhostMode.shared_facet)
+    V = fem.functionspace(msh, ("DG", 2))
+    u, v = ufl.TrialFunction(V), ufl.TestFunction(V)
+    sw = Swarm.gauss(msh, 2)
+    n = ufl.FacetNormal(msh)
+    h = ufl.CellDiameter(msh)
+    alpha = 8.0
+
+    def sipg(dxv):
+        return (
+            ufl.inner(ufl.grad(u), ufl.grad(v)) * dxv
+            - ufl.inner(ufl.avg(ufl.grad(u)), ufl.jump(v, n)) * ufl.dS
+            - ufl.inner(ufl.jump(u, n), ufl.avg(ufl.grad(v))) * ufl.dS
+            + alpha / ufl.avg(h) * ufl.inner(ufl.jump(u, n), ufl.jump(v, n)) * ufl.dS
+            + alpha / h * u * v * ufl.ds
+        )
+
+    Ap = dolfinx.fem.petsc.assemble_matrix(pform(sipg(sw.dx)))
+    Ap.assemble()
+    Ag = dolfinx.fem.petsc.assemble_matrix(fem.form(sipg(ufl.dx(degree=2))))
+    Ag.assemble()
+    x = Ap.createVecRight()
+    w = fem.Function(V)
+    w.interpolate(lambda X: np.sin(3 * X[0]) * np.cos(2 * X[1]) + X[0] ** 3)
+    x.array[:] = w.x.array[: len(x.array)]
+    y1, y2 = Ap.createVecLeft(), Ag.createVecLeft()
+    Ap.mult(x, y1)
+    Ag.mult(x, y2)
+    y1.axpy(-1.0, y2)
+    assert y2.norm() > 1.0
+    assert y1.norm() < 1e-12 * y2.norm(), y1.norm() / y2.norm()
+    # the rank-0 form: energy of w
+    ep = MPI.COMM_WORLD.allreduce(fem.assemble_scalar(pform(ufl.replace(sipg(sw.dx), {u: w, v: w}))))
+    eg = MPI.COMM_WORLD.allreduce(fem.assemble_scalar(fem.form(ufl.replace(sipg(ufl.dx(degree=2)), {u: w, v: w}))))
+    assert abs(ep - eg) < 1e-12 * abs(eg)
