@@ -677,7 +677,9 @@ def assemble_sweep(base: Path, cases: list[str], comm=MPI.COMM_WORLD) -> dict:
     out = {"demo": "subduction", "sweep": {}, "ranks": comm.size, "versions": versions(), "parameters": {"base": str(base)}}
     if comm.rank == 0:
         panels = []
-        for c in cases:
+        missing = [c for c in cases if not (base / c / "panel.npz").exists()]
+        out["missing"] = missing
+        for c in [c for c in cases if c not in missing]:
             with np.load(base / c / "panel.npz") as f:
                 panels.append({"wi": f["wi"], "eta": f["eta"], "tII": f["tII"], "xt": float(f["xt"]), "t": float(f["t"]),
                                "par": json.loads(str(f["par"]))})
@@ -685,7 +687,8 @@ def assemble_sweep(base: Path, cases: list[str], comm=MPI.COMM_WORLD) -> dict:
             out["sweep"][c] = {k: s[k] for k in ("steps", "t_end", "t_end_myr", "reached_steady_state", "steady_state",
                                                  "tip_depth_final", "trench_x_initial", "trench_x_final", "rates_final_cm_yr",
                                                  "wi_core_max", "runtime_s", "ranks", "cells", "particles_initial")}
-        sweep_figure(panels, base)
+        if panels:
+            sweep_figure(panels, base)
         (base / "summary.json").write_text(json.dumps(out, indent=1))
     return comm.bcast(out, root=0)
 
