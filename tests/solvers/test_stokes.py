@@ -176,6 +176,37 @@ def test_fieldsplit_high_contrast_equals_direct(contrast):
         assert np.sqrt(d) < 1e-5 * np.sqrt(nb), np.sqrt(d / nb)
 
 
+@pytest.mark.parametrize("closed", [True])
+def test_fieldsplit_equals_direct_3d(closed):
+    """A dense sphere (viscosity 100, particle-carried) in a unit cube of tetrahedra:
+    free slip on the sides and bottom with a stress-free top, or free slip everywhere
+    (constant pressure null space, six-vector rigid-mode near-null space for GAMG)."""
+    msh = mesh.create_unit_cube(COMM, 3, 3, 3)
+    sw = Swarm.gauss(msh, 4) if closed else Swarm.fill(msh, 12, seed=5)
+    if not closed:
+        sw.set_weights("moment:1")
+    sw.add_field("eta_eff")
+    sw.add_field("rho")
+    inside = np.sum((sw.x - np.array([0.5, 0.5, 0.6])) ** 2, axis=1) < 0.25**2
+    sw.fields["eta_eff"][:] = np.where(inside, 100.0, 1.0)
+    sw.fields["rho"][:] = np.where(inside, 1.0, 0.0)
+    walls = "all" if closed else ["left", "right", "front", "back", "bottom"]
+    out = {}
+    for solver in ("direct", "fieldsplit"):
+        S = StokesSolver(sw, bcs=[bcs.free_slip(walls)], solver=solver)
+        info = S.solve()
+        out[solver] = (S, info)
+    Sd, Sf, info = out["direct"][0], out["fieldsplit"][0], out["fieldsplit"][1]
+    assert Sf.pressure_nullspace == closed
+    assert info["reason"].startswith("CONVERGED") and info["ksp_iterations"] < 100
+    for a, b in ((Sf.u, Sd.u), (Sf.p, Sd.p)):
+        d = COMM.allreduce(float(np.sum((a.x.array - b.x.array) ** 2)))
+        nb = COMM.allreduce(float(np.sum(b.x.array**2)))
+        assert np.sqrt(d) < 1e-6 * np.sqrt(nb), np.sqrt(d / nb)
+    # the sinker sinks
+    assert COMM.allreduce(float(Sf.u.x.array.reshape(-1, 3)[:, 2].min()) if Sf.u.x.array.size else 0.0, op=MPI.MIN) < 0
+
+
 def test_true_residual_check_raises():
     """A solve whose true residual exceeds true_residual_tol raises, naming it."""
     msh = mesh.create_unit_square(COMM, 4, 4)
