@@ -2,7 +2,7 @@
 
 * RVE solve time (DP unit cell, periodic BCs, 2 % plastic stretch);
 * ``tangent_cost_ratio``: consistent-tangent time (one assembly + one MUMPS LU of
-  K_dd + matSolve on d^2 columns) / mean time of one micro Newton iteration;
+  K_dd + matSolve on d^2 columns) / mean time of one micro Newton iteration (best of 3);
 * ``tangent_fd_rel_err``: tangent vs central differences of P_macro(F_macro);
 * FE² macro step time vs number of macro particles (strip in tension);
 * reuse policies (a) skip-elastic, (b) shared elastic tangent, (c) modified Newton:
@@ -54,11 +54,14 @@ def rve_costs(n):
     rve = dp_rve(n)
     rve.solve(np.eye(2), tangent=False)  # JIT warm-up
     t = rve.solver.timing
-    for k in t:
-        t[k] = 0
-    res = rve.solve(F_PL, commit=False)
-    it = max(t["iterations"], 1)
-    per_iter = (t["material"] + t["assemble"] + t["factor_solve"]) / it
+    tangent_s, per_iter = np.inf, np.inf
+    for _ in range(3):  # best of 3: single millisecond timings on a loaded machine
+        for k in t:
+            t[k] = 0
+        res = rve.solve(F_PL, commit=False)
+        it = max(t["iterations"], 1)
+        per_iter = min(per_iter, (t["material"] + t["assemble"] + t["factor_solve"]) / it)
+        tangent_s = min(tangent_s, res.tangent_seconds)
     h = 1e-6
     A = np.zeros((2, 2, 2, 2))
     for k in range(2):
@@ -73,9 +76,9 @@ def rve_costs(n):
     t_solve = time.perf_counter() - tic
     return {
         "rve_solve_s": t_solve,
-        "tangent_s": res.tangent_seconds,
+        "tangent_s": tangent_s,
         "newton_iteration_s": per_iter,
-        "tangent_cost_ratio": res.tangent_seconds / per_iter,
+        "tangent_cost_ratio": tangent_s / per_iter,
         "tangent_fd_rel_err": float(np.abs(res.A - A).max() / np.abs(A).max()),
         "P11": float(res.P[0, 0]),
     }
