@@ -30,11 +30,31 @@ __all__ = ["evaluate"]
 
 _compiled: dict = {}
 _lock = threading.Lock()
+# expression -> signature key: FFCx's signature renumbers the whole expression tree, a
+# cost paid on every call otherwise (UFL hashes and compares expressions structurally,
+# with coefficients by identity, so an equal expression has the same signature)
+_signatures: dict = {}
+_MAX_SIGNATURES = 64
+
+
+def _signature(expr, cellname: str, dtype) -> tuple:
+    k = (expr, cellname, np.dtype(dtype).name)
+    try:
+        hit = _signatures.get(k)
+    except TypeError:  # unhashable: compute every time
+        hit, k = None, None
+    if hit is None:
+        pts, _ = placeholder_rule(cellname)
+        hit = (compute_signature([(expr, pts)], "mpic_eval"), np.dtype(dtype).name)
+        if k is not None:
+            if len(_signatures) >= _MAX_SIGNATURES:
+                _signatures.pop(next(iter(_signatures)))
+            _signatures[k] = hit
+    return hit
 
 
 def _compile(expr, cellname: str, dtype):
-    pts, _ = placeholder_rule(cellname)
-    key = (compute_signature([(expr, pts)], "mpic_eval"), np.dtype(dtype).name)
+    key = _signature(expr, cellname, dtype)
     with _lock:
         hit = _compiled.get(key)
         if hit is None:
