@@ -407,7 +407,10 @@ def gather_particles(scene: Scene) -> dict | None:
     parts = sw.comm.gather((sw.x, sw.fields["material"], wi, tau, eta_vp, ev["eta_eff"]), root=0)
     if sw.comm.rank != 0:
         return None
-    cat = lambda k: np.concatenate([q[k] for q in parts])  # noqa: E731
+
+    def cat(k):
+        return np.concatenate([q[k] for q in parts])
+
     return {"x": cat(0), "material": cat(1), "wi": cat(2), "tau": cat(3), "eta_vp": cat(4), "eta_eff": cat(5)}
 
 

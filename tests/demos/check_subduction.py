@@ -1,5 +1,6 @@
 """Regression numbers of ``demos/subduction.py --size tiny`` (case f, 4 steps)."""
 
+import itertools
 import math
 
 # Measured on 1, 2 and 3 ranks (36 x 6 squares x 4 P2-P1 triangles, 8 particles per
@@ -36,5 +37,5 @@ def check(s: dict) -> None:
     # physics: the slab sinks, the plate moves towards the trench
     assert r["v_tip"] > 0 and r["v_plate"] > 0
     depths = [d for _, d in s["tip_depth_curve"]]
-    assert all(b > a for a, b in zip(depths, depths[1:]))
+    assert all(b > a for a, b in itertools.pairwise(depths))
     assert math.isclose(s["case_parameters"]["alpha_kyr"], 2160.0)
