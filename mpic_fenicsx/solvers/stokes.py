@@ -593,7 +593,7 @@ class StokesSolver:
                 f"Stokes linear solve ({self.solver_type}) did not converge: {info['reason']} after "
                 f"{info['ksp_iterations']} iterations (residual {info['residual_norm']:.3e})"
             )
-        true = self._true_residual(Ar, br)
+        true = self._relative_residual(Ar, br, self.x_r)
         info["true_residual"] = true
         if not (true <= self.true_residual_tol):
             raise RuntimeError(
@@ -604,11 +604,12 @@ class StokesSolver:
         self._expand()
         return info
 
-    def _true_residual(self, Ar, br) -> float:
+    def _relative_residual(self, Ar, br, x) -> float:
+        """||b_r - A_r x|| / ||b_r||, without the null-space component."""
         r = br.duplicate()
-        Ar.mult(self.x_r, r)
+        Ar.mult(x, r)
         r.aypx(-1.0, br)
-        if self._attach_ns:
+        if self._attach_ns and hasattr(self, "_ns"):
             self._ns.remove(r)
         nb = br.norm()
         return float(r.norm() / (nb if nb > 0 else 1.0))
@@ -643,13 +644,7 @@ class StokesSolver:
         # the reduced solution as solved (before the null components were removed from
         # u, p: with pinned dofs or inexact null vectors the shifted state differs)
         x = self.x_r if self.x_r is not None else self._state_reduced()
-        r = br.duplicate()
-        Ar.mult(x, r)
-        r.axpy(-1.0, br)
-        if self._attach_ns and hasattr(self, "_ns"):
-            self._ns.remove(r)
-        nb = br.norm()
-        return float(r.norm() / (nb if nb > 0 else 1.0))
+        return self._relative_residual(Ar, br, x)
 
     def _state_reduced(self) -> PETSc.Vec:
         lay = self.constraint.layout
