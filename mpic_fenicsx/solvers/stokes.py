@@ -506,12 +506,13 @@ class StokesSolver:
                 Pm.PtAP(c.P, result=self._Pr)
         return self._Ar, self._br
 
-    def _update_eta_cell(self) -> None:
-        """eta_K = sum_p w_p eta_p / sum_p w_p over the particles of each owned cell."""
+    def _update_eta_cell(self, f=None, eta=None) -> None:
+        """eta_K = sum_p w_p eta_p / sum_p w_p over the particles of each owned cell,
+        into ``f`` (default ``self.eta_cell``) from ``eta`` (default the viscosity field)."""
         sw = self.swarm
-        f = self.eta_cell
+        f = self.eta_cell if f is None else f
         ncell = f.function_space.dofmap.index_map.size_local
-        eta = sw.fields[self.field_names["eta"]]
+        eta = sw.fields[self.field_names["eta"]] if eta is None else np.asarray(eta).reshape(-1)
         w = sw.weights
         cells = sw.cells
         num = np.bincount(cells, weights=w * eta, minlength=ncell)[:ncell]

@@ -110,7 +110,20 @@ def solve_newton(
         J[0] = [beta * J[0][k] + (1.0 - beta) * J_picard[k] for k in range(2)]
     Fc = _form([F0, F1])
     Jc = _form(J)
-    Pc = _form([[J[0][0], None], [None, (1.0 / eta) * dp * q * dxp]]) if linear_solver == "fieldsplit" else None
+    Pc = eta_cell = None
+    if linear_solver == "fieldsplit":
+        if solver.schur_weight == "cell_mean":  # as in StokesSolver, from the current eta(D(u))
+            eta_cell = dolfinx.fem.Function(solver.eta_cell.function_space if solver.eta_cell is not None
+                                            else dolfinx.fem.functionspace(solver.mesh, ("DG", 0)))
+            kp = solver.Q.element.basix_element.degree
+            mq = (1.0 / eta_cell) * dp * q * ufl.dx(domain=solver.mesh, degree=2 * kp)
+        else:
+            mq = (1.0 / eta) * dp * q * dxp
+        Pc = _form([[J[0][0], None], [None, mq]])
+
+    def update_eta_cell():
+        if eta_cell is not None:
+            solver._update_eta_cell(eta_cell, solver.swarm.evaluate(eta))
     c = solver.constraint
     lay = c.layout
     Jm = dolfinx.fem.petsc.create_matrix(Jc, kind="mpi")
@@ -139,6 +152,7 @@ def solve_newton(
         Jm.assemble()
         Jm.PtAP(c.P, result=Jr)
         if Pm is not None:
+            update_eta_cell()
             Pm.zeroEntries()
             dolfinx.fem.petsc.assemble_matrix(Pm, Pc)
             Pm.assemble()
@@ -155,6 +169,7 @@ def solve_newton(
     Jr = Jm.PtAP(c.P)
     Pr = Jr
     if Pm is not None:
+        update_eta_cell()
         Pm.zeroEntries()
         dolfinx.fem.petsc.assemble_matrix(Pm, Pc)
         Pm.assemble()

@@ -327,6 +327,27 @@ def test_picard_and_newton_power_law():
     assert _l2(msh, Sb.u - Sn.u) < 1e-7 * _l2(msh, Sn.u)
     with pytest.raises(ValueError, match="tangent"):
         Sb.solve_newton(viscosity, tangent=1.5)
+    # Newton with the fieldsplit linear solver (cell-mean Schur weight from eta(D(u)))
+    # equals Newton with MUMPS; on Gauss points, whose weights make the constant
+    # pressure an exact null vector of this closed box (random particles with a
+    # fallen-back moment fit make it inexact, and the two solvers then treat it
+    # differently: pinned dof vs projection, 4.7e-4 apart here)
+    sg = Swarm.gauss(msh, 4)
+    sg.add_field("eta0")
+    sg.add_field("eta_eff", value=1.0)
+    sg.add_field("rho")
+    sg.fields["eta0"][:] = np.where(sg.x[:, 1] < 0.37, 1.0, 5.0)
+    sg.fields["rho"][:] = np.sin(np.pi * sg.x[:, 0])
+    eta0g = sg.ufl_field("eta0")
+    out = {}
+    for kind in ("direct", "fieldsplit"):
+        S = StokesSolver(sg, bcs=shear, solver=kind)
+        sg.fields["eta_eff"][:] = 1.0
+        S.solve()
+        out[kind] = (S, S.solve_newton(lambda D: eta0g * (eps + ufl.inner(D, D)) ** ((nexp - 1) / 2), rtol=1e-10))
+    (Sgd, igd), (Sgf, igf) = out["direct"], out["fieldsplit"]
+    assert igf["solver"] == "newton+fieldsplit" and igf["newton_iterations"] <= igd["newton_iterations"] + 1
+    assert _l2(msh, Sgf.u - Sgd.u) < 1e-7 * _l2(msh, Sgd.u), _l2(msh, Sgf.u - Sgd.u) / _l2(msh, Sgd.u)
     with pytest.raises(RuntimeError, match="Picard"):
         sw.fields["eta_eff"][:] = 1.0
         Sp.solve(update_viscosity=update, rtol=1e-12, max_it=2)
