@@ -45,6 +45,7 @@ higher for P2 velocity.
 from __future__ import annotations
 
 import time
+import warnings
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -570,6 +571,7 @@ class StokesSolver:
         """One linear solve with the current particle fields; updates ``u``, ``p``."""
         t0 = time.perf_counter()
         Ar, br = self.assemble()
+        ns_res = self._pressure_nullspace_residual() if self.pressure_nullspace else None
         if self.ksp is None:
             self._setup_ksp()
         else:
@@ -587,6 +589,7 @@ class StokesSolver:
             "solver": self.solver_type,
             "num_dofs": int(self.constraint.layout.n_global),
             "num_reduced": int(self.constraint.num_reduced),
+            "pressure_nullspace_residual": ns_res,
         }
         self.last_info = info
         if reason < 0:
@@ -604,6 +607,42 @@ class StokesSolver:
             )
         self._expand()
         return info
+
+    def _pressure_nullspace_residual(self) -> float:
+        """How far the constant pressure is from a null vector of the particle operator:
+        ``||P^T A 1_p|| / ||P^T A s_p||`` with ``s_p`` a pressure of alternating sign and
+        the same norm (collective). It vanishes when the weights integrate ``div v``
+        exactly; otherwise the pinned (direct) and projected (fieldsplit) solutions
+        differ, and a RuntimeWarning says so once."""
+        c = self.constraint
+        lay = c.layout
+        nV = lay.block_offsets[1]
+        out = []
+        for alt in (False, True):
+            full = lay.create_vector()
+            full.set(0.0)
+            vals = np.ones(lay.n_owned - nV)
+            if alt:
+                vals[(lay.rank_offset + nV + np.arange(len(vals))) % 2 == 1] = -1.0
+            full.array[nV:] = vals
+            y = full.duplicate()
+            self.A.mult(full, y)
+            r = c.create_reduced_vector()
+            c.P.multTranspose(y, r)
+            out.append(r.norm())
+        rel = float(out[0] / out[1]) if out[1] > 0 else 0.0
+        if rel > 1e-8 and not getattr(self, "_warned_nullspace", False):
+            self._warned_nullspace = True
+            if self.comm.rank == 0:
+                warnings.warn(
+                    f"the constant pressure is not an exact null vector of the particle operator (relative "
+                    f"residual {rel:.1e}): the weights do not integrate div v exactly (use moment:{self.V.element.basix_element.degree - 1} "
+                    "or higher, and check weight_report for fallbacks); the direct (pinned) and fieldsplit "
+                    "(projected) solutions then differ by about that much",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
+        return rel
 
     def _relative_residual(self, Ar, br, x) -> float:
         """||b_r - A_r x|| / ||b_r||, without the null-space component."""

@@ -207,6 +207,27 @@ def test_fieldsplit_equals_direct_3d(closed):
     assert COMM.allreduce(float(Sf.u.x.array.reshape(-1, 3)[:, 2].min()) if Sf.u.x.array.size else 0.0, op=MPI.MIN) < 0
 
 
+def test_inexact_pressure_nullspace_is_reported():
+    """Gauss points (and moment:1) integrate div v of P2 exactly: the constant pressure is
+    a null vector of the closed box to round-off. Volume weights on random particles do
+    not, and the solver says so (the pinned and projected solutions then differ)."""
+    import warnings
+
+    Sg, info = _sinker("direct", closed=True)
+    assert info["pressure_nullspace_residual"] < 1e-12
+    msh = mesh.create_unit_square(COMM, 6, 6)
+    sw = Swarm.fill(msh, 6, seed=5)  # volume weights
+    sw.add_field("eta_eff", value=1.0)
+    sw.add_field("rho", value=1.0)
+    S = StokesSolver(sw, bcs=[bcs.free_slip("all")], solver="direct")
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always")
+        info = S.solve()
+    assert info["pressure_nullspace_residual"] > 1e-6
+    if COMM.rank == 0:
+        assert any("not an exact null vector" in str(w.message) for w in rec)
+
+
 def test_true_residual_check_raises():
     """A solve whose true residual exceeds true_residual_tol raises, naming it."""
     msh = mesh.create_unit_square(COMM, 4, 4)
