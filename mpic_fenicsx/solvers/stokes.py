@@ -421,6 +421,7 @@ class StokesSolver:
         is_sl = np.zeros(lay.n_owned, dtype=bool)
         own = slaves[(slaves >= r0) & (slaves < r0 + lay.n_owned)]
         is_sl[own - r0] = True
+        coords = self._owned_dof_keys()
         pins: list[int] = []
         done: list[tuple[int, np.ndarray]] = []
         for a in vecs:
@@ -431,11 +432,10 @@ class StokesSolver:
                 val_b = comm.allreduce(b[loc] if 0 <= loc < lay.n_owned else 0.0)
                 a -= val_a / val_b * b
             cand = np.where(is_sl, 0.0, np.abs(a))
-            i = int(np.argmax(cand)) if len(cand) else 0
-            best = (float(cand[i]) if len(cand) else -1.0, r0 + i)
-            val, gidx = comm.allreduce(best, op=MPI.MAXLOC)
+            val = comm.allreduce(float(cand.max()) if len(cand) else 0.0, op=MPI.MAX)
             if val <= 1e-12:
                 continue
+            gidx = self._first_by_coordinates(np.flatnonzero(cand >= val * (1.0 - 1e-8)), coords)
             pins.append(int(gidx))
             done.append((int(gidx), a))
             if 0 <= gidx - r0 < lay.n_owned:
@@ -444,6 +444,31 @@ class StokesSolver:
             mine = [g for g in pins if r0 <= g < r0 + lay.n_owned]
             c.add_affine(mine, np.zeros(len(mine) + 1, dtype=np.int64), [], [], 0.0, priority=1)
         return pins
+
+    def _owned_dof_keys(self) -> np.ndarray:
+        """(n_owned, 4) sort keys of the owned dofs of the layout: the dof's point
+        (x, y, z) and its block component (velocity component; ``gdim`` for pressure)."""
+        lay = self.constraint.layout
+        nV = lay.block_offsets[1]
+        bs = self.V.dofmap.index_map_bs
+        xv = self.V.tabulate_dof_coordinates()[: nV // bs]
+        xq = self.Q.tabulate_dof_coordinates()[: lay.n_owned - nV]
+        kv = np.column_stack([np.repeat(xv, bs, axis=0), np.tile(np.arange(bs), len(xv))])
+        kq = np.column_stack([xq, np.full(len(xq), self.gdim)])
+        return np.vstack([kv, kq]).astype(np.float64)
+
+    def _first_by_coordinates(self, local: np.ndarray, keys: np.ndarray) -> int:
+        """Global index of the candidate dof (``local``: owned indices on this rank)
+        with the lexicographically smallest (x, y, z, component) over all ranks, so that
+        the choice does not depend on the partition (collective)."""
+        lay = self.constraint.layout
+        best = None
+        if len(local):
+            k = keys[local]
+            j = int(np.lexsort(k.T[::-1])[0])
+            best = (tuple(float(v) for v in k[j]), lay.rank_offset + int(local[j]))
+        found = [b for b in self.comm.allgather(best) if b is not None]
+        return int(min(found)[1])
 
     def _l2(self, a, b) -> float:
         return float(self.comm.allreduce(dolfinx.fem.assemble_scalar(dolfinx.fem.form(ufl.inner(a, b) * ufl.dx(domain=self.mesh)))))

@@ -4,15 +4,15 @@ import itertools
 import math
 
 # Measured on 1, 2 and 3 ranks (36 x 6 squares x 4 P2-P1 triangles, 8 particles per
-# triangle, dt = dt_e = 2.22 t0). 1 and 3 ranks agree to 1e-12; 2 ranks differ by 8e-6
-# (tip depth), 2e-6 (trench), 5e-4 (Wi), 5e-3 (plate velocity, a mean of particle
-# velocities) and 3e-3 (trench rate) relative: single particles at the yield stress flip state with round-off
-# and Picard stops at a solution change of 1e-2.
-TIP_DEPTH = (0.2511514, 0.2739419)  # initial, after 4 steps
-TRENCH_X = (4.2294566, 4.2151944)  # slab at 125 km depth: the bent tip steepens first
-WI_CORE_MAX = 2.41849
-V_PLATE = 8.9028e-4  # mean over the window (4 steps)
-V_TRENCH = -1.54776e-3  # least-squares slope over the window
+# triangle, dt = dt_e = 2.22 t0); they agree to 1e-12. The closed box pins one pressure
+# dof, chosen by its coordinates: with particle weights the constant pressure is not an
+# exact null vector, so a partition-dependent pin moved the velocity by 1e-4 (relative).
+TIP_DEPTH = (0.25115139382, 0.27394403782)  # initial, after 4 steps
+TRENCH_X = (4.2294565917, 4.2152849786)  # slab at 125 km depth: the bent tip steepens first
+WI_CORE_MAX = 2.4164886658
+V_PLATE = 8.9913210262e-04  # mean over the window (4 steps)
+V_TRENCH = -1.5380862588e-03  # least-squares slope over the window
+RTOL = 1e-8  # round-off, amplified by Picard stopping at a solution change of 1e-2
 
 
 def check(s: dict) -> None:
@@ -25,14 +25,14 @@ def check(s: dict) -> None:
     assert s["particles_final"] == s["particles_initial"] + pop["split"] + pop["injected"] - pop["deleted"]
     assert s["picard_unconverged_steps"] == 0
     assert not s["reached_steady_state"] and s["steady_state"] is None
-    assert math.isclose(s["tip_depth_initial"], TIP_DEPTH[0], rel_tol=1e-6)
-    assert math.isclose(s["tip_depth_final"], TIP_DEPTH[1], rel_tol=5e-5)
-    assert math.isclose(s["trench_x_initial"], TRENCH_X[0], rel_tol=1e-6)
-    assert math.isclose(s["trench_x_final"], TRENCH_X[1], rel_tol=5e-5)
-    assert math.isclose(s["wi_core_max"], WI_CORE_MAX, rel_tol=3e-3)
+    assert math.isclose(s["tip_depth_initial"], TIP_DEPTH[0], rel_tol=RTOL)
+    assert math.isclose(s["tip_depth_final"], TIP_DEPTH[1], rel_tol=RTOL)
+    assert math.isclose(s["trench_x_initial"], TRENCH_X[0], rel_tol=RTOL)
+    assert math.isclose(s["trench_x_final"], TRENCH_X[1], rel_tol=RTOL)
+    assert math.isclose(s["wi_core_max"], WI_CORE_MAX, rel_tol=RTOL)
     r = s["rates_final"]
-    assert math.isclose(r["v_plate"], V_PLATE, rel_tol=2e-2)
-    assert math.isclose(r["v_trench"], V_TRENCH, rel_tol=2e-2)
+    assert math.isclose(r["v_plate"], V_PLATE, rel_tol=RTOL)
+    assert math.isclose(r["v_trench"], V_TRENCH, rel_tol=RTOL)
     assert math.isclose(r["v_subduction"], r["v_plate"] + r["v_trench"], rel_tol=1e-12)
     # physics: the slab sinks, the plate moves towards the trench
     assert r["v_tip"] > 0 and r["v_plate"] > 0

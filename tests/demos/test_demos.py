@@ -67,9 +67,10 @@ def _shear_bands(s: dict) -> None:
     assert [sn["strain"] for sn in snaps] == [0.006, 0.03]
     eps = [sn["max_plastic_strain"] for sn in snaps]
     # seeds start at plastic strain 1; measured EPS_TINY on 1, 2 and 3 ranks (they agree
-    # to 1.4e-5 relative: Picard stops at a solution change of 1e-2)
+    # to 1e-12; the tolerance leaves room for round-off amplified by Picard stopping at a
+    # solution change of 1e-2)
     for got, ref in zip(eps, SHEAR_BANDS_EPS_TINY):
-        assert math.isclose(got, ref, rel_tol=2e-3), (got, ref)
+        assert math.isclose(got, ref, rel_tol=1e-8), (got, ref)
     assert eps[1] > eps[0] > 1.0
     for sn in snaps:
         assert 1 <= sn["picard_iterations_per_step"] <= s["parameters"]["picard_max_it"]
@@ -80,7 +81,7 @@ def _shear_bands(s: dict) -> None:
         assert any(abs(a) <= 10.0 for a in sn["dominant_angles_deg"]), sn["dominant_angles_deg"]
 
 
-SHEAR_BANDS_EPS_TINY = (1.00797, 1.04665)
+SHEAR_BANDS_EPS_TINY = (1.007961668768, 1.046606541686)
 
 #: Per-demo checks of the summary, by demo name; demos without an entry get the
 #: generic checks only.

@@ -228,6 +228,32 @@ def test_inexact_pressure_nullspace_is_reported():
         assert any("not an exact null vector" in str(w.message) for w in rec)
 
 
+def test_pinned_solution_does_not_depend_on_partition():
+    """With volume weights the constant pressure is not a null vector, so the pinned
+    solution depends on which pressure dof is pinned; the pin is chosen by coordinates,
+    so the distributed solve equals the same solve on one rank (COMM_SELF) to round-off."""
+
+    def solve(comm):
+        msh = mesh.create_unit_square(comm, 6, 6)
+        sw = Swarm.fill(msh, 6, seed=5)  # volume weights
+        sw.add_field("eta_eff", value=1.0)
+        sw.fields["eta_eff"][:] = 1.0 + 99.0 * (sw.x[:, 0] > 0.4)
+        sw.add_field("rho", value=0.0)
+        sw.fields["rho"][:] = (np.hypot(sw.x[:, 0] - 0.3, sw.x[:, 1] - 0.6) < 0.2).astype(float)
+        S = StokesSolver(sw, bcs=[bcs.free_slip("all")], solver="direct")
+        S.solve()
+        x = ufl.SpatialCoordinate(msh)
+        return [_l2(msh, S.u), _l2(msh, S.u[0] * x[1]), _l2(msh, S.p)]
+
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # the inexact null space is reported
+        dist, serial = solve(COMM), solve(MPI.COMM_SELF)
+    assert dist[0] > 1e-4
+    assert np.allclose(dist, serial, rtol=1e-11, atol=0.0), (dist, serial)
+
+
 def test_true_residual_check_raises():
     """A solve whose true residual exceeds true_residual_tol raises, naming it."""
     msh = mesh.create_unit_square(COMM, 4, 4)
