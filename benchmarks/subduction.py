@@ -2,14 +2,14 @@
 
 Usage: ``[mpiexec -n P] python benchmarks/subduction.py [--quick]``
 
-1. **Step-time split** at the base setting (case f): the time per step in the Stokes
+1. **Step-time split** at the base setting (case f, 16 particles per cell): the time per step in the Stokes
    linear solve (MUMPS), the assembly (matrix + vector + constraint reduction), the
    particle operations (evaluation of D, W, p at the particles, rheology updates inside
    Picard, stress-history advance, RK2 advection + relocation, population control), the
    output (particles + VTX fields, one write a step here) and the demo's diagnostics.
    The first step (JIT, symbolic factorisation) is not timed.
 2. The same split against **particles per cell** (8, 16, 32, 64) on the base mesh and
-   against **mesh resolution** at 8 particles per cell.
+   against **mesh resolution** at 16 particles per cell (the demo default).
 3. **Tip depth at a fixed time** ``T`` for every setting; its change against the finest
    setting of each table is the accuracy each setting buys.
 
@@ -122,9 +122,13 @@ def main(argv=None) -> dict:
     ppc_rows = []
     for k, ppc in enumerate((8, 16, 32, 64)):
         ppc_rows.append(measure(comm, *base, ppc, t_fix, timed, Path(tmp) / f"ppc{ppc}"))
-    mesh_rows = [next(r for r in ppc_rows if r["per_cell"] == 8) if (nx, ny) == base else measure(comm, nx, ny, 8, t_fix, timed, Path(tmp) / f"mesh{nx}x{ny}")
+    # the mesh sweep and the time split at 16 particles per triangle, the demo's default
+    # (at 8, 7 % of the cells lose their moment:1 weights and the tip depth moves by 48 km)
+    mesh_ppc = 16
+    mesh_rows = [next(r for r in ppc_rows if r["per_cell"] == mesh_ppc) if (nx, ny) == base
+                 else measure(comm, nx, ny, mesh_ppc, t_fix, timed, Path(tmp) / f"mesh{nx}x{ny}")
                  for nx, ny in meshes]
-    split = dict(ppc_rows[0]["per_step_s"])
+    split = dict(next(r for r in ppc_rows if r["per_cell"] == mesh_ppc)["per_step_s"])
     ref_p, ref_m = ppc_rows[-1]["tip_depth"], mesh_rows[-1]["tip_depth"]
     sens = {
         "time": t_fix, "time_kyr": t_fix * sub.T0_YR / 1e3,

@@ -106,7 +106,7 @@ MANTLE, OUTER, CORE = 0, 1, 2
 SIZES = {
     # squares in x and y (each cut into 4 triangles), particles per triangle, step cap, time cap
     "tiny": {"nx": 36, "ny": 6, "per_cell": 8, "max_steps": 4, "t_end": 1e9, "solver": "direct"},
-    "small": {"nx": 72, "ny": 12, "per_cell": 8, "max_steps": 800, "t_end": 2000.0, "solver": "direct"},
+    "small": {"nx": 72, "ny": 12, "per_cell": 16, "max_steps": 1500, "t_end": 4000.0, "solver": "direct"},
     "paper": {"nx": 288, "ny": 48, "per_cell": 16, "max_steps": 20000, "t_end": 4000.0, "solver": "direct"},
 }
 
@@ -247,7 +247,8 @@ class Scene:
 # with a tent in depth so that it moves continuously; see :func:`trench_position`), the **plate velocity** ``v_P``
 # (mean ``u_x`` of the plate particles more than 0.5 behind the trench) and the largest
 # Weissenberg number in the core. Rates are least-squares slopes over a sliding window
-# ``w`` (default 5 dt_e = 100 kyr): trench retreat ``v_T = dx_T/dt`` (positive away from the plate),
+# ``w`` (default 5 dt_e = 100 kyr): trench retreat ``v_T = -dx_T/dt`` (positive when the
+# hinge rolls back over the plate, towards -x; negative for an advancing trench),
 # tip sinking ``v_tip``, and the subduction rate ``v_S = v_P + v_T`` (plate consumed per
 # unit time, in the trench frame).
 #
@@ -320,7 +321,7 @@ def rate_at(history: list[dict], i: int, window: float) -> dict:
         j -= 1
     sel = history[j : i + 1]
     t = np.array([h["t"] for h in sel])
-    vt = _slope(t, np.array([h["trench_x"] for h in sel]))
+    vt = -_slope(t, np.array([h["trench_x"] for h in sel]))  # the plate lies at x < x_T
     vtip = _slope(t, np.array([h["tip_depth"] for h in sel]))
     vp = float(np.mean([h["v_plate"] for h in sel]))
     return {"t": ti, "v_trench": vt, "v_tip": vtip, "v_plate": vp, "v_subduction": vp + vt}
@@ -584,6 +585,7 @@ def run_case(case: str, cfg: dict, args, out: Path, comm=MPI.COMM_WORLD) -> dict
         from tqdm import tqdm
 
         bar = tqdm(total=cfg["max_steps"], initial=loop.step_count, desc=f"subduction {case}", unit="step", leave=False)
+    log = open(out / "steps.jsonl", "a" if args.restart else "w") if comm.rank == 0 else None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # unconverged Picard steps are counted
         while loop.step_count < cfg["max_steps"] and loop.t < cfg["t_end"] * (1 - 1e-12):
@@ -592,6 +594,10 @@ def run_case(case: str, cfg: dict, args, out: Path, comm=MPI.COMM_WORLD) -> dict
             d["num_particles"] = rec["num_particles"]
             history.append(d)
             R.append(rate_at(history, len(history) - 1, window))
+            if log is not None:  # one line per step, to follow a long run
+                log.write(json.dumps({**d, **{k: rec[k] for k in ("dt", "picard_iterations", "picard_converged")},
+                                      "v_subduction": R[-1]["v_subduction"], "v_trench": R[-1]["v_trench"]}) + "\n")
+                log.flush()
             if loop.step_count % every == 0:
                 loop.write()
             if bar is not None:
@@ -608,6 +614,8 @@ def run_case(case: str, cfg: dict, args, out: Path, comm=MPI.COMM_WORLD) -> dict
                 break
     if bar is not None:
         bar.close()
+    if log is not None:
+        log.close()
     if not loop.outputs or loop.outputs[-1]["step"] != loop.step_count:
         loop.write()
     loop.close()

@@ -8,10 +8,10 @@ import math
 # dof, chosen by its coordinates: with particle weights the constant pressure is not an
 # exact null vector, so a partition-dependent pin moved the velocity by 1e-4 (relative).
 TIP_DEPTH = (0.25115139382, 0.27394403782)  # initial, after 4 steps
-TRENCH_X = (4.2294565917, 4.2152849786)  # slab at 125 km depth: the bent tip steepens first
+TRENCH_X = (4.2294565917, 4.2152849786)  # slab at 125 km depth: the bent tip steepens, the trench retreats
 WI_CORE_MAX = 2.4164886658
 V_PLATE = 8.9913210262e-04  # mean over the window (4 steps)
-V_TRENCH = -1.5380862588e-03  # least-squares slope over the window
+V_TRENCH = 1.5380862588e-03  # retreat: minus the least-squares slope of x_T over the window
 RTOL = 1e-8  # round-off, amplified by Picard stopping at a solution change of 1e-2
 
 

@@ -128,9 +128,12 @@ def test_steady_state_detection():
     late = det(_synthetic(lambda t: 0.01, tip=lambda t: min(0.99, 0.3 + 0.01 * t)))
     # the tip reaches 1 - H/2 at t = 62.5 (record 63); both windows must follow it
     assert late is not None and late["t"] == 83.0
-    # the trench retreat counts: v_S = v_P + dx_T/dt
-    h = _synthetic(lambda t: 0.01)
-    for r in h:
-        r["trench_x"] = 4.0 + 0.005 * r["t"]
-    got = det(h)
-    assert math.isclose(got["v_subduction"], 0.015, rel_tol=1e-9) and math.isclose(got["v_trench"], 0.005, rel_tol=1e-9)
+    # the plate (x < x_T) moves in +x at v_P; a trench rolling back over it (towards -x)
+    # retreats (v_T = -dx_T/dt > 0) and adds to the plate consumed: v_S = v_P + v_T
+    for speed, v_t in ((-0.005, 0.005), (0.005, -0.005)):  # retreating, advancing
+        h = _synthetic(lambda t: 0.01)
+        for r in h:
+            r["trench_x"] = 4.0 + speed * r["t"]
+        got = det(h)
+        assert math.isclose(got["v_trench"], v_t, rel_tol=1e-9), got
+        assert math.isclose(got["v_subduction"], 0.01 + v_t, rel_tol=1e-9), got
