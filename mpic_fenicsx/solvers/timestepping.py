@@ -505,14 +505,32 @@ class TimeLoop:
             out["plastic_strain_max"] = float(comm.allreduce(float(stats["plastic_strain_max"]), op=MPI.MAX))
         return out
 
-    def run(self, t_end: float | None = None, steps: int | None = None, desc: str = "time loop") -> list[dict]:
-        """Step until ``t >= t_end`` (to round-off) or ``steps`` more steps (collective).
+    def run(
+        self,
+        t_end: float | None = None,
+        steps: int | None = None,
+        desc: str = "time loop",
+        until: Callable[[dict[str, Any]], bool] | None = None,
+    ) -> list[dict]:
+        """Step until ``t >= t_end`` (to round-off), ``steps`` more steps, or ``until``
+        says so (collective).
+
+        Args:
+            t_end: Stop time.
+            steps: Largest number of steps of this call.
+            desc: Progress-bar label.
+            until: Called after every step with its record (on every rank); the loop
+                stops after the first step at which it returns True on any rank (the
+                answers are combined, so a callback that looks at rank-local data
+                cannot leave the ranks in different steps). E.g. a steady-state test.
 
         Returns:
             The records of these steps.
         """
-        if t_end is None and steps is None:
-            raise ValueError("run: give t_end and/or steps")
+        if t_end is None and steps is None and until is None:
+            raise ValueError("run: give t_end, steps and/or until")
+        if until is not None and not callable(until):
+            raise TypeError(f"until={until!r} must be callable (record -> bool)")
         if steps is not None and (isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0):
             raise ValueError(f"steps={steps!r} must be an int >= 0")
         t_end = None if t_end is None else float(t_end)
@@ -536,6 +554,8 @@ class TimeLoop:
                     bar.set_postfix(t=f"{self.t:.4g}", dt=f"{r['dt']:.2e}", picard=r["picard_iterations"],
                                     ksp=r["ksp_iterations_total"])
                     bar.update()
+                if until is not None and self.comm.allreduce(bool(until(r)), op=MPI.LOR):
+                    break
         finally:
             if bar is not None:
                 bar.close()

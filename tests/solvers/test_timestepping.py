@@ -192,8 +192,22 @@ def test_bad_arguments():
     with pytest.raises(ValueError, match="on_picard_fail"):
         TimeLoop(solver, RHEOLOGY, dt_e=0.1, on_picard_fail="ignore")
     loop = TimeLoop(solver, RHEOLOGY, dt_e=0.1, progress=False)
-    with pytest.raises(ValueError, match="t_end and/or steps"):
+    with pytest.raises(ValueError, match="t_end, steps and/or until"):
         loop.run()
+    with pytest.raises(TypeError, match="must be callable"):
+        loop.run(steps=1, until=3)
+
+
+def test_run_until_stops_all_ranks_together():
+    """``until`` ends the run after the first step at which it is True on any rank; a
+    callback that answers True on the last rank only still stops every rank there."""
+    mesh = _mesh()
+    _, _, loop = _scene(mesh, population=False)
+    recs = loop.run(steps=10, until=lambda r: r["step"] >= 2 and comm.rank == comm.size - 1)
+    assert [r["step"] for r in recs] == [1, 2]
+    assert loop.step_count == 2
+    recs = loop.run(t_end=10.0, until=lambda r: r["step"] == 3)
+    assert len(recs) == 1 and loop.step_count == 3
 
 
 @pytest.mark.parametrize("s", [0.1, 1.0, 1e2])
