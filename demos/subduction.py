@@ -47,7 +47,10 @@
 # case a). Mantle ``eta = 1``. The whole plate is 80 kg/m³ denser than the mantle.
 #
 # Run with ``mpiexec -n 2 python demos/subduction.py [--size tiny|small|paper]
-# [--case a..f | --sweep]``; output in ``output/subduction/<case>/``.
+# [--case a..f | --sweep [--cases a,b,..] [--groups G]]``; output in
+# ``output/subduction/<case>/``. ``--groups G`` splits the ranks into G groups that run
+# their share of the sweep at the same time (``mpiexec -n 6 ... --sweep --groups 6``: one
+# rank per case).
 
 # %%
 from __future__ import annotations
@@ -116,6 +119,9 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--size", choices=sorted(SIZES), default="small")
     p.add_argument("--case", choices=sorted(CASES), default="f")
     p.add_argument("--sweep", action="store_true", help="run the six cases and assemble panel figures")
+    p.add_argument("--cases", default=None, help="with --sweep: a comma-separated subset of the cases, e.g. a,f")
+    p.add_argument("--groups", type=int, default=1,
+                   help="with --sweep: split the ranks into this many groups that run their share of the cases at once")
     p.add_argument("--mu", type=float, default=None, help="override the core shear modulus [Pa]")
     p.add_argument("--nx", type=int, default=None)
     p.add_argument("--ny", type=int, default=None)
@@ -682,26 +688,45 @@ def run_case(case: str, cfg: dict, args, out: Path, comm=MPI.COMM_WORLD) -> dict
     return summary
 
 
-def assemble_sweep(base: Path, cases: list[str], comm=MPI.COMM_WORLD) -> dict:
-    """Panel figures and a sweep summary from the cases' saved outputs (cases run
-    separately, e.g. several at once on a multi-core machine)."""
-    out = {"demo": "subduction", "sweep": {}, "ranks": comm.size, "versions": versions(), "parameters": {"base": str(base)}}
+def assemble_sweep(base: Path, cases: list[str], comm=MPI.COMM_WORLD, figures: bool = True) -> dict:
+    """Panel figures and a sweep summary from the cases' saved outputs (``summary.json``,
+    and ``panel.npz`` for the figures), however the cases were run (collective)."""
+    out = {"demo": "subduction", "sweep": {}, "ranks": comm.size, "versions": versions(),
+           "parameters": {"base": str(base), "cases": list(cases)}}
     if comm.rank == 0:
         panels = []
-        missing = [c for c in cases if not (base / c / "panel.npz").exists()]
-        out["missing"] = missing
-        for c in [c for c in cases if c not in missing]:
-            with np.load(base / c / "panel.npz") as f:
-                panels.append({"wi": f["wi"], "eta": f["eta"], "tII": f["tII"], "xt": float(f["xt"]), "t": float(f["t"]),
-                               "par": json.loads(str(f["par"]))})
+        out["missing"] = [c for c in cases if not (base / c / "summary.json").exists()]
+        for c in [c for c in cases if c not in out["missing"]]:
             s = json.loads((base / c / "summary.json").read_text())
             out["sweep"][c] = {k: s[k] for k in ("steps", "t_end", "t_end_myr", "reached_steady_state", "steady_state",
                                                  "tip_depth_final", "trench_x_initial", "trench_x_final", "rates_final_cm_yr",
                                                  "wi_core_max", "runtime_s", "ranks", "cells", "particles_initial")}
+            if figures and (base / c / "panel.npz").exists():
+                with np.load(base / c / "panel.npz") as f:
+                    panels.append({"wi": f["wi"], "eta": f["eta"], "tII": f["tII"], "xt": float(f["xt"]), "t": float(f["t"]),
+                                   "par": json.loads(str(f["par"]))})
         if panels:
             sweep_figure(panels, base)
         (base / "summary.json").write_text(json.dumps(out, indent=1))
     return comm.bcast(out, root=0)
+
+
+def run_sweep(cases: list[str], cfg: dict, args, base: Path, comm=MPI.COMM_WORLD) -> dict:
+    """The cases on ``groups`` sub-communicators at once (contiguous blocks of ranks;
+    group ``g`` runs cases ``g, g + groups, ...``), then :func:`assemble_sweep`."""
+    g = args.groups
+    if isinstance(g, bool) or not isinstance(g, int) or not 1 <= g <= comm.size:
+        raise ValueError(f"--groups {g!r}: need an int with 1 <= groups <= the number of ranks ({comm.size})")
+    color = comm.rank * g // comm.size
+    sub = comm.Split(color, comm.rank) if g > 1 else comm
+    try:
+        for c in cases[color::g]:
+            run_case(c, cfg, args, base / c, sub)
+    finally:
+        if sub is not comm:
+            sub.Free()
+    comm.barrier()
+    return assemble_sweep(base, cases, comm, figures=not args.no_figures)
 
 
 # %% [markdown]
@@ -720,33 +745,23 @@ def main(argv=None) -> dict:
     if args.per_cell is not None:
         cfg["per_cell"] = args.per_cell
     base = Path(args.output)
-    cases = sorted(CASES) if args.sweep else [args.case]
-    if args.sweep and args.assemble:
-        return assemble_sweep(base, cases, comm)
-    results = {}
-    for c in cases:
-        results[c] = run_case(c, cfg, args, base / c, comm)
-    panels = [results[c].pop("_panel") for c in cases]
-    if args.sweep and comm.rank == 0 and not args.no_figures:
-        sweep_figure(panels, base)
-    if len(cases) == 1:
-        summary = results[cases[0]]
-        if comm.rank == 0:  # the run's summary also at the top of the output folder
-            (base / "summary.json").write_text(json.dumps(summary, indent=1))
-    else:
-        summary = {"demo": "subduction", "sweep": {c: {k: results[c][k] for k in (
-            "steps", "t_end", "reached_steady_state", "steady_state", "tip_depth_final", "rates_final_cm_yr",
-            "wi_core_max", "runtime_s")} for c in cases},
-            "parameters": results[cases[0]]["parameters"], "ranks": comm.size, "versions": versions()}
+    if args.sweep:
+        cases = sorted(CASES) if args.cases is None else [c.strip() for c in args.cases.split(",") if c.strip()]
+        bad = [c for c in cases if c not in CASES]
+        if bad or not cases:
+            raise ValueError(f"--cases {args.cases!r}: expected a comma-separated subset of {','.join(sorted(CASES))}")
+        summary = assemble_sweep(base, cases, comm) if args.assemble else run_sweep(cases, cfg, args, base, comm)
         if comm.rank == 0:
-            (base / "summary.json").write_text(json.dumps(summary, indent=1))
-    if comm.rank == 0:
-        s = summary
-        brief = {c: {k: results[c][k] for k in ("steps", "t_end", "reached_steady_state", "tip_depth_final",
-                                                 "wi_core_max", "runtime_s")} | {"rates_cm_yr": results[c]["rates_final_cm_yr"]}
-                 for c in cases}
-        print(json.dumps(brief))
-        del s
+            print(json.dumps({c: {k: v[k] for k in ("steps", "t_end", "reached_steady_state", "tip_depth_final",
+                                                    "wi_core_max", "runtime_s", "rates_final_cm_yr")}
+                              for c, v in summary["sweep"].items()}))
+        return summary
+    summary = run_case(args.case, cfg, args, base / args.case, comm)
+    summary.pop("_panel")
+    if comm.rank == 0:  # the run's summary also at the top of the output folder
+        (base / "summary.json").write_text(json.dumps(summary, indent=1))
+        print(json.dumps({k: summary[k] for k in ("case", "steps", "t_end", "reached_steady_state", "tip_depth_final",
+                                                  "wi_core_max", "runtime_s", "rates_final_cm_yr")}))
     return summary
 
 

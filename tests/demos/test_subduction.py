@@ -137,3 +137,22 @@ def test_steady_state_detection():
         got = det(h)
         assert math.isclose(got["v_trench"], v_t, rel_tol=1e-9), got
         assert math.isclose(got["v_subduction"], 0.01 + v_t, rel_tol=1e-9), got
+
+
+def test_sweep_on_rank_groups_equals_single_runs(base, tmp_path):
+    """``--sweep --groups G`` runs the cases on G sub-communicators at once; each case
+    gives what it gives on the whole communicator (the results do not depend on the
+    partition), and the sweep summary collects them."""
+    out = comm.bcast(tmp_path, root=0)
+    groups = min(2, comm.size)
+    sw = _run(out, "--sweep", "--cases", "a,f", "--groups", str(groups), "--max-steps", "1")
+    assert sorted(sw["sweep"]) == ["a", "f"] and not sw["missing"]
+    f = sw["sweep"]["f"]
+    group_of_f = 1 if groups == 2 else 0  # cases in order a, f; group g runs cases g, g + groups, ...
+    assert f["steps"] == 1 and f["ranks"] == sum(r * groups // comm.size == group_of_f for r in range(comm.size))
+    assert _close(f["tip_depth_final"], base["history"][1]["tip_depth"], 1e-10), (f["tip_depth_final"], base["history"][1])
+    assert sw["sweep"]["a"]["tip_depth_final"] < f["tip_depth_final"]  # the stiff viscous core sinks slower
+    with pytest.raises(ValueError, match="--groups"):
+        _run(out, "--sweep", "--cases", "f", "--groups", str(comm.size + 1))
+    with pytest.raises(ValueError, match="--cases"):
+        _run(out, "--sweep", "--cases", "f,z")
