@@ -139,6 +139,8 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--checkpoint-at", type=int, default=None, help="write a checkpoint after this step")
     p.add_argument("--restart", default=None, help="continue from a checkpoint directory")
     p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--figures-only", action="store_true",
+                   help="redraw the figures of finished cases (--case or --sweep) from their saved output; no solve")
     p.add_argument("--assemble", action="store_true",
                    help="with --sweep: only assemble the panel figures from the cases' saved panel.npz")
     p.add_argument("--output", default="output/subduction")
@@ -397,7 +399,8 @@ def steady_state(history: list[dict], R: list[dict], w_min: float, rate_tol: flo
 # without the elastic reduction) at 10 (mantle | lithosphere) and 6.3e3 (plastic layers |
 # core). **Fig. 6**: the deviatoric stress invariant ``tau_II / sigma0`` with the principal
 # axes of the core stress (cell averages), extension red, compression blue, one scale for
-# all cases (a half axis of half a square per 10 sigma0, clipped at one square).
+# all cases (a half axis of half a square per 5 sigma0, clipped at one square), drawn
+# on the hinge and slab (3.2 wide around the trench).
 
 
 # %%
@@ -467,7 +470,8 @@ def field_figures(data: dict, cfg: dict, par: dict, out: Path, xt: float, tag: s
     fig.savefig(out / "weissenberg.png")
     plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(11, 2.6), dpi=110)
+    x0, x1 = max(0.0, xt - 1.6), min(LX, xt + 1.6)  # the hinge and the slab, where the axes can be read
+    fig, ax = plt.subplots(figsize=(9, 3.3), dpi=120)
     im = ax.imshow(tII, origin="lower", extent=ext, cmap="magma", vmin=0, interpolation="nearest")
     fig.colorbar(im, ax=ax, label=r"$\tau_{II}/\sigma_0$ ($\sigma_0$ = 48 MPa)", fraction=0.02)
     core = data["material"] == CORE
@@ -479,20 +483,41 @@ def field_figures(data: dict, cfg: dict, par: dict, out: Path, xt: float, tag: s
         Tm = T[ok].reshape(-1, 2, 2)
         Tm = 0.5 * (Tm + Tm.transpose(0, 2, 1))
         lam, vec = np.linalg.eigh(Tm)
-        cellw = LX / gx  # one scale for every case: 10 sigma0 is half a cell, longer axes clipped at one cell
+        cellw = LX / gx  # one scale for every case: a half axis of half a cell per 5 sigma0, clipped at one cell
         for k, col in ((1, "r"), (0, "b")):  # largest eigenvalue: extension; smallest: compression
-            a = np.minimum(np.abs(lam[:, k]) / 10.0, 2.0) * 0.5 * cellw
+            a = np.minimum(np.abs(lam[:, k]) / 5.0, 2.0) * 0.5 * cellw
             for s in (1, -1):
                 ax.quiver(px[ok], py[ok], s * vec[:, 0, k] * a, s * vec[:, 1, k] * a, color=col, angles="xy",
                           scale_units="xy", scale=1, headwidth=0, headlength=0, headaxislength=0, width=0.0015, pivot="tail")
     ax.set_title(f"case {par['case']}: deviatoric stress invariant, core principal axes (red extension, blue compression)")
     ax.set_aspect("equal")
-    ax.set_xlim(0, LX)
+    ax.set_xlim(x0, x1)
     ax.set_ylim(0, LY)
+    ax.set_xlabel("x (trench proxy at %.2f)" % xt)
     fig.tight_layout()
     fig.savefig(out / "stress.png")
     plt.close(fig)
     return {"wi": wi, "eta": eta, "tII": tII, "xt": xt, "par": par, "t": data["t"]}
+
+
+def case_figures(data: dict, cfg: dict, par: dict, out: Path, history: list[dict], R: list[dict],
+                 ss: dict | None) -> dict:
+    """All figures of one case and its ``panel.npz`` for the sweep figure (rank 0)."""
+    panel = field_figures(data, cfg, par, out, history[-1]["trench_x"])
+    np.savez(out / "panel.npz", wi=panel["wi"], eta=panel["eta"], tII=panel["tII"], xt=panel["xt"], t=panel["t"],
+             par=json.dumps(par))
+    history_figures(history, R, ss, out, par)
+    return panel
+
+
+def redraw_case(out: Path) -> None:
+    """Redraw a finished case's figures from its ``summary.json`` and
+    ``particles_final.npz`` (rank 0; no solve)."""
+    s = json.loads((out / "summary.json").read_text())
+    with np.load(out / "particles_final.npz") as f:
+        data = {k: f[k] for k in f.files}
+    data["t"] = float(data["t"])
+    case_figures(data, s["parameters"], s["case_parameters"], out, s["history"], s["rates"], s["steady_state"])
 
 
 def history_figures(history: list[dict], R: list[dict], ss: dict | None, out: Path, par: dict) -> None:
@@ -628,12 +653,12 @@ def run_case(case: str, cfg: dict, args, out: Path, comm=MPI.COMM_WORLD) -> dict
     runtime = time.perf_counter() - t0
     data = gather_particles(scene)
     panel = None
-    if comm.rank == 0 and not args.no_figures:
+    if comm.rank == 0:
         data["t"] = loop.t
-        panel = field_figures(data, cfg, par, out, history[-1]["trench_x"])
-        np.savez(out / "panel.npz", wi=panel["wi"], eta=panel["eta"], tII=panel["tII"], xt=panel["xt"], t=panel["t"],
-                 par=json.dumps(par))
-        history_figures(history, R, ss, out, par)
+        # the plotted particle fields, so that the figures can be redrawn (--figures-only)
+        np.savez_compressed(out / "particles_final.npz", xt=history[-1]["trench_x"], **data)
+        if not args.no_figures:
+            panel = case_figures(data, cfg, par, out, history, R, ss)
     recs = loop.records
     relo = {k: int(sum(r["relocation"][k] for r in recs)) for k in ("moved", "migrated", "removed", "clamped")}
     timing = {k: float(sum(r[k] for r in recs)) for k in ("time_solve", "time_advance", "time_advect", "time_population",
@@ -750,12 +775,24 @@ def main(argv=None) -> dict:
         bad = [c for c in cases if c not in CASES]
         if bad or not cases:
             raise ValueError(f"--cases {args.cases!r}: expected a comma-separated subset of {','.join(sorted(CASES))}")
-        summary = assemble_sweep(base, cases, comm) if args.assemble else run_sweep(cases, cfg, args, base, comm)
+        if args.figures_only and comm.rank == 0:
+            for c in cases:
+                if (base / c / "particles_final.npz").exists():
+                    redraw_case(base / c)
+        if args.assemble or args.figures_only:
+            summary = assemble_sweep(base, cases, comm)
+        else:
+            summary = run_sweep(cases, cfg, args, base, comm)
         if comm.rank == 0:
             print(json.dumps({c: {k: v[k] for k in ("steps", "t_end", "reached_steady_state", "tip_depth_final",
                                                     "wi_core_max", "runtime_s", "rates_final_cm_yr")}
                               for c, v in summary["sweep"].items()}))
         return summary
+    if args.figures_only:
+        if comm.rank == 0:
+            redraw_case(base / args.case)
+        comm.barrier()
+        return json.loads((base / args.case / "summary.json").read_text())
     summary = run_case(args.case, cfg, args, base / args.case, comm)
     summary.pop("_panel")
     if comm.rank == 0:  # the run's summary also at the top of the output folder
