@@ -296,6 +296,19 @@ def trench_position(comm, x: np.ndarray, plate: np.ndarray) -> float:
     return float(s[0] / s[1]) if s[1] > 0 else float("nan")
 
 
+def slab_on_bottom(comm, x: np.ndarray, plate: np.ndarray, xt: float) -> dict:
+    """Where the slab lies on the bottom, relative to the trench proxy (collective): the
+    smallest and largest ``x - x_T`` of plate particles deeper than ``1 - 1.5 H``.
+    A slab folded back under the plate has ``behind`` > ``ahead``; a slab draped
+    forward by a retreating trench lies ahead (``ahead`` > 0, ``behind`` small)."""
+    deep = plate & (x[:, 1] < 1.5 * H_PLATE)
+    lo = comm.allreduce(float(x[deep, 0].min()) if deep.any() else np.inf, op=MPI.MIN)
+    hi = comm.allreduce(float(x[deep, 0].max()) if deep.any() else -np.inf, op=MPI.MAX)
+    if not np.isfinite(lo):
+        return {"behind": None, "ahead": None}
+    return {"behind": float(xt - lo), "ahead": float(hi - xt)}
+
+
 def diagnostics(scene: Scene) -> dict:
     """Tip depth, trench position, plate velocity, max Wi in the core (collective)."""
     loop, sw = scene.loop, scene.swarm
@@ -555,7 +568,7 @@ def sweep_figure(panels: list[dict], out: Path) -> None:
     plt = _plt()
     for key, cmap, lab, fn in (("wi", "viridis", "log10 Wi", "sweep_weissenberg.png"),
                                ("tII", "magma", "tau_II / sigma0", "sweep_stress.png")):
-        fig, axs = plt.subplots(len(panels), 1, figsize=(9, 1.7 * len(panels)), dpi=110, squeeze=False)
+        fig, axs = plt.subplots(len(panels), 1, figsize=(7.2, 1.75 * len(panels)), dpi=110, squeeze=False)
         ref = np.mean([p["xt"] for p in panels])
         for a, p in zip(axs[:, 0], panels):
             sh = ref - p["xt"]
@@ -651,6 +664,7 @@ def run_case(case: str, cfg: dict, args, out: Path, comm=MPI.COMM_WORLD) -> dict
         loop.write()
     loop.close()
     runtime = time.perf_counter() - t0
+    bottom = slab_on_bottom(comm, sw.x, sw.fields["material"] != MANTLE, history[-1]["trench_x"])
     data = gather_particles(scene)
     panel = None
     if comm.rank == 0:
@@ -682,6 +696,7 @@ def run_case(case: str, cfg: dict, args, out: Path, comm=MPI.COMM_WORLD) -> dict
         "trench_x_final": history[-1]["trench_x"],
         "rates_final": last,
         "rates_final_cm_yr": {k: v * CM_PER_YR for k, v in last.items() if k != "t"},
+        "slab_on_bottom": bottom,
         "wi_core_max": float(max(h["wi_core_max"] for h in history)),
         "wi_core_max_final": history[-1]["wi_core_max"],
         "tip_depth_curve": [[h["t"], h["tip_depth"]] for h in history],
@@ -726,6 +741,7 @@ def assemble_sweep(base: Path, cases: list[str], comm=MPI.COMM_WORLD, figures: b
             out["sweep"][c] = {k: s[k] for k in ("steps", "t_end", "t_end_myr", "reached_steady_state", "steady_state",
                                                  "tip_depth_final", "trench_x_initial", "trench_x_final", "rates_final_cm_yr",
                                                  "wi_core_max", "runtime_s", "ranks", "cells", "particles_initial")}
+            out["sweep"][c]["slab_on_bottom"] = s.get("slab_on_bottom")
             if figures and (base / c / "panel.npz").exists():
                 with np.load(base / c / "panel.npz") as f:
                     panels.append({"wi": f["wi"], "eta": f["eta"], "tII": f["tII"], "xt": float(f["xt"]), "t": float(f["t"]),
