@@ -46,7 +46,7 @@
 # the middle half the core (``eta = 2e4``, shear modulus ``mu / sigma0`` or viscous in
 # case a). Mantle ``eta = 1``. The whole plate is 80 kg/m³ denser than the mantle.
 #
-# Run with ``mpiexec -n 2 python demos/subduction.py [--size tiny|small|paper]
+# Run with ``mpiexec -n 2 python demos/subduction.py [--size tiny|small|medium|paper]
 # [--case a..f | --sweep [--cases a,b,..] [--groups G]]``; output in
 # ``output/subduction/<case>/``. ``--groups G`` splits the ranks into G groups that run
 # their share of the sweep at the same time (``mpiexec -n 6 ... --sweep --groups 6``: one
@@ -110,6 +110,9 @@ SIZES = {
     # squares in x and y (each cut into 4 triangles), particles per triangle, step cap, time cap
     "tiny": {"nx": 36, "ny": 6, "per_cell": 8, "max_steps": 4, "t_end": 1e9, "solver": "direct"},
     "small": {"nx": 72, "ny": 12, "per_cell": 16, "max_steps": 1500, "t_end": 4000.0, "solver": "direct"},
+    # the coarsest mesh that resolves the core (1.8 squares thick; 0.9 at small, which
+    # makes the viscous slabs of a-d several times too stiff)
+    "medium": {"nx": 144, "ny": 24, "per_cell": 16, "max_steps": 3000, "t_end": 4000.0, "solver": "direct"},
     "paper": {"nx": 288, "ny": 48, "per_cell": 16, "max_steps": 20000, "t_end": 4000.0, "solver": "direct"},
 }
 
