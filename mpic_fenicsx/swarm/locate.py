@@ -93,36 +93,61 @@ class Locator:
         self.ghost_owners = np.asarray(imap.owners, dtype=np.int32)
         self.ghost_global = np.asarray(imap.ghosts, dtype=np.int64)
         self.num_cells_global = imap.size_global
-        self._build_neighbours()
+        self._nbr_csr: tuple[npt.NDArray[np.int64], npt.NDArray[np.int32]] | None = None
         self._build_facet_neighbours()
         self._build_graph_comm()
         self._trees: dict[str, object] = {}
 
     # ------------------------------------------------------------------ set-up
+    @property
+    def nbr_offsets(self) -> npt.NDArray[np.int64]:
+        """CSR offsets of :attr:`nbr`, shape (num_local + 1,); built on first use (local)."""
+        if self._nbr_csr is None:
+            self._build_neighbours()
+        return self._nbr_csr[0]
+
+    @property
+    def nbr(self) -> npt.NDArray[np.int32]:
+        """Local cells sharing a vertex with each local cell, itself first, then ascending.
+
+        Built on first use, from the local cell-vertex connectivity only (no
+        communication), so any rank may trigger it alone.
+        """
+        if self._nbr_csr is None:
+            self._build_neighbours()
+        return self._nbr_csr[1]
+
     def _build_neighbours(self) -> None:
-        """CSR of the local cells that share a vertex with each local cell (itself first)."""
+        """CSR of the local cells that share a vertex with each local cell (itself first).
+
+        The cell-cell graph is the sparsity of ``C C^T`` for the cell-vertex incidence
+        matrix ``C`` (one sparse product, rows sorted); each row is then rotated so that
+        the cell itself comes first, the others ascending. Local; no communication.
+        """
+        import scipy.sparse
+
         top = self.mesh.topology
         tdim = top.dim
         top.create_connectivity(tdim, 0)
-        top.create_connectivity(0, tdim)
         c2v = top.connectivity(tdim, 0)
-        v2c = top.connectivity(0, tdim)
         nc = self.num_local
-        cv_off, cv = np.asarray(c2v.offsets), np.asarray(c2v.array)
-        vc_off, vc = np.asarray(v2c.offsets), np.asarray(v2c.array)
-        pos, verts = expand_csr(cv_off, cv, np.arange(nc))
-        cpos, nbr = expand_csr(vc_off, vc, verts)
-        owner = pos[cpos]
-        pairs = np.unique(owner.astype(np.int64) * nc + nbr)
-        a, b = pairs // nc, pairs % nc
-        # Put the cell itself first in its row so a walk tests it before the others.
-        key = a * (nc + 1) + np.where(a == b, 0, b + 1)
-        order = np.argsort(key, kind="stable")
-        a, b = a[order], b[order]
-        self.nbr_offsets = np.zeros(nc + 1, dtype=np.int64)
-        np.add.at(self.nbr_offsets, a + 1, 1)
-        self.nbr_offsets = np.cumsum(self.nbr_offsets)
-        self.nbr = b.astype(np.int32)
+        cv_off = np.asarray(c2v.offsets, dtype=np.int64)[: nc + 1]
+        cv = np.asarray(c2v.array)[: int(cv_off[-1])]
+        nv = int(cv.max()) + 1 if len(cv) else 0
+        C = scipy.sparse.csr_matrix((np.ones(len(cv), np.int32), cv, cv_off), shape=(nc, nv))
+        A = (C @ C.T).tocsr()
+        A.sort_indices()
+        off = A.indptr.astype(np.int64)
+        col = A.indices.astype(np.int64)
+        row = np.repeat(np.arange(nc, dtype=np.int64), np.diff(off))
+        # Entries left of the diagonal shift right by one; the diagonal moves to the front.
+        newpos = np.arange(len(col), dtype=np.int64)
+        newpos[col < row] += 1
+        diag = col == row
+        newpos[diag] = off[:-1][row[diag]]
+        nbr = np.empty(len(col), dtype=np.int32)
+        nbr[newpos] = col
+        self._nbr_csr = (off, nbr)
 
     def _build_facet_neighbours(self) -> None:
         """Cell across each local facet (-1 on the boundary or off-rank), and facet planes.
