@@ -29,6 +29,7 @@ from mpic_fenicsx.materials.plasticity import (
     update_plastic_strain,
     yield_stress,
     yield_viscosity,
+    yield_viscosity_derivatives,
 )
 from mpic_fenicsx.materials.tensors import (
     deviator,
@@ -85,4 +86,5 @@ __all__ = [
     "voigt_to_tensor4",
     "yield_stress",
     "yield_viscosity",
+    "yield_viscosity_derivatives",
 ]

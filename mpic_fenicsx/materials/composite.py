@@ -50,7 +50,13 @@ import numpy.typing as npt
 import ufl
 
 from mpic_fenicsx.materials.maxwell import history_weight
-from mpic_fenicsx.materials.plasticity import plastic_strain_rate, softened, yield_stress, yield_viscosity
+from mpic_fenicsx.materials.plasticity import (
+    YIELD_LAWS,
+    plastic_strain_rate,
+    softened,
+    yield_stress,
+    yield_viscosity,
+)
 from mpic_fenicsx.materials.tensors import invariant_II, jaumann_rotate
 from mpic_fenicsx.materials.viscous import lookup
 
@@ -75,6 +81,15 @@ class Material:
         eps_1: Plastic strain where softening ends (>= eps_0).
         tau_min: Lower bound of the yield stress [Pa] (tension guard), >= 0.
         eta_min: Lower bound of ``eta_eff`` [Pa s] (>= 0; it wins over the yield cap).
+        eta_vp: Viscoplastic (Kelvin-type) regularisation viscosity [Pa s] (>= 0; 0:
+            off): a dashpot in parallel with the plastic slider, so a yielding particle
+            carries the overstress ``tau_II = tau_y + 2 eta_vp edot_p_II`` and
+            ``eta_eff = eta_ve (eta_y + eta_vp)/(eta_ve + eta_vp)`` (Duretz, de Borst &
+            Le Pourhiet 2019; see :mod:`~.plasticity`). Band widths then converge with
+            the mesh and the Newton tangent stays positive definite.
+        yield_law: ``"cap"`` (default: ``min``-type viscosity limiter, with ``eta_vp``)
+            or ``"harmonic"`` (``1/eta_eff = 1/eta_ve + 2 edot_II/tau_y`` everywhere, the
+            law of Spiegelman, May & Wilson 2016).
     """
 
     name: str
@@ -89,6 +104,8 @@ class Material:
     eps_1: float = 1.0
     tau_min: float = 0.0
     eta_min: float = 0.0
+    eta_vp: float = 0.0
+    yield_law: str = "cap"
 
     def __post_init__(self):
         def bad(what, val, need):
@@ -110,6 +127,12 @@ class Material:
             bad("tau_min", self.tau_min, "the yield-stress floor must be >= 0")
         if not (self.eta_min >= 0):
             bad("eta_min", self.eta_min, "the viscosity floor must be >= 0")
+        if not (np.isfinite(self.eta_vp) and self.eta_vp >= 0):
+            bad("eta_vp", self.eta_vp, "the viscoplastic regularisation viscosity must be finite and >= 0 (0: off)")
+        if self.yield_law not in YIELD_LAWS:
+            bad("yield_law", self.yield_law, f"expected one of {YIELD_LAWS}")
+        if self.yield_law == "harmonic" and self.eta_vp != 0:
+            bad("eta_vp", self.eta_vp, "the regularisation applies to yield_law='cap' only")
 
     @property
     def elastic(self) -> bool:
@@ -214,6 +237,8 @@ class Rheology:
         self._e1 = np.array([m.eps_1 for m in M], dtype=np.float64)
         self._tmin = np.array([m.tau_min for m in M], dtype=np.float64)
         self._etamin = np.array([m.eta_min for m in M], dtype=np.float64)
+        self._etavp = np.array([m.eta_vp for m in M], dtype=np.float64)
+        self._harmonic = np.array([m.yield_law == "harmonic" for m in M])
 
     # ------------------------------------------------------------------ state
     @property
@@ -354,7 +379,11 @@ class Rheology:
                     raise ValueError("pressure p is required: a plastic material has a non-zero friction coefficient")
                 ty = yield_stress(C, mf, pi, self._tmin[mi])
                 e = invariant_II(D_eff[idx], self.strain_rate_floor)
-                eta_p, y = yield_viscosity(eta_ve[idx], e, ty)
+                harm = self._harmonic[mi]
+                eta_p, y = yield_viscosity(eta_ve[idx], e, ty, self._etavp[mi])
+                if harm.any():
+                    eh, yh = yield_viscosity(eta_ve[idx][harm], e[harm], ty[harm], law="harmonic")
+                    eta_p[harm], y[harm] = eh, yh
                 eta_eff[idx] = eta_p
                 tau_y[idx] = ty
                 edot[idx] = e
@@ -536,7 +565,13 @@ class Rheology:
             ty = ufl.max_value(ty, float(m.tau_min))
             Dd = ufl.dev(D_eff)
             edot = ufl.sqrt(0.5 * ufl.inner(Dd, Dd) + self.strain_rate_floor**2)
-            eta_eff = ufl.conditional(ufl.gt(2.0 * eta_ve * edot, ty), ty / (2.0 * edot), eta_ve)
+            if m.yield_law == "harmonic":  # 1/eta = 1/eta_ve + 2 edot/tau_y
+                eta_eff = eta_ve * ty / (ty + 2.0 * eta_ve * edot)
+            else:
+                eta_y = ty / (2.0 * edot)
+                if m.eta_vp > 0:
+                    eta_y = eta_ve * (eta_y + float(m.eta_vp)) / (eta_ve + float(m.eta_vp))
+                eta_eff = ufl.conditional(ufl.gt(2.0 * eta_ve * edot, ty), eta_y, eta_ve)
         if m.eta_min > 0:
             eta_eff = ufl.max_value(eta_eff, float(m.eta_min))
         k = eta_eff * (c / h) if m_elastic else ufl.as_ufl(0.0)

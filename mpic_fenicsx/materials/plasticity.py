@@ -27,6 +27,24 @@ with a tiny ``floor`` [1/s] (>= 0): never a division by zero, never NaN.  At ``D
 the trial stress is ``2 eta_ve floor`` (negligible): the point does not yield unless
 ``tau_y`` is below it; :func:`yield_viscosity` also guards ``edot_II = 0`` itself.
 
+Viscoplastic (Kelvin-type) regularisation (Duretz, de Borst & Le Pourhiet 2019): a
+dashpot ``eta_vp`` [Pa s] (>= 0) in parallel with the plastic slider, so that a yielding
+point carries an overstress, ``tau_II = tau_y + 2 eta_vp edot_p_II`` (their
+``F = tau_II - tau_y - eta_vp lambda_dot`` with ``lambda_dot = 2 edot_p_II``). With the
+strain split ``edot_II = tau_II/(2 eta_ve) + edot_p_II`` this gives, where yielding::
+
+    eta_eff = eta_ve (eta_y + eta_vp) / (eta_ve + eta_vp),   eta_y = tau_y / (2 edot_II),
+
+continuous with ``eta_ve`` at the yield point and equal to the cap for ``eta_vp = 0``.
+The consistent tangent ``d tau_II / d edot_II = 2 eta_ve eta_vp / (eta_ve + eta_vp)`` is
+positive (zero without regularisation: the ideally plastic tangent is singular in the
+direction of the strain rate), and the dashpot sets a length scale that band widths
+converge to under mesh refinement.
+
+Spiegelman et al. (2016) law (``law="harmonic"``): viscous and plastic viscosities in
+series at every point, with no yield test, ``eta_eff = eta_ve eta_y / (eta_ve + eta_y)``
+(a smooth under-estimate of the cap; used by the Spiegelman brick benchmark).
+
 Plastic strain rate (the part of ``D_eff`` not taken by the viscoelastic element)::
 
     edot_p_II = edot_II - tau_II / (2 eta_ve) = edot_II (1 - eta_eff / eta_ve) >= 0,
@@ -48,7 +66,11 @@ __all__ = [
     "update_plastic_strain",
     "yield_stress",
     "yield_viscosity",
+    "yield_viscosity_derivatives",
 ]
+
+#: The laws that combine the viscoelastic viscosity with the yield stress.
+YIELD_LAWS = ("cap", "harmonic")
 
 
 def softening_fraction(eps_p: npt.ArrayLike, eps_0: float, eps_1: float) -> np.ndarray:
@@ -110,26 +132,92 @@ def drucker_prager_from_angle(cohesion: float, friction_angle_deg: float) -> tup
     return float(cohesion) * float(np.cos(phi)), float(np.sin(phi))
 
 
-def yield_viscosity(eta_ve: npt.ArrayLike, edot_II: npt.ArrayLike, tau_y: npt.ArrayLike) -> tuple[np.ndarray, np.ndarray]:
-    """Cap ``eta_ve`` so that ``2 eta edot_II <= tau_y``.
+def _check_law(law: str, eta_vp) -> None:
+    if law not in YIELD_LAWS:
+        raise ValueError(f"law={law!r}: expected one of {YIELD_LAWS}")
+    evp = np.asarray(eta_vp, dtype=np.float64)
+    if not np.all(np.isfinite(evp) & (evp >= 0)):
+        raise ValueError(f"eta_vp={eta_vp!r}: the viscoplastic regularisation viscosity must be finite and >= 0")
+    if law == "harmonic" and np.any(evp != 0):
+        raise ValueError(f"eta_vp={eta_vp!r}: the regularisation applies to law='cap' only (law='harmonic' is smooth)")
+
+
+def yield_viscosity(
+    eta_ve: npt.ArrayLike,
+    edot_II: npt.ArrayLike,
+    tau_y: npt.ArrayLike,
+    eta_vp: npt.ArrayLike = 0.0,
+    law: str = "cap",
+) -> tuple[np.ndarray, np.ndarray]:
+    """Cap ``eta_ve`` so that ``2 eta edot_II <= tau_y`` (plus the regularisation's overstress).
 
     Args:
         eta_ve: (n,) viscous or viscoelastic viscosity [Pa s].
         edot_II: (n,) second invariant of the (effective) strain rate [1/s], >= 0.
         tau_y: (n,) yield stress [Pa], >= 0.
+        eta_vp: (n,) or scalar viscoplastic regularisation viscosity [Pa s], >= 0
+            (0: the ideally plastic cap).
+        law: ``"cap"`` (where the trial stress ``2 eta_ve edot_II`` exceeds ``tau_y``:
+            ``eta_ve (eta_y + eta_vp)/(eta_ve + eta_vp)``, ``eta_y = tau_y/(2 edot_II)``)
+            or ``"harmonic"`` (``eta_ve eta_y/(eta_ve + eta_y)`` everywhere).
 
     Returns:
-        ``(eta_eff, yielding)``: (n,) viscosity ``min(eta_ve, tau_y/(2 edot_II))`` and
-        the (n,) bool mask of yielding particles (trial stress ``> tau_y``).  Finite
-        for ``edot_II = 0`` (such a particle does not yield).
+        ``(eta_eff, yielding)``: (n,) viscosity and the (n,) bool mask of yielding
+        particles (trial stress ``> tau_y``, for both laws).  Finite for
+        ``edot_II = 0`` (such a particle does not yield, and keeps ``eta_ve``).
+
+    Raises:
+        ValueError: an unknown ``law``, a negative ``eta_vp``, or ``eta_vp > 0`` with
+            ``law="harmonic"``.
     """
+    _check_law(law, eta_vp)
     eta_ve = np.asarray(eta_ve, dtype=np.float64)
     e = np.asarray(edot_II, dtype=np.float64)
     ty = np.asarray(tau_y, dtype=np.float64)
+    evp = np.asarray(eta_vp, dtype=np.float64)
+    if law == "harmonic":  # 1/eta = 1/eta_ve + 2 edot_II/tau_y
+        den = ty + 2.0 * eta_ve * e
+        eta = np.where(den > 0, eta_ve * ty / np.where(den > 0, den, 1.0), eta_ve)
+        return eta, 2.0 * eta_ve * e > ty
     yielding = 2.0 * eta_ve * e > ty
     safe = np.where(yielding, e, 1.0)
-    eta = np.where(yielding, ty / (2.0 * safe), eta_ve)
+    eta_y = ty / (2.0 * safe)
+    # eta_vp = 0 takes eta_y itself (bit-identical to the unregularised cap)
+    reg = np.where(evp > 0, eta_ve * (eta_y + evp) / (eta_ve + evp), eta_y)
+    eta = np.where(yielding, reg, eta_ve)
     return eta, yielding
+
+
+def yield_viscosity_derivatives(
+    eta_ve: npt.ArrayLike,
+    edot_II: npt.ArrayLike,
+    tau_y: npt.ArrayLike,
+    eta_vp: npt.ArrayLike = 0.0,
+    law: str = "cap",
+) -> tuple[np.ndarray, np.ndarray]:
+    """Partial derivatives of :func:`yield_viscosity`'s ``eta_eff`` (the Newton tangent).
+
+    Returns:
+        ``(d eta_eff / d edot_II, d eta_eff / d tau_y)`` per particle (cap: both 0
+        where the particle does not yield or ``edot_II = 0``). The consistent stress tangent
+        along the strain rate is ``d tau_II / d edot_II = 2 (eta_eff + edot_II
+        d eta_eff / d edot_II)``, ``2 eta_ve eta_vp / (eta_ve + eta_vp)`` at a yielding
+        point of the cap (0 without regularisation).
+    """
+    _check_law(law, eta_vp)
+    eta_ve = np.asarray(eta_ve, dtype=np.float64)
+    e = np.asarray(edot_II, dtype=np.float64)
+    ty = np.asarray(tau_y, dtype=np.float64)
+    evp = np.asarray(eta_vp, dtype=np.float64)
+    if law == "harmonic":
+        den = ty + 2.0 * eta_ve * e
+        f = np.where(den > 0, 2.0 * eta_ve**2 / np.where(den > 0, den, 1.0) ** 2, 0.0)
+        return -f * ty, f * e
+    pos = e > 0
+    es = np.where(pos, e, 1.0)
+    yielding = (2.0 * eta_ve * e > ty) & pos
+    k = np.where(yielding, eta_ve / (eta_ve + evp), 0.0)
+    return -k * ty / (2.0 * es**2), k / (2.0 * es)
 
 
 def plastic_strain_rate(eta_eff: npt.ArrayLike, eta_ve: npt.ArrayLike, edot_II: npt.ArrayLike) -> np.ndarray:
