@@ -24,6 +24,7 @@ import dolfinx
 import numpy as np
 from mpi4py import MPI
 
+from mpic_fenicsx.parallel import agreed
 from mpic_fenicsx.swarm import seeding
 from mpic_fenicsx.swarm.locate import pack_rows, unpack_rows
 
@@ -70,79 +71,91 @@ def _base(path: str | os.PathLike) -> Path:
 
 
 def write(swarm, path: str | os.PathLike, t: float = 0.0) -> Path:
-    """Write the particles and all fields for ParaView (collective).
+    """Write the particles and all fields for ParaView.
+
+    Collective. Every rank writes its own piece; rank 0 writes the ``.pvtp`` and the
+    ``.pvd`` index. A rank that cannot write (an unwritable or invalid directory, a
+    full disk) makes every rank raise the same exception, naming that rank and the
+    path; the ``.pvd`` index and the call counter of ``path`` are then unchanged.
 
     Args:
         swarm: The swarm.
         path: Output path without suffix (or ending in ``.pvd``); files
             ``<path>.pvd``, ``<path>_<k>.pvtp`` and ``<path>_<k>_r<rank>.vtp`` are
-            written, k counting the calls with this path.
+            written, k counting the successful calls with this path.
         t: Time of this output; a repeated time replaces its earlier entry.
 
     Returns:
         The path of the ``.pvd`` file.
+
+    Raises:
+        OSError: (or a subclass, on every rank) a file could not be written.
     """
     comm = swarm.comm
     base = _base(path).absolute()
     key = str(base)
-    entries = _PVD_ENTRIES.setdefault(key, [])
     t = float(t)
-    entries[:] = [e for e in entries if e[0] != t]
-    k = _next_index(key)
+    k = _COUNTERS.get(key, 0)
     stem = f"{base.name}_{k:06d}"
-    if comm.rank == 0:
-        base.parent.mkdir(parents=True, exist_ok=True)
-    comm.barrier()
-    n = swarm.num_local
-    pts = np.zeros((n, 3))
-    pts[:, : swarm.x.shape[1]] = swarm.x
+    entries = [e for e in _PVD_ENTRIES.get(key, []) if e[0] != t]
+    entries.append((t, f"{stem}.pvtp"))
+    entries.sort(key=lambda e: e[0])
     arrays = _point_arrays(swarm)
-    piece = (
-        '<?xml version="1.0"?>\n'
-        '<VTKFile type="PolyData" version="1.0" byte_order="LittleEndian" header_type="UInt64">\n'
-        f'<PolyData><Piece NumberOfPoints="{n}" NumberOfVerts="{n}" NumberOfLines="0" NumberOfStrips="0" NumberOfPolys="0">\n'
-        "<PointData>" + "".join(_data_array(a, v) for a, v in arrays) + "</PointData>\n"
-        "<Points>" + _data_array("Points", pts) + "</Points>\n"
-        "<Verts>"
-        + _data_array("connectivity", np.arange(n, dtype=np.int64))
-        + _data_array("offsets", np.arange(1, n + 1, dtype=np.int64))
-        + "</Verts>\n</Piece></PolyData>\n</VTKFile>\n"
-    )
-    (base.parent / f"{stem}_r{comm.rank}.vtp").write_text(piece)
-    comm.barrier()
-    if comm.rank == 0:
-        pdecl = "".join(
-            f'<PDataArray type="{_VTK_TYPES[v.dtype]}" Name="{a}" NumberOfComponents="{1 if v.ndim == 1 else v.shape[1]}"/>'
-            for a, v in arrays
-        )
-        pieces = "".join(f'<Piece Source="{stem}_r{r}.vtp"/>' for r in range(comm.size))
-        (base.parent / f"{stem}.pvtp").write_text(
+    with agreed(comm, f"write({str(path)!r})"):
+        n = swarm.num_local
+        pts = np.zeros((n, 3))
+        pts[:, : swarm.x.shape[1]] = swarm.x
+        piece = (
             '<?xml version="1.0"?>\n'
-            '<VTKFile type="PPolyData" version="1.0" byte_order="LittleEndian" header_type="UInt64">\n'
-            f'<PPolyData GhostLevel="0"><PPointData>{pdecl}</PPointData>'
-            '<PPoints><PDataArray type="Float64" NumberOfComponents="3"/></PPoints>'
-            f"{pieces}</PPolyData>\n</VTKFile>\n"
+            '<VTKFile type="PolyData" version="1.0" byte_order="LittleEndian" header_type="UInt64">\n'
+            f'<PolyData><Piece NumberOfPoints="{n}" NumberOfVerts="{n}" NumberOfLines="0" NumberOfStrips="0" NumberOfPolys="0">\n'
+            "<PointData>" + "".join(_data_array(a, v) for a, v in arrays) + "</PointData>\n"
+            "<Points>" + _data_array("Points", pts) + "</Points>\n"
+            "<Verts>"
+            + _data_array("connectivity", np.arange(n, dtype=np.int64))
+            + _data_array("offsets", np.arange(1, n + 1, dtype=np.int64))
+            + "</Verts>\n</Piece></PolyData>\n</VTKFile>\n"
         )
-        entries.append((t, f"{stem}.pvtp"))
-        entries.sort(key=lambda e: e[0])
-        ds = "".join(f'<DataSet timestep="{tt!r}" part="0" file="{f}"/>\n' for tt, f in entries)
-        base.with_suffix(".pvd").write_text(
-            '<?xml version="1.0"?>\n<VTKFile type="Collection" version="1.0" byte_order="LittleEndian">\n'
-            f"<Collection>\n{ds}</Collection>\n</VTKFile>\n"
-        )
-    else:
-        entries.append((t, f"{stem}.pvtp"))
-    comm.barrier()
+        base.parent.mkdir(parents=True, exist_ok=True)
+        (base.parent / f"{stem}_r{comm.rank}.vtp").write_text(piece)
+    with agreed(comm, f"write({str(path)!r})"):
+        if comm.rank == 0:
+            pdecl = "".join(
+                f'<PDataArray type="{_VTK_TYPES[v.dtype]}" Name="{a}" NumberOfComponents="{1 if v.ndim == 1 else v.shape[1]}"/>'
+                for a, v in arrays
+            )
+            pieces = "".join(f'<Piece Source="{stem}_r{r}.vtp"/>' for r in range(comm.size))
+            (base.parent / f"{stem}.pvtp").write_text(
+                '<?xml version="1.0"?>\n'
+                '<VTKFile type="PPolyData" version="1.0" byte_order="LittleEndian" header_type="UInt64">\n'
+                f'<PPolyData GhostLevel="0"><PPointData>{pdecl}</PPointData>'
+                '<PPoints><PDataArray type="Float64" NumberOfComponents="3"/></PPoints>'
+                f"{pieces}</PPolyData>\n</VTKFile>\n"
+            )
+            ds = "".join(f'<DataSet timestep="{tt!r}" part="0" file="{f}"/>\n' for tt, f in entries)
+            _write_atomically(
+                base.with_suffix(".pvd"),
+                '<?xml version="1.0"?>\n<VTKFile type="Collection" version="1.0" byte_order="LittleEndian">\n'
+                f"<Collection>\n{ds}</Collection>\n</VTKFile>\n",
+            )
+    # Only a write that succeeded on every rank advances the counter and the index.
+    _COUNTERS[key] = k + 1
+    _PVD_ENTRIES[key] = entries
     return base.with_suffix(".pvd")
 
 
+def _write_atomically(path: Path, text: str) -> None:
+    """Write a text file through a temporary file and a rename (no half-written index)."""
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
 _COUNTERS: dict[str, int] = {}
-
-
-def _next_index(key: str) -> int:
-    k = _COUNTERS.get(key, 0)
-    _COUNTERS[key] = k + 1
-    return k
 
 
 # --------------------------------------------------------- checkpoint/restart
@@ -191,85 +204,211 @@ def _npz_path(path) -> Path:
 
 
 def checkpoint(swarm, path: str | os.PathLike) -> Path:
-    """Save every particle and field exactly to one ``.npz`` (collective; rank 0 writes).
+    """Save every particle and field exactly to one ``.npz``.
 
-    The weight scheme (:meth:`Swarm.set_weights`) and an attached population control
-    (its parameters and its call counter, which keys its random draws) are saved too,
-    so that a restarted swarm integrates and repopulates as the saved one would.
+    Collective. Every rank sends its particles to rank 0, which writes the file
+    (through a temporary file and a rename, so an existing checkpoint is never left
+    half-written). The weight scheme (:meth:`Swarm.set_weights`) and an attached
+    population control (its parameters and its call counter, which keys its random
+    draws) are saved too, so that a restarted swarm integrates and repopulates as the
+    saved one would.
+
+    Args:
+        swarm: The swarm.
+        path: The file to write (``.npz`` is appended unless present). Rank 0's path
+            is the one written.
 
     Returns:
-        The file written (``path`` with ``.npz`` appended unless present).
+        The file written, the same on every rank.
+
+    Raises:
+        OSError: (or a subclass, on every rank) rank 0 could not write the file, e.g.
+            its directory cannot be created or is not writable.
     """
     from mpic_fenicsx.compat import versions
 
     comm = swarm.comm
     fp = mesh_fingerprint(swarm.mesh)
+    vers = versions()
     orig = np.asarray(swarm.mesh.topology.original_cell_index, dtype=np.int64)[swarm.cells]
     names = list(swarm.fields)
     local = [swarm.x, swarm.X, orig, swarm.ids] + [swarm.fields[k] for k in names]
     gathered = comm.gather(local, root=0)
-    out = _npz_path(path)
-    if comm.rank == 0:
-        cols = [np.concatenate([g[i] for g in gathered]) for i in range(len(local))]
-        order = np.argsort(cols[3], kind="stable")
-        cols = [c[order] for c in cols]
-        meta = {
-            "format_version": FORMAT_VERSION,
-            "fields": [
-                {"name": k, "dtype": str(swarm.fields[k].dtype), "shape": list(swarm.fields[k].shape[1:])} for k in names
-            ],
-            "next_id": int(swarm._next_id),
-            "removed_total": int(swarm.removed_total),
-            "mesh": fp,
-            "versions": versions(),
-            "ranks": comm.size,
-            "weight_scheme": swarm._attached.get("weight_scheme"),
-            "population_control": _population_spec(swarm.population_control),
-        }
-        arrays = {"x": cols[0], "X": cols[1], "orig_cell": cols[2], "ids": cols[3]}
-        for i, k in enumerate(names):
-            arrays[f"field_{k}"] = cols[4 + i]
-            arrays[f"default_{k}"] = np.asarray(swarm._defaults[k])
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_name(out.name + ".tmp.npz")
-        np.savez(tmp, meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8), **arrays)
-        os.replace(tmp, out)
-    comm.barrier()
+    out = comm.bcast(_npz_path(path), root=0)
+    with agreed(comm, f"checkpoint({str(out)!r})"):
+        if comm.rank == 0:
+            cols = [np.concatenate([g[i] for g in gathered]) for i in range(len(local))]
+            order = np.argsort(cols[3], kind="stable")
+            cols = [c[order] for c in cols]
+            meta = {
+                "format_version": FORMAT_VERSION,
+                "fields": [
+                    {"name": k, "dtype": str(swarm.fields[k].dtype), "shape": list(swarm.fields[k].shape[1:])}
+                    for k in names
+                ],
+                "next_id": int(swarm._next_id),
+                "removed_total": int(swarm.removed_total),
+                "mesh": fp,
+                "versions": vers,
+                "ranks": comm.size,
+                "weight_scheme": swarm._attached.get("weight_scheme"),
+                "population_control": _population_spec(swarm.population_control),
+            }
+            arrays = {"x": cols[0], "X": cols[1], "orig_cell": cols[2], "ids": cols[3]}
+            for i, k in enumerate(names):
+                arrays[f"field_{k}"] = cols[4 + i]
+                arrays[f"default_{k}"] = np.asarray(swarm._defaults[k])
+            out.parent.mkdir(parents=True, exist_ok=True)
+            tmp = out.with_name(out.name + ".tmp.npz")
+            try:
+                np.savez(tmp, meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8), **arrays)
+                os.replace(tmp, out)
+            except BaseException:
+                tmp.unlink(missing_ok=True)
+                raise
     return out
 
 
-def restart(path: str | os.PathLike, mesh: dolfinx.mesh.Mesh):
-    """Restore a checkpoint on a mesh, on any number of ranks (collective).
+#: Meta entries every checkpoint of FORMAT_VERSION has.
+_META_KEYS = ("format_version", "fields", "next_id", "removed_total", "mesh")
+_FINGERPRINT_KEYS = ("num_cells", "num_vertices", "cell_type", "geometry_degree", "gdim", "geometry_sums")
+_FIELD_DTYPES = ("float64", "int32")
+
+
+def _read_checkpoint(p: Path, tdim: int, gdim: int) -> tuple[dict, dict[str, np.ndarray]]:
+    """Read and validate a checkpoint file (local; rank 0 only).
 
     Raises:
-        ValueError: the mesh does not match the checkpoint's mesh fingerprint.
+        FileNotFoundError: no file at p.
+        ValueError: p is not a checkpoint this code reads (not an npz, truncated,
+            pickled data, missing or malformed entries, other format version).
+    """
+    if not p.exists():
+        raise FileNotFoundError(f"no checkpoint at {p}")
+    if p.is_dir():
+        raise IsADirectoryError(f"checkpoint path {p} is a directory, not a file")
+    try:
+        f = np.load(p, allow_pickle=False)
+        if not isinstance(f, np.lib.npyio.NpzFile):
+            raise ValueError("the file holds a single .npy array, not an .npz archive")
+        with f:
+            data = {k: f[k] for k in f.files}
+    except PermissionError as e:
+        raise PermissionError(f"checkpoint {p} cannot be read: {e}") from e
+    except Exception as e:  # noqa: BLE001 - zipfile, zlib, numpy format and pickle errors
+        raise ValueError(
+            f"{p} is not a readable checkpoint (a truncated, corrupt or foreign file?): {type(e).__name__}: {e}"
+        ) from e
+    bad = _bad_entries(data, tdim, gdim)
+    if bad:
+        raise ValueError(f"{p} is not a valid checkpoint: {bad}")
+    return data.pop("_meta"), data
+
+
+def _bad_entries(data: dict, tdim: int, gdim: int) -> str:
+    """What is wrong with the arrays of a loaded checkpoint ('' if nothing); sets '_meta'."""
+    if "meta" not in data:
+        return f"it has no 'meta' entry (entries: {sorted(data)})"
+    raw = data.pop("meta")
+    if raw.dtype != np.uint8 or raw.ndim != 1:
+        return f"'meta' must be a 1-d uint8 array of JSON text, got {raw.dtype} shape {raw.shape}"
+    try:
+        meta = json.loads(raw.tobytes().decode())
+    except (UnicodeDecodeError, ValueError) as e:
+        return f"'meta' is not JSON text ({e})"
+    if not isinstance(meta, dict):
+        return f"'meta' must be a JSON object, got {type(meta).__name__}"
+    missing = [k for k in _META_KEYS if k not in meta]
+    if missing:
+        return f"'meta' lacks {missing}"
+    if meta["format_version"] != FORMAT_VERSION:
+        return f"format_version={meta['format_version']!r}, this code reads format_version={FORMAT_VERSION}"
+    fp = meta["mesh"]
+    if not isinstance(fp, dict) or any(k not in fp for k in _FINGERPRINT_KEYS):
+        return f"'meta' has no complete mesh fingerprint (needs {list(_FINGERPRINT_KEYS)})"
+    try:
+        specs = [(f["name"], str(f["dtype"]), tuple(int(v) for v in f["shape"])) for f in meta["fields"]]
+        for v in (meta["next_id"], meta["removed_total"], fp["num_cells"]):
+            int(v)
+    except (KeyError, TypeError, ValueError) as e:
+        return f"'meta' has malformed entries ({type(e).__name__}: {e})"
+    for name, dt, _ in specs:
+        if dt not in _FIELD_DTYPES:
+            return f"field {name!r} has dtype {dt!r}; fields are {' or '.join(_FIELD_DTYPES)}"
+    want = {"x": (np.float64, (gdim,)), "X": (np.float64, (tdim,)), "orig_cell": (np.int64, ()), "ids": (np.int64, ())}
+    for name, dt, shape in specs:
+        want[f"field_{name}"] = (np.dtype(dt), shape)
+    n = len(data["ids"]) if "ids" in data and data["ids"].ndim == 1 else None
+    for k, (dt, shape) in want.items():
+        if k not in data:
+            return f"it has no {k!r} entry"
+        a = data[k]
+        if a.dtype != dt or a.shape[1:] != shape or (n is not None and len(a) != n) or a.ndim == 0:
+            return f"entry {k!r} has dtype {a.dtype} and shape {a.shape}, expected {np.dtype(dt)} and ({n}, *{shape})"
+    for name, dt, shape in specs:
+        d = data.get(f"default_{name}")
+        if d is None or d.shape != shape or not np.can_cast(d.dtype, np.dtype(dt), casting="same_kind"):
+            return f"entry 'default_{name}' is missing or does not match the field's dtype {dt} and shape {shape}"
+    if not np.isfinite(data["x"]).all() or not np.isfinite(data["X"]).all():
+        return "non-finite positions or reference coordinates"
+    oc = data["orig_cell"]
+    if len(oc) and (int(oc.min()) < 0 or int(oc.max()) >= int(fp["num_cells"])):
+        return f"cell indices outside [0, {int(fp['num_cells'])})"
+    if len(np.unique(data["ids"])) != len(data["ids"]):
+        return "repeated particle ids"
+    if meta.get("weight_scheme"):
+        from mpic_fenicsx.quadrature.weights import _parse
+
+        try:
+            _parse(meta["weight_scheme"])
+        except ValueError as e:
+            return str(e)
+    spec = meta.get("population_control")
+    if spec:
+        keys = ("min_per_cell", "max_per_cell", "seed", "jitter", "rounds", "calls", "totals")
+        if not isinstance(spec, dict) or any(k not in spec for k in keys):
+            return f"'population_control' must have the entries {list(keys)}"
+    data["_meta"] = meta
+    return ""
+
+
+def restart(path: str | os.PathLike, mesh: dolfinx.mesh.Mesh):
+    """Restore a checkpoint on a mesh, on any number of ranks.
+
+    Collective. Rank 0 reads and checks the file; any failure there (no file, not an
+    ``.npz``, truncated, pickled data, missing or malformed entries, another format
+    version) and a mesh that does not match the checkpoint's fingerprint raise on
+    every rank. The file rank 0 names is the one read.
+
+    Args:
+        path: The checkpoint (``.npz`` appended unless present).
+        mesh: The mesh to restore on (the one checkpointed, on any partition).
+
+    Returns:
+        The restored :class:`~mpic_fenicsx.swarm.swarm.Swarm`.
+
+    Raises:
         FileNotFoundError: no such checkpoint.
+        ValueError: the file is not a checkpoint this code reads (the message names the
+            file and what is wrong), or the mesh does not match the checkpoint's mesh
+            fingerprint.
     """
     from mpic_fenicsx.swarm.swarm import Swarm
 
     comm = mesh.comm
-    p = _npz_path(path)
+    p = comm.bcast(_npz_path(path), root=0)
+    tdim, gdim = mesh.topology.dim, mesh.geometry.dim
     meta = data = None
-    err = None
-    if comm.rank == 0:
-        try:
-            with np.load(p) as f:
-                data = {k: f[k] for k in f.files}
-            meta = json.loads(data.pop("meta").tobytes().decode())
-        except FileNotFoundError as e:
-            err = e
-    err = comm.bcast(err, root=0)
-    if err is not None:
-        raise FileNotFoundError(f"no checkpoint at {p}") from err
+    with agreed(comm, f"restart({str(p)!r})"):
+        if comm.rank == 0:
+            meta, data = _read_checkpoint(p, tdim, gdim)
     meta = comm.bcast(meta, root=0)
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"checkpoint format_version={meta.get('format_version')}, this code reads {FORMAT_VERSION}")
+    # Every rank compares the same meta with the same (reduced) fingerprint.
     _compare_fingerprints(meta["mesh"], mesh_fingerprint(mesh))
 
     swarm = Swarm.__new__(Swarm)
     swarm._init_empty(mesh)
     loc = swarm.locator
-    tdim, gdim = mesh.topology.dim, mesh.geometry.dim
     specs = [(f["name"], np.dtype(f["dtype"]), tuple(f["shape"])) for f in meta["fields"]]
     templates = [np.zeros((0, gdim)), np.zeros((0, tdim)), np.zeros(0, np.int64), np.zeros(0, np.int64)]
     templates += [np.zeros((0, *shape), dt) for _, dt, shape in specs]
@@ -278,21 +417,19 @@ def restart(path: str | os.PathLike, mesh: dolfinx.mesh.Mesh):
     nown = loc.num_owned
     orig_own = np.asarray(mesh.topology.original_cell_index[:nown], dtype=np.int64)
     all_orig = comm.gather(orig_own, root=0)
-    if comm.rank == 0:
-        ncg = meta["mesh"]["num_cells"]
-        owner = np.full(ncg, -1, np.int32)
-        lidx = np.full(ncg, -1, np.int32)
-        for r, o in enumerate(all_orig):
-            owner[o] = r
-            lidx[o] = np.arange(len(o), dtype=np.int32)
-        cols = [data["x"], data["X"], data["orig_cell"], data["ids"]] + [data[f"field_{k}"] for k, _, _ in specs]
-        rows = pack_rows(cols)
-        dest = owner[data["orig_cell"]]
-        defaults = {k: data[f"default_{k}"] for k, _, _ in specs}
-    else:
-        rows = pack_rows(templates)
-        dest = np.zeros(0, np.int32)
-        defaults = None
+    rows = pack_rows(templates)
+    dest = np.zeros(0, np.int32)
+    defaults = None
+    with agreed(comm, f"restart({str(p)!r})"):
+        if comm.rank == 0:
+            ncg = meta["mesh"]["num_cells"]
+            owner = np.full(ncg, -1, np.int32)
+            for r, o in enumerate(all_orig):
+                owner[o] = r
+            cols = [data["x"], data["X"], data["orig_cell"], data["ids"]] + [data[f"field_{k}"] for k, _, _ in specs]
+            rows = pack_rows(cols)
+            dest = owner[data["orig_cell"]]
+            defaults = {k: data[f"default_{k}"].astype(dt) for k, dt, _ in specs}
     defaults = comm.bcast(defaults, root=0)
     recv = loc.exchange_global(rows, dest)
     r = unpack_rows(recv, templates)

@@ -1,5 +1,7 @@
 """ParaView output (read back with VTK) and exact checkpoint / restart across rank counts."""
 
+import re
+
 from mpi4py import MPI
 
 import dolfinx
@@ -178,3 +180,189 @@ def test_restart_missing_file(shared_tmp):
     mesh = dolfinx.mesh.create_unit_square(comm, 2, 2)
     with pytest.raises(FileNotFoundError):
         restart(shared_tmp / "nope.npz", mesh)
+
+
+# ------------------------------------------------ errors are every rank's errors
+def _bad_rank_note(r: int) -> str | None:
+    """What the agreed message says about the failing rank (nothing extra serially)."""
+    return re.escape(f"rank(s) {r} of {comm.size}: rank {r}: ") if comm.size > 1 else None
+
+
+def _write_bad_checkpoint(kind: str, good, path) -> None:
+    """Rank 0 writes a damaged checkpoint of one kind at path (from the good file)."""
+    import json
+    import pickle
+
+    if comm.rank != 0:
+        return
+    raw = good.read_bytes()
+    if kind == "truncated":
+        path.write_bytes(raw[: len(raw) // 2])
+    elif kind == "random_bytes":
+        path.write_bytes(np.random.default_rng(3).integers(0, 256, 4096, dtype=np.uint8).tobytes())
+    elif kind == "empty":
+        path.write_bytes(b"")
+    elif kind == "pickle":
+        path.write_bytes(pickle.dumps({"x": np.zeros((3, 2))}))
+    elif kind == "npy":
+        np.save(path.with_suffix(".npy"), np.zeros(3))
+        path.with_suffix(".npy").rename(path)
+    else:
+        with np.load(good) as f:
+            arrays = {k: f[k] for k in f.files}
+        meta = json.loads(arrays["meta"].tobytes().decode())
+        if kind == "no_meta":
+            del arrays["meta"]
+        elif kind == "object_array":
+            arrays["x"] = np.array([{"a": 1}, None], dtype=object)
+        elif kind == "meta_not_json":
+            arrays["meta"] = np.frombuffer(b"{not json", dtype=np.uint8)
+        elif kind == "format_version":
+            meta["format_version"] = 99
+        elif kind == "no_ids":
+            del arrays["ids"]
+        elif kind == "bad_cell":
+            arrays["orig_cell"] = arrays["orig_cell"].copy()
+            arrays["orig_cell"][0] = 10**6
+        elif kind == "wrong_shape":
+            arrays["field_v"] = arrays["field_v"][:, :1].copy()
+        if kind not in ("no_meta", "meta_not_json"):
+            arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+        with open(path, "wb") as fh:  # np.savez would append .npz to a foreign name
+            np.savez(fh, **arrays)
+
+
+@pytest.mark.parametrize(
+    "kind, what",
+    [
+        ("truncated", "not a readable checkpoint"),
+        ("random_bytes", "not a readable checkpoint"),
+        ("empty", "not a readable checkpoint"),
+        ("pickle", "not a readable checkpoint"),
+        ("npy", "not an .npz archive"),
+        ("no_meta", "no 'meta' entry"),
+        ("object_array", "not a readable checkpoint"),
+        ("meta_not_json", "'meta' is not JSON"),
+        ("format_version", "format_version=99, this code reads format_version=1"),
+        ("no_ids", "no 'ids' entry"),
+        ("bad_cell", "cell indices outside"),
+        ("wrong_shape", "entry 'field_v' has dtype float64 and shape"),
+    ],
+)
+def test_restart_corrupt_checkpoint_raises_on_every_rank(shared_tmp, kind, what):
+    """Rank 0 alone reads the file; whatever is wrong with it, every rank raises the
+    same ValueError naming the file and the defect (not BadZipFile, KeyError, ...)."""
+    s = make_swarm(comm)
+    good = checkpoint(s, shared_tmp / "good")
+    bad = shared_tmp / f"bad_{kind}.npz"
+    _write_bad_checkpoint(kind, good, bad)
+    comm.barrier()
+    with pytest.raises(ValueError, match=_bad_rank_note(0)) as e:
+        restart(bad, s.mesh)
+    msg = str(e.value)
+    assert str(bad) in msg and what in msg, msg
+    assert "KeyError" not in msg or kind == "no_meta"
+    # The good file still restarts (nothing stuck in a collective).
+    r = restart(good, s.mesh)
+    assert r.num_global == s.num_global
+
+
+def test_restart_missing_file_on_rank_0_only(shared_tmp):
+    """Ranks name different files: rank 0's (missing) is read, and every rank raises."""
+    s = make_swarm(comm)
+    good = checkpoint(s, shared_tmp / "ck_here")
+    mine = shared_tmp / "missing.npz" if comm.rank == 0 else good
+    with pytest.raises(FileNotFoundError, match=_bad_rank_note(0)) as e:
+        restart(mine, s.mesh)
+    assert f"no checkpoint at {shared_tmp / 'missing.npz'}" in str(e.value)
+
+
+def test_checkpoint_unwritable_path_raises_on_every_rank(shared_tmp):
+    s = make_swarm(comm)
+    blocker = shared_tmp / "a_file"
+    if comm.rank == 0:
+        blocker.write_text("not a directory")
+    comm.barrier()
+    with pytest.raises(OSError, match=_bad_rank_note(0)) as e:
+        checkpoint(s, blocker / "sub" / "ck")
+    assert "a_file" in str(e.value)
+    # The swarm can still be checkpointed elsewhere and restarted.
+    f = checkpoint(s, shared_tmp / "ok" / "ck")
+    assert restart(f, s.mesh).num_global == s.num_global
+
+
+def test_failed_savez_on_rank_0_raises_everywhere_and_keeps_old_file(shared_tmp, monkeypatch):
+    """np.savez fails on rank 0 (a full disk): the other ranks, which only sent their
+    particles, raise too; the earlier checkpoint at that path is intact, no temporary
+    file is left behind."""
+    s = make_swarm(comm)
+    path = shared_tmp / "ck_full"
+    f = checkpoint(s, path)
+    before = f.read_bytes() if comm.rank == 0 else None
+    ref = all_by_id(s)
+    if comm.rank == 0:
+
+        def full_disk(file, *args, **kwargs):
+            with open(file, "wb") as fh:
+                fh.write(b"PK\x03\x04 half")
+            raise OSError(28, "No space left on device")
+
+        monkeypatch.setattr(np, "savez", full_disk)
+    s.fields["a"][:] += 1.0
+    with pytest.raises(OSError, match="No space left on device") as e:
+        checkpoint(s, path)
+    if comm.size > 1:
+        assert f"rank(s) 0 of {comm.size}" in str(e.value)
+    monkeypatch.undo()
+    if comm.rank == 0:
+        assert f.read_bytes() == before
+        assert sorted(p.name for p in shared_tmp.iterdir() if p.name.startswith("ck_full")) == ["ck_full.npz"]
+    comm.barrier()
+    r = restart(f, s.mesh)  # the old state, bitwise
+    for a, b in zip(ref, all_by_id(r)):
+        assert np.array_equal(a, b)
+
+
+def test_write_unwritable_path_on_one_rank_raises_on_every_rank(shared_tmp):
+    """The last rank is given a path below a regular file; every rank raises."""
+    s = make_swarm(comm)
+    blocker = shared_tmp / "plain_file"
+    if comm.rank == 0:
+        blocker.write_text("x")
+    comm.barrier()
+    bad = comm.size - 1
+    mine = blocker / "out" / "p" if comm.rank == bad else shared_tmp / "fine" / "p"
+    with pytest.raises(OSError, match=_bad_rank_note(bad)) as e:
+        write(s, mine, t=0.0)
+    assert "plain_file" in str(e.value)
+
+
+def test_failed_write_leaves_the_time_series_unchanged(shared_tmp, monkeypatch):
+    """A write that fails on one rank (its piece cannot be written) raises on every rank
+    and neither advances the file counter nor adds a time to the .pvd index."""
+    from pathlib import Path
+
+    s = make_swarm(comm)
+    path = shared_tmp / "series" / "p"
+    write(s, path, t=0.0)
+    bad = comm.size - 1
+    real = Path.write_text
+    if comm.rank == bad:
+
+        def no_space(self, *args, **kwargs):
+            raise OSError(28, "No space left on device", str(self))
+
+        monkeypatch.setattr(Path, "write_text", no_space)
+    with pytest.raises(OSError, match="No space left on device") as e:
+        write(s, path, t=1.0)
+    if comm.size > 1:
+        assert f"rank(s) {bad} of {comm.size}" in str(e.value)
+    monkeypatch.setattr(Path, "write_text", real)
+    pvd = write(s, path, t=2.0)
+    if comm.rank == 0:
+        text = pvd.read_text()
+        assert text.count("<DataSet") == 2
+        assert 'timestep="0.0"' in text and 'timestep="2.0"' in text and 'timestep="1.0"' not in text
+        assert 'file="p_000001.pvtp"' in text
+        assert not (path.parent / "p_000002.pvtp").exists()
+    comm.barrier()
