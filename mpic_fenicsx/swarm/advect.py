@@ -1,20 +1,29 @@
 """Explicit Runge-Kutta advection of particles in a velocity field.
 
-The velocity is either a DOLFINx ``Function`` (vector valued, value size gdim, any
-degree and family that ``Function.eval`` supports) or a vectorised Python callable
-``u(x, t) -> (n, gdim)``.
+The velocity is either a DOLFINx ``Function`` (vector valued, value size gdim) or a
+vectorised Python callable ``u(x, t) -> (n, gdim)``.
 
-Every Runge-Kutta stage point is located afresh, starting from the particle's current
-(owned) cell with :meth:`Locator.walk`, which finds owned and ghost cells of this rank.
-The Function is evaluated there with ``Function.eval`` (vectorised C++). Stage points
-that no local cell contains are looked up with a collective global search; they are
-sent to the owning rank, evaluated there, and the values are sent back.
+The first stage of every scheme is at the particles themselves, whose cells and
+reference coordinates the swarm holds: a Function with a Lagrange-type (identity
+mapped) element is evaluated there from basix's polynomial set and the element's
+coefficient matrix, with no search (other elements use ``Function.eval`` in the known
+cells). Every later stage point is located from the particle's current (owned) cell
+with :meth:`Locator.walk`, which finds owned and ghost cells of this rank and their
+reference coordinates, and evaluated the same way. Stage points that no local cell
+contains are found by the collective :meth:`Locator.locate_global`; the rank owning
+their cell evaluates them and the values come back with the answer.
 
 Stage points outside the domain (possible near a boundary with outflow or a large time
 step) are *clamped*: the velocity is evaluated at the point of the particle's current
 cell closest (in reference coordinates) to the stage point. A velocity is therefore
 always finite and never extrapolated beyond the cell. A callable is evaluated as given
 at every stage point, inside the domain or not.
+
+:func:`advect` is collective and all or nothing: the new positions are computed into a
+temporary and the swarm changes only when the final relocation succeeds. A failure on
+one rank (a callable that raises, a non-finite velocity, a particle outside with
+``policy="error"``) is raised on every rank (:func:`mpic_fenicsx.parallel.agree`) and
+leaves the swarm as it was.
 
 The ghost values of a Function must be up to date (as they are after ``interpolate``
 or after ``x.scatter_forward()``).
@@ -24,12 +33,13 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import basix
 import dolfinx
 import numpy as np
 from mpi4py import MPI
 
+from mpic_fenicsx.parallel import agreed
 from mpic_fenicsx.swarm.geometry import clamp_to_reference_cell
-from mpic_fenicsx.swarm.locate import pack_rows, unpack_rows
 
 __all__ = ["advect", "wrap_periodic", "TABLEAUS"]
 
@@ -69,8 +79,17 @@ def _check_periodic(periodic, gdim: int) -> dict[int, tuple[float, float]]:
 
 
 def wrap_periodic(x: np.ndarray, periodic) -> np.ndarray:
-    """Wrap the coordinates of ``x`` (n, gdim) into ``[lo, hi)`` along each periodic axis
-    (in place; returns ``x``). ``periodic``: ``{axis: (lo, hi)}`` or None."""
+    """Wrap coordinates into ``[lo, hi)`` along each periodic axis, in place.
+
+    Not collective.
+
+    Args:
+        x: Positions, shape (n, gdim); modified in place.
+        periodic: ``{axis: (lo, hi)}`` or None.
+
+    Returns:
+        ``x``.
+    """
     for ax, (lo, hi) in _check_periodic(periodic, x.shape[1]).items():
         c = x[:, ax]
         out = (c < lo) | (c >= hi)
@@ -97,21 +116,73 @@ def _check(order, dt, t) -> tuple[int, float, float]:
 
 
 class _FunctionVelocity:
-    """Evaluate a DOLFINx Function at arbitrary points near the swarm's particles."""
+    """Evaluate a DOLFINx Function at reference points of the swarm's local cells.
+
+    For Lagrange-type (identity-mapped) blocked elements the values come from the
+    swarm's own cells and reference coordinates, with no search: the Function is
+    expanded once per step in the orthonormal polynomial set of its element on every
+    local cell (``coeffs[c] = C^T u_c``, with basix's coefficient matrix C), and at
+    particle p in cell c the value is ``P(X_p) . coeffs[c]`` (P: basix's polynomial
+    set, tabulated for all points at once). Other elements fall back to
+    ``Function.eval`` at the pushed-forward points, in the cells already known.
+    """
 
     def __init__(self, swarm, u: dolfinx.fem.Function):
         self.swarm = swarm
         self.u = u
-        mesh = u.function_space.mesh
+        V = u.function_space
+        mesh = V.mesh
         if mesh is not swarm.mesh and mesh.topology.index_map(mesh.topology.dim).size_global != swarm.locator.num_cells_global:
             raise ValueError("the velocity Function must live on the swarm's mesh")
         gdim = swarm.mesh.geometry.dim
-        vs = int(np.prod(u.function_space.value_shape, dtype=np.int64))
+        vs = int(np.prod(V.value_shape, dtype=np.int64))
         if vs != gdim:
-            raise ValueError(
-                f"velocity Function must have value size gdim={gdim}, got value shape {u.function_space.value_shape}"
-            )
+            raise ValueError(f"velocity Function must have value size gdim={gdim}, got value shape {V.value_shape}")
         self.gdim = gdim
+        self._coeffs: np.ndarray | None = None
+        self._fast = self._fast_element(V)
+
+    def _fast_element(self, V):
+        """(basix element, block size) when values can be tabulated directly, else None."""
+        try:
+            el = V.ufl_element()
+            be = el.basix_element
+            bs = int(el.block_size)
+            sub = V.component() if hasattr(V, "component") else V._cpp_object.component()
+        except (AttributeError, TypeError, NotImplementedError, RuntimeError):
+            return None
+        if (
+            len(sub) == 0
+            and bs == self.gdim == V.dofmap.bs
+            and be.map_type == basix.MapType.identity
+            and be.dof_transformations_are_identity
+            and be.cell_type == self.swarm.locator.geom.basix_cell
+            and be.value_size == 1
+        ):
+            return be, bs
+        return None
+
+    def _cell_coeffs(self) -> np.ndarray:
+        """Coefficients of u in the polynomial set, per local cell, (ncells, npoly, gdim)."""
+        if self._coeffs is None:
+            be, bs = self._fast
+            dm = np.asarray(self.u.function_space.dofmap.list)
+            dofs = np.asarray(self.u.x.array, dtype=np.float64).reshape(-1, bs)[dm]  # (nc, ndofs, bs)
+            C = np.asarray(be.coefficient_matrix)  # (ndofs, npoly)
+            self._coeffs = np.ascontiguousarray(np.einsum("dk,cdb->ckb", C, dofs))
+        return self._coeffs
+
+    def at(self, cells: np.ndarray, X: np.ndarray) -> np.ndarray:
+        """Velocity at reference points X of local (owned or ghost) cells; not collective."""
+        if len(cells) == 0:
+            return np.zeros((0, self.gdim))
+        if self._fast is None:
+            geom = self.swarm.locator.geom
+            return self._eval(geom.push_forward(cells, X), cells)
+        be, _ = self._fast
+        P = basix.polynomials.tabulate_polynomial_set(be.cell_type, be.polyset_type, be.embedded_superdegree, 0, X)[0]
+        a = self._cell_coeffs()[cells]  # (n, npoly, gdim)
+        return np.matmul(np.ascontiguousarray(P.T)[:, None, :], a)[:, 0, :]
 
     def _eval(self, x: np.ndarray, cells: np.ndarray) -> np.ndarray:
         if len(x) == 0:
@@ -124,70 +195,73 @@ class _FunctionVelocity:
     def _clamped(self, x: np.ndarray, cells: np.ndarray) -> np.ndarray:
         """Velocity at the point of `cells` closest (in reference coordinates) to x."""
         geom = self.swarm.locator.geom
-        X = clamp_to_reference_cell(geom.basix_cell, geom.pull_back(cells, x))
-        return self._eval(geom.push_forward(cells, X), cells)
+        return self.at(cells, clamp_to_reference_cell(geom.basix_cell, geom.pull_back(cells, x)))
+
+    def at_particles(self, t: float) -> np.ndarray:
+        """Velocity at the particles, from their own cells and reference coordinates."""
+        return self.at(self.swarm.cells, self.swarm.X)
 
     def __call__(self, x: np.ndarray, guess: np.ndarray, t: float) -> np.ndarray:
+        """Velocity at stage points x (collective)."""
         loc = self.swarm.locator
         comm = loc.comm
-        n = len(x)
-        vel = np.zeros((n, self.gdim))
-        found = loc.walk(x, guess)
-        here = found.cells >= 0
-        vel[here] = self._eval(x[here], found.cells[here])
-        miss = np.nonzero(~here)[0]
-        nmiss = int(comm.allreduce(len(miss), op=MPI.SUM))
+        with agreed(comm, "advect"):
+            vel = np.zeros((len(x), self.gdim))
+            found = loc.walk(x, guess)
+            here = found.cells >= 0
+            vel[here] = self.at(found.cells[here], found.X[here])
+            miss = np.nonzero(~here)[0]
+        nmiss = int(comm.allreduce(len(miss), op=MPI.MAX)) if comm.size > 1 else len(miss)
         if nmiss == 0:
             return vel
-        # Collective global search for stage points no local cell contains.
-        owners = loc.global_owners(x[miss]) if comm.size > 1 else np.full(len(miss), -1, np.int32)
-        outside = owners < 0
-        out_idx = miss[outside]
-        vel[out_idx] = self._clamped(x[out_idx], guess[out_idx])
-        if comm.size == 1:
-            return vel
-        send = miss[~outside]
-        # Route stage points to their owners; the owner evaluates and replies.
-        rows = pack_rows([x[send], send.astype(np.int64), np.full(len(send), loc.rank, np.int32)])
-        recv = loc.exchange_global(rows, owners[~outside])
-        rx, ridx, rsrc = unpack_rows(recv, [x[:0], np.zeros(0, np.int64), np.zeros(0, np.int32)])
-        f = loc.search(rx, "owned")
-        lost = f.cells < 0
-        if lost.any():
-            # On the boundary within the global search's padding: closest owned cell.
-            g = loc.search(rx[lost], "owned", tol=1e-6)
-            f.cells[lost] = g.cells
-        ok = f.cells >= 0
-        rvel = np.zeros((len(rx), self.gdim))
-        rvel[ok] = self._eval(rx[ok], f.cells[ok])
-        reply = pack_rows([ridx, rvel, ok.astype(np.int8)])
-        back = loc.exchange_global(reply, rsrc)
-        bidx, bvel, bok = unpack_rows(back, [np.zeros(0, np.int64), np.zeros((0, self.gdim)), np.zeros(0, np.int8)])
-        good = bok.astype(bool)
-        vel[bidx[good]] = bvel[good]
-        bad = bidx[~good]
-        vel[bad] = self._clamped(x[bad], guess[bad])
+        # Stage points no local cell contains: the owner of their cell, if any, evaluates.
+        hits = loc.locate_global(x[miss], evaluate=self.at, value_template=vel[:0], what="advect")
+        with agreed(comm, "advect"):
+            got = hits.owner >= 0
+            vel[miss[got]] = hits.values[got]
+            out = miss[~got]
+            vel[out] = self._clamped(x[out], guess[out])
         return vel
 
 
 class _CallableVelocity:
     def __init__(self, swarm, u: Callable):
         self.u = u
+        self.swarm = swarm
         self.gdim = swarm.mesh.geometry.dim
 
+    def at_particles(self, t: float) -> np.ndarray:
+        return self(self.swarm.x, self.swarm.cells, t)
+
     def __call__(self, x: np.ndarray, guess: np.ndarray, t: float) -> np.ndarray:
-        v = np.asarray(self.u(x, t), dtype=np.float64)
-        if v.ndim == 2 and v.shape == (len(x), 3) and self.gdim < 3:
-            v = v[:, : self.gdim]
-        if v.shape != (len(x), self.gdim):
-            raise ValueError(f"velocity callable must return shape ({len(x)}, {self.gdim}), got {v.shape}")
+        with agreed(self.swarm.comm, "advect"):
+            v = np.asarray(self.u(x, t), dtype=np.float64)
+            if v.ndim == 2 and v.shape == (len(x), 3) and self.gdim < 3:
+                v = v[:, : self.gdim]
+            if v.shape != (len(x), self.gdim):
+                raise ValueError(f"velocity callable must return shape ({len(x)}, {self.gdim}), got {v.shape}")
         return v
+
+
+def _check_finite(swarm, k: np.ndarray, stage: int) -> None:
+    bad = ~np.isfinite(k).all(axis=1)
+    if bad.any():
+        i = int(np.nonzero(bad)[0][0])
+        raise ValueError(
+            f"non-finite velocity at {int(bad.sum())} particle(s) in Runge-Kutta stage {stage + 1}, e.g. "
+            f"particle id {int(swarm.ids[i])} at {swarm.x[i].tolist()}: velocity {k[i].tolist()}"
+        )
 
 
 def advect(swarm, u, dt: float, order: int = 4, t: float = 0.0, policy: str = "remove", periodic=None):
     """Move the particles one explicit Runge-Kutta step in a velocity field, then relocate.
 
-    Collective over the swarm's communicator.
+    Collective. All or nothing: if any rank fails (invalid arguments, a callable that
+    raises, a non-finite velocity, a failed relocation or population control), every
+    rank raises the same exception type naming the failing rank and the swarm is left
+    exactly as it was before the call. The swarm's positions must be located (as they
+    are after any collective operation): the first stage uses its cells and reference
+    coordinates.
 
     Args:
         swarm: The :class:`~mpic_fenicsx.swarm.Swarm`.
@@ -210,36 +284,47 @@ def advect(swarm, u, dt: float, order: int = 4, t: float = 0.0, policy: str = "r
         The :class:`~mpic_fenicsx.swarm.RelocationCounts` of the final relocation.
 
     Raises:
-        ValueError: invalid order, dt or policy; a velocity of the wrong shape.
+        ValueError: invalid order, dt or policy; a velocity of the wrong shape; a
+            non-finite velocity; particles outside with ``policy="error"``.
+        TypeError: u is neither a Function nor a callable.
     """
     from mpic_fenicsx.swarm.swarm import _check_policy
 
-    order, dt, t = _check(order, dt, t)
-    _check_policy(policy)
-    periodic = _check_periodic(periodic, swarm.mesh.geometry.dim)
-    if isinstance(u, dolfinx.fem.Function):
-        vel = _FunctionVelocity(swarm, u)
-    elif callable(u):
-        vel = _CallableVelocity(swarm, u)
-    else:
-        raise TypeError(f"u must be a dolfinx.fem.Function or a callable u(x, t), got {type(u).__name__}")
+    comm = swarm.comm
+    with agreed(comm, "advect"):
+        order, dt, t = _check(order, dt, t)
+        _check_policy(policy)
+        periodic = _check_periodic(periodic, swarm.mesh.geometry.dim)
+        if isinstance(u, dolfinx.fem.Function):
+            vel = _FunctionVelocity(swarm, u)
+        elif callable(u):
+            vel = _CallableVelocity(swarm, u)
+        else:
+            raise TypeError(f"u must be a dolfinx.fem.Function or a callable u(x, t), got {type(u).__name__}")
     A, b, c = TABLEAUS[order]
-    x0 = swarm.x.copy()
+    x0 = swarm.x
     guess = swarm.cells
     k: list[np.ndarray] = []
     for i in range(len(b)):
-        xs = x0.copy()
-        for j, a in enumerate(A[i]):
-            if a != 0.0:
-                xs += (dt * a) * k[j]
-        if periodic:
-            wrap_periodic(xs, periodic)
-        k.append(vel(xs, guess, t + c[i] * dt))
+        if i == 0 or not any(a != 0.0 for a in A[i]):
+            # The stage point is the particle itself: its cell and X are known.
+            ki = vel.at_particles(t + c[i] * dt)
+        else:
+            xs = x0.copy()
+            for j, a in enumerate(A[i]):
+                if a != 0.0:
+                    xs += (dt * a) * k[j]
+            if periodic:
+                wrap_periodic(xs, periodic)
+            ki = vel(xs, guess, t + c[i] * dt)
+        with agreed(comm, "advect"):
+            _check_finite(swarm, ki, i)
+        k.append(ki)
+    # New positions in a temporary: the swarm changes only if the relocation succeeds.
     x1 = x0.copy()
     for j, bj in enumerate(b):
         if bj != 0.0:
             x1 += (dt * bj) * k[j]
     if periodic:
         wrap_periodic(x1, periodic)
-    swarm.x = x1
-    return swarm.relocate(policy)
+    return swarm._relocate(x1, policy, "advect")

@@ -17,12 +17,21 @@ import numpy as np
 import numpy.typing as npt
 from mpi4py import MPI
 
+from mpic_fenicsx.parallel import agree
 from mpic_fenicsx.swarm.geometry import CellGeometry, clamp_to_reference_cell, inside_reference_cell
 
-__all__ = ["Locator", "pack_rows", "unpack_rows", "expand_csr"]
+__all__ = ["BOX_PAD", "INSIDE_TOL", "GlobalHits", "Locator", "expand_csr", "pack_rows", "unpack_rows"]
 
-#: Tolerance on reference coordinates for a point to count as inside a cell.
+#: Tolerance on reference coordinates for a point to count as inside a cell. This is
+#: the one rule of the package: a point is *in the domain* if and only if some cell
+#: contains it to this tolerance; otherwise it is *outside*. Every search (the walk,
+#: the local tree, the global search) applies exactly this test.
 INSIDE_TOL = 1e-10
+#: Padding of bounding boxes (cell boxes, trees, rank boxes), relative to the largest
+#: cell size h. It only selects candidates for the test above, so it must exceed the
+#: physical width of the reference tolerance (about INSIDE_TOL * h): it is 100 times
+#: that. (For curved cells the boxes are padded by a fraction of the cell size too.)
+BOX_PAD = 1e-8
 
 
 def expand_csr(
@@ -63,6 +72,23 @@ def unpack_rows(buf: np.ndarray, templates: list[np.ndarray]) -> list[np.ndarray
         out.append(chunk.view(t.dtype).reshape((n, *rowshape)))
         col += nb
     return out
+
+
+@dataclass
+class GlobalHits:
+    """Result of :meth:`Locator.locate_global` for the calling rank's points.
+
+    Attributes:
+        owner: Rank whose owned cell contains each point (lowest such rank), -1 if none.
+        gcell: Global index of that cell (-1 if none).
+        X: Reference coordinates in that cell.
+        values: Per-point values computed by the owner (None if not asked for).
+    """
+
+    owner: npt.NDArray[np.int32]
+    gcell: npt.NDArray[np.int64]
+    X: npt.NDArray[np.float64]
+    values: np.ndarray | None = None
 
 
 @dataclass
@@ -189,19 +215,25 @@ class Locator:
         self.nbr_ranks = nbrs
         self.graph = self.comm.Create_dist_graph_adjacent(list(nbrs), list(nbrs), reorder=False)
 
+    @property
+    def box_padding(self) -> float:
+        """Physical padding of every bounding box used to select candidate cells."""
+        return max(float(self.geom.bbox_padding), BOX_PAD * self.geom.h)
+
     def _tree(self, kind: str):
         if kind not in self._trees:
             tdim = self.mesh.topology.dim
-            if kind == "local":
-                cells = np.arange(self.num_local, dtype=np.int32)
-                self._trees[kind] = dolfinx.geometry.bb_tree(self.mesh, tdim, entities=cells, padding=self.geom.bbox_padding)
-            elif kind == "owned":
-                cells = np.arange(self.num_owned, dtype=np.int32)
-                self._trees[kind] = dolfinx.geometry.bb_tree(self.mesh, tdim, entities=cells, padding=self.geom.bbox_padding)
+            n = self.num_local if kind == "local" else self.num_owned
+            cells = np.arange(n, dtype=np.int32)
+            self._trees[kind] = dolfinx.geometry.bb_tree(self.mesh, tdim, entities=cells, padding=self.box_padding)
         return self._trees[kind]
 
     def geometry_changed(self) -> None:
-        """Refresh cached geometry after the mesh nodes moved."""
+        """Refresh cached geometry after the mesh nodes moved.
+
+        Not collective (every rank whose mesh moved must call it before the next
+        collective operation).
+        """
         self.geom.update()
         self._trees.clear()
 
@@ -223,7 +255,7 @@ class Locator:
             X = self.geom.pull_back(cells, x)
             return inside_reference_cell(self.geom.basix_cell, X, tol), X
         bb = self.geom.bbox[cells]
-        pad = 1e-8 * self.geom.h
+        pad = BOX_PAD * self.geom.h
         cand = np.all((x >= bb[:, 0] - pad) & (x <= bb[:, 1] + pad), axis=1)
         idx = np.nonzero(cand)[0]
         if len(idx):
@@ -314,25 +346,119 @@ class Locator:
         out[:, : x.shape[1]] = x
         return out
 
-    def global_owners(self, x: npt.NDArray[np.float64]) -> npt.NDArray[np.int32]:
-        """Collective: the rank owning each point (-1 if no rank does)."""
-        pad = 1e-10 * self.geom.h
-        owned = np.arange(self.num_owned, dtype=np.int32)
-        data = dolfinx.geometry.determine_point_ownership(self.mesh, self._pad3(x), pad, cells=owned)
-        return np.array(data.src_owner, dtype=np.int32)  # a writable copy
+    def rank_boxes(self) -> npt.NDArray[np.float64]:
+        """Padded bounding box of the owned cells of every rank, shape (size, 2, gdim).
 
-    def closest_boundary_points(self, x: npt.NDArray[np.float64]) -> tuple[np.ndarray, np.ndarray]:
-        """Collective: clamp points onto the closest owned boundary cell of any rank.
+        Collective (one small allgather). A rank without cells has an empty box
+        (lower corner +inf, upper corner -inf).
+        """
+        if "own_box" not in self._trees:
+            gd = self.geom.gdim
+            if self.num_owned:
+                bb = self.geom.bbox[: self.num_owned]
+                pad = self.box_padding
+                box = np.stack([bb[:, 0].min(axis=0) - pad, bb[:, 1].max(axis=0) + pad])
+            else:
+                box = np.stack([np.full(gd, np.inf), np.full(gd, -np.inf)])
+            self._trees["own_box"] = np.ascontiguousarray(box, dtype=np.float64)
+        box = self._trees["own_box"]
+        out = np.empty((self.comm.size, *box.shape), dtype=np.float64)
+        self.comm.Allgather(box, out)
+        return out
 
-        Every rank receives all the points (they are few: particles that left the
-        domain), projects each onto its closest owned boundary cell, and the rank with
-        the smallest distance (lowest rank on ties) wins.
+    def locate_global(
+        self,
+        x: npt.NDArray[np.float64],
+        evaluate=None,
+        value_template: np.ndarray | None = None,
+        what: str = "global point location",
+    ) -> GlobalHits:
+        """Find, on any rank, the owned cell that contains each point (collective).
+
+        Meant for the few points no local cell (owned or ghost) contains: each point
+        is sent to the other ranks whose padded box (:meth:`rank_boxes`) contains it;
+        those test their owned cells with the same rule as every other search
+        (:data:`INSIDE_TOL` in reference coordinates) and reply with the cell and
+        reference coordinates; the lowest rank that contains a point owns it. A point
+        no rank contains is outside the domain. On one rank nothing is sent: the local
+        search the caller already did was complete.
+
+        Args:
+            x: This rank's points, shape (n, gdim).
+            evaluate: Optional ``f(cells, X) -> (m, *shape)`` run by the owner on its
+                local cells and reference coordinates; the values come back with the
+                hits (e.g. a velocity).
+            value_template: An empty array with the dtype and row shape of
+                ``evaluate``'s values (required with ``evaluate``).
+            what: Name of the operation, for the message of an agreed error.
 
         Returns:
-            (clamped points, winning rank) for the calling rank's points.
+            :class:`GlobalHits` for this rank's points.
+
+        Raises:
+            Any error of a rank's local search or ``evaluate``, on every rank
+            (:func:`mpic_fenicsx.parallel.agree`).
         """
-        counts = self.comm.allgather(len(x))
-        allx = np.concatenate(self.comm.allgather(x)) if sum(counts) else np.zeros((0, self.geom.gdim))
+        n = len(x)
+        tdim, size = self.geom.tdim, self.comm.size
+        hits = GlobalHits(
+            np.full(n, -1, np.int32),
+            np.full(n, -1, np.int64),
+            np.zeros((n, tdim)),
+            None if evaluate is None else np.zeros((n, *value_template.shape[1:]), value_template.dtype),
+        )
+        if size == 1:
+            return hits
+        boxes = self.rank_boxes()
+        err = None
+        try:
+            if n:
+                inbox = np.all((x[:, None, :] >= boxes[None, :, 0, :]) & (x[:, None, :] <= boxes[None, :, 1, :]), axis=2)
+                inbox[:, self.rank] = False  # the caller's own cells were searched already
+            else:
+                inbox = np.zeros((0, size), dtype=bool)
+            pi, ri = np.nonzero(inbox)
+            rows = pack_rows([x[pi], pi.astype(np.int64), np.full(len(pi), self.rank, np.int32)])
+        except Exception as e:  # noqa: BLE001 - agreed below
+            err, rows, ri = e, np.zeros((0, 0), np.uint8), np.zeros(0, np.int64)
+        agree(self.comm, err, what)
+        recv = self.exchange_global(rows, ri.astype(np.int32))
+        try:
+            rx, ridx, rsrc = unpack_rows(recv, [x[:0], np.zeros(0, np.int64), np.zeros(0, np.int32)])
+            f = self.search(rx, "owned")
+            ok = np.nonzero(f.cells >= 0)[0]
+            cols = [ridx[ok], np.full(len(ok), self.rank, np.int32), self.to_global_cell(f.cells[ok]), f.X[ok]]
+            if evaluate is not None:
+                vals = np.asarray(evaluate(f.cells[ok], f.X[ok]), dtype=value_template.dtype)
+                cols.append(vals.reshape((len(ok), *value_template.shape[1:])))
+            reply, rdest = pack_rows(cols), rsrc[ok]
+        except Exception as e:  # noqa: BLE001 - agreed below
+            err, reply, rdest = e, np.zeros((0, 0), np.uint8), np.zeros(0, np.int32)
+        agree(self.comm, err, what)
+        back = self.exchange_global(reply, rdest)
+        tmpl = [np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros(0, np.int64), np.zeros((0, tdim))]
+        if evaluate is not None:
+            tmpl.append(value_template[:0])
+        b = unpack_rows(back, tmpl)
+        if len(b[0]):
+            order = np.lexsort((b[1], b[0]))  # by point, then by rank: first = lowest rank
+            pts, first = np.unique(b[0][order], return_index=True)
+            pick = order[first]
+            hits.owner[pts] = b[1][pick]
+            hits.gcell[pts] = b[2][pick]
+            hits.X[pts] = b[3][pick]
+            if evaluate is not None:
+                hits.values[pts] = b[4][pick]
+        return hits
+
+    def global_owners(self, x: npt.NDArray[np.float64]) -> npt.NDArray[np.int32]:
+        """The rank owning each point (-1 if no rank does); see :meth:`locate_global`.
+
+        Collective.
+        """
+        return self.locate_global(x).owner
+
+    def _boundary_cells(self) -> npt.NDArray[np.int32]:
         tdim = self.mesh.topology.dim
         if "bcells" not in self._trees:
             top = self.mesh.topology
@@ -345,30 +471,93 @@ class Locator:
             if len(bcells):
                 self._trees["btree"] = dolfinx.geometry.bb_tree(self.mesh, tdim, entities=bcells)
                 self._trees["bmid"] = dolfinx.geometry.create_midpoint_tree(self.mesh, tdim, bcells)
-        bcells = self._trees["bcells"]
-        dist = np.full(len(allx), np.inf)
-        clamped = np.zeros_like(allx)
-        if len(bcells) and len(allx):
-            cells = dolfinx.geometry.compute_closest_entity(
-                self._trees["btree"], self._trees["bmid"], self.mesh, self._pad3(allx)
-            ).astype(np.int32)
-            X = self.geom.pull_back(cells, allx)
-            Xc = clamp_to_reference_cell(self.geom.basix_cell, X)
-            clamped = self.geom.push_forward(cells, Xc)
-            dist = np.linalg.norm(clamped - allx, axis=1)
+        return self._trees["bcells"]
+
+    def _clamp_local(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Closest point of this rank's owned boundary cells to each point (local).
+
+        The cell nearest to the node hull (DOLFINx's closest-entity search) and its
+        vertex neighbours among the boundary cells are candidates; in each, the point
+        is pulled back, clamped into the reference cell and pushed forward, and the
+        closest result wins (the hull is not the cell for curved geometry).
+
+        Returns:
+            (distance, clamped point, local cell, clamped reference coordinates).
+        """
+        n = len(x)
+        dist = np.full(n, np.inf)
+        xc = np.zeros_like(x)
+        cell = np.full(n, -1, np.int32)
+        Xc = np.zeros((n, self.geom.tdim))
+        bcells = self._boundary_cells()
+        if not len(bcells) or not n:
+            return dist, xc, cell, Xc
+        near = dolfinx.geometry.compute_closest_entity(
+            self._trees["btree"], self._trees["bmid"], self.mesh, self._pad3(x)
+        ).astype(np.int64)
+        isb = np.zeros(self.num_local, dtype=bool)
+        isb[bcells] = True
+        pos, cand = expand_csr(self.nbr_offsets, self.nbr, near)
+        keep = isb[cand]
+        pos, cand = pos[keep], cand[keep].astype(np.int32)
+        Xp = clamp_to_reference_cell(self.geom.basix_cell, self.geom.pull_back(cand, x[pos]))
+        xp = self.geom.push_forward(cand, Xp)
+        d = np.linalg.norm(xp - x[pos], axis=1)
+        d[~np.isfinite(d)] = np.inf
+        order = np.lexsort((cand, d, pos))  # per point: smallest distance, then lowest cell
+        pts, first = np.unique(pos[order], return_index=True)
+        pick = order[first]
+        dist[pts], xc[pts], cell[pts], Xc[pts] = d[pick], xp[pick], cand[pick], Xp[pick]
+        return dist, xc, cell, Xc
+
+    def closest_boundary_points(
+        self, x: npt.NDArray[np.float64], what: str = "clamp to the boundary"
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Clamp points onto the closest owned boundary cell of any rank (collective).
+
+        Every rank receives all the points (they are few: particles that left the
+        domain), projects each onto its closest owned boundary cell, and the rank with
+        the smallest distance (lowest rank on ties) wins. The clamped point lies in
+        the winner's cell by construction (its reference coordinates are clamped into
+        the reference cell), so it is inside the domain with no second search.
+
+        Returns:
+            (clamped points, winning rank, global cell on the winner, reference
+            coordinates in it) for the calling rank's points; rank -1 and cell -1
+            where no rank has a boundary cell.
+        """
+        counts = self.comm.allgather(len(x))
+        gd, tdim = self.geom.gdim, self.geom.tdim
+        if sum(counts) == 0:
+            return np.zeros((0, gd)), np.zeros(0, np.int32), np.zeros(0, np.int64), np.zeros((0, tdim))
+        allx = np.concatenate(self.comm.allgather(np.ascontiguousarray(x, dtype=np.float64).reshape(-1, gd)))
+        err = None
+        try:
+            dist, clamped, cell, Xc = self._clamp_local(allx)
+            gcell = np.where(cell >= 0, self.to_global_cell(np.maximum(cell, 0)), -1)
+        except Exception as e:  # noqa: BLE001 - agreed below
+            err = e
+        agree(self.comm, err, what)
         # Min-location over ranks with deterministic tie-breaking (lowest rank).
         best = np.empty_like(dist)
         self.comm.Allreduce(dist, best, op=MPI.MIN)
-        mine = np.where(dist == best, self.rank, self.comm.size).astype(np.int32)
+        mine = np.where((dist == best) & np.isfinite(dist), self.rank, self.comm.size).astype(np.int32)
         winner = np.empty_like(mine)
         self.comm.Allreduce(mine, winner, op=MPI.MIN)
-        # The winner's clamped point travels back to the rank that asked.
-        contrib = np.where((winner == self.rank)[:, None], clamped, 0.0)
+        # The winner's clamped point, cell and reference point travel back to the asker.
+        won = (winner == self.rank)[:, None]
+        contrib = np.concatenate([clamped, Xc, gcell[:, None].astype(np.float64)], axis=1)
+        contrib = np.where(won, contrib, 0.0)
         total = np.empty_like(contrib)
         self.comm.Allreduce(contrib, total, op=MPI.SUM)
         start = int(np.sum(counts[: self.rank]))
         sl = slice(start, start + len(x))
-        return total[sl], winner[sl]
+        tot = total[sl]
+        w = winner[sl]
+        lost = w == self.comm.size
+        w = np.where(lost, -1, w).astype(np.int32)
+        g = np.where(lost, -1, np.rint(tot[:, gd + tdim])).astype(np.int64)
+        return tot[:, :gd], w, g, tot[:, gd : gd + tdim]
 
     # --------------------------------------------------------------- migration
     def to_global_cell(self, cells: npt.NDArray[np.int32]) -> npt.NDArray[np.int64]:

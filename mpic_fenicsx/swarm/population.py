@@ -25,6 +25,11 @@ One :meth:`PopulationControl.apply` does, in this order (all vectorised):
 The new particles get ids ``next_id, next_id + 1, ...`` in the global order of
 (kind, parent id or original cell, child number), so that positions, fields and ids
 after ``apply`` depend on the seed and the particles only, not on the number of ranks.
+
+``apply`` is collective and all or nothing: its local phases are closed by agreements
+(:func:`mpic_fenicsx.parallel.agree`) before each communication, so a failure on one
+rank is raised on every rank, and the swarm (and this control's counters) are then
+left exactly as they were before the call.
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ from __future__ import annotations
 import numpy as np
 from mpi4py import MPI
 
+from mpic_fenicsx.parallel import agreed
 from mpic_fenicsx.swarm import seeding
 from mpic_fenicsx.swarm.geometry import clamp_to_reference_cell
 from mpic_fenicsx.swarm.locate import expand_csr, pack_rows, unpack_rows
@@ -88,27 +94,44 @@ class PopulationControl:
         self.totals = {"split": 0, "deleted": 0, "injected": 0}
 
     def __repr__(self) -> str:
+        """Not collective."""
         return f"PopulationControl(min_per_cell={self.min_per_cell}, max_per_cell={self.max_per_cell}, seed={self.seed})"
 
     def attach(self, swarm) -> PopulationControl:
-        """Run this control after every relocation of swarm (and return self)."""
+        """Run this control after every relocation of swarm (and return self).
+
+        Not collective (every rank must attach it, since relocation then runs it).
+        """
         swarm.population_control = self
         return self
 
     # ------------------------------------------------------------------ apply
     def apply(self, swarm) -> dict[str, int]:
-        """Delete, split and inject so every owned cell holds min..max particles (collective).
+        """Delete, split and inject so every owned cell holds min..max particles.
+
+        Collective. All or nothing: a failure on any rank is raised on every rank and
+        leaves the swarm, :attr:`calls` and :attr:`totals` as they were.
 
         Returns:
             Global counts ``{"split": ..., "deleted": ..., "injected": ...}`` of this call.
         """
         comm = swarm.comm
-        stream = 4 * self.calls
-        self.calls += 1
-        deleted = self._delete(swarm, stream)
-        split = self._split(swarm, stream + 1)
-        injected = self._inject(swarm, stream + 2)
-        tot = comm.allreduce(np.array([split, deleted, injected], dtype=np.int64), op=MPI.SUM)
+        saved = (self.calls, dict(self.totals))
+        try:
+            with swarm._transaction():
+                swarm._check_same_fields("population control")
+                stream = 4 * self.calls
+                self.calls += 1
+                deleted = self._delete(swarm, stream)
+                split = self._split(swarm, stream + 1)
+                injected = self._inject(swarm, stream + 2)
+                local = np.array([split, deleted, injected, swarm._removed_pending], dtype=np.int64)
+                tot = comm.allreduce(local, op=MPI.SUM) if comm.size > 1 else local
+                swarm._removed_agreed += int(tot[3])
+                swarm._removed_pending = 0
+        except BaseException:
+            self.calls, self.totals = saved
+            raise
         out = {"split": int(tot[0]), "deleted": int(tot[1]), "injected": int(tot[2])}
         for k, v in out.items():
             self.totals[k] += v
@@ -120,31 +143,34 @@ class PopulationControl:
         crowded = counts > self.max_per_cell
         if not swarm.comm.allreduce(bool(crowded.any()), op=MPI.LOR):
             return 0
-        key = seeding.hashed_uniform(self.seed, swarm.ids, 1, stream)[:, 0]
-        cells = swarm.cells
-        # Rank of each particle's key inside its cell (ties broken by id).
-        order = np.lexsort((swarm.ids, key, cells))
-        rank_in_cell = np.empty(len(order), dtype=np.int64)
-        rank_in_cell[order] = np.arange(len(order)) - swarm.cell_offsets[cells[order]]
-        mask = rank_in_cell >= self.max_per_cell
-        return swarm.remove(mask)
+        with agreed(swarm.comm, "population control (delete)"):
+            key = seeding.hashed_uniform(self.seed, swarm.ids, 1, stream)[:, 0]
+            cells = swarm.cells
+            # Rank of each particle's key inside its cell (ties broken by id).
+            order = np.lexsort((swarm.ids, key, cells))
+            rank_in_cell = np.empty(len(order), dtype=np.int64)
+            rank_in_cell[order] = np.arange(len(order)) - swarm.cell_offsets[cells[order]]
+            mask = rank_in_cell >= self.max_per_cell
+            return swarm.remove(mask)
 
     # ------------------------------------------------------------------ split
     def _split(self, swarm, stream: int) -> int:
-        counts = swarm.particles_per_cell
-        sparse = np.nonzero((counts > 0) & (counts < self.min_per_cell))[0]
-        need = self.min_per_cell - counts[sparse]
-        cells = np.repeat(sparse, need).astype(np.int32)
-        j = np.arange(len(cells)) - np.repeat(np.cumsum(need) - need, need)
-        parent = swarm.cell_offsets[cells] + j % counts[cells]
-        pid = swarm.ids[parent]
-        keys = pid * np.int64(self.min_per_cell) + j
-        U = seeding.hashed_uniform(self.seed, keys, swarm.mesh.topology.dim, stream)
-        X = self._inside(swarm, swarm.X[parent] + self.jitter * (2.0 * U - 1.0))
+        with agreed(swarm.comm, "population control (split)"):
+            counts = swarm.particles_per_cell
+            sparse = np.nonzero((counts > 0) & (counts < self.min_per_cell))[0]
+            need = self.min_per_cell - counts[sparse]
+            cells = np.repeat(sparse, need).astype(np.int32)
+            j = np.arange(len(cells)) - np.repeat(np.cumsum(need) - need, need)
+            parent = swarm.cell_offsets[cells] + j % counts[cells]
+            pid = swarm.ids[parent]
+            keys = pid * np.int64(self.min_per_cell) + j
+            U = seeding.hashed_uniform(self.seed, keys, swarm.mesh.topology.dim, stream)
+            X = self._inside(swarm, swarm.X[parent] + self.jitter * (2.0 * U - 1.0))
         ids = _ordered_ids(swarm, np.zeros(len(cells), np.int64), pid, j)
-        fields = {k: v[parent] for k, v in swarm.fields.items()}
-        x = swarm.locator.geom.push_forward(cells, X)
-        swarm._append_located(x, cells, X, ids, fields)
+        with agreed(swarm.comm, "population control (split)"):
+            fields = {k: v[parent] for k, v in swarm.fields.items()}
+            x = swarm.locator.geom.push_forward(cells, X)
+            swarm._append_located(x, cells, X, ids, fields)
         return len(cells)
 
     # ----------------------------------------------------------------- inject
@@ -160,35 +186,38 @@ class PopulationControl:
             if not comm.allreduce(len(empty) > 0, op=MPI.LOR):
                 break
             last = rnd == self.rounds
-            epos, enb = _facet_neighbours(swarm, empty)
+            with agreed(comm, "population control (inject)"):
+                epos, enb = _facet_neighbours(swarm, empty)
             donor_x, donor_f, donor_id, donor_cell = _neighbourhood_particles(swarm, enb)
-            cells = np.repeat(empty, m)
-            j = np.tile(np.arange(m, dtype=np.int64), len(empty))
-            keys = orig_all[cells] * np.int64(m) + j
-            U = seeding.hashed_uniform(self.seed, keys, tdim, stream)
-            X = self._inside(swarm, seeding._simplex_from_cube(loc.geom.basix_cell, U))
-            x = loc.geom.push_forward(cells, X)
-            # Candidate cells of injected particle i = facet neighbours of its cell.
-            pp, pc = expand_csr(
-                np.concatenate([[0], np.cumsum(np.bincount(epos, minlength=len(empty)))]).astype(np.int64),
-                enb,
-                np.repeat(np.arange(len(empty), dtype=np.int64), m),
-            )
-            src = _nearest(loc, len(cells), pp, pc, x, donor_x, donor_id, donor_cell)
-            has = src >= 0
-            # Cells whose neighbourhood is empty wait for a later round (unless last).
-            cell_has = np.zeros(loc.num_owned, dtype=bool)
-            cell_has[cells[has]] = True
-            take = cell_has[cells] if not last else np.ones(len(cells), dtype=bool)
-            cells, j, X, x, src = cells[take], j[take], X[take], x[take], src[take]
-            has = src >= 0
-            fields = {}
-            for k, v in swarm.fields.items():
-                arr = np.broadcast_to(swarm._defaults[k], (len(cells), *v.shape[1:])).copy()
-                arr[has] = donor_f[k][src[has]]
-                fields[k] = arr
+            with agreed(comm, "population control (inject)"):
+                cells = np.repeat(empty, m)
+                j = np.tile(np.arange(m, dtype=np.int64), len(empty))
+                keys = orig_all[cells] * np.int64(m) + j
+                U = seeding.hashed_uniform(self.seed, keys, tdim, stream)
+                X = self._inside(swarm, seeding._simplex_from_cube(loc.geom.basix_cell, U))
+                x = loc.geom.push_forward(cells, X)
+                # Candidate cells of injected particle i = facet neighbours of its cell.
+                pp, pc = expand_csr(
+                    np.concatenate([[0], np.cumsum(np.bincount(epos, minlength=len(empty)))]).astype(np.int64),
+                    enb,
+                    np.repeat(np.arange(len(empty), dtype=np.int64), m),
+                )
+                src = _nearest(loc, len(cells), pp, pc, x, donor_x, donor_id, donor_cell)
+                has = src >= 0
+                # Cells whose neighbourhood is empty wait for a later round (unless last).
+                cell_has = np.zeros(loc.num_owned, dtype=bool)
+                cell_has[cells[has]] = True
+                take = cell_has[cells] if not last else np.ones(len(cells), dtype=bool)
+                cells, j, X, x, src = cells[take], j[take], X[take], x[take], src[take]
+                has = src >= 0
+                fields = {}
+                for k, v in swarm.fields.items():
+                    arr = np.broadcast_to(swarm._defaults[k], (len(cells), *v.shape[1:])).copy()
+                    arr[has] = donor_f[k][src[has]]
+                    fields[k] = arr
             ids = _ordered_ids(swarm, np.ones(len(cells), np.int64), orig_all[cells], j)
-            swarm._append_located(x, cells, X, ids, fields)
+            with agreed(comm, "population control (inject)"):
+                swarm._append_located(x, cells, X, ids, fields)
             total += len(cells)
         return total
 
@@ -269,21 +298,24 @@ def _neighbourhood_particles(swarm, nb: np.ndarray):
     own_nb = nb[nb < loc.num_owned]
     ghost_nb = nb[nb >= loc.num_owned]
     # Local donors.
-    _, pidx = expand_csr(swarm.cell_offsets, np.arange(swarm.num_local, dtype=np.int64), own_nb.astype(np.int64))
-    dx = [swarm.x[pidx]]
-    dfl = {k: [swarm.fields[k][pidx]] for k in names}
-    did = [swarm.ids[pidx]]
-    dcell = [swarm.cells[pidx].astype(np.int32)]
-    # Remote donors: ask the owners of ghost neighbours for their particles.
-    if swarm.comm.size > 1 and len(loc.nbr_ranks):
+    with agreed(swarm.comm, "population control (donors)"):
+        _, pidx = expand_csr(swarm.cell_offsets, np.arange(swarm.num_local, dtype=np.int64), own_nb.astype(np.int64))
+        dx = [swarm.x[pidx]]
+        dfl = {k: [swarm.fields[k][pidx]] for k in names}
+        did = [swarm.ids[pidx]]
+        dcell = [swarm.cells[pidx].astype(np.int32)]
         req = pack_rows([loc.to_global_cell(ghost_nb), np.full(len(ghost_nb), loc.rank, np.int32)])
+    # Remote donors: ask the owners of ghost neighbours for their particles.
+    # (The branch depends on the communicator only: every rank takes it or none does.)
+    if swarm.comm.size > 1:
         got = loc.exchange_neighbours(req, loc.owner_of(ghost_nb))
-        gcell, gsrc = unpack_rows(got, [np.zeros(0, np.int64), np.zeros(0, np.int32)])
-        lcell = (gcell - loc.cell_range[0]).astype(np.int64)
-        rpos, ridx = expand_csr(swarm.cell_offsets, np.arange(swarm.num_local, dtype=np.int64), lcell)
-        reply = pack_rows(
-            [swarm.x[ridx], swarm.ids[ridx], gcell[rpos]] + [swarm.fields[k][ridx] for k in names]
-        )
+        with agreed(swarm.comm, "population control (donors)"):
+            gcell, gsrc = unpack_rows(got, [np.zeros(0, np.int64), np.zeros(0, np.int32)])
+            lcell = (gcell - loc.cell_range[0]).astype(np.int64)
+            rpos, ridx = expand_csr(swarm.cell_offsets, np.arange(swarm.num_local, dtype=np.int64), lcell)
+            reply = pack_rows(
+                [swarm.x[ridx], swarm.ids[ridx], gcell[rpos]] + [swarm.fields[k][ridx] for k in names]
+            )
         back = loc.exchange_neighbours(reply, gsrc[rpos])
         tmpl = [swarm.x[:0], swarm.ids[:0], np.zeros(0, np.int64)] + [swarm.fields[k][:0] for k in names]
         r = unpack_rows(back, tmpl)

@@ -8,7 +8,9 @@ the particles of owned cell c are ``[cell_offsets[c], cell_offsets[c + 1])``.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+import contextlib
+import zlib
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import asdict, dataclass
 from types import MappingProxyType
 from typing import Any
@@ -19,8 +21,8 @@ import numpy as np
 import numpy.typing as npt
 from mpi4py import MPI
 
+from mpic_fenicsx.parallel import agreed
 from mpic_fenicsx.swarm import seeding
-from mpic_fenicsx.swarm.geometry import clamp_to_reference_cell
 from mpic_fenicsx.swarm.locate import Locator, pack_rows, unpack_rows
 
 __all__ = ["Swarm", "RelocationCounts", "POLICIES"]
@@ -58,8 +60,10 @@ def _check_policy(policy: str) -> None:
 class Swarm:
     """Particles in a DOLFINx mesh, with named per-particle fields.
 
-    Construction is collective: each rank passes its own points (global coordinates,
-    anywhere in the domain); they are located and sent to the ranks owning their cells.
+    Collective: each rank passes its own points (global coordinates, anywhere in the
+    domain); they are located and sent to the ranks owning their cells. An error on
+    any rank (bad points, points outside with policy ``"error"``) is raised on every
+    rank.
 
     Args:
         mesh: The DOLFINx mesh (triangles, quadrilaterals, tetrahedra, hexahedra;
@@ -78,10 +82,11 @@ class Swarm:
     def __init__(self, mesh: dolfinx.mesh.Mesh, points: npt.ArrayLike, policy: str = "error"):
         _check_policy(policy)
         self._init_empty(mesh)
-        x = self._check_points(points, "points")
+        with agreed(self.comm, "Swarm"):
+            x = self._check_points(points, "points")
         ids = self._new_ids(len(x))
         #: Counts of the creation (outside points removed or clamped).
-        self.creation_counts = self._place(x, np.full(len(x), -1, np.int32), ids, {}, policy, keep=False)
+        self.creation_counts = self._place(x, np.full(len(x), -1, np.int32), ids, {}, policy, keep=False, what="Swarm")
 
     # ---------------------------------------------------------------- creation
     def _init_empty(self, mesh: dolfinx.mesh.Mesh) -> None:
@@ -222,8 +227,15 @@ class Swarm:
 
     @property
     def num_global(self) -> int:
-        """Particles on all ranks (collective)."""
-        return int(self.comm.allreduce(self.num_local, op=MPI.SUM))
+        """Particles on all ranks.
+
+        Collective (one allreduce, which also agrees :attr:`removed_total`).
+        """
+        local = np.array([self.num_local, self._removed_pending], dtype=np.int64)
+        tot = self.comm.allreduce(local, op=MPI.SUM) if self.comm.size > 1 else local
+        self._removed_agreed += int(tot[1])
+        self._removed_pending = 0
+        return int(tot[0])
 
     @property
     def cell_offsets(self) -> np.ndarray:
@@ -297,7 +309,10 @@ class Swarm:
 
     # ------------------------------------------------------- adding / removing
     def add_particles(self, x: npt.ArrayLike, policy: str = "error", **fields: npt.ArrayLike) -> RelocationCounts:
-        """Add particles at positions x (collective; ranks may pass none).
+        """Add particles at positions x.
+
+        Collective (ranks may pass none). All or nothing: an error on any rank is
+        raised on every rank and no particle is added.
 
         Args:
             x: Positions, shape (m, gdim).
@@ -308,14 +323,19 @@ class Swarm:
         Returns:
             Relocation counts of the new particles.
         """
-        _check_policy(policy)
-        x = self._check_points(x, "x")
-        vals = {k: self._check_field_values(k, v, len(x)) for k, v in fields.items()}
-        ids = self._new_ids(len(x))
-        return self._place(x, np.full(len(x), -1, np.int32), ids, vals, policy, keep=True)
+        with self._transaction():
+            with agreed(self.comm, "add_particles"):
+                _check_policy(policy)
+                x = self._check_points(x, "x")
+                vals = {k: self._check_field_values(k, v, len(x)) for k, v in fields.items()}
+            ids = self._new_ids(len(x))
+            return self._place(x, np.full(len(x), -1, np.int32), ids, vals, policy, keep=True, what="add_particles")
 
     def remove(self, mask: npt.ArrayLike) -> int:
         """Remove the local particles where mask is True.
+
+        Not collective: any rank may call it alone. The particles removed are added
+        to :attr:`removed_total` at the next collective operation.
 
         Returns:
             Number of particles removed on this rank.
@@ -328,8 +348,31 @@ class Swarm:
         self._set_state(
             self._x[keep], self._cells[keep], self._X[keep], self._ids[keep], {k: v[keep] for k, v in self._fields.items()}
         )
-        self.removed_total += int(self.comm.allreduce(n, op=MPI.SUM))
+        self._removed_pending += n
         return n
+
+    @property
+    def removed_total(self) -> int:
+        """Particles removed so far on all ranks, by any operation.
+
+        Not collective. Removals by the collective operations (relocate, advect,
+        population control) are counted when they return; those by the local
+        :meth:`remove` are agreed at the next collective operation (relocate,
+        advect, add_particles, population control, :attr:`num_global`).
+        """
+        return self._removed_agreed
+
+    @removed_total.setter
+    def removed_total(self, value: int) -> None:
+        self._removed_agreed = int(value)
+        self._removed_pending = 0
+
+    def _agree_removed(self) -> int:
+        """Fold the local removals into :attr:`removed_total` (collective); return it."""
+        pending = self._removed_pending
+        self._removed_agreed += int(self.comm.allreduce(pending, op=MPI.SUM)) if self.comm.size > 1 else pending
+        self._removed_pending = 0
+        return self._removed_agreed
 
     def _append_located(self, x, cells, X, ids, fields: dict[str, np.ndarray]) -> None:
         """Append particles already known to lie in owned cells (no communication)."""
@@ -347,7 +390,7 @@ class Swarm:
         )
 
     def _new_ids(self, n: int) -> np.ndarray:
-        """Globally unique ids for n new local particles (collective)."""
+        """Globally unique ids for n new local particles (collective; changes nothing else)."""
         offset = self.comm.exscan(n) or 0
         total = self.comm.allreduce(n)
         ids = self._next_id + offset + np.arange(n, dtype=np.int64)
@@ -356,11 +399,22 @@ class Swarm:
 
     # -------------------------------------------------------------- relocation
     def relocate(self, policy: str = "remove") -> RelocationCounts:
-        """Find owning cells and reference coordinates after positions changed (collective).
+        """Find owning cells and reference coordinates after positions changed.
 
-        Each particle is looked for in its current cell, then in the cells sharing a
-        vertex with it, then among all local cells, then by a global search. Particles
-        that now belong to another rank are sent there with all their fields.
+        Collective. Each particle is looked for in its current cell, then across the
+        facets it crossed, then in the cells sharing a vertex with it, then among all
+        local cells, then by a global search. Particles that now belong to another rank
+        are sent there with all their fields. A particle is in the domain if and only
+        if some cell contains it to :data:`~mpic_fenicsx.swarm.locate.INSIDE_TOL` in
+        reference coordinates; every other particle is outside and is handled by the
+        policy. The attached population control, if any, runs afterwards.
+
+        The call is all or nothing: if it fails on any rank (non-finite positions, a
+        particle outside with ``policy="error"``, a failure of population control),
+        every rank raises the same exception type naming the failing rank
+        (:func:`mpic_fenicsx.parallel.agree`) and the swarm is left exactly as it was
+        before the call (cells, reference coordinates, ids, fields, version; the
+        positions as the caller set them).
 
         Args:
             policy: For particles that left the domain: ``"remove"`` (counted),
@@ -369,151 +423,176 @@ class Swarm:
 
         Returns:
             Global counts (moved, migrated, removed, clamped).
+
+        Raises:
+            ValueError: unknown policy, non-finite positions, or (policy ``"error"``)
+                particles outside the mesh; on every rank.
         """
-        _check_policy(policy)
-        self._check_points(self._x, "swarm.x")
-        counts = self._place(self._x, self._cells, self._ids, dict(self._fields), policy, keep=False)
-        if self.population_control is not None:
-            self.population_control.apply(self)
+        return self._relocate(self._x, policy, "relocate")
+
+    def _relocate(self, x: np.ndarray, policy: str, what: str) -> RelocationCounts:
+        """Relocate to positions x (the current ones or new ones), then population control.
+
+        Collective; all or nothing (see :meth:`relocate`).
+        """
+        with self._transaction():
+            with agreed(self.comm, what):
+                _check_policy(policy)
+                x = self._check_points(x, "swarm.x")
+            counts = self._place(x, self._cells, self._ids, dict(self._fields), policy, keep=False, what=what)
+            if self.population_control is not None:
+                self.population_control.apply(self)
         return counts
 
-    def _place(self, x, guess, ids, fields: dict[str, np.ndarray], policy: str, keep: bool) -> RelocationCounts:
+    @contextlib.contextmanager
+    def _transaction(self) -> Iterator[None]:
+        """All or nothing for the state changes inside the block (not collective itself).
+
+        Changes made inside (through :meth:`_set_state`) advance :attr:`version` once,
+        at the end; if the block raises, the particle arrays, fields, ids, counters and
+        version are put back as they were and the exception propagates. Nested blocks
+        belong to the outermost one. The arrays are never written in place by the
+        operations that run inside, so the saved references are the old state.
+        """
+        if getattr(self, "_txn", None) is not None:
+            yield
+            return
+        saved = (
+            self._x, self._cells, self._X, self._ids, dict(self._fields), dict(self._defaults),
+            self._offsets, self._next_id, self._removed_agreed, self._removed_pending, self.version,
+        )  # fmt: skip
+        self._txn = [False]
+        try:
+            yield
+        except BaseException:
+            (
+                self._x, self._cells, self._X, self._ids, self._fields, self._defaults,
+                self._offsets, self._next_id, self._removed_agreed, self._removed_pending, self.version,
+            ) = saved  # fmt: skip
+            self._txn = None
+            raise
+        changed = self._txn[0]
+        self._txn = None
+        if changed:
+            self._changed()
+
+    def _field_layout(self) -> list[tuple[str, str, tuple[int, ...]]]:
+        return [(k, str(v.dtype), tuple(v.shape[1:])) for k, v in sorted(self._fields.items())]
+
+    def _check_same_fields(self, what: str) -> None:
+        """Raise on every rank if the ranks hold different particle fields (collective).
+
+        ``add_field`` and ``remove_field`` are local, so a program can call them on some
+        ranks only; migration would then mix rows of different widths.
+        """
+        if self.comm.size == 1:
+            return
+        sig = zlib.crc32(repr(self._field_layout()).encode())
+        lo_hi = np.empty(2, dtype=np.int64)
+        self.comm.Allreduce(np.array([sig, -sig], dtype=np.int64), lo_hi, op=MPI.MAX)
+        if int(lo_hi[0]) == -int(lo_hi[1]):
+            return
+        layouts = self.comm.allgather([k for k, _, _ in self._field_layout()])
+        desc = "; ".join(f"rank {r}: {names}" for r, names in enumerate(layouts))
+        raise ValueError(
+            f"{what} failed: the ranks hold different particle fields ({desc}); "
+            "call add_field/remove_field with the same arguments on every rank"
+        )
+
+    def _place(
+        self, x, guess, ids, fields: dict[str, np.ndarray], policy: str, keep: bool, what: str = "relocate"
+    ) -> RelocationCounts:
         """Locate particles, route them to their owners and store them (collective).
 
-        With keep=True they are added to the current particles, otherwise they replace
-        them. Fields missing from `fields` take their defaults.
+        Local phases (location, packing, storing) alternate with communication; each
+        local phase is closed by one agreement, so a failure on one rank is raised on
+        every rank before anything is stored. With keep=True the particles are added
+        to the current ones, otherwise they replace them. Fields missing from
+        ``fields`` take their defaults.
         """
         loc = self._loc
+        comm = self.comm
         n = len(x)
+        self._check_same_fields(what)
         names = sorted(self._fields)
-        full = {}
-        for k in names:
-            full[k] = fields[k] if k in fields else np.broadcast_to(self._defaults[k], (n, *self._fields[k].shape[1:]))
-        found = loc.walk(x, guess)
-        cell_owner = np.where(found.cells >= 0, loc.owner_of(np.maximum(found.cells, 0)), -1)
-        stay = cell_owner == loc.rank
-        to_nbr = (cell_owner >= 0) & ~stay
-        lost = cell_owner < 0
-        nlost = int(self.comm.allreduce(int(lost.sum()), op=MPI.SUM))
+        with agreed(comm, what):
+            full = {}
+            for k in names:
+                full[k] = fields[k] if k in fields else np.broadcast_to(self._defaults[k], (n, *self._fields[k].shape[1:]))
+            found = loc.walk(x, guess)
+            cell_owner = np.where(found.cells >= 0, loc.owner_of(np.maximum(found.cells, 0)), -1)
+            stay = cell_owner == loc.rank
+            to_nbr = (cell_owner >= 0) & ~stay
+            lost = np.nonzero(cell_owner < 0)[0]
+            ni = np.nonzero(to_nbr)[0]
+            nbr_rows = pack_rows(
+                [x[ni], found.X[ni], ids[ni], loc.to_global_cell(found.cells[ni])] + [full[k][ni] for k in names]
+            )
+        any_lost = int(comm.allreduce(len(lost), op=MPI.MAX)) if comm.size > 1 else len(lost)
 
-        # Global search for the particles no local cell contains.
-        g_dest = np.zeros(0, np.int32)
-        g_idx = np.nonzero(lost)[0]
-        xg = x[g_idx].copy()
+        # Particles no local cell contains: a global search, then the policy.
         removed = clamped = 0
-        if nlost:
-            owners = loc.global_owners(x[g_idx])
-            outside = owners < 0
-            nout = int(self.comm.allreduce(int(outside.sum()), op=MPI.SUM))
-            if nout and policy == "error":
-                first = x[g_idx[outside][0]].tolist() if outside.any() else None
-                firsts = [f for f in self.comm.allgather(first) if f is not None]
-                raise ValueError(
-                    f"{nout} particle(s) outside the mesh, e.g. at position {firsts[0]}; "
-                    f"use policy='remove' or policy='clamp' to drop or clamp them"
+        g_rows, g_dest = nbr_rows[:0], np.zeros(0, np.int32)
+        if any_lost:
+            hits = loc.locate_global(x[lost], what=what)
+            with agreed(comm, what):
+                outside = hits.owner < 0
+                if policy == "error" and outside.any():
+                    i = lost[np.nonzero(outside)[0][0]]
+                    raise ValueError(
+                        f"{int(outside.sum())} particle(s) outside the mesh, e.g. at position {x[i].tolist()}; "
+                        f"use policy='remove' or policy='clamp' to drop or clamp them"
+                    )
+                xg = x[lost]
+            if policy == "clamp":
+                xc, winner, gcell, Xc = loc.closest_boundary_points(xg[outside], what=what)
+            with agreed(comm, what):
+                if policy == "clamp":
+                    xg = xg.copy()
+                    xg[outside] = xc
+                    hits.owner[outside], hits.gcell[outside], hits.X[outside] = winner, gcell, Xc
+                    clamped = int((winner >= 0).sum())
+                keepg = hits.owner >= 0
+                removed = int((~keepg).sum())
+                gi = lost[keepg]
+                g_rows = pack_rows(
+                    [xg[keepg], hits.X[keepg], ids[gi], hits.gcell[keepg]] + [full[k][gi] for k in names]
                 )
-            if nout and policy == "clamp":
-                xc, winner = loc.closest_boundary_points(x[g_idx[outside]])
-                xg[outside] = xc
-                owners[outside] = winner
-                clamped = nout
-            elif nout:
-                removed = nout
-            keepg = owners >= 0
-            g_idx, xg, g_dest = g_idx[keepg], xg[keepg], owners[keepg]
+                g_dest = hits.owner[keepg]
 
-        templates = [x[:0], ids[:0]] + [full[k][:0] for k in names]
-        # Neighbour route: cell known (a ghost here), send its global index and X.
-        ni = np.nonzero(to_nbr)[0]
-        nbr_rows = pack_rows(
-            [x[ni], found.X[ni], ids[ni], loc.to_global_cell(found.cells[ni])] + [full[k][ni] for k in names]
-        )
+        # Neighbour route (ghost cells) and global route: the same rows, the cell known.
         recv = loc.exchange_neighbours(nbr_rows, cell_owner[ni])
-        r = unpack_rows(recv, [x[:0], found.X[:0], ids[:0], np.zeros(0, np.int64)] + [full[k][:0] for k in names])
-        rx, rX, rids, rgc, rf = r[0], r[1], r[2], r[3], r[4:]
-        rcells = (rgc - loc.cell_range[0]).astype(np.int32)
-
-        # Global route: only x, id and fields travel; the receiver locates them itself.
-        migrated_global = 0
-        gx = np.zeros((0, x.shape[1]))
-        gids, gcells, gX, gf = ids[:0], np.zeros(0, np.int32), found.X[:0], [full[k][:0] for k in names]
-        if nlost:
-            grows = pack_rows([xg, ids[g_idx]] + [full[k][g_idx] for k in names])
-            grecv = loc.exchange_global(grows, g_dest)
-            gr = unpack_rows(grecv, templates)
-            gx, gids, gf = gr[0], gr[1], gr[2:]
-            gcells, gX = self._locate_owned(gx)
-            gx, gids, gcells, gX, gf = self._reroute_misses(gx, gids, gcells, gX, gf, templates)
-            migrated_global = int((g_dest != loc.rank).sum())
-
-        st = np.nonzero(stay)[0]
-        new = {
-            "x": [x[st], rx, gx],
-            "cells": [found.cells[st], rcells, gcells],
-            "X": [found.X[st], rX, gX],
-            "ids": [ids[st], rids, gids],
-        }
-        nf = {k: np.concatenate([full[k][st], rf[i], gf[i]]) for i, k in enumerate(names)}
-        cat = {k: np.concatenate(v) for k, v in new.items()}
-        moved_local = int((found.cells[st] != guess[st]).sum()) + len(ni) + migrated_global
-        if keep:
-            self._append_located(cat["x"], cat["cells"], cat["X"], cat["ids"], nf)
-        else:
-            self._set_state(cat["x"], cat["cells"], cat["X"], cat["ids"], nf)
-        tot = self.comm.allreduce(np.array([moved_local, len(ni) + migrated_global]), op=MPI.SUM)
-        self.removed_total += removed
-        return RelocationCounts(moved=int(tot[0]), migrated=int(tot[1]), removed=removed, clamped=clamped)
-
-    def _locate_owned(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Cells and reference coordinates of points known to be in this rank's cells."""
-        loc = self._loc
-        f = loc.search(x, "owned")
-        miss = np.nonzero(f.cells < 0)[0]
-        if len(miss):
-            # Points on the boundary within the global search's padding: accept them in
-            # the closest owned cell, with reference coordinates clamped into it.
-            g = loc.search(x[miss], "owned", tol=1e-6)
-            hit = g.cells >= 0
-            f.cells[miss[hit]] = g.cells[hit]
-            f.X[miss[hit]] = clamp_to_reference_cell(loc.geom.basix_cell, g.X[hit])
-        return f.cells, f.X
-
-    def _reroute_misses(self, x, ids, cells, X, fields, templates):
-        """Collective second chance for particles the global search sent to the wrong rank.
-
-        ``determine_point_ownership`` tests the convex hull of a cell's nodes, which
-        for curved (degree-2) cells is not the cell: a point can be given to a rank
-        none of whose cells contains it. Those few points are shown to every rank,
-        the lowest rank that contains one exactly takes it.
-        """
-        loc = self._loc
-        miss = np.nonzero(cells < 0)[0]
-        if int(self.comm.allreduce(len(miss), op=MPI.SUM)) == 0:
-            return x, ids, cells, X, fields
-        allx = np.concatenate(self.comm.allgather(x[miss]))
-        f = loc.search(allx, "owned", tol=1e-6)
-        mine = np.where(f.cells >= 0, loc.rank, self.comm.size).astype(np.int32)
-        winner = np.empty_like(mine)
-        self.comm.Allreduce(mine, winner, op=MPI.MIN)
-        start = int(self.comm.exscan(len(miss)) or 0)
-        dest = winner[start : start + len(miss)]
-        if np.any(dest == self.comm.size):
-            i = miss[np.nonzero(dest == self.comm.size)[0][0]]
-            raise RuntimeError(f"no rank has a cell containing the particle at {x[i].tolist()}")
-        rows = pack_rows([x[miss], ids[miss]] + [a[miss] for a in fields])
-        got = unpack_rows(loc.exchange_global(rows, dest), templates)
-        keep = cells >= 0
-        gcells, gX = self._locate_owned(got[0])
-        return (
-            np.concatenate([x[keep], got[0]]),
-            np.concatenate([ids[keep], got[1]]),
-            np.concatenate([cells[keep], gcells]),
-            np.concatenate([X[keep], gX]),
-            [np.concatenate([a[keep], b]) for a, b in zip(fields, got[2:])],
-        )
+        grecv = loc.exchange_global(g_rows, g_dest) if any_lost else g_rows
+        with agreed(comm, what):
+            templates = [x[:0], found.X[:0], ids[:0], np.zeros(0, np.int64)] + [full[k][:0] for k in names]
+            r = unpack_rows(np.concatenate([recv, grecv]), templates)
+            rx, rX, rids, rgc, rf = r[0], r[1], r[2], r[3], r[4:]
+            rcells = rgc - loc.cell_range[0]
+            if len(rcells) and (rcells.min() < 0 or rcells.max() >= loc.num_owned):
+                raise RuntimeError(f"received particles for cells {rgc.min()}..{rgc.max()} not owned by this rank")
+            st = np.nonzero(stay)[0]
+            nf = {k: np.concatenate([full[k][st], rf[i]]) for i, k in enumerate(names)}
+            cat_x = np.concatenate([x[st], rx])
+            cat_c = np.concatenate([found.cells[st], rcells.astype(np.int32)])
+            cat_X = np.concatenate([found.X[st], rX])
+            cat_i = np.concatenate([ids[st], rids])
+            moved_local = int((found.cells[st] != guess[st]).sum()) + len(ni) + len(g_dest)
+            migrated_local = len(ni) + int((g_dest != loc.rank).sum())
+            if keep:
+                self._append_located(cat_x, cat_c, cat_X, cat_i, nf)
+            else:
+                self._set_state(cat_x, cat_c, cat_X, cat_i, nf)
+        local = np.array([moved_local, migrated_local, removed, clamped, self._removed_pending], dtype=np.int64)
+        tot = comm.allreduce(local, op=MPI.SUM) if comm.size > 1 else local
+        self._removed_agreed += int(tot[2] + tot[4])
+        self._removed_pending = 0
+        return RelocationCounts(moved=int(tot[0]), migrated=int(tot[1]), removed=int(tot[2]), clamped=int(tot[3]))
 
     def _set_state(self, x, cells, X, ids, fields: dict[str, np.ndarray]) -> None:
-        """Store particles sorted by (cell, id) and rebuild the cell offsets."""
+        """Store particles sorted by (cell, id) and rebuild the cell offsets (local).
+
+        Inside :meth:`_transaction` the version advances once, when the block ends.
+        """
         # One int64 key (cell, id); a stable sort is fast on the nearly sorted data
         # of a relocation (most particles keep their cell and order).
         top = int(ids.max()) + 1 if len(ids) else 1
@@ -528,7 +607,11 @@ class Swarm:
         self._fields = {k: np.ascontiguousarray(v[order]) for k, v in fields.items()}
         counts = np.bincount(self._cells, minlength=self._loc.num_owned)
         self._offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-        self._changed()
+        txn = getattr(self, "_txn", None)
+        if txn is not None:
+            txn[0] = True
+        else:
+            self._changed()
 
     def _changed(self) -> None:
         self.version += 1
