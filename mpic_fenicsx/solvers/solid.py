@@ -37,7 +37,15 @@ Convergence: :math:`\lVert R_k\rVert \le` ``rtol`` :math:`\cdot\max(\lVert R_0\r
 \lVert F_{int}\rVert, \lVert F_{ext}\rVert)` and the energy norm
 :math:`|dU_{k-1}\cdot R_{k-1}| \le` ``etol`` :math:`|dU_0\cdot R_0|`.  A failed increment
 (iteration limit, non-finite residual, inverted particle) is halved, up to
-``max_cutbacks`` times, then ``RuntimeError`` names the increment and the residual.
+``max_cutbacks`` times, then :class:`IncrementFailed` (a ``RuntimeError``) names the
+increment, the residual and the time reached.
+
+State is committed only after a successful (sub-)increment: every particle field
+(``F``, ``be``, ``eps_p``, ``stress``, the form fields and any other), the particle
+positions, cells, reference coordinates and ids, and the mesh geometry are captured
+before each attempt and restored bit for bit if the Newton iterations *or* the commit
+(moving the mesh or relocating the particles) fail; sub-increments that converged
+before stay committed and :attr:`SolidSolver.t` is the time they reached.
 """
 
 from __future__ import annotations
@@ -57,9 +65,18 @@ import dolfinx
 import dolfinx.fem.petsc
 from dolfinx import fem
 
+from mpic_fenicsx.parallel import agree
 from mpic_fenicsx.quadrature.forms import form as pform
 
-__all__ = ["DisplacementBC", "IncrementDiverged", "SolidSolver", "Traction", "affine_increment", "newton_rates"]
+__all__ = [
+    "DisplacementBC",
+    "IncrementDiverged",
+    "IncrementFailed",
+    "SolidSolver",
+    "Traction",
+    "affine_increment",
+    "newton_rates",
+]
 
 
 # ------------------------------------------------------------ loading
@@ -126,6 +143,12 @@ def newton_rates(residuals: Sequence[float], floor: float = 1e-13) -> list[float
     return out
 
 
+def _read_only(a: np.ndarray) -> np.ndarray:
+    v = a.view()
+    v.flags.writeable = False
+    return v
+
+
 # ---------------------------------------------------------- solver
 @dataclass
 class IncrementRecord:
@@ -153,6 +176,46 @@ class IncrementDiverged(Exception):
 
 
 _Diverged = IncrementDiverged  # former private name
+
+
+class IncrementFailed(RuntimeError):
+    """:meth:`SolidSolver.step` gave up: a sub-increment failed after every cut-back.
+
+    The sub-increments that converged before stay committed; the particle state and
+    the mesh are those at :attr:`t_reached` (``== solver.t``).
+
+    Attributes:
+        index: The step (increment) number.
+        t_start: Time at the start of the step.
+        t_target: Time the step was asked to reach.
+        t_reached: Time of the last committed state.
+        committed: Records of the sub-increments of this step that were committed.
+    """
+
+    def __init__(self, message: str, index: int, t_start: float, t_target: float, t_reached: float,
+                 committed: list[IncrementRecord]):
+        super().__init__(message)
+        self.index = index
+        self.t_start = t_start
+        self.t_target = t_target
+        self.t_reached = t_reached
+        self.committed = committed
+
+
+@dataclass
+class _SavedState:
+    """Everything an increment may change: particles, all fields, mesh nodes, trial."""
+
+    x: np.ndarray
+    X: np.ndarray
+    cells: np.ndarray
+    ids: np.ndarray
+    fields: dict
+    defaults: dict
+    next_id: int
+    removed_total: int
+    mesh_x: np.ndarray
+    trial: object
 
 
 class SolidSolver:
@@ -322,15 +385,23 @@ class SolidSolver:
         sw = self.swarm
         d = self.gdim
         ok = 1
+        err: BaseException | None = None
         try:
             f = self._f_at_particles()
-            res = self.material.update(f, sw.fields["be"], sw.fields["eps_p"], sw.fields["material"])
+            # The committed history is read-only to the material: a model that wrote into
+            # it would change the state of a step that may still fail.
+            res = self.material.update(f, _read_only(sw.fields["be"]), _read_only(sw.fields["eps_p"]),
+                                       _read_only(sw.fields["material"]))
             Fn1 = f @ sw.fields["F"]
             J = np.linalg.det(Fn1)
             if np.any(J <= 0) or not np.all(np.isfinite(res.tau)):
                 ok = 0
-        except (FloatingPointError, RuntimeError, np.linalg.LinAlgError):
+        except (IncrementDiverged, FloatingPointError, RuntimeError, np.linalg.LinAlgError):
             ok = 0
+        except Exception as e:  # noqa: BLE001 - raised on every rank by agree
+            err = e
+        # A material that raises anything else on one rank raises on every rank.
+        agree(self.mesh.comm, err, "material update")
         if self.mesh.comm.allreduce(ok, op=MPI.MIN) == 0:
             raise _Diverged("material update failed (inverted or non-finite particle state)")
         sigma = res.tau / J[:, None, None]
@@ -502,42 +573,115 @@ class SolidSolver:
             sw.relocate(policy=self.relocate_policy)
         self.du.x.array[:] = 0.0
 
+    # ---------------------------------------------------------- transactions
+    def _save_state(self) -> _SavedState:
+        """Copy of everything an increment or its commit may change (local)."""
+        sw = self.swarm
+        return _SavedState(
+            x=sw.x.copy(), X=sw.X.copy(), cells=sw.cells.copy(), ids=sw.ids.copy(),
+            fields={k: v.copy() for k, v in sw.fields.items()},
+            defaults={k: np.array(v, copy=True) for k, v in sw._defaults.items()},
+            next_id=int(sw._next_id), removed_total=int(sw.removed_total),
+            mesh_x=self.mesh.geometry.x.copy(), trial=self._trial,
+        )
+
+    def _restore_state(self, st: _SavedState) -> None:
+        """Put back a :meth:`_save_state` copy bit for bit (local; every rank calls it
+        after the same failure). Arrays are written in place where the particle set is
+        unchanged, so bound forms see the values without a rebuild."""
+        sw = self.swarm
+        self.du.x.array[:] = 0.0
+        self._trial = st.trial
+        xg = self.mesh.geometry.x
+        mesh_moved = not np.array_equal(xg, st.mesh_x)
+        if mesh_moved:
+            xg[:] = st.mesh_x
+            sw.locator.geometry_changed()
+        same_set = (
+            sw.num_local == len(st.ids) and np.array_equal(sw.ids, st.ids) and np.array_equal(sw.cells, st.cells)
+            and list(sw.fields) == list(st.fields)
+            and all(sw.fields[k].shape == v.shape and sw.fields[k].dtype == v.dtype for k, v in st.fields.items())
+        )
+        sw._next_id = st.next_id
+        sw.removed_total = st.removed_total
+        if same_set:
+            moved = mesh_moved or not (np.array_equal(sw.x, st.x) and np.array_equal(sw.X, st.X))
+            sw.x = st.x
+            sw.X[:] = st.X
+            for k, v in st.fields.items():
+                sw.fields[k][:] = v
+            if moved:
+                sw._changed()
+        else:
+            sw._defaults = dict(st.defaults)
+            sw._set_state(st.x, st.cells, st.X, st.ids, {k: v.copy() for k, v in st.fields.items()})
+
     def step(self, t1: float) -> list[IncrementRecord]:
-        """Advance from ``self.t`` to ``t1`` (one increment, halved on failure)."""
+        """Advance from ``self.t`` to ``t1`` (one increment, halved on failure).
+
+        Collective. Each sub-increment is committed (particle state, then the mesh or
+        the particles move) only when its Newton iterations converged; a sub-increment
+        that fails, in the iterations or in the commit, leaves the particles, their
+        fields and the mesh bit for bit as they were before it.
+
+        Returns:
+            The records of the committed sub-increments.
+
+        Raises:
+            IncrementFailed: a sub-increment failed after ``max_cutbacks`` halvings; the
+                message and the exception's attributes say the time reached, up to
+                which the sub-increments before stay committed (``self.t``).
+            Exception: any other error of an increment or a commit (e.g. agreed material
+                errors), after the state of the failed sub-increment was restored; a
+                note gives the time reached.
+        """
         t_start, t_end = self.t, float(t1)
         index = self._count
+        self._count += 1
         dt = t_end - t_start
         cuts = 0
-        done = []
+        done: list[IncrementRecord] = []
         while self.t < t_end - 1e-14 * max(1.0, abs(t_end)):
             t0 = self.t
             te = min(t0 + dt, t_end)
             rec = IncrementRecord(index=index, t0=t0, t1=te, converged=False, iterations=0, cutbacks=cuts)
             tic = time.perf_counter()
+            saved = self._save_state()
             try:
                 self.increment(t0, te, rec)
+                self.commit_increment()
             except IncrementDiverged as e:
+                self._restore_state(saved)
                 rec.seconds = time.perf_counter() - tic
                 rec.reason = str(e)
                 self.history.append(rec)
-                self.du.x.array[:] = 0.0
                 cuts += 1
                 if cuts > self.max_cutbacks:
                     last = rec.residuals[-1] if rec.residuals else float("nan")
-                    raise RuntimeError(
+                    raise IncrementFailed(
                         f"increment {index} (t = {t_start:g} -> {t_end:g}) did not converge after "
                         f"{self.max_cutbacks} cut-backs: sub-increment {t0:g} -> {te:g} failed "
-                        f"({e}); last residual norm {last:.6e}"
+                        f"({e}); last residual norm {last:.6e}; reached t = {self.t:g} with {len(done)} "
+                        f"sub-increment(s) committed, the particles and the mesh are those at t = {self.t:g}",
+                        index, t_start, t_end, self.t, list(done),
                     ) from None
                 dt *= 0.5
                 continue
-            self.commit_increment()
+            except BaseException as e:
+                self._restore_state(saved)
+                rec.seconds = time.perf_counter() - tic
+                rec.reason = f"{type(e).__name__}: {e}"
+                self.history.append(rec)
+                e.add_note(
+                    f"SolidSolver.step: increment {index} (t = {t_start:g} -> {t_end:g}) stopped in sub-increment "
+                    f"{t0:g} -> {te:g}; reached t = {self.t:g}, whose state is kept"
+                )
+                raise
             rec.converged = True
             rec.seconds = time.perf_counter() - tic
             self.history.append(rec)
             done.append(rec)
             self.t = te
-        self._count += 1
         return done
 
     def solve(self, times: Sequence[float]) -> list[IncrementRecord]:
