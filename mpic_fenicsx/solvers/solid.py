@@ -214,6 +214,7 @@ class _SavedState:
     defaults: dict
     next_id: int
     removed_total: int
+    removed_pending: int | None
     mesh_x: np.ndarray
     trial: object
 
@@ -582,6 +583,7 @@ class SolidSolver:
             fields={k: v.copy() for k, v in sw.fields.items()},
             defaults={k: np.array(v, copy=True) for k, v in sw._defaults.items()},
             next_id=int(sw._next_id), removed_total=int(sw.removed_total),
+            removed_pending=getattr(sw, "_removed_pending", None),
             mesh_x=self.mesh.geometry.x.copy(), trial=self._trial,
         )
 
@@ -604,6 +606,8 @@ class SolidSolver:
         )
         sw._next_id = st.next_id
         sw.removed_total = st.removed_total
+        if st.removed_pending is not None:
+            sw._removed_pending = st.removed_pending
         if same_set:
             moved = mesh_moved or not (np.array_equal(sw.x, st.x) and np.array_equal(sw.X, st.X))
             sw.x = st.x
