@@ -459,30 +459,80 @@ class Locator:
         return self.locate_global(x).owner
 
     def _boundary_cells(self) -> npt.NDArray[np.int32]:
+        """Owned cells with an exterior facet; also caches their trees and facets."""
         tdim = self.mesh.topology.dim
         if "bcells" not in self._trees:
             top = self.mesh.topology
             top.create_connectivity(tdim - 1, tdim)
-            facets = dolfinx.mesh.exterior_facet_indices(top)
-            f2c = top.connectivity(tdim - 1, tdim)
-            pos, bc = expand_csr(np.asarray(f2c.offsets), np.asarray(f2c.array), facets.astype(np.int64))
-            bcells = np.unique(bc[bc < self.num_owned]).astype(np.int32)
+            top.create_connectivity(tdim, tdim - 1)
+            facets = dolfinx.mesh.exterior_facet_indices(top).astype(np.int64)
+            f2c, c2f = top.connectivity(tdim - 1, tdim), top.connectivity(tdim, tdim - 1)
+            fcell = np.asarray(f2c.array)[np.asarray(f2c.offsets)[facets]]
+            own = fcell < self.num_owned
+            facets, fcell = facets[own], fcell[own].astype(np.int32)
+            nf = len(basix.topology(self.geom.basix_cell)[tdim - 1])
+            c2f_arr = np.asarray(c2f.array).reshape(-1, nf)
+            local = np.argmax(c2f_arr[fcell] == facets[:, None], axis=1).astype(np.int32)
+            order = np.argsort(fcell, kind="stable")
+            fcell, local = fcell[order], local[order]
+            # CSR: local cell -> its exterior facets (local facet numbers).
+            off = np.zeros(self.num_local + 1, dtype=np.int64)
+            np.add.at(off, fcell.astype(np.int64) + 1, 1)
+            self._trees["bfacets"] = (np.cumsum(off), local)
+            bcells = np.unique(fcell).astype(np.int32)
             self._trees["bcells"] = bcells
             if len(bcells):
                 self._trees["btree"] = dolfinx.geometry.bb_tree(self.mesh, tdim, entities=bcells)
                 self._trees["bmid"] = dolfinx.geometry.create_midpoint_tree(self.mesh, tdim, bcells)
         return self._trees["bcells"]
 
-    def _clamp_local(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Closest point of this rank's owned boundary cells to each point (local).
+    def _closest_on_facets(
+        self, p: np.ndarray, cells: np.ndarray, local: np.ndarray, iterations: int = 6
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Closest point to p[i] on facet local[i] of cells[i] (reference coords, distance).
 
-        The cell nearest to the node hull (DOLFINx's closest-entity search) and its
-        vertex neighbours among the boundary cells are candidates; in each, the point
-        is pulled back, clamped into the reference cell and pushed forward, and the
-        closest result wins (the hull is not the cell for curved geometry).
+        Gauss-Newton in the facet's own parameters s (the facet is X = V0 + M s of the
+        reference cell), clamped to the reference facet after each step: exact in one
+        step for straight facets in 2D, close for the others; always a point of the
+        facet, so of the domain boundary.
+        """
+        cell_type = self.geom.basix_cell
+        tdim = self.geom.tdim
+        verts = np.asarray(basix.geometry(cell_type))
+        fv = [list(v) for v in basix.topology(cell_type)[tdim - 1]]
+        V0 = np.array([verts[v[0]] for v in fv])  # (nf, tdim)
+        M = np.array([[verts[v[j]] - verts[v[0]] for j in range(1, tdim)] for v in fv])  # (nf, tdim-1, tdim)
+        M = np.swapaxes(M, 1, 2)  # (nf, tdim, tdim-1)
+        if tdim - 1 == 1:
+            facet_type = basix.CellType.interval
+        else:
+            facet_type = basix.CellType.triangle if len(fv[0]) == 3 else basix.CellType.quadrilateral
+        centroid = {basix.CellType.interval: 0.5, basix.CellType.triangle: 1.0 / 3.0}.get(facet_type, 0.5)
+        Mi, V0i = M[local], V0[local]
+        sp = np.full((len(p), tdim - 1), centroid)
+        for _ in range(iterations):
+            X = V0i + np.einsum("pij,pj->pi", Mi, sp)
+            r = p - self.geom.push_forward(cells, X)
+            Js = np.einsum("pgt,pts->pgs", self.geom.jacobian(cells, X), Mi)
+            A = np.einsum("pgs,pgu->psu", Js, Js)
+            b = np.einsum("pgs,pg->ps", Js, r)
+            ok = np.abs(np.linalg.det(A)) > 0
+            ds = np.zeros_like(sp)
+            ds[ok] = np.linalg.solve(A[ok], b[ok][..., None])[..., 0]
+            sp = clamp_to_reference_cell(facet_type, sp + ds)
+        X = V0i + np.einsum("pij,pj->pi", Mi, sp)
+        return X, np.linalg.norm(p - self.geom.push_forward(cells, X), axis=1)
+
+    def _clamp_local(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Closest point of this rank's exterior facets to each point (local).
+
+        Candidates: the exterior facets of the boundary cell nearest to the node hull
+        (DOLFINx's closest-entity search) and of its vertex neighbours among the
+        boundary cells (the hull is not the cell for curved geometry); on each the
+        closest point is found by :meth:`_closest_on_facets` and the nearest wins.
 
         Returns:
-            (distance, clamped point, local cell, clamped reference coordinates).
+            (distance, clamped point, local cell, reference coordinates in that cell).
         """
         n = len(x)
         dist = np.full(n, np.inf)
@@ -495,19 +545,18 @@ class Locator:
         near = dolfinx.geometry.compute_closest_entity(
             self._trees["btree"], self._trees["bmid"], self.mesh, self._pad3(x)
         ).astype(np.int64)
-        isb = np.zeros(self.num_local, dtype=bool)
-        isb[bcells] = True
+        boff, blocal = self._trees["bfacets"]
         pos, cand = expand_csr(self.nbr_offsets, self.nbr, near)
-        keep = isb[cand]
-        pos, cand = pos[keep], cand[keep].astype(np.int32)
-        Xp = clamp_to_reference_cell(self.geom.basix_cell, self.geom.pull_back(cand, x[pos]))
-        xp = self.geom.push_forward(cand, Xp)
-        d = np.linalg.norm(xp - x[pos], axis=1)
+        cand = cand.astype(np.int64)
+        pos2, lf = expand_csr(boff, blocal, cand)  # candidate cell -> its exterior facets
+        pos, cand = pos[pos2], cand[pos2].astype(np.int32)
+        Xp, d = self._closest_on_facets(x[pos], cand, lf)
         d[~np.isfinite(d)] = np.inf
-        order = np.lexsort((cand, d, pos))  # per point: smallest distance, then lowest cell
+        order = np.lexsort((lf, cand, d, pos))  # per point: smallest distance, then lowest cell
         pts, first = np.unique(pos[order], return_index=True)
         pick = order[first]
-        dist[pts], xc[pts], cell[pts], Xc[pts] = d[pick], xp[pick], cand[pick], Xp[pick]
+        dist[pts], cell[pts], Xc[pts] = d[pick], cand[pick], Xp[pick]
+        xc[pts] = self.geom.push_forward(cell[pts], Xc[pts])
         return dist, xc, cell, Xc
 
     def closest_boundary_points(
