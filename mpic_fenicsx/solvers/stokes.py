@@ -783,13 +783,15 @@ class StokesSolver:
         petsc_options: dict | None = None,
         stress: Callable | None = None,
         tangent: float = 1.0,
+        **kwargs,
     ) -> dict:
-        """Newton (PETSc SNES) on the reduced system; see
-        :func:`mpic_fenicsx.solvers.stokes_newton.solve_newton` for the arguments."""
+        """Newton (Picard start, line search, optional SPD tangent) on the reduced system; see
+        :func:`mpic_fenicsx.solvers.stokes_newton.solve_newton` for the arguments
+        (``picard_it``, ``spd``, ``max_backtracks``, ``residual_reference``, ``on_fail``)."""
         from mpic_fenicsx.solvers.stokes_newton import solve_newton
 
         return solve_newton(self, viscosity, rtol=rtol, atol=atol, max_it=max_it, linear_solver=linear_solver,
-                            petsc_options=petsc_options, stress=stress, tangent=tangent)
+                            petsc_options=petsc_options, stress=stress, tangent=tangent, **kwargs)
 
 
 def _rigid_modes(gdim: int) -> list:
