@@ -51,6 +51,8 @@ import numpy.typing as npt
 from mpi4py import MPI
 from scipy.optimize import nnls
 
+from mpic_fenicsx.quadrature import weight_kernels
+
 __all__ = [
     "SCHEMES",
     "DEFAULT_VORONOI_RESOLUTION",
@@ -270,6 +272,18 @@ def volume_weights(swarm) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------- grouping
+def _count_groups(swarm, cells: np.ndarray):
+    """Yield (count, cells) for the given cells grouped by particle count (count > 0)."""
+    counts = np.diff(swarm.cell_offsets)[cells]
+    if len(counts) and counts.min() == counts.max():
+        if counts[0] > 0:
+            yield int(counts[0]), cells
+        return
+    for c in np.unique(counts):
+        if c > 0:
+            yield int(c), cells[counts == c]
+
+
 def _groups(swarm, cells: np.ndarray):
     """Yield (count, cells, particle index (ncells, count)) for cells grouped by count."""
     off = swarm.cell_offsets
@@ -333,6 +347,17 @@ def voronoi_weights(swarm, n: int = DEFAULT_VORONOI_RESOLUTION, cells: npt.Array
     vol = cell_volumes(swarm)
     x = swarm.x
     out = np.zeros(swarm.num_local)
+    if geom.affine:
+        # Per cell, in C: the same samples, volumes and nearest-particle rule.
+        off = swarm.cell_offsets
+        ws_c = np.ascontiguousarray(ws)
+        for c, sel in _count_groups(swarm, cells):
+            if c == 1:
+                out[off[sel]] = vol[sel]
+                continue
+            weight_kernels.voronoi_affine(geom.x0[sel], geom.J[sel], geom.detJ[sel], vol[sel], Xs, ws_c, x, off[sel],
+                                          c, out)
+        return out
     for c, sel, idx in _groups(swarm, cells):
         if c == 1:
             out[idx[:, 0]] = vol[sel]
@@ -541,28 +566,20 @@ def moment_weights(swarm, k: int, tol: float = MOMENT_TOLERANCE) -> tuple[np.nda
     vol = cell_volumes(swarm)
     b_all = _cell_moments(swarm, k)  # (nown, m)
     m = b_all.shape[1]
-    Q = moment_basis(geom.basix_cell, k, swarm.X)  # (m, num_local)
+    QT = np.ascontiguousarray(moment_basis(geom.basix_cell, k, swarm.X).T)  # (num_local, m)
     out = np.zeros(swarm.num_local)
     failed: list[np.ndarray] = []
-    for c, sel, idx in _groups(swarm, np.arange(nown, dtype=np.int32)):
+    off = swarm.cell_offsets
+    for c, sel in _count_groups(swarm, np.arange(nown, dtype=np.int32)):
         if c < m:
             failed.append(sel)
             continue
-        # Scale every cell to unit volume: weights O(1/c), same tolerances everywhere.
-        scale = vol[sel]
-        b = b_all[sel] / scale[:, None]
-        V = np.transpose(Q[:, idx], (1, 0, 2))  # (nc, m, c)
-        w0 = np.full((len(sel), c), 1.0 / c)
-        w, good = _active_set_batched(V, b, w0, tol)
-        for i in np.nonzero(~good)[0]:
-            wi = _ldp_cell(V[i], b[i], w0[i], tol)
-            if wi is None:
-                continue
-            w[i] = wi
-            good[i] = True
-        out[idx[good]] = w[good] * scale[good, None]
-        if not good.all():
-            failed.append(sel[~good])
+        # Per cell, in C (weight_kernels.moment_fit): scaled to unit volume, the
+        # active-set iterations of _active_set_batched, then for the cells they leave
+        # the exact least-distance solve of _ldp_cell.
+        status = weight_kernels.moment_fit(QT, off[sel], c, b_all[sel], vol[sel], tol, _ACTIVE_SET_ITERATIONS, out)
+        if not status.all():
+            failed.append(sel[status == 0])
     fb = np.concatenate(failed) if failed else np.zeros(0, np.int32)
     if len(fb):
         vw = voronoi_weights(swarm, DEFAULT_VORONOI_RESOLUTION, cells=fb)
