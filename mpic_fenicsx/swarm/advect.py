@@ -182,7 +182,7 @@ class _FunctionVelocity:
         be, _ = self._fast
         P = basix.polynomials.tabulate_polynomial_set(be.cell_type, be.polyset_type, be.embedded_superdegree, 0, X)[0]
         a = self._cell_coeffs()[cells]  # (n, npoly, gdim)
-        return np.matmul(np.ascontiguousarray(P.T)[:, None, :], a)[:, 0, :]
+        return np.einsum("pk,pkb->pb", np.ascontiguousarray(P.T), a)
 
     def _eval(self, x: np.ndarray, cells: np.ndarray) -> np.ndarray:
         if len(x) == 0:
