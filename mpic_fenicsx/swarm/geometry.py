@@ -22,6 +22,8 @@ def inside_reference_cell(
 ) -> npt.NDArray[np.bool_]:
     """Whether reference points lie in the closed reference cell (with tolerance).
 
+    Not collective.
+
     Args:
         cell_type: basix cell type.
         X: Reference coordinates, shape (n, tdim).
@@ -37,6 +39,8 @@ def inside_reference_cell(
 
 def clamp_to_reference_cell(cell_type: basix.CellType, X: npt.NDArray[np.float64]) -> npt.NDArray:
     """Closest point of the reference cell to each reference point (simplex: approximate).
+
+    Not collective.
 
     Args:
         cell_type: basix cell type.
@@ -55,6 +59,8 @@ def clamp_to_reference_cell(cell_type: basix.CellType, X: npt.NDArray[np.float64
 
 class CellGeometry:
     """Geometry of the local cells (owned and ghost) of a mesh, for particle arrays.
+
+    Not collective (construction and every method: rank-local geometry).
 
     Args:
         mesh: The DOLFINx mesh.
@@ -75,7 +81,10 @@ class CellGeometry:
         self.update()
 
     def update(self) -> None:
-        """Re-read node coordinates (call after the mesh geometry moved)."""
+        """Re-read node coordinates (call after the mesh geometry moved).
+
+        Not collective.
+        """
         dofmap = self.mesh.geometry.dofmaps[0]
         #: Node coordinates per local cell, shape (num_cells, num_nodes, gdim).
         self.nodes = self.mesh.geometry.x[dofmap][:, :, : self.gdim].copy()
@@ -101,21 +110,30 @@ class CellGeometry:
             )
 
     def push_forward(self, cells: npt.NDArray[np.int32], X: npt.NDArray[np.float64]) -> np.ndarray:
-        """Physical coordinates of reference points X in the given cells."""
+        """Physical coordinates of reference points X in the given cells.
+
+        Not collective.
+        """
         if self.affine:
             return self.x0[cells] + np.einsum("pij,pj->pi", self.J[cells], X)
         phi = self.element.tabulate(0, X)[0, :, :, 0]  # (n, nnodes)
         return np.einsum("pn,pni->pi", phi, self.nodes[cells])
 
     def jacobian(self, cells: npt.NDArray[np.int32], X: npt.NDArray[np.float64]) -> np.ndarray:
-        """Jacobian dx/dX at reference points, shape (n, gdim, tdim)."""
+        """Jacobian dx/dX at reference points, shape (n, gdim, tdim).
+
+        Not collective.
+        """
         if self.affine:
             return self.J[cells]
         dphi = self.element.tabulate(1, X)[1 : self.tdim + 1, :, :, 0]  # (tdim, n, nnodes)
         return np.einsum("dpn,pni->pid", dphi, self.nodes[cells])
 
     def abs_det_jacobian(self, cells: npt.NDArray[np.int32], X: npt.NDArray[np.float64]) -> np.ndarray:
-        """|det J| (or its pseudo-determinant for manifolds) at reference points."""
+        """|det J| (or its pseudo-determinant for manifolds) at reference points.
+
+        Not collective.
+        """
         if self.affine:
             return self.detJ[cells]
         J = self.jacobian(cells, X)
@@ -131,6 +149,8 @@ class CellGeometry:
         maxit: int = 30,
     ) -> npt.NDArray[np.float64]:
         """Reference coordinates of physical points x in the given cells.
+
+        Not collective.
 
         Exact for affine cells; Newton's method otherwise (started from X0 or the cell
         midpoint). Points outside a cell get the coordinates of the coordinate map's

@@ -39,6 +39,8 @@ def expand_csr(
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray]:
     """All (i, data[j]) pairs for j in the CSR row rows[i], vectorised.
 
+    Not collective.
+
     Returns:
         (position in rows, entry) arrays, grouped by position in rows.
     """
@@ -51,7 +53,10 @@ def expand_csr(
 
 
 def pack_rows(arrays: list[np.ndarray]) -> np.ndarray:
-    """Pack per-particle arrays (same leading length) into one (n, nbytes) uint8 array."""
+    """Pack per-particle arrays (same leading length) into one (n, nbytes) uint8 array.
+
+    Not collective.
+    """
     n = len(arrays[0])
     cols = []
     for a in arrays:
@@ -62,7 +67,10 @@ def pack_rows(arrays: list[np.ndarray]) -> np.ndarray:
 
 
 def unpack_rows(buf: np.ndarray, templates: list[np.ndarray]) -> list[np.ndarray]:
-    """Inverse of :func:`pack_rows`, given arrays with the wanted dtypes/row shapes."""
+    """Inverse of :func:`pack_rows`, given arrays with the wanted dtypes/row shapes.
+
+    Not collective.
+    """
     n = len(buf)
     out, col = [], 0
     for t in templates:
@@ -102,6 +110,9 @@ class Found:
 class Locator:
     """Point location and migration for one mesh.
 
+    Construction is collective (it creates the neighbourhood communicator of the ranks
+    that share ghost cells); each method says whether it is.
+
     Args:
         mesh: The DOLFINx mesh (any cell type, any geometry degree).
     """
@@ -127,7 +138,10 @@ class Locator:
     # ------------------------------------------------------------------ set-up
     @property
     def nbr_offsets(self) -> npt.NDArray[np.int64]:
-        """CSR offsets of :attr:`nbr`, shape (num_local + 1,); built on first use (local)."""
+        """CSR offsets of :attr:`nbr`, shape (num_local + 1,); built on first use (local).
+
+        Not collective.
+        """
         if self._nbr_csr is None:
             self._build_neighbours()
         return self._nbr_csr[0]
@@ -135,6 +149,8 @@ class Locator:
     @property
     def nbr(self) -> npt.NDArray[np.int32]:
         """Local cells sharing a vertex with each local cell, itself first, then ascending.
+
+        Not collective.
 
         Built on first use, from the local cell-vertex connectivity only (no
         communication), so any rank may trigger it alone.
@@ -217,7 +233,10 @@ class Locator:
 
     @property
     def box_padding(self) -> float:
-        """Physical padding of every bounding box used to select candidate cells."""
+        """Physical padding of every bounding box used to select candidate cells.
+
+        Not collective.
+        """
         return max(float(self.geom.bbox_padding), BOX_PAD * self.geom.h)
 
     def _tree(self, kind: str):
@@ -242,6 +261,8 @@ class Locator:
         self, x: npt.NDArray[np.float64], cells: npt.NDArray[np.int32], tol: float = INSIDE_TOL, prefilter: bool = True
     ) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.float64]]:
         """Whether each point x[i] lies in cells[i], and its reference coordinates.
+
+        Not collective.
 
         With prefilter (default) a bounding-box test skips the pull-back of pairs that
         cannot match (cheaper when most pairs fail); without it, affine cells are
@@ -279,6 +300,8 @@ class Locator:
 
     def walk(self, x: npt.NDArray[np.float64], guess: npt.NDArray[np.int32]) -> Found:
         """Locate points among local cells, starting from a guess cell per point.
+
+        Not collective (owned and ghost cells of this rank only).
 
         Tries the guess cell, then its vertex neighbours, then a bounding-box search of
         all local (owned and ghost) cells. Points with guess -1 go straight to the search.
@@ -332,7 +355,10 @@ class Locator:
         return np.sort(np.concatenate(stuck + [idx]))
 
     def search(self, x: npt.NDArray[np.float64], kind: str = "local", tol: float = INSIDE_TOL) -> Found:
-        """Bounding-box tree search among this rank's local ('local') or owned cells."""
+        """Bounding-box tree search among this rank's local ('local') or owned cells.
+
+        Not collective.
+        """
         n = len(x)
         if n == 0:
             return Found(np.zeros(0, np.int32), np.zeros((0, self.geom.tdim)))
@@ -374,6 +400,8 @@ class Locator:
         what: str = "global point location",
     ) -> GlobalHits:
         """Find, on any rank, the owned cell that contains each point (collective).
+
+        Collective.
 
         Meant for the few points no local cell (owned or ghost) contains: each point
         is sent to the other ranks whose padded box (:meth:`rank_boxes`) contains it;
@@ -564,6 +592,8 @@ class Locator:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Clamp points onto the closest owned boundary cell of any rank (collective).
 
+        Collective.
+
         Every rank receives all the points (they are few: particles that left the
         domain), projects each onto its closest owned boundary cell, and the rank with
         the smallest distance (lowest rank on ties) wins. The clamped point lies in
@@ -610,21 +640,31 @@ class Locator:
 
     # --------------------------------------------------------------- migration
     def to_global_cell(self, cells: npt.NDArray[np.int32]) -> npt.NDArray[np.int64]:
-        """Global index of local cells (owned or ghost)."""
+        """Global index of local cells (owned or ghost).
+
+        Not collective.
+        """
         out = cells.astype(np.int64) + self.cell_range[0]
         g = cells >= self.num_owned
         out[g] = self.ghost_global[cells[g] - self.num_owned]
         return out
 
     def owner_of(self, cells: npt.NDArray[np.int32]) -> npt.NDArray[np.int32]:
-        """Owning rank of local cells."""
+        """Owning rank of local cells.
+
+        Not collective.
+        """
         out = np.full(len(cells), self.rank, dtype=np.int32)
         g = cells >= self.num_owned
         out[g] = self.ghost_owners[cells[g] - self.num_owned]
         return out
 
     def exchange_neighbours(self, rows: np.ndarray, dest: npt.NDArray[np.int32]) -> np.ndarray:
-        """Send packed rows to neighbour ranks (dest must be neighbours); collective."""
+        """Send packed rows to neighbour ranks (dest must be neighbours); collective.
+
+        Collective (every rank calls it, with its own rows; data go to
+        neighbour ranks only).
+        """
         nn = len(self.nbr_ranks)
         if nn == 0:
             return rows[:0]
@@ -646,7 +686,10 @@ class Locator:
         return recv
 
     def exchange_global(self, rows: np.ndarray, dest: npt.NDArray[np.int32]) -> np.ndarray:
-        """Send packed rows to arbitrary ranks; collective over the mesh communicator."""
+        """Send packed rows to arbitrary ranks; collective over the mesh communicator.
+
+        Collective.
+        """
         size = self.comm.size
         order = np.argsort(dest, kind="stable")
         send = np.ascontiguousarray(rows[order])

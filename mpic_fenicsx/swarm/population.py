@@ -56,6 +56,8 @@ def _is_int(v) -> bool:
 class PopulationControl:
     """Keep between min_per_cell and max_per_cell particles in every cell.
 
+    Not collective (construction); :meth:`apply` is collective.
+
     Args:
         min_per_cell: Minimum particles per cell (>= 1).
         max_per_cell: Maximum particles per cell (>= min_per_cell).

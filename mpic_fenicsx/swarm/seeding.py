@@ -21,14 +21,19 @@ _GOLD = np.uint64(0x9E3779B97F4A7C15)
 
 def _splitmix64(z: npt.NDArray[np.uint64]) -> npt.NDArray[np.uint64]:
     with np.errstate(over="ignore"):
-        z = z + _GOLD
-        z = (z ^ (z >> np.uint64(30))) * _M1
-        z = (z ^ (z >> np.uint64(27))) * _M2
-        return z ^ (z >> np.uint64(31))
+        z = z + _GOLD  # the one copy; the rest is in place
+        z ^= z >> np.uint64(30)
+        z *= _M1
+        z ^= z >> np.uint64(27)
+        z *= _M2
+        z ^= z >> np.uint64(31)
+        return z
 
 
 def hashed_uniform(seed: int, keys: npt.NDArray[np.integer], ncols: int, stream: int = 0) -> np.ndarray:
     """Uniform numbers in [0, 1) that depend only on (seed, stream, key, column).
+
+    Not collective.
 
     Args:
         seed: User seed.
@@ -54,13 +59,25 @@ def _simplex_from_cube(cell: basix.CellType, U: np.ndarray) -> np.ndarray:
         X[flip] = 1.0 - X[flip]
         return X
     if cell == basix.CellType.tetrahedron:
-        s = np.sort(U, axis=1)
-        return np.stack([s[:, 0], s[:, 1] - s[:, 0], s[:, 2] - s[:, 1]], axis=1)
+        # The sorted coordinates s0 <= s1 <= s2 by a three-element sorting network
+        # (the same values as np.sort along rows, without its per-row overhead).
+        a, b, c = U[:, 0], U[:, 1], U[:, 2]
+        lo, hi = np.minimum(a, b), np.maximum(a, b)
+        s0, t = np.minimum(lo, c), np.maximum(lo, c)
+        s1, s2 = np.minimum(t, hi), np.maximum(t, hi)
+        X = np.empty_like(U)
+        X[:, 0] = s0
+        np.subtract(s1, s0, out=X[:, 1])
+        np.subtract(s2, s1, out=X[:, 2])
+        return X
     return U
 
 
 def random_reference_points(cell: basix.CellType, tdim: int, seed: int, keys: np.ndarray) -> np.ndarray:
-    """One uniformly random reference point per key (rank-independent)."""
+    """One uniformly random reference point per key (rank-independent).
+
+    Not collective.
+    """
     return _simplex_from_cube(cell, hashed_uniform(seed, keys, tdim))
 
 
@@ -93,6 +110,8 @@ def _kuhn_centroids(tdim: int, k: int) -> np.ndarray:
 
 def regular_reference_points(cell: basix.CellType, tdim: int, per_cell: int) -> np.ndarray:
     """A regular layout of per_cell = k**tdim points in the reference cell.
+
+    Not collective.
 
     Quadrilaterals and hexahedra get the k**tdim cell-centred grid points; simplices
     get the centroids of the k**tdim equal-volume sub-simplices of Freudenthal's

@@ -48,7 +48,10 @@ class RelocationCounts:
     clamped: int = 0
 
     def as_dict(self) -> dict[str, int]:
-        """The counts as a plain dict."""
+        """The counts as a plain dict.
+
+        Not collective.
+        """
         return asdict(self)
 
 
@@ -129,6 +132,8 @@ class Swarm:
     def fill(cls, mesh: dolfinx.mesh.Mesh, per_cell: int, layout: str = "random", seed: int = 0) -> Swarm:
         """Seed per_cell particles in every cell.
 
+        Collective.
+
         The layout does not depend on the number of ranks: random draws are keyed by
         the original (input) cell index.
 
@@ -167,6 +172,8 @@ class Swarm:
     def gauss(cls, mesh: dolfinx.mesh.Mesh, degree: int) -> Swarm:
         """Particles exactly at the points of basix's default quadrature rule of a degree.
 
+        Collective.
+
         The points are those DOLFINx/FFCx use for ``dx(degree=degree)``, in basix's
         order within each cell; the reference weight of each point is stored in the
         float64 field ``"gauss_weight"``.
@@ -195,7 +202,10 @@ class Swarm:
     # ------------------------------------------------------------- properties
     @property
     def x(self) -> np.ndarray:
-        """Positions, shape (num_local, gdim). Call :meth:`relocate` after changing them."""
+        """Positions, shape (num_local, gdim). Call :meth:`relocate` after changing them.
+
+        Not collective (reading or writing positions; relocation is collective).
+        """
         return self._x
 
     @x.setter
@@ -207,22 +217,34 @@ class Swarm:
 
     @property
     def cells(self) -> np.ndarray:
-        """Owning local cell of each particle (always an owned cell), shape (num_local,)."""
+        """Owning local cell of each particle (always an owned cell), shape (num_local,).
+
+        Not collective.
+        """
         return self._cells
 
     @property
     def X(self) -> np.ndarray:
-        """Reference coordinates in the owning cell, shape (num_local, tdim)."""
+        """Reference coordinates in the owning cell, shape (num_local, tdim).
+
+        Not collective.
+        """
         return self._X
 
     @property
     def ids(self) -> np.ndarray:
-        """Global particle ids (unique over all ranks), shape (num_local,)."""
+        """Global particle ids (unique over all ranks), shape (num_local,).
+
+        Not collective.
+        """
         return self._ids
 
     @property
     def num_local(self) -> int:
-        """Particles on this rank."""
+        """Particles on this rank.
+
+        Not collective.
+        """
         return len(self._x)
 
     @property
@@ -239,27 +261,43 @@ class Swarm:
 
     @property
     def cell_offsets(self) -> np.ndarray:
-        """CSR offsets over owned cells, shape (num_owned_cells + 1,)."""
+        """CSR offsets over owned cells, shape (num_owned_cells + 1,).
+
+        Not collective.
+        """
         return self._offsets
 
     @property
     def particles_per_cell(self) -> np.ndarray:
-        """Particle count of every owned cell."""
+        """Particle count of every owned cell.
+
+        Not collective.
+        """
         return np.diff(self._offsets)
 
     @property
     def fields(self) -> Mapping[str, np.ndarray]:
-        """Read-only mapping of field name to array (n, *shape); values may be written."""
+        """Read-only mapping of field name to array (n, *shape); values may be written.
+
+        Not collective (reading or writing values in place never communicates).
+        """
         return MappingProxyType(self._fields)
 
     @property
     def locator(self) -> Locator:
-        """The point locator (geometry, neighbours, migration) of the mesh."""
+        """The point locator (geometry, neighbours, migration) of the mesh.
+
+        Not collective.
+        """
         return self._loc
 
     # ---------------------------------------------------------------- fields
     def add_field(self, name: str, shape: tuple[int, ...] | int = (), dtype: npt.DTypeLike = np.float64, value=0) -> np.ndarray:
         """Add a per-particle field.
+
+        Not collective: any rank may call it alone, but every rank must hold the same
+        fields before the next collective operation (which checks it and raises on every
+        rank otherwise).
 
         Args:
             name: Field name (a Python identifier, not already used).
@@ -289,7 +327,10 @@ class Swarm:
         return self._fields[name]
 
     def remove_field(self, name: str) -> None:
-        """Delete a field."""
+        """Delete a field.
+
+        Not collective (see :meth:`add_field`).
+        """
         if name not in self._fields:
             raise KeyError(f"no field {name!r}; fields are {sorted(self._fields)}")
         del self._fields[name], self._defaults[name]
@@ -640,6 +681,9 @@ class Swarm:
     def geometry_changed(self, follow: bool = False) -> RelocationCounts | None:
         """Tell the swarm that the mesh nodes moved.
 
+        Collective when ``follow`` is False (it relocates); not collective
+        otherwise. Every rank whose mesh moved must call it.
+
         Args:
             follow: If True the particles move with the mesh (their reference
                 coordinates stay, positions are pushed forward). Otherwise positions
@@ -656,6 +700,9 @@ class Swarm:
     def advect(self, u, dt: float, order: int = 4, t: float = 0.0, policy: str = "remove") -> RelocationCounts:
         """Move particles by explicit Runge-Kutta in a velocity field and relocate.
 
+        Collective. All or nothing: a failure on any rank is raised on every rank and
+        leaves the swarm as it was.
+
         See :func:`mpic_fenicsx.swarm.advect.advect`.
         """
         from mpic_fenicsx.swarm.advect import advect
@@ -663,20 +710,29 @@ class Swarm:
         return advect(self, u, dt, order=order, t=t, policy=policy)
 
     def write(self, path: str, t: float = 0.0) -> None:
-        """Write particles and fields for ParaView. See :mod:`mpic_fenicsx.swarm.io`."""
+        """Write particles and fields for ParaView. See :mod:`mpic_fenicsx.swarm.io`.
+
+        Collective.
+        """
         from mpic_fenicsx.swarm.io import write
 
         write(self, path, t)
 
     def checkpoint(self, path: str) -> None:
-        """Save every particle and field exactly. See :mod:`mpic_fenicsx.swarm.io`."""
+        """Save every particle and field exactly. See :mod:`mpic_fenicsx.swarm.io`.
+
+        Collective.
+        """
         from mpic_fenicsx.swarm.io import checkpoint
 
         checkpoint(self, path)
 
     @classmethod
     def restart(cls, path: str, mesh: dolfinx.mesh.Mesh) -> Swarm:
-        """Restore a checkpoint on a mesh (any number of ranks)."""
+        """Restore a checkpoint on a mesh (any number of ranks).
+
+        Collective.
+        """
         from mpic_fenicsx.swarm.io import restart
 
         return restart(path, mesh)
