@@ -206,11 +206,14 @@ class _FunctionVelocity:
         loc = self.swarm.locator
         comm = loc.comm
         with agreed(comm, "advect"):
-            vel = np.zeros((len(x), self.gdim))
             found = loc.walk(x, guess)
             here = found.cells >= 0
-            vel[here] = self.at(found.cells[here], found.X[here])
             miss = np.nonzero(~here)[0]
+            if len(miss) == 0:
+                vel = self.at(found.cells, found.X)
+            else:
+                vel = np.zeros((len(x), self.gdim))
+                vel[here] = self.at(found.cells[here], found.X[here])
         nmiss = int(comm.allreduce(len(miss), op=MPI.MAX)) if comm.size > 1 else len(miss)
         if nmiss == 0:
             return vel
@@ -244,6 +247,8 @@ class _CallableVelocity:
 
 
 def _check_finite(swarm, k: np.ndarray, stage: int) -> None:
+    if np.isfinite(k.sum()):
+        return  # (a sum is finite only if every term is)
     bad = ~np.isfinite(k).all(axis=1)
     if bad.any():
         i = int(np.nonzero(bad)[0][0])

@@ -82,6 +82,31 @@ def unpack_rows(buf: np.ndarray, templates: list[np.ndarray]) -> list[np.ndarray
     return out
 
 
+_SIMPLICES = (basix.CellType.interval, basix.CellType.triangle, basix.CellType.tetrahedron)
+
+
+def _inside(cell_type: basix.CellType, X: npt.NDArray[np.float64], tol: float = INSIDE_TOL) -> npt.NDArray[np.bool_]:
+    """:func:`inside_reference_cell`, column by column (faster for few columns); local."""
+    n, tdim = X.shape
+    if tdim == 0 or n == 0:
+        return inside_reference_cell(cell_type, X, tol)
+    c = X[:, 0]
+    ok = c >= -tol
+    if cell_type in _SIMPLICES:
+        s = c.copy()
+        for j in range(1, tdim):
+            c = X[:, j]
+            ok &= c >= -tol
+            s += c
+        ok &= s <= 1.0 + tol
+        return ok
+    ok &= c <= 1.0 + tol
+    for j in range(1, tdim):
+        c = X[:, j]
+        ok &= (c >= -tol) & (c <= 1.0 + tol)
+    return ok
+
+
 @dataclass
 class GlobalHits:
     """Result of :meth:`Locator.locate_global` for the calling rank's points.
@@ -310,16 +335,26 @@ class Locator:
             Local cell (owned or ghost; -1 if not on this rank) and reference coordinates.
         """
         n = len(x)
-        res = Found(np.full(n, -1, dtype=np.int32), np.zeros((n, self.geom.tdim)))
-        has = np.nonzero(guess >= 0)[0]
-        if len(has):
+        guess = np.asarray(guess, dtype=np.int32)
+        if n and int(guess.min()) >= 0:
+            # The usual case (every point has a guess): no gathers of the guesses.
+            X = self.geom.pull_back(guess, x)
+            ok = _inside(self.geom.basix_cell, X)
+            res = Found(np.where(ok, guess, np.int32(-1)).astype(np.int32, copy=False), X)
+            has = rest = np.nonzero(~ok)[0]
+            Xrest = X[rest]
+            res.X[rest] = 0.0
+        else:
+            res = Found(np.full(n, -1, dtype=np.int32), np.zeros((n, self.geom.tdim)))
+            has = np.nonzero(guess >= 0)[0]
             X = self.geom.pull_back(guess[has], x[has])
-            ok = inside_reference_cell(self.geom.basix_cell, X, INSIDE_TOL)
+            ok = _inside(self.geom.basix_cell, X)
             res.cells[has[ok]] = guess[has[ok]]
             res.X[has[ok]] = X[ok]
-            rest = has[~ok]
+            rest, Xrest = has[~ok], X[~ok]
+        if len(has):
             if len(rest):
-                rest = self._facet_walk(x, guess[rest], X[~ok], rest, res)
+                rest = self._facet_walk(x, guess[rest], Xrest, rest, res)
             if len(rest):
                 pos, cand = expand_csr(self.nbr_offsets, self.nbr, guess[rest].astype(np.int64))
                 f = self._first_hit(x[rest], pos, cand, len(rest))
@@ -348,7 +383,7 @@ class Locator:
             stuck.append(idx[~go])
             idx, cur = idx[go], nxt[go]
             X = self.geom.pull_back(cur, x[idx])
-            ok = inside_reference_cell(self.geom.basix_cell, X, INSIDE_TOL)
+            ok = _inside(self.geom.basix_cell, X)
             res.cells[idx[ok]] = cur[ok]
             res.X[idx[ok]] = X[ok]
             idx, cur, X = idx[~ok], cur[~ok], X[~ok]
