@@ -36,6 +36,9 @@ void mpic_voronoi_affine(int ncells, int c, int S, int gdim, int tdim, const dou
 """
 
 _SOURCE = r"""
+#if defined(__GNUC__) && !defined(__clang__)
+#pragma GCC optimize("O3")
+#endif
 #include <math.h>
 #include <string.h>
 #include <stdlib.h>
@@ -460,43 +463,83 @@ int mpic_moment_fit(int ncells, int m, int c, const double* QT, const int64_t* s
   return 0;
 }
 
+/* Nearest particle of every sample of one cell: for each particle in turn, a loop over
+   all samples keeps the running minimum of |x_p|^2 - 2 x_s . x_p (strict <: the first
+   particle on ties, as np.argmin). The sample loop has no branches and vectorises. */
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
+__attribute__((target_clones("avx2", "default")))
+#endif
+static void nearest(int S, int c, const double* restrict xs0, const double* restrict xs1,
+                    const double* restrict xs2, const double* restrict xpT0, const double* restrict xpT1,
+                    const double* restrict xpT2, const double* restrict pp, double* restrict bd,
+                    int* restrict best)
+{
+  for (int s = 0; s < S; ++s) {
+    bd[s] = pp[0] - 2.0 * (xs0[s] * xpT0[0] + xs1[s] * xpT1[0] + xs2[s] * xpT2[0]);
+    best[s] = 0;
+  }
+  for (int p = 1; p < c; ++p) {
+    const double a0 = xpT0[p], a1 = xpT1[p], a2 = xpT2[p], q = pp[p];
+    for (int s = 0; s < S; ++s) {
+      double v = q - 2.0 * (xs0[s] * a0 + xs1[s] * a1 + xs2[s] * a2);
+      int lt = v < bd[s];
+      bd[s] = lt ? v : bd[s];
+      best[s] = lt ? p : best[s];
+    }
+  }
+}
+
 void mpic_voronoi_affine(int ncells, int c, int S, int gdim, int tdim, const double* x0,
                          const double* J, const double* Xs, const double* ws, const double* detJ,
                          const double* vol, const double* x, const int64_t* start, double* out)
 {
+  double xpT[3][MPIC_MAXC], pp[MPIC_MAXC], acc[MPIC_MAXC];
+  double* buf = (double*)malloc(sizeof(double) * 8 * (size_t)S + sizeof(int) * (size_t)S + 64);
+  if (!buf) return;
+  double* xs0 = buf;
+  double* xs1 = xs0 + S;
+  double* xs2 = xs1 + S;
+  double* bd = xs2 + S;
+  double* XT = bd + S;       /* reference samples, one row per direction (3 x S) */
+  double* dv = XT + 3 * S;   /* sample volumes of the cell */
+  int* best = (int*)(dv + S);
+  for (int k = 0; k < 3; ++k)
+    for (int s = 0; s < S; ++s) XT[k * S + s] = k < tdim ? Xs[s * tdim + k] : 0.0;
   for (int i = 0; i < ncells; ++i) {
     const double* x0i = x0 + (size_t)i * gdim;
     const double* Ji = J + (size_t)i * gdim * tdim;
     const double* xpi = x + (size_t)start[i] * gdim;
-    double pp[MPIC_MAXC], acc[MPIC_MAXC];
     double tot = 0.0;
     for (int s = 0; s < S; ++s) tot += ws[s] * detJ[i];
     double sc = vol[i] / tot;
+    for (int d = 0; d < 3; ++d)
+      for (int p = 0; p < c; ++p) xpT[d][p] = d < gdim ? xpi[p * gdim + d] : 0.0;
     for (int p = 0; p < c; ++p) {
       double s = 0.0;
       for (int d = 0; d < gdim; ++d) s += xpi[p * gdim + d] * xpi[p * gdim + d];
       pp[p] = s;
       acc[p] = 0.0;
     }
-    for (int s = 0; s < S; ++s) {
-      double xs[3];
-      for (int d = 0; d < gdim; ++d) {
-        double t = 0.0;
-        for (int k = 0; k < tdim; ++k) t += Ji[d * tdim + k] * Xs[s * tdim + k];
-        xs[d] = x0i[d] + t;
-      }
-      int best = 0;
-      double bd = INFINITY;
-      for (int p = 0; p < c; ++p) {
-        double dot = 0.0;
-        for (int d = 0; d < gdim; ++d) dot += xs[d] * xpi[p * gdim + d];
-        double d2 = pp[p] - 2.0 * dot;
-        if (d2 < bd) { bd = d2; best = p; }
-      }
-      acc[best] += ws[s] * detJ[i] * sc;
+    double* xsd[3] = {xs0, xs1, xs2};
+    for (int d = 0; d < 3; ++d) {
+      double* o = xsd[d];
+      if (d >= gdim) { for (int s = 0; s < S; ++s) o[s] = 0.0; continue; }
+      double j0 = Ji[d * tdim], j1 = tdim > 1 ? Ji[d * tdim + 1] : 0.0, j2 = tdim > 2 ? Ji[d * tdim + 2] : 0.0;
+      double o0 = x0i[d];
+      const double* X0 = XT; const double* X1 = XT + S; const double* X2 = XT + 2 * S;
+      if (tdim == 3)
+        for (int s = 0; s < S; ++s) o[s] = o0 + ((j0 * X0[s] + j1 * X1[s]) + j2 * X2[s]);
+      else if (tdim == 2)
+        for (int s = 0; s < S; ++s) o[s] = o0 + (j0 * X0[s] + j1 * X1[s]);
+      else
+        for (int s = 0; s < S; ++s) o[s] = o0 + j0 * X0[s];
     }
+    nearest(S, c, xs0, xs1, xs2, xpT[0], xpT[1], xpT[2], pp, bd, best);
+    for (int s = 0; s < S; ++s) dv[s] = ws[s] * detJ[i] * sc;
+    for (int s = 0; s < S; ++s) acc[best[s]] += dv[s];
     for (int p = 0; p < c; ++p) out[start[i] + p] += acc[p];
   }
+  free(buf);
 }
 """
 

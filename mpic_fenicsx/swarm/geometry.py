@@ -88,7 +88,12 @@ class CellGeometry:
         dofmap = self.mesh.geometry.dofmaps[0]
         #: Node coordinates per local cell, shape (num_cells, num_nodes, gdim).
         self.nodes = self.mesh.geometry.x[dofmap][:, :, : self.gdim].copy()
-        lo, hi = self.nodes.min(axis=1), self.nodes.max(axis=1)
+        # min/max over the nodes of each cell, one node at a time (the same values as
+        # .min(axis=1), without numpy's slow reduction over a middle axis)
+        lo, hi = self.nodes[:, 0].copy(), self.nodes[:, 0].copy()
+        for k in range(1, self.nodes.shape[1]):
+            np.minimum(lo, self.nodes[:, k], out=lo)
+            np.maximum(hi, self.nodes[:, k], out=hi)
         self.h = float(np.max(hi - lo)) if len(lo) else 1.0
         #: Padding of node bounding boxes: a curved (degree >= 2) cell bulges beyond the
         #: box of its nodes, by a fraction of its size.
@@ -102,12 +107,24 @@ class CellGeometry:
             J = np.swapaxes(self.nodes[:, 1 : self.tdim + 1, :] - x0[:, None, :], 1, 2)
             self.x0 = x0
             self.J = J  # (ncells, gdim, tdim)
-            self.K = np.linalg.pinv(J) if self.gdim != self.tdim else np.linalg.inv(J)
+            self._K: np.ndarray | None = None  # the inverse, built on first pull-back
             self.detJ = (
                 np.abs(np.linalg.det(J))
                 if self.gdim == self.tdim
                 else np.sqrt(np.abs(np.linalg.det(np.swapaxes(J, 1, 2) @ J)))
             )
+
+    @property
+    def K(self) -> np.ndarray:
+        """Inverse (pseudo-inverse for manifolds) of each affine cell's Jacobian, (ncells, tdim, gdim).
+
+        Computed on first use after :meth:`update` (a swarm that is only created and
+        integrated never pulls back).
+        """
+        if self._K is None:
+            J = self.J
+            self._K = np.linalg.pinv(J) if self.gdim != self.tdim else np.linalg.inv(J)
+        return self._K
 
     def push_forward(self, cells: npt.NDArray[np.int32], X: npt.NDArray[np.float64]) -> np.ndarray:
         """Physical coordinates of reference points X in the given cells.
@@ -115,7 +132,13 @@ class CellGeometry:
         Not collective.
         """
         if self.affine:
-            return self.x0[cells] + np.einsum("pij,pj->pi", self.J[cells], X)
+            # x0 + sum_j J[:, :, j] X_j, gathering one column of J at a time (no
+            # (n, gdim, tdim) temporary): about twice as fast as einsum on J[cells]
+            x = np.take(self.J[:, :, 0], cells, axis=0) * X[:, 0:1]
+            for j in range(1, self.tdim):
+                x += np.take(self.J[:, :, j], cells, axis=0) * X[:, j : j + 1]
+            x += np.take(self.x0, cells, axis=0)
+            return x
         phi = self.element.tabulate(0, X)[0, :, :, 0]  # (n, nnodes)
         return np.einsum("pn,pni->pi", phi, self.nodes[cells])
 
