@@ -155,7 +155,8 @@ class _FunctionVelocity:
             len(sub) == 0
             and bs == self.gdim == V.dofmap.bs
             and be.map_type == basix.MapType.identity
-            and be.dof_transformations_are_identity
+            # Permutations are applied to the dofmap by DOLFINx, not at run time.
+            and (be.dof_transformations_are_identity or be.dof_transformations_are_permutations)
             and be.cell_type == self.swarm.locator.geom.basix_cell
             and be.value_size == 1
         ):
