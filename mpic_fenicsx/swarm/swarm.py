@@ -483,6 +483,7 @@ class Swarm:
             counts = self._place(x, self._cells, self._ids, dict(self._fields), policy, keep=False, what=what)
             if self.population_control is not None:
                 self.population_control.apply(self)
+        self._agree_layout()
         return counts
 
     @contextlib.contextmanager
@@ -659,6 +660,13 @@ class Swarm:
         for f in list(self._listeners):
             f(self)
 
+    def _agree_layout(self) -> None:
+        """Agree on the empty cells of the current layout (collective; one allreduce),
+        so that every rank, or none, refuses to assemble with them."""
+        from mpic_fenicsx.quadrature.state import quadrature_state
+
+        quadrature_state(self).agree_empty_cells()
+
     def _check_points(self, points: npt.ArrayLike, name: str) -> np.ndarray:
         try:
             x = np.asarray(points, dtype=np.float64)
@@ -721,10 +729,12 @@ class Swarm:
     def checkpoint(self, path: str) -> None:
         """Save every particle and field exactly. See :mod:`mpic_fenicsx.swarm.io`.
 
-        Collective.
+        Collective (it also agrees :attr:`removed_total`, so that the file counts the
+        particles removed by local :meth:`remove` calls).
         """
         from mpic_fenicsx.swarm.io import checkpoint
 
+        self._agree_removed()
         checkpoint(self, path)
 
     @classmethod
