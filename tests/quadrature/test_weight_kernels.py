@@ -1,0 +1,112 @@
+"""The compiled weight kernels against the Python reference algorithms, cell by cell:
+the same feasible cells, the same weights (unique minimisers) and the same Voronoi
+owners. Local computations: every rank checks its own cells."""
+
+from mpi4py import MPI
+
+import basix
+import dolfinx
+import numpy as np
+import pytest
+
+from mpic_fenicsx import Swarm
+from mpic_fenicsx.quadrature import weight_kernels
+from mpic_fenicsx.quadrature import weights as W
+
+comm = MPI.COMM_WORLD
+
+
+def _reference(V, b, tol):
+    w0 = np.full(V.shape[::2], 1.0 / V.shape[2])
+    w, good = W._active_set_batched(V, b, w0, tol)
+    for i in np.nonzero(~good)[0]:
+        wi = W._ldp_cell(V[i], b[i], w0[i], tol)
+        if wi is not None:
+            w[i], good[i] = wi, True
+    return w, good
+
+
+@pytest.mark.parametrize(
+    "make, per_cell, k",
+    [
+        (lambda: dolfinx.mesh.create_unit_cube(comm, 6, 6, 6), 12, 1),
+        (lambda: dolfinx.mesh.create_unit_cube(comm, 4, 4, 4), 24, 2),
+        (lambda: dolfinx.mesh.create_unit_square(comm, 16, 16), 7, 2),
+        (lambda: dolfinx.mesh.create_unit_square(comm, 8, 8, cell_type=dolfinx.mesh.CellType.quadrilateral), 9, 2),
+    ],
+)
+def test_moment_kernel_matches_python_reference(make, per_cell, k):
+    s = Swarm.fill(make(), per_cell, seed=11)
+    geom = s.locator.geom
+    nown = s.locator.num_owned
+    vol = W.cell_volumes(s)
+    b = W._cell_moments(s, k)
+    QT = np.ascontiguousarray(W.moment_basis(geom.basix_cell, k, s.X).T)
+    sel = np.arange(nown, dtype=np.int32)
+    out = np.zeros(s.num_local)
+    status = weight_kernels.moment_fit(QT, s.cell_offsets[sel], per_cell, b, vol, W.MOMENT_TOLERANCE, 12, out)
+    idx = s.cell_offsets[sel][:, None] + np.arange(per_cell)
+    V = np.transpose(QT.T[:, idx], (1, 0, 2))
+    w_ref, good = _reference(V, b / vol[:, None], W.MOMENT_TOLERANCE)
+    assert np.array_equal(status > 0, good)
+    w = out[idx] / vol[:, None]
+    assert np.allclose(w[good], w_ref[good], rtol=0, atol=1e-11 / per_cell)
+    # accepted weights are non-negative and reproduce the moments
+    assert np.all(w[good] >= 0)
+    res = np.einsum("cmp,cp->cm", V[good], w[good]) - (b / vol[:, None])[good]
+    assert np.abs(res).max(initial=0.0) < 1e-12
+    assert np.all(out[idx[~good]] == 0.0)  # untouched where there is no solution
+    # both outcomes occur in these layouts (all cells on all ranks together)
+    n_bad = comm.allreduce(int((~good).sum()))
+    n_good = comm.allreduce(int(good.sum()))
+    assert n_good > 0 and n_bad > 0
+
+
+def test_moment_kernel_least_distance_path():
+    """Cells the active-set iterations leave to the exact solve: a cell whose minimiser
+    has a zero weight that the first iterations drop and must free again."""
+    rng = np.random.default_rng(5)
+    tri = basix.CellType.triangle
+    cells, found = [], 0
+    for _ in range(4000):
+        X = rng.random((6, 2))
+        X[X.sum(axis=1) > 1] = 1 - X[X.sum(axis=1) > 1]
+        cells.append(X)
+    X = np.concatenate(cells)
+    Q = W.moment_basis(tri, 1, X)
+    pts, wts = basix.make_quadrature(tri, 2)
+    bq = (W.moment_basis(tri, 1, pts) @ wts) / 0.5
+    n = len(cells)
+    b = np.tile(bq, (n, 1))
+    out = np.zeros(len(X))
+    start = np.arange(n, dtype=np.int64) * 6
+    for maxit in (1, 12):
+        out[:] = 0.0
+        status = weight_kernels.moment_fit(np.ascontiguousarray(Q.T), start, 6, b, np.ones(n), 1e-12, maxit, out)
+        V = np.transpose(Q.reshape(3, n, 6), (1, 0, 2))
+        w_ref, good = _reference(V, b, 1e-12)
+        assert np.array_equal(status > 0, good)
+        w = out.reshape(n, 6)
+        assert np.allclose(w[good], w_ref[good], rtol=0, atol=1e-12)
+        found = int((status == 2).sum())
+        if maxit == 1:
+            assert found > 10  # one active-set round settles few cells: the exact solve does the rest
+    assert 0 < int((status == 0).sum()) < n
+
+
+@pytest.mark.parametrize("cell", ["triangle", "tetrahedron"])
+def test_voronoi_kernel_owners_by_brute_force(cell):
+    mesh = (dolfinx.mesh.create_unit_square(comm, 5, 5) if cell == "triangle"
+            else dolfinx.mesh.create_unit_cube(comm, 3, 3, 3))
+    s = Swarm.fill(mesh, 7, seed=2)
+    geom = s.locator.geom
+    w = W.voronoi_weights(s, 6)
+    Xs, ws = W.voronoi_samples(geom.basix_cell, 6)
+    vol = W.cell_volumes(s)
+    for c in range(s.locator.num_owned):
+        lo, hi = s.cell_offsets[c], s.cell_offsets[c + 1]
+        xs = geom.push_forward(np.full(len(Xs), c, np.int32), Xs)
+        d = np.linalg.norm(xs[:, None, :] - s.x[None, lo:hi, :], axis=2)
+        own = np.argmin(d, axis=1)
+        expect = np.bincount(own, weights=ws, minlength=hi - lo) * vol[c] / ws.sum()
+        assert np.allclose(w[lo:hi], expect, rtol=1e-13, atol=0)
