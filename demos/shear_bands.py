@@ -40,6 +40,12 @@
 # field, from its Hessian). Everything goes to ``output/shear_bands/``.
 #
 # Run with ``mpiexec -n 2 python demos/shear_bands.py [--size tiny|small|paper]``.
+# ``--nonlinear newton --eta-vp 2`` solves every step with Newton (three Picard
+# iterations first, line search, relative residual 1e-8) on the sample regularised by a
+# viscoplastic dashpot of viscosity 2 (Duretz et al. 2019; ``docs/theory_stokes.md``);
+# the ideally plastic default (``--eta-vp 0``) is a problem on which Newton stalls.
+# Every step that ends at its nonlinear iteration limit is counted in the summary
+# (``picard_unconverged_steps``).
 
 # %%
 from __future__ import annotations
@@ -93,6 +99,11 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--courant", type=float, default=0.25)
     p.add_argument("--picard-rtol", type=float, default=1e-2)
     p.add_argument("--picard-max-it", type=int, default=15)
+    p.add_argument("--nonlinear", choices=["picard", "newton"], default="picard",
+                   help="nonlinear solver of each step (newton: consistent tangent, 3 Picard iterations first, "
+                        "line search, relative residual 1e-8)")
+    p.add_argument("--eta-vp", type=float, default=0.0,
+                   help="viscoplastic (Kelvin) regularisation viscosity of the sample (0: ideally plastic)")
     p.add_argument("--output", default="output/shear_bands")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
@@ -121,8 +132,8 @@ def plate_mask(x: np.ndarray) -> np.ndarray:
     return bot | top | tb | tt
 
 
-def materials(plate_viscosity: float) -> list[Material]:
-    sample = dict(eta=100.0, mu=1e6, cohesion=50.0, friction=0.3, eps_0=0.0, eps_1=1.0)
+def materials(plate_viscosity: float, eta_vp: float = 0.0) -> list[Material]:
+    sample = dict(eta=100.0, mu=1e6, cohesion=50.0, friction=0.3, eps_0=0.0, eps_1=1.0, eta_vp=eta_vp)
     return [
         Material("sample", softening=0.2, **sample),
         Material("plug", softening=0.0, **sample),
@@ -140,7 +151,7 @@ def build_scene(mesh, args, cfg, h: float):
     """Swarm with material, stripe and initial plastic strain."""
     sw = Swarm.fill(mesh, cfg["per_cell"], layout="random", seed=args.seed)
     sw.set_weights("moment:1")
-    rheology = Rheology(materials(args.plate_viscosity))
+    rheology = Rheology(materials(args.plate_viscosity, args.eta_vp))
     sw.add_field("material", dtype=np.int32)
     sw.add_field("stripe", dtype=np.int32)
     x = sw.x
@@ -400,6 +411,7 @@ def main(argv=None) -> dict:
         relocate_policy="clamp",  # a particle that an RK stage carries across a wall stays in the box
         picard_rtol=args.picard_rtol,
         picard_max_it=args.picard_max_it,
+        nonlinear=args.nonlinear,
         output=out,
         output_times=snaps,
         on_output=[on_output],
@@ -488,7 +500,7 @@ def main(argv=None) -> dict:
         print(json.dumps({"steps": summary["steps"], "runtime_s": runtime,
                           "snapshots": [{k: s[k] for k in ("strain", "dominant_angles_deg", "max_plastic_strain",
                                                            "picard_iterations_per_step", "krylov_iterations_per_step",
-                                                           "time_per_step_s")} for s in snapshots]}))
+                                                           "picard_unconverged_steps", "time_per_step_s")} for s in snapshots]}))
     return summary
 
 

@@ -724,6 +724,7 @@ class StokesSolver:
         update_viscosity: Callable | None = None,
         rtol: float = 1e-6,
         max_it: int = 50,
+        on_fail: str = "raise",
     ) -> dict:
         """Solve; with ``update_viscosity`` run Picard iterations.
 
@@ -732,16 +733,22 @@ class StokesSolver:
         updated and the residual of the current state is assembled with them; the
         iteration stops when it is below ``rtol``.
 
+        Args:
+            on_fail: ``"raise"`` (RuntimeError when Picard stops at ``max_it``) or
+                ``"return"`` (the info says so: ``converged`` False, ``hit_cap`` True).
+
         Returns:
-            ``last_info``, with ``picard_iterations`` and ``residual_history`` added.
+            ``last_info``, with ``picard_iterations``, ``residual_history``,
+            ``converged`` and ``hit_cap`` added.
 
         Raises:
             RuntimeError: a linear solve diverged, or Picard did not converge.
         """
+        if on_fail not in ("raise", "return"):
+            raise ValueError(f"on_fail={on_fail!r}: expected 'raise' or 'return'")
         if update_viscosity is None:
             info = self.solve_linear()
-            info["picard_iterations"] = 1
-            info["residual_history"] = []
+            info.update(picard_iterations=1, residual_history=[], converged=True, hit_cap=False)
             return info
         if not callable(update_viscosity):
             raise ValueError(f"update_viscosity={update_viscosity!r} must be a callable (u, p) -> None")
@@ -764,9 +771,11 @@ class StokesSolver:
             residual_history=hist,
             ksp_iterations_per_picard=ksp_its,
             time=time.perf_counter() - t0,
+            converged=bool(hist[-1] < rtol),
+            hit_cap=bool(hist[-1] >= rtol),
         )
         self.last_info = info
-        if hist[-1] >= rtol:
+        if hist[-1] >= rtol and on_fail == "raise":
             raise RuntimeError(
                 f"Picard iterations did not converge in max_it={max_it}: residual {hist[-1]:.3e} >= rtol={rtol:g}"
             )

@@ -230,7 +230,7 @@ def solve_newton(
     picard_it: int = 0,
     spd: float | None = None,
     max_backtracks: int = 8,
-    residual_reference: float | None = None,
+    residual_reference: float | str | None = None,
     on_fail: str = "raise",
 ) -> dict:
     """Newton on the reduced system for a strain-rate (and pressure) dependent viscosity.
@@ -265,8 +265,10 @@ def solve_newton(
             symmetric positive definite velocity block with safety factor ``c``
             (module docstring).
         max_backtracks: Halvings of the step in the line search (0: full steps).
-        residual_reference: ``||F_ref||`` of the relative residual (default: the
-            residual of the initial guess).
+        residual_reference: ``||F_ref||`` of the relative residual: a number,
+            ``"initial"`` (default, also None: the residual of the initial guess) or
+            ``"zero"`` (the residual of the zero state, ``x_r = 0``: the load, which
+            suits a time loop whose initial guess is the previous step's solution).
         on_fail: ``"raise"`` (RuntimeError when not converged) or ``"return"``.
 
     Returns:
@@ -284,8 +286,13 @@ def solve_newton(
     beta = _check_args(solver, viscosity, stress, tangent, linear_solver, picard_it, max_it, spd, max_backtracks, on_fail)
     if not (np.isfinite(rtol) and rtol >= 0 and np.isfinite(atol) and atol >= 0):
         raise ValueError(f"rtol={rtol!r}, atol={atol!r} must be finite and >= 0")
-    if residual_reference is not None and not (np.isfinite(residual_reference) and residual_reference > 0):
-        raise ValueError(f"residual_reference={residual_reference!r} must be a positive number")
+    if residual_reference is None:
+        residual_reference = "initial"
+    if isinstance(residual_reference, str):
+        if residual_reference not in ("initial", "zero"):
+            raise ValueError(f"residual_reference={residual_reference!r}: expected 'initial', 'zero' or a number")
+    elif not (np.isfinite(residual_reference) and residual_reference > 0):
+        raise ValueError(f"residual_reference={residual_reference!r} must be a positive number, 'initial' or 'zero'")
     Fu, J, J_P, pre, eta, eta_cell = _forms(solver, viscosity, stress, beta, spd, linear_solver)
     # the Picard operator (start, and fallback of a failed line search) needs eta(D)
     need_picard = picard_it > 0 or (max_backtracks > 0 and not (stress is not None and viscosity is None))
@@ -381,8 +388,16 @@ def solve_newton(
     F = c.create_reduced_vector()
     dx, xt, Ft = x.duplicate(), x.duplicate(), F.duplicate()
     best_x = x.duplicate()
+    if residual_reference == "zero":
+        xt.set(0.0)
+        ref = residual(xt, Ft)
     hist = [residual(x, F)]
-    ref = float(residual_reference) if residual_reference is not None else hist[0]
+    if residual_reference == "initial":
+        ref = hist[0]
+    elif not isinstance(residual_reference, str):
+        ref = float(residual_reference)
+    if not ref > 0:
+        ref = 1.0
     target = max(rtol * ref, atol)
     steps, lits = [], []
     n_picard = ls_fail = 0

@@ -204,6 +204,15 @@ class TimeLoop:
             with particle weights that do not integrate ``div v`` exactly).
         on_picard_fail: ``"warn"`` (record ``picard_converged=False``, continue with the
             last iterate) or ``"raise"``. A diverged linear solve always raises.
+        nonlinear: ``"picard"`` (default) or ``"newton"``: each step is solved by
+            :func:`~mpic_fenicsx.solvers.stokes_newton.solve_newton` on the rheology's
+            UFL stress (``Rheology.ufl_stress``, with the spin of the iterate rotating the
+            history), stopped at the relative residual ``newton_options["rtol"]``
+            (default 1e-8); ``picard_converged`` then records whether Newton converged,
+            ``picard_iterations`` its iterations, and ``on_picard_fail`` applies.
+        newton_options: Keyword arguments of ``solve_newton`` (default ``picard_it=3,
+            max_it=30, rtol=1e-8, residual_reference="zero"``: relative to the residual
+            of the zero state, the load; e.g. ``spd=0.9``).
         output: Output directory (None: no files).
         output_every: Write every this many steps (0: only at ``output_times``).
         output_times: Times at which to write; the time step is clipped to hit them.
@@ -228,6 +237,8 @@ class TimeLoop:
         picard_max_it: int = 25,
         picard_norm: str = "solution",
         on_picard_fail: str = "warn",
+        nonlinear: str = "picard",
+        newton_options: Mapping[str, Any] | None = None,
         output: str | os.PathLike | None = None,
         output_every: int = 0,
         output_times: Sequence[float] = (),
@@ -268,6 +279,15 @@ class TimeLoop:
         if picard_norm not in ("solution", "residual"):
             raise ValueError(f"picard_norm={picard_norm!r}: expected 'solution' or 'residual'")
         self.picard_norm = picard_norm
+        if nonlinear not in ("picard", "newton"):
+            raise ValueError(f"nonlinear={nonlinear!r}: expected 'picard' or 'newton'")
+        self.nonlinear = nonlinear
+        self.newton_options = {"picard_it": 3, "max_it": 30, "rtol": 1e-8, "residual_reference": "zero",
+                               **dict(newton_options or {})}
+        bad = set(self.newton_options) & {"viscosity", "stress", "on_fail"}
+        if bad:
+            raise ValueError(f"newton_options={newton_options!r}: {sorted(bad)} are set by the time loop")
+        self._newton_dt = None
         self.output = None if output is None else Path(output)
         if isinstance(output_every, bool) or not isinstance(output_every, (int, np.integer)) or output_every < 0:
             raise ValueError(f"output_every={output_every!r} must be an int >= 0")
@@ -372,7 +392,9 @@ class TimeLoop:
                 rh.update(sw.fields, D, W, pp, dt, self.dt_e)
 
             update(st.u, st.p)
-            if self.picard_norm == "residual":
+            if self.nonlinear == "newton":
+                info = self._newton(dt, update)
+            elif self.picard_norm == "residual":
                 try:
                     info = dict(st.solve(update_viscosity=update, rtol=self.picard_rtol, max_it=self.picard_max_it))
                     info["picard_converged"] = True
@@ -385,21 +407,48 @@ class TimeLoop:
             else:
                 info = self._picard_velocity(update)
             if not info["picard_converged"]:
+                if self.nonlinear == "newton":
+                    what, tol, cap, norm = "Newton", self.newton_options["rtol"], self.newton_options["max_it"], "residual"
+                else:
+                    what, tol, cap, norm = "Picard", self.picard_rtol, self.picard_max_it, self.picard_norm
                 if self.on_picard_fail == "raise":
                     raise RuntimeError(
-                        f"step {self.step_count}: Picard did not reach rtol={self.picard_rtol:g} in "
-                        f"{self.picard_max_it} iterations (history {info['residual_history']})"
+                        f"step {self.step_count}: {what} did not reach rtol={tol:g} in "
+                        f"{cap} iterations (history {info['residual_history']})"
                     )
                 if self.comm.rank == 0:
                     warnings.warn(
-                        f"step {self.step_count}: Picard did not reach rtol={self.picard_rtol:g} in "
-                        f"{self.picard_max_it} iterations ({self.picard_norm} {info['residual_history'][-1]:.3e}); "
+                        f"step {self.step_count}: {what} did not reach rtol={tol:g} in "
+                        f"{cap} iterations ({norm} {info['residual_history'][-1]:.3e}); "
                         "continuing with the last iterate",
                         RuntimeWarning,
                         stacklevel=3,
                     )
         info["solve_time"] = time.perf_counter() - t0
         self._solved = True
+        return info
+
+    def _newton(self, dt: float, update) -> dict[str, Any]:
+        """Newton on the rheology's UFL stress for a step of length ``dt`` (collective)."""
+        st, rh, sw = self.solver, self.rheology, self.swarm
+        if self._newton_dt is None:  # Constants: one compiled form for every dt
+            self._newton_dt = (dolfinx.fem.Constant(self.mesh, 1.0), dolfinx.fem.Constant(self.mesh, 1.0))
+        c_dt, c_dte = self._newton_dt
+        c_dt.value = float(dt)
+        c_dte.value = float(self.dt_e) if self.dt_e is not None else 1.0
+        dt_e = c_dte if self.dt_e is not None else None
+        coeffs = {k: sw.ufl_field(k) for k in ("material", "tau_hat", "plastic_strain") if k in sw.fields}
+        coeffs["p"] = st.p
+        if rh.elastic:
+            coeffs["W"] = self._W
+        info = dict(st.solve_newton(
+            stress=lambda D: rh.ufl_stress(D, coeffs, dt_e, c_dt),
+            viscosity=lambda D: rh.ufl_viscosity(D, coeffs, dt_e, c_dt),
+            on_fail="return", **self.newton_options))
+        update(st.u, st.p)  # the particle fields of the last iterate
+        info.update(picard_converged=info["converged"], picard_iterations=info["newton_iterations"],
+                    ksp_iterations_per_picard=info["ksp_iterations_per_newton"],
+                    residual_history=info["relative_residual_history"])
         return info
 
     def _picard_velocity(self, update) -> dict[str, Any]:
