@@ -19,12 +19,17 @@ points of the placeholder rule:
   read of the particle's value from the swarm field array.
 
 Runtime data reach the kernel through a *data block*: an array of addresses
-(``uintptr_t``) owned by a binding in Python.  Each compiled module has a global table
-``mpic_slots`` of data-block addresses, set through the exported function
-``mpic_set_slot``; the kernel finds its slot index in an extra ``Constant`` appended
-after the form's constants, and its cell in an extra DG0 "cell index" coefficient
-appended after the form's coefficients.  The kernel signature is the unchanged UFCx
+(``uintptr_t``) owned by a :class:`~mpic_fenicsx.quadrature.state.DataBlock` in Python.
+The kernel reads the address of its block from an extra 4-component ``Constant``
+appended after the form's constants (the address in 16-bit chunks, exact in any scalar
+type), and its cell from an extra DG0 "cell index" coefficient appended after the
+form's coefficients.  There is no global state in a module, so any number of forms
+share one compiled module.  The kernel signature is the unchanged UFCx
 ``tabulate_tensor`` signature, so DOLFINx's assemblers call it like any FFCx kernel.
+
+This module is the only one that touches FFCx internals (its generator classes, IR
+and symbol tables); :func:`check_ffcx_assumptions` verifies them and names the FFCx
+version when one breaks.
 
 Data block layout (entry ``k`` is the address of a contiguous array):
 
@@ -33,7 +38,8 @@ Data block layout (entry ``k`` is the address of a contiguous array):
 * table entries: ``real table[n][ndofs]``, the FFCx table of one modified terminal
   (component element, derivative counts, flat component; same dof layout, offset
   and block size as FFCx chose for the placeholder), tabulated at all particles;
-* field entries: ``real field[n][value_size]``.
+* field entries: ``field[n][value_size]`` in the field's own dtype (float64 or int32;
+  int32 values are converted per cell in the kernel, so a field is never copied).
 """
 
 from __future__ import annotations
@@ -46,6 +52,7 @@ import basix
 import numpy as np
 import ufl
 
+import ffcx
 import ffcx.codegeneration.lnodes as L
 from ffcx.analysis import analyze_ufl_objects
 from ffcx.codegeneration.access import FFCXBackendAccess
@@ -60,16 +67,19 @@ from ffcx.ir.representation import compute_ir
 from ffcx.options import get_options
 
 from mpic_fenicsx.quadrature.measure import ParticleField, placeholder_rule
+from mpic_fenicsx.quadrature.state import field_ctype
 
 __all__ = [
     "CompiledSource",
     "Entry",
     "KernelInfo",
+    "check_ffcx_assumptions",
     "generate_expression_module",
     "generate_form_module",
 ]
 
-NUM_SLOTS = 4096
+#: Number of scalar values of the block-address constant.
+ADDRESS_CONSTANT_SIZE = 4
 
 NP = L.Symbol("mpic_np", dtype=L.DataType.INT)
 
@@ -79,7 +89,7 @@ class Entry:
     """One address in the data block."""
 
     kind: str  # "offsets" | "weights" | "table" | "field"
-    # table: (element, averaged, local_derivatives, flat_component)
+    # table: (element, local_derivatives, flat_component)
     spec: typing.Any = None
     width: int = 1  # values per particle
     coefficient: int = -1  # field: FFCx coefficient number
@@ -108,7 +118,7 @@ class CompiledSource:
     # positions (in the FFCx numbering) of the particle fields
     particle_field_numbers: list[int]
     num_packed_coefficient_values: int  # per cell, without the cell index
-    num_constant_values: int  # without the slot constant
+    num_constant_values: int  # without the block-address constant
     value_shape: tuple[int, ...] = ()
     name: str = ""
 
@@ -193,7 +203,9 @@ def _runtime_tables(integrand) -> dict[str, tuple[typing.Any, int]]:
             raise NotImplementedError("permuted or multi-entity tables in a swarm integral")
         res = get_modified_terminal_element(mt)
         assert res is not None
-        spec = (res.element, res.averaged, tuple(res.local_derivatives), int(res.fc))
+        if res.averaged is not None:
+            raise NotImplementedError("cell/facet averages in a swarm integral")
+        spec = (res.element, tuple(res.local_derivatives), int(res.fc))
         ndofs = int(tr.values.shape[3])
         if tr.name in out:
             assert out[tr.name][1] == ndofs
@@ -242,15 +254,22 @@ def _prologue(
     weights_names: list[str],
     fields: dict,
     ci_offset: int,
-    slot_offset: int,
+    address_offset: int,
     real_t: str,
     complex_mode: bool,
 ) -> tuple[str, dict]:
-    """C code reading the runtime data of the current cell."""
+    """C code reading the runtime data of the current cell.
+
+    Args:
+        fields: ParticleField -> (FFCx coefficient number, values per particle, dtype).
+    """
     re = (lambda s: f"creal({s})") if complex_mode else (lambda s: s)
+    chunks = " | ".join(
+        f"((uintptr_t)({re(f'c[{address_offset + i}]')}) << {16 * i})" for i in range(ADDRESS_CONSTANT_SIZE)
+    )
     lines = [
         "// mpic_fenicsx: runtime particle quadrature data of this cell",
-        f"const uintptr_t* mpic_blk = (const uintptr_t*)mpic_slots[(int)({re(f'c[{slot_offset}]')})];",
+        f"const uintptr_t* mpic_blk = (const uintptr_t*)({chunks});",
         f"const int mpic_cell = (int)({re(f'w[{ci_offset}]')});",
         "const int64_t* mpic_offsets = (const int64_t*)mpic_blk[0];",
         "const int64_t mpic_off = mpic_offsets[mpic_cell];",
@@ -266,12 +285,31 @@ def _prologue(
             f"({t})((const {real_t}*)mpic_blk[{k}] + {ndofs} * mpic_off);"
         )
     pf_symbols = {}
-    for f, (number, width) in fields.items():
+    for f, (number, width, dtype) in fields.items():
         k = layout.index(Entry("field", None, width, number))
         sym = f"mpic_pf{k}"
-        lines.append(f"const {real_t}* {sym} = (const {real_t}*)mpic_blk[{k}] + {width} * mpic_off;")
+        ctype = field_ctype(dtype)
+        if ctype == real_t:
+            lines.append(f"const {real_t}* {sym} = (const {real_t}*)mpic_blk[{k}] + {width} * mpic_off;")
+        else:  # converted per cell into a variable-length array: the field is never copied
+            src = f"(const {ctype}*)mpic_blk[{k}] + {width} * mpic_off"
+            lines.append(f"{real_t} {sym}[mpic_np * {width} + 1];")
+            lines.append(f"for (int i = 0; i < mpic_np * {width}; ++i) {sym}[i] = ({real_t})(({src})[i]);")
         pf_symbols[f] = (L.Symbol(sym, dtype=L.DataType.REAL), width)
     return "\n".join("  " + s for s in lines) + "\n", pf_symbols
+
+
+def _runtime_loops(loops: list) -> list:
+    """The quadrature loops with their bound replaced by the particle count (rebuilt)."""
+    out = []
+    for loop in loops:
+        if not isinstance(loop, L.ForRange):
+            raise RuntimeError(
+                f"FFCx {ffcx.__version__}: expected the quadrature loop to be an LNodes ForRange, "
+                f"got {type(loop).__name__}"
+            )
+        out.append(L.ForRange(loop.index, loop.begin, NP, _statements(loop.body.statements)))
+    return out
 
 
 class SwarmIntegralGenerator(IntegralGenerator):
@@ -308,9 +346,7 @@ class SwarmIntegralGenerator(IntegralGenerator):
     def generate_quadrature_loop(self, quadrature_rule, domain):
         loops = super().generate_quadrature_loop(quadrature_rule, domain)
         if quadrature_rule in self.runtime_rules:
-            for loop in loops:
-                assert isinstance(loop, L.ForRange)
-                loop.end = NP
+            return _runtime_loops(loops)
         return loops
 
 
@@ -335,10 +371,7 @@ class SwarmExpressionGenerator(ExpressionGenerator):
 
     def generate_quadrature_loop(self):
         preparts, quadparts = super().generate_quadrature_loop()
-        for loop in quadparts:
-            assert isinstance(loop, L.ForRange)
-            loop.end = NP
-        return preparts, quadparts
+        return preparts, _runtime_loops(quadparts)
 
 
 _HEADER = """
@@ -348,10 +381,6 @@ _HEADER = """
 #include <stdlib.h>
 #include <string.h>
 #include <ufcx.h>
-
-static uintptr_t mpic_slots[{nslots}];
-
-void mpic_set_slot(int i, uintptr_t p) {{ mpic_slots[i] = p; }}
 """
 
 _KERNEL = """
@@ -373,14 +402,47 @@ _KERNEL_CDEF = (
 )
 
 
+def _canonical(node):
+    """LNodes rebuilt with every Section's inputs and outputs sorted by name.
+
+    FFCx fills them from Python sets, whose order changes between runs; sorted, the
+    source (hence the module name in the JIT cache) is the same in every process.
+    """
+    if isinstance(node, list):
+        return [_canonical(n) for n in node]
+    if isinstance(node, L.Section):
+        return L.Section(
+            node.name,
+            _statements(node.statements),
+            list(node.declarations),
+            input=sorted(node.input, key=lambda w: w.name),
+            output=sorted(node.output, key=lambda w: w.name),
+            annotations=list(node.annotations),
+        )
+    if isinstance(node, L.StatementList):
+        return L.StatementList(_statements(node.statements))
+    if isinstance(node, L.ForRange):
+        return L.ForRange(node.index, node.begin, node.end, _statements(node.body.statements))
+    return node
+
+
+def _statements(nodes) -> list:
+    """Canonical statements, nested statement lists flattened."""
+    out = []
+    for n in nodes:
+        c = _canonical(n)
+        if isinstance(c, L.StatementList):
+            out.extend(c.statements)
+        elif isinstance(c, list):
+            out.extend(_statements(c))
+        else:
+            out.append(c)
+    return out
+
+
 def _format(parts, scalar_type) -> str:
-    """Format FFCx LNodes; drop the section comments listing inputs/outputs, which FFCx
-    builds from Python sets (their order changes between runs and would defeat the
-    source-hash cache)."""
-    body = Formatter(scalar_type)(parts)
-    return "\n".join(
-        ln for ln in body.split("\n") if not ln.lstrip().startswith(("// Inputs:", "// Outputs:"))
-    )
+    """Format FFCx LNodes deterministically."""
+    return Formatter(scalar_type)(_canonical(parts))
 
 
 def _ctypes(scalar_type):
@@ -428,10 +490,12 @@ def generate_form_module(ufl_form: ufl.Form, scalar_type, form_compiler_options=
     fd = analysis.form_data[0]
 
     # ids: integral name -> subdomain id
-    ids = {}
+    # integral name -> subdomain ids (FFCx shares one integral between the subdomains
+    # whose integrands are equal)
+    ids: dict[str, list[int]] = {}
     for itype, names in form_ir.integral_names.items():
         for name, sid in zip(names, form_ir.subdomain_ids[itype]):
-            ids[name] = int(sid)
+            ids.setdefault(name, []).append(int(sid))
 
     original_coeffs = ufl_form.coefficients()
     positions = list(form_ir.original_coefficient_positions)
@@ -443,8 +507,8 @@ def generate_form_module(ufl_form: ufl.Form, scalar_type, form_compiler_options=
 
     layout = _Layout()
     kernels: list[KernelInfo] = []
-    source = [_HEADER.format(nslots=NUM_SLOTS)]
-    cdef = ["void mpic_set_slot(int i, uintptr_t p);\n"]
+    source = [_HEADER]
+    cdef = []
     num_packed = None
     for k, integral_ir in enumerate(ir.integrals):
         e = integral_ir.expression
@@ -473,7 +537,7 @@ def generate_form_module(ufl_form: ufl.Form, scalar_type, form_compiler_options=
                     weights_names.append(f"weights_{rule.id()}")
                     for f in _particle_fields_of(integrand):
                         number = e.coefficient_numbering[f]
-                        fields[f] = (number, int(np.prod(f.ufl_shape, dtype=int)))
+                        fields[f] = (number, int(np.prod(f.ufl_shape, dtype=int)), f.mpic_dtype)
                 else:
                     for f in _particle_fields_of(integrand):
                         raise ValueError(
@@ -495,7 +559,8 @@ def generate_form_module(ufl_form: ufl.Form, scalar_type, form_compiler_options=
                 _KERNEL.format(name=cname, scalar_t=scalar_t, real_t=real_t, prologue=prologue, body=body)
             )
             cdef.append(_KERNEL_CDEF.format(name=cname, scalar_t=scalar_t, real_t=real_t))
-            kernels.append(KernelInfo(cname, e.integral_type, ids[e.name], bool(runtime_rules)))
+            for sid in ids[e.name]:
+                kernels.append(KernelInfo(cname, e.integral_type, sid, bool(runtime_rules)))
     return CompiledSource(
         source="".join(source),
         cdef="".join(cdef),
@@ -557,18 +622,17 @@ def generate_expression_module(expr: ufl.core.expr.Expr, cellname: str, scalar_t
     rule_tables = _runtime_tables(integrand)
     fields = {}
     for f in _particle_fields_of(integrand):
-        fields[f] = (e.coefficient_numbering[f], int(np.prod(f.ufl_shape, dtype=int)))
+        fields[f] = (e.coefficient_numbering[f], int(np.prod(f.ufl_shape, dtype=int)), f.mpic_dtype)
     prologue, pf_symbols = _prologue(layout, rule_tables, [], fields, total, num_const, real_t, complex_mode)
     backend = _make_backend(expr_ir, options, pf_symbols)
     gen = SwarmExpressionGenerator(expr_ir, backend, set(rule_tables) | _particle_field_tables(integrand))
     parts = gen.generate()
     body = _format(parts, options["scalar_type"])
     cname = "mpic_expression"
-    source = [_HEADER.format(nslots=NUM_SLOTS)]
+    source = [_HEADER]
     source.append(_KERNEL.format(name=cname, scalar_t=scalar_t, real_t=real_t, prologue=prologue, body=body))
     source.append(_DRIVER.format(name=cname, scalar_t=scalar_t, real_t=real_t))
-    cdef = "void mpic_set_slot(int i, uintptr_t p);\n"
-    cdef += _KERNEL_CDEF.format(name=cname, scalar_t=scalar_t, real_t=real_t)
+    cdef = _KERNEL_CDEF.format(name=cname, scalar_t=scalar_t, real_t=real_t)
     cdef += _DRIVER_CDEF.format(scalar_t=scalar_t, real_t=real_t)
     # original positions of the coefficients in the FFCx numbering
     positions = list(expr_ir.original_coefficient_positions)
@@ -584,3 +648,49 @@ def generate_expression_module(expr: ufl.core.expr.Expr, cellname: str, scalar_t
         num_constant_values=num_const,
         value_shape=tuple(expr.ufl_shape),
     )
+
+
+def check_ffcx_assumptions() -> None:
+    """Check the FFCx internals this module builds on; name the FFCx version if one broke.
+
+    Raises:
+        RuntimeError: an FFCx class, method, attribute or IR entry this module uses is
+            missing or has changed form.
+    """
+    import inspect
+
+    problems = []
+
+    def need(obj, name: str, params: tuple[str, ...] = ()) -> None:
+        f = getattr(obj, name, None)
+        if f is None:
+            problems.append(f"{obj.__name__}.{name} is missing")
+            return
+        if params:
+            got = tuple(inspect.signature(f).parameters)[1 : 1 + len(params)]
+            if got != params:
+                problems.append(f"{obj.__name__}.{name}{params} has parameters {got}")
+
+    need(IntegralGenerator, "generate", ("domain",))
+    need(IntegralGenerator, "generate_quadrature_tables", ("domain", "expression"))
+    need(IntegralGenerator, "generate_element_tables", ("domain",))
+    need(IntegralGenerator, "generate_quadrature_loop", ("quadrature_rule", "domain"))
+    need(IntegralGenerator, "declare_table", ("name", "table"))
+    need(ExpressionGenerator, "generate")
+    need(ExpressionGenerator, "generate_element_tables")
+    need(ExpressionGenerator, "generate_quadrature_loop")
+    need(FFCXBackendAccess, "coefficient", ("mt", "tabledata", "quadrature_rule"))
+    need(FFCXBackendDefinitions, "coefficient", ("mt", "tabledata", "quadrature_rule", "access"))
+    for cls, fields in ((L.ForRange, ("index", "begin", "end", "body")), (L.Section, ("name", "statements"))):
+        init = tuple(inspect.signature(cls.__init__).parameters)[1 : 1 + len(fields)]
+        if init != fields:
+            problems.append(f"lnodes.{cls.__name__}.__init__ takes {init}, expected {fields}")
+    if not callable(get_modified_terminal_element):
+        problems.append("ffcx.ir.elementtables.get_modified_terminal_element is missing")
+    if not {"zeros", "ones", "piecewise", "fixed"} <= set(piecewise_ttypes):
+        problems.append(f"piecewise table types are {sorted(piecewise_ttypes)}")
+    if problems:
+        raise RuntimeError(
+            f"mpic_fenicsx's particle-quadrature code generation does not fit FFCx "
+            f"{ffcx.__version__}: " + "; ".join(problems)
+        )

@@ -5,8 +5,13 @@ points, with the same runtime substitution as the swarm integrals (tables, loop 
 and particle fields from the swarm's data block; see :mod:`.codegen`).  A small C
 driver in the same module loops over the owned cells and calls the kernel with the
 coefficients and constants that DOLFINx packs (``dolfinx.fem.pack_coefficients`` of
-a rank-0 Form holding the kernel), writing the values of the particles of each cell
-contiguously (particles are sorted by cell).
+a rank-0 Form holding the kernel, plus a column with the cell index), writing the
+values of the particles of each cell contiguously (particles are sorted by cell).
+
+Not collective: the data are the swarm's quadrature state
+(:mod:`mpic_fenicsx.quadrature.state`), refreshed locally when the swarm changed, and
+no DOLFINx object that communicates is created. The first call for a new expression
+compiles it (a file lock, no MPI).
 """
 
 from __future__ import annotations
@@ -22,9 +27,10 @@ from dolfinx.fem import IntegralType
 from ffcx.naming import compute_signature
 
 from mpic_fenicsx.quadrature.codegen import generate_expression_module
-from mpic_fenicsx.quadrature.forms import _Binding, kernel_coefficients
+from mpic_fenicsx.quadrature.forms import kernel_coefficients
 from mpic_fenicsx.quadrature.jit import compile_module
-from mpic_fenicsx.quadrature.measure import _state, placeholder_rule
+from mpic_fenicsx.quadrature.measure import ParticleField, _state, placeholder_rule
+from mpic_fenicsx.quadrature.state import DataBlock
 
 __all__ = ["evaluate"]
 
@@ -37,15 +43,15 @@ _signatures: dict = {}
 _MAX_SIGNATURES = 64
 
 
-def _signature(expr, cellname: str, dtype) -> tuple:
-    k = (expr, cellname, np.dtype(dtype).name)
+def _signature(expr, cellname: str, dtype, field_dtypes: tuple) -> tuple:
+    k = (expr, cellname, np.dtype(dtype).name, field_dtypes)
     try:
         hit = _signatures.get(k)
     except TypeError:  # unhashable: compute every time
         hit, k = None, None
     if hit is None:
         pts, _ = placeholder_rule(cellname)
-        hit = (compute_signature([(expr, pts)], "mpic_eval"), np.dtype(dtype).name)
+        hit = (compute_signature([(expr, pts)], "mpic_eval"), np.dtype(dtype).name, field_dtypes)
         if k is not None:
             if len(_signatures) >= _MAX_SIGNATURES:
                 _signatures.pop(next(iter(_signatures)))
@@ -53,8 +59,8 @@ def _signature(expr, cellname: str, dtype) -> tuple:
     return hit
 
 
-def _compile(expr, cellname: str, dtype):
-    key = _signature(expr, cellname, dtype)
+def _compile(expr, cellname: str, dtype, field_dtypes: tuple):
+    key = _signature(expr, cellname, dtype, field_dtypes)
     with _lock:
         hit = _compiled.get(key)
         if hit is None:
@@ -70,7 +76,8 @@ def evaluate(swarm, expr, dtype=None) -> np.ndarray:
 
     ``expr`` may contain Functions and their derivatives, Constants, particle fields
     (``swarm.ufl_field``), ``SpatialCoordinate`` and cell geometry quantities.
-    Not collective.
+    Not collective: the ghost values of the Functions are used as they are (scatter
+    them forward first if they were changed, as for ``Function.eval``).
     """
     mesh = swarm.mesh
     if dtype is None:
@@ -83,22 +90,23 @@ def evaluate(swarm, expr, dtype=None) -> np.ndarray:
         x = ufl.SpatialCoordinate(mesh)
         expr = expr + 0 * x[0] if shape == () else expr + ufl.zero(shape) * x[0]
     cellname = mesh.ufl_domain().ufl_cell().cellname
-    key, src, mod = _compile(expr, cellname, dtype)
-
     original = ufl.algorithms.extract_coefficients(expr)
+    fdt = tuple(c.mpic_dtype.name if isinstance(c, ParticleField) else "" for c in original)
+    key, src, mod = _compile(expr, cellname, dtype, fdt)
+
     coeffs, field_names = kernel_coefficients(swarm, original, src.original_coefficient_positions)
 
     cache = _state(swarm).setdefault("eval", {})
     bkey = (key, tuple(sorted(field_names.items())))
-    binding = cache.get(bkey)
-    if binding is None:
-        binding = _Binding(swarm, src, mod, field_names, dtype)
-        cache[bkey] = binding
-    elif binding._stale(swarm):
-        binding.rebuild()
+    block = cache.get(bkey)
+    if block is None:
+        dtypes = {c.mpic_name: c.mpic_dtype for c in original if isinstance(c, ParticleField)}
+        block = DataBlock(swarm, src.entries, field_names, dtypes, dtype)
+        cache[bkey] = block
+    block.refresh()
 
     constants = [c._cpp_object for c in ufl.algorithms.analysis.extract_constants(expr)]
-    constants.append(binding.constant._cpp_object)
+    constants.append(block.constant._cpp_object)
     tdim = mesh.topology.dim
     nown = mesh.topology.index_map(tdim).size_local
     cells = np.arange(nown, dtype=np.int32)
@@ -108,9 +116,14 @@ def evaluate(swarm, expr, dtype=None) -> np.ndarray:
         [], {IntegralType.cell: [(0, ptr, cells, active)]}, coeffs, constants, False, [], mesh._cpp_object
     )
     f = dolfinx.fem.Form(cpp)
-    packed = dolfinx.fem.pack_coefficients(f)[(IntegralType.cell, 0)]
-    packed = np.ascontiguousarray(packed, dtype=dtype)
-    packed = packed.reshape(nown, packed.size // nown if nown else 0)
+    if coeffs:
+        packed = dolfinx.fem.pack_coefficients(f)[(IntegralType.cell, 0)]
+        packed = np.asarray(packed, dtype=dtype)
+        packed = packed.reshape(nown, packed.size // nown if nown else 0)
+    else:
+        packed = np.zeros((nown, 0), dtype=dtype)
+    # the cell index is the last packed value the kernel reads
+    packed = np.ascontiguousarray(np.column_stack([packed, cells.astype(dtype)]), dtype=dtype)
     consts = np.ascontiguousarray(dolfinx.fem.pack_constants(f), dtype=dtype)
     rdt = np.real(np.zeros(1, dtype=dtype)).dtype
     coords = np.ascontiguousarray(mesh.geometry.x[mesh.geometry.dofmaps[0][:nown]], dtype=rdt)
@@ -121,8 +134,6 @@ def evaluate(swarm, expr, dtype=None) -> np.ndarray:
     ffi = mod.ffi
     if consts.size == 0:
         consts = np.zeros(1, dtype=dtype)
-    if packed.size == 0:
-        packed = np.zeros((nown, 1), dtype=dtype)
     ctype = {"float64": "double*", "float32": "float*", "complex128": "double _Complex*", "complex64": "float _Complex*"}
     st = ctype[np.dtype(dtype).name]
     rt = ctype[rdt.name]

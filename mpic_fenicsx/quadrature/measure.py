@@ -11,6 +11,12 @@ loop bound into runtime data of the current cell.
 The metadata also carries a :class:`SwarmTag` whose UFL signature is a constant, so
 that forms over different swarms with the same integrand share one compiled module.
 
+The points and weights in the metadata of ``swarm.dx`` are :class:`PlaceholderArray`
+objects: :func:`mpic_fenicsx.form` swaps them for the arrays before FFCx sees the form,
+while any other compiler (``dolfinx.fem.form``, DOLFINx's ``LinearProblem``) fails
+on them with a ``ValueError`` that names :func:`mpic_fenicsx.form`, instead of
+integrating at the placeholder points.
+
 ``swarm.ufl_field(name)`` is a :class:`ParticleField`: a ``ufl.Coefficient`` on a
 basix quadrature element with the same placeholder points.  FFCx sees a
 point-varying ("quadrature") table for it; the code generator replaces every access
@@ -26,7 +32,22 @@ import basix.ufl
 import numpy as np
 import ufl
 
-__all__ = ["ParticleField", "SwarmTag", "particle_field", "placeholder_rule", "swarm_measure"]
+__all__ = [
+    "ParticleField",
+    "PlaceholderArray",
+    "SwarmTag",
+    "compilable",
+    "particle_field",
+    "placeholder_rule",
+    "swarm_measure",
+]
+
+_USE_MPIC_FORM = (
+    "integrals over a swarm measure (swarm.dx) and particle fields must be compiled with "
+    "mpic_fenicsx.form (or mpic_fenicsx.LinearProblem / NonlinearProblem, or DOLFINx's "
+    "problem classes given forms compiled by mpic_fenicsx.form); dolfinx.fem.form would "
+    "integrate at placeholder points"
+)
 
 #: Number of placeholder points.  Not equal to the dimension of any supported
 #: scalar element (so no table can look like a "quadrature" identity table).
@@ -91,6 +112,49 @@ class SwarmTag:
         return "SwarmTag()"
 
 
+class PlaceholderArray:
+    """Stands for the placeholder points or weights in the metadata of ``swarm.dx``.
+
+    Converting it to an array (what FFCx does with custom quadrature metadata) raises a
+    ``ValueError`` naming :func:`mpic_fenicsx.form`; :func:`compilable` replaces it by
+    the array itself.
+    """
+
+    def __init__(self, array: np.ndarray, what: str):
+        self.array = array
+        self.what = what
+        #: Constant UFL signature (the placeholder rule is fixed per cell type).
+        self.ufl_signature = f"mpic_placeholder_{what}_{array.shape}"
+
+    def __array__(self, dtype=None, copy=None):
+        raise ValueError(_USE_MPIC_FORM)
+
+    def __len__(self) -> int:
+        raise ValueError(_USE_MPIC_FORM)
+
+    def __repr__(self) -> str:
+        return f"PlaceholderArray({self.what})"
+
+
+def compilable(form: ufl.Form) -> ufl.Form:
+    """The form with the placeholder metadata of swarm integrals made real arrays.
+
+    Only :func:`mpic_fenicsx.form` calls this, right before code generation.
+    """
+    integrals = []
+    changed = False
+    for itg in form.integrals():
+        md = itg.metadata() or {}
+        if isinstance(md.get("quadrature_points"), PlaceholderArray):
+            md = dict(md)
+            md["quadrature_points"] = md["quadrature_points"].array
+            md["quadrature_weights"] = md["quadrature_weights"].array
+            itg = itg.reconstruct(metadata=md)
+            changed = True
+        integrals.append(itg)
+    return ufl.Form(integrals) if changed else form
+
+
 def _state(swarm) -> dict:
     st = getattr(swarm, "_mpic_quadrature_state", None)
     if st is None:
@@ -106,8 +170,8 @@ def swarm_measure(swarm) -> ufl.Measure:
     pts, wts = placeholder_rule(cellname)
     md = {
         "quadrature_rule": "custom",
-        "quadrature_points": pts,
-        "quadrature_weights": wts,
+        "quadrature_points": PlaceholderArray(pts, "points"),
+        "quadrature_weights": PlaceholderArray(wts, "weights"),
         "mpic_swarm": _state(swarm)["tag"],
     }
     return ufl.Measure("dx", domain=mesh, metadata=md)
@@ -127,6 +191,19 @@ class ParticleField(ufl.Coefficient):
         if s is None:
             raise RuntimeError(f"the swarm of particle field {self.mpic_name!r} no longer exists")
         return s
+
+    @property
+    def mpic_dtype(self) -> np.dtype:
+        """The dtype of the swarm field now (float64 or int32)."""
+        sw = self.mpic_swarm
+        if self.mpic_name not in sw.fields:
+            raise KeyError(f"the swarm has no field {self.mpic_name!r} any more; fields are {sorted(sw.fields)}")
+        return np.dtype(sw.fields[self.mpic_name].dtype)
+
+    @property
+    def _cpp_object(self):
+        # DOLFINx's own form compiler asks every coefficient for its C++ Function.
+        raise ValueError(f"particle field {self.mpic_name!r}: {_USE_MPIC_FORM}")
 
     def __str__(self) -> str:
         return f"particle_field_{self.mpic_name}"

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import zlib
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import asdict, dataclass
 from types import MappingProxyType
 from typing import Any
@@ -107,10 +107,10 @@ class Swarm:
         self._defaults: dict[str, Any] = {}
         self._next_id = 0
         self._offsets = np.zeros(self._loc.num_owned + 1, dtype=np.int64)
-        #: Incremented after every change of positions, cells, particle set or fields.
+        #: Incremented after every change of positions, cells, particle set, fields or
+        #: weight scheme. Bound forms compare it before they run (nothing else happens
+        #: at a change: see :mod:`mpic_fenicsx.quadrature.state`).
         self.version = 0
-        #: Callables f(swarm) run after every change (used by bound forms).
-        self._listeners: list[Callable[[Swarm], None]] = []
         #: Population control applied after every relocation, or None.
         self.population_control = None
         #: Total particles removed so far (all ranks), by any operation.
@@ -657,8 +657,6 @@ class Swarm:
 
     def _changed(self) -> None:
         self.version += 1
-        for f in list(self._listeners):
-            f(self)
 
     def _agree_layout(self) -> None:
         """Agree on the empty cells of the current layout (collective; one allreduce),

@@ -119,11 +119,25 @@ def test_population_control_is_applied():
             xs = [geom.x[geom.dofmaps[0][c]].mean(axis=0)[: geom.dim] for c in empty]
             swarm.add_particles(np.array(xs).reshape(-1, geom.dim))
 
-    sw.remove(sw.cells == 0)
+    sw.remove(sw.cells == 0)  # every rank owns a local cell 0
     sw.population_control = Refill()
+    # An assembly never runs population control (a collective) from inside a getter:
+    # the empty cell is an error until a collective operation refills it.
+    with pytest.raises(ValueError, match="have no particles"):
+        fem.assemble_matrix(a)
+    sw.population_control.apply(sw)
     A = fem.assemble_matrix(a)
     A.scatter_reverse()
     assert np.all(np.diff(sw.cell_offsets) > 0)
+    # the mass matrix integrates 1 exactly with volume weights: sum of entries = |domain|
+    total = msh.comm.allreduce(A.to_scipy().sum() if msh.comm.size == 1 else _owned_sum(A, V), op=MPI.SUM)
+    assert abs(total - 1.0) < 1e-12
+
+
+def _owned_sum(A, V) -> float:
+    """Sum of the entries of the owned rows of a DOLFINx matrix."""
+    n = V.dofmap.index_map.size_local * V.dofmap.index_map_bs
+    return float(A.to_scipy()[:n].sum())
 
 
 def test_linear_and_nonlinear_problem():
@@ -176,11 +190,14 @@ def test_empty_cell_on_one_rank_raises_on_every_rank():
     u, v = ufl.TrialFunction(V), ufl.TestFunction(V)
     a = pform(u * v * sw.dx)
     sw.remove((sw.cells == 1) if comm.rank == 0 else np.zeros(sw.num_local, dtype=bool))
-    # every rank raises (no rank is left waiting in a collective), naming the count
+    # remove is local: a collective operation (here relocate) agrees on the new layout,
+    # then every rank raises (no rank is left waiting in a collective), naming the count
+    sw.relocate()
     with pytest.raises(ValueError, match="1 owned cell"):
         fem.assemble_matrix(a)
-    # with the real population control attached the cell is refilled and assembly works
+    # with the real population control attached, the next relocation refills the cell
     sw.population_control = PopulationControl(2, 6, seed=1)
+    sw.relocate()
     A = fem.assemble_matrix(a)
     A.scatter_reverse()
     assert comm.allreduce(int(np.sum(np.diff(sw.cell_offsets) == 0))) == 0

@@ -250,16 +250,27 @@ def test_weights_recompute_after_particles_move():
     assert rep["empty_cells"] == comm.allreduce(int(np.sum(s.particles_per_cell == 0)))
 
 
-def test_set_weights_changes_version_and_listeners_run():
-    s = Swarm.fill(make_mesh("triangle"), 3)
-    seen = []
-    s._listeners.append(lambda sw: seen.append(sw.version))
+def test_set_weights_changes_version_and_bound_forms_follow():
+    import ufl
+
+    from mpic_fenicsx import form
+
+    s = Swarm.fill(make_mesh("triangle"), 16, layout="regular")
+    x = ufl.SpatialCoordinate(s.mesh)
+    m = form(x[0] ** 2 * s.dx)
     v = s.version
     set_weights(s, "volume")  # the default already: nothing changes
-    assert s.version == v and not seen
-    set_weights(s, "voronoi")
-    assert s.version == v + 1 and seen == [v + 1]
-    assert s._attached["weight_scheme"] == "voronoi:10"
+    assert s.version == v
+    before = s.mesh.comm.allreduce(dolfinx.fem.assemble_scalar(m))
+    set_weights(s, "moment:2")
+    assert s.version == v + 1
+    assert s._attached["weight_scheme"] == "moment:2"
+    # the compiled form reads the new weights without being compiled or bound again:
+    # moment:2 integrates x^2 exactly where the fit is feasible, volume weights do not
+    after = s.mesh.comm.allreduce(dolfinx.fem.assemble_scalar(m))
+    exact = s.mesh.comm.allreduce(dolfinx.fem.assemble_scalar(dolfinx.fem.form(x[0] ** 2 * ufl.dx(degree=2))))
+    assert abs(before - exact) > 1e-5
+    assert abs(after - exact) < 1e-13
     # A first explicit choice that differs from the default also counts as a change.
     t = Swarm.fill(make_mesh("triangle"), 3)
     v = t.version
