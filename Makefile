@@ -27,10 +27,14 @@ $(STAMP): pyproject.toml
 demo: venv
 	$(MPIEXEC) -n $(NP) $(PY) $(DEMO)
 
+# A hang that holds the GIL escapes pytest-timeout; the wall-clock limit of each run
+# turns it into a failure too.
+RUN_LIMIT ?= timeout -k 30 1800
+
 test: venv
-	$(PY) $(PYTEST) tests
-	$(MPIEXEC) -n 2 $(PY) $(PYTEST) tests
-	$(MPIEXEC) -n 3 $(PY) $(PYTEST) tests
+	$(RUN_LIMIT) $(PY) $(PYTEST) tests
+	$(RUN_LIMIT) $(MPIEXEC) -n 2 $(PY) $(PYTEST) tests
+	$(RUN_LIMIT) $(MPIEXEC) -n 3 $(PY) $(PYTEST) tests
 
 test-serial: venv
 	$(PY) $(PYTEST) tests

@@ -142,15 +142,10 @@ def rebind_case(comm, mesh, swarm: Swarm, a_p, A_p, t_assembly: float, n: int, r
     for trial in range(2):  # first trial warms up, the second is reported
         U = seeding.hashed_uniform(11, swarm.ids, 2, trial)
         swarm.x = np.clip(swarm.x + 0.05 * h * (2 * U - 1), 1e-12, 1 - 1e-12)
-        listeners = list(swarm._listeners)
-        swarm._listeners.clear()
-        try:
-            comm.barrier()
-            t0 = time.perf_counter()
-            swarm.relocate()
-            t_reloc = time.perf_counter() - t0
-        finally:
-            swarm._listeners[:] = listeners
+        comm.barrier()
+        t0 = time.perf_counter()
+        swarm.relocate()  # marks the quadrature state stale, nothing else
+        t_reloc = time.perf_counter() - t0
         comm.barrier()
         t0 = time.perf_counter()
         a_p._cpp_object  # refresh: weights + tables at all particles
@@ -160,7 +155,7 @@ def rebind_case(comm, mesh, swarm: Swarm, a_p, A_p, t_assembly: float, n: int, r
         t0 = time.perf_counter()
         qweights.reference_weights(swarm)
         t_weights = time.perf_counter() - t0
-        a_p._cpp_object  # rebind to the recomputed weights (untimed)
+        a_p.rebind()  # to the recomputed weights (untimed)
         t_first_after = assemble_into(A_p, a_p)
         t_assemble_after = min([t_first_after] + [assemble_into(A_p, a_p) for _ in range(repeats - 1)])
         out = {
