@@ -160,7 +160,9 @@ _COUNTERS: dict[str, int] = {}
 
 # --------------------------------------------------------- checkpoint/restart
 def mesh_fingerprint(mesh: dolfinx.mesh.Mesh) -> dict:
-    """Partition-independent description of a mesh (collective).
+    """Partition-independent description of a mesh.
+
+    Collective (one allreduce).
 
     Global cell and vertex counts, cell type, geometry degree and two geometry sums:
     the sum of all owned cell midpoints (node averages) and the same sum weighted by a
