@@ -305,17 +305,27 @@ static int active_set(int m, int c, const double* V, const double* b, double w0,
   double* lam = A + m * m;   /* m */
   double* tmp = lam + m;     /* m */
   double eps = 1e-13 / c;
+  double* Vf = tmp + m;      /* m*c: V with the columns outside F zeroed */
+  int nf = c;
   for (int p = 0; p < c; ++p) F[p] = 1;
   for (int it = 0; it < maxit; ++it) {
+    const double* Vm = V;
+    if (nf < c) {
+      for (int i = 0; i < m; ++i)
+        for (int p = 0; p < c; ++p) Vf[i * c + p] = F[p] ? V[i * c + p] : 0.0;
+      Vm = Vf;
+    }
     for (int i = 0; i < m; ++i) {
+      const double* vi = Vm + i * c;
       for (int j = 0; j <= i; ++j) {
+        const double* vj = Vm + j * c;
         double s = 0.0;
-        for (int p = 0; p < c; ++p) if (F[p]) s += V[i * c + p] * V[j * c + p];
+        for (int p = 0; p < c; ++p) s += vi[p] * vj[p];
         A[i * m + j] = s; A[j * m + i] = s;
       }
-      double s = b[i];
-      for (int p = 0; p < c; ++p) if (F[p]) s -= V[i * c + p] * w0;
-      lam[i] = s;
+      double s = 0.0;
+      for (int p = 0; p < c; ++p) s += vi[p];
+      lam[i] = b[i] - s * w0;
     }
     if (chol_solve(m, A, lam) != 0) return 0;
     int finite = 1, anyw = 0, anymu = 0;
@@ -331,7 +341,7 @@ static int active_set(int m, int c, const double* V, const double* b, double w0,
     }
     if (!finite) return 0;
     if (!anyw && !anymu && accept(m, c, V, w, b, tol, tmp)) return 1;
-    int nf = 0;
+    nf = 0;
     for (int p = 0; p < c; ++p) {
       F[p] = anyw ? (F[p] && !negw[p]) : (F[p] || negmu[p]);
       nf += F[p];
