@@ -21,12 +21,24 @@ _GOLD = np.uint64(0x9E3779B97F4A7C15)
 
 def _splitmix64(z: npt.NDArray[np.uint64]) -> npt.NDArray[np.uint64]:
     with np.errstate(over="ignore"):
-        z = z + _GOLD  # the one copy; the rest is in place
-        z ^= z >> np.uint64(30)
+        return _splitmix64_inplace(z + _GOLD)
+
+
+def _splitmix64_inplace(z: npt.NDArray[np.uint64]) -> npt.NDArray[np.uint64]:
+    """The splitmix64 finaliser of ``z`` (already offset by the golden ratio), in place."""
+    with np.errstate(over="ignore"):
+        if np.ndim(z) == 0:
+            z = (z ^ (z >> np.uint64(30))) * _M1
+            z = (z ^ (z >> np.uint64(27))) * _M2
+            return z ^ (z >> np.uint64(31))
+        t = z >> np.uint64(30)
+        z ^= t
         z *= _M1
-        z ^= z >> np.uint64(27)
+        np.right_shift(z, np.uint64(27), out=t)
+        z ^= t
         z *= _M2
-        z ^= z >> np.uint64(31)
+        np.right_shift(z, np.uint64(31), out=t)
+        z ^= t
         return z
 
 
@@ -44,11 +56,18 @@ def hashed_uniform(seed: int, keys: npt.NDArray[np.integer], ncols: int, stream:
     Returns:
         Array of shape (n, ncols).
     """
-    k = np.asarray(keys, dtype=np.uint64)[:, None] * np.uint64(ncols) + np.arange(ncols, dtype=np.uint64)
+    keys = np.asarray(keys)
     with np.errstate(over="ignore"):
         base = _splitmix64(np.uint64(seed) * _M1 + np.uint64(stream) * _M2)
-        z = _splitmix64(k ^ base)
-    return (z >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)
+        z = np.empty((len(keys), ncols), dtype=np.uint64)
+        np.add((keys.astype(np.uint64) * np.uint64(ncols))[:, None], np.arange(ncols, dtype=np.uint64), out=z)
+        z ^= base
+        z += _GOLD
+        _splitmix64_inplace(z)  # one (n, ncols) array throughout
+        z >>= np.uint64(11)
+    u = z.astype(np.float64)
+    u *= 1.0 / 9007199254740992.0
+    return u
 
 
 def _simplex_from_cube(cell: basix.CellType, U: np.ndarray) -> np.ndarray:
