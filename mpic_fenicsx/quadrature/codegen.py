@@ -78,6 +78,18 @@ __all__ = [
     "generate_form_module",
 ]
 
+def _generator_signature() -> str:
+    import pathlib
+
+    here = pathlib.Path(__file__).resolve().parent
+    h = hashlib.sha1()
+    for name in ("codegen.py", "measure.py", "state.py"):
+        h.update((here / name).read_bytes())
+    return h.hexdigest()
+
+
+_GENERATOR_SIGNATURE = _generator_signature()
+
 #: Number of scalar values of the block-address constant.
 ADDRESS_CONSTANT_SIZE = 4
 
@@ -124,6 +136,18 @@ class CompiledSource:
 
     def signature(self) -> str:
         return hashlib.sha1((self.cdef + self.source).encode()).hexdigest()
+
+    def cache_key(self, form_signature: str) -> str:
+        """Name of the compiled module in the JIT cache.
+
+        FFCx names element tables after a hash order that changes between processes, so
+        the source text is not stable; the key is made of what determines the compiled
+        module's behaviour instead: the UFL signature (with scalar type, options and
+        field dtypes), the data-block layout, the C declarations and this generator.
+        """
+        layout = [(e.kind, repr(e.spec), e.width, e.coefficient) for e in self.entries]
+        kernels = [(k.cname, k.integral_type, k.subdomain_id, k.is_swarm) for k in self.kernels]
+        return repr((form_signature, layout, kernels, self.cdef, _GENERATOR_SIGNATURE, ffcx.__version__))
 
 
 class _Layout:
@@ -277,7 +301,9 @@ def _prologue(
     ]
     for wname in weights_names:
         lines.append(f"const {real_t}* {wname} = (const {real_t}*)mpic_blk[1] + mpic_off;")
-    for name, (spec, ndofs) in sorted(rule_tables.items()):
+    # entries in an order that does not depend on FFCx's table names (which follow a
+    # hash order): the JIT cache key includes the layout
+    for name, (spec, ndofs) in sorted(rule_tables.items(), key=lambda kv: (repr(kv[1][0]), kv[1][1], kv[0])):
         k = layout.index(Entry("table", spec, ndofs))
         t = f"const {real_t} (*)[1][mpic_np][{ndofs}]"
         lines.append(
@@ -285,7 +311,7 @@ def _prologue(
             f"({t})((const {real_t}*)mpic_blk[{k}] + {ndofs} * mpic_off);"
         )
     pf_symbols = {}
-    for f, (number, width, dtype) in fields.items():
+    for f, (number, width, dtype) in sorted(fields.items(), key=lambda kv: kv[1][0]):
         k = layout.index(Entry("field", None, width, number))
         sym = f"mpic_pf{k}"
         ctype = field_ctype(dtype)
@@ -471,6 +497,23 @@ def _offsets(expr_ir, particle_fields: set, width: int):
     return new, off
 
 
+def _deterministic(analysis):
+    """FFCx's analysis with the elements numbered in the same order in every process.
+
+    FFCx orders the unique elements from a Python set (hash order, which changes between
+    processes); the numbers name the element tables (``FE<n>_...``), so the generated
+    source, hence its JIT-cache name, would change from run to run. Sorted by their
+    representation, then topologically (sub-elements first, as FFCx needs), they do not.
+    """
+    from ufl.algorithms.analysis import topological_sorting
+
+    nodes = sorted(analysis.unique_elements, key=repr)
+    edges = {e: [s for s in e.sub_elements if s in nodes] for e in nodes}
+    order = topological_sorting(nodes, edges)
+    order.reverse()
+    return analysis._replace(unique_elements=order, element_numbers={e: i for i, e in enumerate(order)})
+
+
 def _ffcx_options(scalar_type, form_compiler_options):
     opts = dict(form_compiler_options or {})
     opts["scalar_type"] = np.dtype(scalar_type).name
@@ -484,7 +527,7 @@ def generate_form_module(ufl_form: ufl.Form, scalar_type, form_compiler_options=
     if options.get("part", "full") != "full":
         raise NotImplementedError("only part='full' is supported for swarm forms")
     scalar_t, real_t, complex_mode = _ctypes(options["scalar_type"])
-    analysis = analyze_ufl_objects([ufl_form], options["scalar_type"])
+    analysis = _deterministic(analyze_ufl_objects([ufl_form], options["scalar_type"]))
     ir = compute_ir(analysis, {}, "mpic", options, False)
     (form_ir,) = ir.forms
     fd = analysis.form_data[0]
@@ -603,7 +646,7 @@ def generate_expression_module(expr: ufl.core.expr.Expr, cellname: str, scalar_t
     options = _ffcx_options(scalar_type, None)
     scalar_t, real_t, complex_mode = _ctypes(options["scalar_type"])
     pts, _ = placeholder_rule(cellname)
-    analysis = analyze_ufl_objects([(expr, pts)], options["scalar_type"])
+    analysis = _deterministic(analyze_ufl_objects([(expr, pts)], options["scalar_type"]))
     ir = compute_ir(analysis, {}, "mpic", options, False)
     (expr_ir,) = ir.expressions
     e = expr_ir.expression

@@ -65,7 +65,7 @@ def _compile(expr, cellname: str, dtype, field_dtypes: tuple):
         hit = _compiled.get(key)
         if hit is None:
             src = generate_expression_module(expr, cellname, dtype)
-            mod = compile_module(None, src.source, src.cdef)
+            mod = compile_module(None, src.source, src.cdef, key=src.cache_key(repr(key)))
             hit = (key, src, mod)
             _compiled[key] = hit
     return hit

@@ -147,7 +147,7 @@ def _compile(a: ufl.Form, dtype, form_compiler_options, comm):
         hit = _compiled.get(key)
         if hit is None:
             src = generate_form_module(compilable(a), dtype, form_compiler_options)
-            mod = compile_module(comm, src.source, src.cdef)
+            mod = compile_module(comm, src.source, src.cdef, key=src.cache_key(repr(key)))
             hit = (src, mod)
             _compiled[key] = hit
     return hit

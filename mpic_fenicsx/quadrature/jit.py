@@ -108,14 +108,22 @@ def _compile(directory: Path, name: str, source: str, cdef: str) -> None:
             fcntl.flock(lf, fcntl.LOCK_UN)
 
 
-def compile_module(comm, source: str, cdef: str):
+def compile_module(comm, source: str, cdef: str, key: str | None = None):
     """Return the loaded cffi module for a source (compiling it at most once).
 
     Not collective: every process that misses the module takes the lock file; the
     first compiles, the others then find the finished shared object and load it.
     ``comm`` is accepted for symmetry with DOLFINx's JIT and is not used.
+
+    Args:
+        comm: Unused.
+        source: C source.
+        cdef: cffi declarations.
+        key: If given, the module is named by it instead of by the source (for
+            generated sources whose text varies between processes although the
+            module they make does not).
     """
-    name = _module_name(source, cdef)
+    name = _module_name(source if key is None else key, cdef)
     if name in _loaded:
         return _loaded[name]
     directory = cache_dir()

@@ -186,7 +186,7 @@ def test_compile_failure_on_one_rank_is_raised_everywhere(monkeypatch):
     V = fem.functionspace(msh, ("Lagrange", 3))
     v = ufl.TestFunction(V)
 
-    def broken(comm_, source, cdef):
+    def broken(comm_, source, cdef, key=None):
         raise RuntimeError("C compiler failed: disk full")
 
     if comm.rank == comm.size - 1:
