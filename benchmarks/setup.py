@@ -15,7 +15,8 @@ repeats (max over ranks), after one untimed warm-up (JIT modules loaded):
   and, for reference, the same into a preallocated matrix.
 
 ``setup_ratio`` = set-up / assembly (its floor is 2); ``setup_ratio_preallocated`` uses
-the preallocated assembly. ``--quick`` runs fewer repeats of the same case.
+the preallocated assembly; ``setup_ratio_cpu`` is the ratio of process CPU times (less
+sensitive to other jobs on shared cores). ``--quick`` runs fewer repeats of the same case.
 
 Prints a table, then as the last line (rank 0) one JSON object.
 """
@@ -55,15 +56,16 @@ def elasticity_form(mesh):
     return fem.form(a)
 
 
-def time_assembly(comm, a, repeats: int) -> tuple[float, float]:
-    fresh, pre = [], []
+def time_assembly(comm, a, repeats: int) -> tuple[float, float, float]:
+    fresh, pre, cpu = [], [], []
     A0 = dolfinx.fem.petsc.create_matrix(a)
     for _ in range(repeats):
         comm.barrier()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         A = dolfinx.fem.petsc.assemble_matrix(a)
         A.assemble()
         fresh.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         A.destroy()
         comm.barrier()
         A0.zeroEntries()
@@ -72,7 +74,7 @@ def time_assembly(comm, a, repeats: int) -> tuple[float, float]:
         A0.assemble()
         pre.append(time.perf_counter() - t0)
     A0.destroy()
-    return tmax(comm, min(fresh)), tmax(comm, min(pre))
+    return tmax(comm, min(fresh)), tmax(comm, min(pre)), tmax(comm, min(cpu))
 
 
 def time_setup(comm, mesh, per_cell: int, scheme: str, repeats: int) -> dict:
@@ -80,6 +82,7 @@ def time_setup(comm, mesh, per_cell: int, scheme: str, repeats: int) -> dict:
     info = {}
     for r in range(repeats + 1):  # the first is a warm-up
         comm.barrier()
+        c0 = time.process_time()
         t0 = time.perf_counter()
         s = Swarm.fill(mesh, per_cell, "random", seed=r)
         t1 = time.perf_counter()
@@ -87,13 +90,14 @@ def time_setup(comm, mesh, per_cell: int, scheme: str, repeats: int) -> dict:
         t2 = time.perf_counter()
         w = s.weights
         t3 = time.perf_counter()
+        c3 = time.process_time()
         comm.barrier()
         t4 = time.perf_counter()
         Locator(mesh)
         t5 = time.perf_counter()
         split = {
             "setup_s": t3 - t0, "fill_s": t1 - t0, "set_weights_s": t2 - t1, "weights_s": t3 - t2,
-            "locator_s": t5 - t4,
+            "locator_s": t5 - t4, "setup_cpu_s": c3 - c0,
         }
         split = {k: tmax(comm, v) for k, v in split.items()}
         if r > 0:
@@ -121,7 +125,7 @@ def main() -> None:
     n = args.n
     mesh = dolfinx.mesh.create_unit_cube(comm, n, n, n, dolfinx.mesh.CellType.tetrahedron)
     a = elasticity_form(mesh)
-    t_asm, t_pre = time_assembly(comm, a, repeats)
+    t_asm, t_pre, t_asm_cpu = time_assembly(comm, a, repeats)
     res = time_setup(comm, mesh, args.per_cell, args.scheme, repeats)
     res.update({
         "case": f"P1 elasticity, unit cube {n}^3 tetrahedra, {args.per_cell} random particles per cell, {args.scheme}",
@@ -129,7 +133,10 @@ def main() -> None:
         "cells": int(mesh.topology.index_map(3).size_global),
         "assembly_s": t_asm,
         "assembly_preallocated_s": t_pre,
+        "assembly_cpu_s": t_asm_cpu,
     })
+    # The same ratio in CPU time of the process: less sensitive to other jobs sharing the cores.
+    res["setup_ratio_cpu"] = res["setup_cpu_s"] / t_asm_cpu
     res["setup_ratio"] = res["setup_s"] / t_asm
     res["setup_ratio_preallocated"] = res["setup_s"] / t_pre
     res["versions"] = versions()
@@ -148,7 +155,8 @@ def main() -> None:
               f"moment fallbacks {res['fallbacks']}")
         for name, t in rows:
             print(f"  {name:<50s} {1e3 * t:9.2f} ms")
-        print(f"  setup_ratio = {res['setup_ratio']:.2f} (preallocated assembly: {res['setup_ratio_preallocated']:.2f})")
+        print(f"  setup_ratio = {res['setup_ratio']:.2f} (preallocated assembly: {res['setup_ratio_preallocated']:.2f}; "
+              f"in CPU time: {res['setup_ratio_cpu']:.2f})")
         print(json.dumps(res))
 
 
