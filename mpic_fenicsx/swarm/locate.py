@@ -377,7 +377,11 @@ class Locator:
         for _ in range(max_hops):
             if len(idx) == 0:
                 break
-            viol = X @ self.facet_a.T - self.facet_b
+            # a_f . X - b_f, column by column: a BLAS product with an inner dimension
+            # of 2 or 3 is many times slower (and contends for threads).
+            viol = X[:, 0:1] * self.facet_a[:, 0] - self.facet_b
+            for j in range(1, X.shape[1]):
+                viol += X[:, j : j + 1] * self.facet_a[:, j]
             nxt = self.facet_nbr[cur, np.argmax(viol, axis=1)]
             go = nxt >= 0
             stuck.append(idx[~go])
