@@ -74,6 +74,7 @@ __all__ = [
     "Entry",
     "KernelInfo",
     "check_ffcx_assumptions",
+    "expression_signature",
     "generate_expression_module",
     "generate_form_module",
 ]
@@ -639,6 +640,13 @@ _DRIVER_CDEF = (
     " const int64_t* offsets, const {scalar_t}* coeffs, int cstride, const {scalar_t}* consts,"
     " const {real_t}* coords, int ncoord);\n"
 )
+
+
+def expression_signature(expr, points: np.ndarray) -> str:
+    """FFCx's signature of an expression at points (stable across processes)."""
+    from ffcx.naming import compute_signature
+
+    return compute_signature([(expr, points)], "mpic_eval")
 
 
 def generate_expression_module(expr: ufl.core.expr.Expr, cellname: str, scalar_type) -> CompiledSource:

@@ -24,9 +24,8 @@ import ufl
 import dolfinx
 import dolfinx.fem
 from dolfinx.fem import IntegralType
-from ffcx.naming import compute_signature
 
-from mpic_fenicsx.quadrature.codegen import generate_expression_module
+from mpic_fenicsx.quadrature.codegen import expression_signature, generate_expression_module
 from mpic_fenicsx.quadrature.forms import kernel_coefficients
 from mpic_fenicsx.quadrature.jit import compile_module
 from mpic_fenicsx.quadrature.measure import ParticleField, _state, placeholder_rule
@@ -51,7 +50,7 @@ def _signature(expr, cellname: str, dtype, field_dtypes: tuple) -> tuple:
         hit, k = None, None
     if hit is None:
         pts, _ = placeholder_rule(cellname)
-        hit = (compute_signature([(expr, pts)], "mpic_eval"), np.dtype(dtype).name, field_dtypes)
+        hit = (expression_signature(expr, pts), np.dtype(dtype).name, field_dtypes)
         if k is not None:
             if len(_signatures) >= _MAX_SIGNATURES:
                 _signatures.pop(next(iter(_signatures)))
