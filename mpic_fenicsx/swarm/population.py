@@ -146,13 +146,20 @@ class PopulationControl:
         if not swarm.comm.allreduce(bool(crowded.any()), op=MPI.LOR):
             return 0
         with agreed(swarm.comm, "population control (delete)"):
-            key = seeding.hashed_uniform(self.seed, swarm.ids, 1, stream)[:, 0]
-            cells = swarm.cells
+            # Only the particles of crowded cells draw keys (grouped by cell already).
+            _, idx = expand_csr(
+                swarm.cell_offsets, np.arange(swarm.num_local, dtype=np.int64), np.nonzero(crowded)[0].astype(np.int64)
+            )
+            ids = swarm.ids[idx]
+            key = seeding.hashed_uniform(self.seed, ids, 1, stream)[:, 0]
+            cells = swarm.cells[idx]
             # Rank of each particle's key inside its cell (ties broken by id).
-            order = np.lexsort((swarm.ids, key, cells))
+            order = np.lexsort((ids, key, cells))
             rank_in_cell = np.empty(len(order), dtype=np.int64)
-            rank_in_cell[order] = np.arange(len(order)) - swarm.cell_offsets[cells[order]]
-            mask = rank_in_cell >= self.max_per_cell
+            first = np.searchsorted(cells[order], cells[order], side="left")
+            rank_in_cell[order] = np.arange(len(order)) - first
+            mask = np.zeros(swarm.num_local, dtype=bool)
+            mask[idx[rank_in_cell >= self.max_per_cell]] = True
             return swarm.remove(mask)
 
     # ------------------------------------------------------------------ split

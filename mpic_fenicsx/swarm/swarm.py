@@ -386,8 +386,15 @@ class Swarm:
             raise ValueError(f"mask must be a bool array of shape ({self.num_local},), got {mask.dtype} {mask.shape}")
         keep = ~mask
         n = int(mask.sum())
+        if n == 0:
+            return 0
         self._set_state(
-            self._x[keep], self._cells[keep], self._X[keep], self._ids[keep], {k: v[keep] for k, v in self._fields.items()}
+            self._x[keep],
+            self._cells[keep],
+            self._X[keep],
+            self._ids[keep],
+            {k: v[keep] for k, v in self._fields.items()},
+            presorted=True,  # a subset of sorted particles is sorted
         )
         self._removed_pending += n
         return n
@@ -418,6 +425,8 @@ class Swarm:
     def _append_located(self, x, cells, X, ids, fields: dict[str, np.ndarray]) -> None:
         """Append particles already known to lie in owned cells (no communication)."""
         m = len(x)
+        if m == 0:
+            return
         new_fields = {}
         for k, v in self._fields.items():
             add = fields[k] if k in fields else np.broadcast_to(self._defaults[k], (m, *v.shape[1:]))
@@ -630,23 +639,32 @@ class Swarm:
         self._removed_pending = 0
         return RelocationCounts(moved=int(tot[0]), migrated=int(tot[1]), removed=int(tot[2]), clamped=int(tot[3]))
 
-    def _set_state(self, x, cells, X, ids, fields: dict[str, np.ndarray]) -> None:
+    def _set_state(self, x, cells, X, ids, fields: dict[str, np.ndarray], presorted: bool = False) -> None:
         """Store particles sorted by (cell, id) and rebuild the cell offsets (local).
 
-        Inside :meth:`_transaction` the version advances once, when the block ends.
+        With ``presorted=True`` the caller guarantees the order (and fresh arrays),
+        so nothing is sorted or copied. Inside :meth:`_transaction` the version
+        advances once, when the block ends.
         """
-        # One int64 key (cell, id); a stable sort is fast on the nearly sorted data
-        # of a relocation (most particles keep their cell and order).
-        top = int(ids.max()) + 1 if len(ids) else 1
-        if len(cells) and top * (int(self._loc.num_owned) + 1) < 2**62 and int(ids.min()) >= 0:
-            order = np.argsort(cells.astype(np.int64) * top + ids, kind="stable")
+        if presorted:
+            self._x = np.ascontiguousarray(x, dtype=np.float64)
+            self._cells = np.ascontiguousarray(cells, dtype=np.int32)
+            self._X = np.ascontiguousarray(X, dtype=np.float64)
+            self._ids = np.ascontiguousarray(ids, dtype=np.int64)
+            self._fields = {k: np.ascontiguousarray(v) for k, v in fields.items()}
         else:
-            order = np.lexsort((ids, cells))
-        self._x = np.ascontiguousarray(x[order], dtype=np.float64)
-        self._cells = np.ascontiguousarray(cells[order], dtype=np.int32)
-        self._X = np.ascontiguousarray(X[order], dtype=np.float64)
-        self._ids = np.ascontiguousarray(ids[order], dtype=np.int64)
-        self._fields = {k: np.ascontiguousarray(v[order]) for k, v in fields.items()}
+            # One int64 key (cell, id); a stable sort is fast on the nearly sorted data
+            # of a relocation (most particles keep their cell and order).
+            top = int(ids.max()) + 1 if len(ids) else 1
+            if len(cells) and top * (int(self._loc.num_owned) + 1) < 2**62 and int(ids.min()) >= 0:
+                order = np.argsort(cells.astype(np.int64) * top + ids, kind="stable")
+            else:
+                order = np.lexsort((ids, cells))
+            self._x = np.ascontiguousarray(x[order], dtype=np.float64)
+            self._cells = np.ascontiguousarray(cells[order], dtype=np.int32)
+            self._X = np.ascontiguousarray(X[order], dtype=np.float64)
+            self._ids = np.ascontiguousarray(ids[order], dtype=np.int64)
+            self._fields = {k: np.ascontiguousarray(v[order]) for k, v in fields.items()}
         counts = np.bincount(self._cells, minlength=self._loc.num_owned)
         self._offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
         txn = getattr(self, "_txn", None)
