@@ -73,6 +73,7 @@ class QuadratureState:
         self._tables: dict = {}  # (component element, derivatives, dtype) -> (n, ndofs)
         self._weights: dict = {}  # dtype -> reference weights
         self._agreed: tuple = (None, 0)  # (offsets array the count is for, global count)
+        self._empty: tuple = (None, None)  # (offsets array, its empty local cells)
 
     @property
     def swarm(self):
@@ -190,7 +191,9 @@ class QuadratureState:
         """
         sw = self.swarm
         offsets = sw.cell_offsets
-        empty = np.flatnonzero(np.diff(offsets) == 0)
+        if self._empty[0] is not offsets:  # once per layout, not at every getter call
+            self._empty = (offsets, np.flatnonzero(np.diff(offsets) == 0))
+        empty = self._empty[1]
         agreed_offsets, total = self._agreed
         if agreed_offsets is offsets:
             if total:
