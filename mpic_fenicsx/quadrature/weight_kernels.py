@@ -25,7 +25,12 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["moment_fit", "voronoi_affine"]
+__all__ = ["MAX_MOMENTS", "MAX_PARTICLES", "moment_fit", "voronoi_affine"]
+
+#: Largest particle count per cell and moment count the kernels take (fixed-size work
+#: arrays); larger cells go to the NumPy/SciPy versions of the same algorithms.
+MAX_PARTICLES = 512
+MAX_MOMENTS = 128
 
 _CDEF = """
 int mpic_moment_fit(int ncells, int m, int c, const double* QT, const int64_t* start, const double* b,

@@ -347,20 +347,17 @@ def voronoi_weights(swarm, n: int = DEFAULT_VORONOI_RESOLUTION, cells: npt.Array
     vol = cell_volumes(swarm)
     x = swarm.x
     out = np.zeros(swarm.num_local)
-    if geom.affine:
-        # Per cell, in C: the same samples, volumes and nearest-particle rule.
-        off = swarm.cell_offsets
-        ws_c = np.ascontiguousarray(ws)
-        for c, sel in _count_groups(swarm, cells):
-            if c == 1:
-                out[off[sel]] = vol[sel]
-                continue
-            weight_kernels.voronoi_affine(geom.x0[sel], geom.J[sel], geom.detJ[sel], vol[sel], Xs, ws_c, x, off[sel],
-                                          c, out)
-        return out
-    for c, sel, idx in _groups(swarm, cells):
+    off = swarm.cell_offsets
+    ws_c = np.ascontiguousarray(ws)
+    for c, sel in _count_groups(swarm, cells):
+        idx = off[sel][:, None] + np.arange(c)
         if c == 1:
             out[idx[:, 0]] = vol[sel]
+            continue
+        if geom.affine and c <= weight_kernels.MAX_PARTICLES:
+            # Per cell, in C: the same samples, volumes and nearest-particle rule.
+            weight_kernels.voronoi_affine(geom.x0[sel], geom.J[sel], geom.detJ[sel], vol[sel], Xs, ws_c, x, off[sel],
+                                          c, out)
             continue
         step = max(1, _BLOCK // (S * c * geom.gdim))
         for s in range(0, len(sel), step):
@@ -574,12 +571,27 @@ def moment_weights(swarm, k: int, tol: float = MOMENT_TOLERANCE) -> tuple[np.nda
         if c < m:
             failed.append(sel)
             continue
-        # Per cell, in C (weight_kernels.moment_fit): scaled to unit volume, the
-        # active-set iterations of _active_set_batched, then for the cells they leave
-        # the exact least-distance solve of _ldp_cell.
-        status = weight_kernels.moment_fit(QT, off[sel], c, b_all[sel], vol[sel], tol, _ACTIVE_SET_ITERATIONS, out)
-        if not status.all():
-            failed.append(sel[status == 0])
+        if c <= weight_kernels.MAX_PARTICLES and m <= weight_kernels.MAX_MOMENTS:
+            # Per cell, in C (weight_kernels.moment_fit): scaled to unit volume, the
+            # active-set iterations of _active_set_batched, then for the cells they
+            # leave the exact least-distance solve of _ldp_cell.
+            status = weight_kernels.moment_fit(QT, off[sel], c, b_all[sel], vol[sel], tol, _ACTIVE_SET_ITERATIONS,
+                                               out)
+            good = status > 0
+        else:  # beyond the kernel's fixed sizes: the same algorithms in NumPy/SciPy
+            scale = vol[sel]
+            b = b_all[sel] / scale[:, None]
+            idx = off[sel][:, None] + np.arange(c)
+            V = np.transpose(QT.T[:, idx], (1, 0, 2))  # (nc, m, c)
+            w0 = np.full((len(sel), c), 1.0 / c)
+            w, good = _active_set_batched(V, b, w0, tol)
+            for i in np.nonzero(~good)[0]:
+                wi = _ldp_cell(V[i], b[i], w0[i], tol)
+                if wi is not None:
+                    w[i], good[i] = wi, True
+            out[idx[good]] = w[good] * scale[good, None]
+        if not good.all():
+            failed.append(sel[~good])
     fb = np.concatenate(failed) if failed else np.zeros(0, np.int32)
     if len(fb):
         vw = voronoi_weights(swarm, DEFAULT_VORONOI_RESOLUTION, cells=fb)

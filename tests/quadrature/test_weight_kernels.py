@@ -110,3 +110,23 @@ def test_voronoi_kernel_owners_by_brute_force(cell):
         own = np.argmin(d, axis=1)
         expect = np.bincount(own, weights=ws, minlength=hi - lo) * vol[c] / ws.sum()
         assert np.allclose(w[lo:hi], expect, rtol=1e-13, atol=0)
+
+
+def test_cells_beyond_the_kernel_sizes_use_the_numpy_algorithms():
+    """More particles per cell than the kernels take: the same weights by the NumPy path."""
+    mesh = dolfinx.mesh.create_unit_square(comm, 1, 1)
+    per = weight_kernels.MAX_PARTICLES + 8
+    s = Swarm.fill(mesh, per, seed=3)
+    w, fallbacks = W.moment_weights(s, 2)
+    assert fallbacks == 0
+    x, y = s.x[:, 0], s.x[:, 1]
+    exact = {(0, 0): 1.0, (1, 0): 0.5, (0, 1): 0.5, (2, 0): 1 / 3, (1, 1): 0.25, (0, 2): 1 / 3}
+    for (i, j), val in exact.items():
+        got = comm.allreduce(float(np.sum(w * x**i * y**j)))
+        assert abs(got - val) < 1e-13, (i, j)
+    v = W.voronoi_weights(s, 4)
+    sums = np.add.reduceat(v, s.cell_offsets[:-1]) if s.num_local else np.zeros(0)
+    assert np.allclose(sums, W.cell_volumes(s), rtol=1e-13, atol=0)
+    # 4**2 samples per cell: at most 16 particles of a cell own one
+    nz = np.add.reduceat((v > 0).astype(int), s.cell_offsets[:-1]) if s.num_local else np.zeros(0, int)
+    assert np.all((nz >= 1) & (nz <= 16))
