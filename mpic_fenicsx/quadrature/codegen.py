@@ -618,27 +618,30 @@ def generate_form_module(ufl_form: ufl.Form, scalar_type, form_compiler_options=
 
 
 _DRIVER = """
-void mpic_eval_driver(int ncells, const int32_t* restrict cells, {scalar_t}* restrict out,
+void mpic_eval_driver(int ncells, {scalar_t}* restrict out,
                       int value_size, const int64_t* restrict offsets,
                       const {scalar_t}* restrict coeffs, int cstride,
                       const {scalar_t}* restrict consts,
-                      const {real_t}* restrict coords, int ncoord)
+                      const {real_t}* restrict x, const int32_t* restrict dofmap, int ncoord)
 {{
-  for (int i = 0; i < ncells; ++i)
+  {real_t} coordinate_dofs[3 * ncoord];
+  for (int cell = 0; cell < ncells; ++cell)
   {{
-    const int cell = cells[i];
     if (offsets[cell + 1] == offsets[cell])
       continue;
-    {name}(out + value_size * offsets[cell], coeffs + (int64_t)i * cstride, consts,
-           coords + (int64_t)i * 3 * ncoord, NULL, NULL, NULL);
+    for (int j = 0; j < ncoord; ++j)
+      for (int k = 0; k < 3; ++k)
+        coordinate_dofs[3 * j + k] = x[3 * (int64_t)dofmap[(int64_t)cell * ncoord + j] + k];
+    {name}(out + value_size * offsets[cell], coeffs + (int64_t)cell * cstride, consts,
+           coordinate_dofs, NULL, NULL, NULL);
   }}
 }}
 """
 
 _DRIVER_CDEF = (
-    "void mpic_eval_driver(int ncells, const int32_t* cells, {scalar_t}* out, int value_size,"
+    "void mpic_eval_driver(int ncells, {scalar_t}* out, int value_size,"
     " const int64_t* offsets, const {scalar_t}* coeffs, int cstride, const {scalar_t}* consts,"
-    " const {real_t}* coords, int ncoord);\n"
+    " const {real_t}* x, const int32_t* dofmap, int ncoord);\n"
 )
 
 

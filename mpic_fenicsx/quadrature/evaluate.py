@@ -88,7 +88,7 @@ def evaluate(swarm, expr, dtype=None) -> np.ndarray:
         # spatially constant expression: attach the mesh through a zero term
         x = ufl.SpatialCoordinate(mesh)
         expr = expr + 0 * x[0] if shape == () else expr + ufl.zero(shape) * x[0]
-    cellname = mesh.ufl_domain().ufl_cell().cellname
+    cellname = dolfinx.cpp.mesh.to_string(mesh.topology.cell_type)
     original = ufl.algorithms.extract_coefficients(expr)
     fdt = tuple(c.mpic_dtype.name if isinstance(c, ParticleField) else "" for c in original)
     key, src, mod = _compile(expr, cellname, dtype, fdt)
@@ -125,10 +125,15 @@ def evaluate(swarm, expr, dtype=None) -> np.ndarray:
     packed = np.ascontiguousarray(np.column_stack([packed, cells.astype(dtype)]), dtype=dtype)
     consts = np.ascontiguousarray(dolfinx.fem.pack_constants(f), dtype=dtype)
     rdt = np.real(np.zeros(1, dtype=dtype)).dtype
-    coords = np.ascontiguousarray(mesh.geometry.x[mesh.geometry.dofmaps[0][:nown]], dtype=rdt)
-    ncd = coords.shape[1]
+    x = mesh.geometry.x
+    if x.dtype != rdt or not x.flags.c_contiguous:
+        x = np.ascontiguousarray(x, dtype=rdt)
+    dofmap = mesh.geometry.dofmaps[0]
+    if dofmap.dtype != np.int32 or not dofmap.flags.c_contiguous:  # pragma: no cover
+        dofmap = np.ascontiguousarray(dofmap, dtype=np.int32)
+    ncd = dofmap.shape[1]
     vs = int(np.prod(shape, dtype=int))
-    out = np.zeros((n, vs), dtype=dtype)
+    out = np.zeros((n, vs), dtype=dtype)  # FFCx kernels add to their output
     offsets = np.ascontiguousarray(swarm.cell_offsets, dtype=np.int64)
     ffi = mod.ffi
     if consts.size == 0:
@@ -138,14 +143,14 @@ def evaluate(swarm, expr, dtype=None) -> np.ndarray:
     rt = ctype[rdt.name]
     mod.lib.mpic_eval_driver(
         nown,
-        ffi.cast("int32_t*", cells.ctypes.data),
         ffi.cast(st, out.ctypes.data),
         vs,
         ffi.cast("int64_t*", offsets.ctypes.data),
         ffi.cast(st, packed.ctypes.data),
         packed.shape[1],
         ffi.cast(st, consts.ctypes.data),
-        ffi.cast(rt, coords.ctypes.data),
+        ffi.cast(rt, x.ctypes.data),
+        ffi.cast("int32_t*", dofmap.ctypes.data),
         ncd,
     )
     return out.reshape((n, *shape))
