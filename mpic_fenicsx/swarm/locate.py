@@ -1,10 +1,14 @@
 """Incremental point location and MPI migration of particles.
 
-Location is tried in order of cost: the particle's current cell, then the cells sharing
-a vertex with it, then a bounding-box search of the rank's local cells, and only for the
-rest a collective global search (``dolfinx.geometry.determine_point_ownership``).
-Particles found in ghost cells travel to the owning rank by neighbourhood communication;
-only particles found by the global search use a general all-to-all.
+Location is tried in order of cost: the particle's current cell, then the cells across
+the facets it crossed, then the cells sharing a vertex with it, then a bounding-box
+search of the rank's local cells, and only for the rest a collective global search
+(:meth:`Locator.locate_global`: the ranks whose padded box holds a point test their
+owned cells and reply with the cell and reference coordinates). Every one of these
+applies the same test, :data:`INSIDE_TOL` in reference coordinates, so a point is
+either in some cell or outside the domain, never lost between. Particles found in
+ghost cells travel to the owning rank by neighbourhood communication; only particles
+found by the global search use a general all-to-all.
 """
 
 from __future__ import annotations
