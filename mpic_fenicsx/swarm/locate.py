@@ -557,15 +557,34 @@ class Locator:
                 self._trees["bmid"] = dolfinx.geometry.create_midpoint_tree(self.mesh, tdim, bcells)
         return self._trees["bcells"]
 
+    def _gauss_newton_on(self, p, cells, V0, M, s, clamp, iterations: int = 6) -> np.ndarray:
+        """Minimise |x(V0 + M s) - p| over parameters s, projecting s by ``clamp`` after
+        each step (None: unconstrained). Returns s. Local."""
+        for _ in range(iterations):
+            X = V0 + np.einsum("pij,pj->pi", M, s)
+            r = p - self.geom.push_forward(cells, X)
+            Js = np.einsum("pgt,pts->pgs", self.geom.jacobian(cells, X), M)
+            A = np.einsum("pgs,pgu->psu", Js, Js)
+            b = np.einsum("pgs,pg->ps", Js, r)
+            ok = np.abs(np.linalg.det(A)) > 0
+            ds = np.zeros_like(s)
+            ds[ok] = np.linalg.solve(A[ok], b[ok][..., None])[..., 0]
+            s = s + ds
+            if clamp is not None:
+                s = clamp(s)
+        return s
+
     def _closest_on_facets(
-        self, p: np.ndarray, cells: np.ndarray, local: np.ndarray, iterations: int = 6
+        self, p: np.ndarray, cells: np.ndarray, local: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         """Closest point to p[i] on facet local[i] of cells[i] (reference coords, distance).
 
         Gauss-Newton in the facet's own parameters s (the facet is X = V0 + M s of the
-        reference cell), clamped to the reference facet after each step: exact in one
-        step for straight facets in 2D, close for the others; always a point of the
-        facet, so of the domain boundary.
+        reference cell). On an edge (2D) the parameter is clamped to [0, 1] after each
+        step; on a face (3D) the minimiser is taken unconstrained and, where it falls
+        outside the face, the closest point of the face's edges is taken instead. This
+        is exact for straight (affine) facets and close for curved ones; the result is
+        always a point of the facet, so of the domain boundary.
         """
         cell_type = self.geom.basix_cell
         tdim = self.geom.tdim
@@ -574,25 +593,38 @@ class Locator:
         V0 = np.array([verts[v[0]] for v in fv])  # (nf, tdim)
         M = np.array([[verts[v[j]] - verts[v[0]] for j in range(1, tdim)] for v in fv])  # (nf, tdim-1, tdim)
         M = np.swapaxes(M, 1, 2)  # (nf, tdim, tdim-1)
-        if tdim - 1 == 1:
-            facet_type = basix.CellType.interval
-        else:
-            facet_type = basix.CellType.triangle if len(fv[0]) == 3 else basix.CellType.quadrilateral
-        centroid = {basix.CellType.interval: 0.5, basix.CellType.triangle: 1.0 / 3.0}.get(facet_type, 0.5)
         Mi, V0i = M[local], V0[local]
-        sp = np.full((len(p), tdim - 1), centroid)
-        for _ in range(iterations):
+        n = len(p)
+
+        def clip01(t):
+            return np.clip(t, 0.0, 1.0)
+
+        if tdim - 1 == 1:
+            sp = self._gauss_newton_on(p, cells, V0i, Mi, np.full((n, 1), 0.5), clip01)
             X = V0i + np.einsum("pij,pj->pi", Mi, sp)
-            r = p - self.geom.push_forward(cells, X)
-            Js = np.einsum("pgt,pts->pgs", self.geom.jacobian(cells, X), Mi)
-            A = np.einsum("pgs,pgu->psu", Js, Js)
-            b = np.einsum("pgs,pg->ps", Js, r)
-            ok = np.abs(np.linalg.det(A)) > 0
-            ds = np.zeros_like(sp)
-            ds[ok] = np.linalg.solve(A[ok], b[ok][..., None])[..., 0]
-            sp = clamp_to_reference_cell(facet_type, sp + ds)
+            return X, np.linalg.norm(p - self.geom.push_forward(cells, X), axis=1)
+        tri = len(fv[0]) == 3
+        facet_type = basix.CellType.triangle if tri else basix.CellType.quadrilateral
+        sp = self._gauss_newton_on(p, cells, V0i, Mi, np.full((n, 2), 1.0 / 3.0 if tri else 0.5), None)
         X = V0i + np.einsum("pij,pj->pi", Mi, sp)
-        return X, np.linalg.norm(p - self.geom.push_forward(cells, X), axis=1)
+        inside = inside_reference_cell(facet_type, sp, 0.0)
+        dist = np.where(inside, np.linalg.norm(p - self.geom.push_forward(cells, X), axis=1), np.inf)
+        X = np.where(inside[:, None], X, 0.0)
+        out = np.nonzero(~inside)[0]
+        if len(out):
+            corners = [(0.0, 0.0), (1.0, 0.0), (0.0, 1.0)] if tri else [(0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0)]
+            po, co, Mo, Vo = p[out], cells[out], Mi[out], V0i[out]
+            for a, b in zip(corners, corners[1:] + corners[:1]):
+                e0, de = np.array(a), np.array(b) - np.array(a)
+                Ve = Vo + Mo @ e0  # (m, tdim): the edge starts at V0 + M e0 ...
+                Me = (Mo @ de)[:, :, None]  # ... and runs along M (e1 - e0)
+                t = self._gauss_newton_on(po, co, Ve, Me, np.full((len(out), 1), 0.5), clip01)
+                Xe = Ve + Me[:, :, 0] * t
+                de_ = np.linalg.norm(po - self.geom.push_forward(co, Xe), axis=1)
+                better = de_ < dist[out]
+                dist[out[better]] = de_[better]
+                X[out[better]] = Xe[better]
+        return X, dist
 
     def _clamp_local(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Closest point of this rank's exterior facets to each point (local).

@@ -229,6 +229,7 @@ def test_leaving_through_oblique_and_curved_boundaries(kind, policy):
     nout = n0 - nin
     assert nout > n0 // 10 and nin > n0 // 3  # many leave, many stay
     ids_in = gather(s.ids[inside])
+    ids_out, y_out = gather(s.ids[~inside]), gather(y[~inside])
     s.x[:] = y
     c = s.relocate(policy=policy)
     ids1 = gather(s.ids)
@@ -254,7 +255,42 @@ def test_leaving_through_oblique_and_curved_boundaries(kind, policy):
             if kind == "quarter_annulus":
                 dist = np.minimum(dist, np.minimum(np.abs(xc[:, 0]), np.abs(xc[:, 1])))
             assert np.all(dist <= band)
+        # At the closest boundary point (to the band, for the degree-2 circles).
+        ids1_, x1_ = gather(s.ids), gather(s.x)
+        xo = x1_[np.argsort(ids1_)][np.searchsorted(np.sort(ids1_), ids_out)]
+        if kind == "rotated":
+            want = _rot(np.clip(_rot(y_out, -ANGLE), 0.0, 1.0), ANGLE)
+            assert np.abs(xo - want).max() <= 1e-12
+        elif kind == "annulus":
+            r = np.linalg.norm(y_out, axis=1, keepdims=True)
+            want = y_out / r * np.where(r > R_OUT, R_OUT, R_IN)
+            assert np.abs(xo - want).max() <= band
     assert s.removed_total == (nout if policy == "remove" else 0) + comm.allreduce(int(grey.sum()))
     tag = gather(s.fields["tag"])
     assert np.array_equal(tag, (ids1 % 11).astype(np.int32))
+    check_consistent(s)
+
+
+@pytest.mark.parametrize("cell", ["tetrahedron", "hexahedron"])
+def test_clamp_in_3d_lands_on_the_boundary_faces(cell):
+    """Beyond a face, an edge or a corner of the unit cube: clamped to the closest point."""
+    ct = dolfinx.mesh.CellType.tetrahedron if cell == "tetrahedron" else dolfinx.mesh.CellType.hexahedron
+    mesh = dolfinx.mesh.create_unit_cube(comm, 3, 3, 3, cell_type=ct)
+    s = Swarm.fill(mesh, 3, seed=4)
+    c = np.array([0.5, 0.5, 0.5])
+    y = c + 1.4 * (s.x - c)  # leaves through faces, edges and corners
+    out = np.any((y < 0) | (y > 1), axis=1)
+    nout = comm.allreduce(int(out.sum()))
+    n0 = s.num_global
+    assert 0 < nout < n0
+    ids_out = gather(s.ids[out])
+    closest = gather(np.clip(y[out], 0.0, 1.0))  # the closest point of the cube
+    s.x[:] = y
+    counts = s.relocate(policy="clamp")
+    assert counts.clamped == nout and counts.removed == 0 and s.num_global == n0
+    ids1, x1 = gather(s.ids), gather(s.x)
+    xo = x1[np.argsort(ids1)][np.searchsorted(np.sort(ids1), ids_out)]
+    assert np.all((xo >= -1e-12) & (xo <= 1 + 1e-12))
+    assert np.all(np.minimum(np.abs(xo), np.abs(xo - 1)).min(axis=1) <= 1e-12)  # on the surface
+    assert np.abs(xo - closest).max() <= 1e-12  # at the closest point, also beyond edges and corners
     check_consistent(s)
