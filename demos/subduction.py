@@ -135,6 +135,9 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--courant", type=float, default=0.25)
     p.add_argument("--picard-rtol", type=float, default=1e-2)
     p.add_argument("--picard-max-it", type=int, default=8)
+    p.add_argument("--nonlinear", choices=["picard", "newton"], default="picard",
+                   help="nonlinear solver of each step (newton: 3 Picard iterations first, line search, "
+                        "relative residual 1e-8, at most 30 iterations; steps at the cap are counted)")
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--output-every", type=int, default=0, help="ParaView output cadence in steps (0: auto)")
     p.add_argument("--rate-tol", type=float, default=0.05, help="steady state: relative rate change over the window")
@@ -244,6 +247,7 @@ class Scene:
             self.solver, self.rheology, courant=args.courant,
             dt_e=par["dt_e"] if elastic else None, dt_max=par["dt_e"],
             order=2, population=self.pc, picard_rtol=args.picard_rtol, picard_max_it=args.picard_max_it,
+            nonlinear=getattr(args, "nonlinear", "picard"),
             output=out, output_every=0, relocate_policy="clamp", progress=False,
         )
         if restart is not None:
@@ -803,8 +807,9 @@ def main(argv=None) -> dict:
         else:
             summary = run_sweep(cases, cfg, args, base, comm)
         if comm.rank == 0:
-            print(json.dumps({c: {k: v[k] for k in ("steps", "t_end", "reached_steady_state", "tip_depth_final",
-                                                    "wi_core_max", "runtime_s", "rates_final_cm_yr")}
+            print(json.dumps({c: {k: v.get(k) for k in ("steps", "t_end", "reached_steady_state", "tip_depth_final",
+                                                        "wi_core_max", "runtime_s", "rates_final_cm_yr",
+                                                        "picard_unconverged_steps")}
                               for c, v in summary["sweep"].items()}))
         return summary
     if args.figures_only:
@@ -817,7 +822,8 @@ def main(argv=None) -> dict:
     if comm.rank == 0:  # the run's summary also at the top of the output folder
         (base / "summary.json").write_text(json.dumps(summary, indent=1))
         print(json.dumps({k: summary[k] for k in ("case", "steps", "t_end", "reached_steady_state", "tip_depth_final",
-                                                  "wi_core_max", "runtime_s", "rates_final_cm_yr")}))
+                                                  "wi_core_max", "runtime_s", "rates_final_cm_yr",
+                                                  "picard_unconverged_steps")}))
     return summary
 
 
