@@ -1,37 +1,38 @@
-"""Stokes benchmark: Krylov iterations vs viscosity contrast and mesh size, Maxwell
-limits, Picard vs Newton, bytes per particle.
+"""Stokes benchmark: Krylov iterations vs viscosity contrast and mesh size on the
+multi-sinker problem, the circular-inclusion analytic solution, Maxwell limits, Picard
+vs Newton, bytes per particle.
 
 Usage: ``[mpiexec -n P] python benchmarks/stokes.py [--quick]``
 
-1. *Contrast*: a unit box of P2-P1 triangles (16 random particles per cell, moment:1
-   weights) (free slip on the sides and the
-   bottom, a stress-free top, so no pressure null space) with a dense disc of radius 0.2
-   (particle-carried: its boundary cuts cells) of viscosity ``eta_inc`` in a matrix of
-   viscosity 1, ``eta_inc`` = 1, 1e2, 1e4, 1e6, 1e8; the default fieldsplit solver
-   (FGMRES, Schur upper, A11 = M_p[1/eta_K] with the cell-mean viscosity, GMRES +
-   GAMG to 1e-3 on the velocity block, rtol 1e-9).
-   A solve that fails raises with PETSc's reason; the benchmark records the reason.
-2. *Mesh*: the same at contrast 1 (and 1e4) on n, 2n, 4n cells per side.
+1. *Multi-sinker* (:func:`stokes_cases.multi_sinker`; May et al. 2015, Rudi et al.
+   2017): 1, 8 and 28 particle-carried discs of radius 0.05 (``--quick``: 8) of
+   viscosity ``contrast`` and density 1 in the unit square, no slip on all walls, P2-P1
+   on n x n (n = 16; quick 8) right-diagonal squares, 16 random particles per triangle,
+   ``moment:1``; contrasts 1, 1e2, ..., 1e10 (quick 1, 1e4, 1e8); the fieldsplit solver
+   with ``schur="cell_mean"`` (the default) and ``"wbfbt"`` (up to 1e4), FGMRES to
+   1e-8. A solve that fails (no convergence, a capped inner solve, a true residual
+   above the tolerance) is recorded as failed, never as a number.
+2. *Mesh*: the 8-sinker case at contrast 1 and 1e4 (quick: 1e2) on n, 2n, 4n cells
+   per side, and MUMPS on the same systems at 1e4 (quick 1e2; ``time_vs_mumps``).
+2b. *Circular inclusion* (:func:`stokes_cases.inclusion_solution`, Schmid &
+   Podladchikov 2003): P2-P1 on [-1, 1]^2 with the analytic velocity on the boundary,
+   inclusion/matrix viscosity 1e3, 1e6, 1e10 (quick 1e3), 32, 64, 128 cells per side
+   (quick 16, 32), viscosity at Gauss points or at 16 random particles (``moment:2``);
+   relative L2 errors of u and p and their rates (key ``solcx_l2_rates``: this
+   inclusion stands in for SolCx).
 3. *Maxwell*: simple shear (rate 1, periodic in x) of one Maxwell material for three
    steps dt = dt_e with ``mu dt_e / eta`` = 1e-8 (elastic limit: ``tau_xy = mu t``) and
    1e8 (viscous limit: ``tau_xy = eta``), through :class:`TimeLoop`.
-4. *Picard vs Newton*: the first step of the shear-band demo (``--size tiny``): Picard
-   iterations (solution change < 1e-2 and < 1e-6) and Newton (SNES, MUMPS) iterations on
-   the same state.
-5. *Bytes per particle*: all per-particle arrays (x, X, cell, id, fields) of a viscous
-   scene and of the viscoelastic-plastic shear-band scene, divided by the count.
+4. *Picard vs Newton*: the first step of the shear-band demo (``--size tiny``).
+5. *Bytes per particle*: all per-particle arrays of a viscous scene and of the
+   viscoelastic-plastic shear-band scene, divided by the count.
 
-Prints a table, then as the last line (rank 0) one JSON object.
-
-Findings (1 rank, ``--quick``): see ``docs/theory_stokes.md`` ("Solver") for the
-table. The previous default (Schur preconditioned by ``M_p[1/eta]`` at the particles,
-one GAMG V-cycle on the velocity, classical Gram-Schmidt FGMRES) needed 98 iterations
-at contrast 1 and did not converge from 1e4 on, even with exact sub-solves. Three
-causes, each measured with exact sub-solves on n = 16: classical Gram-Schmidt loses
-orthogonality (FGMRES stalls at 1e-5; modified Gram-Schmidt converges), the particle
-``1/eta`` weight leaves a dozen eigenvalues of ``M_p^{-1} S`` of order 1/contrast at
-cut cells (the cell-mean weight: 25 to 68 iterations from contrast 1 to 1e6), and a
-single V-cycle is not robust to the jump (an inner GMRES to 1e-3 is).
+Prints a table, then as the last line (rank 0) one JSON object. Keys of the solver
+sections: ``iters_table`` (schur -> sinkers -> contrast -> iterations or null),
+``iters_by_h``, ``iteration_growth_1_to_1e8`` (default Schur, 8 sinkers),
+``iteration_growth_h_to_h4`` (8 sinkers, contrast 1e4, quick 1e2; ``..._contrast_1`` at 1),
+``capped_inner_solves`` (over all fieldsplit solves), ``failed_solves``,
+``time_vs_mumps``, ``solcx_l2_rates``. Findings: ``docs/theory_stokes.md`` ("Solver").
 """
 
 from __future__ import annotations
@@ -41,7 +42,6 @@ import importlib.util
 import json
 import math
 import sys
-import time
 import warnings
 from pathlib import Path
 
@@ -53,9 +53,12 @@ import ufl
 
 from mpic_fenicsx import Swarm
 from mpic_fenicsx.materials.composite import Material, Rheology
-from mpic_fenicsx.solvers.bcs import free_slip, periodic_x, simple_shear
+from mpic_fenicsx.solvers.bcs import periodic_x, simple_shear
 from mpic_fenicsx.solvers.stokes import StokesSolver
 from mpic_fenicsx.solvers.timestepping import TimeLoop
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import stokes_cases as cases  # noqa: E402
 
 comm = MPI.COMM_WORLD
 PER_CELL = 16  # random particles per triangle: moment:1 weights fit in every cell (no fallback)
@@ -69,33 +72,6 @@ def say(*a):
 def swarm_bytes(s: Swarm) -> int:
     arrays = [s.x, s.X, s.cells, s.ids] + list(s.fields.values())
     return int(comm.allreduce(sum(a.nbytes for a in arrays), op=MPI.SUM))
-
-
-# ------------------------------------------------------------------ 1, 2
-def inclusion(n: int, contrast: float, petsc_options: dict | None = None, elements: str = "P2-P1") -> dict:
-    mesh = dolfinx.mesh.create_rectangle(comm, [[0, 0], [1, 1]], [n, n], dolfinx.mesh.CellType.triangle)
-    sw = Swarm.fill(mesh, PER_CELL, seed=1)
-    sw.set_weights("moment:1")
-    rh = Rheology([Material("matrix", eta=1.0, rho=0.0), Material("inclusion", eta=contrast, rho=1.0)])
-    sw.add_field("material", dtype=np.int32)
-    inside = np.linalg.norm(sw.x - np.array([0.5, 0.6]), axis=1) < 0.2
-    sw.fields["material"][:] = inside.astype(np.int32)
-    rh.allocate(sw)
-    st = StokesSolver(sw, [free_slip(["left", "right", "bottom"])], elements=elements, solver="fieldsplit",
-                      petsc_options=petsc_options)
-    comm.barrier()
-    t0 = time.perf_counter()
-    try:
-        info = st.solve()
-        ok, reason = True, info["reason"]
-        its = info["ksp_iterations"]
-    except RuntimeError as e:
-        ok, reason = False, str(e)
-        its = int(st.ksp.getIterationNumber()) if st.ksp is not None else -1
-    dt = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
-    vmax = float(comm.allreduce(float(np.abs(st.u.x.array).max()) if st.u.x.array.size else 0.0, op=MPI.MAX))
-    return {"n": n, "contrast": contrast, "iterations": its, "converged": ok, "reason": reason, "time_s": dt,
-            "dofs": int(st.constraint.layout.n_global), "u_max": vmax}
 
 
 # ---------------------------------------------------------------------- 3
@@ -217,35 +193,70 @@ def bytes_per_particle() -> dict:
 
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description="Stokes solver benchmark")
-    p.add_argument("--quick", action="store_true", help="n = 8 base mesh instead of 16")
-    p.add_argument("--schur-fact", default=None, help="override pc_fieldsplit_schur_fact_type")
+    p.add_argument("--quick", action="store_true", help="CI size: n = 8 base mesh, 8 sinkers, 3 contrasts")
     args = p.parse_args(argv)
     n0 = 8 if args.quick else 16
-    opts = {"ksp_max_it": 300}
-    if args.schur_fact:
-        opts["pc_fieldsplit_schur_fact_type"] = args.schur_fact
 
-    say(f"== 1. Krylov iterations vs viscosity contrast (n = {2 * n0}, P2-P1, {comm.size} ranks)")
-    say(f"{'contrast':>10} {'its':>5} {'time [s]':>9} {'reason':>20} {'max|u|':>10}")
-    by_contrast = {}
-    rows_c = []
-    for c in (1.0, 1e2, 1e4, 1e6, 1e8):
-        r = inclusion(2 * n0, c, opts)
-        rows_c.append(r)
-        by_contrast[f"{c:.0e}"] = r["iterations"] if r["converged"] else None
-        say(f"{c:10.0e} {r['iterations']:5d} {r['time_s']:9.3f} {r['reason'][:20]:>20} {r['u_max']:10.3e}")
+    sinkers = (8,) if args.quick else (1, 8, 28)
+    contrasts = (1.0, 1e4, 1e8) if args.quick else (1.0, 1e2, 1e4, 1e6, 1e8, 1e10)
+    schurs = ("cell_mean", "wbfbt")
+    say(f"== 1. Multi-sinker: FGMRES iterations vs contrast (n = {n0}, P2-P1, {comm.size} ranks; "
+        "- = not converged or a capped inner solve)")
+    say(f"{'schur':>10} {'sinkers':>7} " + " ".join(f"{c:>8.0e}" for c in contrasts))
+    runs = []
+    iters: dict = {}
+    for schur in schurs:
+        for k in sinkers:
+            row = []
+            for c in contrasts:
+                if schur == "wbfbt" and c > 1e4:  # fails from 1e4 on (DIVERGED_MAX_IT): see the docs
+                    continue
+                r = cases.multi_sinker(n0, k, c, schur=schur,
+                                       petsc_options={"ksp_max_it": 300} if schur == "wbfbt" else None)
+                runs.append(r)
+                row.append(r)
+                iters.setdefault(schur, {}).setdefault(f"sinkers={k}", {})[f"{c:.0e}"] = r["iterations"]
+            say(f"{schur:>10} {k:7d} " + " ".join(f"{(r['iterations'] if r['converged'] else '-')!s:>8}" for r in row))
 
-    say("== 2. Krylov iterations vs mesh size (contrast 1 and 1e4)")
-    say(f"{'n':>5} {'contrast':>9} {'dofs':>8} {'its':>5} {'time [s]':>9} {'reason':>20}")
-    by_h, by_h_1e4 = {}, {}
-    rows_h = []
-    for k, n in (("h", n0), ("h/2", 2 * n0), ("h/4", 4 * n0)):
-        for c, store in ((1.0, by_h), (1e4, by_h_1e4)):
-            r = inclusion(n, c, opts)
-            if c == 1.0:
-                rows_h.append(r)
-            store[k] = r["iterations"] if r["converged"] else None
-            say(f"{n:5d} {c:9.0e} {r['dofs']:8d} {r['iterations']:5d} {r['time_s']:9.3f} {r['reason'][:20]:>20}")
+    say(f"== 2. Multi-sinker (8 sinkers): iterations and time vs mesh, and MUMPS ({comm.size} ranks, fieldsplit "
+        "time includes its set-up)")
+    say(f"{'n':>5} {'contrast':>8} {'dofs':>8} {'its':>5} {'inner':>6} {'fs [s]':>8} {'mumps [s]':>9}")
+    by_h: dict = {}
+    tvm = []
+    c_mesh = 1e2 if args.quick else 1e4  # the contrast of the mesh sweep and of the MUMPS comparison
+    for n in (n0, 2 * n0, 4 * n0):
+        for c in (1.0, c_mesh):
+            r = cases.multi_sinker(n, 8, c)
+            runs.append(r)
+            by_h.setdefault(f"{c:.0e}", {})[str(n)] = r["iterations"]
+            tm = None
+            if c == c_mesh:
+                d = cases.multi_sinker(n, 8, c, solver="direct")
+                tm = d["time_s"] if d["converged"] else None
+                tvm.append({"n": n, "dofs": r["dofs"], "fieldsplit_s": r["time_s"] if r["converged"] else None,
+                            "mumps_s": tm, "ratio_fieldsplit_over_mumps": (r["time_s"] / tm) if (tm and r["converged"]) else None,
+                            "iterations": r["iterations"]})
+            say(f"{n:5d} {c:8.0e} {r['dofs']:8d} {r['iterations']!s:>5} {r['inner_iterations']:6d} {r['time_s']:8.2f} "
+                f"{(f'{tm:9.2f}' if tm is not None else ' ' * 9)}")
+
+    say("== 2b. Circular inclusion (Schmid & Podladchikov 2003), MUMPS: relative L2 errors and rates")
+    ns_inc = (16, 32) if args.quick else (32, 64, 128)
+    etas = (1e3,) if args.quick else (1e3, 1e6, 1e10)
+    inc_rows = []
+    rates: dict = {}
+    say(f"{'eta_c':>8} {'quadrature':>10} " + " ".join(f"{'u' + str(n):>9} {'p' + str(n):>9}" for n in ns_inc))
+    for eta_c in etas:
+        for q in ("gauss", "particles"):
+            rr = [cases.inclusion(n, eta_c, q) for n in ns_inc]
+            inc_rows += rr
+            eu = [r["u_l2_rel"] for r in rr]
+            ep = [r["p_l2_rel"] for r in rr]
+            rates[f"{eta_c:.0e}/{q}"] = {
+                "n": list(ns_inc), "u_l2": eu, "p_l2": ep,
+                "u_rate": [math.log2(a / b) for a, b in zip(eu[:-1], eu[1:])],
+                "p_rate": [math.log2(a / b) for a, b in zip(ep[:-1], ep[1:])],
+            }
+            say(f"{eta_c:8.0e} {q:>10} " + " ".join(f"{a:9.2e} {b:9.2e}" for a, b in zip(eu, ep)))
 
     say("== 3. Maxwell limits (simple shear, rate 1, 3 steps dt = dt_e)")
     mx = [maxwell(1e-8), maxwell(1e8)]
@@ -266,15 +277,18 @@ def main(argv=None) -> dict:
     def growth(a, b):
         return None if a is None or b is None or a == 0 else b / a
 
+    default = iters["cell_mean"]["sinkers=8"]
     res = {
-        "iters_by_contrast": by_contrast,
+        "iters_table": iters,
         "iters_by_h": by_h,
-        "iters_by_h_contrast_1e4": by_h_1e4,
-        "iteration_growth_1_to_1e6": growth(by_contrast["1e+00"], by_contrast["1e+06"]),
-        "iteration_growth_h_to_h4": growth(by_h["h"], by_h["h/4"]),
-        "contrast_1e8": {"converged": rows_c[-1]["converged"], "reason": rows_c[-1]["reason"][:200]},
-        "time_by_contrast_s": {f"{r['contrast']:.0e}": r["time_s"] for r in rows_c},
-        "time_by_h_s": {k: r["time_s"] for k, r in zip(by_h, rows_h)},
+        "iteration_growth_1_to_1e8": growth(default["1e+00"], default["1e+08"]),
+        "iteration_growth_h_to_h4": growth(by_h[f"{c_mesh:.0e}"][str(n0)], by_h[f"{c_mesh:.0e}"][str(4 * n0)]),
+        "iteration_growth_h_to_h4_at_contrast": c_mesh,
+        "iteration_growth_h_to_h4_contrast_1": growth(by_h["1e+00"][str(n0)], by_h["1e+00"][str(4 * n0)]),
+        "capped_inner_solves": int(sum(r["capped_inner_solves"] for r in runs)),
+        "failed_solves": [{k: r[k] for k in ("n", "sinkers", "contrast", "schur", "reason")} for r in runs if not r["converged"]],
+        "time_vs_mumps": tvm,
+        "solcx_l2_rates": {"problem": "circular inclusion, Schmid & Podladchikov (2003), P2-P1, MUMPS", **rates},
         "maxwell": {f"{r['mu_dt_e_over_eta']:.0e}": {k: r[k] for k in ("tau_xy", "limit", "rel_err_vs_limit")} for r in mx},
         "picard_vs_newton": {k: v for k, v in pn.items() if k != "newton_residual_history"},
         "bytes_per_particle_viscous": bp["viscous"],

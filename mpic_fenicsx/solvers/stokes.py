@@ -10,47 +10,50 @@ Seed paper eqs. (11)-(12): ``-div(2 eta_eff D(u)) + grad p = rho g (+ div tau_e)
   stress is ``tau = 2 eta_eff D(u) + tau_e``, so ``tau_e`` enters the right-hand side
   as ``-int tau_e : D(v)``.
 
-Weak form: ``a(u, p; v, q) = int 2 eta D(u):D(v) - p div v - q div u dx_p``.
+Weak form: ``a(u, p; v, q) = int 2 eta D(u):D(v) dx_p - int p div v + q div u dx_G``:
+the viscous term and the right-hand side at the particles (``dx_p``), the divergence
+terms, which carry no particle field, by a Gauss rule that integrates them exactly
+(``dx_G``, degree ``k_u - 1 + k_p`` on simplices; ``divergence_quadrature``).
 
 Matrix layout (choice): one monolithic PETSc AIJ matrix in DOLFINx's block layout of
 ``[V, Q]`` (``kind="mpi"``), because every boundary condition (Dirichlet, free slip,
 periodicity) is a linear constraint u = P u_r + g reduced with ``MatPtAP``
 (:mod:`~mpic_fenicsx.solvers.constraints`); the reduced system is monolithic and the
-fields are split by index sets of the reduced dofs (PCFieldSplit with IS). The
-preconditioner matrix is ``diag(A_uu, M_p[1/eta_K])``: the pressure mass matrix
-weighted by the inverse of the cell-wise mean viscosity ``eta_K`` (the particle
-weights' average of ``eta_eff`` in each cell, ``schur_weight="cell_mean"``). The Schur
-complement is preconditioned by that block (``-pc_fieldsplit_schur_precondition
-a11``); GMRES + GAMG on the velocity block with the rigid body modes as near-null space.
+fields are split by index sets of the reduced dofs (PCFieldSplit with IS). FGMRES with
+an upper block-triangular Schur preconditioner; GMRES + GAMG on the velocity block
+with the rigid body modes as near-null space; the Schur-complement approximation is
+chosen by ``schur`` (:mod:`~mpic_fenicsx.solvers.schur`: the inverse-viscosity
+pressure mass with the cell-mean viscosity, the default, or at the particles, or
+w-BFBT). A velocity solve that stops at its iteration cap makes the solve raise.
 
 Why the cell mean: a particle-carried viscosity jump that cuts a cell locks the
 continuous P2 velocity of the whole cell, so the cut cell behaves like the stiff
-material. Weighting the mass by ``1/eta`` at the particles (``schur_weight=
-"particle"``) treats it as mostly soft, and ``M_p[1/eta]^{-1} S`` has a dozen
-eigenvalues of order 1/contrast: FGMRES needs 19, 45 and 135 iterations at contrasts
-1, 1e2, 1e4 and does not converge at 1e6 even with exact sub-solves (inclusion of
-``benchmarks/stokes.py``, 16 x 16 cells). With the cell mean: 25, 37, 51, 68 (and 230
-at 1e8). A scaled BFBt approximation (``C = diag(A)``) was contrast-robust (61 to 84
-iterations for 1 to 1e8) but grew with refinement (61, 93, 143 for 16, 32, 64 cells
-per side: its outliers sit at the corner pressure dofs), so it is not offered.
+material. Weighting the mass by ``1/eta`` at the particles (``schur="particle"``)
+treats it as mostly soft, and ``M_p[1/eta]^{-1} S`` has a dozen eigenvalues of order
+1/contrast: FGMRES needs 19, 45 and 135 iterations at contrasts 1, 1e2, 1e4 and does
+not converge at 1e6 even with exact sub-solves (16 x 16 cells). With the cell mean:
+25, 37, 51, 68 (and 230 at 1e8).
 
 Pressure null space: in a closed box (the normal velocity is constrained or
 periodic on the whole boundary; no stress boundary condition) the constant pressure
-is attached as null space and the pressure is returned with zero mean. The constant
-is an exact null vector of the particle-quadrature operator only if the weights
-integrate div v (degree k_u - 1) exactly: use ``swarm.set_weights("moment:1")`` or
-higher for P2 velocity.
+is a null vector, exactly so because the divergence is integrated by Gauss (with
+``divergence_quadrature="particles"`` only if the weights integrate ``div v`` exactly
+in every cell: ``moment:k_u-1`` without fallbacks). The fieldsplit solver attaches it
+as null space and projects the right-hand side; the direct solver pins one pressure
+dof (chosen by coordinates); both return the zero-mean pressure, so the level depends
+neither on round-off nor on the partition. (A prescribed velocity whose interpolant
+has a net boundary flux makes the system inconsistent; the pinned solution then
+carries a source at the pin, the projected one does not.)
 """
 
 from __future__ import annotations
 
 import time
-import warnings
 from collections.abc import Callable, Sequence
 
 import numpy as np
 import ufl
-from mpi4py import MPI
+from mpi4py import MPI  # noqa: F401  (MPI before PETSc)
 from petsc4py import PETSc
 
 import basix.ufl
@@ -61,6 +64,14 @@ import dolfinx.fem.petsc
 from mpic_fenicsx.quadrature.forms import form as _form
 from mpic_fenicsx.solvers.bcs import BoundaryCondition, Periodic
 from mpic_fenicsx.solvers.constraints import LinearConstraint, periodic_constraint
+from mpic_fenicsx.solvers.stokes_nullspace import NullSpaceMixin
+from mpic_fenicsx.solvers.schur import (
+    SCHUR_APPROXIMATIONS,
+    InnerSolveMonitor,
+    WeightedBFBT,
+    default_schur,
+    schur_options,
+)
 
 __all__ = ["ELEMENT_PAIRS", "StokesSolver", "reason_name"]
 
@@ -104,11 +115,9 @@ def _default_fieldsplit_options() -> dict:
         "fieldsplit_u_ksp_pc_side": "right",
         "fieldsplit_u_ksp_gmres_restart": 100,
         "fieldsplit_u_ksp_rtol": 1e-3,
-        # at most 100 inner iterations, then the (inexact) result is used: FGMRES
-        # tolerates it, and a velocity solve that GAMG cannot finish (contrast 1e6 on
-        # 32 x 32 cells) no longer aborts the outer solve
-        "fieldsplit_u_ksp_max_it": 100,
-        "fieldsplit_u_ksp_converged_maxits": None,
+        # a safety cap, not a tolerance: a velocity solve that stops here is counted
+        # and StokesSolver.solve_linear raises (an inexact inner solve hides the cause)
+        "fieldsplit_u_ksp_max_it": 1000,
         "fieldsplit_u_pc_type": "gamg",
         "fieldsplit_u_pc_gamg_threshold": 0.02,
         "fieldsplit_u_mg_levels_ksp_type": "richardson",
@@ -128,7 +137,7 @@ def _default_direct_options() -> dict:
     }
 
 
-class StokesSolver:
+class StokesSolver(NullSpaceMixin):
     """Stokes flow whose coefficients are particle fields of a swarm.
 
     Args:
@@ -140,13 +149,24 @@ class StokesSolver:
             ``rho``; default ``(0, ..., -1)``. Ignored when the swarm has no ``rho``.
         body_force: Extra UFL vector f (integrated with the standard ``dx``).
         solver: ``"fieldsplit"`` (Schur complement, GAMG) or ``"direct"`` (MUMPS).
+        schur: Schur-complement approximation of the fieldsplit solver, one of
+            :data:`~mpic_fenicsx.solvers.schur.SCHUR_APPROXIMATIONS`: ``"wbfbt"``
+            (weighted BFBT), ``"cell_mean"`` or ``"particle"`` (inverse-viscosity
+            pressure mass); default :func:`~mpic_fenicsx.solvers.schur.default_schur`
+            of the element pair.
+        wbfbt_boundary_factor: w-BFBT only: factor on the weights of the velocity dofs
+            of cells touching a constrained boundary.
+        divergence_quadrature: ``"gauss"`` (default) integrates ``p div v`` and
+            ``q div u`` exactly with a Gauss rule of degree ``k_u - 1 + k_p`` (simplices;
+            ``k_u + k_p`` on quadrilaterals/hexahedra), so that the constant pressure is
+            an exact null vector of a closed box whatever the particle weights;
+            ``"particles"`` integrates them at the particles like the viscous term.
         petsc_options: Options overriding the defaults (without the prefix).
         options_prefix: PETSc options prefix of the KSP.
         pressure_nullspace: ``None`` (detect a closed box), ``True`` or ``False``.
         fields: Names of the particle fields, keys ``eta``, ``rho``, ``tau``.
-        schur_weight: Viscosity of the Schur-complement preconditioner (fieldsplit
-            only): ``"cell_mean"`` (weighted mean of the particles' viscosity in each
-            cell) or ``"particle"`` (``1/eta`` at the particles).
+        schur_weight: Older name of ``schur`` for the mass approximations
+            (``"cell_mean"`` or ``"particle"``); ``schur`` wins when both are given.
         true_residual_tol: After every linear solve the true relative residual
             ``||b_r - A_r x_r|| / ||b_r||`` is computed; above this value the solve
             raises (a Krylov estimate or a factorisation can be wrong at extreme
@@ -168,16 +188,24 @@ class StokesSolver:
         options_prefix: str = "mpic_stokes_",
         pressure_nullspace: bool | None = None,
         fields: dict | None = None,
-        schur_weight: str = "cell_mean",
+        schur_weight: str | None = None,
         true_residual_tol: float = 1e-6,
+        schur: str | None = None,
+        wbfbt_boundary_factor: float = 1.0,
+        divergence_quadrature: str = "gauss",
     ):
         if solver not in ("fieldsplit", "direct"):
             raise ValueError(f"solver={solver!r}: expected 'fieldsplit' or 'direct'")
-        if schur_weight not in ("cell_mean", "particle"):
+        if schur_weight not in (None, "cell_mean", "particle"):
             raise ValueError(f"schur_weight={schur_weight!r}: expected 'cell_mean' or 'particle'")
+        if schur is not None and schur not in SCHUR_APPROXIMATIONS:
+            raise ValueError(f"schur={schur!r}: expected one of {SCHUR_APPROXIMATIONS}")
+        if divergence_quadrature not in ("gauss", "particles"):
+            raise ValueError(f"divergence_quadrature={divergence_quadrature!r}: expected 'gauss' or 'particles'")
         if not (np.isfinite(true_residual_tol) and true_residual_tol > 0):
             raise ValueError(f"true_residual_tol={true_residual_tol!r} must be a positive number")
-        self.schur_weight = schur_weight
+        if schur is None:
+            schur = schur_weight
         self.true_residual_tol = float(true_residual_tol)
         names = {"eta": "eta_eff", "rho": "rho", "tau": "tau_e"}
         if fields:
@@ -213,9 +241,21 @@ class StokesSolver:
         self.Q = dolfinx.fem.functionspace(msh, Qe)
         self.u = dolfinx.fem.Function(self.V, name="velocity")
         self.p = dolfinx.fem.Function(self.Q, name="pressure")
+        if schur is None:
+            schur = default_schur(ku, fp, kp)
+        self.schur = schur
+        # the mass approximation used where a fieldsplit Newton builds its own (stokes_newton)
+        self.schur_weight = schur if schur in ("cell_mean", "particle") else "cell_mean"
+        self.divergence_quadrature = divergence_quadrature
 
         # --------------------------------------------------------- forms
         dxp = swarm.dx
+        if divergence_quadrature == "gauss":
+            simplex = msh.topology.cell_type in (dolfinx.mesh.CellType.triangle, dolfinx.mesh.CellType.tetrahedron)
+            self.dx_div = ufl.dx(domain=msh, degree=int(ku - 1 + kp if simplex else ku + kp))
+        else:
+            self.dx_div = dxp
+        dxd = self.dx_div
         u, v = ufl.TrialFunction(self.V), ufl.TestFunction(self.V)
         p, q = ufl.TrialFunction(self.Q), ufl.TestFunction(self.Q)
         eta = swarm.ufl_field(names["eta"])
@@ -223,10 +263,10 @@ class StokesSolver:
         D = lambda w: ufl.sym(ufl.grad(w))  # noqa: E731
         self._D = D
         a = [
-            [2 * eta * ufl.inner(D(u), D(v)) * dxp, -p * ufl.div(v) * dxp],
-            [-q * ufl.div(u) * dxp, None],
+            [2 * eta * ufl.inner(D(u), D(v)) * dxp, -p * ufl.div(v) * dxd],
+            [-q * ufl.div(u) * dxd, None],
         ]
-        if schur_weight == "cell_mean":
+        if self.schur_weight == "cell_mean":
             self.eta_cell = dolfinx.fem.Function(dolfinx.fem.functionspace(msh, ("DG", 0)), name="eta_cell")
             mq = (1.0 / self.eta_cell) * p * q * ufl.dx(domain=msh, degree=2 * kp)
         else:
@@ -254,12 +294,13 @@ class StokesSolver:
         self._a_ufl, self._L_ufl, self._pre_ufl = a, [L0, L1], pre
         self.a = _form(a)
         self.L = _form([L0, L1])
-        self.a_pre = _form(pre) if solver == "fieldsplit" else None
+        self.a_pre = _form(pre) if (solver == "fieldsplit" and schur != "wbfbt") else None
 
         # ------------------------------------------------- constraints
         self.constraint = LinearConstraint([self.V, self.Q])
         self.bcs = _flatten(bcs)
         covered = self._apply_bcs(self.bcs)
+        self._covered = covered
         if pressure_nullspace is None:
             pressure_nullspace = self._closed(covered)
         self.pressure_nullspace = bool(pressure_nullspace)
@@ -278,7 +319,8 @@ class StokesSolver:
         self.options_prefix = options_prefix
         self.petsc_options = _merge_options(
             options_prefix,
-            _default_fieldsplit_options() if solver == "fieldsplit" else _default_direct_options(),
+            {**_default_fieldsplit_options(), **schur_options(schur)} if solver == "fieldsplit"
+            else _default_direct_options(),
             petsc_options,
         )
         self.ksp = None
@@ -287,6 +329,9 @@ class StokesSolver:
         self._Ar = self._Pr = None
         self._Pre_r_src = None
         self._P_pre_reuse = None
+        self.inner_monitor = InnerSolveMonitor()
+        self._wbfbt = (WeightedBFBT(self, wbfbt_boundary_factor)
+                       if (solver == "fieldsplit" and schur == "wbfbt") else None)
 
     # ------------------------------------------------------------- pieces
     def _rhs_terms(self, v) -> list:
@@ -317,194 +362,6 @@ class StokesSolver:
                 raise ValueError(f"bcs: {bc!r} is not a boundary condition from mpic_fenicsx.solvers.bcs")
         return covered
 
-    def _closed(self, covered) -> bool:
-        """Is the normal velocity constrained (or periodic) on every exterior facet?"""
-        msh = self.mesh
-        fdim = msh.topology.dim - 1
-        msh.topology.create_connectivity(fdim, msh.topology.dim)
-        ext = dolfinx.mesh.exterior_facet_indices(msh.topology)
-        ok = np.zeros(msh.topology.index_map(fdim).size_local + msh.topology.index_map(fdim).num_ghosts, dtype=bool)
-        from mpic_fenicsx.solvers.bcs import wall_facets
-
-        for item in covered:
-            if isinstance(item[0], str) and item[0] == "periodic":
-                ax = item[1]
-                for w in ("left", "right") if ax == 0 else (("bottom", "top") if self.gdim == 2 else ("front", "back")):
-                    for f, _ in wall_facets(msh, w):
-                        ok[f] = True
-                continue
-            facets, comps, ax = item
-            if len(comps) == self.gdim or (ax is not None and ax in comps):
-                ok[facets] = True
-        nown = msh.topology.index_map(fdim).size_local
-        ext = ext[ext < nown]
-        closed = int(np.all(ok[ext])) if len(ext) else 1
-        return bool(self.comm.allreduce(closed, op=MPI.MIN))
-
-    def _nullspace(self):
-        """Null space of the reduced operator: the rigid body modes admitted by the
-        constraints (e.g. the x translation of a periodic free-slip box) and, in a
-        closed box, the constant pressure (orthonormal reduced vectors)."""
-        c = self.constraint
-        vecs = []
-        if self.pressure_nullspace:
-            v = c.create_reduced_vector()
-            v.set(0.0)
-            isp = c.reduced_is(1)
-            r0 = v.getOwnershipRange()[0]
-            v.array[isp.getIndices() - r0] = 1.0
-            v.normalize()
-            vecs.append(v)
-        for w in self.velocity_null_modes:
-            vecs.append(self._reduced_of(w, None))
-        for i, vi in enumerate(vecs):
-            for vj in vecs[:i]:
-                vi.axpy(-vi.dot(vj), vj)
-            vi.normalize()
-        return PETSc.NullSpace().create(vectors=vecs, comm=self.comm)
-
-    def _reduced_of(self, w, pfun):
-        lay = self.constraint.layout
-        full = lay.create_vector()
-        nV = lay.block_offsets[1]
-        full.array[:nV] = w.x.array[:nV]
-        if pfun is not None:
-            full.array[nV:] = pfun.x.array[: lay.n_owned - nV]
-        return self.constraint.restrict(full)
-
-    def _find_velocity_null_modes(self) -> list:
-        """Rigid body modes that satisfy the homogeneous constraints (P R m = m); they
-        have D(m) = 0, so they are in the kernel of the velocity operator."""
-        c = self.constraint
-        lay = c.layout
-        nV = lay.block_offsets[1]
-        out = []
-        for k, f in enumerate(_rigid_modes(self.gdim)):
-            w = dolfinx.fem.Function(self.V)
-            w.interpolate(f)
-            full = lay.create_vector()
-            full.array[:nV] = w.x.array[:nV]
-            red = c.restrict(full)
-            back = lay.create_vector()
-            c.P.mult(red, back)
-            back.axpy(-1.0, full)
-            if back.norm() <= 1e-10 * max(full.norm(), 1.0):
-                out.append(w)
-        # L2-orthonormalise (used to remove the null components after a solve)
-        ortho = []
-        for w in out:
-            for z in ortho:
-                w.x.array[:] -= self._l2(w, z) * z.x.array
-            nrm = np.sqrt(self._l2(w, w))
-            if nrm > 1e-12:
-                w.x.array[:] /= nrm
-                ortho.append(w)
-        return ortho
-
-    def _pin_null_dofs(self) -> list[int]:
-        """Prescribe 0 at one dof per null vector (global full indices)."""
-        c = self.constraint
-        lay = c.layout
-        comm = self.comm
-        r0 = lay.rank_offset
-        nV = lay.block_offsets[1]
-        slaves = c.slaves
-        vecs = []
-        if self.pressure_nullspace:
-            a = np.zeros(lay.n_owned)
-            a[nV:] = 1.0
-            vecs.append(a)
-        for w in self.velocity_null_modes:
-            a = np.zeros(lay.n_owned)
-            a[:nV] = w.x.array[:nV]
-            vecs.append(a)
-        is_sl = np.zeros(lay.n_owned, dtype=bool)
-        own = slaves[(slaves >= r0) & (slaves < r0 + lay.n_owned)]
-        is_sl[own - r0] = True
-        coords = self._owned_dof_keys()
-        pins: list[int] = []
-        done: list[tuple[int, np.ndarray]] = []
-        for a in vecs:
-            a = a.copy()
-            for gidx, b in done:  # make a vanish at earlier pins
-                loc = gidx - r0
-                val_a = comm.allreduce(a[loc] if 0 <= loc < lay.n_owned else 0.0)
-                val_b = comm.allreduce(b[loc] if 0 <= loc < lay.n_owned else 0.0)
-                a -= val_a / val_b * b
-            cand = np.where(is_sl, 0.0, np.abs(a))
-            val = comm.allreduce(float(cand.max()) if len(cand) else 0.0, op=MPI.MAX)
-            if val <= 1e-12:
-                continue
-            gidx = self._first_by_coordinates(np.flatnonzero(cand >= val * (1.0 - 1e-8)), coords)
-            pins.append(int(gidx))
-            done.append((int(gidx), a))
-            if 0 <= gidx - r0 < lay.n_owned:
-                is_sl[gidx - r0] = True
-        if pins:
-            mine = [g for g in pins if r0 <= g < r0 + lay.n_owned]
-            c.add_affine(mine, np.zeros(len(mine) + 1, dtype=np.int64), [], [], 0.0, priority=1)
-        return pins
-
-    def _owned_dof_keys(self) -> np.ndarray:
-        """(n_owned, 4) sort keys of the owned dofs of the layout: the dof's point
-        (x, y, z) and its block component (velocity component; ``gdim`` for pressure)."""
-        lay = self.constraint.layout
-        nV = lay.block_offsets[1]
-        bs = self.V.dofmap.index_map_bs
-        xv = self.V.tabulate_dof_coordinates()[: nV // bs]
-        xq = self.Q.tabulate_dof_coordinates()[: lay.n_owned - nV]
-        kv = np.column_stack([np.repeat(xv, bs, axis=0), np.tile(np.arange(bs), len(xv))])
-        kq = np.column_stack([xq, np.full(len(xq), self.gdim)])
-        return np.vstack([kv, kq]).astype(np.float64)
-
-    def _first_by_coordinates(self, local: np.ndarray, keys: np.ndarray) -> int:
-        """Global index of the candidate dof (``local``: owned indices on this rank)
-        with the lexicographically smallest (x, y, z, component) over all ranks, so that
-        the choice does not depend on the partition (collective)."""
-        lay = self.constraint.layout
-        best = None
-        if len(local):
-            k = keys[local]
-            j = int(np.lexsort(k.T[::-1])[0])
-            best = (tuple(float(v) for v in k[j]), lay.rank_offset + int(local[j]))
-        found = [b for b in self.comm.allgather(best) if b is not None]
-        return int(min(found)[1])
-
-    def _l2(self, a, b) -> float:
-        return float(self.comm.allreduce(dolfinx.fem.assemble_scalar(dolfinx.fem.form(ufl.inner(a, b) * ufl.dx(domain=self.mesh)))))
-
-    def _near_nullspace(self, is_u):
-        """Rigid body modes on the free velocity dofs (orthonormalised)."""
-        c = self.constraint
-        gdim = self.gdim
-        modes = []
-
-        lay = c.layout
-        idx = is_u.getIndices()
-        full = lay.create_vector()
-        red = c.create_reduced_vector()
-        r0 = red.getOwnershipRange()[0]
-        w = dolfinx.fem.Function(self.V)
-        for f in _rigid_modes(gdim):
-            w.interpolate(f)
-            full.set(0.0)
-            nV = lay.block_offsets[1]
-            full.array[:nV] = w.x.array[:nV]
-            c.restrict(full, red)
-            vk = PETSc.Vec().createMPI((len(idx), PETSc.DECIDE), comm=self.comm)
-            vk.array[:] = red.array[idx - r0]
-            modes.append(vk)
-        # Gram-Schmidt
-        for i, vi in enumerate(modes):
-            for vj in modes[:i]:
-                vi.axpy(-vi.dot(vj), vj)
-            nrm = vi.norm()
-            if nrm > 0:
-                vi.scale(1.0 / nrm)
-        modes = [m for m in modes if m.norm() > 0.5]
-        return PETSc.NullSpace().create(vectors=modes, comm=self.comm)
-
-    # ----------------------------------------------------------- assembly
     def assemble(self):
         """Assemble A (and the preconditioner) and b with the current particle fields;
         reduce them. Returns (A_r, b_r)."""
@@ -530,6 +387,8 @@ class StokesSolver:
                 self._Pr = Pm.PtAP(c.P)
             else:
                 Pm.PtAP(c.P, result=self._Pr)
+        if self._wbfbt is not None:
+            self._wbfbt.update(c.reduced_is(0), c.reduced_is(1))
         return self._Ar, self._br
 
     def _update_eta_cell(self, f=None, eta=None) -> None:
@@ -581,11 +440,16 @@ class StokesSolver:
                     vi.normalize()
                 is_u.compose("nullspace", PETSc.NullSpace().create(vectors=sub, comm=self.comm))
         ksp.setFromOptions()
+        if self._wbfbt is not None:
+            ksp.getPC().setFieldSplitSchurPreType(PETSc.PC.FieldSplitSchurPreType.USER, self._wbfbt.Sp)
         if self._attach_ns:
             ns = self._nullspace()
             self._Ar.setNullSpace(ns)
             self._ns = ns
         ksp.setUp()  # creates the sub-solvers, which read their (prefixed) options now
+        if self.solver_type == "fieldsplit":
+            for sub in ksp.getPC().getFieldSplitSubKSP():
+                self.inner_monitor.attach(sub)
         _clear_options(self.options_prefix, self.petsc_options)
         self.ksp = ksp
         self.x_r = c.create_reduced_vector()
@@ -604,6 +468,7 @@ class StokesSolver:
         if self._attach_ns:
             Ar.setNullSpace(self._ns)
             self._ns.remove(br)
+        self.inner_monitor.reset()
         self.ksp.solve(br, self.x_r)
         reason = self.ksp.getConvergedReason()
         info = {
@@ -615,12 +480,22 @@ class StokesSolver:
             "num_dofs": int(self.constraint.layout.n_global),
             "num_reduced": int(self.constraint.num_reduced),
             "pressure_nullspace_residual": ns_res,
+            "schur": self.schur if self.solver_type == "fieldsplit" else None,
         }
+        if self.solver_type == "fieldsplit":
+            info.update(self.inner_monitor.summary())
         self.last_info = info
         if reason < 0:
             raise RuntimeError(
                 f"Stokes linear solve ({self.solver_type}) did not converge: {info['reason']} after "
                 f"{info['ksp_iterations']} iterations (residual {info['residual_norm']:.3e})"
+            )
+        if info.get("capped_inner_solves", 0) > 0:
+            raise RuntimeError(
+                f"Stokes linear solve (fieldsplit, schur={self.schur!r}): {info['capped_inner_solves']} of "
+                f"{info['inner_solves']} inner solves did not converge ({', '.join(info['inner_failure_reasons'])}; "
+                f"longest {info['inner_max_iterations']} iterations); the outer result is not used. Raise "
+                "fieldsplit_u_ksp_max_it or choose another schur= approximation"
             )
         true = self._relative_residual(Ar, br, self.x_r)
         info["true_residual"] = true
@@ -632,42 +507,6 @@ class StokesSolver:
             )
         self._expand()
         return info
-
-    def _pressure_nullspace_residual(self) -> float:
-        """How far the constant pressure is from a null vector of the particle operator:
-        ``||P^T A 1_p|| / ||P^T A s_p||`` with ``s_p`` a pressure of alternating sign and
-        the same norm (collective). It vanishes when the weights integrate ``div v``
-        exactly; otherwise the pinned (direct) and projected (fieldsplit) solutions
-        differ, and a RuntimeWarning says so once."""
-        c = self.constraint
-        lay = c.layout
-        nV = lay.block_offsets[1]
-        out = []
-        for alt in (False, True):
-            full = lay.create_vector()
-            full.set(0.0)
-            vals = np.ones(lay.n_owned - nV)
-            if alt:
-                vals[(lay.rank_offset + nV + np.arange(len(vals))) % 2 == 1] = -1.0
-            full.array[nV:] = vals
-            y = full.duplicate()
-            self.A.mult(full, y)
-            r = c.create_reduced_vector()
-            c.P.multTranspose(y, r)
-            out.append(r.norm())
-        rel = float(out[0] / out[1]) if out[1] > 0 else 0.0
-        if rel > 1e-8 and not getattr(self, "_warned_nullspace", False):
-            self._warned_nullspace = True
-            if self.comm.rank == 0:
-                warnings.warn(
-                    f"the constant pressure is not an exact null vector of the particle operator (relative "
-                    f"residual {rel:.1e}): the weights do not integrate div v exactly (use moment:{self.V.element.basix_element.degree - 1} "
-                    "or higher, and check weight_report for fallbacks); the direct (pinned) and fieldsplit "
-                    "(projected) solutions then differ by about that much",
-                    RuntimeWarning,
-                    stacklevel=3,
-                )
-        return rel
 
     def _relative_residual(self, Ar, br, x) -> float:
         """||b_r - A_r x|| / ||b_r||, without the null-space component."""
@@ -682,25 +521,6 @@ class StokesSolver:
     def _expand(self):
         self.constraint.expand_to_functions(self.x_r, [self.u, self.p])
         self._remove_null_components()
-
-    def _remove_null_components(self):
-        """Zero-mean pressure (closed box); no component along admitted rigid modes."""
-        if self.pressure_nullspace:
-            self._zero_mean_pressure()
-        for w in self.velocity_null_modes:
-            self.u.x.array[:] -= self._l2(self.u, w) * w.x.array
-
-    def _zero_mean_pressure(self):
-        msh = self.mesh
-        if not hasattr(self, "_pmean_forms"):
-            one = dolfinx.fem.Constant(msh, 1.0)
-            self._pmean_forms = (
-                dolfinx.fem.form(self.p * ufl.dx(domain=msh)),
-                msh.comm.allreduce(dolfinx.fem.assemble_scalar(dolfinx.fem.form(one * ufl.dx(domain=msh)))),
-            )
-        fp, vol = self._pmean_forms
-        mean = msh.comm.allreduce(dolfinx.fem.assemble_scalar(fp)) / vol
-        self.p.x.array[:] -= mean
 
     def residual(self) -> float:
         """Relative residual ||A_r(fields) x_r - b_r|| / ||b_r|| of the last solution with
@@ -801,26 +621,6 @@ class StokesSolver:
 
         return solve_newton(self, viscosity, rtol=rtol, atol=atol, max_it=max_it, linear_solver=linear_solver,
                             petsc_options=petsc_options, stress=stress, tangent=tangent, **kwargs)
-
-
-def _rigid_modes(gdim: int) -> list:
-    """Rigid body velocity fields x -> (gdim, n): translations, then rotations."""
-
-    def rbm(k):
-        def f(x):
-            out = np.zeros((gdim, x.shape[1]))
-            if k < gdim:
-                out[k] = 1.0
-            elif gdim == 2:
-                out[0], out[1] = -x[1], x[0]
-            else:
-                i, j = [(0, 1), (1, 2), (2, 0)][k - 3]
-                out[i], out[j] = -x[j], x[i]
-            return out
-
-        return f
-
-    return [rbm(k) for k in range(3 if gdim == 2 else 6)]
 
 
 def _merge_options(prefix: str, defaults: dict, user: dict | None) -> dict:

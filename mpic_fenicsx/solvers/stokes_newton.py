@@ -325,8 +325,8 @@ def solve_newton(
         m_r = c.create_reduced_vector()
         c.P.multTranspose(full, m_r)
         mq_owned = mq.array[: lay.n_owned - nV] / vol
-        # d_r = P^T [-int div v dx_p; 0]: the momentum residual of a unit pressure shift
-        dv = dolfinx.fem.petsc.assemble_vector(_form(-ufl.div(ufl.TestFunction(solver.V)) * solver.swarm.dx))
+        # d_r = P^T [-int div v dx; 0]: the momentum residual of a unit pressure shift
+        dv = dolfinx.fem.petsc.assemble_vector(_form(-ufl.div(ufl.TestFunction(solver.V)) * getattr(solver, "dx_div", solver.swarm.dx)))
         dv.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
         full.set(0.0)
         full.array[:nV] = dv.array[:nV]

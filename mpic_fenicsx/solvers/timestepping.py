@@ -460,10 +460,19 @@ class TimeLoop:
         converged = False
         u_old = st.u.x.array.copy()
         p_old = st.p.x.array.copy()
+        names = [n for n in getattr(st, "field_names", {}).values() if n in self.swarm.fields]
         for k in range(1, self.picard_max_it + 1):
             info = st.solve_linear()  # raises on a diverged linear solve
             its.append(int(info["ksp_iterations"]))
+            before = [self.swarm.fields[n].copy() for n in names]
             update(st.u, st.p)
+            # the fields the solver reads did not change (a linear problem): the next
+            # solve would repeat this one, so the step is converged after one solve
+            same = all(np.array_equal(b, self.swarm.fields[n]) for b, n in zip(before, names))
+            if names and self.comm.allreduce(int(same), op=MPI.MIN):
+                hist.append(0.0)
+                converged = True
+                break
             ch = []
             for new, old in ((st.u.x.array, u_old), (st.p.x.array, p_old)):
                 num = self.comm.allreduce(float(np.abs(new - old).max()) if new.size else 0.0, op=MPI.MAX)

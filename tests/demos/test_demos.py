@@ -81,7 +81,8 @@ def _shear_bands(s: dict) -> None:
         assert any(abs(a) <= 10.0 for a in sn["dominant_angles_deg"]), sn["dominant_angles_deg"]
 
 
-SHEAR_BANDS_EPS_TINY = (1.007961668768, 1.046606541686)
+# (1.007961668768, 1.046606541686) while div v was integrated at the particles
+SHEAR_BANDS_EPS_TINY = (1.007641914969, 1.045102319278)
 
 #: Per-demo checks of the summary, by demo name; demos without an entry get the
 #: generic checks only.

@@ -219,13 +219,80 @@ def test_inexact_pressure_nullspace_is_reported():
     sw = Swarm.fill(msh, 6, seed=5)  # volume weights
     sw.add_field("eta_eff", value=1.0)
     sw.add_field("rho", value=1.0)
-    S = StokesSolver(sw, bcs=[bcs.free_slip("all")], solver="direct")
+    # the default integrates div v by Gauss: exact whatever the weights
+    info = StokesSolver(sw, bcs=[bcs.free_slip("all")], solver="direct").solve()
+    assert info["pressure_nullspace_residual"] < 1e-12
+    S = StokesSolver(sw, bcs=[bcs.free_slip("all")], solver="direct", divergence_quadrature="particles")
     with warnings.catch_warnings(record=True) as rec:
         warnings.simplefilter("always")
         info = S.solve()
     assert info["pressure_nullspace_residual"] > 1e-6
     if COMM.rank == 0:
-        assert any("not an exact null vector" in str(w.message) for w in rec)
+        msg = [str(w.message) for w in rec if "not an exact null vector" in str(w.message)]
+        assert msg and "divergence_quadrature='particles'" in msg[0] and "moment:1" in msg[0]
+
+
+def test_nullspace_residual_does_not_depend_on_partition():
+    """The reported null-space residual uses a test pressure defined by the geometry."""
+    import warnings
+
+    def res(comm):
+        msh = mesh.create_unit_square(comm, 6, 6)
+        sw = Swarm.fill(msh, 6, seed=5)
+        sw.add_field("eta_eff", value=1.0)
+        sw.add_field("rho", value=1.0)
+        S = StokesSolver(sw, bcs=[bcs.free_slip("all")], solver="direct", divergence_quadrature="particles")
+        S.assemble()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return S._pressure_nullspace_residual()
+
+    a, b = res(COMM), res(MPI.COMM_SELF)
+    assert a > 1e-6 and abs(a - b) < 1e-10 * b, (a, b)
+
+
+def _closed_box(comm, solver, **kw):
+    """Buoyancy-driven closed box (free slip everywhere), P2-P1, moment:2 weights on 7
+    random particles per triangle after population control (min 9, max 14 per cell):
+    some cells' moment fits fall back. Returns partition-independent norms."""
+    from mpic_fenicsx.swarm.population import PopulationControl
+
+    msh = mesh.create_unit_square(comm, 8, 8)
+    sw = Swarm.fill(msh, 7, seed=11)
+    PopulationControl(9, 14, seed=3).apply(sw)
+    sw.set_weights("moment:2")
+    sw.add_field("eta_eff", value=1.0)
+    sw.fields["eta_eff"][:] = np.where(sw.x[:, 0] + 0.3 * sw.x[:, 1] > 0.6, 100.0, 1.0)
+    sw.add_field("rho", value=0.0)
+    sw.fields["rho"][:] = (np.hypot(sw.x[:, 0] - 0.35, sw.x[:, 1] - 0.6) < 0.2).astype(float)
+    S = StokesSolver(sw, bcs=[bcs.free_slip("all")], solver=solver, **kw)
+    info = S.solve()
+    from mpic_fenicsx.quadrature.weights import weight_report
+
+    info["fallbacks"] = weight_report(sw)["fallbacks"]
+    x = ufl.SpatialCoordinate(msh)
+    return [_l2(msh, S.u), _l2(msh, S.u[0] * x[1]), _l2(msh, S.u[1] * x[0]), _l2(msh, S.p),
+            _l2(msh, S.p * x[0])], info
+
+
+@pytest.mark.parametrize("solver", ["direct", "fieldsplit"])
+def test_closed_box_after_population_control_does_not_depend_on_partition(solver):
+    """The constant pressure is an exact null vector (div v by Gauss) and the level is
+    the zero mean: the solution of a closed box with identical particles is the same on
+    1, 2 and 3 ranks (here: distributed vs COMM_SELF) to 1e-8, and the direct and the
+    fieldsplit solutions agree. With the divergence at the particles
+    (``divergence_quadrature="particles"``) the constant pressure is far from a null
+    vector here (residual 1.0) and the direct and fieldsplit norms differ by up to 7 %."""
+    opts = {"ksp_rtol": 1e-12} if solver == "fieldsplit" else None
+    dist, info = _closed_box(COMM, solver, petsc_options=opts)
+    serial, _ = _closed_box(MPI.COMM_SELF, solver, petsc_options=opts)
+    assert info["pressure_nullspace_residual"] < 1e-12
+    assert info["fallbacks"] > 0
+    assert dist[0] > 1e-4 and dist[3] > 1e-2
+    assert np.allclose(dist, serial, rtol=1e-8, atol=0.0), (dist, serial)
+    other, _ = _closed_box(COMM, "fieldsplit" if solver == "direct" else "direct",
+                           petsc_options=opts if solver == "direct" else None)
+    assert np.allclose(dist, other, rtol=1e-7, atol=0.0), (dist, other)
 
 
 def test_pinned_solution_does_not_depend_on_partition():
@@ -423,3 +490,32 @@ def test_bad_input():
         bcs.periodic_x(bounds=(1.0, 0.0))
     with pytest.raises(ValueError, match="bcs"):
         StokesSolver(sw, bcs=["no-slip"])
+
+
+def test_linear_rheology_is_solved_once_per_step():
+    """An isoviscous scene given a Rheology: the fields the solver reads do not change
+    in the update, so TimeLoop solves once per step (it solved twice), and the velocity
+    equals that of a plain linear solve with the same fields."""
+    import warnings
+
+    from mpic_fenicsx.materials.composite import Material, Rheology
+    from mpic_fenicsx.solvers.timestepping import TimeLoop
+
+    msh = mesh.create_unit_square(COMM, 6, 6)
+    sw = Swarm.fill(msh, 8, seed=4)
+    sw.set_weights("moment:1")
+    rh = Rheology([Material("matrix", eta=1.0, rho=0.0), Material("blob", eta=10.0, rho=1.0)])
+    sw.add_field("material", dtype=np.int32)
+    sw.fields["material"][:] = (np.hypot(sw.x[:, 0] - 0.4, sw.x[:, 1] - 0.6) < 0.25).astype(np.int32)
+    rh.allocate(sw)
+    S = StokesSolver(sw, bcs=[bcs.free_slip("all")], solver="direct")
+    loop = TimeLoop(S, rh, dt_max=0.01, progress=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        info = loop.solve(0.01)
+    assert info["picard_iterations"] == 1 and info["picard_converged"]
+    u_loop = S.u.x.array.copy()
+    S2 = StokesSolver(sw, bcs=[bcs.free_slip("all")], solver="direct")
+    S2.solve()
+    assert np.allclose(u_loop, S2.u.x.array, rtol=0, atol=1e-12 * np.abs(S2.u.x.array).max())
+    assert COMM.allreduce(float(np.abs(u_loop).max()), op=MPI.MAX) > 1e-3

@@ -88,7 +88,8 @@ def test_unregularised_and_spd_tangent():
     ex = st.solve_newton(visc, rtol=1e-8, max_it=20, picard_it=2)
     r = ex["relative_residual_history"]
     assert ex["converged"] and ex["newton_iterations"] <= 18  # measured: 15
-    assert r[-2] < 1e-3 and r[-1] <= 10 * r[-2] ** 2
+    # quadratic last step, or the round-off floor (1.5e-4, 1.1e-8, 2.2e-14 with div v by Gauss)
+    assert r[-2] < 1e-3 and (r[-1] <= 10 * r[-2] ** 2 or r[-1] < 1e-13)
     u_ex = st.u.x.array.copy()  # the meshes of _problem are built alike: the same dofs
     sw, rh, st, visc = _problem(0.0)
     sp = st.solve_newton(visc, rtol=1e-8, max_it=30, picard_it=2, spd=1.0)
