@@ -19,11 +19,12 @@ Three approximations are offered (``StokesSolver(schur=...)``):
     matrix under the name ``"LSC_Qscale"`` (``PCSetUp_LSC`` inverts its diagonal, forms
     ``L = B D^{-1} B^T`` by a matrix product at every set-up and solves with ``L`` by
     the ``..._lsc_`` KSP, here one GAMG V-cycle). The weights of the free velocity dofs
-    of the cells that touch a constrained (Dirichlet or free-slip) boundary are
-    multiplied by ``boundary_factor`` (the boundary modification of the weighting,
-    Rudi et al. 2017, section 4): the BFBT commutator argument assumes no boundary,
-    and its error concentrates where the pressure Laplacian ``B D^{-1} B^T`` meets the
-    constrained velocity.
+    on the facets where the velocity is constrained (Dirichlet or free slip) are
+    multiplied by ``boundary_factor``, a modification of the weighting at Dirichlet
+    boundaries in the spirit of Rudi et al. (2017): the BFBT commutator argument
+    assumes no boundary, and its error concentrates where the pressure Laplacian
+    ``B D^{-1} B^T`` meets the constrained velocity. No factor from 0.03 to 100 reduced
+    the growth of the iteration count with the mesh here, so the default is 1.
 
 A velocity solve that stops at its iteration cap is a failure, not a result: the
 ``fieldsplit_u`` KSP reports ``DIVERGED_ITS`` (PETSc's fieldsplit does not flag it to
@@ -174,8 +175,8 @@ class WeightedBFBT:
         self._boundary_scale: np.ndarray | None = None
 
     def _boundary_dofs_scale(self, is_u: PETSc.IS) -> np.ndarray:
-        """Per free velocity dof of ``is_u`` (owned): ``boundary_factor`` on the cells
-        touching a constrained boundary, 1 elsewhere."""
+        """Per free velocity dof of ``is_u`` (owned): ``boundary_factor`` on the facets
+        where the velocity is constrained (not periodic ones), 1 elsewhere."""
         s = self.solver
         c = s.constraint
         lay = c.layout

@@ -519,3 +519,47 @@ def test_linear_rheology_is_solved_once_per_step():
     S2.solve()
     assert np.allclose(u_loop, S2.u.x.array, rtol=0, atol=1e-12 * np.abs(S2.u.x.array).max())
     assert COMM.allreduce(float(np.abs(u_loop).max()), op=MPI.MAX) > 1e-3
+
+
+@pytest.mark.parametrize("closed", [False, True])
+def test_wbfbt_equals_direct_and_reports_inner_solves(closed):
+    """w-BFBT (PCLSC with the sqrt(eta)-weighted velocity mass) converges to the direct
+    solution, open and closed (singular pressure Laplacian), and the inner solves are
+    counted."""
+    msh = mesh.create_unit_square(COMM, 8, 8)
+    sw = Swarm.fill(msh, 12, seed=5)
+    sw.set_weights("moment:1")
+    sw.add_field("eta_eff")
+    sw.add_field("rho")
+    inside = (sw.x[:, 0] - 0.5) ** 2 + (sw.x[:, 1] - 0.6) ** 2 < 0.2**2
+    sw.fields["eta_eff"][:] = np.where(inside, 10.0, 1.0)
+    sw.fields["rho"][:] = inside.astype(float)
+    walls = [bcs.free_slip("all" if closed else ["left", "right", "bottom"])]
+    Sd = StokesSolver(sw, bcs=walls, solver="direct")
+    Sd.solve()
+    Sw = StokesSolver(sw, bcs=walls, solver="fieldsplit", schur="wbfbt", petsc_options={"ksp_rtol": 1e-11})
+    info = Sw.solve()
+    assert info["schur"] == "wbfbt" and info["capped_inner_solves"] == 0
+    assert info["inner_solves"] >= info["ksp_iterations"] > 0
+    for a, b in ((Sw.u, Sd.u), (Sw.p, Sd.p)):
+        assert _l2(msh, a - b) < 1e-7 * _l2(msh, b), _l2(msh, a - b) / _l2(msh, b)
+    assert StokesSolver(sw, bcs=walls).schur == "cell_mean"  # the default
+
+
+def test_capped_inner_solve_raises():
+    """A velocity solve that stops at its iteration cap is a failure: the outer solve
+    raises and the info counts it (before, the capped result was used)."""
+    with pytest.raises(RuntimeError, match="inner solves did not converge"):
+        _sinker("fieldsplit", options={"fieldsplit_u_ksp_max_it": 2})
+
+
+def test_schur_and_divergence_options_are_validated():
+    msh = mesh.create_unit_square(COMM, 2, 2)
+    sw = Swarm.gauss(msh, 2)
+    sw.add_field("eta_eff", value=1.0)
+    with pytest.raises(ValueError, match="schur='bfbt'"):
+        StokesSolver(sw, bcs=[bcs.no_slip("all")], schur="bfbt")
+    with pytest.raises(ValueError, match="divergence_quadrature='exact'"):
+        StokesSolver(sw, bcs=[bcs.no_slip("all")], divergence_quadrature="exact")
+    with pytest.raises(ValueError, match="wbfbt_boundary_factor=-1"):
+        StokesSolver(sw, bcs=[bcs.no_slip("all")], schur="wbfbt", wbfbt_boundary_factor=-1.0)
