@@ -39,6 +39,8 @@ from mpi4py import MPI
 import dolfinx
 import dolfinx.fem
 
+from mpic_fenicsx.quadrature.tabulate import tabulate
+
 __all__ = ["DataBlock", "QuadratureState", "quadrature_state", "raise_empty_cells"]
 
 _FIELD_CTYPES = {np.dtype(np.float64): "double", np.dtype(np.int32): "int32_t"}
@@ -148,7 +150,7 @@ class QuadratureState:
         else:
             tab = self._basis.get((comp, order))
             if tab is None:
-                tab = comp.tabulate(order, np.ascontiguousarray(X, dtype=np.float64))
+                tab = tabulate(comp, order, X)
                 self.tabulations += 1
                 self._basis[(comp, order)] = tab
                 self._X_of_tables = X
