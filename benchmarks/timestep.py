@@ -64,18 +64,10 @@ def box_loop(comm, n: int, per_cell: int, steps: int) -> dict:
     S = StokesSolver(sw, bcs=[bcs.free_slip("all")], solver="direct")
 
     def forms():
-        out = []
+        """Every swarm form alive (the solver's, wherever it keeps them)."""
+        import gc
 
-        def walk(v):
-            if isinstance(v, mpic.quadrature.forms.SwarmForm):
-                out.append(v)
-            elif isinstance(v, (list, tuple)):
-                for w in v:
-                    walk(w)
-
-        for v in vars(S).values():
-            walk(v)
-        return out
+        return [f for f in gc.get_objects() if isinstance(f, mpic.quadrature.forms.SwarmForm)]
 
     from mpic_fenicsx.quadrature import weights as qweights
 
