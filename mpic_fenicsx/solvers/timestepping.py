@@ -220,6 +220,14 @@ class TimeLoop:
         on_output: Callables ``f(loop)`` run at every output (after the files).
         relocate_policy: Policy for particles leaving a non-periodic domain.
         progress: tqdm progress bar on rank 0 in :meth:`run`.
+        coupling: How flow and transport are coupled in a step. ``"explicit"``
+            (default): one solve with the particles at ``t``, then the particles move
+            in that velocity, frozen over the step (first order in ``dt``).
+            ``"predictor_corrector"``: the particles move tentatively in ``u^n``, the
+            flow is solved again there (``u*``, at ``t + dt``), and the particles move
+            from where they were in ``(u^n + u*) / 2`` (second order in ``dt``; two
+            solves a step). The stress history is advanced once, with the solution at
+            ``t``, as in the explicit coupling.
     """
 
     def __init__(
@@ -247,6 +255,7 @@ class TimeLoop:
         on_output: Sequence[Callable] = (),
         relocate_policy: str = "remove",
         progress: bool = True,
+        coupling: str = "explicit",
     ):
         from mpic_fenicsx.swarm.advect import TABLEAUS, _check_periodic
 
@@ -301,6 +310,10 @@ class TimeLoop:
         self.on_output = list(on_output)
         self.relocate_policy = relocate_policy
         self.progress = bool(progress)
+        if coupling not in ("explicit", "predictor_corrector"):
+            raise ValueError(f"coupling={coupling!r}: expected 'explicit' or 'predictor_corrector'")
+        self.coupling = coupling
+        self._u_mean = None
 
         self.t = 0.0
         self.step_count = 0
@@ -514,8 +527,13 @@ class TimeLoop:
             stats = self.rheology.advance(self.swarm.fields, D, W, pp, dt, self.dt_e)
             rec.update(self._reduce_stats(stats))
         t2 = time.perf_counter()
-        counts = advect(self.swarm, self.solver.u, dt, order=self.order, policy=self.relocate_policy,
-                        periodic=self.periodic or None)
+        if self.coupling == "predictor_corrector":
+            counts, info_pred = self._predictor_corrector(dt)
+            rec["predictor"] = {k: info_pred[k] for k in ("picard_iterations", "picard_converged") if k in info_pred}
+            info["solve_time"] += info_pred["solve_time"]
+        else:
+            counts = advect(self.swarm, self.solver.u, dt, order=self.order, policy=self.relocate_policy,
+                            periodic=self.periodic or None)
         t3 = time.perf_counter()
         pop = None
         pc = self.population
@@ -550,6 +568,31 @@ class TimeLoop:
         rec["wall_time"] = time.perf_counter() - t_start
         self.records.append(rec)
         return rec
+
+    def _predictor_corrector(self, dt: float):
+        """Move the particles by the predictor-corrector coupling (collective).
+
+        Returns:
+            The relocation counts of the corrector and the info of the predicted solve.
+        """
+        from mpic_fenicsx.swarm.advect import advect
+
+        st, sw = self.solver, self.swarm
+        if self._u_mean is None:
+            self._u_mean = dolfinx.fem.Function(st.u.function_space, name="velocity_mean")
+        w = self._u_mean
+        u_n = st.u.x.array.copy()
+        snap = sw._snapshot()
+        pc = self.population
+        kw = {"order": self.order, "policy": self.relocate_policy, "periodic": self.periodic or None}
+        advect(sw, st.u, dt, **kw)  # predictor: the configuration at t + dt
+        if pc is not None and sw.population_control is not pc:
+            pc.apply(sw)
+        info = self.solve(dt)  # u* at t + dt (the solver keeps it: next step's first iterate)
+        w.x.array[:] = 0.5 * (u_n + st.u.x.array)
+        sw._restore(snap)
+        counts = advect(sw, w, dt, **kw)  # corrector, from the configuration at t
+        return counts, info
 
     def _reduce_stats(self, stats: Mapping[str, Any]) -> dict[str, Any]:
         comm = self.comm

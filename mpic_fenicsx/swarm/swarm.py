@@ -676,6 +676,30 @@ class Swarm:
     def _changed(self) -> None:
         self.version += 1
 
+    def _snapshot(self) -> tuple:
+        """Everything a relocation changes, with copies of the fields (local).
+
+        For a time loop that moves the particles tentatively (a predictor) and then
+        starts again from the same state; see :meth:`_restore`.
+        """
+        return (
+            self._x, self._cells, self._X, self._ids, {k: v.copy() for k, v in self._fields.items()},
+            dict(self._defaults), self._offsets, self._next_id, self._removed_agreed, self._removed_pending,
+        )  # fmt: skip
+
+    def _restore(self, snap: tuple) -> None:
+        """Put back a :meth:`_snapshot` (local; every rank restores its own).
+
+        The version advances (it is never put back): data cached for the tentative
+        state, such as the quadrature state and the weights, is then seen as stale.
+        """
+        (
+            self._x, self._cells, self._X, self._ids, fields, self._defaults,
+            self._offsets, self._next_id, self._removed_agreed, self._removed_pending,
+        ) = snap  # fmt: skip
+        self._fields = {k: v.copy() for k, v in fields.items()}
+        self._changed()
+
     def _agree_layout(self) -> None:
         """Agree on the empty cells of the current layout (collective; one allreduce),
         so that every rank, or none, refuses to assemble with them."""

@@ -243,3 +243,43 @@ def test_maxwell_simple_shear_through_the_time_loop(s):
     assert err["exponential"] < 0.01, err
     if s == 1.0:
         assert err["moresi"] > 0.01, err
+
+
+def _sinking_blob(nsteps: int, coupling: str, T: float = 20.0) -> tuple[np.ndarray, np.ndarray]:
+    """A smooth dense blob sinking in a closed box; particle positions (by id) at T."""
+    from mpic_fenicsx.solvers import bcs
+
+    msh = dolfinx.mesh.create_unit_square(MPI.COMM_WORLD, 10, 10)
+    sw = Swarm.fill(msh, 12, layout="random", seed=1)
+    sw.add_field("eta_eff", value=1.0)
+    sw.add_field("rho", value=0.0)
+    sw.fields["rho"][:] = np.exp(-((sw.x[:, 0] - 0.5) ** 2 + (sw.x[:, 1] - 0.7) ** 2) / 0.02)
+    sw.set_weights("moment:1")
+    S = StokesSolver(sw, bcs=[bcs.free_slip("all")], solver="direct")
+    loop = TimeLoop(S, None, courant=1e9, dt_max=T / nsteps, coupling=coupling, progress=False)
+    loop.run(steps=nsteps)
+    assert all(r["picard_iterations"] == 1 for r in loop.records)  # a linear problem: one solve
+    ids = np.concatenate(MPI.COMM_WORLD.allgather(sw.ids))
+    x = np.concatenate(MPI.COMM_WORLD.allgather(sw.x))
+    order = np.argsort(ids)
+    return ids[order], x[order]
+
+
+def test_predictor_corrector_coupling_converges_faster_in_dt():
+    """The particle paths of the coupled flow-transport problem against a run with 16x
+    smaller steps (rms distance over the particles): the explicit coupling is first
+    order (the error halves with dt), the predictor-corrector one is about 3x more
+    accurate at the same dt here (10^2 cells, 12 particles each; 4-8x in max norm on
+    16^2 cells with 16 each). The jumps of the particle weights as particles cross cell
+    boundaries keep its observed order between 1.2 and 1.9, not 2."""
+    ids, ref = _sinking_blob(96, "predictor_corrector")
+    err = {}
+    for c in ("explicit", "predictor_corrector"):
+        for n in (6, 12):
+            i, x = _sinking_blob(n, c)
+            assert np.array_equal(i, ids)  # no particle lost or created
+            err[c, n] = float(np.sqrt((np.linalg.norm(x - ref, axis=1) ** 2).mean()))  # rms over particles
+    assert err["explicit", 6] > 1e-4  # the blob moved: the errors are not round-off
+    assert 1.6 < err["explicit", 6] / err["explicit", 12] < 2.6, err
+    for n in (6, 12):
+        assert err["predictor_corrector", n] < 0.5 * err["explicit", n], err
