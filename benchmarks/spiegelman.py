@@ -36,7 +36,9 @@ al. (2019) with safety factor 0.9.
 
 Run: ``python benchmarks/spiegelman.py [--quick]`` (``--quick``: 32 x 8 squares, 6
 particles per triangle, Picard capped at 40; full: 64 x 16 squares as the 64 x 16 cells
-of the benchmark's reproductions, 12 per triangle, Picard capped at 150). The last line
+of the benchmark's reproductions, 12 per triangle, Picard capped at 150; then the ideal
+cap and its Kelvin regularisation on 32 x 8, 64 x 16 and 128 x 32 squares: does the
+plastic zone shrink with the mesh?). The last line
 of stdout is one JSON object with ``spiegelman_newton_max_its`` (the most iterations
 that a Newton variant took, floor 30) and the table.
 """
@@ -95,22 +97,25 @@ def in_viscous(x: np.ndarray) -> np.ndarray:
     return inside | block | fillet
 
 
-def materials(eta_ref_pa_s: float) -> list[Material]:
+def materials(eta_ref_pa_s: float, eta_vp_pa_s: float | None = None) -> list[Material]:
+    """The two materials; ``eta_vp_pa_s`` given: the ideal cap (``yield_law="cap"``)
+    with that viscoplastic regularisation instead of the harmonic law."""
     c, mu_f = drucker_prager_from_angle(COHESION_PA / TAU0, FRICTION_DEG)
     rho_g = RHO * G * L0 / TAU0
+    law = dict(yield_law="harmonic") if eta_vp_pa_s is None else dict(eta_vp=eta_vp_pa_s / ETA0)
     return [
         Material("upper", eta=eta_ref_pa_s / ETA0, rho=rho_g, cohesion=c, friction=mu_f,
-                 yield_law="harmonic", eta_min=ETA_MIN_PA_S / ETA0),
+                 eta_min=ETA_MIN_PA_S / ETA0, **law),
         Material("lower", eta=ETA_LOWER_PA_S / ETA0, rho=rho_g),
     ]
 
 
-def scene(nx: int, ny: int, per_cell: int, eta_ref: float, seed: int = 3):
+def scene(nx: int, ny: int, per_cell: int, eta_ref: float, seed: int = 3, eta_vp: float | None = None):
     msh = dolfinx.mesh.create_rectangle(comm, [[0.0, 0.0], [LX, LY]], [nx, ny], dolfinx.mesh.CellType.triangle,
                                         diagonal=dolfinx.mesh.DiagonalType.crossed)
     sw = Swarm.fill(msh, per_cell, layout="random", seed=seed)
     sw.set_weights("moment:1")
-    rh = Rheology(materials(eta_ref))
+    rh = Rheology(materials(eta_ref, eta_vp))
     sw.add_field("material", dtype=np.int32)
     sw.fields["material"][:] = in_viscous(sw.x).astype(np.int32)
     rh.allocate(sw)  # eta_eff: the background viscosity (the initial guess)
@@ -153,6 +158,30 @@ def run_case(nx, ny, per_cell, eta_ref, method, max_it) -> dict:
     }
 
 
+def band_area(nx, ny, per_cell, eta_vp, max_it) -> dict:
+    """Ideal cap (``eta_vp = 0``) or Kelvin regularisation at ``eta_ref = 1e24``: Newton
+    from 5 Picard iterations, and the participation area ``(int e_p)^2 / int e_p^2`` [km^2]
+    of the plastic strain rate ``e_p`` in the upper layer (``L w`` for a band of length
+    ``L`` and width ``w``: it shrinks with ``h`` where the band width follows the mesh)."""
+    from mpic_fenicsx.materials.plasticity import plastic_strain_rate
+
+    sw, rh, st, visc = scene(nx, ny, per_cell, 1e24, eta_vp=eta_vp)
+    t0 = time.perf_counter()
+    info = st.solve_newton(visc, rtol=RTOL, atol=0.0, max_it=max_it, picard_it=PICARD_START, on_fail="return")
+    ev = rh.evaluate(sw.fields, sw.evaluate(ufl.sym(ufl.grad(st.u))), sw.evaluate(st.p).reshape(-1))
+    ep = plastic_strain_rate(ev["eta_eff"], ev["eta_ve"], ev["edot_II"]) * (sw.fields["material"] == 0)
+    w = sw.weights
+    a, b = comm.allreduce(float((w * ep).sum())), comm.allreduce(float((w * ep * ep).sum()))
+    return {"mesh": [nx, ny], "iterations": int(info["newton_iterations"]), "converged": bool(info["converged"]),
+            "final_relative_residual": float(info["relative_residual_history"][-1]),
+            "participation_area_km2": a * a / b if b > 0 else 0.0, "time_s": time.perf_counter() - t0}
+
+
+BAND_ETA_VP = (0.0, 3e23)  # Pa s: off, and 0.3 eta_ref
+BAND_MESHES = ((32, 8), (64, 16), (128, 32))
+BAND_PER_CELL, BAND_MAX_IT = 6, 40
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
@@ -178,6 +207,19 @@ def main(argv=None) -> dict:
     for key, row in table.items():
         cells = [str(row[m]["iterations"]) if row[m]["converged"] else f">{row[m]['iterations']}" for m in METHODS]
         say(f"{key:>15} | " + " | ".join(f"{c:>20}" for c in cells))
+    bands: dict = {}
+    if not args.quick:
+        say("")
+        say("Ideal cap (yield_law='cap') and its Kelvin regularisation at eta_ref = 1e24 Pa s, "
+            f"{BAND_PER_CELL} particles per triangle, Newton from {PICARD_START} Picard (at most {BAND_MAX_IT} its)")
+        for evp in BAND_ETA_VP:
+            bands[f"{evp:.0e}"] = []
+            for bnx, bny in BAND_MESHES:
+                r = band_area(bnx, bny, BAND_PER_CELL, evp, BAND_MAX_IT)
+                bands[f"{evp:.0e}"].append(r)
+                its = r["iterations"] if r["converged"] else f">{r['iterations']} ({r['final_relative_residual']:.1e})"
+                say(f"  eta_vp {evp:.0e} Pa s  {bnx:4d} x {bny:3d}  Newton {its!s:>14}  "
+                    f"participation area {r['participation_area_km2']:8.1f} km^2  {r['time_s']:.1f} s")
     newton_keys = [m for m in METHODS if m != "picard"]
     all_conv = all(table[k][m]["converged"] for k in table for m in ("newton", "picard_newton"))
     max_its = max(table[k][m]["iterations"] for k in table for m in ("newton", "picard_newton"))
@@ -199,6 +241,9 @@ def main(argv=None) -> dict:
         "cases": {k: {m: {kk: vv for kk, vv in r.items() if kk != "relative_residual_history"}
                       for m, r in row.items()} for k, row in table.items()},
         "residual_histories": {k: {m: r["relative_residual_history"] for m, r in row.items()} for k, row in table.items()},
+        "band_participation_area_km2": {k: [r["participation_area_km2"] for r in v] for k, v in bands.items()},
+        "band_newton_converged": {k: [r["converged"] for r in v] for k, v in bands.items()},
+        "band_meshes": [list(m) for m in BAND_MESHES] if bands else [],
         "time_s": time.perf_counter() - t_start,
     }
     say(json.dumps(out))

@@ -36,7 +36,7 @@ def test_seed_geometry():
 def test_newton_converges_where_picard_does_not():
     S = _bench()
     newton = S.run_case(32, 8, 6, 1e24, "newton", 30)
-    # measured: 9 iterations on 1, 2 and 3 ranks, 8.9e-11
+    # measured (serial): 8 iterations, 8.3e-9; Picard after 20: 1.6e-3
     assert newton["converged"] and newton["iterations"] <= 12
     assert newton["final_relative_residual"] <= 1e-8
     assert newton["weakened_fraction_upper"] > 0.5  # most of the plastic layer has yielded

@@ -60,7 +60,7 @@ def test_newton_converges_where_picard_stalls():
     sw, rh, st, visc = _problem(2.0)
     info = st.solve_newton(visc, rtol=1e-8, max_it=12, picard_it=2)
     r = info["relative_residual_history"]
-    # measured (1, 2, 3 ranks): 9 iterations, 1.5e-4 -> 5e-9 in the last one
+    # measured (1 and 2 ranks): 9 iterations, 1.3e-4 -> 1.4e-9 in the last one
     assert info["converged"] and not info["hit_cap"] and info["picard_iterations"] == 2
     assert info["newton_iterations"] <= 12 and r[-1] <= 1e-8
     assert r[-2] < 1e-3 and r[-1] <= 10 * r[-2] ** 2  # quadratic
@@ -93,14 +93,14 @@ def test_unregularised_and_spd_tangent():
     u_ex = st.u.x.array.copy()  # the meshes of _problem are built alike: the same dofs
     sw, rh, st, visc = _problem(0.0)
     sp = st.solve_newton(visc, rtol=1e-8, max_it=30, picard_it=2, spd=1.0)
-    assert sp["converged"] and sp["newton_iterations"] <= 26  # measured: 22
+    assert sp["converged"] and sp["newton_iterations"] <= 26  # measured: 19
     assert _max(st.u.x.array - u_ex) <= 1e-6 * _max(u_ex)
     sw, rh, st, visc = _problem(0.0)
     s9 = st.solve_newton(visc, rtol=1e-8, max_it=20, picard_it=2, spd=0.9, on_fail="return")
     h = np.array(s9["relative_residual_history"])
     assert s9["hit_cap"] and 1e-5 < h[-1] < 1e-2  # measured: 1.9e-3 after 20
     rate = h[-1] / h[-6]
-    assert 0.2 < rate < 0.9  # linear: about 0.86 per iteration, measured ratio 0.47 over 5
+    assert 0.2 < rate < 0.9  # linear: about 0.85 per iteration, measured ratio 0.45 over 5
 
 
 def test_cap_is_reported_and_arguments_checked():

@@ -37,7 +37,7 @@ def _loop(eta_vp=2.0, **kw):
 def test_newton_steps_converge_and_stress_history_builds():
     loop = _loop()
     recs = [loop.step() for _ in range(3)]
-    # measured (serial): 0 (the first step starts from the converged pre-solve), 8, 10
+    # measured (serial): 0 (the first step starts from the converged pre-solve), 8, 9
     assert all(r["picard_converged"] for r in recs)
     assert all(r["picard_iterations"] <= 14 for r in recs) and recs[-1]["picard_iterations"] >= 2
     assert all(r["residual"] <= 1e-8 for r in recs)
