@@ -114,6 +114,10 @@ def _default_fieldsplit_options() -> dict:
         "fieldsplit_u_ksp_type": "gmres",
         "fieldsplit_u_ksp_pc_side": "right",
         "fieldsplit_u_ksp_gmres_restart": 100,
+        # classical Gram-Schmidt breaks down at the restart from contrast 1e6 on
+        # (8 particle-carried sinkers, 16 x 16: the outer solve then fails; with
+        # modified Gram-Schmidt it converges in 71 iterations)
+        "fieldsplit_u_ksp_gmres_modifiedgramschmidt": None,
         "fieldsplit_u_ksp_rtol": 1e-3,
         # a safety cap, not a tolerance: a velocity solve that stops here is counted
         # and StokesSolver.solve_linear raises (an inexact inner solve hides the cause)
