@@ -12,7 +12,8 @@ barycentric coordinates, evaluated here in closed form:
   vertices and edges (read from ``basix.topology``).
 
 Derivatives up to order 2 follow from the constant gradients of the barycentric
-coordinates. On first use for an element the closed form is compared with basix at
+coordinates, in one compiled loop over the points (the project's cffi JIT). On first
+use for an element the closed form (and its numpy twin) is compared with basix at
 random points; any difference above round-off (or any other element) means basix
 tabulates. Not collective.
 """
@@ -107,6 +108,80 @@ def _closed_form(cell: basix.CellType, tdim: int, degree: int, order: int, X: np
     return out
 
 
+_CDEF = """
+void mpic_simplex_lagrange(int64_t n, int tdim, int degree, int nder, const int* axes, int ndofs,
+                           const int* nodes, const double* X, double* out);
+"""
+
+_SOURCE = r"""
+#include <stdint.h>
+static double g(int v, int j) { return v == 0 ? -1.0 : (v - 1 == j ? 1.0 : 0.0); }
+void mpic_simplex_lagrange(int64_t n, int tdim, int degree, int nder, const int* axes, int ndofs,
+                           const int* nodes, const double* X, double* out)
+{
+  double lam[4];
+  for (int64_t p = 0; p < n; ++p)
+  {
+    const double* Xp = X + p * tdim;
+    double s = 0.0;
+    for (int j = 0; j < tdim; ++j)
+    {
+      lam[j + 1] = Xp[j];
+      s += Xp[j];
+    }
+    lam[0] = 1.0 - s;
+    for (int k = 0; k < nder; ++k)
+    {
+      const int a0 = axes[2 * k], a1 = axes[2 * k + 1];
+      double* o = out + ((int64_t)k * n + p) * ndofs;
+      for (int i = 0; i < ndofs; ++i)
+      {
+        const int va = nodes[2 * i], vb = nodes[2 * i + 1];
+        double v;
+        if (degree == 1)
+          v = a0 < 0 ? lam[va] : (a1 < 0 ? g(va, a0) : 0.0);
+        else if (vb < 0)
+          v = a0 < 0 ? lam[va] * (2.0 * lam[va] - 1.0)
+                     : (a1 < 0 ? (4.0 * lam[va] - 1.0) * g(va, a0) : 4.0 * g(va, a0) * g(va, a1));
+        else
+          v = a0 < 0 ? 4.0 * lam[va] * lam[vb]
+                     : (a1 < 0 ? 4.0 * (g(va, a0) * lam[vb] + lam[va] * g(vb, a0))
+                               : 4.0 * (g(va, a0) * g(vb, a1) + g(va, a1) * g(vb, a0)));
+        o[i] = v;
+      }
+    }
+  }
+}
+"""
+
+_module = None
+
+
+def _compiled(cell: basix.CellType, tdim: int, degree: int, order: int, X: np.ndarray) -> np.ndarray:
+    """The closed form, one compiled loop over the points."""
+    global _module
+    if _module is None:
+        from mpic_fenicsx.quadrature.jit import compile_module
+
+        _module = compile_module(None, _SOURCE, _CDEF)
+    ders = _derivatives(tdim, order)
+    if any(sum(ld) > 2 for ld in ders):
+        return _closed_form(cell, tdim, degree, order, X)
+    axes = np.full((len(ders), 2), -1, dtype=np.intc)
+    for k, ld in enumerate(ders):
+        ax = [j for j in range(tdim) for _ in range(ld[j])]
+        axes[k, : len(ax)] = ax
+    nodes = np.full((len(_nodes(cell, degree)), 2), -1, dtype=np.intc)
+    for i, node in enumerate(_nodes(cell, degree)):
+        nodes[i, : len(node)] = node
+    out = np.empty((len(ders), len(X), len(nodes)))
+    ffi, lib = _module.ffi, _module.lib
+    lib.mpic_simplex_lagrange(len(X), tdim, degree, len(ders), ffi.cast("int*", axes.ctypes.data), len(nodes),
+                              ffi.cast("int*", nodes.ctypes.data), ffi.cast("double*", X.ctypes.data),
+                              ffi.cast("double*", out.ctypes.data))
+    return out
+
+
 def _verified(element, order: int) -> tuple[int, int] | None:
     key = (element, order)
     if key not in _checked:
@@ -117,9 +192,11 @@ def _verified(element, order: int) -> tuple[int, int] | None:
             X = rng.random((40, tdim))
             X = X / (1.0 + X.sum(axis=1, keepdims=True))
             want = element.tabulate(order, X)
-            got = _closed_form(element.cell_type, tdim, degree, order, X)
-            if want.shape != got.shape or float(np.abs(want - got).max()) > _TOLERANCE * max(1.0, float(np.abs(want).max())):
-                kind = None
+            scale = _TOLERANCE * max(1.0, float(np.abs(want).max()))
+            for got in (_closed_form(element.cell_type, tdim, degree, order, X),
+                        _compiled(element.cell_type, tdim, degree, order, X)):
+                if want.shape != got.shape or float(np.abs(want - got).max()) > scale:
+                    kind = None
         else:
             kind = None
         _checked[key] = kind
@@ -142,4 +219,4 @@ def tabulate(element, order: int, X: npt.ArrayLike) -> np.ndarray:
     if kind is None:
         return element.tabulate(order, X)
     tdim, degree = kind
-    return _closed_form(element.cell_type, tdim, degree, int(order), X)
+    return _compiled(element.cell_type, tdim, degree, int(order), X)

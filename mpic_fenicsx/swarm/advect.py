@@ -141,6 +141,7 @@ class _FunctionVelocity:
         self.gdim = gdim
         self._coeffs: np.ndarray | None = None
         self._fast = self._fast_element(V)
+        self._closed = None  # the scalar element when its basis has a closed form
 
     def _fast_element(self, V):
         """(basix element, block size) when values can be tabulated directly, else None."""
@@ -180,7 +181,20 @@ class _FunctionVelocity:
         if self._fast is None:
             geom = self.swarm.locator.geom
             return self._eval(geom.push_forward(cells, X), cells)
-        be, _ = self._fast
+        be, bs = self._fast
+        if self._closed is None:
+            from mpic_fenicsx.quadrature.tabulate import _verified
+
+            el = self.u.function_space.ufl_element()
+            sub = el.sub_elements[0] if el.block_size > 1 else el
+            self._closed = sub if _verified(sub, 0) is not None else False
+        if self._closed is not False:
+            # P1/P2 on simplices: the basis in closed form, contracted with the dofs in C
+            from mpic_fenicsx.quadrature.tabulate import tabulate
+            from mpic_fenicsx.swarm.kernels import contract
+
+            phi = tabulate(self._closed, 0, X)[0]
+            return contract(phi, cells, self.u.function_space.dofmap.list, self.u.x.array, bs)
         P = basix.polynomials.tabulate_polynomial_set(be.cell_type, be.polyset_type, be.embedded_superdegree, 0, X)[0]
         a = self._cell_coeffs()[cells]  # (n, npoly, gdim)
         return np.einsum("pk,pkb->pb", np.ascontiguousarray(P.T), a)

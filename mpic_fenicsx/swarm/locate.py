@@ -340,6 +340,27 @@ class Locator:
         """
         n = len(x)
         guess = np.asarray(guess, dtype=np.int32)
+        if n and self.geom.affine and self.geom.basix_cell in _SIMPLICES and int(guess.min()) >= 0:
+            # The usual case on simplices: pull-back, inside test and facet walk per
+            # point in one compiled loop (the same rule as below).
+            from mpic_fenicsx.swarm.kernels import affine_walk
+
+            cells, X = affine_walk(x, guess, self.geom.K, self.geom.x0, self.facet_a, self.facet_b,
+                                   self.facet_nbr, INSIDE_TOL)
+            res = Found(cells, X)
+            rest = np.nonzero(cells < 0)[0]
+            res.X[rest] = 0.0
+            if len(rest):
+                pos, cand = expand_csr(self.nbr_offsets, self.nbr, guess[rest].astype(np.int64))
+                f = self._first_hit(x[rest], pos, cand, len(rest))
+                res.cells[rest] = f.cells
+                res.X[rest] = f.X
+            todo = np.nonzero(res.cells < 0)[0]
+            if len(todo):
+                f = self.search(x[todo], "local")
+                res.cells[todo] = f.cells
+                res.X[todo] = f.X
+            return res
         if n and int(guess.min()) >= 0:
             # The usual case (every point has a guess): no gathers of the guesses.
             X = self.geom.pull_back(guess, x)

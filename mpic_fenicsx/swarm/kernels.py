@@ -1,0 +1,179 @@
+"""Compiled per-particle loops of the swarm: the walk on affine simplices, and the
+value of a blocked Function from per-particle basis values.
+
+* :func:`affine_walk` - for every point, starting at its guess cell: pull back
+  (``X = K (x - x0)``), accept the cell if ``X`` is inside the reference simplex by the
+  locator's rule (``X_j >= -tol`` and ``sum X_j <= 1 + tol``, the same float operations
+  as :func:`mpic_fenicsx.swarm.locate._inside`), otherwise step to the neighbour across
+  the facet the point violates most, at most ``max_hops`` times. Points that reach
+  the boundary of the rank's cells or run out of hops are returned with cell -1, for
+  the locator's slower fallbacks.
+* :func:`contract` - ``out[p, b] = sum_i phi[p, i] u[dofmap[cell_p, i] * bs + b]``:
+  a Lagrange-type Function at points from their basis values, with no (n, ndofs, bs)
+  temporary.
+
+Compiled once with the project's cffi JIT (:mod:`mpic_fenicsx.quadrature.jit`) and
+cached on disk. Not collective.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["affine_walk", "contract"]
+
+_CDEF = """
+void mpic_affine_walk(int64_t n, int gdim, int tdim, const double* x, const int32_t* guess,
+                      const double* K, const double* x0, int nf, const double* fa, const double* fb,
+                      const int32_t* fnbr, int max_hops, double tol, int32_t* cells, double* X);
+void mpic_contract(int64_t n, int ndofs, int bs, const double* phi, const int32_t* cells,
+                   const int32_t* dofmap, const double* u, double* out);
+"""
+
+_SOURCE = r"""
+#include <stdint.h>
+
+static int inside(int tdim, const double* X, double tol)
+{
+  int ok = X[0] >= -tol;
+  double s = X[0];
+  for (int j = 1; j < tdim; ++j)
+  {
+    ok = ok && (X[j] >= -tol);
+    s += X[j];
+  }
+  return ok && (s <= 1.0 + tol);
+}
+
+void mpic_affine_walk(int64_t n, int gdim, int tdim, const double* x, const int32_t* guess,
+                      const double* K, const double* x0, int nf, const double* fa, const double* fb,
+                      const int32_t* fnbr, int max_hops, double tol, int32_t* cells, double* X)
+{
+  for (int64_t p = 0; p < n; ++p)
+  {
+    int32_t c = guess[p];
+    const double* xp = x + p * gdim;
+    double* Xp = X + p * tdim;
+    cells[p] = -1;
+    for (int hop = 0; c >= 0 && hop <= max_hops; ++hop)
+    {
+      const double* Kc = K + (int64_t)c * tdim * gdim;
+      const double* oc = x0 + (int64_t)c * gdim;
+      for (int i = 0; i < tdim; ++i)
+      {
+        double s = 0.0;
+        for (int j = 0; j < gdim; ++j)
+          s += Kc[i * gdim + j] * (xp[j] - oc[j]);
+        Xp[i] = s;
+      }
+      if (inside(tdim, Xp, tol))
+      {
+        cells[p] = c;
+        break;
+      }
+      int best = 0;
+      double vbest = -1e300;
+      for (int f = 0; f < nf; ++f)
+      {
+        double v = -fb[f];
+        for (int j = 0; j < tdim; ++j)
+          v += Xp[j] * fa[f * tdim + j];
+        if (v > vbest)
+        {
+          vbest = v;
+          best = f;
+        }
+      }
+      c = fnbr[(int64_t)c * nf + best];
+    }
+  }
+}
+
+void mpic_contract(int64_t n, int ndofs, int bs, const double* phi, const int32_t* cells,
+                   const int32_t* dofmap, const double* u, double* out)
+{
+  for (int64_t p = 0; p < n; ++p)
+  {
+    const int32_t* dofs = dofmap + (int64_t)cells[p] * ndofs;
+    const double* ph = phi + p * ndofs;
+    for (int b = 0; b < bs; ++b)
+    {
+      double s = 0.0;
+      for (int i = 0; i < ndofs; ++i)
+        s += ph[i] * u[(int64_t)dofs[i] * bs + b];
+      out[p * bs + b] = s;
+    }
+  }
+}
+"""
+
+_module = None
+
+
+def _lib():
+    global _module
+    if _module is None:
+        from mpic_fenicsx.quadrature.jit import compile_module
+
+        _module = compile_module(None, _SOURCE, _CDEF)
+    return _module
+
+
+def _c(a: np.ndarray, dtype) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=dtype)
+
+
+def affine_walk(x, guess, K, x0, facet_a, facet_b, facet_nbr, tol: float, max_hops: int = 8):
+    """Walk every point from its guess cell to the affine simplex containing it.
+
+    Args:
+        x: Points, shape (n, gdim).
+        guess: Start cell of each point (>= 0), shape (n,).
+        K: Inverse Jacobians of the cells, shape (ncells, tdim, gdim).
+        x0: First vertex of each cell, shape (ncells, gdim).
+        facet_a, facet_b: Reference facet planes ``a_f . X <= b_f``.
+        facet_nbr: Neighbour cell across each local facet (-1: none), (ncells, nf).
+        tol: Inside tolerance in reference coordinates.
+        max_hops: Largest number of steps to neighbours.
+
+    Returns:
+        (cells, X): the cell found (-1 where the walk gave up) and the reference
+        coordinates in it (in the last cell tried where it gave up).
+    """
+    lib = _lib()
+    ffi = lib.ffi
+    x = _c(x, np.float64)
+    n, gdim = x.shape
+    tdim = K.shape[1]
+    guess = _c(guess, np.int32)
+    K, x0 = _c(K, np.float64), _c(x0, np.float64)
+    fa, fb, fn = _c(facet_a, np.float64), _c(facet_b, np.float64), _c(facet_nbr, np.int32)
+    cells = np.empty(n, dtype=np.int32)
+    X = np.empty((n, tdim), dtype=np.float64)
+    d = lambda a: ffi.cast("double*", a.ctypes.data)  # noqa: E731
+    i = lambda a: ffi.cast("int32_t*", a.ctypes.data)  # noqa: E731
+    lib.lib.mpic_affine_walk(n, gdim, tdim, d(x), i(guess), d(K), d(x0), fn.shape[1], d(fa), d(fb), i(fn),
+                             int(max_hops), float(tol), i(cells), d(X))
+    return cells, X
+
+
+def contract(phi, cells, dofmap, u, bs: int) -> np.ndarray:
+    """Values ``sum_i phi[p, i] u[dofmap[cells[p], i], :]`` at every point, shape (n, bs).
+
+    Args:
+        phi: Basis values at the points, shape (n, ndofs).
+        cells: Cell of each point, shape (n,).
+        dofmap: Cell-to-dof map (block indices), shape (ncells, ndofs).
+        u: Dof values (blocked, ``bs`` per block index), 1D.
+        bs: Block size.
+    """
+    lib = _lib()
+    ffi = lib.ffi
+    phi, cells = _c(phi, np.float64), _c(cells, np.int32)
+    dofmap, u = _c(dofmap, np.int32), _c(u, np.float64)
+    n, ndofs = phi.shape
+    out = np.empty((n, bs), dtype=np.float64)
+    d = lambda a: ffi.cast("double*", a.ctypes.data)  # noqa: E731
+    i = lambda a: ffi.cast("int32_t*", a.ctypes.data)  # noqa: E731
+    lib.lib.mpic_contract(n, ndofs, int(bs), d(phi), i(cells), i(dofmap), d(u), d(out))
+    return out

@@ -1,0 +1,47 @@
+"""Compiled swarm loops against their numpy definitions."""
+
+from mpi4py import MPI
+
+import dolfinx
+import numpy as np
+import pytest
+
+from mpic_fenicsx import Swarm
+from mpic_fenicsx.swarm.kernels import affine_walk, contract
+from mpic_fenicsx.swarm.locate import INSIDE_TOL, inside_reference_cell
+
+
+@pytest.mark.parametrize("tdim", [2, 3])
+def test_affine_walk_finds_the_containing_cell(tdim):
+    comm = MPI.COMM_WORLD
+    msh = dolfinx.mesh.create_unit_square(comm, 8, 8) if tdim == 2 else dolfinx.mesh.create_unit_cube(comm, 4, 4, 4)
+    sw = Swarm.fill(msh, 5, seed=2)
+    loc = sw.locator
+    geom = loc.geom
+    rng = np.random.default_rng(comm.rank)
+    x = sw.x + rng.normal(scale=0.15, size=sw.x.shape)  # some points several cells away, some outside
+    cells, X = affine_walk(x, sw.cells, geom.K, geom.x0, loc.facet_a, loc.facet_b, loc.facet_nbr, INSIDE_TOL)
+    found = cells >= 0
+    assert found.mean() > 0.5
+    # where it found a cell, the cell contains the point by the locator's rule, and X is its pull-back
+    assert np.all(inside_reference_cell(geom.basix_cell, X[found], INSIDE_TOL))
+    assert np.allclose(X[found], geom.pull_back(cells[found], x[found]), atol=1e-13)
+    # the full walk (kernel, then the fallbacks) agrees with the bounding-box search
+    res = loc.walk(x, sw.cells)
+    ref = loc.search(x, "local")
+    both = (res.cells >= 0) & (ref.cells >= 0)
+    assert np.array_equal(res.cells >= 0, ref.cells >= 0)
+    same = res.cells[both] == ref.cells[both]
+    # a point on a shared facet may be claimed by either neighbour: then both contain it
+    assert np.all(inside_reference_cell(geom.basix_cell, geom.pull_back(ref.cells[both][~same], x[both][~same]), INSIDE_TOL))
+
+
+def test_contract_equals_gathered_sum():
+    rng = np.random.default_rng(1)
+    n, ndofs, bs, ncells = 1000, 6, 2, 50
+    phi = rng.random((n, ndofs))
+    cells = rng.integers(0, ncells, n).astype(np.int32)
+    dofmap = rng.integers(0, 80, (ncells, ndofs)).astype(np.int32)
+    u = rng.random(80 * bs)
+    ref = np.einsum("pi,pib->pb", phi, u.reshape(-1, bs)[dofmap[cells]])
+    assert np.allclose(contract(phi, cells, dofmap, u, bs), ref, rtol=1e-14, atol=1e-14)
