@@ -682,8 +682,8 @@ class Swarm:
         For a time loop that moves the particles tentatively (a predictor) and then
         starts again from the same state; see :meth:`_restore`.
         """
-        return (
-            self._x, self._cells, self._X, self._ids, {k: v.copy() for k, v in self._fields.items()},
+        return (  # x is copied: the x setter writes in place
+            self._x.copy(), self._cells, self._X, self._ids, {k: v.copy() for k, v in self._fields.items()},
             dict(self._defaults), self._offsets, self._next_id, self._removed_agreed, self._removed_pending,
         )  # fmt: skip
 
@@ -697,6 +697,7 @@ class Swarm:
             self._x, self._cells, self._X, self._ids, fields, self._defaults,
             self._offsets, self._next_id, self._removed_agreed, self._removed_pending,
         ) = snap  # fmt: skip
+        self._x = self._x.copy()
         self._fields = {k: v.copy() for k, v in fields.items()}
         self._changed()
 
