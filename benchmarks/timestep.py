@@ -14,6 +14,9 @@ Usage: ``[mpiexec -n P] python benchmarks/timestep.py [--quick] [--baseline COMM
    weights computed, against one DOLFINx assembly of P1 elasticity on 16^3 tetrahedra
    (8^3 with ``--quick``).
 4. ``evaluate_ms_per_call``: ``swarm.evaluate(sym(grad u))`` on the box, nothing changed.
+5. **Flow-transport coupling** (``TimeLoop(coupling=...)``): a sinking blob, the rms
+   particle-path error against a run with many more steps, and the wall time, for the
+   explicit and the predictor-corrector coupling at several ``dt``.
 
 With ``--baseline COMMIT`` the box loop is also run, in a child process of this job,
 on the package as it was at that commit (``git archive``), and
@@ -107,8 +110,10 @@ def box_loop(comm, n: int, per_cell: int, steps: int) -> dict:
         sw.advect(S.u, dt, order=2)
         t2 = time.perf_counter()
         qweights.physical_weights(sw)
+        if k == 0:
+            bound = forms()  # found once: the search of the heap is not part of a step
         t3 = time.perf_counter()
-        for f in forms():
+        for f in bound:
             f._cpp_object  # the rebuild the next solve would do first
         t4 = time.perf_counter()
         c1 = counts()
@@ -170,6 +175,43 @@ def subduction_step(comm, size: str, steps: int) -> dict:
     red["particle_share"] = (red["advect"] + red["population"]) / red["step"]
     red["particles"] = int(scene.swarm.num_global)
     return red
+
+
+# ---------------------------------------------------------- flow-transport coupling
+def coupling_study(comm, n: int, per_cell: int, steps: list[int], ref_steps: int, T: float = 20.0) -> list[dict]:
+    """Particle-path error (rms, against ref_steps predictor-corrector steps) and wall
+    time of a sinking blob, for the explicit and the predictor-corrector coupling."""
+    import dolfinx
+
+    import mpic_fenicsx as mpic
+    from mpic_fenicsx.solvers import StokesSolver, bcs
+    from mpic_fenicsx.solvers.timestepping import TimeLoop
+
+    def run(nsteps, coupling):
+        msh = dolfinx.mesh.create_unit_square(comm, n, n)
+        sw = mpic.Swarm.fill(msh, per_cell, layout="random", seed=1)
+        sw.add_field("eta_eff", value=1.0)
+        sw.add_field("rho", value=0.0)
+        sw.fields["rho"][:] = np.exp(-((sw.x[:, 0] - 0.5) ** 2 + (sw.x[:, 1] - 0.7) ** 2) / 0.02)
+        sw.set_weights("moment:1")
+        S = StokesSolver(sw, bcs=[bcs.free_slip("all")], solver="direct")
+        loop = TimeLoop(S, None, courant=1e9, dt_max=T / nsteps, coupling=coupling, progress=False)
+        comm.barrier()
+        t0 = time.perf_counter()
+        loop.run(steps=nsteps)
+        wall = float(comm.allreduce(time.perf_counter() - t0, op=MPI.MAX))
+        ids = np.concatenate(comm.allgather(sw.ids))
+        x = np.concatenate(comm.allgather(sw.x))
+        return x[np.argsort(ids)], wall
+
+    ref, _ = run(ref_steps, "predictor_corrector")
+    rows = []
+    for coupling in ("explicit", "predictor_corrector"):
+        for k in steps:
+            x, wall = run(k, coupling)
+            err = float(np.sqrt((np.linalg.norm(x - ref, axis=1) ** 2).mean()))
+            rows.append({"coupling": coupling, "steps": k, "dt": T / k, "rms_path_error": err, "wall_s": wall})
+    return rows
 
 
 # -------------------------------------------------------------------------- set-up
@@ -250,10 +292,12 @@ def main(argv=None) -> dict:
         return {}
     comm = MPI.COMM_WORLD
     if a.quick:
-        n, ppc, steps, sub_size, sub_steps, n_setup = 12, 16, 3, "tiny", 2, 8
+        n, ppc, steps, sub_size, sub_steps, n_setup = 12, 16, 3, "tiny", 2, 16
     else:
         n, ppc, steps, sub_size, sub_steps, n_setup = 48, 36, 10, "small", 5, 16
     box = box_loop(comm, n, ppc, steps)
+    coupling = (coupling_study(comm, 10, 12, [6, 12], 48) if a.quick
+                else coupling_study(comm, 16, 16, [6, 12, 24, 48], 384))
     sub = subduction_step(comm, sub_size, sub_steps)
     setup = setup_ratio(comm, n_setup)
     base = None
@@ -262,6 +306,7 @@ def main(argv=None) -> dict:
         base = comm.bcast(base, root=0)
     result = {
         "box": box,
+        "coupling": coupling,
         "subduction": sub,
         "setup": setup,
         "rebuilds_per_step": box["rebuilds"],
@@ -293,6 +338,10 @@ def main(argv=None) -> dict:
         print(f"set-up on {setup['cells']} tetrahedra: fill {setup['fill']:.3f} s, moment:1 {setup['weights']:.3f} s, "
               f"assembly {setup['assembly']:.4f} s, ratio {setup['setup_ratio']:.2f}")
         print(f"evaluate: {box['evaluate_ms_per_call']:.2f} ms per call")
+        print("flow-transport coupling, sinking blob (rms particle-path error against a fine run):")
+        print(f"{'coupling':>20} {'steps':>6} {'dt':>8} {'error':>10} {'wall s':>8}")
+        for r in coupling:
+            print(f"{r['coupling']:>20} {r['steps']:>6} {r['dt']:>8.3f} {r['rms_path_error']:>10.3e} {r['wall_s']:>8.2f}")
         if base is not None:
             print(f"step speed-up vs {a.baseline}: {result['step_speedup_vs_baseline']:.2f}")
         print(json.dumps(result))
