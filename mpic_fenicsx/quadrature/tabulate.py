@@ -154,16 +154,11 @@ void mpic_simplex_lagrange(int64_t n, int tdim, int degree, int nder, const int*
 }
 """
 
-_module = None
-
-
 def _compiled(cell: basix.CellType, tdim: int, degree: int, order: int, X: np.ndarray) -> np.ndarray:
     """The closed form, one compiled loop over the points."""
-    global _module
-    if _module is None:
-        from mpic_fenicsx.quadrature.jit import compile_module
+    from mpic_fenicsx.quadrature.jit import compile_module
 
-        _module = compile_module(None, _SOURCE, _CDEF)
+    module = compile_module(None, _SOURCE, _CDEF)  # cached per process after the first call
     ders = _derivatives(tdim, order)
     if any(sum(ld) > 2 for ld in ders):
         return _closed_form(cell, tdim, degree, order, X)
@@ -175,7 +170,7 @@ def _compiled(cell: basix.CellType, tdim: int, degree: int, order: int, X: np.nd
     for i, node in enumerate(_nodes(cell, degree)):
         nodes[i, : len(node)] = node
     out = np.empty((len(ders), len(X), len(nodes)))
-    ffi, lib = _module.ffi, _module.lib
+    ffi, lib = module.ffi, module.lib
     lib.mpic_simplex_lagrange(len(X), tdim, degree, len(ders), ffi.cast("int*", axes.ctypes.data), len(nodes),
                               ffi.cast("int*", nodes.ctypes.data), ffi.cast("double*", X.ctypes.data),
                               ffi.cast("double*", out.ctypes.data))

@@ -107,16 +107,10 @@ void mpic_contract(int64_t n, int ndofs, int bs, const double* phi, const int32_
 }
 """
 
-_module = None
-
-
 def _lib():
-    global _module
-    if _module is None:
-        from mpic_fenicsx.quadrature.jit import compile_module
+    from mpic_fenicsx.quadrature.jit import compile_module
 
-        _module = compile_module(None, _SOURCE, _CDEF)
-    return _module
+    return compile_module(None, _SOURCE, _CDEF)  # cached per process after the first call
 
 
 def _c(a: np.ndarray, dtype) -> np.ndarray:

@@ -350,17 +350,7 @@ class Locator:
             res = Found(cells, X)
             rest = np.nonzero(cells < 0)[0]
             res.X[rest] = 0.0
-            if len(rest):
-                pos, cand = expand_csr(self.nbr_offsets, self.nbr, guess[rest].astype(np.int64))
-                f = self._first_hit(x[rest], pos, cand, len(rest))
-                res.cells[rest] = f.cells
-                res.X[rest] = f.X
-            todo = np.nonzero(res.cells < 0)[0]
-            if len(todo):
-                f = self.search(x[todo], "local")
-                res.cells[todo] = f.cells
-                res.X[todo] = f.X
-            return res
+            return self._fallbacks(x, guess, rest, res)
         if n and int(guess.min()) >= 0:
             # The usual case (every point has a guess): no gathers of the guesses.
             X = self.geom.pull_back(guess, x)
@@ -377,14 +367,20 @@ class Locator:
             res.cells[has[ok]] = guess[has[ok]]
             res.X[has[ok]] = X[ok]
             rest, Xrest = has[~ok], X[~ok]
-        if len(has):
-            if len(rest):
-                rest = self._facet_walk(x, guess[rest], Xrest, rest, res)
-            if len(rest):
-                pos, cand = expand_csr(self.nbr_offsets, self.nbr, guess[rest].astype(np.int64))
-                f = self._first_hit(x[rest], pos, cand, len(rest))
-                res.cells[rest] = f.cells
-                res.X[rest] = f.X
+        if len(has) and len(rest):
+            rest = self._facet_walk(x, guess[rest], Xrest, rest, res)
+        else:
+            rest = rest[:0]
+        return self._fallbacks(x, guess, rest, res)
+
+    def _fallbacks(self, x, guess, rest, res: Found) -> Found:
+        """After the walk: the vertex neighbours of the guess for the points ``rest``
+        the walk gave up on, then a tree search for any point still not found."""
+        if len(rest):
+            pos, cand = expand_csr(self.nbr_offsets, self.nbr, guess[rest].astype(np.int64))
+            f = self._first_hit(x[rest], pos, cand, len(rest))
+            res.cells[rest] = f.cells
+            res.X[rest] = f.X
         todo = np.nonzero(res.cells < 0)[0]
         if len(todo):
             f = self.search(x[todo], "local")
