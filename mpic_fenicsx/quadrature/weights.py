@@ -301,11 +301,26 @@ def voronoi_samples(cell_type: basix.CellType, n: int) -> tuple[np.ndarray, np.n
 
     Quadrilaterals/hexahedra: the ``n**tdim`` sub-squares/cubes. Simplices: the
     Freudenthal (Kuhn) subdivision into ``n**tdim`` congruent-volume sub-simplices.
+    Computed once per (cell type, n); the arrays returned are read-only.
 
     Returns:
         (points (n**tdim, tdim), reference volumes (n**tdim,), summing to the
         reference cell volume).
     """
+    key = (cell_type, int(n))
+    hit = _SAMPLES.get(key)
+    if hit is None:
+        X, w = _voronoi_samples(cell_type, int(n))
+        X.flags.writeable = False
+        w.flags.writeable = False
+        hit = _SAMPLES[key] = (X, w)
+    return hit
+
+
+_SAMPLES: dict = {}
+
+
+def _voronoi_samples(cell_type: basix.CellType, n: int) -> tuple[np.ndarray, np.ndarray]:
     tdim = len(basix.topology(cell_type)) - 1
     g = np.stack(np.meshgrid(*[np.arange(n)] * tdim, indexing="ij"), axis=-1).reshape(-1, tdim).astype(float)
     if cell_type not in _SIMPLICES or tdim == 1:
