@@ -25,9 +25,11 @@ from mpic_fenicsx.parallel import agreed
 from mpic_fenicsx.swarm import seeding
 from mpic_fenicsx.swarm.locate import Locator, pack_rows, unpack_rows
 
-__all__ = ["Swarm", "RelocationCounts", "POLICIES"]
+__all__ = ["MAX_PER_CELL", "POLICIES", "RelocationCounts", "Swarm"]
 
 POLICIES = ("remove", "error", "clamp")
+#: Largest ``per_cell`` that :meth:`Swarm.fill` accepts.
+MAX_PER_CELL = 100_000
 _FIELD_DTYPES = (np.dtype(np.float64), np.dtype(np.int32))
 
 
@@ -152,6 +154,11 @@ class Swarm:
             raise TypeError(f"per_cell must be an int, got {per_cell!r}")
         if per_cell < 1:
             raise ValueError(f"per_cell must be >= 1, got per_cell={per_cell}")
+        if per_cell > MAX_PER_CELL:
+            raise ValueError(
+                f"per_cell={per_cell} is above MAX_PER_CELL={MAX_PER_CELL}; refine the mesh instead "
+                "(the cost of the weights and of the kernels grows with the particles of a cell)"
+            )
         if layout not in seeding.LAYOUTS:
             raise ValueError(f"unknown layout={layout!r}; expected one of {seeding.LAYOUTS}")
         tdim = mesh.topology.dim
@@ -320,7 +327,20 @@ class Swarm:
         dt = np.dtype(dtype)
         if dt not in _FIELD_DTYPES:
             raise TypeError(f"field dtype must be float64 or int32, got dtype={dt}")
-        default = np.broadcast_to(np.asarray(value, dtype=dt), shape).copy()
+        try:
+            given = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError) as e:
+            raise TypeError(f"field {name!r}: value must be a number or an array of numbers, got {value!r}") from e
+        if dt == np.int32 and not (np.all(np.isfinite(given)) and np.array_equal(given, np.round(given))):
+            raise ValueError(f"field {name!r} is int32: value must be integral, got value={value!r}")
+        if not np.all(np.isfinite(given)):
+            raise ValueError(f"field {name!r}: value must be finite, got value={value!r}")
+        try:
+            default = np.broadcast_to(given.astype(dt), shape).copy()
+        except ValueError as e:
+            raise ValueError(
+                f"field {name!r}: value of shape {given.shape} does not fit the per-particle shape {shape}"
+            ) from e
         self._fields[name] = np.broadcast_to(default, (self.num_local, *shape)).copy()
         self._defaults[name] = default
         self._changed()
@@ -719,6 +739,14 @@ class Swarm:
         if x.ndim != 2 or x.shape[1] not in (gdim, 3):
             raise ValueError(f"{name} must have shape (n, {gdim}), got {x.shape}")
         if x.shape[1] == 3 and gdim < 3:
+            extra = x[:, gdim:]
+            off = np.flatnonzero(np.any(extra != 0.0, axis=1))
+            if len(off):
+                i = int(off[0])
+                raise ValueError(
+                    f"{name} has {len(off)} point(s) off the {gdim}D mesh's plane (a nonzero coordinate "
+                    f"beyond {gdim}), e.g. {name}[{i}] = {x[i].tolist()}; pass (n, {gdim}) positions"
+                )
             x = np.ascontiguousarray(x[:, :gdim])
         bad = ~np.isfinite(x).all(axis=1)
         if bad.any():
@@ -758,14 +786,17 @@ class Swarm:
 
         return advect(self, u, dt, order=order, t=t, policy=policy)
 
-    def write(self, path: str, t: float = 0.0) -> None:
+    def write(self, path: str, t: float = 0.0):
         """Write particles and fields for ParaView. See :mod:`mpic_fenicsx.swarm.io`.
 
         Collective.
+
+        Returns:
+            The path of the ``.pvd`` time index.
         """
         from mpic_fenicsx.swarm.io import write
 
-        write(self, path, t)
+        return write(self, path, t)
 
     def checkpoint(self, path: str) -> None:
         """Save every particle and field exactly. See :mod:`mpic_fenicsx.swarm.io`.

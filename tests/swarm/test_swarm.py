@@ -181,3 +181,28 @@ def test_rank_without_cells():
     assert np.allclose(x, swarm.x)
     area = comm.allreduce(dolfinx.fem.assemble_scalar(form(dolfinx.fem.Constant(mesh, 1.0) * swarm.dx)))
     assert np.isclose(area, 2.0)
+
+
+def test_bad_points_and_field_values_are_named(tmp_path):
+    comm = MPI.COMM_WORLD
+    mesh = dolfinx.mesh.create_unit_square(comm, 2, 2)
+    # (n, 3) points on a 2D mesh: z = 0 is accepted, z != 0 is not dropped silently
+    sw = Swarm(mesh, np.array([[0.25, 0.25, 0.0]]))
+    assert sw.num_global == comm.size
+    with pytest.raises(ValueError, match=r"off the 2D mesh's plane.*\[0.25, 0.25, 0.5\]"):
+        Swarm(mesh, np.array([[0.25, 0.25, 0.5]]))
+    # an int32 field is not given a truncated value; a wrong shape is named
+    with pytest.raises(ValueError, match="int32: value must be integral.*1.7"):
+        sw.add_field("phase", dtype=np.int32, value=1.7)
+    assert "phase" not in sw.fields
+    sw.add_field("phase", dtype=np.int32, value=2.0)
+    assert sw.fields["phase"].dtype == np.int32 and np.all(sw.fields["phase"] == 2)
+    with pytest.raises(ValueError, match=r"shape \(3,\) does not fit the per-particle shape \(2,\)"):
+        sw.add_field("v", shape=(2,), value=[1.0, 2.0, 3.0])
+    with pytest.raises(ValueError, match="finite"):
+        sw.add_field("eta", value=np.nan)
+    with pytest.raises(ValueError, match="MAX_PER_CELL"):
+        Swarm.fill(mesh, 10**7)
+    # write returns the .pvd path
+    path = sw.write(comm.bcast(str(tmp_path / "p") if comm.rank == 0 else None, root=0))
+    assert str(path).endswith(".pvd")
