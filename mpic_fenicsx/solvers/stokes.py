@@ -61,6 +61,7 @@ import dolfinx
 import dolfinx.fem
 import dolfinx.fem.petsc
 
+from mpic_fenicsx.parallel import agreed
 from mpic_fenicsx.quadrature.forms import form as _form
 from mpic_fenicsx.solvers.bcs import BoundaryCondition, Periodic
 from mpic_fenicsx.solvers.constraints import LinearConstraint, periodic_constraint
@@ -83,6 +84,22 @@ ELEMENT_PAIRS = {
     "P2-P0": (("Lagrange", 2), ("DG", 0)),
     "Q2-P1disc": (("Lagrange", 2), ("DPC", 1)),  # quadrilaterals / hexahedra only
 }
+
+
+def _check_pair(fu: str, ku: int, fp: str, kp: int, cell) -> None:
+    """Refuse element pairs that are not inf-sup stable or do not exist on the cell."""
+    pair = f"(({fu!r}, {ku}), ({fp!r}, {kp}))"
+    if fu not in ("Lagrange", "P", "CG", "Q"):
+        raise ValueError(f"elements={pair}: the velocity must be a continuous Lagrange element, got {fu!r}")
+    if fp in ("Lagrange", "P", "CG", "Q") and kp >= ku:
+        raise ValueError(
+            f"elements={pair}: equal-order (or higher-order) continuous pressure is not inf-sup stable "
+            "(the pressure would show spurious modes); use 'P2-P1' (Taylor-Hood), 'P3-P2' or 'P2-P0'"
+        )
+    simplex = cell in (basix.CellType.triangle, basix.CellType.tetrahedron)
+    if fp == "DPC" and simplex:
+        raise ValueError(f"elements={pair}: DPC pressures exist on quadrilaterals/hexahedra only, not on {cell.name}; "
+                         "use 'P2-P0' or 'P2-P1' on simplices")
 
 
 def reason_name(reason: int, kind: str = "KSP") -> str:
@@ -239,6 +256,7 @@ class StokesSolver(NullSpaceMixin):
                 (fu, ku), (fp, kp) = elements
             except (TypeError, ValueError) as e:
                 raise ValueError(f"elements={elements!r}: expected ((family, degree), (family, degree))") from e
+        _check_pair(str(fu), int(ku), str(fp), int(kp), cell)
         Ve = basix.ufl.element(fu, cell, ku, shape=(gdim,))
         Qe = basix.ufl.element(fp, cell, kp, discontinuous=fp in ("DG", "DPC"))
         self.V = dolfinx.fem.functionspace(msh, Ve)
@@ -368,7 +386,19 @@ class StokesSolver(NullSpaceMixin):
 
     def assemble(self):
         """Assemble A (and the preconditioner) and b with the current particle fields;
-        reduce them. Returns (A_r, b_r)."""
+        reduce them. Returns (A_r, b_r). Collective; a negative or non-finite viscosity
+        on any rank raises ``ValueError`` on every rank (0 is allowed: a fully softened,
+        cohesionless particle carries no viscous stress)."""
+        with agreed(self.comm, "StokesSolver.assemble"):
+            eta = self.swarm.fields[self.field_names["eta"]]
+            flat = eta.reshape(len(eta), -1)
+            bad = ~(np.isfinite(flat) & (flat >= 0)).all(axis=1)
+            if bad.any():
+                i = int(np.flatnonzero(bad)[0])
+                raise ValueError(
+                    f"viscosity field {self.field_names['eta']!r} must be finite and >= 0 at every particle: "
+                    f"{int(bad.sum())} particle(s) are not, e.g. {flat[i].tolist()} at x = {self.swarm.x[i].tolist()}"
+                )
         A = self.A
         A.zeroEntries()
         dolfinx.fem.petsc.assemble_matrix(A, self.a)

@@ -563,3 +563,23 @@ def test_schur_and_divergence_options_are_validated():
         StokesSolver(sw, bcs=[bcs.no_slip("all")], divergence_quadrature="exact")
     with pytest.raises(ValueError, match="wbfbt_boundary_factor=-1"):
         StokesSolver(sw, bcs=[bcs.no_slip("all")], schur="wbfbt", wbfbt_boundary_factor=-1.0)
+
+
+def test_unstable_pairs_and_bad_viscosity_are_refused():
+    msh = mesh.create_unit_square(COMM, 4, 4)
+    sw = Swarm.fill(msh, 6, seed=1)
+    sw.add_field("eta_eff", value=1.0)
+    for pair, match in (
+        ((("Lagrange", 1), ("Lagrange", 1)), "not inf-sup stable"),
+        ((("Lagrange", 2), ("Lagrange", 2)), "not inf-sup stable"),
+        ("Q2-P1disc", "DPC pressures exist on quadrilaterals"),
+        ((("N1curl", 1), ("DG", 0)), "continuous Lagrange"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            StokesSolver(sw, bcs=[bcs.no_slip("all")], elements=pair, solver="direct")
+    S = StokesSolver(sw, bcs=[bcs.no_slip("all")], solver="direct")
+    # a negative viscosity on the last rank only: every rank raises, naming the value
+    if COMM.rank == COMM.size - 1 and sw.num_local:
+        sw.fields["eta_eff"][0] = -2.5
+    with pytest.raises(ValueError, match=r"must be finite and >= 0.*-2.5"):
+        S.solve()
