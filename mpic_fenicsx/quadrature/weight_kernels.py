@@ -33,7 +33,7 @@ MAX_PARTICLES = 512
 MAX_MOMENTS = 128
 
 _CDEF = """
-int mpic_moment_fit(int ncells, int m, int c, const double* QT, const int64_t* start, const double* b,
+int mpic_moment_fit(int ncells, int m, const int* counts, const double* QT, const int64_t* start, const double* b,
                     const double* scale, double tol, int maxit, double* out, int* status);
 void mpic_voronoi_affine(int ncells, int c, int S, int gdim, int tdim, const double* x0,
                          const double* J, const double* Xs, const double* ws, const double* detJ,
@@ -449,18 +449,21 @@ static int ldp(int m, int c, const double* V, const double* b, double w0, double
   return accept(m, c, V, w, b, tol, tmp);
 }
 
-int mpic_moment_fit(int ncells, int m, int c, const double* QT, const int64_t* start, const double* b,
+int mpic_moment_fit(int ncells, int m, const int* counts, const double* QT, const int64_t* start, const double* b,
                     const double* scale, double tol, int maxit, double* out, int* status)
 {
-  if (c > MPIC_MAXC || m > MPIC_MAXM) return -1;
-  size_t nwork = (size_t)(8 * (c + m + 2) * (c + m + 2) + 64);
-  double* work = (double*)malloc(sizeof(double) * (nwork + (size_t)(m * c + m + c)));
+  int cmax = 1;
+  for (int i = 0; i < ncells; ++i) if (counts[i] > cmax) cmax = counts[i];
+  if (cmax > MPIC_MAXC || m > MPIC_MAXM) return -1;
+  size_t nwork = (size_t)(8 * (cmax + m + 2) * (cmax + m + 2) + 64);
+  double* work = (double*)malloc(sizeof(double) * (nwork + (size_t)(m * cmax + m + cmax)));
   if (!work) return -2;
   double* V = work + nwork;   /* m x c, row-major */
-  double* bi = V + m * c;     /* m */
+  double* bi = V + m * cmax;  /* m */
   double* wi = bi + m;        /* c */
-  double w0 = 1.0 / c;
   for (int i = 0; i < ncells; ++i) {
+    const int c = counts[i];
+    const double w0 = 1.0 / c;
     const double* q = QT + (size_t)start[i] * m;
     for (int p = 0; p < c; ++p)
       for (int j = 0; j < m; ++j) V[j * c + p] = q[p * m + j];
@@ -575,7 +578,7 @@ def _ptr(ffi, a: np.ndarray, ctype: str = "double*"):
 
 
 def moment_fit(
-    QT: np.ndarray, start: np.ndarray, c: int, b: np.ndarray, scale: np.ndarray, tol: float, maxit: int,
+    QT: np.ndarray, start: np.ndarray, c, b: np.ndarray, scale: np.ndarray, tol: float, maxit: int,
     out: np.ndarray,
 ) -> np.ndarray:
     """Non-negative moment weights of the cells whose ``c`` particles start at ``start``.
@@ -587,7 +590,7 @@ def moment_fit(
     Args:
         QT: Basis values at every local particle, shape (num_local, m).
         start: First particle of each cell, shape (ncells,).
-        c: Particles per cell.
+        c: Particles per cell: one int for all cells, or one per cell.
         b: Moments of each cell, shape (ncells, m).
         scale: Volume of each cell, shape (ncells,).
         tol: Relative moment residual accepted.
@@ -606,15 +609,18 @@ def moment_fit(
     status = np.zeros(nc, dtype=np.intc)
     if nc == 0:
         return status
+    counts = np.ascontiguousarray(np.broadcast_to(np.asarray(c, dtype=np.intc), (nc,)))
     if not (out.flags.c_contiguous and out.dtype == np.float64):
         raise TypeError("out must be a contiguous float64 array")
     mod = _lib()
     ffi = mod.ffi
-    rc = mod.lib.mpic_moment_fit(nc, m, int(c), _ptr(ffi, QT), _ptr(ffi, start, "int64_t*"), _ptr(ffi, b),
+    rc = mod.lib.mpic_moment_fit(nc, m, _ptr(ffi, counts, "int*"), _ptr(ffi, QT), _ptr(ffi, start, "int64_t*"), _ptr(ffi, b),
                                  _ptr(ffi, scale), float(tol), int(maxit), _ptr(ffi, out),
                                  _ptr(ffi, status, "int*"))
     if rc != 0:
-        raise ValueError(f"moment fitting kernel: {c} particles and {m} moments per cell exceed its limits (512, 128)")
+        raise ValueError(
+            f"moment fitting kernel: {int(counts.max())} particles and {m} moments per cell exceed its limits (512, 128)"
+        )
     return status
 
 

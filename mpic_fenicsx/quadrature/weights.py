@@ -582,7 +582,18 @@ def moment_weights(swarm, k: int, tol: float = MOMENT_TOLERANCE) -> tuple[np.nda
     out = np.zeros(swarm.num_local)
     failed: list[np.ndarray] = []
     off = swarm.cell_offsets
-    for c, sel in _count_groups(swarm, np.arange(nown, dtype=np.int32)):
+    counts = np.diff(off)[:nown]
+    if m <= weight_kernels.MAX_MOMENTS:
+        # every cell the C kernel takes, whatever its particle count, in one call
+        sel = np.flatnonzero((counts >= m) & (counts <= weight_kernels.MAX_PARTICLES)).astype(np.int32)
+        status = weight_kernels.moment_fit(QT, off[sel], counts[sel], b_all[sel], vol[sel], tol,
+                                           _ACTIVE_SET_ITERATIONS, out)
+        failed.append(sel[status == 0])
+        failed.append(np.flatnonzero((counts > 0) & (counts < m)).astype(np.int32))
+        rest = np.flatnonzero(counts > weight_kernels.MAX_PARTICLES).astype(np.int32)
+    else:
+        rest = np.arange(nown, dtype=np.int32)
+    for c, sel in _count_groups(swarm, rest):
         if c < m:
             failed.append(sel)
             continue
@@ -607,7 +618,7 @@ def moment_weights(swarm, k: int, tol: float = MOMENT_TOLERANCE) -> tuple[np.nda
             out[idx[good]] = w[good] * scale[good, None]
         if not good.all():
             failed.append(sel[~good])
-    fb = np.concatenate(failed) if failed else np.zeros(0, np.int32)
+    fb = np.sort(np.concatenate(failed)) if failed else np.zeros(0, np.int32)
     if len(fb):
         vw = voronoi_weights(swarm, DEFAULT_VORONOI_RESOLUTION, cells=fb)
         mask = np.isin(swarm.cells, fb)
