@@ -26,10 +26,10 @@ import dolfinx.fem
 from dolfinx.fem import IntegralType
 
 from mpic_fenicsx.quadrature.codegen import expression_signature, generate_expression_module
-from mpic_fenicsx.quadrature.forms import kernel_coefficients
+from mpic_fenicsx.quadrature.forms import field_dtypes, kernel_coefficients
 from mpic_fenicsx.quadrature.jit import compile_module
-from mpic_fenicsx.quadrature.measure import ParticleField, _state, placeholder_rule
-from mpic_fenicsx.quadrature.state import DataBlock
+from mpic_fenicsx.quadrature.measure import placeholder_rule
+from mpic_fenicsx.quadrature.state import DataBlock, quadrature_state
 
 __all__ = ["evaluate"]
 
@@ -90,16 +90,15 @@ def evaluate(swarm, expr, dtype=None) -> np.ndarray:
         expr = expr + 0 * x[0] if shape == () else expr + ufl.zero(shape) * x[0]
     cellname = dolfinx.cpp.mesh.to_string(mesh.topology.cell_type)
     original = ufl.algorithms.extract_coefficients(expr)
-    fdt = tuple(c.mpic_dtype.name if isinstance(c, ParticleField) else "" for c in original)
+    dtypes, fdt = field_dtypes(original)
     key, src, mod = _compile(expr, cellname, dtype, fdt)
 
     coeffs, field_names = kernel_coefficients(swarm, original, src.original_coefficient_positions)
 
-    cache = _state(swarm).setdefault("eval", {})
+    cache = quadrature_state(swarm).expression_blocks
     bkey = (key, tuple(sorted(field_names.items())))
     block = cache.get(bkey)
     if block is None:
-        dtypes = {c.mpic_name: c.mpic_dtype for c in original if isinstance(c, ParticleField)}
         block = DataBlock(swarm, src.entries, field_names, dtypes, dtype)
         cache[bkey] = block
     block.refresh()

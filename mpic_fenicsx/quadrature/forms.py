@@ -36,7 +36,7 @@ import dolfinx.fem.petsc
 from dolfinx import cpp as _cpp
 from dolfinx.fem import IntegralType
 
-from mpic_fenicsx.parallel import agree, agreed
+from mpic_fenicsx.parallel import agreed
 from mpic_fenicsx.quadrature.codegen import CompiledSource, generate_form_module
 from mpic_fenicsx.quadrature.jit import compile_module
 from mpic_fenicsx.quadrature.measure import ParticleField, compilable, swarm_of_integral
@@ -135,13 +135,16 @@ def _swarm_of_form(a: ufl.Form):
     return swarms[0]
 
 
-def _field_dtypes(a) -> dict[str, np.dtype]:
-    """Particle field name -> dtype, for the particle fields of a form or expression."""
-    return {c.mpic_name: c.mpic_dtype for c in a.coefficients() if isinstance(c, ParticleField)}
+def field_dtypes(coefficients) -> tuple[dict[str, np.dtype], tuple[str, ...]]:
+    """The dtypes of the particle fields among coefficients: name -> dtype, and the
+    key (one entry per coefficient, "" for the others) the compiled modules depend on."""
+    named = {c.mpic_name: c.mpic_dtype for c in coefficients if isinstance(c, ParticleField)}
+    key = tuple(c.mpic_dtype.name if isinstance(c, ParticleField) else "" for c in coefficients)
+    return named, key
 
 
 def _compile(a: ufl.Form, dtype, form_compiler_options, comm):
-    dtypes = tuple(c.mpic_dtype.name if isinstance(c, ParticleField) else "" for c in a.coefficients())
+    _, dtypes = field_dtypes(a.coefficients())
     key = (a.signature(), np.dtype(dtype).name, repr(sorted((form_compiler_options or {}).items())), dtypes)
     with _lock:
         hit = _compiled.get(key)
@@ -243,7 +246,7 @@ def _swarm_form(a: ufl.Form, dtype, form_compiler_options, jit_options, entity_m
         src, mod = _compile(a, dtype, form_compiler_options, comm)
         coeffs, field_names = kernel_coefficients(swarm, a.coefficients(), src.original_coefficient_positions)
     coeffs.append(cell_index_function(mesh)._cpp_object)  # collective on first use
-    block = DataBlock(swarm, src.entries, field_names, _field_dtypes(a), dtype)
+    block = DataBlock(swarm, src.entries, field_names, field_dtypes(a.coefficients())[0], dtype)
     constants = [c._cpp_object for c in a.constants()] + [block.constant._cpp_object]
 
     sd = a.subdomain_data().get(domain, {})
@@ -283,12 +286,8 @@ def _swarm_form(a: ufl.Form, dtype, form_compiler_options, jit_options, entity_m
     if state.agree_empty_cells() and swarm.population_control is not None:
         swarm.population_control.apply(swarm)  # collective, like this function
         state.agree_empty_cells()
-    err = None
-    try:
-        f._cpp_object  # bind now: the agreed empty-cell count raises on every rank
-    except Exception as e:  # noqa: BLE001 - agreed below
-        err = e
-    agree(comm, err, "mpic_fenicsx.form")
+    with agreed(comm, "mpic_fenicsx.form"):
+        f._cpp_object  # bind now (local): the agreed empty-cell count raises on every rank
     return f
 
 

@@ -155,12 +155,13 @@ def compilable(form: ufl.Form) -> ufl.Form:
     return ufl.Form(integrals) if changed else form
 
 
-def _state(swarm) -> dict:
-    st = getattr(swarm, "_mpic_quadrature_state", None)
-    if st is None:
-        st = {"tag": SwarmTag(swarm), "fields": {}}
-        swarm._mpic_quadrature_state = st
-    return st
+def _tag(swarm) -> SwarmTag:
+    from mpic_fenicsx.quadrature.state import quadrature_state
+
+    st = quadrature_state(swarm)
+    if st.tag is None:
+        st.tag = SwarmTag(swarm)
+    return st.tag
 
 
 def swarm_measure(swarm) -> ufl.Measure:
@@ -172,7 +173,7 @@ def swarm_measure(swarm) -> ufl.Measure:
         "quadrature_rule": "custom",
         "quadrature_points": PlaceholderArray(pts, "points"),
         "quadrature_weights": PlaceholderArray(wts, "weights"),
-        "mpic_swarm": _state(swarm)["tag"],
+        "mpic_swarm": _tag(swarm),
     }
     return ufl.Measure("dx", domain=mesh, metadata=md)
 
@@ -218,7 +219,9 @@ def particle_field(swarm, name: str) -> ParticleField:
     if name not in swarm.fields:
         raise KeyError(f"swarm has no field {name!r}; fields are {sorted(swarm.fields)}")
     shape = tuple(int(s) for s in np.asarray(swarm.fields[name]).shape[1:])
-    cache = _state(swarm)["fields"]
+    from mpic_fenicsx.quadrature.state import quadrature_state
+
+    cache = quadrature_state(swarm).particle_fields
     f = cache.get(name)
     if f is not None and f.ufl_shape == shape:
         return f

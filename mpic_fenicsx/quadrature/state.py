@@ -74,6 +74,11 @@ class QuadratureState:
         self._basis: dict = {}  # (component element, order) -> (nderiv, n, ndofs)
         self._tables: dict = {}  # (component element, derivatives, dtype) -> (n, ndofs)
         self._weights: dict = {}  # dtype -> reference weights
+        #: The swarm measure's tag, the UFL stand-ins of the particle fields (by name)
+        #: and the data blocks of the expressions evaluated at the particles.
+        self.tag = None
+        self.particle_fields: dict = {}
+        self.expression_blocks: dict = {}
         self._agreed: tuple = (None, 0)  # (offsets array the count is for, global count)
         self._empty: tuple = (None, None)  # (offsets array, its empty local cells)
 

@@ -13,7 +13,7 @@ barycentric coordinates, evaluated here in closed form:
 
 Derivatives up to order 2 follow from the constant gradients of the barycentric
 coordinates, in one compiled loop over the points (the project's cffi JIT). On first
-use for an element the closed form (and its numpy twin) is compared with basix at
+use for an element the closed form is compared with basix at
 random points; any difference above round-off (or any other element) means basix
 tabulates. Not collective.
 """
@@ -26,7 +26,7 @@ import basix
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["tabulate"]
+__all__ = ["has_closed_form", "tabulate"]
 
 _SIMPLICES = {basix.CellType.interval: 1, basix.CellType.triangle: 2, basix.CellType.tetrahedron: 3}
 _TOLERANCE = 1e-14
@@ -65,47 +65,6 @@ def _derivatives(tdim: int, order: int) -> list[tuple[int, ...]]:
             if sum(ld) == total:
                 out.append(ld)
     return sorted(out, key=lambda ld: basix.index(*ld))
-
-
-def _closed_form(cell: basix.CellType, tdim: int, degree: int, order: int, X: np.ndarray) -> np.ndarray:
-    n = len(X)
-    lam = np.empty((tdim + 1, n))
-    lam[1:] = X.T
-    lam[0] = 1.0 - X.sum(axis=1)
-    grad = np.zeros((tdim + 1, tdim))  # d lambda_i / d X_j
-    grad[0] = -1.0
-    grad[1:] = np.eye(tdim)
-    nodes = _nodes(cell, degree)
-    ders = _derivatives(tdim, order)
-    out = np.empty((len(ders), n, len(nodes)))
-    for k, ld in enumerate(ders):
-        axes = [j for j in range(tdim) for _ in range(ld[j])]  # directions to differentiate
-        for i, node in enumerate(nodes):
-            if degree == 1:
-                (v,) = node
-                out[k, :, i] = lam[v] if not axes else (grad[v, axes[0]] if len(axes) == 1 else 0.0)
-            elif len(node) == 1:  # lambda_v (2 lambda_v - 1)
-                (v,) = node
-                g = [grad[v, a] for a in axes]
-                if not axes:
-                    out[k, :, i] = lam[v] * (2.0 * lam[v] - 1.0)
-                elif len(axes) == 1:
-                    out[k, :, i] = (4.0 * lam[v] - 1.0) * g[0]
-                elif len(axes) == 2:
-                    out[k, :, i] = 4.0 * g[0] * g[1]
-                else:
-                    out[k, :, i] = 0.0
-            else:  # 4 lambda_a lambda_b
-                a, b = node
-                if not axes:
-                    out[k, :, i] = 4.0 * lam[a] * lam[b]
-                elif len(axes) == 1:
-                    out[k, :, i] = 4.0 * (grad[a, axes[0]] * lam[b] + lam[a] * grad[b, axes[0]])
-                elif len(axes) == 2:
-                    out[k, :, i] = 4.0 * (grad[a, axes[0]] * grad[b, axes[1]] + grad[a, axes[1]] * grad[b, axes[0]])
-                else:
-                    out[k, :, i] = 0.0
-    return out
 
 
 _CDEF = """
@@ -160,8 +119,6 @@ def _compiled(cell: basix.CellType, tdim: int, degree: int, order: int, X: np.nd
 
     module = compile_module(None, _SOURCE, _CDEF)  # cached per process after the first call
     ders = _derivatives(tdim, order)
-    if any(sum(ld) > 2 for ld in ders):
-        return _closed_form(cell, tdim, degree, order, X)
     axes = np.full((len(ders), 2), -1, dtype=np.intc)
     for k, ld in enumerate(ders):
         ax = [j for j in range(tdim) for _ in range(ld[j])]
@@ -188,14 +145,18 @@ def _verified(element, order: int) -> tuple[int, int] | None:
             X = X / (1.0 + X.sum(axis=1, keepdims=True))
             want = element.tabulate(order, X)
             scale = _TOLERANCE * max(1.0, float(np.abs(want).max()))
-            for got in (_closed_form(element.cell_type, tdim, degree, order, X),
-                        _compiled(element.cell_type, tdim, degree, order, X)):
-                if want.shape != got.shape or float(np.abs(want - got).max()) > scale:
-                    kind = None
+            got = _compiled(element.cell_type, tdim, degree, order, X)
+            if want.shape != got.shape or float(np.abs(want - got).max()) > scale:
+                kind = None
         else:
             kind = None
         _checked[key] = kind
     return _checked[key]
+
+
+def has_closed_form(element, order: int) -> bool:
+    """Whether :func:`tabulate` evaluates this element to ``order`` in closed form."""
+    return _verified(element, int(order)) is not None
 
 
 def tabulate(element, order: int, X: npt.ArrayLike) -> np.ndarray:

@@ -561,16 +561,10 @@ void mpic_voronoi_affine(int ncells, int c, int S, int gdim, int tdim, const dou
 }
 """
 
-_module = None
-
-
 def _lib():
-    global _module
-    if _module is None:
-        from mpic_fenicsx.quadrature.jit import compile_module
+    from mpic_fenicsx.quadrature.jit import compile_module
 
-        _module = compile_module(None, _SOURCE, _CDEF)
-    return _module
+    return compile_module(None, _SOURCE, _CDEF)  # cached per process after the first call
 
 
 def _ptr(ffi, a: np.ndarray, ctype: str = "double*"):

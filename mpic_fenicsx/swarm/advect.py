@@ -183,11 +183,11 @@ class _FunctionVelocity:
             return self._eval(geom.push_forward(cells, X), cells)
         be, bs = self._fast
         if self._closed is None:
-            from mpic_fenicsx.quadrature.tabulate import _verified
+            from mpic_fenicsx.quadrature.tabulate import has_closed_form
 
             el = self.u.function_space.ufl_element()
             sub = el.sub_elements[0] if el.block_size > 1 else el
-            self._closed = sub if _verified(sub, 0) is not None else False
+            self._closed = sub if has_closed_form(sub, 0) else False
         if self._closed is not False:
             # P1/P2 on simplices: the basis in closed form, contracted with the dofs in C
             from mpic_fenicsx.quadrature.tabulate import tabulate

@@ -528,18 +528,13 @@ class Swarm:
         if getattr(self, "_txn", None) is not None:
             yield
             return
-        saved = (
-            self._x, self._cells, self._X, self._ids, dict(self._fields), dict(self._defaults),
-            self._offsets, self._next_id, self._removed_agreed, self._removed_pending, self.version,
-        )  # fmt: skip
+        saved, version = self._capture(copy=False), self.version
         self._txn = [False]
         try:
             yield
         except BaseException:
-            (
-                self._x, self._cells, self._X, self._ids, self._fields, self._defaults,
-                self._offsets, self._next_id, self._removed_agreed, self._removed_pending, self.version,
-            ) = saved  # fmt: skip
+            self._put_back(saved)
+            self.version = version
             self._txn = None
             raise
         changed = self._txn[0]
@@ -696,29 +691,39 @@ class Swarm:
     def _changed(self) -> None:
         self.version += 1
 
-    def _snapshot(self) -> tuple:
-        """Everything a relocation changes, with copies of the fields (local).
-
-        For a time loop that moves the particles tentatively (a predictor) and then
-        starts again from the same state; see :meth:`_restore`.
-        """
-        return (  # x is copied: the x setter writes in place
-            self._x.copy(), self._cells, self._X, self._ids, {k: v.copy() for k, v in self._fields.items()},
-            dict(self._defaults), self._offsets, self._next_id, self._removed_agreed, self._removed_pending,
+    def _capture(self, copy: bool) -> tuple:
+        """Everything a relocation changes (local). With ``copy`` the arrays that can be
+        written in place (positions through the x setter, field values) are copied;
+        the others are replaced, never written, by the operations."""
+        x, fields = self._x, dict(self._fields)
+        if copy:
+            x, fields = x.copy(), {k: v.copy() for k, v in fields.items()}
+        return (
+            x, self._cells, self._X, self._ids, fields, dict(self._defaults),
+            self._offsets, self._next_id, self._removed_agreed, self._removed_pending,
         )  # fmt: skip
 
+    def _put_back(self, saved: tuple) -> None:
+        (
+            self._x, self._cells, self._X, self._ids, self._fields, self._defaults,
+            self._offsets, self._next_id, self._removed_agreed, self._removed_pending,
+        ) = saved  # fmt: skip
+
+    def _snapshot(self) -> tuple:
+        """Everything a relocation changes, with copies of what can be written in
+        place (local). For a time loop that moves the particles tentatively (a
+        predictor) and then starts again from the same state; see :meth:`_restore`."""
+        return self._capture(copy=True)
+
     def _restore(self, snap: tuple) -> None:
-        """Put back a :meth:`_snapshot` (local; every rank restores its own).
+        """Put back a :meth:`_snapshot` (local; every rank restores its own); the
+        snapshot can be restored again.
 
         The version advances (it is never put back): data cached for the tentative
         state, such as the quadrature state and the weights, is then seen as stale.
         """
-        (
-            self._x, self._cells, self._X, self._ids, fields, self._defaults,
-            self._offsets, self._next_id, self._removed_agreed, self._removed_pending,
-        ) = snap  # fmt: skip
-        self._x = self._x.copy()
-        self._fields = {k: v.copy() for k, v in fields.items()}
+        x, cells, X, ids, fields, defaults, *rest = snap
+        self._put_back((x.copy(), cells, X, ids, {k: v.copy() for k, v in fields.items()}, dict(defaults), *rest))
         self._changed()
 
     def _agree_layout(self) -> None:
