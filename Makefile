@@ -40,7 +40,9 @@ test-serial: venv
 	$(PY) $(PYTEST) tests
 
 bench: venv
-	@set -e; for b in benchmarks/*.py; do echo "== $$b"; $(PY) $$b --quick; done
+	@set -e; for b in benchmarks/*.py; do \
+	  grep -q '__main__' $$b || continue; \
+	  echo "== $$b"; $(PY) $$b --quick; done  # modules without a main (shared cases) are not run
 
 docs: venv
 	$(PY) -m pip install -q -e ".[docs]"
