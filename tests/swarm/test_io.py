@@ -1,4 +1,4 @@
-"""ParaView output (read back with VTK) and exact checkpoint / restart across rank counts."""
+"""Particle output (read back with pyvista) and exact checkpoint / restart across rank counts."""
 
 import re
 
@@ -42,55 +42,113 @@ def all_by_id(s, c=comm):
     return [p[o] for p in allp]
 
 
-def test_write_reads_back_in_vtk(shared_tmp):
+def _by_id_on_root(s):
+    """Ids, positions (padded to 3) and every field as written to VTK, sorted by id, on rank 0."""
+    from mpic_fenicsx.swarm.vtk_output import point_arrays
+
+    pts = np.zeros((s.num_local, 3))
+    pts[:, : s.x.shape[1]] = s.x
+    arrays = dict(point_arrays(s))
+    arrays["Points"] = pts
+    out = {k: comm.gather(v, root=0) for k, v in arrays.items()}
+    if comm.rank:
+        return None
+    out = {k: np.concatenate(v) for k, v in out.items()}
+    o = np.argsort(out["id"])
+    return {k: v[o] for k, v in out.items()}
+
+
+def _read_pyvista(pvd, t):
+    """Every point array of the time t of a .pvd, read with pyvista, sorted by id."""
+    import pyvista
+
+    rd = pyvista.get_reader(str(pvd))
+    rd.set_active_time_value(t)
+    blocks = rd.read()
+    assert blocks.n_blocks == comm.size  # one piece per rank
+    names = blocks[0].point_data.keys()
+    out = {k: np.concatenate([np.asarray(b.point_data[k]) for b in blocks]) for k in names}
+    out["Points"] = np.concatenate([np.asarray(b.points) for b in blocks])
+    assert sum(b.n_cells for b in blocks) == len(out["id"])  # a vertex per particle
+    o = np.argsort(out["id"])
+    return {k: v[o] for k, v in out.items()}
+
+
+def _same_arrays(got, want):
+    assert sorted(got) == sorted(want)
+    for k in want:
+        assert got[k].dtype == want[k].dtype, k
+        assert np.array_equal(got[k].reshape(want[k].shape), want[k]), k
+
+
+def test_write_reads_back_with_pyvista(shared_tmp):
+    """A parallel time series: pyvista lists the times and reads back every field,
+    the ids and the positions exactly (binary arrays), one block per rank."""
     import pyvista
 
     s = make_swarm(comm)
     path = shared_tmp / "out" / "particles"
-    s.write(str(path), t=0.0)
+    p0 = s.write(str(path), t=0.0)
+    want0 = _by_id_on_root(s)
     s.x = s.x * 0.9 + 0.05
     s.relocate()
     pvd = write(s, path, t=0.5)
-    n = s.num_global
-    sum_a = comm.allreduce(float(s.fields["a"].sum()))
-    sum_v = comm.allreduce(s.fields["v"].sum(axis=0))
-    sum_T = comm.allreduce(s.fields["T"].reshape(-1, 4).sum(axis=0))
-    sum_x = comm.allreduce(s.x.sum(axis=0))
-    ids = np.sort(np.concatenate(comm.allgather(s.ids)))
+    want1 = _by_id_on_root(s)
+    assert p0 == pvd == path.with_suffix(".pvd").absolute()
     if comm.rank == 0:
-        assert pvd.exists()
-        text = pvd.read_text()
-        assert text.count("<DataSet") == 2 and 'timestep="0.5"' in text
-        # pyvista has no .pvtp reader registered: use VTK's and wrap it.
-        from vtkmodules.vtkIOXML import vtkXMLPPolyDataReader
-
-        rd = vtkXMLPPolyDataReader()
-        rd.SetFileName(str(path.parent / "particles_000001.pvtp"))
-        rd.Update()
-        m = pyvista.wrap(rd.GetOutput())
-        assert m.n_points == n
-        assert m.n_cells == n
-        assert np.isclose(m.point_data["a"].sum(), sum_a, rtol=1e-12)
-        assert m.point_data["v"].shape == (n, 3)
-        assert np.allclose(m.point_data["v"][:, :2].sum(axis=0), sum_v, rtol=1e-12)
-        assert np.all(m.point_data["v"][:, 2] == 0)
-        assert np.allclose(m.point_data["T"].sum(axis=0), sum_T, rtol=1e-12)
-        assert np.allclose(np.asarray(m.points)[:, :2].sum(axis=0), sum_x, rtol=1e-12)
-        assert np.array_equal(np.sort(m.point_data["id"]), ids)
-        assert set(np.unique(m.point_data["rank"]).tolist()) == set(range(comm.size))
-        assert m.point_data["mat"].dtype == np.int32
-        # The time series lists both outputs, each readable (pyvista's PVD reader
-        # does not know .pvtp, so read the index as XML and each entry with VTK).
-        import xml.etree.ElementTree as ET
-
-        sets = ET.parse(pvd).getroot().findall("./Collection/DataSet")
-        assert [float(d.get("timestep")) for d in sets] == [0.0, 0.5]
-        for d in sets:
-            rd = vtkXMLPPolyDataReader()
-            rd.SetFileName(str(pvd.parent / d.get("file")))
-            rd.Update()
-            assert rd.GetOutput().GetNumberOfPoints() == n
+        assert pyvista.get_reader(str(pvd)).time_values == [0.0, 0.5]
+        for t, want in ((0.0, want0), (0.5, want1)):
+            _same_arrays(_read_pyvista(pvd, t), want)
+        assert want1["v"].shape[1] == 3 and np.all(want1["v"][:, 2] == 0)
+        assert set(np.unique(want1["rank"]).tolist()) == set(range(comm.size))
+        # pyvista.read gives the first time, one block per piece, which combine() merges
+        m = pyvista.read(str(pvd)).combine()
+        assert m.n_points == len(want0["id"]) and np.array_equal(np.sort(m.point_data["id"]), want0["id"])
     comm.barrier()
+
+
+def test_restarted_run_continues_the_series(shared_tmp):
+    """A later process writing to an existing series keeps the earlier times, drops the
+    times at and after its first one, and overwrites none of the earlier files."""
+    from mpic_fenicsx.swarm import vtk_output
+
+    s = make_swarm(comm)
+    path = shared_tmp / "run" / "p"
+    for t in (0.0, 1.0, 2.0):
+        pvd = write(s, path, t=t)
+    old = {f.name: f.read_bytes() for f in path.parent.iterdir()} if comm.rank == 0 else None
+    # a new process: nothing of the series is known in memory
+    key = str(path.absolute())
+    del vtk_output._COUNTERS[key], vtk_output._PVD_ENTRIES[key]
+    want_old = _by_id_on_root(s)
+    s.fields["a"][:] += 10.0
+    write(s, path, t=1.5)
+    write(s, path, t=2.5)
+    want = _by_id_on_root(s)
+    if comm.rank == 0:
+        import pyvista
+
+        assert pyvista.get_reader(str(pvd)).time_values == [0.0, 1.0, 1.5, 2.5]
+        files = {t: f for t, _, f in vtk_output.series_entries(pvd)}
+        assert files[1.0] == f"p_000001_r{comm.size - 1}.vtp" and files[2.5] == f"p_000004_r{comm.size - 1}.vtp"
+        for name, raw in old.items():
+            if name != "p.pvd":
+                assert (path.parent / name).read_bytes() == raw, name
+        _same_arrays(_read_pyvista(pvd, 2.5), want)
+        _same_arrays(_read_pyvista(pvd, 1.0), want_old)
+    comm.barrier()
+
+
+def test_write_refuses_a_foreign_pvd(shared_tmp):
+    s = make_swarm(comm)
+    path = shared_tmp / "foreign" / "p"
+    if comm.rank == 0:
+        path.parent.mkdir(parents=True)
+        path.with_suffix(".pvd").write_text("<html>not a collection</html>")
+    comm.barrier()
+    with pytest.raises(ValueError, match=_bad_rank_note(0)) as e:
+        write(s, path, t=0.0)
+    assert str(path.with_suffix(".pvd").absolute()) in str(e.value) and "not a VTK .pvd collection" in str(e.value)
 
 
 @pytest.mark.parametrize("cell_type", [dolfinx.mesh.CellType.triangle, dolfinx.mesh.CellType.quadrilateral])
@@ -137,7 +195,8 @@ def test_checkpoint_keeps_weight_scheme_and_population_control(shared_tmp):
 
 
 def test_checkpoint_one_rank_restart_all_ranks(shared_tmp):
-    path = shared_tmp / "serial_ck.npz"
+    """Written by one rank, read by all (1 -> 3 under mpiexec -n 3), bitwise."""
+    path = shared_tmp / "serial_ck"
     ref = None
     if comm.rank == 0:
         s1 = make_swarm(MPI.COMM_SELF, n=7)
@@ -160,6 +219,53 @@ def test_checkpoint_one_rank_restart_all_ranks(shared_tmp):
     assert c.removed == 0 and r.num_global == len(ref[0])
 
 
+def test_checkpoint_all_ranks_restart_fewer_ranks(shared_tmp, monkeypatch):
+    """Written by every rank, read by one rank fewer (3 -> 2 under mpiexec -n 3), bitwise;
+    every reading rank reads only its share of the rows, whatever the pieces."""
+    from mpic_fenicsx.swarm import checkpoint as ck
+
+    s = make_swarm(comm, n=7)
+    s.x = s.x * 0.8 + 0.1
+    s.relocate()
+    s.remove(s.ids % 7 == 3)
+    d = checkpoint(s, shared_tmp / "all_ck")
+    ref = all_by_id(s)
+    n = s.num_global
+    if comm.rank == 0:
+        assert sorted(f.name.split("_r")[1] for f in d.glob("*.npy")) == [f"{r:05d}.npy" for r in range(comm.size)]
+    nsub = max(1, comm.size - 1)
+    sub = comm.Split(0 if comm.rank < nsub else MPI.UNDEFINED, comm.rank)
+    if sub != MPI.COMM_NULL:
+        read = []
+        real = ck._read_slice
+        monkeypatch.setattr(ck, "_read_slice", lambda d, m, lo, hi: read.append(hi - lo) or real(d, m, lo, hi))
+        mesh = dolfinx.mesh.create_unit_square(sub, 7, 7)
+        r = restart(d, mesh)
+        assert read == [-(-n // nsub)] or read == [n // nsub]
+        got = all_by_id(r, sub)
+        assert r.num_global == n
+        for a, b in zip(got, ref):
+            assert a.dtype == b.dtype and np.array_equal(a, b)
+        assert r._next_id == s._next_id and r.removed_total == s.removed_total
+        sub.Free()
+    comm.barrier()
+
+
+def test_checkpoint_replaces_the_previous_one(shared_tmp):
+    """A second checkpoint at the same path replaces the first: its pieces are gone,
+    the restart gives the new state."""
+    s = make_swarm(comm)
+    d = checkpoint(s, shared_tmp / "again")
+    first = sorted(f.name for f in d.glob("*.npy")) if comm.rank == 0 else None
+    s.fields["a"][:] *= 2
+    checkpoint(s, shared_tmp / "again")
+    if comm.rank == 0:
+        now = sorted(f.name for f in d.glob("*.npy"))
+        assert len(now) == comm.size and not set(now) & set(first)
+    for a, b in zip(all_by_id(restart(d, s.mesh)), all_by_id(s)):
+        assert np.array_equal(a, b)
+
+
 @pytest.mark.parametrize(
     "other, what",
     [
@@ -178,8 +284,8 @@ def test_restart_on_wrong_mesh_raises(shared_tmp, other, what):
 
 def test_restart_missing_file(shared_tmp):
     mesh = dolfinx.mesh.create_unit_square(comm, 2, 2)
-    with pytest.raises(FileNotFoundError):
-        restart(shared_tmp / "nope.npz", mesh)
+    with pytest.raises(FileNotFoundError, match="no checkpoint at"):
+        restart(shared_tmp / "nope", mesh)
 
 
 # ------------------------------------------------ errors are every rank's errors
@@ -188,93 +294,135 @@ def _bad_rank_note(r: int) -> str | None:
     return re.escape(f"rank(s) {r} of {comm.size}: rank {r}: ") if comm.size > 1 else None
 
 
-def _write_bad_checkpoint(kind: str, good, path) -> None:
-    """Rank 0 writes a damaged checkpoint of one kind at path (from the good file)."""
+def _damage(kind: str, good, bad) -> None:
+    """Rank 0 makes bad a damaged copy of the checkpoint directory good; returns the
+    damaged file's name."""
     import json
     import pickle
+    import shutil
+    import zlib
 
     if comm.rank != 0:
-        return
-    raw = good.read_bytes()
-    if kind == "truncated":
-        path.write_bytes(raw[: len(raw) // 2])
-    elif kind == "random_bytes":
-        path.write_bytes(np.random.default_rng(3).integers(0, 256, 4096, dtype=np.uint8).tobytes())
-    elif kind == "empty":
-        path.write_bytes(b"")
-    elif kind == "pickle":
-        path.write_bytes(pickle.dumps({"x": np.zeros((3, 2))}))
-    elif kind == "npy":
-        np.save(path.with_suffix(".npy"), np.zeros(3))
-        path.with_suffix(".npy").rename(path)
-    else:
-        with np.load(good) as f:
-            arrays = {k: f[k] for k in f.files}
-        meta = json.loads(arrays["meta"].tobytes().decode())
-        if kind == "no_meta":
-            del arrays["meta"]
-        elif kind == "object_array":
-            arrays["x"] = np.array([{"a": 1}, None], dtype=object)
-        elif kind == "meta_not_json":
-            arrays["meta"] = np.frombuffer(b"{not json", dtype=np.uint8)
+        return None
+    shutil.copytree(good, bad)
+    index = bad / "index.json"
+    meta = json.loads(index.read_text())
+    last = bad / meta["pieces"][-1]["file"]
+    if kind == "old_npz":
+        shutil.rmtree(bad)
+        np.savez(bad.with_suffix(".npz"), x=np.zeros(3))
+        bad.with_suffix(".npz").rename(bad)
+        return bad
+    if kind == "no_index":
+        index.unlink()
+        return bad
+    if kind in ("index_garbage", "index_empty", "index_truncated"):
+        raw = index.read_bytes()
+        index.write_bytes({"index_garbage": np.random.default_rng(3).integers(0, 256, 512, dtype=np.uint8).tobytes(),
+                           "index_empty": b"", "index_truncated": raw[: len(raw) // 2]}[kind])
+        return index
+    if kind in ("no_pieces", "format_version", "row_bytes", "crc_count", "field_dtype", "path_piece", "index_list"):
+        if kind == "no_pieces":
+            del meta["pieces"]
         elif kind == "format_version":
             meta["format_version"] = 99
-        elif kind == "no_ids":
-            del arrays["ids"]
-        elif kind == "bad_cell":
-            arrays["orig_cell"] = arrays["orig_cell"].copy()
-            arrays["orig_cell"][0] = 10**6
-        elif kind == "wrong_shape":
-            arrays["field_v"] = arrays["field_v"][:, :1].copy()
-        if kind not in ("no_meta", "meta_not_json"):
-            arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
-        with open(path, "wb") as fh:  # np.savez would append .npz to a foreign name
-            np.savez(fh, **arrays)
+        elif kind == "row_bytes":
+            meta["row_bytes"] += 8
+        elif kind == "crc_count":
+            meta["pieces"][-1]["crc32"].append(0)
+        elif kind == "field_dtype":
+            meta["fields"][0]["dtype"] = "object"
+        elif kind == "path_piece":
+            meta["pieces"][-1]["file"] = "../../etc/passwd.npy"
+        elif kind == "index_list":
+            meta = [meta]
+        index.write_text(json.dumps(meta))
+        return index
+    rows = np.load(last)
+    if kind == "piece_missing":
+        last.unlink()
+    elif kind == "piece_truncated":
+        raw = last.read_bytes()
+        last.write_bytes(raw[: len(raw) - 20])
+    elif kind == "piece_garbage":
+        last.write_bytes(np.random.default_rng(3).integers(0, 256, 4096, dtype=np.uint8).tobytes())
+    elif kind == "piece_pickle":
+        last.write_bytes(pickle.dumps({"x": np.zeros((3, 2))}))
+    elif kind == "piece_shape":
+        np.save(last, rows[:, :-1])
+    elif kind == "piece_dtype":
+        np.save(last, rows.astype(np.uint16))
+    elif kind == "piece_bitflip":
+        rows[len(rows) // 2, 3] ^= 4
+        np.save(last, rows)
+    elif kind in ("bad_cell", "repeated_id"):
+        gdim, tdim = meta["gdim"], meta["tdim"]
+        c0 = 8 * (gdim + tdim)  # orig_cell column, then ids
+        col = rows[:, c0 : c0 + 16].copy().view(np.int64)
+        if kind == "bad_cell":
+            col[0, 0] = 10**6
+        else:
+            col[1, 1] = col[0, 1]
+        rows[:, c0 : c0 + 16] = col.view(np.uint8)
+        np.save(last, rows)
+        meta["pieces"][-1]["crc32"] = [zlib.crc32(np.ascontiguousarray(rows[i : i + meta["block_rows"]]))
+                                       for i in range(0, len(rows), meta["block_rows"])]
+        index.write_text(json.dumps(meta))
+    return last
 
 
-@pytest.mark.parametrize(
-    "kind, what",
-    [
-        ("truncated", "not a readable checkpoint"),
-        ("random_bytes", "not a readable checkpoint"),
-        ("empty", "not a readable checkpoint"),
-        ("pickle", "not a readable checkpoint"),
-        ("npy", "not an .npz archive"),
-        ("no_meta", "no 'meta' entry"),
-        ("object_array", "not a readable checkpoint"),
-        ("meta_not_json", "'meta' is not JSON"),
-        ("format_version", "format_version=99, this code reads format_version=1"),
-        ("no_ids", "no 'ids' entry"),
-        ("bad_cell", "cell indices outside"),
-        ("wrong_shape", "entry 'field_v' has dtype float64 and shape"),
-    ],
-)
-def test_restart_corrupt_checkpoint_raises_on_every_rank(shared_tmp, kind, what):
-    """Rank 0 alone reads the file; whatever is wrong with it, every rank raises the
-    same ValueError naming the file and the defect (not BadZipFile, KeyError, ...)."""
+# kind, exception, what the message says; the damaged file is named in it
+_BAD = [
+    ("old_npz", ValueError, "is a file, not a checkpoint directory"),
+    ("no_index", FileNotFoundError, "has no index.json"),
+    ("index_garbage", ValueError, "is not a checkpoint index: not JSON text"),
+    ("index_empty", ValueError, "is not a checkpoint index: not JSON text"),
+    ("index_truncated", ValueError, "is not a checkpoint index: not JSON text"),
+    ("index_list", ValueError, "must be a JSON object, got list"),
+    ("no_pieces", ValueError, "lacks the entries ['pieces']"),
+    ("format_version", ValueError, "format_version=99, this code reads format_version=2"),
+    ("row_bytes", ValueError, "row_bytes="),
+    ("crc_count", ValueError, "CRC blocks"),
+    ("field_dtype", ValueError, "has dtype 'object'"),
+    ("path_piece", ValueError, "is not a .npy file name inside the checkpoint directory"),
+    ("piece_missing", FileNotFoundError, "is missing"),
+    ("piece_truncated", ValueError, "is not a readable checkpoint piece"),
+    ("piece_garbage", ValueError, "is not a readable checkpoint piece: not a .npy file"),
+    ("piece_pickle", ValueError, "is not a readable checkpoint piece: not a .npy file"),
+    ("piece_shape", ValueError, "the index says uint8 of shape"),
+    ("piece_dtype", ValueError, "the index says uint8 of shape"),
+    ("piece_bitflip", ValueError, "is corrupt: rows 0.."),
+    ("bad_cell", ValueError, "cell indices outside"),
+    ("repeated_id", ValueError, "repeated particle ids"),
+]
+
+
+@pytest.mark.parametrize("kind, exc, what", _BAD, ids=[b[0] for b in _BAD])
+def test_restart_damaged_checkpoint_raises_on_every_rank(shared_tmp, kind, exc, what):
+    """Whatever is wrong with the index (read by rank 0) or a piece (read by the rank
+    whose rows it holds), every rank raises the same exception naming the file and the
+    defect (never BadZipFile, KeyError or a pickle message)."""
     s = make_swarm(comm)
     good = checkpoint(s, shared_tmp / "good")
-    bad = shared_tmp / f"bad_{kind}.npz"
-    _write_bad_checkpoint(kind, good, bad)
+    bad = comm.bcast(_damage(kind, good, shared_tmp / f"bad_{kind}"), root=0)
     comm.barrier()
-    with pytest.raises(ValueError, match=_bad_rank_note(0)) as e:
-        restart(bad, s.mesh)
+    with pytest.raises(exc) as e:
+        restart(shared_tmp / f"bad_{kind}", s.mesh)
     msg = str(e.value)
     assert str(bad) in msg and what in msg, msg
-    assert "KeyError" not in msg or kind == "no_meta"
-    # The good file still restarts (nothing stuck in a collective).
-    r = restart(good, s.mesh)
-    assert r.num_global == s.num_global
+    assert "KeyError" not in msg and "pickle" not in msg.replace("piece_pickle", ""), msg
+    # The good checkpoint still restarts (nothing stuck in a collective).
+    assert restart(good, s.mesh).num_global == s.num_global
 
 
 def test_restart_missing_file_on_rank_0_only(shared_tmp):
-    """Ranks name different files: rank 0's (missing) is read, and every rank raises."""
+    """Ranks name different paths: rank 0's (missing) is read, and every rank raises."""
     s = make_swarm(comm)
     good = checkpoint(s, shared_tmp / "ck_here")
-    mine = shared_tmp / "missing.npz" if comm.rank == 0 else good
+    mine = shared_tmp / "missing" if comm.rank == 0 else good
     with pytest.raises(FileNotFoundError, match=_bad_rank_note(0)) as e:
         restart(mine, s.mesh)
-    assert f"no checkpoint at {shared_tmp / 'missing.npz'}" in str(e.value)
+    assert f"no checkpoint at {shared_tmp / 'missing'}" in str(e.value)
 
 
 def test_checkpoint_unwritable_path_raises_on_every_rank(shared_tmp):
@@ -283,42 +431,44 @@ def test_checkpoint_unwritable_path_raises_on_every_rank(shared_tmp):
     if comm.rank == 0:
         blocker.write_text("not a directory")
     comm.barrier()
-    with pytest.raises(OSError, match=_bad_rank_note(0)) as e:
+    with pytest.raises(OSError) as e:  # every rank fails to write its piece there
         checkpoint(s, blocker / "sub" / "ck")
     assert "a_file" in str(e.value)
+    if comm.size > 1:
+        assert f"rank(s) {', '.join(map(str, range(comm.size)))} of {comm.size}" in str(e.value)
     # The swarm can still be checkpointed elsewhere and restarted.
     f = checkpoint(s, shared_tmp / "ok" / "ck")
     assert restart(f, s.mesh).num_global == s.num_global
 
 
-def test_failed_savez_on_rank_0_raises_everywhere_and_keeps_old_file(shared_tmp, monkeypatch):
-    """np.savez fails on rank 0 (a full disk): the other ranks, which only sent their
-    particles, raise too; the earlier checkpoint at that path is intact, no temporary
-    file is left behind."""
+def test_failed_piece_write_raises_everywhere_and_keeps_old_checkpoint(shared_tmp, monkeypatch):
+    """np.save fails on the last rank (a full disk): every rank raises, the earlier
+    checkpoint at that path is intact and restarts bitwise, no new piece is left."""
     s = make_swarm(comm)
     path = shared_tmp / "ck_full"
-    f = checkpoint(s, path)
-    before = f.read_bytes() if comm.rank == 0 else None
+    d = checkpoint(s, path)
+    before = {f.name: f.read_bytes() for f in d.iterdir()} if comm.rank == 0 else None
     ref = all_by_id(s)
-    if comm.rank == 0:
+    bad = comm.size - 1
+    if comm.rank == bad:
 
         def full_disk(file, *args, **kwargs):
             with open(file, "wb") as fh:
-                fh.write(b"PK\x03\x04 half")
+                fh.write(b"\x93NUMPY half")
             raise OSError(28, "No space left on device")
 
-        monkeypatch.setattr(np, "savez", full_disk)
+        monkeypatch.setattr(np, "save", full_disk)
     s.fields["a"][:] += 1.0
     with pytest.raises(OSError, match="No space left on device") as e:
         checkpoint(s, path)
     if comm.size > 1:
-        assert f"rank(s) 0 of {comm.size}" in str(e.value)
+        assert f"rank(s) {bad} of {comm.size}" in str(e.value)
     monkeypatch.undo()
-    if comm.rank == 0:
-        assert f.read_bytes() == before
-        assert sorted(p.name for p in shared_tmp.iterdir() if p.name.startswith("ck_full")) == ["ck_full.npz"]
     comm.barrier()
-    r = restart(f, s.mesh)  # the old state, bitwise
+    if comm.rank == 0:
+        assert {f.name: f.read_bytes() for f in d.iterdir()} == before
+    comm.barrier()
+    r = restart(d, s.mesh)  # the old state, bitwise
     for a, b in zip(ref, all_by_id(r)):
         assert np.array_equal(a, b)
 
@@ -361,8 +511,8 @@ def test_failed_write_leaves_the_time_series_unchanged(shared_tmp, monkeypatch):
     pvd = write(s, path, t=2.0)
     if comm.rank == 0:
         text = pvd.read_text()
-        assert text.count("<DataSet") == 2
+        assert text.count("<DataSet") == 2 * comm.size  # a piece per rank and time
         assert 'timestep="0.0"' in text and 'timestep="2.0"' in text and 'timestep="1.0"' not in text
-        assert 'file="p_000001.pvtp"' in text
-        assert not (path.parent / "p_000002.pvtp").exists()
+        assert f'file="p_000001_r{comm.size - 1}.vtp"' in text
+        assert not (path.parent / "p_000002_r0.vtp").exists()
     comm.barrier()
