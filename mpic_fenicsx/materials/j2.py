@@ -175,7 +175,12 @@ class J2Material:
         phases: One :class:`J2Phase` or a sequence (selected per particle by index).
         tol: Relative tolerance of the scalar return-mapping Newton iteration.
         max_iterations: Its iteration limit (RuntimeError beyond).
+
+    With ``SolidSolver(..., kinematics="small")`` the solver uses
+    :class:`mpic_fenicsx.materials.j2_small.J2SmallStrain` with the same phases.
     """
+
+    kinematics = "finite"
 
     def __init__(self, phases: J2Phase | Sequence[J2Phase], tol: float = 1e-13, max_iterations: int = 60):
         if isinstance(phases, J2Phase):
@@ -219,6 +224,42 @@ class J2Material:
         """Virgin state of n particles: b_e = I, eps_p = 0."""
         return {"be": np.tile(np.eye(3), (n, 1, 1)), "eps_p": np.zeros(n)}
 
+    def return_map(self, q_tr: np.ndarray, G: np.ndarray, eps_p_n: np.ndarray, phase: np.ndarray,
+                   yielded: np.ndarray) -> np.ndarray:
+        r"""Plastic multipliers of the radial return (shared by the finite- and small-strain models).
+
+        Solves :math:`q^{tr} - 3G\Delta\gamma - \sigma_y(\bar\varepsilon_{p,n}+\Delta\gamma) = 0`
+        by a vectorised scalar Newton iteration for the ``yielded`` particles; 0 elsewhere.
+
+        Args:
+            q_tr: Trial von Mises stresses (n,).
+            G: Shear modulus per particle (n,).
+            eps_p_n: Effective plastic strains at the step start (n,).
+            phase: Phase index per particle (n,).
+            yielded: Mask of the particles whose trial state lies outside the yield surface (n,).
+
+        Raises:
+            RuntimeError: no convergence in ``max_iterations``.
+        """
+        dgamma = np.zeros(len(q_tr))
+        idx = np.flatnonzero(yielded)
+        if idx.size:
+            qy, Gy, ey, py = q_tr[idx], G[idx], eps_p_n[idx], phase[idx]
+            dg = np.zeros(idx.size)
+            for _ in range(self.max_iterations):
+                sy, dsy = self._hardening(ey + dg, py)
+                r = qy - 3.0 * Gy * dg - sy
+                dg = dg + r / (3.0 * Gy + dsy)
+                if not (np.abs(r) > self.tol * sy).any():
+                    break
+            else:
+                raise RuntimeError(
+                    f"J2 return mapping did not converge in {self.max_iterations} iterations "
+                    f"(max residual {np.abs(r).max():.3e})"
+                )
+            dgamma[idx] = dg
+        return dgamma
+
     # ------------------------------------------------------------- update
     def update(self, f, be_n, eps_p_n, phase=None, tangent: bool = True) -> J2Update:
         """Return mapping for the incremental deformation gradients f (n, 3, 3).
@@ -255,26 +296,8 @@ class J2Material:
         sy_n, _ = self._hardening(eps_p_n, phase)
         yielded = q_tr - sy_n > self.tol * sy_n
 
-        dgamma = np.zeros(n)
+        dgamma = self.return_map(q_tr, G, eps_p_n, phase, yielded)
         idx = np.flatnonzero(yielded)
-        if idx.size:
-            qy, Gy, ey, py = q_tr[idx], G[idx], eps_p_n[idx], phase[idx]
-            dg = np.zeros(idx.size)
-            active = np.ones(idx.size, dtype=bool)
-            for _ in range(self.max_iterations):
-                sy, dsy = self._hardening(ey + dg, py)
-                r = qy - 3.0 * Gy * dg - sy
-                step = r / (3.0 * Gy + dsy)
-                dg = dg + step
-                active = np.abs(r) > self.tol * sy
-                if not active.any():
-                    break
-            else:
-                raise RuntimeError(
-                    f"J2 return mapping did not converge in {self.max_iterations} iterations "
-                    f"(max residual {np.abs(r).max():.3e})"
-                )
-            dgamma[idx] = dg
         beta = np.ones(n)
         if idx.size:
             beta[idx] = 1.0 - 3.0 * G[idx] * dgamma[idx] / q_tr[idx]

@@ -3,56 +3,46 @@ r"""Quasi-static updated-Lagrangian Newton-Raphson for solids, integrated at par
 The equations of section 3.1 of the seed text (eqs. 2-6).  The unknown of an
 increment :math:`t_n\to t_{n+1}` is the displacement increment :math:`\Delta u` on the
 grid, whose shape is the configuration at :math:`t_n` (moved mesh in ``"follow"``
-mode, the original grid in ``"reset"`` mode).  With
-:math:`f = I + \nabla_n\Delta u`, :math:`j=\det f`, :math:`\nabla_x(\cdot) = \nabla_n(\cdot) f^{-1}`
-(gradients in the current configuration of the Newton iterate):
+mode, the original grid in ``"reset"`` mode).  The internal force and the stiffness
+come from the kinematics (:mod:`mpic_fenicsx.solvers.kinematics`: ``"finite"``,
+updated Lagrangian with :math:`K = K_L + K_{NL}`, or ``"small"``, infinitesimal strain
+on the fixed grid), the external force from the loads (:mod:`mpic_fenicsx.solvers.loads`:
+tractions, follower pressures with their load stiffness, body forces), all as UFL forms
+compiled by :func:`mpic_fenicsx.form` with the particle fields ``mpic_sigma`` (d, d)
+and ``mpic_ctan`` (d, d, d, d) refreshed from the material after every iterate.
+Residual (eq. 5) :math:`R = F_{int} - F_{ext}`; Newton update (eq. 6) :math:`K\,dU = -R`
+(MUMPS LU by default), optionally with a backtracking line search on :math:`\lVert R\rVert`.
 
-* internal force (eq. 3, right): :math:`F_{int}(v) = \int \sigma : \nabla_x v\; j\,dv_n`
-  (:math:`B_L^T\tau` with :math:`\tau = J\sigma`), summed over the particles
-  (``swarm.dx``) with the Cauchy stress :math:`\sigma` of each particle;
-* external force (eq. 4): tractions :math:`\int t\cdot v\,ds` on the grid at
-  :math:`t_n` and body forces :math:`\int b\cdot v\,dv` at the particles;
-* residual (eq. 5) :math:`R = F_{int} - F_{ext}`;
-* stiffness (eq. 2/3, left) :math:`K = K_L + K_{NL}`,
-  :math:`K_L = \int \nabla^s_x v : (\mathsf c/J) : \nabla^s_x\delta u\; j\,dv_n` with
-  the per-particle consistent spatial tangent :math:`\mathsf c` (a particle tensor
-  field, :class:`mpic_fenicsx.materials.j2.J2Material`), and the initial-stress
-  (geometric) stiffness :math:`K_{NL} = \int \nabla_x v : (\nabla_x\delta u\,\sigma)\; j\,dv_n`;
-* Newton update (eq. 6) :math:`K\,dU = -R`, MUMPS LU by default.
-
-All terms are UFL forms compiled by :func:`mpic_fenicsx.form`; the particle fields
-``mpic_sigma`` (d, d) and ``mpic_ctan`` (d, d, d, d) are refreshed from the material
-after every iterate (``swarm.evaluate(grad(du))`` gives :math:`f` at the particles).
-
-Kinematics: each particle keeps ``F`` (3x3, total), updated on convergence by
-:math:`F_{n+1} = f F_n`; in plane strain (gdim 2) :math:`f_{33}=1` and the material
-state stays 3x3.  Mesh modes after a converged increment:
-
-* ``"follow"`` - updated-Lagrangian FEM: mesh nodes move by :math:`\Delta u`
-  (interpolated into the coordinate element), ``swarm.geometry_changed(follow=True)``;
-* ``"reset"`` - PIC/MPM: particles move by :math:`\Delta u(x_p)`
-  (``swarm.evaluate``), ``swarm.relocate()``; the grid keeps its shape.
+Mesh modes after a converged finite-strain increment: ``"follow"`` - mesh nodes move
+by :math:`\Delta u`, ``swarm.geometry_changed(follow=True)``; ``"reset"`` - particles
+move by :math:`\Delta u(x_p)`, ``swarm.relocate()``.  :attr:`SolidSolver.u` accumulates
+the displacement of the grid nodes.
 
 Convergence: :math:`\lVert R_k\rVert \le` ``rtol`` :math:`\cdot\max(\lVert R_0\rVert,
 \lVert F_{int}\rVert, \lVert F_{ext}\rVert)` and the energy norm
 :math:`|dU_{k-1}\cdot R_{k-1}| \le` ``etol`` :math:`|dU_0\cdot R_0|`.  A failed increment
 (iteration limit, non-finite residual, inverted particle) is halved, up to
-``max_cutbacks`` times, then :class:`IncrementFailed` (a ``RuntimeError``) names the
-increment, the residual and the time reached.
+``max_cutbacks`` times; after ``regrow_after`` converged sub-increments the size doubles
+again (up to the requested one).  :meth:`SolidSolver.step` returns a
+:class:`~mpic_fenicsx.solvers.increments.StepResult`; on final failure it raises
+:class:`IncrementFailed` (carrying the result) or, with ``raise_on_failure=False``,
+returns it unconverged.
 
-State is committed only after a successful (sub-)increment: every particle field
-(``F``, ``be``, ``eps_p``, ``stress``, the form fields and any other), the particle
-positions, cells, reference coordinates and ids, and the mesh geometry are captured
-before each attempt and restored bit for bit if the Newton iterations *or* the commit
-(moving the mesh or relocating the particles) fail; sub-increments that converged
-before stay committed and :attr:`SolidSolver.t` is the time they reached.
+State is committed only after a successful (sub-)increment: every particle field, the
+particle positions, cells, reference coordinates and ids, the mesh geometry and
+:attr:`SolidSolver.u` are captured before each attempt and restored bit for bit if the
+Newton iterations *or* the commit fail (:mod:`mpic_fenicsx.solvers.increments`).
+
+Reactions (``IncrementRecord.reactions``, per ``DisplacementBC.name``): the residual
+summed over the owned constrained dofs of each BC; a dof constrained by several BCs
+belongs to the first of them in ``bcs`` only, so no force is counted twice and the
+reactions of all BCs sum to the total constrained force.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 
 from mpi4py import MPI
 from petsc4py import PETSc
@@ -67,182 +57,79 @@ from dolfinx import fem
 
 from mpic_fenicsx.parallel import agree
 from mpic_fenicsx.quadrature.forms import form as pform
+from mpic_fenicsx.solvers.increments import (
+    IncrementDiverged,
+    IncrementFailed,
+    IncrementRecord,
+    StepResult,
+    newton_rates,
+    restore_state,
+    save_state,
+)
+from mpic_fenicsx.solvers.kinematics import make_kinematics
+from mpic_fenicsx.solvers.loads import (
+    BodyForce,
+    DisplacementBC,
+    LoadContext,
+    Pressure,
+    Traction,
+    affine_increment,
+    external_forms,
+)
 
 __all__ = [
+    "BodyForce",
     "DisplacementBC",
     "IncrementDiverged",
     "IncrementFailed",
+    "IncrementRecord",
+    "Pressure",
     "SolidSolver",
+    "StepResult",
     "Traction",
     "affine_increment",
     "newton_rates",
 ]
 
-
-# ------------------------------------------------------------ loading
-@dataclass
-class DisplacementBC:
-    """Prescribed displacement increments on grid nodes.
-
-    Args:
-        marker: ``marker(x) -> bool array`` on node coordinates x (3, m) of the
-            *initial* mesh (as for ``dolfinx.fem.locate_dofs_geometrical``).
-        value: ``value(x, t0, t1) -> (gdim, m)`` displacement increment over
-            [t0, t1] at the current node coordinates x (3, m); None = fixed.
-        components: Constrained components (default: all).
-        name: Key of the reaction force in ``solver.history``.
-    """
-
-    marker: Callable
-    value: Callable | None = None
-    components: Sequence[int] | None = None
-    name: str | None = None
-
-
-@dataclass
-class Traction:
-    """Surface traction ``t(t) . v ds`` (per unit current area of the grid at t_n).
-
-    Args:
-        value: ``value(t) -> gdim floats``; or gdim floats, scaled by the load time t.
-        ds: A ``ufl.Measure("ds", ...)`` (with subdomain id) on the solver's mesh.
-    """
-
-    value: Callable | Sequence[float]
-    ds: ufl.Measure
-
-    def at(self, t: float) -> np.ndarray:
-        if callable(self.value):
-            return np.asarray(self.value(t), dtype=np.float64)
-        return t * np.asarray(self.value, dtype=np.float64)
-
-
-def affine_increment(F_of_t: Callable[[float], np.ndarray]) -> Callable:
-    """BC value for a homogeneous deformation x = F(t) X: the increment at the
-    current position x is (F(t1) F(t0)^{-1} - I) x (valid in both mesh modes)."""
-
-    def value(x, t0, t1):
-        F0 = np.asarray(F_of_t(t0), dtype=np.float64)
-        F1 = np.asarray(F_of_t(t1), dtype=np.float64)
-        d = F0.shape[0]
-        A = F1 @ np.linalg.inv(F0) - np.eye(d)
-        return A @ x[:d]
-
-    return value
-
-
-def newton_rates(residuals: Sequence[float], floor: float = 1e-13) -> list[float]:
-    """Observed convergence orders log(r_{k+1}/r_k)/log(r_k/r_{k-1}), from residuals
-    above ``floor * max(residuals)`` (round-off)."""
-    r = np.asarray([x for x in residuals if x > floor * max(residuals)], dtype=np.float64)
-    out = []
-    for k in range(1, len(r) - 1):
-        den = np.log(r[k] / r[k - 1])
-        if den < 0:
-            out.append(float(np.log(r[k + 1] / r[k]) / den))
-    return out
-
-
-def _read_only(a: np.ndarray) -> np.ndarray:
-    v = a.view()
-    v.flags.writeable = False
-    return v
-
-
-# ---------------------------------------------------------- solver
-@dataclass
-class IncrementRecord:
-    """What one (sub-)increment did."""
-
-    index: int
-    t0: float
-    t1: float
-    converged: bool
-    iterations: int
-    residuals: list = field(default_factory=list)
-    energies: list = field(default_factory=list)
-    reactions: dict = field(default_factory=dict)
-    cutbacks: int = 0
-    seconds: float = 0.0
-    reason: str = ""
-
-    def as_dict(self) -> dict:
-        return {k: getattr(self, k) for k in self.__dataclass_fields__}
-
-
-class IncrementDiverged(Exception):
-    """Raised inside an increment (by :meth:`SolidSolver.increment` or the material
-    update) to make :meth:`SolidSolver.step` halve the increment and retry."""
-
-
 _Diverged = IncrementDiverged  # former private name
 
 
-class IncrementFailed(RuntimeError):
-    """:meth:`SolidSolver.step` gave up: a sub-increment failed after every cut-back.
-
-    The sub-increments that converged before stay committed; the particle state and
-    the mesh are those at :attr:`t_reached` (``== solver.t``).
-
-    Attributes:
-        index: The step (increment) number.
-        t_start: Time at the start of the step.
-        t_target: Time the step was asked to reach.
-        t_reached: Time of the last committed state.
-        committed: Records of the sub-increments of this step that were committed.
-    """
-
-    def __init__(self, message: str, index: int, t_start: float, t_target: float, t_reached: float,
-                 committed: list[IncrementRecord]):
-        super().__init__(message)
-        self.index = index
-        self.t_start = t_start
-        self.t_target = t_target
-        self.t_reached = t_reached
-        self.committed = committed
-
-
-@dataclass
-class _SavedState:
-    """Everything an increment may change: particles, all fields, mesh nodes, trial."""
-
-    x: np.ndarray
-    X: np.ndarray
-    cells: np.ndarray
-    ids: np.ndarray
-    fields: dict
-    defaults: dict
-    next_id: int
-    removed_total: int
-    removed_pending: int | None
-    mesh_x: np.ndarray
-    trial: object
+def _zero(vec) -> None:
+    with vec.localForm() as loc:
+        loc.set(0.0)
 
 
 class SolidSolver:
     """Incremental-iterative updated-Lagrangian solver on a swarm (particles = integration points).
 
     Args:
-        swarm: The particles; their fields ``F``, ``be``, ``eps_p``, ``stress``
-            (Cauchy, 3x3) and ``material`` (int32 phase index) are created if absent.
-        material: A constitutive model with ``update(f, be_n, eps_p_n, phase)`` and
-            ``initial_state(n)`` (e.g. :class:`mpic_fenicsx.materials.j2.J2Material`).
+        swarm: The particles; the state fields of the kinematics (finite: ``F``, ``be``,
+            ``eps_p``, ``stress``; small: ``eps``, ``eps_pl``, ``eps_p``, ``stress``) and
+            ``material`` (int32 phase index) are created if absent.
+        material: A constitutive model: finite strain ``update(f, be_n, eps_p_n, phase)``
+            (e.g. :class:`mpic_fenicsx.materials.j2.J2Material`); small strain
+            :class:`mpic_fenicsx.materials.j2_small.J2SmallStrain` (a ``J2Material`` is
+            converted with the same phases).
         degree: Lagrange degree of the displacement.
-        mode: ``"follow"`` (updated-Lagrangian FEM) or ``"reset"`` (PIC/MPM).
-        bcs: :class:`DisplacementBC` list.
-        tractions: :class:`Traction` list.
-        body_force: ``b(t) -> gdim floats`` (force per current volume), or None.
+        mode: ``"follow"`` (updated-Lagrangian FEM) or ``"reset"`` (PIC/MPM); ignored by
+            small kinematics (nothing moves).
+        bcs: :class:`DisplacementBC` list (order decides the reaction of shared dofs).
+        tractions: :class:`Traction` list (same as passing them in ``loads``).
+        body_force: ``b(t) -> gdim floats`` (former API of :class:`BodyForce`), or None.
+        loads: :class:`Traction`, :class:`Pressure` and :class:`BodyForce` objects.
+        kinematics: ``"finite"`` or ``"small"``.
         rtol, etol: Residual and energy tolerances (see module doc).
         atol: Absolute residual tolerance added to ``rtol * ref``.  Independently, a
             residual that stops decreasing (> half the previous one) below
             ``1e-6 * ref`` counts as converged (round-off floor).
         max_iterations: Newton iterations per increment before a cut-back.
-        max_cutbacks: Halvings of an increment before RuntimeError.
+        max_cutbacks: Halvings of a step before :class:`IncrementFailed`.
         petsc_options: KSP/PC options (default: preonly + MUMPS LU).
         relocate_policy: Policy of ``swarm.relocate`` in reset mode.
+        line_search: Backtrack a Newton step (halving, up to ``max_line_search`` times)
+            whose residual norm does not decrease or whose particle state is invalid.
+        regrow_after: Converged sub-increments after a cut-back before the size doubles.
     """
-
-    FIELDS = ("F", "be", "eps_p", "stress", "material")
 
     def __init__(
         self,
@@ -253,6 +140,8 @@ class SolidSolver:
         bcs: Sequence[DisplacementBC] = (),
         tractions: Sequence[Traction] = (),
         body_force: Callable | None = None,
+        loads: Sequence = (),
+        kinematics: str = "finite",
         rtol: float = 1e-10,
         etol: float = 1e-12,
         atol: float = 0.0,
@@ -260,11 +149,17 @@ class SolidSolver:
         max_cutbacks: int = 5,
         petsc_options: dict | None = None,
         relocate_policy: str = "remove",
+        line_search: bool = False,
+        max_line_search: int = 5,
+        regrow_after: int = 2,
     ):
         if mode not in ("follow", "reset"):
             raise ValueError(f"mode must be 'follow' or 'reset', got mode={mode!r}")
+        self.kin = make_kinematics(kinematics, material)
+        self.kinematics = self.kin.name
+        self.FIELDS = self.kin.FIELDS
         self.swarm = swarm
-        self.material = material
+        self.material = self.kin.material
         self.mode = mode
         self.mesh = mesh = swarm.mesh
         self.gdim = d = mesh.geometry.dim
@@ -272,25 +167,21 @@ class SolidSolver:
             raise ValueError(f"SolidSolver needs a 2D (plane strain) or 3D mesh, got gdim={d}")
         self.rtol, self.etol, self.atol = float(rtol), float(etol), float(atol)
         self.max_iterations, self.max_cutbacks = int(max_iterations), int(max_cutbacks)
+        for name, val in (("max_iterations", max_iterations), ("max_line_search", max_line_search),
+                          ("regrow_after", regrow_after)):
+            if int(val) < 1:
+                raise ValueError(f"{name} must be >= 1, got {name}={val!r}")
+        if int(max_cutbacks) < 0:
+            raise ValueError(f"max_cutbacks must be >= 0, got max_cutbacks={max_cutbacks!r}")
+        self.line_search, self.max_line_search = bool(line_search), int(max_line_search)
+        self.regrow_after = int(regrow_after)
         self.relocate_policy = relocate_policy
         self.history: list[IncrementRecord] = []
+        self.last_step: StepResult | None = None
         self.t = 0.0
         self._count = 0
 
-        n = swarm.num_local
-        st = material.initial_state(n)
-        if "F" not in swarm.fields:
-            swarm.add_field("F", shape=(3, 3))
-            swarm.fields["F"][:] = np.eye(3)
-        if "be" not in swarm.fields:
-            swarm.add_field("be", shape=(3, 3))
-            swarm.fields["be"][:] = st["be"]
-        if "eps_p" not in swarm.fields:
-            swarm.add_field("eps_p", value=0.0)
-        if "stress" not in swarm.fields:
-            swarm.add_field("stress", shape=(3, 3))
-        if "material" not in swarm.fields:
-            swarm.add_field("material", dtype=np.int32, value=0)
+        self.kin.setup_fields(swarm)
         for name, shape in (("mpic_sigma", (d, d)), ("mpic_ctan", (d, d, d, d))):
             if name in swarm.fields:
                 swarm.remove_field(name)
@@ -299,37 +190,21 @@ class SolidSolver:
         # ----------------------------------------------------------- forms
         self.V = V = fem.functionspace(mesh, ("Lagrange", int(degree), (d,)))
         self.du = du = fem.Function(V, name="du")
+        self.u = fem.Function(V, name="u")
         v, w = ufl.TestFunction(V), ufl.TrialFunction(V)
-        f = ufl.Identity(d) + ufl.grad(du)
-        finv = ufl.inv(f)
-        j = ufl.det(f)
-
-        def gx(z):
-            return ufl.dot(ufl.grad(z), finv)
-
-        sig = swarm.ufl_field("mpic_sigma")
-        C = swarm.ufl_field("mpic_ctan")
-        i, jj, k, l_ = ufl.indices(4)
         dxp = swarm.dx
-        Cw = ufl.as_tensor(C[i, jj, k, l_] * ufl.sym(gx(w))[k, l_], (i, jj))
-        self._a_L = ufl.inner(Cw, ufl.sym(gx(v))) * j * dxp
-        self._a_NL = ufl.inner(ufl.dot(gx(w), sig), gx(v)) * j * dxp
-        self._Fint = ufl.inner(sig, gx(v)) * j * dxp
-        Fext = None
-        self._tractions = []
-        for tr in tractions:
-            c = fem.Constant(mesh, np.zeros(d))
-            self._tractions.append((tr, c))
-            term = ufl.dot(c, v) * tr.ds
-            Fext = term if Fext is None else Fext + term
-        self._body = None
+        a, Fint, f = self.kin.forms(du, v, w, swarm.ufl_field("mpic_sigma"), swarm.ufl_field("mpic_ctan"), dxp)
+        self.time = fem.Constant(mesh, 0.0)
+        all_loads = list(tractions) + list(loads)
         if body_force is not None:
-            c = fem.Constant(mesh, np.zeros(d))
-            self._body = (body_force, c)
-            term = ufl.dot(c, v) * dxp
-            Fext = term if Fext is None else Fext + term
-        self.a = pform(self._a_L + self._a_NL)
-        self.L_int = pform(self._Fint)
+            all_loads.append(BodyForce(body_force))
+        ctx = LoadContext(mesh=mesh, v=v, time=self.time, dx=dxp, f=f)
+        Fext, follower, self._load_updaters = external_forms(all_loads, ctx)
+        if follower is not None:
+            a = a - ufl.derivative(follower, du, w)  # load stiffness of the follower terms
+        self.loads = all_loads
+        self.a = pform(a)
+        self.L_int = pform(Fint)
         self.L_ext = None if Fext is None else pform(Fext)
         self.A = dolfinx.fem.petsc.create_matrix(self.a)
         self.b = dolfinx.fem.petsc.create_vector(V)
@@ -338,20 +213,29 @@ class SolidSolver:
         self._b_lift = dolfinx.fem.petsc.create_vector(V)
 
         # ----------------------------------------------------------- BCs
-        self._bcs = []  # (bc, comp, dofs_V, V_i, dofs_i)
+        self._bcs = []  # (bc, comp, dofs_V, V_i, dofs_i, name, g, reaction dofs)
         self.bcs0 = []  # homogeneous (Newton corrections)
         self.bcs_g = []  # increment values (predictor)
+        imap = V.dofmap.index_map
+        nown = imap.size_local * V.dofmap.index_map_bs
+        claimed = np.zeros((imap.size_local + imap.num_ghosts) * V.dofmap.index_map_bs, dtype=bool)
         for n_bc, bc in enumerate(bcs):
+            if not isinstance(bc, DisplacementBC):
+                raise TypeError(f"bcs[{n_bc}] must be a DisplacementBC, got {bc!r}")
             comps = range(d) if bc.components is None else bc.components
             name = bc.name or f"bc{n_bc}"
             for c_ in comps:
+                if not 0 <= int(c_) < d:
+                    raise ValueError(f"bcs[{n_bc}]: component {c_!r} out of range for gdim={d}")
                 Vi, _ = V.sub(int(c_)).collapse()
                 dofs = fem.locate_dofs_geometrical((V.sub(int(c_)), Vi), bc.marker)
                 z = fem.Function(Vi)
                 g = fem.Function(Vi)
                 self.bcs0.append(fem.dirichletbc(z, dofs, V.sub(int(c_))))
                 self.bcs_g.append(fem.dirichletbc(g, dofs, V.sub(int(c_))))
-                self._bcs.append((bc, int(c_), dofs[0], Vi, dofs[1], name, g))
+                react = dofs[0][(~claimed[dofs[0]]) & (dofs[0] < nown)]
+                claimed[dofs[0]] = True
+                self._bcs.append((bc, int(c_), dofs[0], Vi, dofs[1], name, g, react))
 
         # ----------------------------------------------------------- solver
         self.ksp = PETSc.KSP().create(mesh.comm)
@@ -367,53 +251,44 @@ class SolidSolver:
 
         # coordinate space for moving the mesh
         cmap = mesh.geometry.cmaps[0]
-        cell = mesh.basix_cell()
-        el = basix.ufl.element("Lagrange", cell, cmap.degree, lagrange_variant=cmap.variant, shape=(d,))
+        el = basix.ufl.element("Lagrange", mesh.basix_cell(), cmap.degree, lagrange_variant=cmap.variant, shape=(d,))
         self._Vx = fem.functionspace(mesh, el)
         self._ux = fem.Function(self._Vx)
         self._trial = None
 
-    # ---------------------------------------------------------- helpers
+    # ---------------------------------------------------------- material
     def _f_at_particles(self) -> np.ndarray:
+        """Incremental deformation gradient I + grad(du) at the particles, (n, 3, 3)."""
         g = self.swarm.evaluate(ufl.grad(self.du))
-        n = g.shape[0]
-        f = np.tile(np.eye(3), (n, 1, 1))
+        f = np.tile(np.eye(3), (g.shape[0], 1, 1))
         f[:, : self.gdim, : self.gdim] += g
         return f
 
     def _update_material(self) -> None:
-        """Material update at the current iterate; writes the particle stress/tangent fields."""
         sw = self.swarm
         d = self.gdim
-        ok = 1
+        out = None
         err: BaseException | None = None
         try:
-            f = self._f_at_particles()
-            # The committed history is read-only to the material: a model that wrote into
-            # it would change the state of a step that may still fail.
-            res = self.material.update(f, _read_only(sw.fields["be"]), _read_only(sw.fields["eps_p"]),
-                                       _read_only(sw.fields["material"]))
-            Fn1 = f @ sw.fields["F"]
-            J = np.linalg.det(Fn1)
-            if np.any(J <= 0) or not np.all(np.isfinite(res.tau)):
-                ok = 0
+            out = self.kin.update(sw, sw.evaluate(ufl.grad(self.du)))
         except (IncrementDiverged, FloatingPointError, RuntimeError, np.linalg.LinAlgError):
-            ok = 0
+            out = None
         except Exception as e:  # noqa: BLE001 - raised on every rank by agree
             err = e
         # A material that raises anything else on one rank raises on every rank.
         agree(self.mesh.comm, err, "material update")
-        if self.mesh.comm.allreduce(ok, op=MPI.MIN) == 0:
-            raise _Diverged("material update failed (inverted or non-finite particle state)")
-        sigma = res.tau / J[:, None, None]
+        if self.mesh.comm.allreduce(int(out is not None), op=MPI.MIN) == 0:
+            raise IncrementDiverged("material update failed (inverted or non-finite particle state)")
+        sigma, ctan, self._trial = out
         sw.fields["mpic_sigma"][:] = sigma[:, :d, :d]
-        sw.fields["mpic_ctan"][:] = (res.tangent / J[:, None, None, None, None])[:, :d, :d, :d, :d]
-        self._trial = (res, Fn1, sigma)
+        sw.fields["mpic_ctan"][:] = ctan[:, :d, :d, :d, :d]
 
     # ---------------------------------------------------------- public hooks
     def update_material(self) -> None:
         """Material update at the current iterate ``du``: refreshes the particle stress
         and tangent fields of the forms and the trial state (:attr:`trial_state`).
+
+        Collective.
 
         Raises:
             IncrementDiverged: inverted or non-finite particle state (on any rank).
@@ -422,13 +297,47 @@ class SolidSolver:
 
     def assemble_residual(self) -> tuple[float, float, dict]:
         """Assemble the residual F_int - F_ext into :attr:`b` (zero on the Dirichlet dofs
-        of ``bcs``); returns (||F_int||, ||F_ext||, reactions by BC name)."""
+        of ``bcs``); returns (||F_int||, ||F_ext||, reactions by BC name).  Collective."""
         return self._assemble_residual()
+
+    def assemble_tangent(self) -> None:
+        """Assemble the stiffness (material, geometric and load stiffness) into :attr:`A`
+        with identity rows on the Dirichlet dofs.  Collective."""
+        A = self.A
+        A.zeroEntries()
+        dolfinx.fem.petsc.assemble_matrix(A, self.a, bcs=self.bcs0)
+        A.assemble()
+
+    def assemble_external(self, t: float, out) -> None:
+        """External force at load time t and the current iterate into the PETSc vector
+        ``out`` (zero on the Dirichlet dofs); leaves the loads set to time t.  Collective."""
+        self.set_time(t)
+        _zero(out)
+        if self.L_ext is not None:
+            dolfinx.fem.petsc.assemble_vector(out, self.L_ext)
+            out.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+        dolfinx.fem.petsc.set_bc(out, self.bcs0)
+
+    def solve_linear(self, rhs, out) -> None:
+        """Solve A out = rhs with the solver's KSP.  Collective.
+
+        Raises:
+            IncrementDiverged: the linear solver failed.
+        """
+        self.ksp.solve(rhs, out)
+        if self.ksp.getConvergedReason() < 0:
+            raise IncrementDiverged(f"linear solver failed (reason {self.ksp.getConvergedReason()})")
+
+    def set_time(self, t: float) -> None:
+        """Set the load time of every load (not collective)."""
+        self.time.value = float(t)
+        for update in self._load_updaters:
+            update(float(t))
 
     @property
     def trial_state(self):
-        """(material result, F_{n+1} (n, 3, 3), Cauchy stress (n, 3, 3)) of the last
-        :meth:`update_material`, or None before the first one."""
+        """(material result, F_{n+1} (n, 3, 3) or None (small strain), Cauchy stress
+        (n, 3, 3)) of the last :meth:`update_material`, or None before the first one."""
         return self._trial
 
     def increment(self, t0: float, t1: float, rec: IncrementRecord) -> None:
@@ -443,24 +352,19 @@ class SolidSolver:
         state that must be committed before particles move."""
         self._commit()
 
-    def _set_loads(self, t: float) -> None:
-        for tr, c in self._tractions:
-            c.value[:] = tr.at(t)
-        if self._body is not None:
-            self._body[1].value[:] = np.asarray(self._body[0](t), dtype=np.float64)
+    def _set_loads(self, t: float) -> None:  # former name
+        self.set_time(t)
 
     def _assemble_residual(self) -> tuple[float, float, dict]:
         b = self.b
-        with b.localForm() as loc:
-            loc.set(0.0)
+        _zero(b)
         dolfinx.fem.petsc.assemble_vector(b, self.L_int)
         b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
         fint = b.norm()
         fext = 0.0
         if self.L_ext is not None:
             be = self.b_ext
-            with be.localForm() as loc:
-                loc.set(0.0)
+            _zero(be)
             dolfinx.fem.petsc.assemble_vector(be, self.L_ext)
             be.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
             fext = be.norm()
@@ -470,13 +374,11 @@ class SolidSolver:
         return fint, fext, reactions
 
     def _reactions(self, b) -> dict:
-        nown = self.V.dofmap.index_map.size_local * self.V.dofmap.index_map_bs
         arr = b.array_r
         out: dict = {}
-        for _, comp, dofs, _, _, name, _ in self._bcs:
-            own = dofs[dofs < nown]
+        for _, comp, _, _, _, name, _, react in self._bcs:
             r = out.setdefault(name, np.zeros(self.gdim))
-            r[comp] += float(arr[own].sum()) if len(own) else 0.0
+            r[comp] += float(arr[react].sum()) if len(react) else 0.0
         for name in out:
             out[name] = self.mesh.comm.allreduce(out[name], op=MPI.SUM).tolist()
         return out
@@ -485,7 +387,7 @@ class SolidSolver:
         """Fill the predictor BC functions with the increments over [t0, t1];
         True if any is nonzero (on any rank)."""
         nonzero = 0
-        for bc, comp, dofs, Vi, dofs_i, _, g in self._bcs:
+        for bc, comp, dofs, Vi, dofs_i, _, g, _ in self._bcs:
             g.x.array[:] = 0.0
             if bc.value is not None and len(dofs):
                 x = Vi.tabulate_dof_coordinates()[dofs_i].T
@@ -495,6 +397,41 @@ class SolidSolver:
         return bool(self.mesh.comm.allreduce(nonzero, op=MPI.MAX))
 
     # ---------------------------------------------------------- increment
+    def _residual_at(self) -> tuple[float, float, dict, float]:
+        self._update_material()
+        fint, fext, reactions = self._assemble_residual()
+        return fint, fext, reactions, self.b.norm()
+
+    def _line_search(self, r_old: float, rec: IncrementRecord):
+        """Backtrack along dU from the current du; leaves du at the accepted point and
+        :attr:`b` holding its residual."""
+        du = self.du.x.petsc_vec
+        u0 = du.copy()
+        best = None
+        alpha = 1.0
+        for _ in range(self.max_line_search + 1):
+            u0.copy(du)
+            du.axpy(alpha, self.dU)
+            self.du.x.scatter_forward()
+            try:
+                out = self._residual_at()
+            except IncrementDiverged:
+                out = None
+            if out is not None and np.isfinite(out[3]):
+                if out[3] <= (1.0 - 1e-4 * alpha) * r_old:
+                    rec.line_search.append(alpha)
+                    return out
+                if best is None or out[3] < best[1]:
+                    best = (alpha, out[3])
+            alpha *= 0.5
+        if best is None:
+            raise IncrementDiverged("line search: every trial step gave an invalid particle state")
+        u0.copy(du)
+        du.axpy(best[0], self.dU)
+        self.du.x.scatter_forward()
+        rec.line_search.append(best[0])
+        return self._residual_at()
+
     def _increment(self, t0: float, t1: float, rec: IncrementRecord) -> None:
         """Newton iterations of one increment.  Iteration 0 is the predictor from
         du = 0 with the prescribed increments imposed on the correction (lifting),
@@ -502,18 +439,17 @@ class SolidSolver:
         du = self.du
         du.x.array[:] = 0.0
         prescribed = self._set_bc_values(t0, t1)
-        self._set_loads(t1)
-        r0 = e0 = None
-        e_prev = None
+        self.set_time(t1)
+        r0 = e0 = e_prev = None
+        pending = None
         for it in range(self.max_iterations + 1):
-            self._update_material()
-            fint, fext, reactions = self._assemble_residual()
-            rnorm = self.b.norm()
+            fint, fext, reactions, rnorm = pending if pending is not None else self._residual_at()
+            pending = None
             rec.residuals.append(rnorm)
             rec.reactions = reactions
             rec.iterations = it
             if not np.isfinite(rnorm):
-                raise _Diverged("non-finite residual")
+                raise IncrementDiverged("non-finite residual")
             if r0 is None:
                 r0 = rnorm
             ref = max(r0, fint, fext)
@@ -526,38 +462,32 @@ class SolidSolver:
             if it > 0 and small and e_prev <= self.etol * e0:
                 return
             if it == self.max_iterations:
-                raise _Diverged(f"no convergence in {self.max_iterations} iterations")
-            A = self.A
-            A.zeroEntries()
-            dolfinx.fem.petsc.assemble_matrix(A, self.a, bcs=self.bcs0)
-            A.assemble()
+                raise IncrementDiverged(f"no convergence in {self.max_iterations} iterations")
+            self.assemble_tangent()
             self.b.scale(-1.0)
             if it == 0 and prescribed:
                 bl = self._b_lift
-                with bl.localForm() as loc:
-                    loc.set(0.0)
+                _zero(bl)
                 dolfinx.fem.petsc.apply_lifting(bl, [self.a], bcs=[self.bcs_g])
                 bl.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
                 self.b.axpy(1.0, bl)
                 dolfinx.fem.petsc.set_bc(self.b, self.bcs_g)
-            self.ksp.solve(self.b, self.dU)
-            if self.ksp.getConvergedReason() < 0:
-                raise _Diverged(f"linear solver failed (reason {self.ksp.getConvergedReason()})")
+            self.solve_linear(self.b, self.dU)
             e_prev = abs(self.dU.dot(self.b))
             rec.energies.append(e_prev)
             if e0 is None:
                 e0 = e_prev if e_prev > 0 else 1.0
-            du.x.petsc_vec.axpy(1.0, self.dU)
-            du.x.scatter_forward()
+            if self.line_search and not (it == 0 and prescribed):
+                pending = self._line_search(rnorm, rec)
+            else:
+                du.x.petsc_vec.axpy(1.0, self.dU)
+                du.x.scatter_forward()
 
     def _commit(self) -> None:
         sw = self.swarm
-        res, Fn1, sigma = self._trial
-        sw.fields["F"][:] = Fn1
-        sw.fields["be"][:] = res.be
-        sw.fields["eps_p"][:] = res.eps_p
-        sw.fields["stress"][:] = sigma
-        if self.mode == "follow":
+        self.kin.commit(sw, self._trial)
+        self.u.x.array[:] += self.du.x.array
+        if self.kin.moves and self.mode == "follow":
             self._ux.interpolate(self.du)
             self._ux.x.scatter_forward()
             d = self.gdim
@@ -568,83 +498,56 @@ class SolidSolver:
             x0 = x[gx.ravel(), :d].copy()
             x[gx.ravel(), :d] = x0 + vals[dl.ravel()]
             sw.geometry_changed(follow=True)
-        else:
+        elif self.kin.moves:
             dxp = sw.evaluate(self.du)
             sw.x = sw.x + dxp
             sw.relocate(policy=self.relocate_policy)
         self.du.x.array[:] = 0.0
 
     # ---------------------------------------------------------- transactions
-    def _save_state(self) -> _SavedState:
+    def _save_state(self):
         """Copy of everything an increment or its commit may change (local)."""
-        sw = self.swarm
-        return _SavedState(
-            x=sw.x.copy(), X=sw.X.copy(), cells=sw.cells.copy(), ids=sw.ids.copy(),
-            fields={k: v.copy() for k, v in sw.fields.items()},
-            defaults={k: np.array(v, copy=True) for k, v in sw._defaults.items()},
-            next_id=int(sw._next_id), removed_total=int(sw.removed_total),
-            removed_pending=getattr(sw, "_removed_pending", None),
-            mesh_x=self.mesh.geometry.x.copy(), trial=self._trial,
-        )
+        return save_state(self)
 
-    def _restore_state(self, st: _SavedState) -> None:
-        """Put back a :meth:`_save_state` copy bit for bit (local; every rank calls it
-        after the same failure). Arrays are written in place where the particle set is
-        unchanged, so bound forms see the values without a rebuild."""
-        sw = self.swarm
-        self.du.x.array[:] = 0.0
-        self._trial = st.trial
-        xg = self.mesh.geometry.x
-        mesh_moved = not np.array_equal(xg, st.mesh_x)
-        if mesh_moved:
-            xg[:] = st.mesh_x
-            sw.locator.geometry_changed()
-        same_set = (
-            sw.num_local == len(st.ids) and np.array_equal(sw.ids, st.ids) and np.array_equal(sw.cells, st.cells)
-            and list(sw.fields) == list(st.fields)
-            and all(sw.fields[k].shape == v.shape and sw.fields[k].dtype == v.dtype for k, v in st.fields.items())
-        )
-        sw._next_id = st.next_id
-        sw.removed_total = st.removed_total
-        if st.removed_pending is not None:
-            sw._removed_pending = st.removed_pending
-        if same_set:
-            moved = mesh_moved or not (np.array_equal(sw.x, st.x) and np.array_equal(sw.X, st.X))
-            sw.x = st.x
-            sw.X[:] = st.X
-            for k, v in st.fields.items():
-                sw.fields[k][:] = v
-            if moved:
-                sw._changed()
-        else:
-            sw._defaults = dict(st.defaults)
-            sw._set_state(st.x, st.cells, st.X, st.ids, {k: v.copy() for k, v in st.fields.items()})
+    def _restore_state(self, st) -> None:
+        """Put back a :meth:`_save_state` copy bit for bit (local)."""
+        restore_state(self, st)
 
-    def step(self, t1: float) -> list[IncrementRecord]:
-        """Advance from ``self.t`` to ``t1`` (one increment, halved on failure).
+    def step(self, t1: float, raise_on_failure: bool = True) -> StepResult:
+        """Advance from ``self.t`` to ``t1`` (one increment, halved on failure, regrown
+        after ``regrow_after`` successes).
 
         Collective. Each sub-increment is committed (particle state, then the mesh or
         the particles move) only when its Newton iterations converged; a sub-increment
         that fails, in the iterations or in the commit, leaves the particles, their
         fields and the mesh bit for bit as they were before it.
 
+        Args:
+            t1: Target load time.
+            raise_on_failure: Raise :class:`IncrementFailed` when a sub-increment fails
+                after ``max_cutbacks`` halvings; False: return the unconverged result.
+
         Returns:
-            The records of the committed sub-increments.
+            The :class:`StepResult` (iterates over the committed records); also
+            :attr:`last_step`.
 
         Raises:
             IncrementFailed: a sub-increment failed after ``max_cutbacks`` halvings; the
-                message and the exception's attributes say the time reached, up to
-                which the sub-increments before stay committed (``self.t``).
+                message and the exception's attributes (and ``result``) say the time
+                reached, up to which the sub-increments before stay committed (``self.t``).
             Exception: any other error of an increment or a commit (e.g. agreed material
                 errors), after the state of the failed sub-increment was restored; a
                 note gives the time reached.
         """
         t_start, t_end = self.t, float(t1)
+        if not np.isfinite(t_end):
+            raise ValueError(f"step: t1={t1!r} must be finite")
         index = self._count
         self._count += 1
-        dt = t_end - t_start
-        cuts = 0
-        done: list[IncrementRecord] = []
+        dt_full = dt = t_end - t_start
+        cuts = streak = 0
+        result = StepResult(index=index, t_start=t_start, t_target=t_end, t_reached=t_start)
+        self.last_step = result
         while self.t < t_end - 1e-14 * max(1.0, abs(t_end)):
             t0 = self.t
             te = min(t0 + dt, t_end)
@@ -659,16 +562,21 @@ class SolidSolver:
                 rec.seconds = time.perf_counter() - tic
                 rec.reason = str(e)
                 self.history.append(rec)
+                result.failed.append(rec)
                 cuts += 1
+                streak = 0
                 if cuts > self.max_cutbacks:
                     last = rec.residuals[-1] if rec.residuals else float("nan")
-                    raise IncrementFailed(
+                    result.reason = (
                         f"increment {index} (t = {t_start:g} -> {t_end:g}) did not converge after "
                         f"{self.max_cutbacks} cut-backs: sub-increment {t0:g} -> {te:g} failed "
-                        f"({e}); last residual norm {last:.6e}; reached t = {self.t:g} with {len(done)} "
-                        f"sub-increment(s) committed, the particles and the mesh are those at t = {self.t:g}",
-                        index, t_start, t_end, self.t, list(done),
-                    ) from None
+                        f"({e}); last residual norm {last:.6e}; reached t = {self.t:g} with {len(result.committed)} "
+                        f"sub-increment(s) committed, the particles and the mesh are those at t = {self.t:g}"
+                    )
+                    if raise_on_failure:
+                        raise IncrementFailed(result.reason, index, t_start, t_end, self.t, list(result.committed),
+                                              result) from None
+                    return result
                 dt *= 0.5
                 continue
             except BaseException as e:
@@ -676,6 +584,8 @@ class SolidSolver:
                 rec.seconds = time.perf_counter() - tic
                 rec.reason = f"{type(e).__name__}: {e}"
                 self.history.append(rec)
+                result.failed.append(rec)
+                result.reason = rec.reason
                 e.add_note(
                     f"SolidSolver.step: increment {index} (t = {t_start:g} -> {t_end:g}) stopped in sub-increment "
                     f"{t0:g} -> {te:g}; reached t = {self.t:g}, whose state is kept"
@@ -684,12 +594,16 @@ class SolidSolver:
             rec.converged = True
             rec.seconds = time.perf_counter() - tic
             self.history.append(rec)
-            done.append(rec)
-            self.t = te
-        return done
+            result.committed.append(rec)
+            self.t = result.t_reached = te
+            streak += 1
+            if streak >= self.regrow_after and abs(dt) < abs(dt_full):
+                dt, streak = 2.0 * dt, 0
+        result.converged = True
+        return result
 
     def solve(self, times: Sequence[float]) -> list[IncrementRecord]:
-        """Run increments to each time in ``times`` (increasing, after ``self.t``)."""
+        """Run increments to each time in ``times`` (increasing, after ``self.t``).  Collective."""
         out = []
         for t in times:
             if t <= self.t:
