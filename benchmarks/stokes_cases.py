@@ -107,21 +107,26 @@ def inclusion(n: int, eta_c: float, quadrature: str, per_cell: int = 16) -> dict
             "true_residual": info.get("true_residual"), "time_s": dt}
 
 
-def sinker_centres(k: int, seed: int = 2) -> np.ndarray:
-    """k centres in [0.1, 0.9]^2 from a seeded generator (the same on every rank)."""
-    return np.random.default_rng(seed).uniform(0.1, 0.9, size=(k, 2))
+def sinker_centres(k: int, seed: int = 2, dim: int = 2) -> np.ndarray:
+    """k centres in [0.1, 0.9]^dim from a seeded generator (the same on every rank)."""
+    return np.random.default_rng(seed).uniform(0.1, 0.9, size=(k, dim))
 
 
 def multi_sinker(n: int, k: int, contrast: float, solver: str = "fieldsplit", schur: str | None = None,
-                 petsc_options: dict | None = None, radius: float = 0.05, per_cell: int = 16) -> dict:
-    """One solve of the k-sinker problem on n x n P2-P1 triangles. Returns iterations,
-    inner-solve counts, time and whether it converged (a failure is recorded with its
-    message, never a number)."""
-    msh = dolfinx.mesh.create_unit_square(comm, n, n)
+                 petsc_options: dict | None = None, radius: float = 0.05, per_cell: int = 16,
+                 elements: str = "P2-P1", dim: int = 2, **solver_kwargs) -> dict:
+    """One solve of the k-sinker problem on n x n (x n for ``dim=3``) simplices with the
+    element pair ``elements``; ``solver_kwargs`` go to :class:`StokesSolver`. Returns
+    iterations, inner-solve counts, time and whether it converged (a failure is
+    recorded with its message, never a number)."""
+    if dim == 3:
+        msh = dolfinx.mesh.create_unit_cube(comm, n, n, n)
+    else:
+        msh = dolfinx.mesh.create_unit_square(comm, n, n)
     sw = Swarm.fill(msh, per_cell, seed=1)
     sw.set_weights("moment:1")
-    c = sinker_centres(k)
-    d2 = np.min(np.sum((sw.x[:, None, :2] - c[None, :, :]) ** 2, axis=2), axis=1) if len(sw.x) else np.zeros(0)
+    c = sinker_centres(k, dim=dim)
+    d2 = np.min(np.sum((sw.x[:, None, :dim] - c[None, :, :]) ** 2, axis=2), axis=1) if len(sw.x) else np.zeros(0)
     inside = d2 < radius**2
     sw.add_field("eta_eff")
     sw.fields["eta_eff"][:] = np.where(inside, contrast, 1.0)
@@ -129,12 +134,12 @@ def multi_sinker(n: int, k: int, contrast: float, solver: str = "fieldsplit", sc
     sw.fields["rho"][:] = inside.astype(float)
     opts = {"ksp_max_it": 500, "ksp_rtol": 1e-8}
     opts.update(petsc_options or {})
-    st = StokesSolver(sw, [no_slip("all")], solver=solver, schur=schur,
-                      petsc_options=opts if solver == "fieldsplit" else None)
+    st = StokesSolver(sw, [no_slip("all")], solver=solver, schur=schur, elements=elements,
+                      petsc_options=opts if solver == "fieldsplit" else None, **solver_kwargs)
     comm.barrier()
     t0 = time.perf_counter()
     out = {"n": n, "sinkers": k, "contrast": contrast, "solver": solver, "schur": st.schur if solver == "fieldsplit" else None,
-           "dofs": int(st.constraint.layout.n_global)}
+           "elements": elements, "dim": dim, "dofs": int(st.constraint.layout.n_global)}
     try:
         info = st.solve()
         out.update(converged=True, iterations=int(info["ksp_iterations"]), reason=info["reason"],

@@ -52,7 +52,7 @@ if TYPE_CHECKING:
 __all__ = ["SCHUR_APPROXIMATIONS", "InnerSolveMonitor", "WeightedBFBT", "default_schur", "schur_options"]
 
 #: Names accepted by ``StokesSolver(schur=...)``.
-SCHUR_APPROXIMATIONS = ("cell_mean", "particle", "wbfbt")
+SCHUR_APPROXIMATIONS = ("cell_mean", "particle", "wbfbt", "al")
 
 
 def default_schur(velocity_degree: int, pressure_family: str, pressure_degree: int) -> str:
@@ -82,6 +82,10 @@ def schur_options(kind: str) -> dict:
     on top of :func:`mpic_fenicsx.solvers.stokes._default_fieldsplit_options`."""
     if kind not in SCHUR_APPROXIMATIONS:
         raise ValueError(f"schur={kind!r}: expected one of {SCHUR_APPROXIMATIONS}")
+    if kind == "al":
+        from mpic_fenicsx.solvers.stokes_al import al_options
+
+        return al_options("direct")
     if kind != "wbfbt":
         return {}
     return {

@@ -65,6 +65,7 @@ from mpic_fenicsx.parallel import agreed
 from mpic_fenicsx.quadrature.forms import form as _form
 from mpic_fenicsx.solvers.bcs import BoundaryCondition, Periodic
 from mpic_fenicsx.solvers.constraints import LinearConstraint, periodic_constraint
+from mpic_fenicsx.solvers.stokes_al import AL_VELOCITY_SOLVES, AL_WEIGHTS, AugmentedLagrangian, al_options
 from mpic_fenicsx.solvers.stokes_nullspace import NullSpaceMixin
 from mpic_fenicsx.solvers.schur import (
     SCHUR_APPROXIMATIONS,
@@ -83,6 +84,7 @@ ELEMENT_PAIRS = {
     "P3-P2": (("Lagrange", 3), ("Lagrange", 2)),
     "P2-P0": (("Lagrange", 2), ("DG", 0)),
     "Q2-P1disc": (("Lagrange", 2), ("DPC", 1)),  # quadrilaterals / hexahedra only
+    "P3-P1disc": (("Lagrange", 3), ("DG", 1)),
 }
 
 
@@ -100,6 +102,16 @@ def _check_pair(fu: str, ku: int, fp: str, kp: int, cell) -> None:
     if fp == "DPC" and simplex:
         raise ValueError(f"elements={pair}: DPC pressures exist on quadrilaterals/hexahedra only, not on {cell.name}; "
                          "use 'P2-P0' or 'P2-P1' on simplices")
+    # discontinuous pressures: P_k-P_{k-2}disc (P2-P0, P3-P1disc) and Q_k-P_{k-1}disc are
+    # stable; P_k-P_{k-1}disc on simplices (P2-P1disc) is not for k < 4 in 2D (Scott-Vogelius
+    # needs special meshes), nor Q1-P0
+    if fp == "DPC" and (ku < 2 or kp > ku - 1):
+        raise ValueError(f"elements={pair}: a DPC{kp} pressure with a Q{ku} velocity is not inf-sup stable; "
+                         "use 'Q2-P1disc'")
+    if fp == "DG" and kp > ku - 2:
+        raise ValueError(f"elements={pair}: a discontinuous degree-{kp} pressure with a degree-{ku} velocity is not "
+                         "inf-sup stable (P2-P1disc locks or shows spurious pressure modes); use 'P2-P0' "
+                         "(or 'P3-P1disc'), or 'Q2-P1disc' on quadrilaterals")
 
 
 def reason_name(reason: int, kind: str = "KSP") -> str:
@@ -177,6 +189,12 @@ class StokesSolver(NullSpaceMixin):
             of the element pair.
         wbfbt_boundary_factor: w-BFBT only: factor on the weights of the velocity dofs
             of cells touching a constrained boundary.
+        al_gamma: ``schur="al"`` (augmented Lagrangian, discontinuous pressures only;
+            :mod:`~mpic_fenicsx.solvers.stokes_al`): the grad-div penalty.
+        al_velocity: ``schur="al"``: the velocity-block solve, ``"direct"`` (MUMPS
+            Cholesky) or ``"gamg"`` (CG + GAMG).
+        al_weight: ``schur="al"``: ``"viscosity"`` (penalty ``al_gamma * eta_K``) or
+            ``"unit"`` (penalty ``al_gamma``).
         divergence_quadrature: ``"gauss"`` (default) integrates ``p div v`` and
             ``q div u`` exactly with a Gauss rule of degree ``k_u - 1 + k_p`` (simplices;
             ``k_u + k_p`` on quadrilaterals/hexahedra), so that the constant pressure is
@@ -214,6 +232,9 @@ class StokesSolver(NullSpaceMixin):
         schur: str | None = None,
         wbfbt_boundary_factor: float = 1.0,
         divergence_quadrature: str = "gauss",
+        al_gamma: float = 100.0,
+        al_velocity: str = "direct",
+        al_weight: str = "viscosity",
     ):
         if solver not in ("fieldsplit", "direct"):
             raise ValueError(f"solver={solver!r}: expected 'fieldsplit' or 'direct'")
@@ -221,6 +242,10 @@ class StokesSolver(NullSpaceMixin):
             raise ValueError(f"schur_weight={schur_weight!r}: expected 'cell_mean' or 'particle'")
         if schur is not None and schur not in SCHUR_APPROXIMATIONS:
             raise ValueError(f"schur={schur!r}: expected one of {SCHUR_APPROXIMATIONS}")
+        if al_velocity not in AL_VELOCITY_SOLVES:
+            raise ValueError(f"al_velocity={al_velocity!r}: expected one of {AL_VELOCITY_SOLVES}")
+        if al_weight not in AL_WEIGHTS:
+            raise ValueError(f"al_weight={al_weight!r}: expected one of {AL_WEIGHTS}")
         if divergence_quadrature not in ("gauss", "particles"):
             raise ValueError(f"divergence_quadrature={divergence_quadrature!r}: expected 'gauss' or 'particles'")
         if not (np.isfinite(true_residual_tol) and true_residual_tol > 0):
@@ -257,6 +282,9 @@ class StokesSolver(NullSpaceMixin):
             except (TypeError, ValueError) as e:
                 raise ValueError(f"elements={elements!r}: expected ((family, degree), (family, degree))") from e
         _check_pair(str(fu), int(ku), str(fp), int(kp), cell)
+        if schur == "al" and fp not in ("DG", "DPC"):
+            raise ValueError(f"schur='al' needs a discontinuous pressure (block-diagonal mass), got elements="
+                             f"{elements!r}; use 'P2-P0', 'P3-P1disc' or 'Q2-P1disc'")
         Ve = basix.ufl.element(fu, cell, ku, shape=(gdim,))
         Qe = basix.ufl.element(fp, cell, kp, discontinuous=fp in ("DG", "DPC"))
         self.V = dolfinx.fem.functionspace(msh, Ve)
@@ -316,7 +344,7 @@ class StokesSolver(NullSpaceMixin):
         self._a_ufl, self._L_ufl, self._pre_ufl = a, [L0, L1], pre
         self.a = _form(a)
         self.L = _form([L0, L1])
-        self.a_pre = _form(pre) if (solver == "fieldsplit" and schur != "wbfbt") else None
+        self.a_pre = _form(pre) if (solver == "fieldsplit" and schur not in ("wbfbt", "al")) else None
 
         # ------------------------------------------------- constraints
         self.constraint = LinearConstraint([self.V, self.Q])
@@ -341,7 +369,8 @@ class StokesSolver(NullSpaceMixin):
         self.options_prefix = options_prefix
         self.petsc_options = _merge_options(
             options_prefix,
-            {**_default_fieldsplit_options(), **schur_options(schur)} if solver == "fieldsplit"
+            {**_default_fieldsplit_options(), **(al_options(al_velocity) if schur == "al" else schur_options(schur))}
+            if solver == "fieldsplit"
             else _default_direct_options(),
             petsc_options,
         )
@@ -354,6 +383,8 @@ class StokesSolver(NullSpaceMixin):
         self.inner_monitor = InnerSolveMonitor()
         self._wbfbt = (WeightedBFBT(self, wbfbt_boundary_factor)
                        if (solver == "fieldsplit" and schur == "wbfbt") else None)
+        self._al = (AugmentedLagrangian(self, al_gamma, al_weight)
+                    if (solver == "fieldsplit" and schur == "al") else None)
 
     # ------------------------------------------------------------- pieces
     def _rhs_terms(self, v) -> list:
@@ -423,6 +454,8 @@ class StokesSolver(NullSpaceMixin):
                 Pm.PtAP(c.P, result=self._Pr)
         if self._wbfbt is not None:
             self._wbfbt.update(c.reduced_is(0), c.reduced_is(1))
+        if self._al is not None:
+            self._al.update(self._Ar)
         return self._Ar, self._br
 
     def _update_eta_cell(self, f=None, eta=None) -> None:
@@ -448,13 +481,14 @@ class StokesSolver(NullSpaceMixin):
         c = self.constraint
         ksp = PETSc.KSP().create(self.comm)
         ksp.setOptionsPrefix(self.options_prefix)
-        Pmat = self._Pr if self._Pr is not None else self._Ar
-        ksp.setOperators(self._Ar, Pmat)
+        ksp.setOperators(self._Ar, self._Pr if self._Pr is not None else self._Ar)
         opts = PETSc.Options()
         for k, val in self.petsc_options.items():
             opts[self.options_prefix + k] = val
         if self.solver_type == "fieldsplit":
-            pc = ksp.getPC()
+            # the augmented Lagrangian splits K_g inside a shell PC of the outer solve
+            pc = ksp.getPC() if self._al is None else self._al.create_pc()
+            self._fs_pc = pc
             pc.setType("fieldsplit")
             is_u, is_p = c.reduced_is(0), c.reduced_is(1)
             is_u.compose("nearnullspace", self._near_nullspace(is_u))
@@ -476,13 +510,15 @@ class StokesSolver(NullSpaceMixin):
         ksp.setFromOptions()
         if self._wbfbt is not None:
             ksp.getPC().setFieldSplitSchurPreType(PETSc.PC.FieldSplitSchurPreType.USER, self._wbfbt.Sp)
+        if self._al is not None:
+            self._al.attach(ksp)
         if self._attach_ns:
             ns = self._nullspace()
             self._Ar.setNullSpace(ns)
             self._ns = ns
         ksp.setUp()  # creates the sub-solvers, which read their (prefixed) options now
         if self.solver_type == "fieldsplit":
-            for sub in ksp.getPC().getFieldSplitSubKSP():
+            for sub in self._fs_pc.getFieldSplitSubKSP():
                 self.inner_monitor.attach(sub)
         _clear_options(self.options_prefix, self.petsc_options)
         self.ksp = ksp
@@ -499,6 +535,8 @@ class StokesSolver(NullSpaceMixin):
             self._setup_ksp()
         else:
             self.ksp.setOperators(Ar, self._Pr if self._Pr is not None else Ar)
+            if self._al is not None:
+                self._al.refresh()
         if self._attach_ns:
             Ar.setNullSpace(self._ns)
             self._ns.remove(br)
