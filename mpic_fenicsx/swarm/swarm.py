@@ -176,7 +176,7 @@ class Swarm:
         return swarm
 
     @classmethod
-    def gauss(cls, mesh: dolfinx.mesh.Mesh, degree: int) -> Swarm:
+    def gauss(cls, mesh: dolfinx.mesh.Mesh, degree: int | None = None, *, form=None) -> Swarm:
         """Particles exactly at the points of basix's default quadrature rule of a degree.
 
         Collective.
@@ -188,7 +188,24 @@ class Swarm:
         Args:
             mesh: The mesh.
             degree: Polynomial degree the rule integrates exactly (>= 0).
+            form: Instead of ``degree``: UFL form(s) written with ``ufl.dx`` (e.g.
+                ``[a, L]``); the degree is the one DOLFINx would use for their cell
+                integrals (:func:`~mpic_fenicsx.quadrature.degree.cell_quadrature_degree`:
+                the measure's ``quadrature_degree``, else UFL's estimate, as in FFCx).
+
+        Raises:
+            ValueError: a negative or non-integral degree; both or neither of
+                ``degree`` and ``form``.
         """
+        if (degree is None) == (form is None):
+            raise ValueError(
+                f"Swarm.gauss needs exactly one of degree and form, got degree={degree!r} and "
+                f"form={'None' if form is None else type(form).__name__}"
+            )
+        if form is not None:
+            from mpic_fenicsx.quadrature.degree import cell_quadrature_degree
+
+            degree = cell_quadrature_degree(form)
         if isinstance(degree, bool) or not isinstance(degree, (int, np.integer)) or degree < 0:
             raise ValueError(f"degree must be a non-negative int, got degree={degree!r}")
         tdim = mesh.topology.dim
@@ -844,10 +861,22 @@ class Swarm:
         return evaluate(self, expr)
 
     def set_weights(self, scheme: str) -> None:
-        """Select the integration weight scheme (``volume``, ``voronoi``, ``moment:k``)."""
+        """Select the integration weight scheme (``volume``, ``voronoi``, ``moment:k``).
+
+        Collective. See :func:`mpic_fenicsx.quadrature.weights.set_weights`.
+        """
         from mpic_fenicsx.quadrature.weights import set_weights
 
         set_weights(self, scheme)
+
+    def weight_report(self) -> dict[str, Any]:
+        """Scheme, fallback and empty cells, min/max/total weight and mesh volume.
+
+        Collective. See :func:`mpic_fenicsx.quadrature.weights.weight_report`.
+        """
+        from mpic_fenicsx.quadrature.weights import weight_report
+
+        return weight_report(self)
 
     @property
     def weights(self) -> np.ndarray:
@@ -861,3 +890,23 @@ class Swarm:
             f"Swarm(num_local={self.num_local}, fields={sorted(self._fields)}, "
             f"cell={self._loc.geom.cell_type}, version={self.version})"
         )
+
+    # ------------------------------------------------------ particles <-> mesh
+    def project(self, f, V, mass: str = "particles"):
+        """L2 projection of a particle field or UFL expression onto V by particle quadrature.
+
+        Collective. See :func:`mpic_fenicsx.swarm.transfer.project`.
+        """
+        from mpic_fenicsx.swarm.transfer import project
+
+        return project(self, f, V, mass=mass)
+
+    def interpolate(self, u, name: str) -> np.ndarray:
+        """Write the values of a Function (or UFL expression) at the particles into field ``name``.
+
+        Not collective (call it on every rank). See
+        :func:`mpic_fenicsx.swarm.transfer.interpolate`.
+        """
+        from mpic_fenicsx.swarm.transfer import interpolate
+
+        return interpolate(self, u, name)
