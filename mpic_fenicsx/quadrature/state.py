@@ -175,15 +175,19 @@ class QuadratureState:
         """Count the owned cells without particles on all ranks (collective).
 
         The count is remembered for the current particle layout, so that a later local
-        check (before an assembly) raises on every rank or on none.
+        check (before an assembly) raises on every rank or on none. The same reduction
+        agrees on the ``moment:k`` fallback cells of the layout and warns about them
+        (:func:`~mpic_fenicsx.quadrature.weights.agree_fallbacks`).
 
         Returns:
             The global number of empty owned cells.
         """
+        from mpic_fenicsx.quadrature.weights import agree_fallbacks
+
         sw = self.swarm
         offsets = sw.cell_offsets
         local = int(np.count_nonzero(np.diff(offsets) == 0))
-        total = int(sw.comm.allreduce(local, op=MPI.SUM))
+        total = int(agree_fallbacks(sw, "weights of the particle layout", extra=[local])[0])
         self._agreed = (offsets, total)
         return total
 

@@ -21,10 +21,12 @@ Schemes (selected per swarm with :func:`set_weights`, stored in
     of polynomials in reference coordinates, ``Σ_p w_p q_j(X_p) = ∫_K q_j(X(x)) dx``
     for an orthonormal basis ``q_j`` of ``P_k`` on the reference cell, closest in the
     Euclidean norm to the volume weights. On affine cells these are exactly the
-    physical polynomials of degree ``k``. Cells where no such weights exist (fewer
-    particles than moments, or a layout that forces a negative weight) fall back to
-    Voronoi weights; the number of such cells is counted
-    (``swarm._attached["weight_fallbacks"]``, and :func:`weight_report`).
+    physical polynomials of degree ``k``. ``k >= 1`` (``moment:0`` would be the volume
+    weights), and some cell must hold at least ``dim P_k`` particles when the scheme
+    is set. Cells where no such weights exist (fewer particles than moments, or a
+    layout that forces a negative weight) fall back to Voronoi weights; they are
+    counted (:func:`weight_report`) and announced by a ``RuntimeWarning`` on rank 0
+    (see "Fallback warnings" below).
 ``"gauss"``
     Only for swarms made by :meth:`Swarm.gauss`: ``w_p = ŵ_p |det J(X_p)|`` with the
     basix reference weights ``ŵ_p`` of field ``"gauss_weight"``.
@@ -37,12 +39,31 @@ weights FFCx kernels need since they multiply by ``|det J|`` themselves). The re
 arrays are read-only views of the cache.
 
 Everything here is local to a rank (each cell's particles live on the rank owning the
-cell) except :func:`weight_report`, which is collective.
+cell) except :func:`set_weights`, :func:`weight_report` and :func:`agree_fallbacks`,
+which are collective.
+
+Fallback warnings: the number of ``moment:k`` cells that fell back is a global count,
+so it can only be known inside a collective operation, and the lazy rebuild of the
+weights (before an assembly, after any change of the swarm) is local and must not
+communicate. The count is therefore agreed where the ranks communicate anyway about
+the particle layout: in :func:`set_weights`, and in the agreement on empty cells
+that ends every relocation (after population control) and every form creation. There,
+for a ``moment:k`` scheme, the weights of the new layout are computed right away (they
+are needed by the next assembly; it is the same work done earlier, once per swarm
+version), the local fallback count travels in the same reduction as the empty-cell
+count, and rank 0 issues one ``RuntimeWarning`` with the global count if any cell fell
+back and any rank has rebuilt its weights since the last warning. A rebuild after a
+local change (``remove``, a field added, a restored snapshot,
+``geometry_changed(follow=True)``) is counted on its rank only: it shows in the next
+:func:`weight_report` (collective) and in the next agreement.
 """
 
 from __future__ import annotations
 
 import itertools
+import math
+import os
+import warnings
 from typing import Any
 
 import basix
@@ -51,6 +72,7 @@ import numpy.typing as npt
 from mpi4py import MPI
 from scipy.optimize import nnls
 
+from mpic_fenicsx.parallel import agree, agreed
 from mpic_fenicsx.quadrature import weight_kernels
 
 __all__ = [
@@ -62,6 +84,8 @@ __all__ = [
     "physical_weights",
     "reference_weights",
     "weight_report",
+    "agree_fallbacks",
+    "moment_dimension",
     "cell_volumes",
     "volume_weights",
     "voronoi_weights",
@@ -77,6 +101,7 @@ DEFAULT_VORONOI_RESOLUTION = 10
 #: Relative moment residual ||M w - b|| / ||b|| above which a cell falls back.
 MOMENT_TOLERANCE = 1e-12
 
+_PACKAGE_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 _SIMPLICES = (basix.CellType.interval, basix.CellType.triangle, basix.CellType.tetrahedron)
 # Float budget of one vectorised block (samples x particles x gdim); keeps memory small.
 _BLOCK = 2_000_000
@@ -100,10 +125,14 @@ def _parse(scheme: Any) -> tuple[str, int | None]:
             val = int(arg)
         except ValueError:
             val = None
-        lo = 1 if name == "voronoi" else 0
-        if val is None or val < lo:
+        if val == 0 and name == "moment":
+            raise ValueError(
+                f"weight scheme {scheme!r}: k=0 only asks that the weights of a cell sum to its "
+                f"volume, which the 'volume' scheme already does; use 'volume', or 'moment:k' with k >= 1"
+            )
+        if val is None or val < 1:
             what = "n" if name == "voronoi" else "k"
-            raise ValueError(f"weight scheme {scheme!r}: {what} must be an integer >= {lo}; {valid}")
+            raise ValueError(f"weight scheme {scheme!r}: {what} must be an integer >= 1; {valid}")
         return name, val
     if name == "moment":
         raise ValueError(f"weight scheme {scheme!r} needs a degree, e.g. 'moment:2'; {valid}")
@@ -114,33 +143,130 @@ def _canonical(name: str, arg: int | None) -> str:
     return name if arg is None else f"{name}:{arg}"
 
 
+def moment_dimension(cell_type: basix.CellType, k: int) -> int:
+    """``dim P_k`` (total degree ``k``) on a reference cell: the moments ``moment:k`` fits.
+
+    Not collective. A cell needs at least this many particles for ``moment:k`` weights.
+    """
+    tdim = len(basix.topology(cell_type)) - 1
+    return math.comb(int(k) + tdim, tdim)
+
+
 def set_weights(swarm, scheme: str) -> None:
     """Select the integration weight scheme of a swarm.
 
-    If the scheme differs from the current one, the swarm's ``version`` is advanced
-    (its listeners run) so that data bound to the old weights is refreshed.
+    Collective (every rank passes the same scheme). If the scheme differs from the
+    current one, the swarm's ``version`` is advanced so that data bound to the old
+    weights is refreshed. For ``moment:k`` the weights are computed at once and, if
+    cells fell back to Voronoi weights, rank 0 issues a ``RuntimeWarning`` with their
+    global number.
 
     Args:
         swarm: The :class:`~mpic_fenicsx.swarm.swarm.Swarm`.
         scheme: ``"volume"``, ``"voronoi"`` (``"voronoi:n"`` for an ``n**tdim``
-            sub-grid), ``"moment:k"`` (``k >= 0``) or ``"gauss"`` (swarms from
-            :meth:`Swarm.gauss` only).
+            sub-grid, ``n >= 1``), ``"moment:k"`` (``k >= 1``) or ``"gauss"`` (swarms
+            from :meth:`Swarm.gauss` only).
 
     Raises:
-        ValueError: unknown or malformed scheme; ``"gauss"`` on a swarm without the
-            ``"gauss_weight"`` field.
+        ValueError: unknown or malformed scheme (``moment:0`` included);
+            ``"gauss"`` on a swarm without the ``"gauss_weight"`` field;
+            ``moment:k`` when no cell of the swarm holds ``dim P_k`` particles (every
+            cell would fall back). On every rank, nothing changed.
     """
-    name, arg = _parse(scheme)
-    if name == "gauss" and "gauss_weight" not in swarm.fields:
-        raise ValueError(
-            "weight scheme 'gauss' needs the 'gauss_weight' field of a swarm made by "
-            "Swarm.gauss(mesh, degree); use 'volume', 'voronoi' or 'moment:k' for this swarm"
-        )
+    comm = swarm.comm
+    with agreed(comm, "set_weights"):
+        name, arg = _parse(scheme)
+        if name == "gauss" and "gauss_weight" not in swarm.fields:
+            raise ValueError(
+                "weight scheme 'gauss' needs the 'gauss_weight' field of a swarm made by "
+                "Swarm.gauss(mesh, degree); use 'volume', 'voronoi' or 'moment:k' for this swarm"
+            )
+    if name == "moment":
+        cell = swarm.locator.geom.basix_cell
+        m = moment_dimension(cell, arg)
+        counts = swarm.particles_per_cell
+        most = int(counts.max()) if len(counts) else 0
+        most = int(comm.allreduce(most, op=MPI.MAX)) if comm.size > 1 else most
+        if most < m:
+            kmax = 0
+            while moment_dimension(cell, kmax + 1) <= most:
+                kmax += 1
+            hint = f"use k <= {kmax} for this swarm, or " if kmax >= 1 else "use 'volume' or 'voronoi', or "
+            raise ValueError(
+                f"weight scheme {scheme!r}: k={arg} fits dim P_{arg} = {m} moments per {cell.name}, "
+                f"but the fullest cell holds {most} particle(s), so every cell would fall back to "
+                f"Voronoi weights; {hint}more particles per cell"
+            )
     new = _canonical(name, arg)
     old = weight_scheme(swarm)
     swarm._attached["weight_scheme"] = new
     if old != new:
         swarm._changed()
+    if name == "moment":
+        agree_fallbacks(swarm, what="set_weights")
+
+
+def _local_fallbacks(swarm) -> tuple[int, int, BaseException | None]:
+    """(local fallback cells, 1 if rebuilt since the last warning, error) (local).
+
+    For ``moment:k`` the weights of the current version are computed now."""
+    if not weight_scheme(swarm).startswith("moment"):
+        return 0, 0, None
+    try:
+        c = _cache(swarm)
+    except Exception as e:  # noqa: BLE001 - agreed by the caller
+        return 0, 0, e
+    new = 0 if swarm._attached.get("weight_warned") is c else 1
+    return int(swarm._attached.get("weight_fallbacks", 0)), new, None
+
+
+def _warn_fallbacks(swarm, total: int, new: int, what: str) -> None:
+    """Warn on rank 0 with the agreed global count (local; the count is agreed)."""
+    c = swarm._attached.get("weight_cache")
+    if new and c is not None:
+        swarm._attached["weight_warned"] = c
+    if not (new and total):
+        return
+    if swarm.comm.rank == 0:
+        tdim = swarm.mesh.topology.dim
+        ncells = int(swarm.mesh.topology.index_map(tdim).size_global)
+        warnings.warn(
+            f"{what}: {total} of {ncells} cells ({100.0 * total / max(ncells, 1):.1f} %) cannot carry "
+            f"non-negative {weight_scheme(swarm)} weights (too few particles, or a layout that forces "
+            "a negative weight) and use Voronoi weights, which integrate only constants exactly; "
+            "add particles (population control) or lower k. swarm.weight_report() counts them.",
+            RuntimeWarning,
+            skip_file_prefixes=(_PACKAGE_DIR,),  # point at the caller's line
+        )
+
+
+def agree_fallbacks(swarm, what: str = "weights", extra: npt.ArrayLike | None = None) -> np.ndarray:
+    """Agree on the fallback count of the current weights and warn (collective).
+
+    One sum reduction, which can carry the caller's own counts (``extra``, summed
+    too), so that a collective operation that already reduces something about the
+    particle layout agrees on the weights in the same message. For ``moment:k`` the
+    weights of the current layout are computed now (see the module docstring).
+
+    Args:
+        swarm: The swarm.
+        what: Name of the operation, for the warning and the error message.
+        extra: Integers to sum over the ranks with the counts.
+
+    Returns:
+        The summed ``extra`` (an empty array if none).
+
+    Raises:
+        The weight computation's error on any rank, on every rank.
+    """
+    ext = np.zeros(0, np.int64) if extra is None else np.asarray(extra, dtype=np.int64).ravel()
+    fb, new, err = _local_fallbacks(swarm)
+    local = np.concatenate([[fb, new, err is not None], ext]).astype(np.int64)
+    tot = swarm.comm.allreduce(local, op=MPI.SUM) if swarm.comm.size > 1 else local
+    if tot[2]:
+        agree(swarm.comm, err, what)
+    _warn_fallbacks(swarm, int(tot[0]), int(tot[1]), what)
+    return tot[3:]
 
 
 def weight_scheme(swarm) -> str:
@@ -203,7 +329,9 @@ def reference_weights(swarm) -> np.ndarray:
 
 
 def weight_report(swarm) -> dict[str, Any]:
-    """Summary of the current weights (collective).
+    """Summary of the current weights (also ``swarm.weight_report()``).
+
+    Collective.
 
     Returns:
         dict with ``scheme``, ``fallbacks`` (cells where ``moment:k`` fell back to
@@ -567,12 +695,17 @@ def moment_weights(swarm, k: int, tol: float = MOMENT_TOLERANCE) -> tuple[np.nda
 
     Args:
         swarm: The swarm.
-        k: Polynomial degree (>= 0).
+        k: Polynomial degree (>= 1).
         tol: Relative moment residual accepted.
 
     Returns:
         (physical weights (num_local,), number of local fallback cells).
+
+    Raises:
+        ValueError: ``k`` is not an integer >= 1.
     """
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+        raise ValueError(f"moment weights need an integer degree k >= 1, got k={k!r}")
     geom = swarm.locator.geom
     nown = swarm.locator.num_owned
     vol = cell_volumes(swarm)

@@ -97,12 +97,18 @@ def test_getters_and_evaluate_never_communicate():
             assert np.allclose(vals, 1.0 + sw.x[:, 0], atol=1e-12)
             sw.add_field("eta", value=2.0)
             sw.remove_field("eta")
-            sw.set_weights("voronoi")
             a._cpp_object
         finally:
             sw.comm = saved
-    else:
-        sw.set_weights("voronoi")
+    # set_weights is collective (it agrees on the scheme and on moment fallbacks); the
+    # rebuild it causes is local
+    sw.set_weights("voronoi")
+    if comm.rank == 0:
+        sw.comm = _Tripwire()
+        try:
+            a._cpp_object
+        finally:
+            sw.comm = saved
     comm.barrier()
 
 

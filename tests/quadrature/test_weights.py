@@ -1,5 +1,7 @@
 """Particle integration weights: volume, discrete Voronoi, moment fitting, Gauss."""
 
+import contextlib
+import warnings
 from itertools import product
 
 from mpi4py import MPI
@@ -123,14 +125,82 @@ def test_moment_12_per_cell_counts_fallbacks():
 def test_infeasible_moment_cells_fall_back_and_are_counted():
     mesh = make_mesh("triangle")
     s = Swarm.fill(mesh, 1, layout="random", seed=1)
-    set_weights(s, "moment:2")
+    # one cell gets 8 more particles (6 moments of degree 2): the scheme can be set
+    s.add_particles(np.array([[0.03 + 0.01 * i, 0.02] for i in range(8)]) if comm.rank == 0 else np.zeros((0, 2)))
+    with pytest.warns(RuntimeWarning) if comm.rank == 0 else contextlib.nullcontext():
+        set_weights(s, "moment:2")
     w = s.weights
     ncells = mesh.topology.index_map(2).size_global
-    assert s._attached["weight_fallbacks"] == mesh.topology.index_map(2).size_local
+    one = s.particles_per_cell == 1
     rep = weight_report(s)
-    assert rep["fallbacks"] == ncells
-    # One particle per cell: its Voronoi region is the whole cell.
-    assert np.allclose(w, cell_volumes(s)[s.cells], rtol=1e-14, atol=0)
+    assert rep["fallbacks"] >= ncells - 1
+    assert comm.allreduce(int(s._attached["weight_fallbacks"])) == rep["fallbacks"]
+    # One particle in a cell: its Voronoi region is the whole cell.
+    assert np.allclose(w[one[s.cells]], cell_volumes(s)[s.cells][one[s.cells]], rtol=1e-14, atol=0)
+
+
+def fallback_warnings(record):
+    return [str(r.message) for r in record if issubclass(r.category, RuntimeWarning) and "Voronoi" in str(r.message)]
+
+
+def test_fallback_warning_on_rank_0_once_per_set_weights_and_relocation():
+    mesh = make_mesh("triangle")
+    s = Swarm.fill(mesh, 12, layout="random", seed=7)
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always")
+        set_weights(s, "moment:2")
+        fb = weight_report(s)["fallbacks"]
+        first = fallback_warnings(rec)
+        assert 0 < fb < 32
+        # the same layout again (assembly, a report, the same scheme): no new warning
+        s.weights
+        set_weights(s, "moment:2")
+        weight_report(s)
+        assert len(fallback_warnings(rec)) == len(first)
+        # a relocation (collective) rebuilds the weights: one warning, the new count
+        s.x = np.clip(s.x + 0.01, 0.0, 1.0)
+        s.relocate()
+        fb2 = weight_report(s)["fallbacks"]
+        after = fallback_warnings(rec)
+    if comm.rank == 0:
+        assert len(first) == 1 and f"{fb} of 32 cells" in first[0] and "moment:2" in first[0]
+        assert len(after) == 2 and f"{fb2} of 32 cells" in after[1]
+    else:
+        assert after == []  # rank 0 speaks for all
+
+
+def test_no_warning_without_fallback_and_none_from_local_rebuilds():
+    s = Swarm.fill(make_mesh("triangle"), 30, layout="random", seed=7)
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always")
+        set_weights(s, "moment:1")
+        assert weight_report(s)["fallbacks"] == 0
+        # a local change on one rank: the lazy rebuild neither warns nor communicates
+        # (rank 0 alone empties one cell down to 2 particles: 3 moments, so it falls back)
+        if comm.rank == 0 and s.num_local:
+            lo, hi = s.cell_offsets[0], s.cell_offsets[1]
+            mask = np.zeros(s.num_local, dtype=bool)
+            mask[lo + 2 : hi] = True
+            s.remove(mask)
+            s.weights
+            assert s._attached["weight_fallbacks"] == 1
+        assert fallback_warnings(rec) == []
+        # the next collective report counts it
+        assert weight_report(s)["fallbacks"] == 1
+    assert fallback_warnings(rec) == []
+
+
+@pytest.mark.parametrize("scheme,fragment", [("moment:0", "k=0"), ("moment:30", "k=30"), ("moment:3", "k=3")])
+def test_moment_degrees_the_particles_cannot_carry_raise(scheme, fragment):
+    # 9 particles per triangle: dim P_2 = 6 fits, dim P_3 = 10 does not, in any cell
+    s = Swarm.fill(make_mesh("triangle"), 9, layout="random", seed=1)
+    v = s.version
+    with pytest.raises(ValueError, match=fragment) as e:
+        set_weights(s, scheme)
+    assert scheme in str(e.value)
+    if scheme != "moment:0":
+        assert "fullest cell holds 9 particle(s)" in str(e.value) and "k <= 2" in str(e.value)
+    assert s.version == v and weight_scheme(s) == "volume"
 
 
 def test_volume_weights_integrate_constants():
@@ -274,11 +344,11 @@ def test_set_weights_changes_version_and_bound_forms_follow():
     # A first explicit choice that differs from the default also counts as a change.
     t = Swarm.fill(make_mesh("triangle"), 3)
     v = t.version
-    set_weights(t, "moment:0")
+    set_weights(t, "voronoi")
     assert t.version == v + 1
 
 
-@pytest.mark.parametrize("bad", ["volumes", "moment", "moment:x", "moment:-1", "voronoi:0", "gauss:2", "", 3])
+@pytest.mark.parametrize("bad", ["volumes", "moment", "moment:x", "moment:-1", "voronoi:0", "gauss:2", "", 3, "moment:0"])
 def test_unknown_scheme_raises(bad):
     s = Swarm.fill(make_mesh("triangle"), 2)
     with pytest.raises(ValueError, match="weight scheme") as e:
@@ -293,6 +363,7 @@ def test_swarm_delegation():
     assert s.weights is physical_weights(s)
     rep = weight_report(s)
     assert rep["num_particles"] == 64 and abs(rep["total"] - 1.0) < 1e-13 and abs(rep["volume"] - 1.0) < 1e-13
+    assert s.weight_report() == rep
 
 
 @pytest.mark.parametrize("scheme", ["voronoi:5", "moment:2"])
