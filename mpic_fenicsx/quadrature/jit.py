@@ -34,6 +34,8 @@ _COMPILE_ARGS = ["-std=c17", "-O2", "-g0", "-Wno-unused-variable", "-Wno-unused-
 #: Number of C compilations done by this process (tests use it to check caching).
 _counter = {"compilations": 0, "loads": 0}
 _loaded: dict[str, object] = {}
+#: (source or key, cdef) -> loaded module: a hit costs one dict lookup, not a SHA-1 of the source.
+_by_text: dict[tuple[str, str], object] = {}
 
 
 def num_compilations() -> int:
@@ -123,8 +125,13 @@ def compile_module(comm, source: str, cdef: str, key: str | None = None):
             generated sources whose text varies between processes although the
             module they make does not).
     """
-    name = _module_name(source if key is None else key, cdef)
+    text = (source if key is None else key, cdef)
+    hit = _by_text.get(text)
+    if hit is not None:
+        return hit
+    name = _module_name(*text)
     if name in _loaded:
+        _by_text[text] = _loaded[name]
         return _loaded[name]
     directory = cache_dir()
     path = _so_path(directory, name)
@@ -136,4 +143,5 @@ def compile_module(comm, source: str, cdef: str, key: str | None = None):
     mod = _load(path, name)
     _counter["loads"] += 1
     _loaded[name] = mod
+    _by_text[text] = mod
     return mod

@@ -189,12 +189,10 @@ class _FunctionVelocity:
             sub = el.sub_elements[0] if el.block_size > 1 else el
             self._closed = sub if has_closed_form(sub, 0) else False
         if self._closed is not False:
-            # P1/P2 on simplices: the basis in closed form, contracted with the dofs in C
-            from mpic_fenicsx.quadrature.tabulate import tabulate
-            from mpic_fenicsx.swarm.kernels import contract
+            # P1/P2 on simplices: the basis in closed form, inline in one C loop with the dofs
+            from mpic_fenicsx.swarm.kernels import lagrange_values
 
-            phi = tabulate(self._closed, 0, X)[0]
-            return contract(phi, cells, self.u.function_space.dofmap.list, self.u.x.array, bs)
+            return lagrange_values(self._closed, cells, X, self.u.function_space.dofmap.list, self.u.x.array, bs)
         P = basix.polynomials.tabulate_polynomial_set(be.cell_type, be.polyset_type, be.embedded_superdegree, 0, X)[0]
         a = self._cell_coeffs()[cells]  # (n, npoly, gdim)
         return np.einsum("pk,pkb->pb", np.ascontiguousarray(P.T), a)

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["affine_walk", "contract"]
+__all__ = ["affine_walk", "contract", "lagrange_values"]
 
 _CDEF = """
 void mpic_affine_walk(int64_t n, int gdim, int tdim, const double* x, const int32_t* guess,
@@ -170,4 +170,61 @@ def contract(phi, cells, dofmap, u, bs: int) -> np.ndarray:
     d = lambda a: ffi.cast("double*", a.ctypes.data)  # noqa: E731
     i = lambda a: ffi.cast("int32_t*", a.ctypes.data)  # noqa: E731
     lib.lib.mpic_contract(n, ndofs, int(bs), d(phi), i(cells), i(dofmap), d(u), d(out))
+    return out
+
+
+_lagrange_values: dict = {}
+
+
+def lagrange_values(element, cells, X, dofmap, u, bs: int) -> np.ndarray:
+    """A blocked Lagrange Function at reference points, its basis evaluated inline.
+
+    ``out[p, b] = sum_i phi_i(X_p) u[dofmap[cells[p], i] * bs + b]`` with the closed-form
+    basis of :func:`mpic_fenicsx.quadrature.tabulate.c_basis` (P1/P2 on simplices): one
+    compiled pass over the points, no table of basis values.
+
+    Args:
+        element: The scalar basix.ufl element (``has_closed_form(element, 0)`` must hold).
+        cells: Cell of each point, shape (n,).
+        X: Reference coordinates, shape (n, tdim).
+        dofmap: Cell-to-dof map (block indices), shape (ncells, ndofs).
+        u: Dof values (blocked, ``bs`` per block index), 1D.
+        bs: Block size.
+    """
+    from mpic_fenicsx.quadrature.jit import compile_module
+    from mpic_fenicsx.quadrature.tabulate import c_basis
+
+    key = (element.cell_type, int(element.degree), int(bs))
+    hit = _lagrange_values.get(key)
+    if hit is None:
+        defs, exprs = c_basis(element.cell_type, int(element.degree), 0)
+        nd = len(exprs[0])
+        tdim = len(defs) - 1
+        fname = f"mpic_lagrange_values_t{tdim}_p{int(element.degree)}_b{int(bs)}"
+        cdef = (f"void {fname}(int64_t n, const int32_t* cells, const double* X, const int32_t* dofmap, "
+                "const double* u, double* out);")
+        body = [
+            "#include <stdint.h>", cdef[:-1], "{", "  for (int64_t p = 0; p < n; ++p)", "  {",
+            f"    const double* Xp = X + p * {tdim};",
+            *["    " + d for d in defs],
+            f"    const int32_t* dofs = dofmap + (int64_t)cells[p] * {nd};",
+            *[f"    const double f{i} = {e};" for i, e in enumerate(exprs[0])],
+            f"    for (int b = 0; b < {int(bs)}; ++b)",
+            "      out[p * " + str(int(bs)) + " + b] = "
+            + " + ".join(f"f{i} * u[(int64_t)dofs[{i}] * {int(bs)} + b]" for i in range(nd)) + ";",
+            "  }", "}",
+        ]
+        module = compile_module(None, "\n".join(body) + "\n", cdef)
+        hit = (module.ffi, getattr(module.lib, fname), nd, tdim)
+        _lagrange_values[key] = hit
+    ffi, fn, nd, tdim = hit
+    cells, X = _c(cells, np.int32), _c(X, np.float64)
+    dofmap, u = _c(dofmap, np.int32), _c(u, np.float64)
+    if dofmap.ndim != 2 or dofmap.shape[1] != nd or X.shape[1:] != (tdim,) or len(X) != len(cells):
+        raise ValueError(f"lagrange_values: dofmap {dofmap.shape}, X {X.shape}, cells {cells.shape} do not match "
+                         f"{nd} dofs per cell in {tdim}D")
+    out = np.empty((len(cells), int(bs)), dtype=np.float64)
+    fn(len(cells), ffi.cast("int32_t*", cells.ctypes.data), ffi.cast("double*", X.ctypes.data),
+       ffi.cast("int32_t*", dofmap.ctypes.data), ffi.cast("double*", u.ctypes.data),
+       ffi.cast("double*", out.ctypes.data))
     return out

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from mpic_fenicsx import Swarm
-from mpic_fenicsx.swarm.kernels import affine_walk, contract
+from mpic_fenicsx.swarm.kernels import affine_walk, contract, lagrange_values
 from mpic_fenicsx.swarm.locate import INSIDE_TOL, inside_reference_cell
 
 
@@ -45,3 +45,24 @@ def test_contract_equals_gathered_sum():
     u = rng.random(80 * bs)
     ref = np.einsum("pi,pib->pb", phi, u.reshape(-1, bs)[dofmap[cells]])
     assert np.allclose(contract(phi, cells, dofmap, u, bs), ref, rtol=1e-14, atol=1e-14)
+
+
+@pytest.mark.parametrize("tdim,degree,bs", [(2, 1, 1), (2, 2, 2), (3, 1, 3), (3, 2, 3), (2, 2, 1)])
+def test_lagrange_values_equal_function_eval(tdim, degree, bs):
+    import basix.ufl
+
+    comm = MPI.COMM_WORLD
+    msh = dolfinx.mesh.create_unit_square(comm, 5, 4) if tdim == 2 else dolfinx.mesh.create_unit_cube(comm, 3, 2, 2)
+    shape = (bs,) if bs > 1 else ()
+    V = dolfinx.fem.functionspace(msh, ("Lagrange", degree, shape))
+    u = dolfinx.fem.Function(V)
+    rng = np.random.default_rng(3 + comm.rank)
+    u.x.array[:] = rng.random(len(u.x.array))  # any dof values, ghosts included
+    sw = Swarm.fill(msh, 7, seed=4)
+    el = basix.ufl.element("Lagrange", msh.basix_cell(), degree)
+    got = lagrange_values(el, sw.cells, sw.X, V.dofmap.list, u.x.array, bs)
+    x3 = np.zeros((sw.num_local, 3))
+    x3[:, :tdim] = sw.x
+    ref = u.eval(x3, sw.cells).reshape(sw.num_local, bs)
+    assert got.shape == (sw.num_local, bs)
+    assert np.allclose(got, ref, rtol=1e-12, atol=1e-12)
