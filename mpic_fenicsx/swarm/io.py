@@ -2,7 +2,8 @@
 
 - :func:`write` (:mod:`.vtk_output`): a VTK time series, a ``.pvd`` of per-rank
   ``.vtp`` pieces, that ParaView and ``pyvista.read`` open.
-- :func:`write_vtx` (:mod:`.vtx_output`): ADIOS2 BP files in DOLFINx's VTX schema.
+- :func:`write_vtx` (:mod:`.vtx_output`): ADIOS2 BP files in DOLFINx's VTX schema,
+  one per rank (the PyPI ``adios2`` has no MPI).
 - :func:`checkpoint` / :func:`restart` (:mod:`.checkpoint`): one file per rank plus an
   index; restart onto any number of ranks, bitwise.
 
@@ -13,5 +14,6 @@ from __future__ import annotations
 
 from mpic_fenicsx.swarm.checkpoint import FORMAT_VERSION, checkpoint, mesh_fingerprint, restart
 from mpic_fenicsx.swarm.vtk_output import write
+from mpic_fenicsx.swarm.vtx_output import write_vtx
 
-__all__ = ["FORMAT_VERSION", "checkpoint", "mesh_fingerprint", "restart", "write"]
+__all__ = ["FORMAT_VERSION", "checkpoint", "mesh_fingerprint", "restart", "write", "write_vtx"]
