@@ -809,35 +809,51 @@ class Swarm:
         return advect(self, u, dt, order=order, t=t, policy=policy)
 
     def write(self, path: str, t: float = 0.0):
-        """Write particles and fields for ParaView. See :mod:`mpic_fenicsx.swarm.io`.
+        """Write particles and fields as one time of a VTK series (ParaView, ``pyvista.read``).
 
-        Collective.
+        Collective. See :func:`mpic_fenicsx.swarm.vtk_output.write`.
 
         Returns:
             The path of the ``.pvd`` time index.
         """
-        from mpic_fenicsx.swarm.io import write
+        from mpic_fenicsx.swarm.vtk_output import write
 
         return write(self, path, t)
 
-    def checkpoint(self, path: str) -> None:
-        """Save every particle and field exactly. See :mod:`mpic_fenicsx.swarm.io`.
+    def write_vtx(self, path: str, t: float = 0.0, engine: str = "BP5"):
+        """Append a step of particles and fields to per-rank VTX (ADIOS2) files.
 
-        Collective (it also agrees :attr:`removed_total`, so that the file counts the
-        particles removed by local :meth:`remove` calls).
+        Collective. See :func:`mpic_fenicsx.swarm.vtx_output.write_vtx`.
+
+        Returns:
+            The files of all ranks.
         """
-        from mpic_fenicsx.swarm.io import checkpoint
+        from mpic_fenicsx.swarm.vtx_output import write_vtx
+
+        return write_vtx(self, path, t, engine=engine)
+
+    def checkpoint(self, path: str):
+        """Save every particle and field exactly: one file per rank and an index.
+
+        Collective (it also agrees :attr:`removed_total`, so that the checkpoint counts
+        the particles removed by local :meth:`remove` calls). See
+        :func:`mpic_fenicsx.swarm.checkpoint.checkpoint`.
+
+        Returns:
+            The checkpoint directory.
+        """
+        from mpic_fenicsx.swarm.checkpoint import checkpoint
 
         self._agree_removed()
-        checkpoint(self, path)
+        return checkpoint(self, path)
 
     @classmethod
     def restart(cls, path: str, mesh: dolfinx.mesh.Mesh) -> Swarm:
-        """Restore a checkpoint on a mesh (any number of ranks).
+        """Restore a checkpoint on a mesh (any number of ranks, bitwise).
 
-        Collective.
+        Collective. See :func:`mpic_fenicsx.swarm.checkpoint.restart`.
         """
-        from mpic_fenicsx.swarm.io import restart
+        from mpic_fenicsx.swarm.checkpoint import restart
 
         return restart(path, mesh)
 
