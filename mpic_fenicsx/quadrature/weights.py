@@ -70,10 +70,15 @@ import basix
 import numpy as np
 import numpy.typing as npt
 from mpi4py import MPI
-from scipy.optimize import nnls
 
 from mpic_fenicsx.parallel import agree, agreed
 from mpic_fenicsx.quadrature import weight_kernels
+from mpic_fenicsx.quadrature.moment_fit import (  # noqa: F401  (_ldp_cell, _active_set_batched: the references tests use)
+    _ACTIVE_SET_ITERATIONS,
+    _active_set_batched,
+    _ldp_cell,
+    moment_basis,
+)
 
 __all__ = [
     "SCHEMES",
@@ -105,8 +110,6 @@ _PACKAGE_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 _SIMPLICES = (basix.CellType.interval, basix.CellType.triangle, basix.CellType.tetrahedron)
 # Float budget of one vectorised block (samples x particles x gdim); keeps memory small.
 _BLOCK = 2_000_000
-# Batched active-set rounds before the per-cell least-distance solve.
-_ACTIVE_SET_ITERATIONS = 12
 
 
 # ----------------------------------------------------------------- scheme handling
@@ -520,37 +523,6 @@ def voronoi_weights(swarm, n: int = DEFAULT_VORONOI_RESOLUTION, cells: npt.Array
 
 
 # ---------------------------------------------------------------- moment fitting
-def _legendre01(k: int, t: np.ndarray) -> np.ndarray:
-    """Orthonormal Legendre polynomials on [0, 1], degrees 0..k, shape (k+1, n)."""
-    P = np.polynomial.legendre.legvander(2.0 * t - 1.0, k).T
-    return P * np.sqrt(2.0 * np.arange(k + 1) + 1.0)[:, None]
-
-
-def moment_basis(cell_type: basix.CellType, k: int, X: np.ndarray) -> np.ndarray:
-    """An orthonormal basis of ``P_k`` (total degree) on the reference cell at points X.
-
-    Simplices: basix's orthonormal (Dubiner) set; quadrilaterals/hexahedra: products
-    of orthonormal Legendre polynomials with total degree <= k.
-
-    Returns:
-        Array of shape (dim P_k, len(X)).
-    """
-    X = np.asarray(X, dtype=np.float64)
-    if cell_type in _SIMPLICES:
-        return basix.tabulate_polynomials(basix.PolynomialType.legendre, cell_type, k, X)
-    tdim = X.shape[1]
-    L = [_legendre01(k, X[:, i]) for i in range(tdim)]
-    rows = []
-    for deg in range(k + 1):
-        for a in itertools.product(range(deg + 1), repeat=tdim):
-            if sum(a) == deg:
-                r = L[0][a[0]].copy()
-                for i in range(1, tdim):
-                    r *= L[i][a[i]]
-                rows.append(r)
-    return np.array(rows)
-
-
 def _cell_moments(swarm, k: int) -> np.ndarray:
     """∫_K q_j(X(x)) dx for every owned cell, shape (num_owned, dim P_k)."""
     geom = swarm.locator.geom
@@ -563,123 +535,6 @@ def _cell_moments(swarm, k: int) -> np.ndarray:
     cells = np.repeat(np.arange(nown, dtype=np.int32), nq)
     dj = geom.abs_det_jacobian(cells, np.tile(pts, (nown, 1))).reshape(nown, nq)
     return (dj * wts) @ Q.T
-
-
-def _ok(V: np.ndarray, w: np.ndarray, b: np.ndarray, tol: float) -> np.ndarray:
-    """Batched acceptance: w >= 0 and relative moment residual <= tol."""
-    res = np.linalg.norm(np.einsum("cmp,cp->cm", V, w) - b, axis=-1)
-    return np.all(w >= 0.0, axis=-1) & (res <= tol * np.linalg.norm(b, axis=-1))
-
-
-def _ldp_cell(V: np.ndarray, b: np.ndarray, w0: np.ndarray, tol: float) -> np.ndarray | None:
-    """min ||w - w0|| s.t. V w = b, w >= 0 for one cell (scaled to O(1) data), or None.
-
-    The equality is eliminated with the SVD of V (w = w0 + d_p + N z, N an orthonormal
-    null-space basis, d_p in the row space), leaving the least-distance problem
-    min ||z|| s.t. N z >= -(w0 + d_p), solved by Lawson & Hanson's reduction to NNLS
-    (Solving Least Squares Problems, ch. 23). The result is polished on its support.
-    """
-    m, c = V.shape
-    U, s, Vt = np.linalg.svd(V, full_matrices=True)
-    r = int(np.sum(s > s[0] * 1e-12)) if len(s) and s[0] > 0 else 0
-    if r == 0:
-        return None
-    rhs = b - V @ w0
-    dp = Vt[:r].T @ ((U[:, :r].T @ rhs) / s[:r])
-    wp = w0 + dp
-    if np.linalg.norm(V @ wp - b) > tol * np.linalg.norm(b):
-        return None  # V w = b has no solution at all
-    if r == c:
-        w = wp
-    else:
-        N = Vt[r:].T  # (c, c - r)
-        h = -wp
-        E = np.vstack([N.T, h[None, :]])
-        f = np.zeros(c - r + 1)
-        f[-1] = 1.0
-        try:
-            u, _ = nnls(E, f, maxiter=50 * c)
-        except RuntimeError:
-            return None
-        rr = E @ u - f
-        if abs(rr[-1]) < 1e-14:
-            return None  # the constraints N z >= h are incompatible
-        z = -rr[:-1] / rr[-1]
-        w = wp + N @ z
-    w = np.maximum(w, 0.0)
-    sup = w > 0
-    if sup.any():
-        delta = np.linalg.lstsq(V[:, sup], b - V @ w, rcond=None)[0]
-        wpol = w.copy()
-        wpol[sup] += delta
-        if np.all(wpol >= 0.0):
-            w = wpol
-    if np.all(w >= 0) and np.linalg.norm(V @ w - b) <= tol * np.linalg.norm(b):
-        return w
-    return None
-
-
-def _solve_batched(A: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """Batched solve of A x = r; singular systems give NaN rows instead of an error."""
-    try:
-        return np.linalg.solve(A, r[..., None])[..., 0]
-    except np.linalg.LinAlgError:
-        x = np.full_like(r, np.nan)
-        for i in range(len(A)):
-            try:
-                x[i] = np.linalg.solve(A[i], r[i])
-            except np.linalg.LinAlgError:
-                pass
-        return x
-
-
-def _active_set_batched(
-    V: np.ndarray, b: np.ndarray, w0: np.ndarray, tol: float, maxit: int = _ACTIVE_SET_ITERATIONS
-) -> tuple[np.ndarray, np.ndarray]:
-    """Batched active-set iterations for min ||w - w0|| s.t. V w = b, w >= 0.
-
-    For a free set F (weights outside F are 0) the equality-constrained minimiser is
-    ``w_F = w0_F + V_F^T λ``, ``(V_F V_F^T) λ = b - V_F w0_F``. A cell is accepted
-    when that w is non-negative, reproduces the moments, and the bound multipliers
-    ``μ_i = -(w0_i + (V^T λ)_i)`` of the fixed weights are non-negative: then it
-    satisfies the KKT conditions of the strictly convex problem, i.e. it *is* the
-    unique minimiser. Otherwise negative weights are fixed at 0 (or, when there are
-    none, weights with negative multipliers are freed) and the cell is iterated.
-    The first iteration (F = all) is the plain minimum-norm correction.
-
-    Returns:
-        (weights (nc, c), accepted (nc,) bool).
-    """
-    nc, m, c = V.shape
-    w = np.zeros_like(w0)
-    good = np.zeros(nc, dtype=bool)
-    F = np.ones((nc, c), dtype=bool)
-    todo = np.arange(nc)
-    eps = 1e-13 / c
-    for _ in range(maxit):
-        if len(todo) == 0:
-            break
-        Vt, Ft, bt, w0t = V[todo], F[todo], b[todo], w0[todo]
-        Vm = Vt * Ft[:, None, :]
-        w0m = w0t * Ft
-        lam = _solve_batched(Vm @ np.swapaxes(Vm, 1, 2), bt - np.einsum("cmp,cp->cm", Vm, w0m))
-        wt = w0m + np.einsum("cmp,cm->cp", Vm, lam)
-        with np.errstate(invalid="ignore"):
-            mu = np.where(Ft, 0.0, -(w0t + np.einsum("cmp,cm->cp", Vt, lam)))
-            neg_w = Ft & (wt < 0.0)
-            neg_mu = mu < -eps
-            finite = np.isfinite(wt).all(axis=1)
-            ok = finite & ~neg_w.any(axis=1) & ~neg_mu.any(axis=1)
-            ok[ok] = _ok(Vt[ok], np.maximum(wt[ok], 0.0), bt[ok], tol)
-        w[todo[ok]] = np.maximum(wt[ok], 0.0)
-        good[todo[ok]] = True
-        # Next free sets: drop negative weights; if none, free negative multipliers.
-        prim = neg_w.any(axis=1)
-        Fn = np.where(prim[:, None], Ft & ~neg_w, Ft | neg_mu)
-        F[todo] = Fn
-        keep = ~ok & finite & (Fn.sum(axis=1) >= m)
-        todo = todo[keep]
-    return w, good
 
 
 def moment_weights(swarm, k: int, tol: float = MOMENT_TOLERANCE) -> tuple[np.ndarray, int]:
