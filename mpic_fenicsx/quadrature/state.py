@@ -28,6 +28,7 @@ collective and is called from collective operations (form creation).
 
 from __future__ import annotations
 
+import math
 import weakref
 from collections.abc import Sequence
 
@@ -39,7 +40,7 @@ from mpi4py import MPI
 import dolfinx
 import dolfinx.fem
 
-from mpic_fenicsx.quadrature.tabulate import tabulate
+from mpic_fenicsx.quadrature.tabulate import has_closed_form, tabulate
 
 __all__ = ["DataBlock", "QuadratureState", "quadrature_state", "raise_empty_cells"]
 
@@ -72,6 +73,11 @@ class QuadratureState:
         self.tabulations = 0
         self._X_of_tables = None  # the reference-coordinate array the tables belong to
         self._basis: dict = {}  # (component element, order) -> (nderiv, n, ndofs)
+        # (component element, order) -> the buffer the basis was last written into; kept
+        # across versions so that a new tabulation reuses its memory (fresh pages cost
+        # more than the tabulation itself). Only this state's readers see the tables,
+        # and they all refresh before a kernel runs.
+        self._buffers: dict = {}
         self._tables: dict = {}  # (component element, derivatives, dtype) -> (n, ndofs)
         self._weights: dict = {}  # dtype -> reference weights
         #: The swarm measure's tag, the UFL stand-ins of the particle fields (by name)
@@ -155,7 +161,14 @@ class QuadratureState:
         else:
             tab = self._basis.get((comp, order))
             if tab is None:
-                tab = tabulate(comp, order, X)
+                buf = None
+                if has_closed_form(comp, order):
+                    buf = self._buffers.get((comp, order))
+                    if buf is None or not (n <= buf.shape[1] <= 2 * n + 64):
+                        tdim = len(basix.topology(comp.cell_type)) - 1
+                        buf = np.empty((math.comb(order + tdim, tdim), n + n // 8 + 16, comp.dim))
+                    self._buffers[(comp, order)] = buf
+                tab = tabulate(comp, order, X, out=buf)
                 self.tabulations += 1
                 self._basis[(comp, order)] = tab
                 self._X_of_tables = X
