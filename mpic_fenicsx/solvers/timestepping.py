@@ -702,9 +702,10 @@ class TimeLoop:
         return self.population if self.population is not None else self.swarm.population_control
 
     def checkpoint(self, path: str | os.PathLike) -> Path:
-        """Save the whole state to directory ``path`` (collective; rank 0 writes).
+        """Save the whole state to directory ``path`` (collective).
 
-        Files: ``swarm.npz`` (every particle and field, exactly), ``state.npz`` (u and p
+        Files: ``swarm/`` (every particle and field, exactly: one file per rank and an
+        index, see :mod:`mpic_fenicsx.swarm.checkpoint`), ``state.npz`` (rank 0: u and p
         keyed by dof coordinates, time, step count, population-control counters,
         records).
         """
