@@ -85,6 +85,7 @@ def al_options(velocity: str) -> dict:
     else:
         opts.update({
             "fieldsplit_u_ksp_type": "cg",
+            "fieldsplit_u_ksp_pc_side": "left",
             "fieldsplit_u_ksp_rtol": 1e-3,
             "fieldsplit_u_pc_type": "gamg",
             "fieldsplit_u_pc_gamg_threshold": 0.02,
