@@ -545,7 +545,7 @@ class SolidSolver:
         index = self._count
         self._count += 1
         dt_full = dt = t_end - t_start
-        cuts = streak = 0
+        cuts = streak = depth = 0  # failures of the step; halvings of the current size
         result = StepResult(index=index, t_start=t_start, t_target=t_end, t_reached=t_start)
         self.last_step = result
         while self.t < t_end - 1e-14 * max(1.0, abs(t_end)):
@@ -564,8 +564,9 @@ class SolidSolver:
                 self.history.append(rec)
                 result.failed.append(rec)
                 cuts += 1
+                depth += 1
                 streak = 0
-                if cuts > self.max_cutbacks:
+                if depth > self.max_cutbacks:
                     last = rec.residuals[-1] if rec.residuals else float("nan")
                     result.reason = (
                         f"increment {index} (t = {t_start:g} -> {t_end:g}) did not converge after "
@@ -598,7 +599,7 @@ class SolidSolver:
             self.t = result.t_reached = te
             streak += 1
             if streak >= self.regrow_after and abs(dt) < abs(dt_full):
-                dt, streak = 2.0 * dt, 0
+                dt, streak, depth = 2.0 * dt, 0, depth - 1
         result.converged = True
         return result
 

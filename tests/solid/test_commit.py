@@ -11,7 +11,7 @@ from dolfinx import mesh
 
 from mpic_fenicsx import Swarm
 from mpic_fenicsx.materials.j2 import J2Material, J2Phase, LinearHardening
-from mpic_fenicsx.solvers.solid import DisplacementBC, IncrementFailed, SolidSolver
+from mpic_fenicsx.solvers.solid import DisplacementBC, IncrementDiverged, IncrementFailed, SolidSolver, StepResult
 
 comm = MPI.COMM_WORLD
 E, NU, SY, H = 200.0, 0.3, 0.5, 2.0
@@ -201,3 +201,68 @@ def test_huge_load_is_cut_back_without_touching_the_state():
     finally:
         SHEAR = old
     _assert_same(before, _state(s))
+
+
+class StepLimited(J2Material):
+    """J2 that rejects (cut-back) an increment whose incremental shear exceeds ``limit``."""
+
+    def __init__(self, *args, limit=np.inf, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.limit = limit
+
+    def update(self, f, be_n, eps_p_n, phase=None, tangent=True):
+        if len(f) and np.abs(f[:, 0, 1]).max() > self.limit:
+            raise IncrementDiverged(f"incremental shear {np.abs(f[:, 0, 1]).max():.3f} above {self.limit}")
+        return super().update(f, be_n, eps_p_n, phase, tangent)
+
+
+@pytest.mark.parametrize("mode", ["follow", "reset"])
+def test_step_regrows_after_cutbacks_and_reports_how_far_it_got(mode):
+    """Increments above 0.15 of the load time are rejected: 0.5 and 0.25 fail, 0.125 +
+    0.125 pass, the size doubles again (0.25 fails), 0.125 + 0.125 pass. The StepResult
+    says so."""
+    msh = mesh.create_rectangle(comm, [[0, 0], [1, 1]], [3, 3], mesh.CellType.triangle)
+    s = SolidSolver(Swarm.fill(msh, 6, seed=3), StepLimited(J2Phase(E, NU, LinearHardening(SY, H)), limit=0.15 * SHEAR),
+                    mode=mode, bcs=_shear_bcs(), max_cutbacks=2)
+    res = s.step(0.5)
+    assert isinstance(res, StepResult) and res.converged and res.t_reached == 0.5 == s.t
+    assert [(r.t0, r.t1) for r in res] == [(0, 0.125), (0.125, 0.25), (0.25, 0.375), (0.375, 0.5)]
+    assert [(r.t0, r.t1) for r in res.failed] == [(0, 0.5), (0, 0.25), (0.25, 0.5)]
+    assert res.cutbacks == 3 and len(res) == 4 and s.last_step is res
+    # without regrowth (regrow_after larger than the step) the size stays at 0.125
+    s2 = SolidSolver(Swarm.fill(mesh.create_rectangle(comm, [[0, 0], [1, 1]], [3, 3], mesh.CellType.triangle), 6, seed=3),
+                     StepLimited(J2Phase(E, NU, LinearHardening(SY, H)), limit=0.15 * SHEAR), mode=mode,
+                     bcs=_shear_bcs(), max_cutbacks=2, regrow_after=10)
+    res2 = s2.step(0.5)
+    assert res2.cutbacks == 2 and len(res2) == 4
+    for k in ("F", "be", "eps_p", "stress"):
+        assert np.allclose(s.swarm.fields[k], s2.swarm.fields[k], rtol=0, atol=1e-12), k
+
+
+def test_step_without_raising_returns_the_unconverged_result():
+    s = _solver("follow", max_cutbacks=1, material={"limit": 0.1})
+    s.step(0.2)
+    before = _state(s)
+    res = s.step(1.0, raise_on_failure=False)
+    assert not res.converged and res.t_reached == 0.2 == s.t and res.t_target == 1.0
+    assert len(res) == 0 and res.cutbacks == 2 and "cut-backs" in res.reason
+    _assert_same(before, _state(s))
+
+
+def test_line_search_keeps_full_newton_steps_that_decrease_the_residual():
+    """Shear to 0.3 in one increment with and without the line search: every Newton step
+    decreases the residual, so the line search takes them all; same state, quadratic."""
+    out = []
+    for ls in (False, True):
+        s = _solver("follow", line_search=ls, rtol=1e-12)
+        s.step(1.0)
+        out.append(s)
+    plain, ls = out
+    rec = ls.history[-1]
+    assert rec.converged and len(rec.line_search) == rec.iterations - 1 >= 2
+    assert all(a == 1.0 for a in rec.line_search)
+    for k in ("F", "be", "eps_p", "stress"):
+        assert np.allclose(plain.swarm.fields[k], ls.swarm.fields[k], rtol=0, atol=1e-10), k
+    from mpic_fenicsx.solvers.solid import newton_rates
+
+    assert max(newton_rates(rec.residuals, 1e-12)) >= 1.8

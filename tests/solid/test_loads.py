@@ -81,6 +81,21 @@ def test_follower_pressure_newton_rate_large_deformation():
     assert _max(dead.u.x.array - s.u.x.array) > 1e-2 * _max(s.u.x.array)
 
 
+def test_line_search_backtracks_near_the_limit_pressure():
+    """p = 0.13 E in one increment (the elastic cylinder's limit pressure is ~0.148 E):
+    the first full Newton step raises the residual, the line search halves it; the
+    solution is the one of plain Newton."""
+    out = []
+    for ls in (False, True):
+        s, _ = _cylinder(0.13 * E, 2, 3, rtol=1e-12, line_search=ls, max_cutbacks=0)
+        s.step(1.0)
+        out.append(s)
+    rec = out[1].history[-1]
+    assert rec.converged and min(rec.line_search) < 1.0 and rec.line_search[-1] == 1.0
+    assert _max(out[0].u.x.array - out[1].u.x.array) < 1e-9 * _max(out[0].u.x.array)
+    assert max(newton_rates(rec.residuals, 1e-12)) >= 1.8
+
+
 def _tl_cylinder(p, nr, nt, q):
     """Independent total-Lagrangian Hencky FEM with the follower pressure
     -p J F^-T N . v dA on the reference configuration (plain DOLFINx forms)."""
