@@ -171,6 +171,27 @@ def _check_particle_fields(a: ufl.Form) -> None:
                 )
 
 
+def _check_same_mesh(a: ufl.Form, mesh) -> None:
+    """Arguments and Functions of a swarm form must live on the swarm's mesh."""
+    cpp = mesh._cpp_object
+    where = []
+    for arg in a.arguments():
+        V = arg.ufl_function_space()
+        if getattr(V, "mesh", None) is not None and V.mesh._cpp_object is not cpp:
+            where.append(f"the {'test' if arg.number() == 0 else 'trial'} function (argument {arg.number()})")
+    for c in a.coefficients():
+        V = getattr(c, "function_space", None)
+        if not isinstance(c, ParticleField) and V is not None and V.mesh._cpp_object is not cpp:
+            where.append(f"the Function {getattr(c, 'name', str(c))!r}")
+    if where:
+        raise ValueError(
+            f"{', '.join(where)} of the form live(s) on another mesh than the swarm's "
+            f"(mesh {mesh.name!r}, {mesh.topology.index_map(mesh.topology.dim).size_global} cells): "
+            "a swarm integrates over its own mesh; build the function spaces on swarm.mesh, or "
+            "the swarm on the mesh of the spaces"
+        )
+
+
 def _default_entities(mesh, itype: IntegralType) -> np.ndarray:
     top = mesh.topology
     tdim = top.dim
@@ -243,6 +264,7 @@ def _swarm_form(a: ufl.Form, dtype, form_compiler_options, jit_options, entity_m
                 "the form's mesh is not the mesh of the swarm: build the form with the "
                 "swarm's mesh (swarm.mesh), or a swarm on the form's mesh"
             )
+        _check_same_mesh(a, mesh)
         src, mod = _compile(a, dtype, form_compiler_options, comm)
         coeffs, field_names = kernel_coefficients(swarm, a.coefficients(), src.original_coefficient_positions)
     coeffs.append(cell_index_function(mesh)._cpp_object)  # collective on first use

@@ -279,9 +279,10 @@ class StokesSolver(NullSpaceMixin):
         else:
             try:
                 (fu, ku), (fp, kp) = elements
+                ku, kp = int(ku), int(kp)
             except (TypeError, ValueError) as e:
                 raise ValueError(f"elements={elements!r}: expected ((family, degree), (family, degree))") from e
-        _check_pair(str(fu), int(ku), str(fp), int(kp), cell)
+        _check_pair(str(fu), ku, str(fp), kp, cell)
         if schur == "al" and fp not in ("DG", "DPC"):
             raise ValueError(f"schur='al' needs a discontinuous pressure (block-diagonal mass), got elements="
                              f"{elements!r}; use 'P2-P0', 'P3-P1disc' or 'Q2-P1disc'")

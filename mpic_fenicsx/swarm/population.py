@@ -81,8 +81,8 @@ class PopulationControl:
             raise ValueError(
                 f"need 1 <= min_per_cell <= max_per_cell, got min_per_cell={min_per_cell}, max_per_cell={max_per_cell}"
             )
-        if not _is_int(seed) or seed < 0:
-            raise ValueError(f"seed must be a non-negative int, got seed={seed!r}")
+        if not _is_int(seed) or not 0 <= seed < 2**64:
+            raise ValueError(f"seed must be an int in [0, 2**64), got seed={seed!r}")
         if not 0.0 < float(jitter) <= 1.0:
             raise ValueError(f"jitter must be in (0, 1], got jitter={jitter!r}")
         if not _is_int(rounds) or rounds < 1:

@@ -10,7 +10,7 @@ import basix
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["LAYOUTS", "hashed_uniform", "random_reference_points", "regular_reference_points"]
+__all__ = ["LAYOUTS", "check_seed", "hashed_uniform", "random_reference_points", "regular_reference_points"]
 
 LAYOUTS = ("random", "regular")
 
@@ -42,20 +42,43 @@ def _splitmix64_inplace(z: npt.NDArray[np.uint64]) -> npt.NDArray[np.uint64]:
         return z
 
 
+def check_seed(seed, name: str = "seed") -> int:
+    """A random seed as a Python int in ``[0, 2**64)`` (the hash works on 64-bit words).
+
+    Not collective.
+
+    Raises:
+        TypeError: not an integer (floats, strings and bools are refused rather than
+            truncated or parsed).
+        ValueError: negative, or 2**64 or more.
+    """
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise TypeError(f"{name} must be an int in [0, 2**64), got {name}={seed!r} ({type(seed).__name__})")
+    seed = int(seed)
+    if not 0 <= seed < 2**64:
+        raise ValueError(f"{name} must be an int in [0, 2**64), got {name}={seed}")
+    return seed
+
+
 def hashed_uniform(seed: int, keys: npt.NDArray[np.integer], ncols: int, stream: int = 0) -> np.ndarray:
     """Uniform numbers in [0, 1) that depend only on (seed, stream, key, column).
 
     Not collective.
 
     Args:
-        seed: User seed.
+        seed: User seed, an int in ``[0, 2**64)``.
         keys: Integer key per row (e.g. global particle slot), shape (n,).
         ncols: Numbers per row.
         stream: Independent stream number (different uses of the same seed).
 
     Returns:
         Array of shape (n, ncols).
+
+    Raises:
+        TypeError, ValueError: see :func:`check_seed`.
     """
+    seed = check_seed(seed)
+    stream = check_seed(stream, "stream")
     keys = np.asarray(keys)
     with np.errstate(over="ignore"):
         base = _splitmix64(np.uint64(seed) * _M1 + np.uint64(stream) * _M2)

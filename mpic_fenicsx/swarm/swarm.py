@@ -25,7 +25,7 @@ from mpic_fenicsx.parallel import agreed
 from mpic_fenicsx.swarm import seeding
 from mpic_fenicsx.swarm.locate import Locator, pack_rows, unpack_rows
 
-__all__ = ["MAX_PER_CELL", "POLICIES", "RelocationCounts", "Swarm"]
+__all__ = ["CELL_TYPES", "MAX_PER_CELL", "POLICIES", "RelocationCounts", "Swarm"]
 
 POLICIES = ("remove", "error", "clamp")
 #: Largest ``per_cell`` that :meth:`Swarm.fill` accepts.
@@ -57,6 +57,21 @@ class RelocationCounts:
         return asdict(self)
 
 
+#: Cell types a swarm can live in.
+CELL_TYPES = ("interval", "triangle", "quadrilateral", "tetrahedron", "hexahedron")
+
+
+def _check_mesh(mesh) -> None:
+    """A DOLFINx mesh of one supported cell type (the same on every rank)."""
+    if not isinstance(mesh, dolfinx.mesh.Mesh):
+        raise TypeError(f"mesh must be a dolfinx.mesh.Mesh, got {type(mesh).__name__}")
+    names = [dolfinx.cpp.mesh.to_string(ct) for ct in mesh.topology.entity_types[-1]]
+    if len(names) != 1 or names[0] not in CELL_TYPES:
+        raise ValueError(
+            f"a swarm needs a mesh of one cell type among {CELL_TYPES}, got a mesh of {' and '.join(names)} cells"
+        )
+
+
 def _check_policy(policy: str) -> None:
     if policy not in POLICIES:
         raise ValueError(f"unknown policy={policy!r}; expected one of {POLICIES}")
@@ -73,8 +88,11 @@ class Swarm:
     Args:
         mesh: The DOLFINx mesh (triangles, quadrilaterals, tetrahedra, hexahedra;
             affine or higher-degree geometry).
-        points: This rank's particle positions, shape (n, gdim) (or (n, 3) with
-            trailing zero coordinates).
+        points: This rank's particle positions, one point per row: shape (n, gdim),
+            or (n, 3) with zero trailing coordinates. A DOLFINx-style array of
+            coordinates per row (shape (gdim, n) or (3, n)) is refused when its shape or
+            its values show it (pass ``points.T``); with 2 or 3 points in 2D, or 3 in
+            3D, the two layouts have the same shape and rows are read as points.
         policy: What to do with points outside the mesh: ``"error"`` (default) raises
             ``ValueError``, ``"remove"`` drops and counts them, ``"clamp"`` moves them
             onto the closest boundary point.
@@ -95,8 +113,7 @@ class Swarm:
 
     # ---------------------------------------------------------------- creation
     def _init_empty(self, mesh: dolfinx.mesh.Mesh) -> None:
-        if not isinstance(mesh, dolfinx.mesh.Mesh):
-            raise TypeError(f"mesh must be a dolfinx.mesh.Mesh, got {type(mesh).__name__}")
+        _check_mesh(mesh)
         self.mesh = mesh
         self.comm: MPI.Intracomm = mesh.comm
         self._loc = Locator(mesh)
@@ -161,6 +178,8 @@ class Swarm:
             )
         if layout not in seeding.LAYOUTS:
             raise ValueError(f"unknown layout={layout!r}; expected one of {seeding.LAYOUTS}")
+        seed = seeding.check_seed(seed)
+        _check_mesh(mesh)
         tdim = mesh.topology.dim
         nown = mesh.topology.index_map(tdim).size_local
         orig = np.asarray(mesh.topology.original_cell_index[:nown], dtype=np.int64)
@@ -208,6 +227,7 @@ class Swarm:
             degree = cell_quadrature_degree(form)
         if isinstance(degree, bool) or not isinstance(degree, (int, np.integer)) or degree < 0:
             raise ValueError(f"degree must be a non-negative int, got degree={degree!r}")
+        _check_mesh(mesh)
         tdim = mesh.topology.dim
         cell_type = basix.CellType[dolfinx.cpp.mesh.to_string(mesh.topology.cell_type)]
         pts, wts = basix.make_quadrature(cell_type, int(degree))
@@ -758,16 +778,26 @@ class Swarm:
         gdim = self.mesh.geometry.dim
         if x.ndim == 1 and x.size == 0:
             x = x.reshape(0, gdim)
+        # One point per row: (n, gdim), or (n, 3) with zero trailing coordinates. A
+        # DOLFINx-style array (one coordinate per row, as x in interpolate callbacks)
+        # cannot be told from that by its shape when it has 2 or 3 points; with more
+        # its shape gives it away, and its rows of coordinates are then named.
+        transposed = x.ndim == 2 and x.shape[0] in (gdim, 3) and x.shape[1] not in (gdim, 3)
         if x.ndim != 2 or x.shape[1] not in (gdim, 3):
-            raise ValueError(f"{name} must have shape (n, {gdim}), got {x.shape}")
+            hint = f"; it looks like one coordinate per row (DOLFINx's x[i]): pass {name}.T" if transposed else ""
+            raise ValueError(f"{name} must have shape (n, {gdim}) or (n, 3), one point per row, got {x.shape}{hint}")
         if x.shape[1] == 3 and gdim < 3:
             extra = x[:, gdim:]
             off = np.flatnonzero(np.any(extra != 0.0, axis=1))
             if len(off):
                 i = int(off[0])
+                hint = (
+                    f"; if {name} holds one coordinate per row (DOLFINx's x[i], shape ({x.shape[0]}, n)), "
+                    f"pass {name}.T" if x.shape[0] in (gdim, 3) else ""
+                )
                 raise ValueError(
                     f"{name} has {len(off)} point(s) off the {gdim}D mesh's plane (a nonzero coordinate "
-                    f"beyond {gdim}), e.g. {name}[{i}] = {x[i].tolist()}; pass (n, {gdim}) positions"
+                    f"beyond {gdim}), e.g. {name}[{i}] = {x[i].tolist()}; pass (n, {gdim}) positions{hint}"
                 )
             x = np.ascontiguousarray(x[:, :gdim])
         bad = ~np.isfinite(x).all(axis=1)
