@@ -8,6 +8,8 @@ value of a blocked Function from per-particle basis values.
   the facet the point violates most, at most ``max_hops`` times. Points that reach
   the boundary of the rank's cells or run out of hops are returned with cell -1, for
   the locator's slower fallbacks.
+* :func:`cell_id_order` - the (cell, id) sort of the particles and their cell offsets,
+  a counting sort (the particle arrays are kept in this order).
 * :func:`contract` - ``out[p, b] = sum_i phi[p, i] u[dofmap[cell_p, i] * bs + b]``:
   a Lagrange-type Function at points from their basis values, with no (n, ndofs, bs)
   temporary.
@@ -20,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["affine_walk", "contract", "lagrange_values"]
+__all__ = ["affine_walk", "cell_id_order", "contract", "lagrange_values"]
 
 _CDEF = """
 void mpic_affine_walk(int64_t n, int gdim, int tdim, const double* x, const int32_t* guess,
@@ -28,6 +30,8 @@ void mpic_affine_walk(int64_t n, int gdim, int tdim, const double* x, const int3
                       const int32_t* fnbr, int max_hops, double tol, int32_t* cells, double* X);
 void mpic_contract(int64_t n, int ndofs, int bs, const double* phi, const int32_t* cells,
                    const int32_t* dofmap, const double* u, double* out);
+int mpic_cell_id_order(int64_t n, int64_t ncells, const int32_t* cells, const int64_t* ids, int64_t* order,
+                       int64_t* offsets);
 """
 
 _SOURCE = r"""
@@ -104,6 +108,49 @@ void mpic_contract(int64_t n, int ndofs, int bs, const double* phi, const int32_
       out[p * bs + b] = s;
     }
   }
+}
+
+int mpic_cell_id_order(int64_t n, int64_t ncells, const int32_t* cells, const int64_t* ids, int64_t* order,
+                       int64_t* offsets)
+{
+  for (int64_t c = 0; c <= ncells; ++c)
+    offsets[c] = 0;
+  for (int64_t p = 0; p < n; ++p)
+  {
+    const int32_t c = cells[p];
+    if (c < 0 || c >= ncells)
+      return -1;
+    offsets[c + 1] += 1;
+  }
+  for (int64_t c = 0; c < ncells; ++c)
+    offsets[c + 1] += offsets[c];
+  /* stable counting sort by cell: offsets[c] serves as the cursor of cell c, and is
+     shifted back to the start of the cell afterwards */
+  for (int64_t p = 0; p < n; ++p)
+  {
+    const int32_t c = cells[p];
+    order[offsets[c]++] = p;
+  }
+  for (int64_t c = ncells; c > 0; --c)
+    offsets[c] = offsets[c - 1];
+  offsets[0] = 0;
+  /* by id inside each cell: insertion sort, nearly sorted after a relocation */
+  for (int64_t c = 0; c < ncells; ++c)
+  {
+    for (int64_t i = offsets[c] + 1; i < offsets[c + 1]; ++i)
+    {
+      const int64_t q = order[i];
+      const int64_t key = ids[q];
+      int64_t j = i - 1;
+      while (j >= offsets[c] && ids[order[j]] > key)
+      {
+        order[j + 1] = order[j];
+        --j;
+      }
+      order[j + 1] = q;
+    }
+  }
+  return 0;
 }
 """
 
@@ -228,3 +275,30 @@ def lagrange_values(element, cells, X, dofmap, u, bs: int) -> np.ndarray:
        ffi.cast("int32_t*", dofmap.ctypes.data), ffi.cast("double*", u.ctypes.data),
        ffi.cast("double*", out.ctypes.data))
     return out
+
+
+def cell_id_order(cells, ids, ncells: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """The permutation that sorts particles by (cell, id), and the CSR offsets.
+
+    A stable counting sort by cell, then an insertion sort by id inside each cell
+    (linear on the nearly sorted data of a relocation). Equal to
+    ``np.lexsort((ids, cells))`` for unique ids.
+
+    Args:
+        cells: Cell of each particle, in ``[0, ncells)``, shape (n,).
+        ids: Particle ids, shape (n,).
+        ncells: Number of cells.
+
+    Returns:
+        (order (n,) int64, offsets (ncells + 1,) int64), or None if a cell is out of range.
+    """
+    lib = _lib()
+    ffi = lib.ffi
+    cells, ids = _c(cells, np.int32), _c(ids, np.int64)
+    n = len(cells)
+    order = np.empty(n, dtype=np.int64)
+    offsets = np.empty(int(ncells) + 1, dtype=np.int64)
+    rc = lib.lib.mpic_cell_id_order(n, int(ncells), ffi.cast("int32_t*", cells.ctypes.data),
+                                    ffi.cast("int64_t*", ids.ctypes.data), ffi.cast("int64_t*", order.ctypes.data),
+                                    ffi.cast("int64_t*", offsets.ctypes.data))
+    return None if rc != 0 else (order, offsets)

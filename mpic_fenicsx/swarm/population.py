@@ -124,8 +124,14 @@ class PopulationControl:
                 swarm._check_same_fields("population control")
                 stream = 4 * self.calls
                 self.calls += 1
-                deleted = self._delete(swarm, stream)
-                split = self._split(swarm, stream + 1)
+                # Crowded cells (> max) and sparse ones (< min) are disjoint, so the
+                # deletions and the splits are both found in the state as it is, and
+                # applied together in one pass over the particles.
+                remove = self._delete(swarm, stream)
+                deleted = int(np.count_nonzero(remove)) if remove is not None else 0
+                split, new = self._split(swarm, stream + 1)
+                with agreed(comm, "population control"):
+                    swarm._edit_located(remove, *new)
                 injected = self._inject(swarm, stream + 2)
                 local = np.array([split, deleted, injected, swarm._removed_pending], dtype=np.int64)
                 tot = comm.allreduce(local, op=MPI.SUM) if comm.size > 1 else local
@@ -140,11 +146,12 @@ class PopulationControl:
         return out
 
     # ----------------------------------------------------------------- delete
-    def _delete(self, swarm, stream: int) -> int:
+    def _delete(self, swarm, stream: int) -> np.ndarray | None:
+        """The particles to delete (a mask), None if no rank has a crowded cell (collective)."""
         counts = swarm.particles_per_cell
         crowded = counts > self.max_per_cell
         if not swarm.comm.allreduce(bool(crowded.any()), op=MPI.LOR):
-            return 0
+            return None
         with agreed(swarm.comm, "population control (delete)"):
             # Only the particles of crowded cells draw keys (grouped by cell already).
             _, idx = expand_csr(
@@ -160,10 +167,11 @@ class PopulationControl:
             rank_in_cell[order] = np.arange(len(order)) - first
             mask = np.zeros(swarm.num_local, dtype=bool)
             mask[idx[rank_in_cell >= self.max_per_cell]] = True
-            return swarm.remove(mask)
+            return mask
 
     # ------------------------------------------------------------------ split
-    def _split(self, swarm, stream: int) -> int:
+    def _split(self, swarm, stream: int) -> tuple[int, tuple]:
+        """New particles for the sparse cells: (count, (x, cells, X, ids, fields)) (collective)."""
         with agreed(swarm.comm, "population control (split)"):
             counts = swarm.particles_per_cell
             sparse = np.nonzero((counts > 0) & (counts < self.min_per_cell))[0]
@@ -179,8 +187,7 @@ class PopulationControl:
         with agreed(swarm.comm, "population control (split)"):
             fields = {k: v[parent] for k, v in swarm.fields.items()}
             x = swarm.locator.geom.push_forward(cells, X)
-            swarm._append_located(x, cells, X, ids, fields)
-        return len(cells)
+        return len(cells), (x, cells, X, ids, fields)
 
     # ----------------------------------------------------------------- inject
     def _inject(self, swarm, stream: int) -> int:

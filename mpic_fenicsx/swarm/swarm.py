@@ -22,7 +22,7 @@ import numpy.typing as npt
 from mpi4py import MPI
 
 from mpic_fenicsx.parallel import agreed
-from mpic_fenicsx.swarm import seeding
+from mpic_fenicsx.swarm import kernels, seeding
 from mpic_fenicsx.swarm.locate import Locator, pack_rows, unpack_rows
 
 __all__ = ["CELL_TYPES", "MAX_PER_CELL", "POLICIES", "RelocationCounts", "Swarm"]
@@ -496,6 +496,64 @@ class Swarm:
             new_fields,
         )
 
+    def _edit_located(self, remove: np.ndarray | None, x, cells, X, ids, fields: dict[str, np.ndarray]) -> None:
+        """Remove the particles where ``remove`` is True and add particles already known
+        to lie in owned cells, in one pass (no communication).
+
+        The (cell, id) order is kept by a merge, with no sort of the whole swarm, when
+        every new particle's id exceeds the ids kept in its cell (new ids are always
+        larger than the existing ones); otherwise the result is sorted.
+        """
+        m = len(x)
+        nrem = 0 if remove is None else int(np.count_nonzero(remove))
+        if m == 0 and nrem == 0:
+            return
+        keep = None if nrem == 0 else ~remove
+        pick = (lambda a: a) if keep is None else (lambda a: a[keep])
+        kx, kc, kX, kid = pick(self._x), pick(self._cells), pick(self._X), pick(self._ids)
+        kf = {k: pick(v) for k, v in self._fields.items()}
+        cells = np.asarray(cells, dtype=np.int32)
+        ids = np.asarray(ids, dtype=np.int64)
+        nf = {}
+        for k, v in self._fields.items():
+            nf[k] = fields[k] if k in fields else np.broadcast_to(self._defaults[k], (m, *v.shape[1:]))
+        ncell = self._loc.num_owned
+        o = np.lexsort((ids, cells))
+        nc, nid = cells[o], ids[o]
+        kcount = np.bincount(kc, minlength=ncell)
+        ncount = np.bincount(nc, minlength=ncell)
+        koff = np.concatenate([[0], np.cumsum(kcount)])
+        last_kept = np.where(kcount[nc] > 0, kid[np.maximum(koff[nc + 1] - 1, 0)], np.iinfo(np.int64).min)
+        if not np.all(nid > last_kept):
+            self._set_state(
+                np.concatenate([kx, x]), np.concatenate([kc, cells]), np.concatenate([kX, X]),
+                np.concatenate([kid, ids]), {k: np.concatenate([kf[k], nf[k]]) for k in kf},
+            )
+        else:
+            off = np.concatenate([[0], np.cumsum(kcount + ncount)]).astype(np.int64)
+            noff = np.concatenate([[0], np.cumsum(ncount)])
+            dk = np.arange(len(kc), dtype=np.int64) - koff[kc] + off[kc]
+            dn = off[nc] + kcount[nc] + (np.arange(m, dtype=np.int64) - noff[nc])
+
+            def merged(old: np.ndarray, add: np.ndarray, dtype) -> np.ndarray:
+                out = np.empty((int(off[-1]), *old.shape[1:]), dtype=dtype)
+                out[dk] = old
+                out[dn] = add[o]
+                return out
+
+            self._x = merged(kx, np.asarray(x, dtype=np.float64), np.float64)
+            self._cells = merged(kc, cells, np.int32)
+            self._X = merged(kX, np.asarray(X, dtype=np.float64), np.float64)
+            self._ids = merged(kid, ids, np.int64)
+            self._fields = {k: merged(kf[k], np.asarray(nf[k]), kf[k].dtype) for k in kf}
+            self._offsets = off
+            txn = getattr(self, "_txn", None)
+            if txn is not None:
+                txn[0] = True
+            else:
+                self._changed()
+        self._removed_pending += nrem
+
     def _new_ids(self, n: int) -> np.ndarray:
         """Globally unique ids for n new local particles (collective; changes nothing else)."""
         offset = self.comm.exscan(n) or 0
@@ -674,12 +732,16 @@ class Swarm:
             if len(rcells) and (rcells.min() < 0 or rcells.max() >= loc.num_owned):
                 raise RuntimeError(f"received particles for cells {rgc.min()}..{rgc.max()} not owned by this rank")
             st = np.nonzero(stay)[0]
-            nf = {k: np.concatenate([full[k][st], rf[i]]) for i, k in enumerate(names)}
-            cat_x = np.concatenate([x[st], rx])
-            cat_c = np.concatenate([found.cells[st], rcells.astype(np.int32)])
-            cat_X = np.concatenate([found.X[st], rX])
-            cat_i = np.concatenate([ids[st], rids])
-            moved_local = int((found.cells[st] != guess[st]).sum()) + len(ni) + len(g_dest)
+            if len(st) == n and len(rcells) == 0:  # nothing leaves or arrives: no copies before the sort
+                nf, cat_x, cat_c, cat_X, cat_i = full, x, found.cells, found.X, ids
+                moved_local = int(np.count_nonzero(found.cells != guess))
+            else:
+                nf = {k: np.concatenate([full[k][st], rf[i]]) for i, k in enumerate(names)}
+                cat_x = np.concatenate([x[st], rx])
+                cat_c = np.concatenate([found.cells[st], rcells.astype(np.int32)])
+                cat_X = np.concatenate([found.X[st], rX])
+                cat_i = np.concatenate([ids[st], rids])
+                moved_local = int((found.cells[st] != guess[st]).sum()) + len(ni) + len(g_dest)
             migrated_local = len(ni) + int((g_dest != loc.rank).sum())
             if keep:
                 self._append_located(cat_x, cat_c, cat_X, cat_i, nf)
@@ -705,20 +767,21 @@ class Swarm:
             self._ids = np.ascontiguousarray(ids, dtype=np.int64)
             self._fields = {k: np.ascontiguousarray(v) for k, v in fields.items()}
         else:
-            # One int64 key (cell, id); a stable sort is fast on the nearly sorted data
-            # of a relocation (most particles keep their cell and order).
-            top = int(ids.max()) + 1 if len(ids) else 1
-            if len(cells) and top * (int(self._loc.num_owned) + 1) < 2**62 and int(ids.min()) >= 0:
-                order = np.argsort(cells.astype(np.int64) * top + ids, kind="stable")
-            else:
-                order = np.lexsort((ids, cells))
-            self._x = np.ascontiguousarray(x[order], dtype=np.float64)
-            self._cells = np.ascontiguousarray(cells[order], dtype=np.int32)
-            self._X = np.ascontiguousarray(X[order], dtype=np.float64)
-            self._ids = np.ascontiguousarray(ids[order], dtype=np.int64)
-            self._fields = {k: np.ascontiguousarray(v[order]) for k, v in fields.items()}
-        counts = np.bincount(self._cells, minlength=self._loc.num_owned)
-        self._offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+            # A counting sort by cell, then by id inside each cell (compiled; linear on
+            # the nearly sorted data of a relocation). It also gives the offsets.
+            sorted_ = kernels.cell_id_order(cells, ids, self._loc.num_owned)
+            if sorted_ is None:  # pragma: no cover - callers pass owned cells only
+                raise RuntimeError(f"particles in cells outside 0..{self._loc.num_owned - 1}")
+            order, offsets = sorted_
+            self._x = np.ascontiguousarray(np.take(x, order, axis=0), dtype=np.float64)
+            self._cells = np.ascontiguousarray(np.take(cells, order), dtype=np.int32)
+            self._X = np.ascontiguousarray(np.take(X, order, axis=0), dtype=np.float64)
+            self._ids = np.ascontiguousarray(np.take(ids, order), dtype=np.int64)
+            self._fields = {k: np.ascontiguousarray(np.take(v, order, axis=0)) for k, v in fields.items()}
+            self._offsets = offsets
+        if presorted:
+            counts = np.bincount(self._cells, minlength=self._loc.num_owned)
+            self._offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
         txn = getattr(self, "_txn", None)
         if txn is not None:
             txn[0] = True

@@ -66,3 +66,19 @@ def test_lagrange_values_equal_function_eval(tdim, degree, bs):
     ref = u.eval(x3, sw.cells).reshape(sw.num_local, bs)
     assert got.shape == (sw.num_local, bs)
     assert np.allclose(got, ref, rtol=1e-12, atol=1e-12)
+
+
+def test_cell_id_order_equals_lexsort():
+    from mpic_fenicsx.swarm.kernels import cell_id_order
+
+    rng = np.random.default_rng(5)
+    ncells, n = 40, 2000
+    ids = rng.permutation(10 * n)[:n].astype(np.int64)
+    cells = rng.integers(0, ncells - 3, n).astype(np.int32)  # the last cells are empty
+    order, offsets = cell_id_order(cells, ids, ncells)
+    assert np.array_equal(order, np.lexsort((ids, cells)))
+    assert np.array_equal(offsets, np.concatenate([[0], np.cumsum(np.bincount(cells, minlength=ncells))]))
+    assert cell_id_order(np.array([0, ncells], np.int32), np.array([1, 2]), ncells) is None
+    assert cell_id_order(np.array([-1], np.int32), np.array([1]), ncells) is None
+    o, off = cell_id_order(np.zeros(0, np.int32), np.zeros(0, np.int64), 3)
+    assert len(o) == 0 and np.array_equal(off, [0, 0, 0, 0])

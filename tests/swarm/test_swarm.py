@@ -206,3 +206,41 @@ def test_bad_points_and_field_values_are_named(tmp_path):
     # write returns the .pvd path
     path = sw.write(comm.bcast(str(tmp_path / "p") if comm.rank == 0 else None, root=0))
     assert str(path).endswith(".pvd")
+
+
+@pytest.mark.parametrize("larger_ids", [True, False])
+def test_edit_located_equals_remove_then_append(larger_ids):
+    """The one-pass removal and insertion keeps the (cell, id) order of a full sort."""
+    msh = dolfinx.mesh.create_unit_square(MPI.COMM_WORLD, 4, 4)
+
+    def make():
+        sw = Swarm.fill(msh, 5, seed=3)
+        sw.add_field("a", value=0.0)
+        sw.add_field("m", value=0, dtype=np.int32)
+        sw.fields["a"][:] = sw.ids * 0.5
+        sw.fields["m"][:] = sw.ids % 7
+        return sw
+
+    a, b = make(), make()
+    rng = np.random.default_rng(11 + MPI.COMM_WORLD.rank)
+    remove = rng.random(a.num_local) < 0.3
+    n = 9
+    cells = rng.integers(0, a.locator.num_owned, n).astype(np.int32)
+    X = rng.random((n, 2)) * 0.3
+    x = a.locator.geom.push_forward(cells, X)
+    base = int(a.ids.max()) + 1 if (larger_ids and a.num_local) else 0
+    ids = base + 1000 * (MPI.COMM_WORLD.rank + 1) + rng.permutation(n).astype(np.int64)
+    if not larger_ids:
+        ids = -ids  # smaller than every kept id: the merge must fall back to a sort
+    fields = {"a": rng.random(n)}  # "m" takes its default
+    a._edit_located(remove, x, cells, X, ids, fields)
+    b.remove(remove)
+    b._append_located(x, cells, X, ids, fields)
+    assert np.array_equal(a.ids, b.ids) and np.array_equal(a.cells, b.cells)
+    assert np.array_equal(a.cell_offsets, b.cell_offsets)
+    assert np.array_equal(a.x, b.x) and np.array_equal(a.X, b.X)
+    for k in ("a", "m"):
+        assert a.fields[k].dtype == b.fields[k].dtype
+        assert np.array_equal(a.fields[k], b.fields[k])
+    order = np.lexsort((a.ids, a.cells))
+    assert np.array_equal(order, np.arange(a.num_local))
