@@ -440,7 +440,7 @@ def restart(path: str | os.PathLike, mesh: dolfinx.mesh.Mesh):
     size, rank = comm.size, comm.rank
     with agreed(comm, what):
         rows, piece = _read_slice(d, meta, rank * ntot // size, (rank + 1) * ntot // size)
-        r = unpack_rows(rows, templates)
+        r = unpack_rows(rows, templates[:4])  # x, X, orig, ids: the leading columns
         _check_rows(d, meta, r, piece)
         orig, ids = r[2], r[3]
 
@@ -448,8 +448,11 @@ def restart(path: str | os.PathLike, mesh: dolfinx.mesh.Mesh):
     swarm._init_empty(mesh)
     loc = swarm.locator
 
+    def send(rows: np.ndarray, dest: np.ndarray) -> np.ndarray:
+        return loc.exchange_global(rows, dest) if size > 1 else rows  # one rank: nothing moves
+
     # Ids are unique: each id is checked on rank id % size.
-    id_rows = loc.exchange_global(pack_rows([ids, piece]), (ids % size).astype(np.int32))
+    id_rows = send(pack_rows([ids, piece]), (ids % size).astype(np.int32))
     with agreed(comm, what):
         got, src = unpack_rows(id_rows, [np.zeros(0, np.int64)] * 2)
         uniq, counts = np.unique(got, return_counts=True)
@@ -463,14 +466,15 @@ def restart(path: str | os.PathLike, mesh: dolfinx.mesh.Mesh):
     nown = loc.num_owned
     orig_own = np.asarray(mesh.topology.original_cell_index[:nown], dtype=np.int64)
     pub = pack_rows([orig_own, np.full(nown, rank, np.int64)])
-    pub = unpack_rows(loc.exchange_global(pub, (orig_own * size // ncg).astype(np.int32)), [np.zeros(0, np.int64)] * 2)
+    pub = unpack_rows(send(pub, (orig_own * size // ncg).astype(np.int32)), [np.zeros(0, np.int64)] * 2)
     # o * size // ncg == rank  <=>  ceil(rank * ncg / size) <= o < ceil((rank + 1) * ncg / size)
     first = -(-rank * ncg // size)
     owner = np.full(-(-(rank + 1) * ncg // size) - first, -1, np.int32)
     owner[pub[0] - first] = pub[1]
-    at_dir = loc.exchange_global(rows, (orig * size // ncg).astype(np.int32))
-    dir_orig = unpack_rows(at_dir, templates)[2]
-    recv = loc.exchange_global(at_dir, owner[dir_orig - first])
+    at_dir = send(rows, (orig * size // ncg).astype(np.int32))
+    off = 8 * (gdim + tdim)  # the original cell column
+    dir_orig = np.ascontiguousarray(at_dir[:, off : off + 8]).view(np.int64).reshape(-1)
+    recv = send(at_dir, owner[dir_orig - first])
 
     r = unpack_rows(recv, templates)
     x, X, orig, ids = r[0], r[1], r[2], r[3]
