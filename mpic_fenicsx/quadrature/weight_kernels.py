@@ -35,7 +35,7 @@ MAX_MOMENTS = 128
 _CDEF = """
 int mpic_moment_fit(int ncells, int m, const int* counts, const double* QT, const int64_t* start, const double* b,
                     const double* scale, double tol, int maxit, double* out, int* status);
-void mpic_voronoi_affine(int ncells, int c, int S, int gdim, int tdim, const double* x0,
+void mpic_voronoi_affine(int ncells, const int* counts, int S, int gdim, int tdim, const double* x0,
                          const double* J, const double* Xs, const double* ws, const double* detJ,
                          const double* vol, const double* x, const int64_t* start, double* out);
 """
@@ -507,7 +507,7 @@ static void nearest(int S, int c, const double* restrict xs0, const double* rest
   }
 }
 
-void mpic_voronoi_affine(int ncells, int c, int S, int gdim, int tdim, const double* x0,
+void mpic_voronoi_affine(int ncells, const int* counts, int S, int gdim, int tdim, const double* x0,
                          const double* J, const double* Xs, const double* ws, const double* detJ,
                          const double* vol, const double* x, const int64_t* start, double* out)
 {
@@ -524,6 +524,7 @@ void mpic_voronoi_affine(int ncells, int c, int S, int gdim, int tdim, const dou
   for (int k = 0; k < 3; ++k)
     for (int s = 0; s < S; ++s) XT[k * S + s] = k < tdim ? Xs[s * tdim + k] : 0.0;
   for (int i = 0; i < ncells; ++i) {
+    const int c = counts[i];
     const double* x0i = x0 + (size_t)i * gdim;
     const double* Ji = J + (size_t)i * gdim * tdim;
     const double* xpi = x + (size_t)start[i] * gdim;
@@ -620,7 +621,7 @@ def moment_fit(
 
 def voronoi_affine(
     x0: np.ndarray, J: np.ndarray, detJ: np.ndarray, vol: np.ndarray, Xs: np.ndarray, ws: np.ndarray,
-    x: np.ndarray, start: np.ndarray, c: int, out: np.ndarray,
+    x: np.ndarray, start: np.ndarray, c, out: np.ndarray,
 ) -> None:
     """Add the discrete Voronoi volumes of the particles of affine cells to ``out``.
 
@@ -637,7 +638,7 @@ def voronoi_affine(
         ws: Reference volume of each sample, (S,).
         x: Positions of every local particle, (num_local, gdim).
         start: First particle of each cell, (ncells,).
-        c: Particles per cell (<= 512).
+        c: Particles per cell (1..512): one int for all cells, or one per cell.
         out: Weights of every local particle, added to in place (float64, contiguous).
     """
     x0, J, detJ, vol, Xs, ws, x = (np.ascontiguousarray(a, dtype=np.float64) for a in (x0, J, detJ, vol, Xs, ws, x))
@@ -645,14 +646,16 @@ def voronoi_affine(
     nc = len(start)
     if nc == 0:
         return
-    if c > 512:
-        raise ValueError(f"Voronoi kernel: {c} particles per cell exceed its limit (512)")
+    counts = np.ascontiguousarray(np.broadcast_to(np.asarray(c, dtype=np.intc), (nc,)))
+    if counts.min() < 1 or counts.max() > 512:
+        raise ValueError(f"Voronoi kernel: {int(counts.min())}..{int(counts.max())} particles per cell, "
+                         "outside its limits (1, 512)")
     if not (out.flags.c_contiguous and out.dtype == np.float64):
         raise TypeError("out must be a contiguous float64 array")
     S, tdim = Xs.shape
     gdim = x.shape[1]
     mod = _lib()
     ffi = mod.ffi
-    mod.lib.mpic_voronoi_affine(nc, int(c), S, gdim, tdim, _ptr(ffi, x0), _ptr(ffi, J), _ptr(ffi, Xs), _ptr(ffi, ws),
-                                _ptr(ffi, detJ), _ptr(ffi, vol), _ptr(ffi, x), _ptr(ffi, start, "int64_t*"),
-                                _ptr(ffi, out))
+    mod.lib.mpic_voronoi_affine(nc, _ptr(ffi, counts, "int*"), S, gdim, tdim, _ptr(ffi, x0), _ptr(ffi, J),
+                                _ptr(ffi, Xs), _ptr(ffi, ws), _ptr(ffi, detJ), _ptr(ffi, vol), _ptr(ffi, x),
+                                _ptr(ffi, start, "int64_t*"), _ptr(ffi, out))

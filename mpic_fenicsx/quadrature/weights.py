@@ -475,7 +475,8 @@ def _voronoi_samples(cell_type: basix.CellType, n: int) -> tuple[np.ndarray, np.
 
 
 def voronoi_weights(swarm, n: int = DEFAULT_VORONOI_RESOLUTION, cells: npt.ArrayLike | None = None) -> np.ndarray:
-    """Discrete Voronoi weights (vectorised over cells with the same particle count).
+    """Discrete Voronoi weights (affine cells in one compiled call; others vectorised over
+    the cells with the same particle count).
 
     Args:
         swarm: The swarm.
@@ -495,15 +496,20 @@ def voronoi_weights(swarm, n: int = DEFAULT_VORONOI_RESOLUTION, cells: npt.Array
     out = np.zeros(swarm.num_local)
     off = swarm.cell_offsets
     ws_c = np.ascontiguousarray(ws)
+    if geom.affine:
+        # Per cell, in C: the same samples, volumes and nearest-particle rule, every
+        # cell the kernel takes in one call whatever its particle count.
+        counts = np.diff(off)[cells]
+        one = cells[counts == 1]
+        out[off[one]] = vol[one]
+        sel = cells[(counts > 1) & (counts <= weight_kernels.MAX_PARTICLES)]
+        weight_kernels.voronoi_affine(geom.x0[sel], geom.J[sel], geom.detJ[sel], vol[sel], Xs, ws_c, x, off[sel],
+                                      np.diff(off)[sel], out)
+        cells = cells[counts > weight_kernels.MAX_PARTICLES]
     for c, sel in _count_groups(swarm, cells):
         idx = off[sel][:, None] + np.arange(c)
         if c == 1:
             out[idx[:, 0]] = vol[sel]
-            continue
-        if geom.affine and c <= weight_kernels.MAX_PARTICLES:
-            # Per cell, in C: the same samples, volumes and nearest-particle rule.
-            weight_kernels.voronoi_affine(geom.x0[sel], geom.J[sel], geom.detJ[sel], vol[sel], Xs, ws_c, x, off[sel],
-                                          c, out)
             continue
         step = max(1, _BLOCK // (S * c * geom.gdim))
         for s in range(0, len(sel), step):
