@@ -15,7 +15,9 @@ A series continues across processes: the first write of a process to an existing
 ``.pvd`` keeps its entries with earlier times, drops those at the same or later times
 (they belong to the run that was restarted from an earlier state; their files stay on
 disk), and numbers its files after the highest number already in the directory, so no
-file of the earlier run is overwritten.
+file that the series still lists is overwritten. A process whose first time is at or
+before every time of the existing series (a rerun from the start) begins a new series,
+numbered from 0 again.
 """
 
 from __future__ import annotations
@@ -176,6 +178,8 @@ def write(swarm, path: str | os.PathLike, t: float = 0.0) -> Path:
         state = comm.bcast(state, root=0)
         k, old = state
         entries = [e for e in old if e[0] < t]
+        if not entries:
+            k = 0  # nothing of the earlier series is kept: a new series (a rerun from its start)
     else:
         k = _COUNTERS[key]
         entries = [e for e in _PVD_ENTRIES[key] if e[0] != t]

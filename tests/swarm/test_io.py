@@ -137,6 +137,12 @@ def test_restarted_run_continues_the_series(shared_tmp):
         _same_arrays(_read_pyvista(pvd, 2.5), want)
         _same_arrays(_read_pyvista(pvd, 1.0), want_old)
     comm.barrier()
+    # a rerun from the start (first time at or before every listed time) is a new series
+    del vtk_output._COUNTERS[key], vtk_output._PVD_ENTRIES[key]
+    write(s, path, t=0.0)
+    if comm.rank == 0:
+        assert vtk_output.series_entries(pvd) == [(0.0, r, f"p_000000_r{r}.vtp") for r in range(comm.size)]
+    comm.barrier()
 
 
 def test_write_refuses_a_foreign_pvd(shared_tmp):
