@@ -3,7 +3,7 @@
 The reduced Stokes operator ``[[A, B^T], [B, 0]]`` is solved by FGMRES with an upper
 block-triangular preconditioner: one velocity solve with ``A`` (GMRES + GAMG) and one
 application of an approximate inverse of the Schur complement ``S = B A^{-1} B^T``.
-Three approximations are offered (``StokesSolver(schur=...)``):
+Four approximations are offered (``StokesSolver(schur=...)``):
 
 ``"cell_mean"``, ``"particle"`` (viscosity-weighted pressure mass)
     ``S ~ M_p[1/eta]``: the pressure mass matrix weighted by the inverse viscosity,
@@ -25,6 +25,10 @@ Three approximations are offered (``StokesSolver(schur=...)``):
     assumes no boundary, and its error concentrates where the pressure Laplacian
     ``B D^{-1} B^T`` meets the constrained velocity. No factor from 0.03 to 100 reduced
     the growth of the iteration count with the mesh here, so the default is 1.
+
+``"al"`` (augmented Lagrangian, discontinuous pressures only)
+    The system is augmented by a grad-div penalty and ``S^{-1} ~ -(1 + g) M_p[1/eta_K]^{-1}``
+    is applied exactly (:mod:`~mpic_fenicsx.solvers.stokes_al`).
 
 A velocity solve that stops at its iteration cap is a failure, not a result: the
 ``fieldsplit_u`` KSP reports ``DIVERGED_ITS`` (PETSc's fieldsplit does not flag it to
@@ -65,7 +69,12 @@ def default_schur(velocity_degree: int, pressure_family: str, pressure_degree: i
         pressure_degree: Degree of the pressure element.
 
     Returns:
-        ``"cell_mean"`` for every pair measured so far. On the particle-carried
+        ``"al"`` (augmented Lagrangian, :mod:`~mpic_fenicsx.solvers.stokes_al`) for a
+        discontinuous pressure (``"DG"``, ``"DPC"``): on 8 particle-carried sinkers
+        (P2-P0, direct velocity solve) it needs 4-5 FGMRES iterations from contrast 1 to
+        1e8 and on 16 to 64 cells per side, where the cell-mean mass needs 30 and 108 at
+        contrast 1 and 1e4 and fails at 1e8. ``"cell_mean"`` for a continuous pressure
+        (the AL needs a block-diagonal pressure mass). On the particle-carried
         inclusion of ``benchmarks/stokes.py`` (P2-P1, 16 x 16, GMRES + GAMG to 1e-3 on
         the velocity) the cell-mean mass needs 30 and 69 FGMRES iterations at contrast
         1 and 1e4, w-BFBT 52 and more than 300: its quality depends on an accurate
@@ -73,8 +82,8 @@ def default_schur(velocity_degree: int, pressure_family: str, pressure_degree: i
         the mesh at contrast 1 (32, 43, 52 on 16, 32, 64 cells per side with exact
         sub-solves).
     """
-    del velocity_degree, pressure_family, pressure_degree
-    return "cell_mean"
+    del velocity_degree, pressure_degree
+    return "al" if pressure_family in ("DG", "DPC") else "cell_mean"
 
 
 def schur_options(kind: str) -> dict:

@@ -65,6 +65,7 @@ from mpic_fenicsx.parallel import agreed
 from mpic_fenicsx.quadrature.forms import form as _form
 from mpic_fenicsx.solvers.bcs import BoundaryCondition, Periodic
 from mpic_fenicsx.solvers.constraints import LinearConstraint, periodic_constraint
+from mpic_fenicsx.solvers.stokes_elements import ELEMENT_PAIRS, check_pair as _check_pair
 from mpic_fenicsx.solvers.stokes_al import AL_VELOCITY_SOLVES, AL_WEIGHTS, AugmentedLagrangian, al_options
 from mpic_fenicsx.solvers.stokes_nullspace import NullSpaceMixin
 from mpic_fenicsx.solvers.schur import (
@@ -76,43 +77,6 @@ from mpic_fenicsx.solvers.schur import (
 )
 
 __all__ = ["ELEMENT_PAIRS", "StokesSolver", "reason_name"]
-
-#: Named velocity/pressure element pairs: ((family, degree), (family, degree)).
-ELEMENT_PAIRS = {
-    "P2-P1": (("Lagrange", 2), ("Lagrange", 1)),  # Taylor-Hood (Q2-Q1 on quadrilaterals)
-    "taylor-hood": (("Lagrange", 2), ("Lagrange", 1)),
-    "P3-P2": (("Lagrange", 3), ("Lagrange", 2)),
-    "P2-P0": (("Lagrange", 2), ("DG", 0)),
-    "Q2-P1disc": (("Lagrange", 2), ("DPC", 1)),  # quadrilaterals / hexahedra only
-    "P3-P1disc": (("Lagrange", 3), ("DG", 1)),
-}
-
-
-def _check_pair(fu: str, ku: int, fp: str, kp: int, cell) -> None:
-    """Refuse element pairs that are not inf-sup stable or do not exist on the cell."""
-    pair = f"(({fu!r}, {ku}), ({fp!r}, {kp}))"
-    if fu not in ("Lagrange", "P", "CG", "Q"):
-        raise ValueError(f"elements={pair}: the velocity must be a continuous Lagrange element, got {fu!r}")
-    if fp in ("Lagrange", "P", "CG", "Q") and kp >= ku:
-        raise ValueError(
-            f"elements={pair}: equal-order (or higher-order) continuous pressure is not inf-sup stable "
-            "(the pressure would show spurious modes); use 'P2-P1' (Taylor-Hood), 'P3-P2' or 'P2-P0'"
-        )
-    simplex = cell in (basix.CellType.triangle, basix.CellType.tetrahedron)
-    if fp == "DPC" and simplex:
-        raise ValueError(f"elements={pair}: DPC pressures exist on quadrilaterals/hexahedra only, not on {cell.name}; "
-                         "use 'P2-P0' or 'P2-P1' on simplices")
-    # discontinuous pressures: P_k-P_{k-2}disc (P2-P0, P3-P1disc) and Q_k-P_{k-1}disc are
-    # stable; P_k-P_{k-1}disc on simplices (P2-P1disc) is not for k < 4 in 2D (Scott-Vogelius
-    # needs special meshes), nor Q1-P0
-    if fp == "DPC" and (ku < 2 or kp > ku - 1):
-        raise ValueError(f"elements={pair}: a DPC{kp} pressure with a Q{ku} velocity is not inf-sup stable; "
-                         "use 'Q2-P1disc'")
-    if fp == "DG" and kp > ku - 2:
-        raise ValueError(f"elements={pair}: a discontinuous degree-{kp} pressure with a degree-{ku} velocity is not "
-                         "inf-sup stable (P2-P1disc locks or shows spurious pressure modes); use 'P2-P0' "
-                         "(or 'P3-P1disc'), or 'Q2-P1disc' on quadrilaterals")
-
 
 def reason_name(reason: int, kind: str = "KSP") -> str:
     cls = PETSc.KSP.ConvergedReason if kind == "KSP" else PETSc.SNES.ConvergedReason
@@ -559,9 +523,11 @@ class StokesSolver(NullSpaceMixin):
             info.update(self.inner_monitor.summary())
         self.last_info = info
         if reason < 0:
+            inner = (f"; {info['capped_inner_solves']} inner solve(s) failed first "
+                     f"({', '.join(info['inner_failure_reasons'])})" if info.get("capped_inner_solves") else "")
             raise RuntimeError(
                 f"Stokes linear solve ({self.solver_type}) did not converge: {info['reason']} after "
-                f"{info['ksp_iterations']} iterations (residual {info['residual_norm']:.3e})"
+                f"{info['ksp_iterations']} iterations (residual {info['residual_norm']:.3e}){inner}"
             )
         if info.get("capped_inner_solves", 0) > 0:
             raise RuntimeError(

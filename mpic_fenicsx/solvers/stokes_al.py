@@ -24,7 +24,13 @@ viscosity-weighted mass ``S^{-1} ~ -M_p[1/eta]^{-1}``
   ``S_g^{-1} ~ -(M_p[1/eta_K]^{-1} + g M_p^{-1})``, for P2-P0 the cell-wise
   ``-M_p[1/(eta_K + g)]^{-1}``.
 
-Both are applied exactly (``PCMAT`` on the block-diagonal inverse). The price is the
+Both are applied exactly (``PCMAT`` on the block-diagonal inverse). Since
+``K_g = T K`` with the row operation ``T = [[I, g B^T W^{-1}], [0, I]]``, the outer
+FGMRES runs on the original ``K`` and ``b`` and the preconditioner applies ``T`` and
+then the fieldsplit preconditioner of ``K_g``: the Krylov tolerance and the true
+residual check then refer to the original system (solving ``K_g x = T b`` instead
+stops at a residual of ``K_g`` that, mapped back by ``T^{-1}``, is up to
+``g max(eta) / h`` times larger: 3e-3 instead of 1e-9 at contrast 1e8). The price is the
 velocity block ``A + g B^T W^{-1} B``, whose near-kernel (the discretely
 divergence-free fields, ``g`` times softer than the rest) defeats point smoothers:
 ``velocity="direct"`` factorises it (MUMPS), ``velocity="gamg"`` runs CG + GAMG with
