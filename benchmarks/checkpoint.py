@@ -37,9 +37,9 @@ from pathlib import Path
 
 from mpi4py import MPI
 
-import dolfinx
 import numpy as np
 
+import dolfinx
 from mpic_fenicsx import Swarm
 from mpic_fenicsx.compat import versions
 from mpic_fenicsx.swarm.checkpoint import checkpoint, mesh_fingerprint, restart
@@ -81,9 +81,11 @@ def baseline_checkpoint(s: Swarm, path: Path) -> int:
 
 
 def baseline_restart(s: Swarm, path: Path) -> tuple[list[np.ndarray], int]:
-    """Rank 0 loads every row and sends each to its cell's owner, which builds its swarm
-    (as restart does: mesh fingerprint, a new Swarm, cells, sorted state); the new
-    swarm's columns and the rows rank 0 held."""
+    """Rank 0 loads every row and sends each to its cell's owner, which builds its swarm.
+
+    As restart does: mesh fingerprint, a new Swarm, cells, sorted state. Returns the new
+    swarm's columns and the rows rank 0 held.
+    """
     mesh_fingerprint(s.mesh)
     new = Swarm.__new__(Swarm)
     new._init_empty(s.mesh)

@@ -35,15 +35,23 @@ import secrets
 import zlib
 from pathlib import Path
 
-import dolfinx
-import numpy as np
 from mpi4py import MPI
 
+import numpy as np
+
+import dolfinx
 from mpic_fenicsx.parallel import agreed
 from mpic_fenicsx.swarm import seeding
 from mpic_fenicsx.swarm.locate import pack_rows, unpack_rows
 
-__all__ = ["BLOCK_ROWS", "FORMAT_VERSION", "INDEX_NAME", "checkpoint", "mesh_fingerprint", "restart"]
+__all__ = [
+    "BLOCK_ROWS",
+    "FORMAT_VERSION",
+    "INDEX_NAME",
+    "checkpoint",
+    "mesh_fingerprint",
+    "restart",
+]
 
 #: Version of the checkpoint layout (1 was a single ``.npz`` written by rank 0).
 FORMAT_VERSION = 2
@@ -57,7 +65,14 @@ _META_KEYS = (
     "format_version", "gdim", "tdim", "row_bytes", "block_rows", "fields", "pieces",
     "next_id", "removed_total", "mesh",
 )  # fmt: skip
-_FINGERPRINT_KEYS = ("num_cells", "num_vertices", "cell_type", "geometry_degree", "gdim", "geometry_sums")
+_FINGERPRINT_KEYS = (
+    "num_cells",
+    "num_vertices",
+    "cell_type",
+    "geometry_degree",
+    "gdim",
+    "geometry_sums",
+)
 _PC_KEYS = ("min_per_cell", "max_per_cell", "seed", "jitter", "rounds", "calls", "totals")
 
 
@@ -99,13 +114,16 @@ def mesh_fingerprint(mesh: dolfinx.mesh.Mesh) -> dict:
 def _compare_fingerprints(saved: dict, now: dict) -> None:
     for k in ("num_cells", "num_vertices", "cell_type", "geometry_degree", "gdim"):
         if saved[k] != now[k]:
-            raise ValueError(f"checkpoint is for another mesh: {k} is {saved[k]!r} in the checkpoint, {now[k]!r} here")
+            raise ValueError(
+                f"checkpoint is for another mesh: {k} is {saved[k]!r} in the checkpoint, "
+                f"{now[k]!r} here"
+            )
     a, b = np.array(saved["geometry_sums"], dtype=np.float64), np.array(now["geometry_sums"])
     scale = max(1.0, float(np.abs(a).max()))
     if np.abs(a - b).max() > 1e-9 * scale:
         raise ValueError(
-            f"checkpoint is for another mesh: geometry checksums {a.tolist()} in the checkpoint, {b.tolist()} here "
-            f"(same counts but different node positions or cell numbering)"
+            f"checkpoint is for another mesh: geometry checksums {a.tolist()} in the checkpoint, "
+            f"{b.tolist()} here (same counts but different node positions or cell numbering)"
         )
 
 
@@ -121,7 +139,9 @@ def _row_bytes(templates: list[np.ndarray]) -> int:
 
 
 def _crcs(rows: np.ndarray, block: int) -> list[int]:
-    return [zlib.crc32(np.ascontiguousarray(rows[i : i + block])) for i in range(0, len(rows), block)]
+    return [
+        zlib.crc32(np.ascontiguousarray(rows[i : i + block])) for i in range(0, len(rows), block)
+    ]
 
 
 def _resolve(path: str | os.PathLike) -> Path:
@@ -133,8 +153,15 @@ def _resolve(path: str | os.PathLike) -> Path:
 def _population_spec(pc) -> dict | None:
     if pc is None:
         return None
-    return {"min_per_cell": pc.min_per_cell, "max_per_cell": pc.max_per_cell, "seed": pc.seed, "jitter": pc.jitter,
-            "rounds": pc.rounds, "calls": int(pc.calls), "totals": {k: int(v) for k, v in pc.totals.items()}}
+    return {
+        "min_per_cell": pc.min_per_cell,
+        "max_per_cell": pc.max_per_cell,
+        "seed": pc.seed,
+        "jitter": pc.jitter,
+        "rounds": pc.rounds,
+        "calls": int(pc.calls),
+        "totals": {k: int(v) for k, v in pc.totals.items()},
+    }
 
 
 def _write_text_atomically(path: Path, text: str) -> None:
@@ -151,8 +178,10 @@ def _old_pieces(d: Path) -> list[str]:
     """Piece files named by an existing index at d (none if there is no readable index)."""
     try:
         meta = json.loads((d / INDEX_NAME).read_text())
-        return [str(p["file"]) for p in meta["pieces"] if Path(str(p["file"])).name == str(p["file"])]
-    except Exception:  # noqa: BLE001 - no index or not ours: nothing to clean up
+        return [
+            str(p["file"]) for p in meta["pieces"] if Path(str(p["file"])).name == str(p["file"])
+        ]
+    except Exception:
         return []
 
 
@@ -210,8 +239,12 @@ def checkpoint(swarm, path: str | os.PathLike) -> Path:
                     "row_bytes": int(rows.shape[1]),
                     "block_rows": BLOCK_ROWS,
                     "fields": [
-                        {"name": k, "dtype": str(swarm.fields[k].dtype), "shape": list(swarm.fields[k].shape[1:]),
-                         "default": np.asarray(swarm._defaults[k]).tolist()}
+                        {
+                            "name": k,
+                            "dtype": str(swarm.fields[k].dtype),
+                            "shape": list(swarm.fields[k].shape[1:]),
+                            "default": np.asarray(swarm._defaults[k]).tolist(),
+                        }
                         for k in names
                     ],
                     "pieces": pieces,
@@ -248,17 +281,26 @@ def _validate_index(meta, tdim: int, gdim: int) -> str:
     if missing:
         return f"it lacks the entries {missing}"
     if meta["format_version"] != FORMAT_VERSION:
-        return f"format_version={meta['format_version']!r}, this code reads format_version={FORMAT_VERSION}"
+        got = meta["format_version"]
+        return f"format_version={got!r}, this code reads format_version={FORMAT_VERSION}"
     fp = meta["mesh"]
     if not isinstance(fp, dict) or any(k not in fp for k in _FINGERPRINT_KEYS):
         return f"it has no complete mesh fingerprint (needs {list(_FINGERPRINT_KEYS)})"
     if (meta["gdim"], meta["tdim"]) != (gdim, tdim):
-        return f"it is for gdim={meta['gdim']!r}, tdim={meta['tdim']!r}; the mesh has gdim={gdim}, tdim={tdim}"
+        return (
+            f"it is for gdim={meta['gdim']!r}, tdim={meta['tdim']!r}; "
+            f"the mesh has gdim={gdim}, tdim={tdim}"
+        )
     try:
-        specs = [(str(f["name"]), str(f["dtype"]), tuple(int(v) for v in f["shape"])) for f in meta["fields"]]
+        specs = [
+            (str(f["name"]), str(f["dtype"]), tuple(int(v) for v in f["shape"]))
+            for f in meta["fields"]
+        ]
         for f in meta["fields"]:
             np.asarray(f["default"], dtype=np.float64)
-        pieces = [(str(p["file"]), int(p["rows"]), [int(c) for c in p["crc32"]]) for p in meta["pieces"]]
+        pieces = [
+            (str(p["file"]), int(p["rows"]), [int(c) for c in p["crc32"]]) for p in meta["pieces"]
+        ]
         nums = [int(meta[k]) for k in ("next_id", "removed_total", "row_bytes", "block_rows")]
         int(fp["num_cells"])
     except (KeyError, TypeError, ValueError) as e:
@@ -268,7 +310,9 @@ def _validate_index(meta, tdim: int, gdim: int) -> str:
             return f"field {name!r} has dtype {dt!r}; fields are {' or '.join(_FIELD_DTYPES)}"
         if not name.isidentifier() or any(s < 1 for s in shape):
             return f"field {name!r} with shape {list(shape)} is not a particle field"
-        d = np.asarray(next(f["default"] for f in meta["fields"] if f["name"] == name), dtype=np.float64)
+        d = np.asarray(
+            next(f["default"] for f in meta["fields"] if f["name"] == name), dtype=np.float64
+        )
         if d.shape != shape or not np.all(np.isfinite(d)):
             return f"the default of field {name!r} is not a finite value of shape {list(shape)}"
     want = _row_bytes(_templates(gdim, tdim, [(n, np.dtype(dt), s) for n, dt, s in specs]))
@@ -305,12 +349,14 @@ def _read_index(d: Path, tdim: int, gdim: int) -> dict:
         raise FileNotFoundError(f"no checkpoint at {d}")
     if not d.is_dir():
         raise ValueError(
-            f"{d} is a file, not a checkpoint directory (format {FORMAT_VERSION} checkpoints are directories "
-            f"holding {INDEX_NAME} and one .npy piece per rank)"
+            f"{d} is a file, not a checkpoint directory (format {FORMAT_VERSION} checkpoints "
+            f"are directories holding {INDEX_NAME} and one .npy piece per rank)"
         )
     index = d / INDEX_NAME
     if not index.exists():
-        raise FileNotFoundError(f"no checkpoint at {d}: it has no {INDEX_NAME} (not a checkpoint, or its write failed)")
+        raise FileNotFoundError(
+            f"no checkpoint at {d}: it has no {INDEX_NAME} (not a checkpoint, or its write failed)"
+        )
     try:
         raw = index.read_bytes()
     except PermissionError as e:
@@ -318,7 +364,9 @@ def _read_index(d: Path, tdim: int, gdim: int) -> dict:
     try:
         meta = json.loads(raw.decode())
     except (UnicodeDecodeError, ValueError) as e:
-        raise ValueError(f"{index} is not a checkpoint index: not JSON text ({type(e).__name__}: {e})") from e
+        raise ValueError(
+            f"{index} is not a checkpoint index: not JSON text ({type(e).__name__}: {e})"
+        ) from e
     bad = _validate_index(meta, tdim, gdim)
     if bad:
         raise ValueError(f"{index} is not a valid checkpoint index: {bad}")
@@ -332,21 +380,27 @@ def _open_piece(f: Path, n: int, width: int) -> np.ndarray:
     with open(f, "rb") as fh:
         magic = fh.read(6)
     if magic != b"\x93NUMPY":
-        raise ValueError(f"{f} is not a readable checkpoint piece: not a .npy file (it starts with {magic!r})")
+        raise ValueError(
+            f"{f} is not a readable checkpoint piece: not a .npy file (it starts with {magic!r})"
+        )
     try:
         arr = np.load(f, mmap_mode="r", allow_pickle=False)
-    except Exception as e:  # noqa: BLE001 - numpy header and mmap errors
-        raise ValueError(f"{f} is not a readable checkpoint piece (truncated?): {type(e).__name__}: {e}") from e
+    except Exception as e:
+        raise ValueError(
+            f"{f} is not a readable checkpoint piece (truncated?): {type(e).__name__}: {e}"
+        ) from e
     if arr.dtype != np.uint8 or arr.shape != (n, width):
         raise ValueError(
-            f"checkpoint piece {f} holds {arr.dtype} of shape {arr.shape}, the index says uint8 of shape ({n}, {width})"
+            f"checkpoint piece {f} holds {arr.dtype} of shape {arr.shape}, "
+            f"the index says uint8 of shape ({n}, {width})"
         )
     return arr
 
 
 def _read_slice(d: Path, meta: dict, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
-    """Rows [lo, hi) of the concatenated pieces, their CRCs checked, and the piece of
-    every row (local).
+    """Rows [lo, hi) of the concatenated pieces (CRCs checked) and the piece of each row.
+
+    Local.
 
     Raises:
         FileNotFoundError: a piece is missing (names it).
@@ -370,8 +424,9 @@ def _read_slice(d: Path, meta: dict, lo: int, hi: int) -> tuple[np.ndarray, np.n
             got = zlib.crc32(chunk[(k - b0) * block : (k - b0 + 1) * block])
             if got != int(p["crc32"][k]):
                 raise ValueError(
-                    f"checkpoint piece {f} is corrupt: rows {k * block}..{min(n, (k + 1) * block) - 1} have "
-                    f"CRC-32 {got:#010x}, the index says {int(p['crc32'][k]):#010x}"
+                    f"checkpoint piece {f} is corrupt: rows "
+                    f"{k * block}..{min(n, (k + 1) * block) - 1} have CRC-32 {got:#010x}, "
+                    f"the index says {int(p['crc32'][k]):#010x}"
                 )
         out.append(chunk[a - b0 * block : b - b0 * block])
         which.append(np.full(b - a, i, np.int64))
@@ -387,12 +442,17 @@ def _check_rows(d: Path, meta: dict, r: list[np.ndarray], piece: np.ndarray) -> 
     for bad, what in (
         ((orig < 0) | (orig >= ncg), f"cell indices outside [0, {ncg})"),
         ((ids < 0) | (ids >= next_id), f"particle ids outside [0, next_id={next_id})"),
-        (~(np.isfinite(x).all(axis=1) & np.isfinite(X).all(axis=1)), "non-finite positions or reference coordinates"),
+        (
+            ~(np.isfinite(x).all(axis=1) & np.isfinite(X).all(axis=1)),
+            "non-finite positions or reference coordinates",
+        ),
     ):
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
-            raise ValueError(f"checkpoint piece {d / meta['pieces'][int(piece[i])]['file']} holds {what} "
-                             f"({int(bad.sum())} of the rows read here)")
+            raise ValueError(
+                f"checkpoint piece {d / meta['pieces'][int(piece[i])]['file']} holds {what} "
+                f"({int(bad.sum())} of the rows read here)"
+            )
 
 
 def restart(path: str | os.PathLike, mesh: dolfinx.mesh.Mesh):
@@ -432,7 +492,9 @@ def restart(path: str | os.PathLike, mesh: dolfinx.mesh.Mesh):
     meta = comm.bcast(meta, root=0)
     _compare_fingerprints(meta["mesh"], mesh_fingerprint(mesh))
 
-    specs = [(f["name"], np.dtype(f["dtype"]), tuple(int(v) for v in f["shape"])) for f in meta["fields"]]
+    specs = [
+        (f["name"], np.dtype(f["dtype"]), tuple(int(v) for v in f["shape"])) for f in meta["fields"]
+    ]
     templates = _templates(gdim, tdim, specs)
     ntot = sum(int(p["rows"]) for p in meta["pieces"])
     ncg = int(meta["mesh"]["num_cells"])
@@ -459,14 +521,18 @@ def restart(path: str | os.PathLike, mesh: dolfinx.mesh.Mesh):
         if len(uniq) != len(got):
             dup = uniq[counts > 1]
             files = sorted({meta["pieces"][int(j)]["file"] for j in src[np.isin(got, dup)]})
-            raise ValueError(f"checkpoint pieces {[str(d / f) for f in files]} hold repeated particle ids, "
-                             f"e.g. {int(dup[0])} ({len(dup)} repeated)")
+            raise ValueError(
+                f"checkpoint pieces {[str(d / f) for f in files]} hold repeated particle ids, "
+                f"e.g. {int(dup[0])} ({len(dup)} repeated)"
+            )
 
     # Directory of original cells: rank q knows the owners of the cells o with o * size // ncg == q.
     nown = loc.num_owned
     orig_own = np.asarray(mesh.topology.original_cell_index[:nown], dtype=np.int64)
     pub = pack_rows([orig_own, np.full(nown, rank, np.int64)])
-    pub = unpack_rows(send(pub, (orig_own * size // ncg).astype(np.int32)), [np.zeros(0, np.int64)] * 2)
+    pub = unpack_rows(
+        send(pub, (orig_own * size // ncg).astype(np.int32)), [np.zeros(0, np.int64)] * 2
+    )
     # o * size // ncg == rank  <=>  ceil(rank * ncg / size) <= o < ceil((rank + 1) * ncg / size)
     first = -(-rank * ncg // size)
     owner = np.full(-(-(rank + 1) * ncg // size) - first, -1, np.int32)
@@ -479,11 +545,16 @@ def restart(path: str | os.PathLike, mesh: dolfinx.mesh.Mesh):
     r = unpack_rows(recv, templates)
     x, X, orig, ids = r[0], r[1], r[2], r[3]
     order = np.argsort(orig_own)
-    cells = order[np.searchsorted(orig_own, orig, sorter=order)].astype(np.int32) if len(orig) else np.zeros(0, np.int32)
+    cells = (
+        order[np.searchsorted(orig_own, orig, sorter=order)].astype(np.int32)
+        if len(orig)
+        else np.zeros(0, np.int32)
+    )
     fields = {k: r[4 + i] for i, (k, _, _) in enumerate(specs)}
     swarm._fields = dict(fields)
     swarm._defaults = {
-        f["name"]: np.asarray(f["default"], dtype=dt).reshape(shape) for f, (_, dt, shape) in zip(meta["fields"], specs)
+        f["name"]: np.asarray(f["default"], dtype=dt).reshape(shape)
+        for f, (_, dt, shape) in zip(meta["fields"], specs)
     }
     swarm._set_state(x, cells, X, ids, fields)
     swarm._next_id = next_id
@@ -495,8 +566,13 @@ def restart(path: str | os.PathLike, mesh: dolfinx.mesh.Mesh):
     if spec:
         from mpic_fenicsx.swarm.population import PopulationControl
 
-        pc = PopulationControl(spec["min_per_cell"], spec["max_per_cell"], seed=spec["seed"], jitter=spec["jitter"],
-                               rounds=spec["rounds"])
+        pc = PopulationControl(
+            spec["min_per_cell"],
+            spec["max_per_cell"],
+            seed=spec["seed"],
+            jitter=spec["jitter"],
+            rounds=spec["rounds"],
+        )
         pc.calls = int(spec["calls"])
         pc.totals = {k: int(v) for k, v in spec["totals"].items()}
         pc.attach(swarm)

@@ -30,11 +30,10 @@ reference coordinates are known).
 from __future__ import annotations
 
 import numpy as np
-import ufl
 
 import dolfinx
 import dolfinx.fem.petsc
-
+import ufl
 from mpic_fenicsx.parallel import agreed
 
 __all__ = ["MASS_CHOICES", "interpolate", "project"]
@@ -52,10 +51,14 @@ def _source(swarm, f):
     try:
         return ufl.as_ufl(f)
     except (TypeError, ValueError, ufl.UFLException) as e:
-        raise TypeError(f"f must be a particle field name or a UFL expression, got {type(f).__name__}") from e
+        raise TypeError(
+            f"f must be a particle field name or a UFL expression, got {type(f).__name__}"
+        ) from e
 
 
-def project(swarm, f, V: dolfinx.fem.FunctionSpace, mass: str = "particles") -> dolfinx.fem.Function:
+def project(
+    swarm, f, V: dolfinx.fem.FunctionSpace, mass: str = "particles"
+) -> dolfinx.fem.Function:
     """L2 projection of particle data onto V by particle quadrature.
 
     Collective. See the module docstring for the two choices of mass matrix. The
@@ -84,7 +87,9 @@ def project(swarm, f, V: dolfinx.fem.FunctionSpace, mass: str = "particles") -> 
     if mass not in MASS_CHOICES:
         raise ValueError(f"unknown mass={mass!r}; expected one of {MASS_CHOICES}")
     if V.mesh is not swarm.mesh:
-        raise ValueError("V is a space on another mesh than the swarm's; project onto a space of swarm.mesh")
+        raise ValueError(
+            "V is a space on another mesh than the swarm's; project onto a space of swarm.mesh"
+        )
     expr = _source(swarm, f)
     want = tuple(V.value_shape)
     if tuple(expr.ufl_shape) != want:
@@ -123,9 +128,10 @@ def project(swarm, f, V: dolfinx.fem.FunctionSpace, mass: str = "particles") -> 
     with agreed(swarm.comm, "project"):
         if reason < 0 or null > 0 or not np.isfinite(res) or res > 1e-8 * max(bn, 1e-300):
             raise ValueError(
-                f"project: the {mass} mass matrix of {V.ufl_element()} is singular or the solve failed "
-                f"({null} null pivot(s), residual {res:.3g} of |b| = {bn:.3g}, KSP reason {reason}): too few "
-                "particles for a least-squares fit in this space; use mass='gauss' or add particles"
+                f"project: the {mass} mass matrix of {V.ufl_element()} is singular or the "
+                f"solve failed ({null} null pivot(s), residual {res:.3g} of |b| = {bn:.3g}, "
+                f"KSP reason {reason}): too few particles for a least-squares fit in this "
+                "space; use mass='gauss' or add particles"
             )
     out.x.scatter_forward()
     return out

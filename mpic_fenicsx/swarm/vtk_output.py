@@ -34,7 +34,12 @@ from mpic_fenicsx.parallel import agreed
 
 __all__ = ["point_arrays", "series_entries", "write"]
 
-_VTK_TYPES = {np.dtype(np.float64): "Float64", np.dtype(np.int32): "Int32", np.dtype(np.int64): "Int64", np.dtype(np.uint8): "UInt8"}
+_VTK_TYPES = {
+    np.dtype(np.float64): "Float64",
+    np.dtype(np.int32): "Int32",
+    np.dtype(np.int64): "Int64",
+    np.dtype(np.uint8): "UInt8",
+}
 
 #: (time, part, file) entries of every .pvd written in this process, by absolute base path.
 _PVD_ENTRIES: dict[str, list[tuple[float, int, str]]] = {}
@@ -50,7 +55,8 @@ def _b64(a: np.ndarray) -> str:
 def _data_array(name: str, a: np.ndarray) -> str:
     ncomp = 1 if a.ndim == 1 else int(np.prod(a.shape[1:]))
     return (
-        f'<DataArray type="{_VTK_TYPES[a.dtype]}" Name="{name}" NumberOfComponents="{ncomp}" format="binary">'
+        f'<DataArray type="{_VTK_TYPES[a.dtype]}" Name="{name}" '
+        f'NumberOfComponents="{ncomp}" format="binary">'
         f"{_b64(a)}</DataArray>"
     )
 
@@ -91,8 +97,8 @@ def _piece_xml(swarm, arrays) -> str:
     return (
         '<?xml version="1.0"?>\n'
         '<VTKFile type="PolyData" version="1.0" byte_order="LittleEndian" header_type="UInt64">\n'
-        f'<PolyData><Piece NumberOfPoints="{n}" NumberOfVerts="{n}" NumberOfLines="0" NumberOfStrips="0" '
-        'NumberOfPolys="0">\n'
+        f'<PolyData><Piece NumberOfPoints="{n}" NumberOfVerts="{n}" NumberOfLines="0" '
+        'NumberOfStrips="0" NumberOfPolys="0">\n'
         "<PointData>" + "".join(_data_array(a, v) for a, v in arrays) + "</PointData>\n"
         "<Points>" + _data_array("Points", pts) + "</Points>\n"
         "<Verts>"
@@ -120,11 +126,15 @@ def series_entries(pvd: str | os.PathLike) -> list[tuple[float, int, str]]:
         root = ET.parse(pvd).getroot()
         coll = root.find("Collection")
         if root.tag != "VTKFile" or root.get("type") != "Collection" or coll is None:
-            raise ValueError("the root is not <VTKFile type=\"Collection\"> with a <Collection>")
-        return [(float(e.get("timestep", 0)), int(e.get("part", 0)), str(e.attrib["file"])) for e in coll.findall("DataSet")]
+            raise ValueError('the root is not <VTKFile type="Collection"> with a <Collection>')
+        return [
+            (float(e.get("timestep", 0)), int(e.get("part", 0)), str(e.attrib["file"]))
+            for e in coll.findall("DataSet")
+        ]
     except (ET.ParseError, ValueError, KeyError) as e:
         raise ValueError(
-            f"{pvd} is not a VTK .pvd collection ({type(e).__name__}: {e}); remove it or write to another path"
+            f"{pvd} is not a VTK .pvd collection ({type(e).__name__}: {e}); "
+            "remove it or write to another path"
         ) from e
 
 
@@ -133,7 +143,11 @@ def _continue_series(base: Path) -> tuple[int, list[tuple[float, int, str]]]:
     pvd = base.with_suffix(".pvd")
     entries = series_entries(pvd) if pvd.exists() else []
     pat = re.compile(re.escape(base.name) + r"_(\d{6,})(?:_r\d+\.vtp|\.pvtp)$")
-    used = [int(m.group(1)) for f in (base.parent.iterdir() if base.parent.is_dir() else []) if (m := pat.match(f.name))]
+    used = [
+        int(m.group(1))
+        for f in (base.parent.iterdir() if base.parent.is_dir() else [])
+        if (m := pat.match(f.name))
+    ]
     return (max(used) + 1 if used else 0), entries
 
 
@@ -192,10 +206,13 @@ def write(swarm, path: str | os.PathLike, t: float = 0.0) -> Path:
         (base.parent / f"{stem}_r{comm.rank}.vtp").write_text(_piece_xml(swarm, arrays))
     with agreed(comm, what):
         if comm.rank == 0:
-            ds = "".join(f'<DataSet timestep="{tt!r}" part="{p}" file="{f}"/>\n' for tt, p, f in entries)
+            ds = "".join(
+                f'<DataSet timestep="{tt!r}" part="{p}" file="{f}"/>\n' for tt, p, f in entries
+            )
             _write_atomically(
                 base.with_suffix(".pvd"),
-                '<?xml version="1.0"?>\n<VTKFile type="Collection" version="1.0" byte_order="LittleEndian">\n'
+                '<?xml version="1.0"?>\n'
+                '<VTKFile type="Collection" version="1.0" byte_order="LittleEndian">\n'
                 f"<Collection>\n{ds}</Collection>\n</VTKFile>\n",
             )
     # Only a write that succeeded on every rank advances the counter and the index.

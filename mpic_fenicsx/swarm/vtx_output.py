@@ -53,11 +53,14 @@ def vtx_schema(names: list[str]) -> str:
     """
     arrays = "".join(f"        <DataArray Name={quoteattr(n)} />\n" for n in names)
     return (
-        '<?xml version="1.0"?>\n<VTKFile type="UnstructuredGrid" version="0.1">\n  <UnstructuredGrid>\n'
+        '<?xml version="1.0"?>\n'
+        '<VTKFile type="UnstructuredGrid" version="0.1">\n  <UnstructuredGrid>\n'
         '    <Piece NumberOfPoints="NumberOfNodes" NumberOfCells="NumberOfCells">\n'
         '      <Points>\n        <DataArray Name="geometry" />\n      </Points>\n'
-        '      <Cells>\n        <DataArray Name="connectivity" />\n        <DataArray Name="types" />\n      </Cells>\n'
-        f'      <PointData>\n{arrays}        <DataArray Name="TIME">step</DataArray>\n      </PointData>\n'
+        '      <Cells>\n        <DataArray Name="connectivity" />\n'
+        '        <DataArray Name="types" />\n      </Cells>\n'
+        f"      <PointData>\n{arrays}"
+        '        <DataArray Name="TIME">step</DataArray>\n      </PointData>\n'
         "    </Piece>\n  </UnstructuredGrid>\n</VTKFile>\n"
     )
 
@@ -105,10 +108,15 @@ def write_vtx(swarm, path: str | os.PathLike, t: float = 0.0, engine: str = "BP5
         if key not in _OPENED and comm.rank == 0:
             extra = base.parent / f"{base.name}_r{comm.size}.bp"
             if extra.exists():
-                raise ValueError(f"{extra} exists: the VTX files at {base} were written by more than {comm.size} ranks")
+                raise ValueError(
+                    f"{extra} exists: the VTX files at {base} were written by more than "
+                    f"{comm.size} ranks"
+                )
         mode = "a" if (key in _OPENED or mine.exists()) else "w"
         if mode == "a" and key not in _OPENED and comm.rank > 0 and not files[0].exists():
-            raise ValueError(f"{mine} exists but {files[0]} does not: written by another number of ranks")
+            raise ValueError(
+                f"{mine} exists but {files[0]} does not: written by another number of ranks"
+            )
         pts = np.zeros((n, 3))
         pts[:, : swarm.x.shape[1]] = swarm.x
         conn = np.column_stack([np.ones(n, np.int64), np.arange(n, dtype=np.int64)])

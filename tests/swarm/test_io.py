@@ -4,10 +4,10 @@ import re
 
 from mpi4py import MPI
 
-import dolfinx
 import numpy as np
 import pytest
 
+import dolfinx
 from mpic_fenicsx.swarm import Swarm
 from mpic_fenicsx.swarm.io import checkpoint, restart, write
 
@@ -29,13 +29,18 @@ def make_swarm(c, n=6, cell_type=dolfinx.mesh.CellType.triangle):
     s.add_field("T", shape=(2, 2))
     s.fields["a"][:] = np.sin(7 * s.x[:, 0]) * np.exp(s.x[:, 1]) / 3  # non-trivial bits
     s.fields["mat"][:] = (s.ids % 3).astype(np.int32)
-    s.fields["v"][:] = s.x ** 2
+    s.fields["v"][:] = s.x**2
     s.fields["T"][:] = s.x[:, :, None] * s.x[:, None, :] + 1 / 7
     return s
 
 
 def all_by_id(s, c=comm):
-    parts = [s.ids, s.x, s.X, np.asarray(s.mesh.topology.original_cell_index, dtype=np.int64)[s.cells]]
+    parts = [
+        s.ids,
+        s.x,
+        s.X,
+        np.asarray(s.mesh.topology.original_cell_index, dtype=np.int64)[s.cells],
+    ]
     parts += [s.fields[k] for k in s.fields]
     allp = [np.concatenate(c.allgather(p)) for p in parts]
     o = np.argsort(allp[0])
@@ -103,7 +108,9 @@ def test_write_reads_back_with_pyvista(shared_tmp):
         assert set(np.unique(want1["rank"]).tolist()) == set(range(comm.size))
         # pyvista.read gives the first time, one block per piece, which combine() merges
         m = pyvista.read(str(pvd)).combine()
-        assert m.n_points == len(want0["id"]) and np.array_equal(np.sort(m.point_data["id"]), want0["id"])
+        assert m.n_points == len(want0["id"]) and np.array_equal(
+            np.sort(m.point_data["id"]), want0["id"]
+        )
     comm.barrier()
 
 
@@ -130,7 +137,10 @@ def test_restarted_run_continues_the_series(shared_tmp):
 
         assert pyvista.get_reader(str(pvd)).time_values == [0.0, 1.0, 1.5, 2.5]
         files = {t: f for t, _, f in vtk_output.series_entries(pvd)}
-        assert files[1.0] == f"p_000001_r{comm.size - 1}.vtp" and files[2.5] == f"p_000004_r{comm.size - 1}.vtp"
+        assert (
+            files[1.0] == f"p_000001_r{comm.size - 1}.vtp"
+            and files[2.5] == f"p_000004_r{comm.size - 1}.vtp"
+        )
         for name, raw in old.items():
             if name != "p.pvd":
                 assert (path.parent / name).read_bytes() == raw, name
@@ -141,7 +151,9 @@ def test_restarted_run_continues_the_series(shared_tmp):
     del vtk_output._COUNTERS[key], vtk_output._PVD_ENTRIES[key]
     write(s, path, t=0.0)
     if comm.rank == 0:
-        assert vtk_output.series_entries(pvd) == [(0.0, r, f"p_000000_r{r}.vtp") for r in range(comm.size)]
+        assert vtk_output.series_entries(pvd) == [
+            (0.0, r, f"p_000000_r{r}.vtp") for r in range(comm.size)
+        ]
     comm.barrier()
 
 
@@ -154,10 +166,14 @@ def test_write_refuses_a_foreign_pvd(shared_tmp):
     comm.barrier()
     with pytest.raises(ValueError, match=_bad_rank_note(0)) as e:
         write(s, path, t=0.0)
-    assert str(path.with_suffix(".pvd").absolute()) in str(e.value) and "not a VTK .pvd collection" in str(e.value)
+    assert str(path.with_suffix(".pvd").absolute()) in str(
+        e.value
+    ) and "not a VTK .pvd collection" in str(e.value)
 
 
-@pytest.mark.parametrize("cell_type", [dolfinx.mesh.CellType.triangle, dolfinx.mesh.CellType.quadrilateral])
+@pytest.mark.parametrize(
+    "cell_type", [dolfinx.mesh.CellType.triangle, dolfinx.mesh.CellType.quadrilateral]
+)
 def test_checkpoint_roundtrip_same_ranks(shared_tmp, cell_type):
     s = make_swarm(comm, cell_type=cell_type)
     s.remove(s.ids % 5 == 0)
@@ -188,10 +204,17 @@ def test_checkpoint_keeps_weight_scheme_and_population_control(shared_tmp):
     f = checkpoint(s, shared_tmp / "ck_pc")
     r = restart(f, s.mesh)
     assert weight_scheme(r) == "moment:1"
-    assert np.array_equal(np.concatenate(comm.allgather(r.weights[np.argsort(r.ids)])),
-                          np.concatenate(comm.allgather(s.weights[np.argsort(s.ids)])))
+    assert np.array_equal(
+        np.concatenate(comm.allgather(r.weights[np.argsort(r.ids)])),
+        np.concatenate(comm.allgather(s.weights[np.argsort(s.ids)])),
+    )
     pc, rc = s.population_control, r.population_control
-    assert rc is not None and (rc.min_per_cell, rc.max_per_cell, rc.seed, rc.calls) == (3, 9, 4, pc.calls)
+    assert rc is not None and (rc.min_per_cell, rc.max_per_cell, rc.seed, rc.calls) == (
+        3,
+        9,
+        4,
+        pc.calls,
+    )
     # the same move and relocation gives the same particles
     for sw in (s, r):
         sw.x[:] = sw.x + 0.3 * (sw.x - 0.5) ** 2
@@ -238,13 +261,17 @@ def test_checkpoint_all_ranks_restart_fewer_ranks(shared_tmp, monkeypatch):
     ref = all_by_id(s)
     n = s.num_global
     if comm.rank == 0:
-        assert sorted(f.name.split("_r")[1] for f in d.glob("*.npy")) == [f"{r:05d}.npy" for r in range(comm.size)]
+        assert sorted(f.name.split("_r")[1] for f in d.glob("*.npy")) == [
+            f"{r:05d}.npy" for r in range(comm.size)
+        ]
     nsub = max(1, comm.size - 1)
     sub = comm.Split(0 if comm.rank < nsub else MPI.UNDEFINED, comm.rank)
     if sub != MPI.COMM_NULL:
         read = []
         real = ck._read_slice
-        monkeypatch.setattr(ck, "_read_slice", lambda d, m, lo, hi: read.append(hi - lo) or real(d, m, lo, hi))
+        monkeypatch.setattr(
+            ck, "_read_slice", lambda d, m, lo, hi: read.append(hi - lo) or real(d, m, lo, hi)
+        )
         mesh = dolfinx.mesh.create_unit_square(sub, 7, 7)
         r = restart(d, mesh)
         assert read == [-(-n // nsub)] or read == [n // nsub]
@@ -276,9 +303,19 @@ def test_checkpoint_replaces_the_previous_one(shared_tmp):
     "other, what",
     [
         (lambda: dolfinx.mesh.create_unit_square(comm, 6, 7), "num_cells"),
-        (lambda: dolfinx.mesh.create_unit_square(comm, 6, 6, cell_type=dolfinx.mesh.CellType.quadrilateral), "num_cells"),
+        (
+            lambda: dolfinx.mesh.create_unit_square(
+                comm, 6, 6, cell_type=dolfinx.mesh.CellType.quadrilateral
+            ),
+            "num_cells",
+        ),
         (lambda: dolfinx.mesh.create_rectangle(comm, [[0, 0], [2, 1]], [6, 6]), "geometry"),
-        (lambda: dolfinx.mesh.create_unit_square(comm, 6, 6, diagonal=dolfinx.mesh.DiagonalType.left), "geometry"),
+        (
+            lambda: dolfinx.mesh.create_unit_square(
+                comm, 6, 6, diagonal=dolfinx.mesh.DiagonalType.left
+            ),
+            "geometry",
+        ),
     ],
 )
 def test_restart_on_wrong_mesh_raises(shared_tmp, other, what):
@@ -324,10 +361,25 @@ def _damage(kind: str, good, bad) -> None:
         return bad
     if kind in ("index_garbage", "index_empty", "index_truncated"):
         raw = index.read_bytes()
-        index.write_bytes({"index_garbage": np.random.default_rng(3).integers(0, 256, 512, dtype=np.uint8).tobytes(),
-                           "index_empty": b"", "index_truncated": raw[: len(raw) // 2]}[kind])
+        index.write_bytes(
+            {
+                "index_garbage": np.random.default_rng(3)
+                .integers(0, 256, 512, dtype=np.uint8)
+                .tobytes(),
+                "index_empty": b"",
+                "index_truncated": raw[: len(raw) // 2],
+            }[kind]
+        )
         return index
-    if kind in ("no_pieces", "format_version", "row_bytes", "crc_count", "field_dtype", "path_piece", "index_list"):
+    if kind in (
+        "no_pieces",
+        "format_version",
+        "row_bytes",
+        "crc_count",
+        "field_dtype",
+        "path_piece",
+        "index_list",
+    ):
         if kind == "no_pieces":
             del meta["pieces"]
         elif kind == "format_version":
@@ -371,8 +423,10 @@ def _damage(kind: str, good, bad) -> None:
             col[1, 1] = col[0, 1]
         rows[:, c0 : c0 + 16] = col.view(np.uint8)
         np.save(last, rows)
-        meta["pieces"][-1]["crc32"] = [zlib.crc32(np.ascontiguousarray(rows[i : i + meta["block_rows"]]))
-                                       for i in range(0, len(rows), meta["block_rows"])]
+        meta["pieces"][-1]["crc32"] = [
+            zlib.crc32(np.ascontiguousarray(rows[i : i + meta["block_rows"]]))
+            for i in range(0, len(rows), meta["block_rows"])
+        ]
         index.write_text(json.dumps(meta))
     return last
 
@@ -518,7 +572,9 @@ def test_failed_write_leaves_the_time_series_unchanged(shared_tmp, monkeypatch):
     if comm.rank == 0:
         text = pvd.read_text()
         assert text.count("<DataSet") == 2 * comm.size  # a piece per rank and time
-        assert 'timestep="0.0"' in text and 'timestep="2.0"' in text and 'timestep="1.0"' not in text
+        assert (
+            'timestep="0.0"' in text and 'timestep="2.0"' in text and 'timestep="1.0"' not in text
+        )
         assert f'file="p_000001_r{comm.size - 1}.vtp"' in text
         assert not (path.parent / "p_000002_r0.vtp").exists()
     comm.barrier()

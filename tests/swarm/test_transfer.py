@@ -2,11 +2,11 @@
 
 from mpi4py import MPI
 
-import dolfinx
 import numpy as np
 import pytest
-import ufl
 
+import dolfinx
+import ufl
 from mpic_fenicsx.swarm import Swarm
 from mpic_fenicsx.swarm.transfer import interpolate, project
 
@@ -112,7 +112,9 @@ def test_interpolate_p2_function_matches_analytic_values():
     w.interpolate(lambda x: np.stack([poly2(x), x[0] * x[1]]))
     s.add_field("w", shape=(2,), value=7.0)
     got = s.interpolate(w, "w")
-    assert np.allclose(got, np.stack([poly2(s.x.T), s.x[:, 0] * s.x[:, 1]], axis=1), rtol=0, atol=1e-13)
+    assert np.allclose(
+        got, np.stack([poly2(s.x.T), s.x[:, 0] * s.x[:, 1]], axis=1), rtol=0, atol=1e-13
+    )
     # the gradient (a UFL expression) of the P2 function is exact too
     s.interpolate(ufl.grad(u), "du")
     gx = 1.0 + 6.0 * s.x[:, 0] - s.x[:, 1]

@@ -2,14 +2,13 @@
 
 from mpi4py import MPI
 
-import dolfinx
-import numpy as np
-import pytest
-
 # after dolfinx: the DOLFINx wheel bundles its own libadios2 (with MPI), and the PyPI
 # adios2 loaded first would shadow it (``import dolfinx`` then fails)
 import adios2  # the `test` extra installs it
+import numpy as np
+import pytest
 
+import dolfinx
 from mpic_fenicsx.swarm import Swarm
 from mpic_fenicsx.swarm.vtk_output import point_arrays
 from mpic_fenicsx.swarm.vtx_output import write_vtx
@@ -79,7 +78,9 @@ def test_vtx_series_reads_back_exactly_and_continues_after_restart(shared_tmp):
                 assert got[name].dtype == arr.dtype, name
                 assert np.array_equal(got[name].reshape(arr.shape), arr), name
             n = len(want[k]["id"])
-            assert np.array_equal(got["connectivity"].reshape(n, 2), np.column_stack([np.ones(n), np.arange(n)]))
+            assert np.array_equal(
+                got["connectivity"].reshape(n, 2), np.column_stack([np.ones(n), np.arange(n)])
+            )
 
 
 def test_vtx_bad_engine():
