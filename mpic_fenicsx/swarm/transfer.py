@@ -151,7 +151,7 @@ def interpolate(swarm, u, name: str) -> np.ndarray:
             ``u``) if it does not exist, otherwise it must be float64 of that shape.
 
     Returns:
-        The field array, shape (num_local, *value_shape).
+        The field array, shape ``(num_local, *value_shape)``.
 
     Raises:
         ValueError: an existing field of another dtype or shape, an invalid name.
