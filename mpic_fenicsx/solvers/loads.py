@@ -35,12 +35,14 @@ import inspect
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+from mpi4py import MPI
+
 import numpy as np
 import ufl
 
 from dolfinx import fem
 
-__all__ = ["BodyForce", "DisplacementBC", "Pressure", "Traction", "affine_increment"]
+__all__ = ["BodyForce", "DirichletConditions", "DisplacementBC", "Pressure", "Traction", "affine_increment"]
 
 
 @dataclass
@@ -62,6 +64,68 @@ class DisplacementBC:
     value: Callable | None = None
     components: Sequence[int] | None = None
     name: str | None = None
+
+
+class DirichletConditions:
+    """The DOLFINx BCs of a list of :class:`DisplacementBC` on a vector space V.
+
+    ``homogeneous`` (zero, for Newton corrections) and ``increments`` (the prescribed
+    increments, for the predictor) are lists of ``dolfinx.fem.DirichletBC``.  Reactions:
+    a dof constrained by several BCs belongs to the first of them in ``bcs`` only.
+
+    Collective (construction).
+    """
+
+    def __init__(self, V, bcs: Sequence[DisplacementBC]):
+        d = V.mesh.geometry.dim
+        self.V = V
+        self.comm = V.mesh.comm
+        self.gdim = d
+        self.entries = []  # (bc, comp, dofs_V, V_i, dofs_i, name, g, reaction dofs)
+        self.homogeneous, self.increments = [], []
+        imap, bs = V.dofmap.index_map, V.dofmap.index_map_bs
+        nown = imap.size_local * bs
+        claimed = np.zeros((imap.size_local + imap.num_ghosts) * bs, dtype=bool)
+        for n_bc, bc in enumerate(bcs):
+            if not isinstance(bc, DisplacementBC):
+                raise TypeError(f"bcs[{n_bc}] must be a DisplacementBC, got {bc!r}")
+            comps = range(d) if bc.components is None else bc.components
+            name = bc.name or f"bc{n_bc}"
+            for c_ in comps:
+                if not 0 <= int(c_) < d:
+                    raise ValueError(f"bcs[{n_bc}]: component {c_!r} out of range for gdim={d}")
+                Vs = V.sub(int(c_))
+                Vi, _ = Vs.collapse()
+                dofs = fem.locate_dofs_geometrical((Vs, Vi), bc.marker)
+                g = fem.Function(Vi)
+                self.homogeneous.append(fem.dirichletbc(fem.Function(Vi), dofs, Vs))
+                self.increments.append(fem.dirichletbc(g, dofs, Vs))
+                react = dofs[0][(~claimed[dofs[0]]) & (dofs[0] < nown)]
+                claimed[dofs[0]] = True
+                self.entries.append((bc, int(c_), dofs[0], Vi, dofs[1], name, g, react))
+
+    def set_increments(self, t0: float, t1: float) -> bool:
+        """Fill the increment BC values over [t0, t1]; True if any is nonzero (on any
+        rank).  Collective."""
+        nonzero = 0
+        for bc, comp, dofs, Vi, dofs_i, _, g, _ in self.entries:
+            g.x.array[:] = 0.0
+            if bc.value is not None and len(dofs):
+                x = Vi.tabulate_dof_coordinates()[dofs_i].T
+                vals = np.asarray(bc.value(x, t0, t1), dtype=np.float64)[comp]
+                g.x.array[dofs_i] = vals
+                nonzero = max(nonzero, int(np.any(vals != 0.0)))
+        return bool(self.comm.allreduce(nonzero, op=MPI.MAX))
+
+    def reactions(self, b) -> dict:
+        """Reaction force per BC name: the sums of the residual vector ``b`` over the
+        owned dofs assigned to each BC.  Collective."""
+        arr = b.array_r
+        out: dict = {}
+        for _, comp, _, _, _, name, _, react in self.entries:
+            r = out.setdefault(name, np.zeros(self.gdim))
+            r[comp] += float(arr[react].sum()) if len(react) else 0.0
+        return {name: self.comm.allreduce(r, op=MPI.SUM).tolist() for name, r in out.items()}
 
 
 def affine_increment(F_of_t: Callable[[float], np.ndarray]) -> Callable:

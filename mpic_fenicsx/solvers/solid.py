@@ -69,6 +69,7 @@ from mpic_fenicsx.solvers.increments import (
 from mpic_fenicsx.solvers.kinematics import make_kinematics
 from mpic_fenicsx.solvers.loads import (
     BodyForce,
+    DirichletConditions,
     DisplacementBC,
     LoadContext,
     Pressure,
@@ -213,29 +214,9 @@ class SolidSolver:
         self._b_lift = dolfinx.fem.petsc.create_vector(V)
 
         # ----------------------------------------------------------- BCs
-        self._bcs = []  # (bc, comp, dofs_V, V_i, dofs_i, name, g, reaction dofs)
-        self.bcs0 = []  # homogeneous (Newton corrections)
-        self.bcs_g = []  # increment values (predictor)
-        imap = V.dofmap.index_map
-        nown = imap.size_local * V.dofmap.index_map_bs
-        claimed = np.zeros((imap.size_local + imap.num_ghosts) * V.dofmap.index_map_bs, dtype=bool)
-        for n_bc, bc in enumerate(bcs):
-            if not isinstance(bc, DisplacementBC):
-                raise TypeError(f"bcs[{n_bc}] must be a DisplacementBC, got {bc!r}")
-            comps = range(d) if bc.components is None else bc.components
-            name = bc.name or f"bc{n_bc}"
-            for c_ in comps:
-                if not 0 <= int(c_) < d:
-                    raise ValueError(f"bcs[{n_bc}]: component {c_!r} out of range for gdim={d}")
-                Vi, _ = V.sub(int(c_)).collapse()
-                dofs = fem.locate_dofs_geometrical((V.sub(int(c_)), Vi), bc.marker)
-                z = fem.Function(Vi)
-                g = fem.Function(Vi)
-                self.bcs0.append(fem.dirichletbc(z, dofs, V.sub(int(c_))))
-                self.bcs_g.append(fem.dirichletbc(g, dofs, V.sub(int(c_))))
-                react = dofs[0][(~claimed[dofs[0]]) & (dofs[0] < nown)]
-                claimed[dofs[0]] = True
-                self._bcs.append((bc, int(c_), dofs[0], Vi, dofs[1], name, g, react))
+        self.dirichlet = DirichletConditions(V, bcs)
+        self.bcs0 = self.dirichlet.homogeneous  # Newton corrections
+        self.bcs_g = self.dirichlet.increments  # predictor
 
         # ----------------------------------------------------------- solver
         self.ksp = PETSc.KSP().create(mesh.comm)
@@ -374,27 +355,10 @@ class SolidSolver:
         return fint, fext, reactions
 
     def _reactions(self, b) -> dict:
-        arr = b.array_r
-        out: dict = {}
-        for _, comp, _, _, _, name, _, react in self._bcs:
-            r = out.setdefault(name, np.zeros(self.gdim))
-            r[comp] += float(arr[react].sum()) if len(react) else 0.0
-        for name in out:
-            out[name] = self.mesh.comm.allreduce(out[name], op=MPI.SUM).tolist()
-        return out
+        return self.dirichlet.reactions(b)
 
     def _set_bc_values(self, t0: float, t1: float) -> bool:
-        """Fill the predictor BC functions with the increments over [t0, t1];
-        True if any is nonzero (on any rank)."""
-        nonzero = 0
-        for bc, comp, dofs, Vi, dofs_i, _, g, _ in self._bcs:
-            g.x.array[:] = 0.0
-            if bc.value is not None and len(dofs):
-                x = Vi.tabulate_dof_coordinates()[dofs_i].T
-                vals = np.asarray(bc.value(x, t0, t1), dtype=np.float64)[comp]
-                g.x.array[dofs_i] = vals
-                nonzero = max(nonzero, int(np.any(vals != 0.0)))
-        return bool(self.mesh.comm.allreduce(nonzero, op=MPI.MAX))
+        return self.dirichlet.set_increments(t0, t1)
 
     # ---------------------------------------------------------- increment
     def _residual_at(self) -> tuple[float, float, dict, float]:

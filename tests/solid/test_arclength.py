@@ -1,5 +1,6 @@
-"""Arc-length continuation through a limit point: a softening bar in uniaxial stress
-(closed form on both sides of the peak) against load control; failure modes. Serial and MPI."""
+"""Arc-length continuation through limit points: a softening bar in uniaxial stress
+(closed form on both sides of the peak) and the pressure maximum of an inflated
+cylinder (finite strain, follower pressure), against load control; bad input. Serial and MPI."""
 
 from mpi4py import MPI
 
@@ -12,7 +13,9 @@ from mpic_fenicsx import Swarm
 from mpic_fenicsx.materials.hardening import LinearHardening
 from mpic_fenicsx.materials.j2 import J2Material, J2Phase
 from mpic_fenicsx.solvers.arclength import ArcLength
-from mpic_fenicsx.solvers.solid import DisplacementBC, IncrementFailed, SolidSolver, Traction
+from mpic_fenicsx.solvers.solid import DisplacementBC, IncrementFailed, Pressure, SolidSolver, Traction
+
+from cylinder import INNER, quarter_annulus
 
 comm = MPI.COMM_WORLD
 E, NU, SY, HS = 200.0, 0.3, 0.5, -20.0  # linear softening
@@ -98,3 +101,36 @@ def test_arclength_rejects_prescribed_displacements_and_bad_input():
         ArcLength(s, -1.0)
     with pytest.raises(ValueError, match="direction="):
         ArcLength(s, 1.0, direction=0)
+
+
+def test_arclength_passes_the_pressure_maximum_of_an_inflated_cylinder():
+    """Finite strain, follower pressure lambda on the inner wall of an elastic (Hencky)
+    thick cylinder: the pressure peaks near 0.147 E. Arc-length continuation passes the
+    peak; before it, its points are the load-control solutions; load control stops."""
+    def solver(**kw):
+        msh, tags = quarter_annulus(comm, 1.0, 2.0, 2, 3)
+        bcs = [DisplacementBC(lambda x: np.isclose(x[0], 0), None, components=[0]),
+               DisplacementBC(lambda x: np.isclose(x[1], 0), None, components=[1])]
+        return SolidSolver(Swarm.gauss(msh, 4), J2Material(J2Phase(1.0, 0.3, 1e12)), degree=2, bcs=bcs,
+                           loads=[Pressure(1.0, where=(tags, INNER))], rtol=1e-11, **kw)
+
+    s = solver()
+    al = ArcLength(s, 0.2)
+    lam, u = [], []
+    for _ in range(12):
+        al.step()
+        lam.append(s.t)
+        u.append(s.u.x.array.copy())
+        if len(lam) > 2 and lam[-1] < 0.9 * max(lam):
+            break
+    peak = int(np.argmax(lam))
+    assert 0 < peak < len(lam) - 1 and lam[-1] < 0.9 * lam[peak]
+    assert 0.14 < lam[peak] < 0.155
+    scale = max(abs(comm.allreduce(float(np.abs(v).max(initial=0.0)), op=MPI.MAX)) for v in u)
+    lc = solver(max_cutbacks=3)
+    lc.step(lam[peak - 2])
+    diff = comm.allreduce(float(np.abs(lc.u.x.array - u[peak - 2]).max(initial=0.0)), op=MPI.MAX)
+    assert diff < 1e-8 * scale, diff
+    with pytest.raises(IncrementFailed):
+        lc.step(1.02 * lam[peak])
+    assert lc.t < lam[peak] * 1.02
