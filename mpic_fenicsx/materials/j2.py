@@ -70,6 +70,13 @@ __all__ = [
 ]
 
 _SQ32 = np.sqrt(1.5)
+# flat (ab)(cd) positions in a 9x9 principal-frame tangent: (aa)(bb); (ab)(ab), (ab)(ba) for a != b
+_A, _B = (x.ravel() for x in np.meshgrid(range(3), range(3), indexing="ij"))
+_DIAG = (4 * _A) * 9 + 4 * _B
+_OFF = np.flatnonzero(_A != _B)
+_OFF_A, _OFF_B = _A[_OFF], _B[_OFF]
+_ABAB = (3 * _OFF_A + _OFF_B) * 9 + 3 * _OFF_A + _OFF_B
+_ABBA = (3 * _OFF_A + _OFF_B) * 9 + 3 * _OFF_B + _OFF_A
 
 
 def deviator(t: np.ndarray) -> np.ndarray:
@@ -328,20 +335,17 @@ class J2Material:
             d[idx] += coef[:, None, None] * Nb[:, :, None] * Nb[:, None, :]
         Gam = _log_divided_difference(lam)
         gb = (G * beta)[:, None, None] * Gam  # (n, a, b)
-        Th = np.zeros((n, 3, 3, 3, 3))
-        a_i, b_i = np.meshgrid(range(3), range(3), indexing="ij")
-        a_i, b_i = a_i.ravel(), b_i.ravel()
-        Th[:, a_i, a_i, b_i, b_i] = d[:, a_i, b_i]
-        off = a_i != b_i
-        ao, bo = a_i[off], b_i[off]
-        Th[:, ao, bo, ao, bo] = gb[:, ao, bo] * lam[:, bo]
-        Th[:, ao, bo, bo, ao] = gb[:, ao, bo] * lam[:, ao]
-        # rotate to the spatial frame: T_ijkl = Q_ia Q_jb Q_kc Q_ld Th_abcd
-        T = np.einsum("pia,pabcd->pibcd", Q, Th)
-        T = np.einsum("pjb,pibcd->pijcd", Q, T)
-        T = np.einsum("pkc,pijcd->pijkd", Q, T)
-        T = np.einsum("pld,pijkd->pijkl", Q, T)
+        # principal-frame tangent as (n, 9, 9) over the index pairs (ab), (cd)
+        Th = np.zeros((n, 81))
+        Th[:, _DIAG] = d.reshape(n, 9)
+        gbo = gb.reshape(n, 9)[:, _OFF]
+        Th[:, _ABAB] = gbo * lam[:, _OFF_B]
+        Th[:, _ABBA] = gbo * lam[:, _OFF_A]
+        # rotate to the spatial frame: T_ijkl = Q_ia Q_jb Q_kc Q_ld Th_abcd, i.e. with
+        # M_(ab),(ij) = Q_ia Q_jb the batched 9x9 product M^T Th M
+        M = (Q[:, :, None, :, None] * Q[:, None, :, None, :]).reshape(n, 9, 9)  # [p, (ij), (ab)]
+        T = (M @ Th.reshape(n, 9, 9) @ np.swapaxes(M, 1, 2)).reshape(n, 3, 3, 3, 3)
         dI = np.eye(3)
-        T -= np.einsum("ik,pjl->pijkl", dI, tau)
-        T -= np.einsum("pil,jk->pijkl", tau, dI)
+        T -= dI[None, :, None, :, None] * tau[:, None, :, None, :]
+        T -= tau[:, :, None, None, :] * dI[None, None, :, :, None]
         return T
