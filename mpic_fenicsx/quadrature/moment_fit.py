@@ -18,7 +18,7 @@ import basix
 import numpy as np
 from scipy.optimize import nnls
 
-__all__ = ["moment_basis"]
+__all__ = ["moment_basis", "moment_basis_rows"]
 
 _SIMPLICES = (basix.CellType.interval, basix.CellType.triangle, basix.CellType.tetrahedron)
 # Batched active-set rounds before the per-cell least-distance solve.
@@ -54,6 +54,113 @@ def moment_basis(cell_type: basix.CellType, k: int, X: np.ndarray) -> np.ndarray
                     r *= L[i][a[i]]
                 rows.append(r)
     return np.array(rows)
+
+
+# ------------------------------------------------- the basis at many points, compiled
+_MAX_COMPILED_DEGREE = 4
+_ROWS_CDEF = """
+void mpic_poly_rows(int64_t n, int tdim, int k, int m, const int* expo, const double* C, const double* c0,
+                    const double* X, double* out);
+"""
+_ROWS_SOURCE = r"""
+#include <stdint.h>
+void mpic_poly_rows(int64_t n, int tdim, int k, int m, const int* expo, const double* C, const double* c0,
+                    const double* X, double* out)
+{
+  double pw[3][8], mono[128];
+  for (int64_t p = 0; p < n; ++p)
+  {
+    for (int d = 0; d < 3; ++d)
+    {
+      pw[d][0] = 1.0;
+      const double t = d < tdim ? X[p * tdim + d] - c0[d] : 0.0;
+      for (int e = 1; e <= k; ++e)
+        pw[d][e] = pw[d][e - 1] * t;
+    }
+    for (int j = 0; j < m; ++j)
+    {
+      double v = pw[0][expo[3 * j]];
+      v *= pw[1][expo[3 * j + 1]];
+      v *= pw[2][expo[3 * j + 2]];
+      mono[j] = v;
+    }
+    double* o = out + p * m;
+    for (int i = 0; i < m; ++i)
+    {
+      const double* Ci = C + (int64_t)i * m;
+      double s = 0.0;
+      for (int j = 0; j < m; ++j)
+        s += Ci[j] * mono[j];
+      o[i] = s;
+    }
+  }
+}
+"""
+_rows: dict = {}
+
+
+def _exponents(tdim: int, k: int) -> np.ndarray:
+    """Exponents of the monomials of total degree <= k, shape (m, 3) (unused directions 0)."""
+    ex = [a for deg in range(k + 1) for a in itertools.product(range(deg + 1), repeat=tdim) if sum(a) == deg]
+    out = np.zeros((len(ex), 3), dtype=np.intc)
+    out[:, :tdim] = ex
+    return out
+
+
+def _monomial_coefficients(cell_type: basix.CellType, k: int):
+    """(exponents, C, centroid) with ``moment_basis = C @ monomials(X - centroid)``, fitted
+    and checked at other points; or None."""
+    key = (cell_type, k)
+    if key not in _rows:
+        hit = None
+        tdim = len(basix.topology(cell_type)) - 1
+        if 0 <= k <= _MAX_COMPILED_DEGREE:
+            expo = _exponents(tdim, k)
+            m = len(expo)
+            pts, _ = basix.make_quadrature(cell_type, 2 * k + 2)
+            rng = np.random.default_rng(5)
+            test = basix.geometry(cell_type).min(axis=0) + rng.random((4 * m, tdim)) * np.ptp(
+                basix.geometry(cell_type), axis=0)
+
+            c0 = np.zeros(3)
+            c0[:tdim] = basix.geometry(cell_type).mean(axis=0)
+
+            def mono(X):
+                return np.prod((np.asarray(X) - c0[:tdim])[:, None, :] ** expo[None, :, :tdim], axis=2)
+
+            if len(pts) >= m:
+                B = moment_basis(cell_type, k, pts).T  # (npts, m)
+                CT, *_ = np.linalg.lstsq(mono(pts), B, rcond=None)
+                want = moment_basis(cell_type, k, test).T
+                err = float(np.abs(mono(test) @ CT - want).max())
+                if err <= 1e-12 * max(1.0, float(np.abs(want).max())) and m <= 128:
+                    hit = (expo, np.ascontiguousarray(CT.T), c0)
+        _rows[key] = hit
+    return _rows[key]
+
+
+def moment_basis_rows(cell_type: basix.CellType, k: int, X: np.ndarray) -> np.ndarray:
+    """``moment_basis(cell_type, k, X).T`` as a C-contiguous (len(X), dim P_k) array.
+
+    At many points the basis is evaluated in one compiled loop, from its coefficients
+    in the monomials about the cell's centroid (fitted at quadrature points and checked
+    at others to 1e-12); the values equal basix's to round-off.
+    """
+    X = np.ascontiguousarray(X, dtype=np.float64)
+    hit = _monomial_coefficients(cell_type, k) if len(X) >= 256 else None
+    if hit is None:
+        return np.ascontiguousarray(moment_basis(cell_type, k, X).T)
+    from mpic_fenicsx.quadrature.jit import compile_module
+
+    expo, C, c0 = hit
+    module = compile_module(None, _ROWS_SOURCE, _ROWS_CDEF)
+    n, tdim = X.shape
+    m = len(expo)
+    out = np.empty((n, m))
+    ffi = module.ffi
+    module.lib.mpic_poly_rows(n, tdim, k, m, ffi.cast("int*", expo.ctypes.data), ffi.cast("double*", C.ctypes.data),
+                              ffi.cast("double*", c0.ctypes.data), ffi.cast("double*", X.ctypes.data), ffi.cast("double*", out.ctypes.data))
+    return out
 
 
 def _ok(V: np.ndarray, w: np.ndarray, b: np.ndarray, tol: float) -> np.ndarray:

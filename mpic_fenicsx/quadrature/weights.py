@@ -78,6 +78,7 @@ from mpic_fenicsx.quadrature.moment_fit import (  # noqa: F401  (_ldp_cell, _act
     _active_set_batched,
     _ldp_cell,
     moment_basis,
+    moment_basis_rows,
 )
 
 __all__ = [
@@ -572,7 +573,7 @@ def moment_weights(swarm, k: int, tol: float = MOMENT_TOLERANCE) -> tuple[np.nda
     vol = cell_volumes(swarm)
     b_all = _cell_moments(swarm, k)  # (nown, m)
     m = b_all.shape[1]
-    QT = np.ascontiguousarray(moment_basis(geom.basix_cell, k, swarm.X).T)  # (num_local, m)
+    QT = moment_basis_rows(geom.basix_cell, k, swarm.X)  # (num_local, m)
     out = np.zeros(swarm.num_local)
     failed: list[np.ndarray] = []
     off = swarm.cell_offsets

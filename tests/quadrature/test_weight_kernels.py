@@ -130,3 +130,20 @@ def test_cells_beyond_the_kernel_sizes_use_the_numpy_algorithms():
     # 4**2 samples per cell: at most 16 particles of a cell own one
     nz = np.add.reduceat((v > 0).astype(int), s.cell_offsets[:-1]) if s.num_local else np.zeros(0, int)
     assert np.all((nz >= 1) & (nz <= 16))
+
+
+@pytest.mark.parametrize("cell", ["interval", "triangle", "tetrahedron", "quadrilateral", "hexahedron"])
+@pytest.mark.parametrize("k", [0, 1, 2, 3, 4])
+def test_compiled_moment_basis_equals_basix(cell, k):
+    from mpic_fenicsx.quadrature.moment_fit import moment_basis, moment_basis_rows
+
+    ct = getattr(basix.CellType, cell)
+    tdim = len(basix.topology(ct)) - 1
+    X = np.random.default_rng(k).random((700, tdim))
+    if cell in ("triangle", "tetrahedron"):
+        X = X / (1.0 + X.sum(axis=1, keepdims=True))
+    want = moment_basis(ct, k, X).T
+    got = moment_basis_rows(ct, k, X)
+    assert got.shape == want.shape and got.flags.c_contiguous
+    assert np.abs(got - want).max() <= 1e-12 * max(1.0, np.abs(want).max())
+    assert np.array_equal(moment_basis_rows(ct, k, X[:10]), np.ascontiguousarray(want[:10]))  # few points: basix
