@@ -134,3 +134,25 @@ def test_arclength_passes_the_pressure_maximum_of_an_inflated_cylinder():
     with pytest.raises(IncrementFailed):
         lc.step(1.02 * lam[peak])
     assert lc.t < lam[peak] * 1.02
+
+
+def test_failed_arclength_step_restores_the_state_bitwise():
+    """A step that cannot converge (one iteration allowed) fails after its cut-backs and
+    leaves particles, fields, mesh, displacement and load factor as they were."""
+    s = _bar(max_iterations=1)
+    ok = ArcLength(s, length=1e-3)
+    s.max_iterations = 20
+    ok.step()
+    t_before = s.t
+    before = {k: v.copy() for k, v in s.swarm.fields.items()}
+    u_before = s.u.x.array.copy()
+    x_before = s.mesh.geometry.x.copy()
+    s.max_iterations = 1
+    al = ArcLength(s, length=0.5, max_cutbacks=2)
+    with pytest.raises(IncrementFailed, match="did not converge after 2 cut-back"):
+        al.step()
+    assert s.t == t_before and len([r for r in al.history if not r.converged]) == 3
+    for k, v in before.items():
+        assert np.array_equal(s.swarm.fields[k], v), k
+    assert np.array_equal(s.u.x.array, u_before) and np.array_equal(s.mesh.geometry.x, x_before)
+    assert np.all(s.du.x.array == 0.0)
