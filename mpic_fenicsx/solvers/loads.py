@@ -10,7 +10,10 @@ r"""Loads and displacement conditions of :class:`~mpic_fenicsx.solvers.solid.Sol
   :math:`\Delta u`, so the solver adds its derivative (the load stiffness,
   ``ufl.derivative``) to the tangent and Newton stays quadratic.  With
   ``follower=False`` (and always with ``kinematics="small"``) the pressure acts on the
-  grid at :math:`t_n` with its normal there;
+  grid at :math:`t_n` with its normal there.  In ``mode="reset"`` the grid returns to
+  its original shape after every increment, so a follower load acts on the original
+  boundary moved by the current increment only: follower loads at large deformation
+  need ``mode="follow"``;
 * :class:`BodyForce` - :math:`\int b\cdot v\,dv` per unit volume of the grid at
   :math:`t_n`, integrated at the particles.
 

@@ -47,9 +47,10 @@ def _closed_form_strain(lam, plastic):
     return lam / E + (np.where(plastic, (lam - SY) / HS, 0.0))
 
 
-def test_arclength_passes_the_limit_point_of_a_softening_bar():
+@pytest.mark.parametrize("psi", [0.0, 1e-2], ids=["cylindrical", "spherical"])  # 1e-2: load term ~ 1/4 of the arc
+def test_arclength_passes_the_limit_point_of_a_softening_bar(psi):
     s = _bar()
-    al = ArcLength(s, length=1e-3, max_length=3e-3)
+    al = ArcLength(s, length=1e-3, max_length=3e-3, psi=psi)
     path = []
     for _ in range(40):
         al.step()
