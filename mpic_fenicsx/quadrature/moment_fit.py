@@ -58,44 +58,6 @@ def moment_basis(cell_type: basix.CellType, k: int, X: np.ndarray) -> np.ndarray
 
 # ------------------------------------------------- the basis at many points, compiled
 _MAX_COMPILED_DEGREE = 4
-_ROWS_CDEF = """
-void mpic_poly_rows(int64_t n, int tdim, int k, int m, const int* expo, const double* C, const double* c0,
-                    const double* X, double* out);
-"""
-_ROWS_SOURCE = r"""
-#include <stdint.h>
-void mpic_poly_rows(int64_t n, int tdim, int k, int m, const int* expo, const double* C, const double* c0,
-                    const double* X, double* out)
-{
-  double pw[3][8], mono[128];
-  for (int64_t p = 0; p < n; ++p)
-  {
-    for (int d = 0; d < 3; ++d)
-    {
-      pw[d][0] = 1.0;
-      const double t = d < tdim ? X[p * tdim + d] - c0[d] : 0.0;
-      for (int e = 1; e <= k; ++e)
-        pw[d][e] = pw[d][e - 1] * t;
-    }
-    for (int j = 0; j < m; ++j)
-    {
-      double v = pw[0][expo[3 * j]];
-      v *= pw[1][expo[3 * j + 1]];
-      v *= pw[2][expo[3 * j + 2]];
-      mono[j] = v;
-    }
-    double* o = out + p * m;
-    for (int i = 0; i < m; ++i)
-    {
-      const double* Ci = C + (int64_t)i * m;
-      double s = 0.0;
-      for (int j = 0; j < m; ++j)
-        s += Ci[j] * mono[j];
-      o[i] = s;
-    }
-  }
-}
-"""
 _rows: dict = {}
 
 
@@ -139,27 +101,55 @@ def _monomial_coefficients(cell_type: basix.CellType, k: int):
     return _rows[key]
 
 
+def _rows_source(name: str, tdim: int, k: int, expo: np.ndarray, C: np.ndarray, c0: np.ndarray) -> tuple[str, str]:
+    """Straight-line C of the basis from its monomials about c0 (zero coefficients dropped)."""
+    cdef = f"void {name}(int64_t n, const double* X, double* out);"
+    m = len(expo)
+    lines = ["#include <stdint.h>", cdef[:-1], "{", "  for (int64_t p = 0; p < n; ++p)", "  {"]
+    for d in range(tdim):
+        lines.append(f"    const double p{d}_0 = 1.0;")
+        lines.append(f"    const double p{d}_1 = X[p * {tdim} + {d}] - {float(c0[d])!r};")
+        for e in range(2, k + 1):
+            lines.append(f"    const double p{d}_{e} = p{d}_{e - 1} * p{d}_1;")
+    for j, ex in enumerate(expo):
+        factors = [f"p{d}_{int(ex[d])}" for d in range(tdim)]
+        lines.append(f"    const double q{j} = {' * '.join(factors)};")
+    lines.append(f"    double* o = out + p * {m};")
+    for i in range(m):
+        terms = [f"{float(C[i, j])!r} * q{j}" for j in range(m) if C[i, j] != 0.0]
+        lines.append(f"    o[{i}] = {' + '.join(terms) if terms else '0.0'};")
+    lines += ["  }", "}"]
+    return "\n".join(lines) + "\n", cdef
+
+
+_compiled_rows: dict = {}
+
+
 def moment_basis_rows(cell_type: basix.CellType, k: int, X: np.ndarray) -> np.ndarray:
     """``moment_basis(cell_type, k, X).T`` as a C-contiguous (len(X), dim P_k) array.
 
     At many points the basis is evaluated in one compiled loop, from its coefficients
     in the monomials about the cell's centroid (fitted at quadrature points and checked
-    at others to 1e-12); the values equal basix's to round-off.
+    at others to 1e-12), as straight-line C per (cell, k); the values equal basix's to
+    round-off.
     """
     X = np.ascontiguousarray(X, dtype=np.float64)
     hit = _monomial_coefficients(cell_type, k) if len(X) >= 256 else None
     if hit is None:
         return np.ascontiguousarray(moment_basis(cell_type, k, X).T)
-    from mpic_fenicsx.quadrature.jit import compile_module
+    fn = _compiled_rows.get((cell_type, k))
+    if fn is None:
+        from mpic_fenicsx.quadrature.jit import compile_module
 
-    expo, C, c0 = hit
-    module = compile_module(None, _ROWS_SOURCE, _ROWS_CDEF)
-    n, tdim = X.shape
-    m = len(expo)
-    out = np.empty((n, m))
-    ffi = module.ffi
-    module.lib.mpic_poly_rows(n, tdim, k, m, ffi.cast("int*", expo.ctypes.data), ffi.cast("double*", C.ctypes.data),
-                              ffi.cast("double*", c0.ctypes.data), ffi.cast("double*", X.ctypes.data), ffi.cast("double*", out.ctypes.data))
+        expo, C, c0 = hit
+        name = f"mpic_moment_rows_{cell_type.name}_{int(k)}"
+        source, cdef = _rows_source(name, X.shape[1], int(k), expo, C, c0)
+        module = compile_module(None, source, cdef)
+        fn = (module.ffi, getattr(module.lib, name), len(expo))
+        _compiled_rows[(cell_type, k)] = fn
+    ffi, f, m = fn
+    out = np.empty((len(X), m))
+    f(len(X), ffi.cast("double*", X.ctypes.data), ffi.cast("double*", out.ctypes.data))
     return out
 
 

@@ -51,12 +51,13 @@ _SOURCE = r"""
 
 #define MPIC_MAXC 512
 #define MPIC_MAXM 128
+#define MPIC_INLINE static inline __attribute__((always_inline))
 
 /* ---------------------------------------------------------------- small dense LA */
 
 /* Cholesky solve of the SPD system A x = r (n x n, row-major, A overwritten).
    Returns 0 on success, -1 if A is not numerically positive definite. */
-static int chol_solve(int n, double* A, double* r)
+MPIC_INLINE int chol_solve(int n, double* A, double* r)
 {
   for (int j = 0; j < n; ++j) {
     double d = A[j * n + j];
@@ -276,7 +277,7 @@ static int nnls(int rows, int cols, const double* E, const double* f, double* u,
   return -1;
 }
 
-static double norm2(int n, const double* x)
+MPIC_INLINE double norm2(int n, const double* x)
 {
   double s = 0.0;
   for (int i = 0; i < n; ++i) s += x[i] * x[i];
@@ -284,7 +285,7 @@ static double norm2(int n, const double* x)
 }
 
 /* out = V w - b (V: m x c row-major) */
-static void residual(int m, int c, const double* V, const double* w, const double* b, double* out)
+MPIC_INLINE void residual(int m, int c, const double* V, const double* w, const double* b, double* out)
 {
   for (int j = 0; j < m; ++j) {
     double s = 0.0;
@@ -294,7 +295,7 @@ static void residual(int m, int c, const double* V, const double* w, const doubl
 }
 
 /* weights._ok: w >= 0 and ||V w - b|| <= tol ||b|| */
-static int accept(int m, int c, const double* V, const double* w, const double* b, double tol, double* tmp)
+MPIC_INLINE int accept(int m, int c, const double* V, const double* w, const double* b, double tol, double* tmp)
 {
   for (int p = 0; p < c; ++p) if (!(w[p] >= 0.0)) return 0;
   residual(m, c, V, w, b, tmp);
@@ -302,8 +303,8 @@ static int accept(int m, int c, const double* V, const double* w, const double* 
 }
 
 /* The active-set iterations of weights._active_set_batched, for one cell. */
-static int active_set(int m, int c, const double* V, const double* b, double w0, double tol, int maxit,
-                      double* w, double* work)
+MPIC_INLINE int active_set_m(int m, int c, const double* V, const double* b, double w0, double tol, int maxit,
+                             double* w, double* work)
 {
   int F[MPIC_MAXC], negw[MPIC_MAXC], negmu[MPIC_MAXC];
   double* A = work;          /* m*m */
@@ -354,6 +355,21 @@ static int active_set(int m, int c, const double* V, const double* b, double w0,
     if (nf < m) return 0;
   }
   return 0;
+}
+
+/* active_set_m with the number of moments a compile-time constant for the common
+   sizes (dim P_k in 1-3D for k <= 3), so that its small loops are unrolled; the
+   operations and their order are the same. */
+static int active_set(int m, int c, const double* V, const double* b, double w0, double tol, int maxit,
+                      double* w, double* work)
+{
+  switch (m) {
+    case 3: return active_set_m(3, c, V, b, w0, tol, maxit, w, work);
+    case 4: return active_set_m(4, c, V, b, w0, tol, maxit, w, work);
+    case 6: return active_set_m(6, c, V, b, w0, tol, maxit, w, work);
+    case 10: return active_set_m(10, c, V, b, w0, tol, maxit, w, work);
+    default: return active_set_m(m, c, V, b, w0, tol, maxit, w, work);
+  }
 }
 
 /* The exact least-distance solve of weights._ldp_cell, for one cell. */

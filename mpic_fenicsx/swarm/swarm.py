@@ -863,6 +863,8 @@ class Swarm:
                     f"beyond {gdim}), e.g. {name}[{i}] = {x[i].tolist()}; pass (n, {gdim}) positions{hint}"
                 )
             x = np.ascontiguousarray(x[:, :gdim])
+        if np.isfinite(x.sum()):  # a sum is finite only if every term is (one pass, no mask)
+            return x
         bad = ~np.isfinite(x).all(axis=1)
         if bad.any():
             i = int(np.nonzero(bad)[0][0])
