@@ -3,11 +3,15 @@
 Usage: ``[mpiexec -n P] python benchmarks/timestep.py [--quick] [--baseline COMMIT]``
 
 1. **Buoyancy-driven closed box.** P2-P1 Stokes (MUMPS) on an n x n unit square of
-   triangles, a dense viscous blob sinking, ``moment:2`` weights, population control
-   attached, RK2 advection. Per step: the Stokes solve (assembly included), the
-   advection (with relocation and population control), the weights and the rebuild of
-   the quadrature state (both forced after the advection, so that the solve times only
-   the solve). ``particle_share`` = (advect + weights + rebuild) / step.
+   triangles (48 x 48, 36 random particles per triangle; ``--quick``: 24 x 24, the same
+   particles per triangle), a dense viscous blob sinking, ``moment:2`` weights,
+   population control attached, RK2 advection. Per step: the Stokes solve (assembly
+   included), the advection (with relocation, population control and, since the
+   relocation agrees on the weight fallbacks, the weights), whatever weights are left
+   and the rebuild of the quadrature state (forced after the advection, so that the
+   solve times only the solve). ``particle_share`` = (advect + weights + rebuild) /
+   step in wall time; ``particle_share_cpu`` the same in process CPU time (on a loaded
+   machine the wall times include waiting for a core).
 2. **Subduction step** (``demos/subduction.py`` case f, size ``small``; ``tiny`` with
    ``--quick``): the same split from the loop's own records.
 3. **Set-up**: ``Swarm.fill`` (12 per cell) + ``set_weights("moment:1")`` with the
@@ -99,29 +103,31 @@ def box_loop(comm, n: int, per_cell: int, steps: int) -> dict:
     h = 1.0 / n
     rows = []
     warnings.simplefilter("ignore", RuntimeWarning)
+    cpu = time.process_time
     for k in range(steps + 1):
         c0 = counts()
         comm.barrier()
-        t0 = time.perf_counter()
+        t0, p0 = time.perf_counter(), cpu()
         S.solve()
-        t1 = time.perf_counter()
+        t1, p1 = time.perf_counter(), cpu()
         umax = comm.allreduce(float(np.abs(S.u.x.array).max()), op=MPI.MAX)
         dt = 0.5 * h / max(umax, 1e-30)
         sw.advect(S.u, dt, order=2)
-        t2 = time.perf_counter()
+        t2, p2 = time.perf_counter(), cpu()
         qweights.physical_weights(sw)
         if k == 0:
             bound = forms()  # found once: the search of the heap is not part of a step
-        t3 = time.perf_counter()
+        t3, p3 = time.perf_counter(), cpu()
         for f in bound:
             f._cpp_object  # the rebuild the next solve would do first
-        t4 = time.perf_counter()
+        t4, p4 = time.perf_counter(), cpu()
         c1 = counts()
         if k == 0:
             continue  # JIT, symbolic factorisation
         rows.append({
             "solve": t1 - t0, "advect": t2 - t1, "weights": t3 - t2, "rebuild": t4 - t3, "step": t4 - t0,
             "rebuilds": c1[0] - c0[0], "tabulations": c1[1] - c0[1],
+            "cpu_particles": (p2 - p1) + (p4 - p2), "cpu_step": p4 - p0,
         })
     u = ufl.sym(ufl.grad(S.u))
     sw.evaluate(u)
@@ -132,6 +138,9 @@ def box_loop(comm, n: int, per_cell: int, steps: int) -> dict:
     mean = {key: float(np.mean([r[key] for r in rows])) for key in rows[0]}
     red = {key: float(comm.allreduce(v, op=MPI.MAX)) for key, v in mean.items()}
     red["particle_share"] = (red["advect"] + red["weights"] + red["rebuild"]) / red["step"]
+    # The same share in process CPU time: on a loaded machine wall times carry the waits
+    # for the cores, CPU times do not (they agree on a quiet one).
+    red["particle_share_cpu"] = red["cpu_particles"] / red["cpu_step"]
     red["evaluate_ms_per_call"] = 1e3 * float(comm.allreduce(t_eval, op=MPI.MAX))
     red["particles"] = int(sw.num_global)
     red["cells"] = 2 * n * n
@@ -234,21 +243,22 @@ def setup_ratio(comm, n: int) -> dict:
     a = dolfinx.fem.form(2.0 * ufl.inner(eps(u), eps(v)) * ufl.dx + ufl.div(u) * ufl.div(v) * ufl.dx)
     dolfinx.fem.petsc.assemble_matrix(a).destroy()  # warm
     comm.barrier()
-    t0 = time.perf_counter()
+    t0, p0 = time.perf_counter(), time.process_time()
     A = dolfinx.fem.petsc.assemble_matrix(a)
     A.assemble()
-    t_asm = time.perf_counter() - t0
+    t_asm, p_asm = time.perf_counter() - t0, time.process_time() - p0
     A.destroy()
     comm.barrier()
-    t0 = time.perf_counter()
+    t0, p0 = time.perf_counter(), time.process_time()
     sw = mpic.Swarm.fill(msh, 12, layout="random", seed=0)
     t1 = time.perf_counter()
     sw.set_weights("moment:1")
     _ = sw.weights
-    t2 = time.perf_counter()
+    t2, p2 = time.perf_counter(), time.process_time()
     tm = lambda t: float(comm.allreduce(t, op=MPI.MAX))  # noqa: E731
     return {"fill": tm(t1 - t0), "weights": tm(t2 - t1), "assembly": tm(t_asm),
-            "setup_ratio": tm(t2 - t0) / tm(t_asm), "cells": int(6 * n**3)}
+            "setup_ratio": tm(t2 - t0) / tm(t_asm), "setup_ratio_cpu": tm(p2 - p0) / tm(p_asm),
+            "cells": int(6 * n**3)}
 
 
 # ------------------------------------------------------------------------ baseline
@@ -292,7 +302,9 @@ def main(argv=None) -> dict:
         return {}
     comm = MPI.COMM_WORLD
     if a.quick:
-        n, ppc, steps, sub_size, sub_steps, n_setup = 12, 16, 3, "tiny", 2, 16
+        # The full run's particles per cell on a coarser mesh: the per-cell costs (moment
+        # fits, their fallbacks, population control) are those of the full run.
+        n, ppc, steps, sub_size, sub_steps, n_setup = 24, 36, 5, "tiny", 2, 16
     else:
         n, ppc, steps, sub_size, sub_steps, n_setup = 48, 36, 10, "small", 5, 16
     box = box_loop(comm, n, ppc, steps)
@@ -312,8 +324,10 @@ def main(argv=None) -> dict:
         "rebuilds_per_step": box["rebuilds"],
         "tabulations_per_step": box["tabulations"],
         "particle_share": box["particle_share"],
+        "particle_share_cpu": box["particle_share_cpu"],
         "subduction_particle_share": sub["particle_share"],
         "setup_ratio": setup["setup_ratio"],
+        "setup_ratio_cpu": setup["setup_ratio_cpu"],
         "evaluate_ms_per_call": box["evaluate_ms_per_call"],
         "ranks": comm.size,
         "quick": a.quick,
@@ -336,7 +350,7 @@ def main(argv=None) -> dict:
               f"{sub['advect']:>8.3f} {'':>8} {'':>8} {sub['particle_share']:>6.2f} {sub['rebuilds']:>8.1f} "
               f"{sub['tabulations']:>5.1f}")
         print(f"set-up on {setup['cells']} tetrahedra: fill {setup['fill']:.3f} s, moment:1 {setup['weights']:.3f} s, "
-              f"assembly {setup['assembly']:.4f} s, ratio {setup['setup_ratio']:.2f}")
+              f"assembly {setup['assembly']:.4f} s, ratio {setup['setup_ratio']:.2f} (CPU time: {setup['setup_ratio_cpu']:.2f})")
         print(f"evaluate: {box['evaluate_ms_per_call']:.2f} ms per call")
         print("flow-transport coupling, sinking blob (rms particle-path error against a fine run):")
         print(f"{'coupling':>20} {'steps':>6} {'dt':>8} {'error':>10} {'wall s':>8}")

@@ -132,13 +132,10 @@ class CellGeometry:
         Not collective.
         """
         if self.affine:
-            # x0 + sum_j J[:, :, j] X_j, gathering one column of J at a time (no
-            # (n, gdim, tdim) temporary): about twice as fast as einsum on J[cells]
-            x = np.take(self.J[:, :, 0], cells, axis=0) * X[:, 0:1]
-            for j in range(1, self.tdim):
-                x += np.take(self.J[:, :, j], cells, axis=0) * X[:, j : j + 1]
-            x += np.take(self.x0, cells, axis=0)
-            return x
+            # x0 + sum_j J[:, :, j] X_j per point, in one compiled loop
+            from mpic_fenicsx.swarm.kernels import affine_push_forward
+
+            return affine_push_forward(cells, X, self.J, self.x0)
         phi = self.element.tabulate(0, X)[0, :, :, 0]  # (n, nnodes)
         return np.einsum("pn,pni->pi", phi, self.nodes[cells])
 

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["affine_walk", "cell_id_order", "contract", "lagrange_values"]
+__all__ = ["affine_push_forward", "affine_walk", "cell_id_order", "contract", "lagrange_values"]
 
 _CDEF = """
 void mpic_affine_walk(int64_t n, int gdim, int tdim, const double* x, const int32_t* guess,
@@ -32,6 +32,8 @@ void mpic_contract(int64_t n, int ndofs, int bs, const double* phi, const int32_
                    const int32_t* dofmap, const double* u, double* out);
 int mpic_cell_id_order(int64_t n, int64_t ncells, const int32_t* cells, const int64_t* ids, int64_t* order,
                        int64_t* offsets);
+void mpic_affine_push_forward(int64_t n, int gdim, int tdim, const int32_t* cells, const double* X,
+                              const double* J, const double* x0, double* x);
 """
 
 _SOURCE = r"""
@@ -151,6 +153,24 @@ int mpic_cell_id_order(int64_t n, int64_t ncells, const int32_t* cells, const in
     }
   }
   return 0;
+}
+
+void mpic_affine_push_forward(int64_t n, int gdim, int tdim, const int32_t* cells, const double* X,
+                              const double* J, const double* x0, double* x)
+{
+  for (int64_t p = 0; p < n; ++p)
+  {
+    const int64_t c = cells[p];
+    const double* Jc = J + c * gdim * tdim;
+    const double* Xp = X + p * tdim;
+    for (int i = 0; i < gdim; ++i)
+    {
+      double s = Jc[i * tdim] * Xp[0];
+      for (int j = 1; j < tdim; ++j)
+        s += Jc[i * tdim + j] * Xp[j];
+      x[p * gdim + i] = s + x0[c * gdim + i];
+    }
+  }
 }
 """
 
@@ -302,3 +322,31 @@ def cell_id_order(cells, ids, ncells: int) -> tuple[np.ndarray, np.ndarray] | No
                                     ffi.cast("int64_t*", ids.ctypes.data), ffi.cast("int64_t*", order.ctypes.data),
                                     ffi.cast("int64_t*", offsets.ctypes.data))
     return None if rc != 0 else (order, offsets)
+
+
+def affine_push_forward(cells, X, J, x0) -> np.ndarray:
+    """``x_p = J[c_p] X_p + x0[c_p]`` for affine cells, in one compiled loop.
+
+    The same operations in the same order as the NumPy form in
+    :meth:`mpic_fenicsx.swarm.geometry.CellGeometry.push_forward` (bitwise equal).
+
+    Args:
+        cells: Cell of each point, shape (n,).
+        X: Reference coordinates, shape (n, tdim).
+        J: Jacobians of the cells, shape (ncells, gdim, tdim).
+        x0: First node of each cell, shape (ncells, gdim).
+    """
+    lib = _lib()
+    ffi = lib.ffi
+    cells, X = _c(cells, np.int32), _c(X, np.float64)
+    J, x0 = _c(J, np.float64), _c(x0, np.float64)
+    n = len(cells)
+    gdim, tdim = J.shape[1], J.shape[2]
+    if X.shape != (n, tdim):
+        raise ValueError(f"affine_push_forward: X has shape {X.shape}, expected ({n}, {tdim})")
+    x = np.empty((n, gdim), dtype=np.float64)
+    if n:
+        lib.lib.mpic_affine_push_forward(n, gdim, tdim, ffi.cast("int32_t*", cells.ctypes.data),
+                                         ffi.cast("double*", X.ctypes.data), ffi.cast("double*", J.ctypes.data),
+                                         ffi.cast("double*", x0.ctypes.data), ffi.cast("double*", x.ctypes.data))
+    return x

@@ -82,3 +82,21 @@ def test_cell_id_order_equals_lexsort():
     assert cell_id_order(np.array([-1], np.int32), np.array([1]), ncells) is None
     o, off = cell_id_order(np.zeros(0, np.int32), np.zeros(0, np.int64), 3)
     assert len(o) == 0 and np.array_equal(off, [0, 0, 0, 0])
+
+
+@pytest.mark.parametrize("tdim", [2, 3])
+def test_affine_push_forward_is_the_numpy_form_bitwise(tdim):
+    from mpic_fenicsx.swarm.kernels import affine_push_forward
+
+    comm = MPI.COMM_WORLD
+    msh = dolfinx.mesh.create_unit_square(comm, 5, 3) if tdim == 2 else dolfinx.mesh.create_unit_cube(comm, 3, 2, 2)
+    sw = Swarm.fill(msh, 6, seed=1)
+    geom = sw.locator.geom
+    J, x0 = geom.J, geom.x0
+    ref = np.take(J[:, :, 0], sw.cells, axis=0) * sw.X[:, 0:1]
+    for j in range(1, tdim):
+        ref += np.take(J[:, :, j], sw.cells, axis=0) * sw.X[:, j : j + 1]
+    ref += np.take(x0, sw.cells, axis=0)
+    got = affine_push_forward(sw.cells, sw.X, J, x0)
+    assert np.array_equal(got, ref)
+    assert np.allclose(got, sw.x, atol=1e-14)
