@@ -182,6 +182,8 @@ class J2Material:
         phases: One :class:`J2Phase` or a sequence (selected per particle by index).
         tol: Relative tolerance of the scalar return-mapping Newton iteration.
         max_iterations: Its iteration limit (RuntimeError beyond).
+        compiled: Use the compiled kernel (:mod:`mpic_fenicsx.materials.j2_kernel`) when
+            every phase hardens linearly (perfect plasticity included); False: numpy.
 
     With ``SolidSolver(..., kinematics="small")`` the solver uses
     :class:`mpic_fenicsx.materials.j2_small.J2SmallStrain` with the same phases.
@@ -189,7 +191,8 @@ class J2Material:
 
     kinematics = "finite"
 
-    def __init__(self, phases: J2Phase | Sequence[J2Phase], tol: float = 1e-13, max_iterations: int = 60):
+    def __init__(self, phases: J2Phase | Sequence[J2Phase], tol: float = 1e-13, max_iterations: int = 60,
+                 compiled: bool = True):
         if isinstance(phases, J2Phase):
             phases = [phases]
         phases = list(phases)
@@ -200,6 +203,11 @@ class J2Material:
         self.max_iterations = int(max_iterations)
         self._K = np.array([p.K for p in phases])
         self._G = np.array([p.G for p in phases])
+        linear = all(type(p.hardening) is LinearHardening for p in phases)
+        self.compiled = bool(compiled) and linear
+        if linear:
+            self._sy0 = np.array([p.hardening.sigma_y0 for p in phases])
+            self._H = np.array([p.hardening.H for p in phases])
 
     # ------------------------------------------------------------ helpers
     def _phase_index(self, phase, n: int) -> np.ndarray:
@@ -289,6 +297,12 @@ class J2Material:
         phase = self._phase_index(phase, n)
         K = self._K[phase]
         G = self._G[phase]
+        if self.compiled:
+            from mpic_fenicsx.materials.j2_kernel import update_linear
+
+            tau, be, ep, dg, y, c = update_linear(f, be_n, eps_p_n, K, G, self._sy0[phase], self._H[phase], self.tol,
+                                                  tangent)
+            return J2Update(tau=tau, be=be, eps_p=ep, dgamma=dg, tangent=c, yielded=y)
 
         bt = f @ be_n @ np.swapaxes(f, 1, 2)
         bt = 0.5 * (bt + np.swapaxes(bt, 1, 2))

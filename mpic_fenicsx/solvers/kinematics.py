@@ -80,10 +80,11 @@ class FiniteStrain:
 
     def update(self, swarm, g: np.ndarray):
         """Material update for the gradients g (n, d, d) of du; returns (Cauchy stress
-        (n, 3, 3), form tangent c/J (n, 3, 3, 3, 3), trial state) or None if a particle
-        inverted or went non-finite."""
+        (n, 3, 3), in-plane form tangent c/J (n, d, d, d, d), trial state) or None if a
+        particle inverted or went non-finite."""
         n, d = g.shape[0], g.shape[1]
-        f = np.tile(np.eye(3), (n, 1, 1))
+        f = np.zeros((n, 3, 3))
+        f[:, [0, 1, 2], [0, 1, 2]] = 1.0
         f[:, :d, :d] += g
         fl = swarm.fields
         # The committed history is read-only to the material: a model that wrote into
@@ -94,7 +95,7 @@ class FiniteStrain:
         if np.any(J <= 0) or not np.all(np.isfinite(res.tau)):
             return None
         sigma = res.tau / J[:, None, None]
-        return sigma, res.tangent / J[:, None, None, None, None], (res, Fn1, sigma)
+        return sigma, res.tangent[:, :d, :d, :d, :d] / J[:, None, None, None, None], (res, Fn1, sigma)
 
     def commit(self, swarm, trial) -> None:
         res, Fn1, sigma = trial
@@ -147,7 +148,7 @@ class SmallStrain:
                                    _read_only(fl["material"]))
         if not np.all(np.isfinite(res.stress)):
             return None
-        return res.stress, res.tangent, (res, None, res.stress)
+        return res.stress, res.tangent[:, :d, :d, :d, :d], (res, None, res.stress)
 
     def commit(self, swarm, trial) -> None:
         res = trial[0]

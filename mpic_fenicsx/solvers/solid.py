@@ -192,6 +192,7 @@ class SolidSolver:
         self.V = V = fem.functionspace(mesh, ("Lagrange", int(degree), (d,)))
         self.du = du = fem.Function(V, name="du")
         self.u = fem.Function(V, name="u")
+        self._grad_du = ufl.grad(du)
         v, w = ufl.TestFunction(V), ufl.TrialFunction(V)
         dxp = swarm.dx
         a, Fint, f = self.kin.forms(du, v, w, swarm.ufl_field("mpic_sigma"), swarm.ufl_field("mpic_ctan"), dxp)
@@ -251,7 +252,7 @@ class SolidSolver:
         out = None
         err: BaseException | None = None
         try:
-            out = self.kin.update(sw, sw.evaluate(ufl.grad(self.du)))
+            out = self.kin.update(sw, sw.evaluate(self._grad_du))
         except (IncrementDiverged, FloatingPointError, RuntimeError, np.linalg.LinAlgError):
             out = None
         except Exception as e:  # noqa: BLE001 - raised on every rank by agree
@@ -262,7 +263,7 @@ class SolidSolver:
             raise IncrementDiverged("material update failed (inverted or non-finite particle state)")
         sigma, ctan, self._trial = out
         sw.fields["mpic_sigma"][:] = sigma[:, :d, :d]
-        sw.fields["mpic_ctan"][:] = ctan[:, :d, :d, :d, :d]
+        sw.fields["mpic_ctan"][:] = ctan
 
     # ---------------------------------------------------------- public hooks
     def update_material(self) -> None:

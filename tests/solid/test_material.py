@@ -169,3 +169,33 @@ def test_bad_input(make, match):
 def test_softening_above_limit_is_accepted():
     ph = J2Phase(E, NU, LinearHardening(1.0, -0.5 * E))
     assert ph.hardening.H == -0.5 * E
+
+
+def test_compiled_kernel_equals_numpy_path():
+    """Linear hardening (two phases, one perfect) takes the compiled kernel: equal to
+    the numpy path to round-off along a random plastic path, repeated eigenvalues
+    (virgin state, uniaxial stretch) included; a singular f raises in both."""
+    phases = [J2Phase(E, NU, LinearHardening(0.5, 3.0)), J2Phase(2 * E, 0.25, 0.8)]
+    fast, slow = J2Material(phases), J2Material(phases, compiled=False)
+    assert fast.compiled and not slow.compiled
+    assert not J2Material(J2Phase(E, NU, VoceHardening(0.5, 0.9, 20.0))).compiled
+    rng = np.random.default_rng(11)
+    n = 40
+    phase = (rng.random(n) < 0.5).astype(np.int32)
+    st = fast.initial_state(n)
+    be, ep = st["be"], st["eps_p"]
+    for step in range(6):
+        f = np.eye(3) + 0.01 * rng.standard_normal((n, 3, 3))
+        f[:3] = np.eye(3)
+        f[3:6] = np.diag([1.01, 0.995, 0.995])
+        a, b = fast.update(f, be, ep, phase), slow.update(f, be, ep, phase)
+        for k in ("tau", "be", "eps_p", "dgamma"):
+            assert np.allclose(getattr(a, k), getattr(b, k), rtol=0, atol=1e-13 * max(1.0, np.abs(getattr(b, k)).max())), k
+        assert np.array_equal(a.yielded, b.yielded)
+        assert np.abs(a.tangent - b.tangent).max() <= 1e-12 * 3 * E
+        be, ep = b.be, b.eps_p
+    assert b.yielded.sum() > n // 2
+    inv = np.zeros((n, 3, 3))
+    for m in (fast, slow):
+        with pytest.raises(FloatingPointError, match="positive definite"):
+            m.update(inv, be, ep, phase)
