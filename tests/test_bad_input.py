@@ -138,7 +138,7 @@ CASES = [
     ("moment:30", moment(30), ValueError, "'moment:30': k=30 fits dim P_30 = 496 moments"),
     ("weight scheme typo", weight_scheme_typo, ValueError, "'voronio'"),
     ("swarm of mesh A in a form on mesh B", form_on_another_mesh, ValueError, "test function (argument 0) of the form live(s) on another mesh"),
-    ("particle field on ds", particle_field_on_ds, ValueError, "particle field 'k' is used in a exterior_facet integral"),
+    ("particle field on ds", particle_field_on_ds, ValueError, "particle field 'k' is used in an integral of type 'exterior_facet'"),
     ("Stokes Q2-P1disc on triangles", stokes("Q2-P1disc"), ValueError, "('DPC', 1)): DPC pressures exist on quadrilaterals/hexahedra only, not on triangle"),
     ("Stokes N1curl velocity", stokes((("N1curl", 2), ("DG", 0))), ValueError, "got 'N1curl'"),
     ("Stokes P1-P1", stokes((("Lagrange", 1), ("Lagrange", 1))), ValueError, "(('Lagrange', 1), ('Lagrange', 1)): equal-order"),

@@ -164,7 +164,7 @@ def _check_particle_fields(a: ufl.Form) -> None:
         for c in ufl.algorithms.extract_coefficients(itg.integrand()):
             if isinstance(c, ParticleField):
                 raise ValueError(
-                    f"particle field {c.mpic_name!r} is used in a {itg.integral_type()} integral "
+                    f"particle field {c.mpic_name!r} is used in an integral of type {itg.integral_type()!r} "
                     f"(subdomain {itg.subdomain_id()!r}) that is not over the swarm measure; "
                     "particle fields have values only at the particles: integrate that term "
                     "with swarm.dx"
