@@ -139,6 +139,13 @@ def test_infeasible_moment_cells_fall_back_and_are_counted():
     assert np.allclose(w[one[s.cells]], cell_volumes(s)[s.cells][one[s.cells]], rtol=1e-14, atol=0)
 
 
+class _Tripwire:
+    """Stands in for a communicator: any use fails the test."""
+
+    def __getattr__(self, name):
+        raise AssertionError(f"communicator used: {name}")
+
+
 def fallback_warnings(record):
     return [str(r.message) for r in record if issubclass(r.category, RuntimeWarning) and "Voronoi" in str(r.message)]
 
@@ -182,7 +189,11 @@ def test_no_warning_without_fallback_and_none_from_local_rebuilds():
             mask = np.zeros(s.num_local, dtype=bool)
             mask[lo + 2 : hi] = True
             s.remove(mask)
-            s.weights
+            saved, s.comm = s.comm, _Tripwire()  # the lazy rebuild must not touch the communicator
+            try:
+                s.weights
+            finally:
+                s.comm = saved
             assert s._attached["weight_fallbacks"] == 1
         assert fallback_warnings(rec) == []
         # the next collective report counts it
