@@ -432,7 +432,19 @@ def _read_slice(d: Path, meta: dict, lo: int, hi: int) -> tuple[np.ndarray, np.n
         which.append(np.full(b - a, i, np.int64))
     if not out:
         return np.zeros((0, width), np.uint8), np.zeros(0, np.int64)
+    if len(out) == 1:
+        return out[0], which[0]
     return np.concatenate(out), np.concatenate(which)
+
+
+def _has_repeats(keys: np.ndarray, bound: int) -> bool:
+    """Whether non-negative keys below bound repeat (a count table if small, else a sort)."""
+    if len(keys) < 2:
+        return False
+    if bound <= 4 * len(keys):
+        return int(np.bincount(keys, minlength=bound).max()) > 1
+    k = np.sort(keys)
+    return bool(np.any(k[1:] == k[:-1]))
 
 
 def _check_rows(d: Path, meta: dict, r: list[np.ndarray], piece: np.ndarray) -> None:
@@ -517,8 +529,8 @@ def restart(path: str | os.PathLike, mesh: dolfinx.mesh.Mesh):
     id_rows = send(pack_rows([ids, piece]), (ids % size).astype(np.int32))
     with agreed(comm, what):
         got, src = unpack_rows(id_rows, [np.zeros(0, np.int64)] * 2)
-        uniq, counts = np.unique(got, return_counts=True)
-        if len(uniq) != len(got):
+        if _has_repeats(got // size, -(-next_id // size)):
+            uniq, counts = np.unique(got, return_counts=True)
             dup = uniq[counts > 1]
             files = sorted({meta["pieces"][int(j)]["file"] for j in src[np.isin(got, dup)]})
             raise ValueError(
