@@ -578,3 +578,13 @@ def test_failed_write_leaves_the_time_series_unchanged(shared_tmp, monkeypatch):
         assert f'file="p_000001_r{comm.size - 1}.vtp"' in text
         assert not (path.parent / "p_000002_r0.vtp").exists()
     comm.barrier()
+
+
+def test_repeat_check_by_count_table_and_by_sort():
+    from mpic_fenicsx.swarm.checkpoint import _has_repeats
+
+    keys = np.array([5, 0, 3, 9, 1], dtype=np.int64)
+    for bound in (10, 10**12):  # a count table, a sort
+        assert not _has_repeats(keys, bound)
+        assert _has_repeats(np.append(keys, 3), bound)
+    assert not _has_repeats(keys[:1], 10) and not _has_repeats(keys[:0], 10)
