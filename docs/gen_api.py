@@ -9,7 +9,9 @@ properties of its classes. The "MPI" column is read from the docstring:
 * **local** when it says "Not collective", "never communicates", "local" or "does not
   communicate";
 * **collective / local** when it says both (e.g. collective for some arguments);
-* "—" when it says neither (constants, types, or a docstring that should say it).
+* otherwise **local** when the module's (or class's) docstring says that everything in
+  it is local ("Nothing here communicates", "Everything here is local ... except",
+  "Not collective, except"), else "—" (constants, or a docstring that should say it).
 
 The full docstrings are rendered by Sphinx from ``docs/api_autodoc.md``.
 """
@@ -47,6 +49,17 @@ def _mpi(doc: str | None) -> str:
     return "collective" if c else "local" if lo else "—"
 
 
+_ALL_LOCAL = re.compile(
+    r"Nothing here communicates|Everything here is local|[Nn]ot collective, except|never communicates"
+)
+
+
+def _default(doc: str | None) -> str:
+    """'local' where a module or class docstring says that all of it is local (with the
+    exceptions saying "Collective" in their own docstrings), else '—'."""
+    return "local" if doc and _ALL_LOCAL.search(doc) else "—"
+
+
 def _summary(obj) -> str:
     doc = inspect.getdoc(obj) or ""
     para = doc.strip().split("\n\n")[0].replace("\n", " ").strip()
@@ -70,6 +83,7 @@ def _kind(obj) -> str:
 
 def _rows(mod) -> list[tuple[str, str, str, str]]:
     rows = []
+    mod_default = _default(inspect.getdoc(mod))
     for name in getattr(mod, "__all__", []):
         obj = getattr(mod, name, None)
         if obj is None:
@@ -78,8 +92,12 @@ def _rows(mod) -> list[tuple[str, str, str, str]]:
         kind = _kind(obj)
         doc = inspect.getdoc(obj) if kind in ("class", "function", "callable") else None
         summary = _summary(obj) if doc else ("—" if kind != "constant" else f"`{type(obj).__name__}`")
-        rows.append((f"`{name}`", kind, summary, _mpi(doc)))
+        mpi = _mpi(doc)
+        if mpi == "—" and kind != "constant":
+            mpi = mod_default
+        rows.append((f"`{name}`", kind, summary, mpi))
         if inspect.isclass(obj) and obj.__module__ == mod.__name__:
+            cls_default = _default(doc) if _default(doc) != "—" else mod_default
             for attr, member in obj.__dict__.items():
                 if attr.startswith("_"):
                     continue
@@ -88,8 +106,9 @@ def _rows(mod) -> list[tuple[str, str, str, str]]:
                 if not (inspect.isfunction(member) or isinstance(member, property)):
                     continue
                 mdoc = inspect.getdoc(member)
+                mpi = _mpi(mdoc)
                 rows.append((f"`{name}.{attr}`", _kind(member) if isinstance(member, property) else "method",
-                             _summary(member) if mdoc else "—", _mpi(mdoc)))
+                             _summary(member) if mdoc else "—", cls_default if mpi == "—" else mpi))
     return rows
 
 
@@ -107,9 +126,11 @@ def main() -> None:
         "properties of its classes), the first line of the docstring, and whether the call",
         "communicates. **collective**: every rank of the object's communicator must make the",
         "call (an error inside it is raised on every rank); **local**: it never communicates",
-        "and a rank may call it alone; **collective / local**: the docstring says when it is",
-        "which; —: the docstring does not say (constants, types). The full docstrings are in",
-        "[the rendered reference](api_autodoc.md).",
+        "and a rank may call it alone (stated in its docstring, or for all of the module or",
+        "class in theirs); **collective / local**: the docstring says when it is which; —:",
+        "no docstring says (constants, and docstrings still to complete). The full docstrings",
+        "are in [the rendered reference](api_autodoc.md); regenerate this page with",
+        "`.venv/bin/python docs/gen_api.py`.",
         "",
     ]
     skipped = []
