@@ -544,7 +544,7 @@ def _cell_moments(swarm, k: int) -> np.ndarray:
     return (dj * wts) @ Q.T
 
 
-def moment_weights(swarm, k: int, tol: float = MOMENT_TOLERANCE) -> tuple[np.ndarray, int]:
+def moment_weights(swarm, k: int, tol: float = MOMENT_TOLERANCE, return_cells: bool = False) -> tuple[np.ndarray, Any]:
     """Non-negative moment-fitted weights of degree k, closest to the volume weights.
 
     Per cell with ``n`` particles and ``m = dim P_k`` moments, ``V[j, p] = q_j(X_p)``
@@ -559,9 +559,11 @@ def moment_weights(swarm, k: int, tol: float = MOMENT_TOLERANCE) -> tuple[np.nda
         swarm: The swarm.
         k: Polynomial degree (>= 1).
         tol: Relative moment residual accepted.
+        return_cells: Return the local fallback cells instead of their number.
 
     Returns:
-        (physical weights (num_local,), number of local fallback cells).
+        (physical weights (num_local,), number of local fallback cells, or with
+        ``return_cells`` their sorted local indices).
 
     Raises:
         ValueError: ``k`` is not an integer >= 1.
@@ -618,4 +620,4 @@ def moment_weights(swarm, k: int, tol: float = MOMENT_TOLERANCE) -> tuple[np.nda
         vw = voronoi_weights(swarm, DEFAULT_VORONOI_RESOLUTION, cells=fb)
         mask = np.isin(swarm.cells, fb)
         out[mask] = vw[mask]
-    return out, int(len(fb))
+    return out, (fb.astype(np.int32) if return_cells else int(len(fb)))

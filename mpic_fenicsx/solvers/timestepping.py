@@ -778,7 +778,7 @@ class TimeLoop:
             if pc is None:
                 raise ValueError("the checkpoint has population-control counters but this loop has no population control")
             pc.calls = int(meta["population"]["calls"])
-            pc.totals = dict(meta["population"]["totals"])
+            pc.totals.update(dict(meta["population"]["totals"]))
 
     # ------------------------------------------------------------ summary
     def summary(self) -> dict[str, Any]:

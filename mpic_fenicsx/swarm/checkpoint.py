@@ -159,6 +159,7 @@ def _population_spec(pc) -> dict | None:
         "seed": pc.seed,
         "jitter": pc.jitter,
         "rounds": pc.rounds,
+        "complete_moments": bool(pc.complete_moments),
         "calls": int(pc.calls),
         "totals": {k: int(v) for k, v in pc.totals.items()},
     }
@@ -584,8 +585,9 @@ def restart(path: str | os.PathLike, mesh: dolfinx.mesh.Mesh):
             seed=spec["seed"],
             jitter=spec["jitter"],
             rounds=spec["rounds"],
+            complete_moments=bool(spec.get("complete_moments", False)),
         )
         pc.calls = int(spec["calls"])
-        pc.totals = {k: int(v) for k, v in spec["totals"].items()}
+        pc.totals.update({k: int(v) for k, v in spec["totals"].items()})
         pc.attach(swarm)
     return swarm

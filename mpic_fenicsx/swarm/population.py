@@ -21,6 +21,10 @@ One :meth:`PopulationControl.apply` does, in this order (all vectorised):
    is partition-independent.) Empty cells whose whole neighbourhood is empty are filled
    in a later round (up to ``rounds``), from the particles injected before; what is
    left after that takes the field defaults.
+4. **complete** (with ``complete_moments=True`` and a ``moment:k`` weight scheme): every
+   cell whose moment fit has no non-negative solution gets particles at the points of
+   the rule of its moments, which makes the fit feasible
+   (:mod:`~mpic_fenicsx.swarm.moment_completion`).
 
 The new particles get ids ``next_id, next_id + 1, ...`` in the global order of
 (kind, parent id or original cell, child number), so that positions, fields and ids
@@ -41,6 +45,7 @@ from mpic_fenicsx.parallel import agreed
 from mpic_fenicsx.swarm import seeding
 from mpic_fenicsx.swarm.geometry import clamp_to_reference_cell
 from mpic_fenicsx.swarm.locate import expand_csr, pack_rows, unpack_rows
+from mpic_fenicsx.swarm.moment_completion import complete_moments
 
 __all__ = ["PopulationControl"]
 
@@ -65,13 +70,20 @@ class PopulationControl:
         jitter: Largest offset of a split child from its parent, in reference
             coordinates (0 < jitter <= 1).
         rounds: Injection rounds for empty cells with empty neighbourhoods.
+        complete_moments: With a ``moment:k`` weight scheme, also add particles to
+            every cell whose moment fit is infeasible, at the points of the rule of the
+            cell's moments (:mod:`~mpic_fenicsx.swarm.moment_completion`), so that no
+            cell falls back to Voronoi weights. Costs one more moment fit per call.
 
     Attributes:
         totals: Running global counts over all calls.
         calls: Number of :meth:`apply` calls so far (part of every random key).
     """
 
-    def __init__(self, min_per_cell: int, max_per_cell: int, seed: int = 0, jitter: float = 0.1, rounds: int = 3):
+    def __init__(
+        self, min_per_cell: int, max_per_cell: int, seed: int = 0, jitter: float = 0.1, rounds: int = 3,
+        complete_moments: bool = False,
+    ):
         if not _is_int(min_per_cell) or not _is_int(max_per_cell):
             raise ValueError(
                 f"min_per_cell and max_per_cell must be ints, got min_per_cell={min_per_cell!r}, "
@@ -91,13 +103,18 @@ class PopulationControl:
         self.max_per_cell = int(max_per_cell)
         self.seed = int(seed)
         self.jitter = float(jitter)
+        if not isinstance(complete_moments, (bool, np.bool_)):
+            raise TypeError(f"complete_moments must be a bool, got {complete_moments!r}")
         self.rounds = int(rounds)
+        self.complete_moments = bool(complete_moments)
         self.calls = 0
-        self.totals = {"split": 0, "deleted": 0, "injected": 0}
+        self.totals = {"split": 0, "deleted": 0, "injected": 0, "completed": 0}
 
     def __repr__(self) -> str:
         """Not collective."""
-        return f"PopulationControl(min_per_cell={self.min_per_cell}, max_per_cell={self.max_per_cell}, seed={self.seed})"
+        extra = ", complete_moments=True" if self.complete_moments else ""
+        return (f"PopulationControl(min_per_cell={self.min_per_cell}, max_per_cell={self.max_per_cell}, "
+                f"seed={self.seed}{extra})")
 
     def attach(self, swarm) -> PopulationControl:
         """Run this control after every relocation of swarm (and return self).
@@ -115,7 +132,8 @@ class PopulationControl:
         leaves the swarm, :attr:`calls` and :attr:`totals` as they were.
 
         Returns:
-            Global counts ``{"split": ..., "deleted": ..., "injected": ...}`` of this call.
+            Global counts ``{"split": ..., "deleted": ..., "injected": ..., "completed": ...}``
+            of this call ("completed": particles added by moment completion).
         """
         comm = swarm.comm
         saved = (self.calls, dict(self.totals))
@@ -133,14 +151,15 @@ class PopulationControl:
                 with agreed(comm, "population control"):
                     swarm._edit_located(remove, *new)
                 injected = self._inject(swarm, stream + 2)
-                local = np.array([split, deleted, injected, swarm._removed_pending], dtype=np.int64)
+                completed = complete_moments(swarm, _ordered_ids) if self.complete_moments else 0
+                local = np.array([split, deleted, injected, completed, swarm._removed_pending], dtype=np.int64)
                 tot = comm.allreduce(local, op=MPI.SUM) if comm.size > 1 else local
-                swarm._removed_agreed += int(tot[3])
+                swarm._removed_agreed += int(tot[4])
                 swarm._removed_pending = 0
         except BaseException:
             self.calls, self.totals = saved
             raise
-        out = {"split": int(tot[0]), "deleted": int(tot[1]), "injected": int(tot[2])}
+        out = {"split": int(tot[0]), "deleted": int(tot[1]), "injected": int(tot[2]), "completed": int(tot[3])}
         for k, v in out.items():
             self.totals[k] += v
         return out

@@ -125,7 +125,7 @@ def test_attached_runs_after_relocation():
     assert MIN <= lo and hi <= MAX
     assert pc.calls == 1 and pc.totals["injected"] > 0
     # A second pass has nothing to do.
-    assert PopulationControl(MIN, MAX).apply(s) == {"split": 0, "deleted": 0, "injected": 0}
+    assert PopulationControl(MIN, MAX).apply(s) == {"split": 0, "deleted": 0, "injected": 0, "completed": 0}
 
 
 def test_isolated_empty_mesh_gets_defaults():
