@@ -9,9 +9,9 @@ Usage: ``[mpiexec -n P] python benchmarks/completion.py [--quick]``
    velocity is zero, and the velocity that appears measures the quadrature error
    alone. For random particles (8 to 36 per triangle) and the weights ``volume``,
    ``moment:1``, ``moment:2`` and ``moment:2`` with moment completion
-   (``PopulationControl(..., complete_moments=True)``): the spurious rms velocity,
-   the ``moment:k`` fallback cells, the particles completion added, and the time of
-   weights plus completion.
+   (``PopulationControl(..., complete_moments="add")`` and ``"move"``): the spurious
+   rms velocity, the ``moment:k`` fallback cells, the particles completion added or
+   moved (and how far, in cell sizes h), and the time of weights plus completion.
 2. **Buoyancy-driven box in time** (the box of ``benchmarks/timestep.py``, 36 per
    triangle, RK2, population control, ``moment:2``): fallbacks per step, particles
    added per step and in total, and the step time, without and with completion.
@@ -47,7 +47,7 @@ def _swarm(comm, n: int, ppc: int, seed: int = 1):
     return mpic, sw
 
 
-def rest(comm, n: int, ppc: int, scheme: str, complete: bool) -> dict:
+def rest(comm, n: int, ppc: int, scheme: str, complete: str | None) -> dict:
     """Spurious rms velocity of the stratified box at rest."""
     from mpic_fenicsx.quadrature import weights as qweights
     from mpic_fenicsx.solvers import StokesSolver, bcs
@@ -60,10 +60,20 @@ def rest(comm, n: int, ppc: int, scheme: str, complete: bool) -> dict:
         warnings.simplefilter("ignore", RuntimeWarning)
         sw.set_weights(scheme)
         added = 0
+        ids0, x0 = sw.ids.copy(), sw.x.copy()
         if complete:
-            added = mpic.PopulationControl(1, 10**5, seed=3, complete_moments=True).apply(sw)["completed"]
+            added = mpic.PopulationControl(1, 10**5, seed=3, complete_moments=complete).apply(sw)["completed"]
         _ = qweights.physical_weights(sw)
     t_w = time.perf_counter() - t0
+    # how far completion moved particles (mode "move"), in cell sizes
+    old = np.isin(sw.ids, ids0)
+    o = np.argsort(ids0)
+    prev = x0[o][np.searchsorted(ids0[o], sw.ids[old])]
+    disp = np.linalg.norm(sw.x[old] - prev, axis=1) * n
+    moved = disp > 0
+    dmax = float(comm.allreduce(float(disp.max()) if len(disp) else 0.0, op=MPI.MAX))
+    nmov = int(comm.allreduce(int(moved.sum())))
+    dmean = float(comm.allreduce(float(disp[moved].sum()))) / max(nmov, 1)
     fb = int(comm.allreduce(int(sw._attached.get("weight_fallbacks", 0)) if scheme.startswith("moment") else 0))
     S = StokesSolver(sw, bcs=[bcs.free_slip("all")], solver="direct")
     with warnings.catch_warnings():
@@ -74,12 +84,13 @@ def rest(comm, n: int, ppc: int, scheme: str, complete: bool) -> dict:
 
     u = S.u
     vrms = float(np.sqrt(comm.allreduce(dolfinx.fem.assemble_scalar(dolfinx.fem.form(ufl.inner(u, u) * ufl.dx)))))
-    return {"ppc": ppc, "scheme": scheme + (" + completion" if complete else ""), "vrms": vrms,
-            "fallbacks": fb, "added": int(added), "particles": int(sw.num_global),
+    return {"ppc": ppc, "scheme": scheme + (f" + {complete}" if complete else ""), "vrms": vrms,
+            "fallbacks": fb, "completed": int(comm.allreduce(int(added))), "particles": int(sw.num_global),
+            "moved": nmov, "moved_mean_h": dmean, "moved_max_h": dmax,
             "weights_s": float(comm.allreduce(t_w, op=MPI.MAX))}
 
 
-def in_time(comm, n: int, ppc: int, steps: int, complete: bool) -> dict:
+def in_time(comm, n: int, ppc: int, steps: int, complete: str | None) -> dict:
     """Fallbacks, added particles and step time of the buoyancy-driven box."""
     from mpic_fenicsx.solvers import StokesSolver, bcs
 
@@ -116,19 +127,21 @@ def main(argv=None) -> dict:
     n, ppcs, nt, steps = (8, [8, 16], 16, 3) if a.quick else (16, [8, 12, 24, 36], 32, 8)
     rows = []
     for ppc in ppcs:
-        for scheme, complete in (("volume", False), ("moment:1", False), ("moment:2", False), ("moment:2", True)):
+        for scheme, complete in (("volume", None), ("moment:1", None), ("moment:2", None), ("moment:2", "add"),
+                                 ("moment:2", "move")):
             rows.append(rest(comm, n, ppc, scheme, complete))
-    timed = [in_time(comm, nt, 36, steps, c) for c in (False, True)]
-    exact_fb = sum(r["fallbacks"] for r in rows if r["scheme"].endswith("completion"))
+    timed = [in_time(comm, nt, 36, steps, c) for c in (None, "add", "move")]
+    exact_fb = sum(r["fallbacks"] for r in rows if r["scheme"].endswith(("add", "move")))
     exact_fb += sum(sum(t["fallbacks_per_step"]) for t in timed if t["complete"])
     result = {"rest": rows, "in_time": timed, "moment_fallbacks_exact_mode": int(exact_fb),
               "ranks": comm.size, "quick": a.quick}
     if comm.rank == 0:
         print(f"stratified box at rest, {n} x {n} triangles: spurious rms velocity (exact integration: 0)")
-        print(f"{'ppc':>4} {'weights':>24} {'v_rms':>10} {'fallbacks':>9} {'added':>6} {'particles':>9} {'weights s':>9}")
+        print(f"{'ppc':>4} {'weights':>16} {'v_rms':>10} {'fallbacks':>9} {'completed':>9} {'particles':>9} "
+              f"{'moved/h mean':>12} {'max':>6} {'weights s':>9}")
         for r in rows:
-            print(f"{r['ppc']:>4} {r['scheme']:>24} {r['vrms']:>10.2e} {r['fallbacks']:>9} {r['added']:>6} "
-                  f"{r['particles']:>9} {r['weights_s']:>9.3f}")
+            print(f"{r['ppc']:>4} {r['scheme']:>16} {r['vrms']:>10.2e} {r['fallbacks']:>9} {r['completed']:>9} "
+                  f"{r['particles']:>9} {r['moved_mean_h']:>12.3f} {r['moved_max_h']:>6.3f} {r['weights_s']:>9.3f}")
         print(f"buoyancy-driven box, {nt} x {nt}, 36 per triangle, moment:2, {steps} steps:")
         for t in timed:
             print(f"  completion={t['complete']!s:5}: fallbacks/step {t['fallbacks_per_step']}, "

@@ -159,7 +159,7 @@ def _population_spec(pc) -> dict | None:
         "seed": pc.seed,
         "jitter": pc.jitter,
         "rounds": pc.rounds,
-        "complete_moments": bool(pc.complete_moments),
+        "complete_moments": pc.complete_moments or False,
         "calls": int(pc.calls),
         "totals": {k: int(v) for k, v in pc.totals.items()},
     }
@@ -585,7 +585,7 @@ def restart(path: str | os.PathLike, mesh: dolfinx.mesh.Mesh):
             seed=spec["seed"],
             jitter=spec["jitter"],
             rounds=spec["rounds"],
-            complete_moments=bool(spec.get("complete_moments", False)),
+            complete_moments=spec.get("complete_moments", False),
         )
         pc.calls = int(spec["calls"])
         pc.totals.update({k: int(v) for k, v in spec["totals"].items()})

@@ -14,6 +14,11 @@ uniform among all the cell's particles. No particle is moved; the new ones are m
 particles like the others from then on (advected, deleted by population control where
 crowded).
 
+The alternative, ``mode="move"``, adds nothing: the cell's particle nearest to each
+rule point (distinct particles, rule points in order) is moved onto it. The fit is then
+feasible just the same, but each moved particle's history is carried up to a cell size
+away from where the flow put it (``benchmarks/completion.py`` measures both).
+
 A new particle copies every field of the nearest particle of its cell (physical
 distance, ties to the smallest id), the rule population control's splits follow: a
 material index is copied exactly and a history variable (stress, plastic strain) keeps
@@ -59,19 +64,52 @@ def _nearest_in_cell(swarm, cells: np.ndarray, x: np.ndarray) -> np.ndarray:
     return src
 
 
-def complete_moments(swarm, ordered_ids) -> int:
-    """Add particles to every owned cell whose ``moment:k`` fit is infeasible (collective).
+def _assign_in_cell(swarm, failed: np.ndarray, x: np.ndarray, nq: int) -> np.ndarray:
+    """For each failed cell, distinct particles for its rule points, greedily.
 
-    Does nothing (and communicates once) unless the swarm's weight scheme is
-    ``moment:k``. Empty cells are left to injection.
+    Rule point j of every cell (in order j = 0..nq-1, all cells at once) takes the
+    nearest particle of its cell not taken by an earlier point (ties: smallest id);
+    -1 where the cell has run out of particles.
+
+    Args:
+        failed: The cells, shape (nc,).
+        x: Physical rule points, shape (nc * nq, gdim), cell-major.
+    """
+    off = swarm.cell_offsets
+    nc = len(failed)
+    taken = np.zeros(swarm.num_local, dtype=bool)
+    out = np.full(nc * nq, -1, dtype=np.int64)
+    pos, p = expand_csr(off, np.arange(swarm.num_local, dtype=np.int64), failed.astype(np.int64))
+    for j in range(nq):
+        free = ~taken[p]
+        q, pp = pos[free], p[free]
+        if len(q) == 0:
+            break
+        dist = np.sum((x[q * nq + j] - swarm.x[pp]) ** 2, axis=1)
+        o = np.lexsort((swarm.ids[pp], dist, q))
+        first_q, first = np.unique(q[o], return_index=True)
+        out[first_q * nq + j] = pp[o[first]]
+        taken[pp[o[first]]] = True
+    return out
+
+
+def complete_moments(swarm, ordered_ids, mode: str = "add") -> int:
+    """Make every owned cell's ``moment:k`` fit feasible (collective).
+
+    ``mode="add"`` adds a particle at every point of the rule of the cell's moments;
+    ``mode="move"`` moves the cell's particles nearest to the rule points onto them
+    (no new particle; one is added only where the cell has fewer particles than the
+    rule has points). Does nothing (and communicates once) unless the swarm's weight
+    scheme is ``moment:k``. Empty cells are left to injection.
 
     Args:
         swarm: The swarm (inside its transaction: population control's apply).
         ordered_ids: ``ordered_ids(swarm, kind, a, b)`` giving new ids in the global
             order of the keys (collective), as population control's.
+        mode: ``"add"`` or ``"move"``.
 
     Returns:
-        Number of particles added on this rank.
+        Number of particles added (``"add"``) or moved (``"move"``) on this rank.
     """
     comm = swarm.comm
     with agreed(comm, "population control (moment completion)"):
@@ -90,10 +128,19 @@ def complete_moments(swarm, ordered_ids) -> int:
         j = np.tile(np.arange(nq, dtype=np.int64), len(failed))
         X = np.tile(pts, (len(failed), 1))
         x = geom.push_forward(cells, X) if len(cells) else np.zeros((0, geom.gdim))
+        moved = 0
+        if mode == "move":
+            who = _assign_in_cell(swarm, failed, x, nq)
+            hit = who >= 0
+            xs, Xs = swarm._x.copy(), swarm._X.copy()  # replaced, never written in place
+            xs[who[hit]], Xs[who[hit]] = x[hit], X[hit]
+            swarm._set_state(xs, swarm._cells, Xs, swarm._ids, dict(swarm._fields), presorted=True)
+            moved = int(hit.sum())
+            cells, j, X, x = cells[~hit], j[~hit], X[~hit], x[~hit]
         src = _nearest_in_cell(swarm, cells, x) if len(cells) else np.zeros(0, np.int64)
         pid = swarm.ids[src]
     ids = ordered_ids(swarm, np.full(len(cells), 2, np.int64), pid, j)
     with agreed(comm, "population control (moment completion)"):
         fields = {key: v[src] for key, v in swarm.fields.items()}
         swarm._edit_located(None, x, cells, X, ids, fields)
-    return len(cells)
+    return moved if mode == "move" else len(cells)

@@ -21,9 +21,10 @@ One :meth:`PopulationControl.apply` does, in this order (all vectorised):
    is partition-independent.) Empty cells whose whole neighbourhood is empty are filled
    in a later round (up to ``rounds``), from the particles injected before; what is
    left after that takes the field defaults.
-4. **complete** (with ``complete_moments=True`` and a ``moment:k`` weight scheme): every
+4. **complete** (with ``complete_moments`` and a ``moment:k`` weight scheme): every
    cell whose moment fit has no non-negative solution gets particles at the points of
-   the rule of its moments, which makes the fit feasible
+   the rule of its moments (or has its nearest particles moved there), which makes the
+   fit feasible
    (:mod:`~mpic_fenicsx.swarm.moment_completion`).
 
 The new particles get ids ``next_id, next_id + 1, ...`` in the global order of
@@ -70,10 +71,12 @@ class PopulationControl:
         jitter: Largest offset of a split child from its parent, in reference
             coordinates (0 < jitter <= 1).
         rounds: Injection rounds for empty cells with empty neighbourhoods.
-        complete_moments: With a ``moment:k`` weight scheme, also add particles to
-            every cell whose moment fit is infeasible, at the points of the rule of the
-            cell's moments (:mod:`~mpic_fenicsx.swarm.moment_completion`), so that no
-            cell falls back to Voronoi weights. Costs one more moment fit per call.
+        complete_moments: With a ``moment:k`` weight scheme, make every cell's moment
+            fit feasible, so that no cell falls back to Voronoi weights
+            (:mod:`~mpic_fenicsx.swarm.moment_completion`): ``"add"`` (or True) adds
+            particles at the points of the rule of the cell's moments, ``"move"`` moves
+            the nearest particles onto them. Costs one more moment fit per call.
+            Default False (off).
 
     Attributes:
         totals: Running global counts over all calls.
@@ -82,7 +85,7 @@ class PopulationControl:
 
     def __init__(
         self, min_per_cell: int, max_per_cell: int, seed: int = 0, jitter: float = 0.1, rounds: int = 3,
-        complete_moments: bool = False,
+        complete_moments: bool | str = False,
     ):
         if not _is_int(min_per_cell) or not _is_int(max_per_cell):
             raise ValueError(
@@ -103,16 +106,22 @@ class PopulationControl:
         self.max_per_cell = int(max_per_cell)
         self.seed = int(seed)
         self.jitter = float(jitter)
-        if not isinstance(complete_moments, (bool, np.bool_)):
-            raise TypeError(f"complete_moments must be a bool, got {complete_moments!r}")
+        if complete_moments is True:
+            complete_moments = "add"
+        if complete_moments is False or complete_moments is None:
+            complete_moments = None
+        elif complete_moments not in ("add", "move"):
+            raise ValueError(
+                f"complete_moments must be False, True (= 'add'), 'add' or 'move', got complete_moments={complete_moments!r}"
+            )
         self.rounds = int(rounds)
-        self.complete_moments = bool(complete_moments)
+        self.complete_moments = complete_moments
         self.calls = 0
         self.totals = {"split": 0, "deleted": 0, "injected": 0, "completed": 0}
 
     def __repr__(self) -> str:
         """Not collective."""
-        extra = ", complete_moments=True" if self.complete_moments else ""
+        extra = f", complete_moments={self.complete_moments!r}" if self.complete_moments else ""
         return (f"PopulationControl(min_per_cell={self.min_per_cell}, max_per_cell={self.max_per_cell}, "
                 f"seed={self.seed}{extra})")
 
@@ -133,7 +142,8 @@ class PopulationControl:
 
         Returns:
             Global counts ``{"split": ..., "deleted": ..., "injected": ..., "completed": ...}``
-            of this call ("completed": particles added by moment completion).
+            of this call ("completed": particles added, or with ``complete_moments="move"``
+            moved, by moment completion).
         """
         comm = swarm.comm
         saved = (self.calls, dict(self.totals))
@@ -151,7 +161,7 @@ class PopulationControl:
                 with agreed(comm, "population control"):
                     swarm._edit_located(remove, *new)
                 injected = self._inject(swarm, stream + 2)
-                completed = complete_moments(swarm, _ordered_ids) if self.complete_moments else 0
+                completed = complete_moments(swarm, _ordered_ids, self.complete_moments) if self.complete_moments else 0
                 local = np.array([split, deleted, injected, completed, swarm._removed_pending], dtype=np.int64)
                 tot = comm.allreduce(local, op=MPI.SUM) if comm.size > 1 else local
                 swarm._removed_agreed += int(tot[4])

@@ -108,5 +108,25 @@ def test_off_without_a_moment_scheme_and_bad_flag():
     s = sparse_swarm(comm, 2, 2)
     s.set_weights("voronoi")
     assert PopulationControl(1, 10**4, complete_moments=True).apply(s)["completed"] == 0
-    with pytest.raises(TypeError, match="complete_moments"):
+    with pytest.raises(ValueError, match="complete_moments"):
         PopulationControl(1, 4, complete_moments="yes")
+
+
+def test_move_mode_moves_particles_onto_the_rule_and_adds_none():
+    from mpic_fenicsx.swarm.moment_completion import completion_rule
+
+    s = sparse_swarm(comm, 2, 2)
+    n0 = s.num_global
+    ids0, x0 = s.ids.copy(), s.x.copy()
+    counts = PopulationControl(1, 10**4, seed=5, complete_moments="move").apply(s)
+    assert counts["completed"] > 0
+    assert s.num_global == n0  # 7 particles per cell >= 3 rule points: nothing added
+    assert global_fallbacks(s) == 0
+    assert np.array_equal(np.sort(s.ids), np.sort(ids0))
+    o = np.argsort(ids0)
+    moved = np.flatnonzero(np.any(s.x != x0[o][np.searchsorted(ids0[o], s.ids)], axis=1))
+    assert comm.allreduce(len(moved)) == counts["completed"]
+    pts, _ = completion_rule(s.locator.geom, 2)
+    # every moved particle sits on a rule point of its cell
+    d = np.abs(s.X[moved][:, None, :] - pts[None, :, :]).max(axis=2).min(axis=1)
+    assert np.all(d < 1e-14)
