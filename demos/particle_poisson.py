@@ -64,7 +64,7 @@ from dolfinx import fem
 import mpic_fenicsx
 from mpic_fenicsx import Swarm
 from mpic_fenicsx.compat import versions
-from mpic_fenicsx.quadrature.weights import weight_report
+from mpic_fenicsx.quadrature.weights import moment_dimension, weight_report
 
 SIZES = {
     # coarse cells per side, particles per cell to try, weight schemes to try
@@ -321,6 +321,8 @@ def main(argv=None) -> dict:
         swarm.add_field("k")
         swarm.fields["k"][:] = np.where(inside(swarm.x), args.k_inside, 1.0)
         for scheme in cfg["schemes"]:
+            if scheme.startswith("moment:") and moment_dimension(mesh.basix_cell(), int(scheme[7:])) > ppc:
+                continue  # no cell holds dim P_k particles: set_weights refuses the degree
             swarm.set_weights(scheme)
             ts = time.perf_counter()
             uh = solve(V, swarm.ufl_field("k"), swarm.dx, "u_particles")

@@ -62,6 +62,7 @@ from mpic_fenicsx.multiscale.cells import (
     trip_unit_cell,
 )
 from mpic_fenicsx.multiscale.micro import MicroSolver
+from mpic_fenicsx.quadrature.weights import moment_dimension
 from mpic_fenicsx.solvers.constraints import LinearConstraint
 from mpic_fenicsx.swarm import Swarm
 
@@ -179,6 +180,9 @@ class RVE:
             integration points, ``Swarm.gauss``).
         per_cell: particles per cell (fill) or the Gauss degree (``"gauss"``).
         weights: weight scheme for filled swarms (``Swarm.set_weights``), e.g. ``"moment:2"``.
+            The default ``"auto"`` is ``"moment:2"`` when a cell holds at least ``dim P_2``
+            particles (6 in 2D, 10 in 3D), otherwise ``"voronoi"`` (what ``moment:2``
+            fell back to in every cell of such swarms before it was refused).
         cell: ``"quadrilateral"`` or ``"triangle"`` (2D), ``"hexahedron"`` or
             ``"tetrahedron"`` (3D cube [0, L]^3).
         degree: displacement degree.
@@ -203,7 +207,7 @@ class RVE:
         bc: str = "periodic",
         particles: str = "random",
         per_cell: int = 4,
-        weights: str | None = "moment:2",
+        weights: str | None = "auto",
         cell: str = "quadrilateral",
         degree: int = 1,
         L: float = 1.0,
@@ -238,6 +242,9 @@ class RVE:
             sw = Swarm.gauss(mesh, int(per_cell))
         else:
             sw = Swarm.fill(mesh, int(per_cell), layout=particles, seed=int(seed))
+            if weights == "auto":
+                fits = int(per_cell) >= moment_dimension(sw.locator.geom.basix_cell, 2)
+                weights = "moment:2" if fits else "voronoi"
             if weights:
                 sw.set_weights(weights)
         self.swarm = sw
