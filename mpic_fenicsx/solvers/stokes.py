@@ -196,7 +196,7 @@ class StokesSolver(NullSpaceMixin):
         schur: str | None = None,
         wbfbt_boundary_factor: float = 1.0,
         divergence_quadrature: str = "gauss",
-        al_gamma: float = 100.0,
+        al_gamma: float = 1e4,
         al_velocity: str = "direct",
         al_weight: str = "viscosity",
     ):
