@@ -6,14 +6,19 @@ Usage: ``[mpiexec -n P] python benchmarks/stokes.py [--quick]``
 
 1. *Multi-sinker* (:func:`stokes_cases.multi_sinker`; May et al. 2015, Rudi et al.
    2017): 1, 8 and 28 particle-carried discs of radius 0.05 (``--quick``: 8) of
-   viscosity ``contrast`` and density 1 in the unit square, no slip on all walls, P2-P1
-   on n x n (n = 16; quick 8) right-diagonal squares, 16 random particles per triangle,
+   viscosity ``contrast`` and density 1 in the unit square, no slip on all walls, on
+   n x n (n = 16; quick 8) right-diagonal squares, 16 random particles per triangle,
    ``moment:1``; contrasts 1, 1e2, ..., 1e10 (quick 1, 1e4, 1e8); the fieldsplit solver
-   with ``schur="cell_mean"`` (the default) and ``"wbfbt"`` (up to 1e4), FGMRES to
-   1e-8. A solve that fails (no convergence, a capped inner solve, a true residual
-   above the tolerance) is recorded as failed, never as a number.
+   on P2-P1 with ``schur="cell_mean"`` (its default) and ``"wbfbt"`` (up to 1e4), and
+   on P2-P0 with ``schur="al"`` (its default: augmented Lagrangian, Cholesky velocity
+   solve) and the AL with CG + GAMG on the velocity (up to 1e4), FGMRES to 1e-8. A
+   solve that fails (no convergence, a capped inner solve, a true residual above the
+   tolerance) is recorded as failed, never as a number.
 2. *Mesh*: the 8-sinker case at contrast 1 and 1e4 (quick: 1e2) on n, 2n, 4n cells
-   per side, and MUMPS on the same systems at 1e4 (quick 1e2; ``time_vs_mumps``).
+   per side (the AL also at 8n and at contrast 1e8), and MUMPS on the same systems at
+   1e4 (quick 1e2; ``time_vs_mumps``).
+2c. *3D multi-sinker*: 8 spheres of radius 0.1, P2-P0 tetrahedra on 8^3 and 16^3
+   (quick 4^3, 8^3), the AL at contrasts 1, 1e4, 1e8 and MUMPS at 1e4.
 2b. *Circular inclusion* (:func:`stokes_cases.inclusion_solution`, Schmid &
    Podladchikov 2003): P2-P1 on [-1, 1]^2 with the analytic velocity on the boundary,
    inclusion/matrix viscosity 1e3, 1e6, 1e10 (quick 1e3), 32, 64, 128 cells per side
@@ -28,11 +33,14 @@ Usage: ``[mpiexec -n P] python benchmarks/stokes.py [--quick]``
    viscoelastic-plastic shear-band scene, divided by the count.
 
 Prints a table, then as the last line (rank 0) one JSON object. Keys of the solver
-sections: ``iters_table`` (schur -> sinkers -> contrast -> iterations or null),
-``iters_by_h``, ``iteration_growth_1_to_1e8`` (default Schur, 8 sinkers),
-``iteration_growth_h_to_h4`` (8 sinkers, contrast 1e4, quick 1e2; ``..._contrast_1`` at 1),
+sections: ``iters_table`` (configuration -> sinkers -> contrast -> iterations or null),
+``iters_by_h`` (configuration -> contrast -> n), ``iteration_growth_1_to_1e8`` and
+``..._1_to_1e10`` (8 sinkers), ``iteration_growth_h_to_h4`` (8 sinkers, contrast 1e4,
+quick 1e2; ``..._contrast_1`` at 1): these four of the P2-P0 default (the AL, named by
+``floor_configuration``), both pairs' under ``floors_by_pair``;
 ``capped_inner_solves`` (over all fieldsplit solves), ``failed_solves``,
-``time_vs_mumps``, ``solcx_l2_rates``. Findings: ``docs/theory_stokes.md`` ("Solver").
+``time_vs_mumps``, ``iters_by_h_3d``, ``time_vs_mumps_3d``, ``solcx_l2_rates``.
+Findings: ``docs/theory_stokes.md`` ("Solver").
 """
 
 from __future__ import annotations
@@ -62,6 +70,8 @@ import stokes_cases as cases  # noqa: E402
 
 comm = MPI.COMM_WORLD
 PER_CELL = 16  # random particles per triangle: moment:1 weights fit in every cell (no fallback)
+AL_GAMG_GAMMA = 10.0  # the augmented Lagrangian with a GAMG velocity solve needs a small penalty
+R3D = 0.1  # sphere radius of the 3D multi-sinker (0.05 would be smaller than a cell of 8^3)
 
 
 def say(*a):
@@ -199,44 +209,80 @@ def main(argv=None) -> dict:
 
     sinkers = (8,) if args.quick else (1, 8, 28)
     contrasts = (1.0, 1e4, 1e8) if args.quick else (1.0, 1e2, 1e4, 1e6, 1e8, 1e10)
-    schurs = ("cell_mean", "wbfbt")
-    say(f"== 1. Multi-sinker: FGMRES iterations vs contrast (n = {n0}, P2-P1, {comm.size} ranks; "
+    # (label, element pair, solver options): the P2-P1 defaults, w-BFBT, and the
+    # augmented Lagrangian on P2-P0 (its default) with a direct and a GAMG velocity solve
+    configs = [
+        ("cell_mean", "P2-P1", {"schur": "cell_mean"}),
+        ("wbfbt", "P2-P1", {"schur": "wbfbt", "petsc_options": {"ksp_max_it": 300}}),
+        ("al", "P2-P0", {"schur": "al"}),
+        ("al_gamg", "P2-P0", {"schur": "al", "al_velocity": "gamg", "al_gamma": AL_GAMG_GAMMA}),
+    ]
+    skip = {"wbfbt": 1e4, "al_gamg": 1e4}  # they fail above (DIVERGED_MAX_IT; capped or NaN GAMG): see the docs
+    say(f"== 1. Multi-sinker: FGMRES iterations vs contrast (n = {n0}, {comm.size} ranks; "
         "- = not converged or a capped inner solve)")
-    say(f"{'schur':>10} {'sinkers':>7} " + " ".join(f"{c:>8.0e}" for c in contrasts))
+    say(f"{'schur':>10} {'pair':>6} {'sinkers':>7} " + " ".join(f"{c:>8.0e}" for c in contrasts))
     runs = []
     iters: dict = {}
-    for schur in schurs:
+    for label, pair, kw in configs:
         for k in sinkers:
             row = []
             for c in contrasts:
-                if schur == "wbfbt" and c > 1e4:  # fails from 1e4 on (DIVERGED_MAX_IT): see the docs
+                if c > skip.get(label, math.inf):
                     continue
-                r = cases.multi_sinker(n0, k, c, schur=schur,
-                                       petsc_options={"ksp_max_it": 300} if schur == "wbfbt" else None)
+                r = cases.multi_sinker(n0, k, c, elements=pair, **kw)
+                r["config"] = label
                 runs.append(r)
                 row.append(r)
-                iters.setdefault(schur, {}).setdefault(f"sinkers={k}", {})[f"{c:.0e}"] = r["iterations"]
-            say(f"{schur:>10} {k:7d} " + " ".join(f"{(r['iterations'] if r['converged'] else '-')!s:>8}" for r in row))
+                iters.setdefault(label, {}).setdefault(f"sinkers={k}", {})[f"{c:.0e}"] = r["iterations"]
+            say(f"{label:>10} {pair:>6} {k:7d} " + " ".join(f"{(r['iterations'] if r['converged'] else '-')!s:>8}" for r in row))
 
-    say(f"== 2. Multi-sinker (8 sinkers): iterations and time vs mesh, and MUMPS ({comm.size} ranks, fieldsplit "
-        "time includes its set-up)")
-    say(f"{'n':>5} {'contrast':>8} {'dofs':>8} {'its':>5} {'inner':>6} {'fs [s]':>8} {'mumps [s]':>9}")
+    say(f"== 2. Multi-sinker (8 sinkers): iterations and time vs mesh, and MUMPS on the same system ({comm.size} "
+        "ranks, times include the set-up)")
+    say(f"{'schur':>10} {'n':>5} {'contrast':>8} {'dofs':>8} {'its':>5} {'inner':>6} {'fs [s]':>8} {'mumps [s]':>9}")
     by_h: dict = {}
     tvm = []
     c_mesh = 1e2 if args.quick else 1e4  # the contrast of the mesh sweep and of the MUMPS comparison
-    for n in (n0, 2 * n0, 4 * n0):
-        for c in (1.0, c_mesh):
-            r = cases.multi_sinker(n, 8, c)
+    mesh_configs = [("cell_mean", "P2-P1", {}, (n0, 2 * n0, 4 * n0)),
+                    ("al", "P2-P0", {"schur": "al"}, (n0, 2 * n0, 4 * n0) if args.quick else (n0, 2 * n0, 4 * n0, 8 * n0))]
+    for label, pair, kw, ns in mesh_configs:
+        for n in ns:
+            for c in (1.0, c_mesh, 1e8):
+                if c == 1e8 and (label != "al" or n > 4 * n0):
+                    continue
+                r = cases.multi_sinker(n, 8, c, elements=pair, **kw)
+                r["config"] = label
+                runs.append(r)
+                by_h.setdefault(label, {}).setdefault(f"{c:.0e}", {})[str(n)] = r["iterations"]
+                tm = None
+                if c == c_mesh:
+                    d = cases.multi_sinker(n, 8, c, elements=pair, solver="direct")
+                    tm = d["time_s"] if d["converged"] else None
+                    tvm.append({"config": label, "elements": pair, "n": n, "dofs": r["dofs"],
+                                "fieldsplit_s": r["time_s"] if r["converged"] else None, "mumps_s": tm,
+                                "ratio_fieldsplit_over_mumps": (r["time_s"] / tm) if (tm and r["converged"]) else None,
+                                "iterations": r["iterations"]})
+                say(f"{label:>10} {n:5d} {c:8.0e} {r['dofs']:8d} {r['iterations']!s:>5} {r['inner_iterations']:6d} "
+                    f"{r['time_s']:8.2f} {(f'{tm:9.2f}' if tm is not None else ' ' * 9)}")
+
+    n3 = (4, 8) if args.quick else (8, 16)
+    say(f"== 2c. 3D multi-sinker (8 spheres of radius {R3D}, P2-P0 tetrahedra, AL, and MUMPS; {comm.size} ranks)")
+    say(f"{'n':>5} {'contrast':>8} {'dofs':>8} {'its':>5} {'al [s]':>8} {'mumps [s]':>9}")
+    by_h_3d: dict = {}
+    tvm_3d = []
+    for n in n3:
+        for c in (1.0, 1e4, 1e8):
+            r = cases.multi_sinker(n, 8, c, elements="P2-P0", dim=3, radius=R3D, schur="al")
+            r["config"] = "al_3d"
             runs.append(r)
-            by_h.setdefault(f"{c:.0e}", {})[str(n)] = r["iterations"]
+            by_h_3d.setdefault(f"{c:.0e}", {})[str(n)] = r["iterations"]
             tm = None
-            if c == c_mesh:
-                d = cases.multi_sinker(n, 8, c, solver="direct")
+            if c == 1e4:
+                d = cases.multi_sinker(n, 8, c, elements="P2-P0", dim=3, radius=R3D, solver="direct")
                 tm = d["time_s"] if d["converged"] else None
-                tvm.append({"n": n, "dofs": r["dofs"], "fieldsplit_s": r["time_s"] if r["converged"] else None,
-                            "mumps_s": tm, "ratio_fieldsplit_over_mumps": (r["time_s"] / tm) if (tm and r["converged"]) else None,
-                            "iterations": r["iterations"]})
-            say(f"{n:5d} {c:8.0e} {r['dofs']:8d} {r['iterations']!s:>5} {r['inner_iterations']:6d} {r['time_s']:8.2f} "
+                tvm_3d.append({"n": n, "dofs": r["dofs"], "al_s": r["time_s"] if r["converged"] else None,
+                               "mumps_s": tm, "iterations": r["iterations"],
+                               "ratio_al_over_mumps": (r["time_s"] / tm) if (tm and r["converged"]) else None})
+            say(f"{n:5d} {c:8.0e} {r['dofs']:8d} {r['iterations']!s:>5} {r['time_s']:8.2f} "
                 f"{(f'{tm:9.2f}' if tm is not None else ' ' * 9)}")
 
     say("== 2b. Circular inclusion (Schmid & Podladchikov 2003), MUMPS: relative L2 errors and rates")
@@ -277,16 +323,30 @@ def main(argv=None) -> dict:
     def growth(a, b):
         return None if a is None or b is None or a == 0 else b / a
 
-    default = iters["cell_mean"]["sinkers=8"]
+    def floors(label):
+        t = iters[label]["sinkers=8"]
+        h = by_h[label][f"{c_mesh:.0e}"]
+        return {"iteration_growth_1_to_1e8": growth(t["1e+00"], t.get("1e+08")),
+                "iteration_growth_1_to_1e10": growth(t["1e+00"], t.get("1e+10")),
+                "iteration_growth_h_to_h4": growth(h[str(n0)], h[str(4 * n0)]),
+                "iteration_growth_h_to_h4_contrast_1": growth(by_h[label]["1e+00"][str(n0)],
+                                                              by_h[label]["1e+00"][str(4 * n0)])}
+
+    fl = {"al (P2-P0)": floors("al"), "cell_mean (P2-P1)": floors("cell_mean")}
     res = {
+        # the floor keys are those of the default solver of P2-P0, the augmented Lagrangian
+        # (the P2-P1 default, cell_mean, is under floors_by_pair)
+        "floor_configuration": "P2-P0, schur='al' (direct velocity solve), 8 sinkers",
+        **fl["al (P2-P0)"],
+        "iteration_growth_h_to_h4_at_contrast": c_mesh,
+        "floors_by_pair": fl,
         "iters_table": iters,
         "iters_by_h": by_h,
-        "iteration_growth_1_to_1e8": growth(default["1e+00"], default["1e+08"]),
-        "iteration_growth_h_to_h4": growth(by_h[f"{c_mesh:.0e}"][str(n0)], by_h[f"{c_mesh:.0e}"][str(4 * n0)]),
-        "iteration_growth_h_to_h4_at_contrast": c_mesh,
-        "iteration_growth_h_to_h4_contrast_1": growth(by_h["1e+00"][str(n0)], by_h["1e+00"][str(4 * n0)]),
+        "iters_by_h_3d": by_h_3d,
+        "time_vs_mumps_3d": tvm_3d,
         "capped_inner_solves": int(sum(r["capped_inner_solves"] for r in runs)),
-        "failed_solves": [{k: r[k] for k in ("n", "sinkers", "contrast", "schur", "reason")} for r in runs if not r["converged"]],
+        "failed_solves": [{k: r[k] for k in ("config", "n", "dim", "sinkers", "contrast", "reason")}
+                          for r in runs if not r["converged"]],
         "time_vs_mumps": tvm,
         "solcx_l2_rates": {"problem": "circular inclusion, Schmid & Podladchikov (2003), P2-P1, MUMPS", **rates},
         "maxwell": {f"{r['mu_dt_e_over_eta']:.0e}": {k: r[k] for k in ("tau_xy", "limit", "rel_err_vs_limit")} for r in mx},
