@@ -38,7 +38,7 @@ sections: ``iters_table`` (configuration -> sinkers -> contrast -> iterations or
 ``..._1_to_1e10`` (8 sinkers), ``iteration_growth_h_to_h4`` (8 sinkers, contrast 1e4,
 quick 1e2; ``..._contrast_1`` at 1): these four of the P2-P0 default (the AL, named by
 ``floor_configuration``), both pairs' under ``floors_by_pair``;
-``capped_inner_solves`` (over all fieldsplit solves), ``failed_solves``,
+``capped_inner_solves`` (over all fieldsplit solves; ``..._by_config``), ``failed_solves``,
 ``time_vs_mumps``, ``iters_by_h_3d``, ``time_vs_mumps_3d``, ``solcx_l2_rates``.
 Findings: ``docs/theory_stokes.md`` ("Solver").
 """
@@ -345,6 +345,8 @@ def main(argv=None) -> dict:
         "iters_by_h_3d": by_h_3d,
         "time_vs_mumps_3d": tvm_3d,
         "capped_inner_solves": int(sum(r["capped_inner_solves"] for r in runs)),
+        "capped_inner_solves_by_config": {lab: int(sum(r["capped_inner_solves"] for r in runs if r["config"] == lab))
+                                          for lab in dict.fromkeys(r["config"] for r in runs)},
         "failed_solves": [{k: r[k] for k in ("config", "n", "dim", "sinkers", "contrast", "reason")}
                           for r in runs if not r["converged"]],
         "time_vs_mumps": tvm,

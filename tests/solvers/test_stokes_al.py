@@ -40,17 +40,16 @@ def _sinkers(solver, contrast, elements="P2-P0", cell=mesh.CellType.triangle, n=
     sw.fields["rho"][:] = inside.astype(float)
     spec = walls if walls is not None else [bcs.no_slip("all")]
     opts = {"ksp_rtol": 1e-12, "ksp_atol": 0.0} if solver == "fieldsplit" else None
-    S = StokesSolver(sw, bcs=spec, solver=solver, elements=elements, petsc_options=opts,
-                     schur="al" if solver == "fieldsplit" else None, **kw)
+    S = StokesSolver(sw, bcs=spec, solver=solver, elements=elements, petsc_options=opts, **kw)
     info = S.solve()
     return S, info
 
 
 @pytest.mark.parametrize("contrast", [1.0, 1e6])
 def test_al_equals_mumps_on_p2p0(contrast):
-    """The augmented system has the solution of the original one: AL (direct velocity
-    solve) equals MUMPS on the same discrete problem, at low and high contrast, in a
-    handful of outer iterations."""
+    """The augmented system has the solution of the original one: AL (the default of a
+    discontinuous pressure, direct velocity solve) equals MUMPS on the same discrete
+    problem, at low and high contrast, in a handful of outer iterations."""
     Sd, _ = _sinkers("direct", contrast)
     Sa, info = _sinkers("fieldsplit", contrast)
     assert info["schur"] == "al" and info["capped_inner_solves"] == 0
