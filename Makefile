@@ -8,7 +8,7 @@ DEMO ?= demos/shear_bands.py
 PYTEST := -m mpi4py -m pytest -q --strict-markers
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test test-serial test-mpi bench docs clean
+.PHONY: venv demo test test-serial test-mpi bench atlas docs clean
 
 venv: $(STAMP)
 
@@ -43,6 +43,11 @@ bench: venv
 	@set -e; for b in benchmarks/*.py; do \
 	  grep -q '__main__' $$b || continue; \
 	  echo "== $$b"; $(PY) $$b --quick; done  # modules without a main (shared cases) are not run
+
+# The full speed-accuracy atlas (hours on a shared machine): output/atlas/atlas.json and
+# one PNG per study; `make bench` runs its --quick size with the other benchmarks.
+atlas: venv
+	$(PY) benchmarks/atlas.py
 
 docs: venv
 	$(PY) -m pip install -q -e ".[docs]"

@@ -1,0 +1,171 @@
+"""Shared pieces of ``benchmarks/atlas.py``: points, timing, Pareto fronts, plots.
+
+A *point* is one setting of one study: ``{"settings": {...}, "errors": {name: value},
+"error": the study's primary error, "time_s": wall time (max over ranks), "status":
+"ok" | "failed", "failure": message}`` plus study-specific counters. A failed setting
+is recorded with its exception class and message, never as a number.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.util
+import math
+import sys
+import time
+import warnings
+from pathlib import Path
+
+from mpi4py import MPI
+
+ROOT = Path(__file__).resolve().parents[1]
+comm = MPI.COMM_WORLD
+
+
+def say(*a) -> None:
+    if comm.rank == 0:
+        print(*a, flush=True)
+
+
+def load_module(name: str, rel: str):
+    """Import a demo or benchmark file by path (demos/ is not a package)."""
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.spec_from_file_location(name, ROOT / rel)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@contextlib.contextmanager
+def quiet():
+    """Silence the RuntimeWarnings (fallback cells, unconverged Picard steps) that a
+    point counts itself."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        yield
+
+
+def timed(fn, *args, **kwargs):
+    """(result, wall seconds: max over ranks) of a collective call."""
+    comm.barrier()
+    t0 = time.perf_counter()
+    out = fn(*args, **kwargs)
+    return out, float(comm.allreduce(time.perf_counter() - t0, op=MPI.MAX))
+
+
+def point(settings: dict, fn, primary: str) -> dict:
+    """Run ``fn()`` -> dict with ``errors`` (and any counters); time it; record a
+    failure (exception class and message) instead of numbers when it raises."""
+    comm.barrier()
+    t0 = time.perf_counter()
+    try:
+        with quiet():
+            res = fn()
+        status, failure = "ok", None
+    except (RuntimeError, ValueError, ArithmeticError, TypeError, MemoryError) as e:
+        res, status, failure = {"errors": {}}, "failed", f"{type(e).__name__}: {str(e)[:240]}"
+    wall = float(comm.allreduce(time.perf_counter() - t0, op=MPI.MAX))
+    if "time_s" in res:  # the study timed the part that the setting changes
+        wall = float(res.pop("time_s"))
+    errs = {k: float(v) for k, v in res.pop("errors").items()}
+    err = errs.get(primary)
+    if err is not None and not math.isfinite(err):
+        status, failure = "failed", f"non-finite {primary}"
+    out = {"settings": settings, "errors": errs, "error": err if status == "ok" else None, "primary": primary,
+           "time_s": wall, "status": status}
+    if failure:
+        out["failure"] = failure
+    out.update(res)
+    return out
+
+
+def pareto(points: list[dict]) -> list[int]:
+    """Indices of the points no other point beats in both time and error (ok points,
+    sorted by time)."""
+    ok = [(p["time_s"], p["error"], i) for i, p in enumerate(points)
+          if p["status"] == "ok" and p["error"] is not None and p["error"] > 0]
+    front, best = [], math.inf
+    for t, e, i in sorted(ok):
+        if e < best:
+            front.append(i)
+            best = e
+    return front
+
+
+TARGETS = (1e-1, 3e-2, 1e-2, 3e-3, 1e-3, 1e-4, 1e-6)
+
+
+def cheapest(points: list[dict], targets=TARGETS) -> list[dict]:
+    """For each target error, the fastest ok point that reaches it (None if none does)."""
+    out = []
+    for tgt in targets:
+        ok = [p for p in points if p["status"] == "ok" and p["error"] is not None and p["error"] <= tgt]
+        best = min(ok, key=lambda p: p["time_s"]) if ok else None
+        out.append({"target": tgt, "settings": None if best is None else best["settings"],
+                    "error": None if best is None else best["error"], "time_s": None if best is None else best["time_s"]})
+    return out
+
+
+def study(name: str, title: str, reference: str, points: list[dict], label_keys: list[str],
+          secondary: tuple[str, str] | None = None) -> dict:
+    """A study entry: points, Pareto front (indices and settings), what the error is
+    measured against."""
+    front = pareto(points)
+    return {"name": name, "title": title, "reference": reference, "points": points,
+            "pareto": front, "pareto_settings": [points[i]["settings"] for i in front],
+            "label_keys": label_keys, "failed": sum(p["status"] != "ok" for p in points),
+            "cheapest_for_target": cheapest(points), "secondary": secondary}
+
+
+def plot(st: dict, path: Path) -> None:
+    """Error against wall time (log-log) of every ok point, coloured by the first
+    label key, marked by the second; the Pareto front as a line. Rank 0 only."""
+    if comm.rank != 0:
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pts = [p for p in st["points"] if p["status"] == "ok" and p["error"] and p["error"] > 0]
+    keys = st["label_keys"]
+    colour_of = sorted({str(p["settings"].get(keys[0])) for p in pts})
+    marker_of = sorted({str(p["settings"].get(keys[1])) for p in pts}) if len(keys) > 1 else [""]
+    markers = "osD^v<>pXh*P"
+    cmap = plt.get_cmap("tab10" if len(colour_of) <= 10 else "tab20")
+    sec = st.get("secondary")
+    if sec:
+        fig, (ax, ax2) = plt.subplots(1, 2, figsize=(11.5, 4.8), dpi=110)
+    else:
+        fig, ax = plt.subplots(figsize=(7.2, 4.8), dpi=110)
+    for p in pts:
+        c = colour_of.index(str(p["settings"].get(keys[0])))
+        m = marker_of.index(str(p["settings"].get(keys[1]))) if len(keys) > 1 else 0
+        ax.loglog(p["time_s"], p["error"], markers[m % len(markers)], color=cmap(c % cmap.N), ms=5, alpha=0.8)
+        if sec and p["errors"].get(sec[0], 0) > 0:
+            ax2.loglog(p["time_s"], p["errors"][sec[0]], markers[m % len(markers)], color=cmap(c % cmap.N), ms=5,
+                       alpha=0.8)
+    if sec:
+        ax2.set_xlabel("wall time [s]")
+        ax2.set_ylabel(sec[1], fontsize=8)
+        ax2.set_title(f"{sec[0]}: the quadrature's own error", fontsize=9)
+        ax2.grid(True, which="both", alpha=0.3)
+    fr = [st["points"][i] for i in st["pareto"]]
+    if fr:
+        ax.loglog([p["time_s"] for p in fr], [p["error"] for p in fr], "k-", lw=1.2, zorder=0, label="Pareto front")
+    for c, lab in enumerate(colour_of):
+        ax.plot([], [], "s", color=cmap(c % cmap.N), label=f"{keys[0]}={lab}")
+    if len(keys) > 1:
+        for m, lab in enumerate(marker_of):
+            ax.plot([], [], markers[m % len(markers)], color="0.4", label=f"{keys[1]}={lab}")
+    nfail = st["failed"]
+    ax.set_xlabel("wall time [s]")
+    ax.set_ylabel(f"{pts[0]['primary'] if pts else 'error'} (against: {st['reference'][:40]})", fontsize=8)
+    ax.set_title(st["title"] + (f" ({nfail} failed settings not drawn)" if nfail else ""), fontsize=9)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=6, loc="center left", bbox_to_anchor=(1.01, 0.5))
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
