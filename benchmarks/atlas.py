@@ -80,12 +80,32 @@ def summary_line(st: dict) -> str:
     return s
 
 
+def replot(out: Path) -> dict:
+    """Fronts, cheapest settings and plots again from a written atlas.json (rank 0)."""
+    from atlas_common import cheapest, pareto
+
+    result = json.loads((out / "atlas.json").read_text())
+    for st in result["studies"].values():
+        st["pareto"] = pareto(st["points"])
+        st["pareto_settings"] = [st["points"][i]["settings"] for i in st["pareto"]]
+        st["cheapest_for_target"] = cheapest(st["points"])
+        plot(st, out / f"{st['name']}.png")
+        say(summary_line(st))
+    if comm.rank == 0:
+        (out / "atlas.json").write_text(json.dumps(result, indent=1, default=float))
+    return result
+
+
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="CI size (about 10 minutes serially)")
     p.add_argument("--only", default=None, help="comma-separated study names (and 'extremes')")
     p.add_argument("--output", default="output/atlas")
+    p.add_argument("--replot", action="store_true",
+                   help="recompute the Pareto fronts, targets and PNGs of OUTPUT/atlas.json without running")
     a = p.parse_args(argv)
+    if a.replot:
+        return replot(Path(a.output))
     only = set(a.only.split(",")) if a.only else None
     out = Path(a.output)
     if comm.rank == 0:

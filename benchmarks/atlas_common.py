@@ -19,6 +19,7 @@ from pathlib import Path
 from mpi4py import MPI
 
 ROOT = Path(__file__).resolve().parents[1]
+OFF_SCALE = 1e2  # a relative error above this is a broken run: neither drawn nor on the front
 comm = MPI.COMM_WORLD
 
 
@@ -85,7 +86,7 @@ def pareto(points: list[dict]) -> list[int]:
     """Indices of the points no other point beats in both time and error (ok points,
     sorted by time)."""
     ok = [(p["time_s"], p["error"], i) for i, p in enumerate(points)
-          if p["status"] == "ok" and p["error"] is not None and p["error"] > 0]
+          if p["status"] == "ok" and p["error"] is not None and 0 < p["error"] < OFF_SCALE]
     front, best = [], math.inf
     for t, e, i in sorted(ok):
         if e < best:
@@ -129,7 +130,8 @@ def plot(st: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    pts = [p for p in st["points"] if p["status"] == "ok" and p["error"] and p["error"] > 0]
+    pts = [p for p in st["points"] if p["status"] == "ok" and p["error"] and 0 < p["error"] < OFF_SCALE]
+    off = sum(1 for p in st["points"] if p["status"] == "ok" and p["error"] and p["error"] >= OFF_SCALE)
     keys = st["label_keys"]
     colour_of = sorted({str(p["settings"].get(keys[0])) for p in pts})
     marker_of = sorted({str(p["settings"].get(keys[1])) for p in pts}) if len(keys) > 1 else [""]
@@ -144,7 +146,7 @@ def plot(st: dict, path: Path) -> None:
         c = colour_of.index(str(p["settings"].get(keys[0])))
         m = marker_of.index(str(p["settings"].get(keys[1]))) if len(keys) > 1 else 0
         ax.loglog(p["time_s"], p["error"], markers[m % len(markers)], color=cmap(c % cmap.N), ms=5, alpha=0.8)
-        if sec and p["errors"].get(sec[0], 0) > 0:
+        if sec and 0 < p["errors"].get(sec[0], 0) < OFF_SCALE:
             ax2.loglog(p["time_s"], p["errors"][sec[0]], markers[m % len(markers)], color=cmap(c % cmap.N), ms=5,
                        alpha=0.8)
     if sec:
@@ -163,7 +165,9 @@ def plot(st: dict, path: Path) -> None:
     nfail = st["failed"]
     ax.set_xlabel("wall time [s]")
     ax.set_ylabel(f"{pts[0]['primary'] if pts else 'error'} (against: {st['reference'][:40]})", fontsize=8)
-    ax.set_title(st["title"] + (f" ({nfail} failed settings not drawn)" if nfail else ""), fontsize=9)
+    notes = [f"{nfail} failed" if nfail else "", f"{off} with error > {OFF_SCALE:g}" if off else ""]
+    notes = ", ".join(n for n in notes if n)
+    ax.set_title(st["title"] + (f"\n(not drawn: {notes})" if notes else ""), fontsize=8)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=6, loc="center left", bbox_to_anchor=(1.01, 0.5))
     fig.tight_layout()
