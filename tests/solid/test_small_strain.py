@@ -69,11 +69,11 @@ def _boundary(x):
 
 @pytest.mark.parametrize("path", ["shear", "uniaxial_strain"])
 def test_homogeneous_paths_closed_form(path):
-    """Random particles with moment weights, the whole boundary displaced affinely:
+    """Random particles with Voronoi weights, the whole boundary displaced affinely:
     every particle follows the closed-form elastoplastic path."""
     msh = mesh.create_unit_square(comm, 2, 2)
     sw = Swarm.fill(msh, 8, seed=7)
-    sw.set_weights("moment:2")
+    sw.set_weights("voronoi")
     amp = 0.02
     G_of_t = np.array([[0.0, amp], [0.0, 0.0]]) if path == "shear" else np.array([[amp, 0.0], [0.0, 0.0]])
 
@@ -105,7 +105,7 @@ def _block_shear(kinematics, scale):
     together (the small-strain solution is then exactly proportional to the scale)."""
     msh = mesh.create_rectangle(comm, [[0, 0], [1, 1]], [4, 4], mesh.CellType.triangle)
     sw = Swarm.fill(msh, 6, seed=5)
-    sw.set_weights("moment:1")
+    sw.set_weights("voronoi")
     ph = [J2Phase(E, NU, LinearHardening(SY * scale, H)), J2Phase(3 * E, 0.25, LinearHardening(3 * SY * scale, H))]
 
     def top(x, t0, t1):
