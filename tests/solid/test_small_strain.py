@@ -132,7 +132,7 @@ def test_small_strain_is_the_limit_of_finite_strain():
         diffs.append(comm.allreduce(d, op=MPI.MAX) / comm.allreduce(ref, op=MPI.MAX))
         rates = [newton_rates(r.residuals, 1e-11) for r in sml.history]
         assert all(max(q) >= 1.8 for q in rates if q), rates  # quadratic (consistent tangent)
-    assert diffs[1] < 2e-3, diffs
+    assert diffs[1] < 5e-5, diffs
     assert 6 < diffs[0] / diffs[1] < 14, diffs
 
 
