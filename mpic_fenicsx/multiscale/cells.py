@@ -23,7 +23,9 @@ __all__ = [
     "DP_FRACTIONS",
     "MESHES_DIR",
     "TRIP_FRACTIONS",
+    "cell_phase_fractions",
     "dp_unit_cell",
+    "fill_missing_phases",
     "mesh_from_geo",
     "phase_fractions",
     "phase_from_image",
@@ -119,6 +121,126 @@ def phase_from_image(image: np.ndarray, L: float = 1.0) -> Callable[[np.ndarray]
         return img[row, col].astype(np.int32)
 
     return phase
+
+
+def _disjoint(boxes) -> bool:
+    for i, (_, a0, b0, a1, b1) in enumerate(boxes):
+        for _, c0, d0, c1, d1 in boxes[i + 1 :]:
+            if min(a1, c1) > max(a0, c0) and min(b1, d1) > max(b0, d0):
+                return False
+    return True
+
+
+def cell_phase_fractions(swarm, phase: Callable, nphases: int, resolution: int | None = None) -> np.ndarray:
+    """Volume fraction of every phase in every owned cell of a swarm's mesh.
+
+    Exact for the box layouts of :func:`dp_unit_cell` / :func:`trip_unit_cell`
+    (``phase.boxes``, disjoint, phase 0 around them) on axis-aligned rectangular cells
+    (quadrilaterals, or hexahedra for the prisms along z); otherwise the phase map is
+    sampled at the centroids of ``resolution**tdim`` equal sub-cells of every cell,
+    weighted by their volume.
+
+    Not collective.
+
+    Args:
+        swarm: The swarm (its mesh geometry is read).
+        phase: ``phase(X) -> int32`` on physical positions.
+        nphases: Number of phases.
+        resolution: Sub-cells per direction for the sampled path (default 64 in 2D,
+            24 in 3D).
+
+    Returns:
+        (num_owned_cells, nphases) fractions, rows summing to 1.
+    """
+    from mpic_fenicsx.quadrature.weights import cell_volumes, voronoi_samples
+
+    geom = swarm.locator.geom
+    nown = swarm.locator.num_owned
+    msh = swarm.mesh
+    out = np.zeros((nown, int(nphases)))
+    boxes = getattr(phase, "boxes", None)
+    if boxes is not None and nown and _disjoint(boxes) and geom.basix_cell.name in ("quadrilateral", "hexahedron"):
+        dm = msh.geometry.dofmap[:nown]
+        xs = msh.geometry.x[dm][:, :, : msh.geometry.dim]
+        lo, hi = xs.min(axis=1), xs.max(axis=1)
+        box_vol = np.prod(hi - lo, axis=1)
+        if np.allclose(box_vol, cell_volumes(swarm), rtol=1e-12, atol=0.0):
+            for ph, x0, y0, x1, y1 in boxes:
+                ox = np.clip(np.minimum(hi[:, 0], x1) - np.maximum(lo[:, 0], x0), 0.0, None)
+                oy = np.clip(np.minimum(hi[:, 1], y1) - np.maximum(lo[:, 1], y0), 0.0, None)
+                out[:, int(ph)] += ox * oy / ((hi[:, 0] - lo[:, 0]) * (hi[:, 1] - lo[:, 1]))
+            out[:, 0] = 1.0 - (out.sum(axis=1) - out[:, 0])
+            return out
+    if resolution is None:
+        resolution = 64 if geom.tdim <= 2 else 24
+    Xs, ws = voronoi_samples(geom.basix_cell, int(resolution))
+    S = len(Xs)
+    step = max(1, 2_000_000 // max(S, 1))
+    for c0 in range(0, nown, step):
+        cells = np.arange(c0, min(nown, c0 + step), dtype=np.int32)
+        crep = np.repeat(cells, S)
+        Xrep = np.tile(Xs, (len(cells), 1))
+        x = geom.push_forward(crep, Xrep)
+        dv = np.tile(ws, len(cells)) * geom.abs_det_jacobian(crep, Xrep)
+        ph = np.asarray(phase(x), dtype=np.int64)
+        if ph.min(initial=0) < 0 or ph.max(initial=0) >= nphases:
+            raise ValueError(f"phase map returned index {int(ph.max())} outside 0..{nphases - 1}")
+        acc = np.bincount((crep.astype(np.int64) - c0) * nphases + ph, weights=dv,
+                          minlength=len(cells) * nphases).reshape(len(cells), nphases)
+        out[cells] = acc / acc.sum(axis=1, keepdims=True)
+    return out
+
+
+def fill_missing_phases(swarm, phase: Callable, fractions: np.ndarray, field: str = "material",
+                        resolution: int = 16) -> int:
+    """Add a particle of each phase that has volume in a cell but no particle there.
+
+    Weights can give a phase its volume in a cell only through the cell's particles of
+    that phase (:mod:`~mpic_fenicsx.quadrature.phase_volumes`). For every such (cell,
+    phase) pair, one particle of the phase is added at the centroid of one of
+    ``resolution**tdim`` equal sub-cells of the cell that lies in the phase (the one
+    nearest to the centroid of all of them), strictly inside the cell.
+
+    Collective (it adds particles).
+
+    Args:
+        swarm: The swarm, with the int32 phase field.
+        phase: ``phase(X) -> int32`` on physical positions.
+        fractions: (num_owned_cells, nphases) phase fractions of the cells.
+        field: The phase field.
+        resolution: Sub-cells per direction searched for a point of the phase.
+
+    Returns:
+        Number of particles added on this rank.
+    """
+    from mpic_fenicsx.quadrature.weights import voronoi_samples
+
+    geom = swarm.locator.geom
+    nown = swarm.locator.num_owned
+    nph = fractions.shape[1]
+    ph = swarm.fields[field]
+    has = np.zeros((nown, nph), dtype=bool)
+    n = int(swarm.cell_offsets[nown])
+    has[swarm.cells[:n], ph[:n]] = True
+    cells, phases = np.nonzero((fractions > 1e-12) & ~has)
+    pts = np.zeros((0, geom.gdim))
+    if len(cells):
+        Xs, _ = voronoi_samples(geom.basix_cell, int(resolution))
+        S = len(Xs)
+        crep = np.repeat(cells.astype(np.int32), S)
+        x = geom.push_forward(crep, np.tile(Xs, (len(cells), 1))).reshape(len(cells), S, -1)
+        inph = (np.asarray(phase(x.reshape(len(cells) * S, -1))).reshape(len(cells), S) == phases[:, None])
+        found = inph.any(axis=1)
+        # chosen in reference coordinates: cells with the same phase pattern get the same
+        # point whatever their position (no tie broken by round-off of x)
+        cnt = np.maximum(inph.sum(axis=1), 1)[:, None]
+        cen = (inph.astype(np.float64) @ Xs) / cnt
+        d = np.where(inph, np.sum((Xs[None, :, :] - cen[:, None, :]) ** 2, axis=2), np.inf)
+        best = np.argmin(d, axis=1)
+        pts = x[np.arange(len(cells)), best][found]
+        phases = phases[found]
+    swarm.add_particles(pts, **{field: phases.astype(np.int32)})
+    return len(pts)
 
 
 def phase_fractions(swarm, nphases: int) -> np.ndarray:

@@ -56,12 +56,15 @@ from dolfinx import mesh as dmesh
 from mpic_fenicsx.multiscale.cells import (
     DP_FRACTIONS,
     TRIP_FRACTIONS,
+    cell_phase_fractions,
     dp_unit_cell,
+    fill_missing_phases,
     phase_fractions,
     phase_from_image,
     trip_unit_cell,
 )
 from mpic_fenicsx.multiscale.micro import MicroSolver
+from mpic_fenicsx.quadrature.phase_volumes import set_phase_fractions
 from mpic_fenicsx.quadrature.weights import moment_dimension
 from mpic_fenicsx.solvers.constraints import LinearConstraint
 from mpic_fenicsx.swarm import Swarm
@@ -192,6 +195,10 @@ class RVE:
         cell_phase: with ``mesh``: per-cell phase (body-fitted FEM); overrides ``phase``.
         fractions: expected phase volume fractions; ValueError if the particles'
             weighted fractions differ by more than ``fraction_tol``.
+        phase_volumes: with random or regular particles and a ``phase`` map, correct
+            the weights so that every cell carries the exact volume of each phase
+            (:func:`~mpic_fenicsx.multiscale.cells.cell_phase_fractions`,
+            :mod:`~mpic_fenicsx.quadrature.phase_volumes`). Default True.
         rtol, max_iterations, max_cutbacks: micro Newton controls.
 
     Raises:
@@ -216,6 +223,7 @@ class RVE:
         cell_phase: np.ndarray | None = None,
         fractions: Sequence[float] | None = None,
         fraction_tol: float = 0.05,
+        phase_volumes: bool = True,
         rtol: float = 1e-11,
         max_iterations: int = 25,
         max_cutbacks: int = 6,
@@ -262,6 +270,16 @@ class RVE:
             raise ValueError(f"phase map uses index {int(ph.max())} but the material has {nph} phase(s)")
         sw.add_field("material", dtype=np.int32, value=0)
         sw.fields["material"][:] = ph
+        self.phase_misses = 0
+        self.phase_particles_added = 0
+        if phase_volumes and particles != "gauss" and cell_phase is None and callable(phase):
+            phi = cell_phase_fractions(sw, phase, nph)
+            self.phase_particles_added = fill_missing_phases(sw, phase, phi, "material")
+            set_phase_fractions(sw, "material", phi)
+            _ = sw.weights
+            self.phase_misses = int(sw._attached.get("phase_misses", 0))
+            ph = sw.fields["material"]
+        self.weight_fallbacks = int(sw._attached.get("weight_fallbacks", 0))
         self.fractions = phase_fractions(sw, nph)
         self.count_fractions = np.bincount(ph, minlength=nph) / max(len(ph), 1)
         if fractions is not None:

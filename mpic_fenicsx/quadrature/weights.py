@@ -73,6 +73,7 @@ from mpi4py import MPI
 
 from mpic_fenicsx.parallel import agree, agreed
 from mpic_fenicsx.quadrature import weight_kernels
+from mpic_fenicsx.quadrature.phase_volumes import apply_phase_fractions
 from mpic_fenicsx.quadrature.moment_fit import (  # noqa: F401  (_ldp_cell, _active_set_batched: the references tests use)
     _ACTIVE_SET_ITERATIONS,
     _active_set_batched,
@@ -299,11 +300,13 @@ def _cache(swarm) -> dict:
             raise ValueError("weight scheme 'gauss' set but the swarm has no 'gauss_weight' field")
         geom = swarm.locator.geom
         w = swarm.fields["gauss_weight"] * geom.abs_det_jacobian(swarm.cells, swarm.X)
+    w, phase_misses = apply_phase_fractions(swarm, w)
     w = np.ascontiguousarray(w, dtype=np.float64)
     w.flags.writeable = False
     c = {"version": swarm.version, "scheme": scheme, "physical": w, "reference": None}
     swarm._attached["weight_cache"] = c
     swarm._attached["weight_fallbacks"] = int(fallbacks)
+    swarm._attached["phase_misses"] = int(phase_misses)
     return c
 
 

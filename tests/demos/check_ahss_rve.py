@@ -1,6 +1,7 @@
 """Summary checks of ``demos/ahss_rve.py --size tiny`` (loaded by tests/demos/test_demos.py).
 
-Measured at --size tiny (4 x 4 grid, 4 random particles per cell; body-fitted gmsh
+Measured at --size tiny (4 x 4 grid, 4 random particles per cell, weights corrected to the
+exact phase volume of every cell (RVE(phase_volumes=True)); body-fitted gmsh
 cells with h = 0.25; strains 0.2/1/2 %; FE² strip of 2 macro particles to 0.4 %), the
 same on 1, 2 and 3 ranks (the RVEs live on COMM_SELF; the strip agrees to 1e-9).
 Regression margins 1e-4 relative (room for round-off and solver-floor changes; a
@@ -12,17 +13,17 @@ import math
 
 #: effective von Mises stress (GPa) at the three strains, measured
 VON_MISES_TINY = {
-    "DP/linear/MPIC": (0.496322, 0.863765, 1.190208),
+    "DP/linear/MPIC": (0.498391, 0.865208, 1.192571),
     "DP/linear/FEM": (0.511116, 0.887524, 1.208980),
-    "DP/periodic/MPIC": (0.481205, 0.786445, 1.076549),
+    "DP/periodic/MPIC": (0.483712, 0.787950, 1.077901),
     "DP/periodic/FEM": (0.508200, 0.770105, 1.003902),
-    "TRIP/linear/MPIC": (0.502740, 0.746015, 0.908041),
+    "TRIP/linear/MPIC": (0.502062, 0.725056, 0.874424),
     "TRIP/linear/FEM": (0.510160, 0.689965, 0.823386),
-    "TRIP/periodic/MPIC": (0.488915, 0.710585, 0.879723),
+    "TRIP/periodic/MPIC": (0.489359, 0.698643, 0.851591),
     "TRIP/periodic/FEM": (0.507066, 0.650298, 0.756861),
 }
 #: reaction of the clamped FE² strip (GPa x unit length) at 0.1 % and 0.4 %, measured
-STRIP_REACTION_TINY = (0.2528178, 0.8380887)
+STRIP_REACTION_TINY = (0.2526272, 0.8375764)
 
 
 def check(s: dict) -> None:
@@ -36,8 +37,9 @@ def check(s: dict) -> None:
         if key.endswith("MPIC") or body_fitted:
             for got, want in zip(vm, ref):
                 assert math.isclose(got, want, rel_tol=1e-4), (key, got, want)
-        # realised phase fractions: exact on the body-fitted mesh, within 1.2 % (random particles)
-        tol = 1e-9 if key.endswith("FEM") and body_fitted else 0.012
+        # realised phase fractions: exact on the body-fitted mesh and, with the cell-wise phase
+        # volumes of the particle weights, for the random particles
+        tol = 1e-9 if (key.endswith("FEM") and body_fitted) or key.endswith("MPIC") else 0.012
         assert max(abs(a - b) for a, b in zip(c["fractions"], c["target_fractions"])) < tol, (key, c["fractions"])
     for steel in ("DP", "TRIP"):
         for method in ("MPIC", "FEM"):
@@ -47,7 +49,7 @@ def check(s: dict) -> None:
             assert per[-1] < lin[-1], (steel, method, per, lin)
     # DP (23 % martensite) is harder than TRIP (8 % martensite, 15 % austenite)
     assert curves["DP/periodic/FEM"]["von_mises"][-1] > curves["TRIP/periodic/FEM"]["von_mises"][-1]
-    # MPIC vs FEM within the tiny resolution's 17 % (measured 2-16 %)
+    # MPIC vs FEM within the tiny resolution's 17 % (measured 2-13 %)
     assert max(s["mpic_vs_fem_rel_diff"].values()) < 0.2, s["mpic_vs_fem_rel_diff"]
 
     strip = s["fe2_strip"]
