@@ -5,16 +5,16 @@ holds the index of each particle's material in that list.  :class:`Rheology`
 dispatches vectorised over all particles (table look-ups, no loop per particle) and
 keeps the particle state a scene pays for, and only that:
 
-==================  ==============  ==============================================
-field               shape, dtype    allocated when
-==================  ==============  ==============================================
-``material``        (), int32       always
-``eta_eff``         (), float64     always (Stokes viscosity)
-``rho``             (), float64     always (density for the buoyancy force)
-``tau_hat``         (d, d), float64 some material is elastic (stress history)
-``tau_e``           (d, d), float64 some material is elastic (history term)
-``plastic_strain``  (), float64     some material is plastic
-==================  ==============  ==============================================
+==================  ================  ==============================================
+field               shape, dtype      allocated when
+==================  ================  ==============================================
+``material``        (), int32         always
+``eta_eff``         (), float64       always (Stokes viscosity)
+``rho``             (), float64       always (density for the buoyancy force)
+``tau_hat``         (d, d), float64   some material is elastic (stress history)
+``tau_e``           (d, d), float64   some material is elastic (history term)
+``plastic_strain``  (), float64       some material is plastic
+==================  ================  ==============================================
 
 Stress convention consumed by the Stokes solver: total deviatoric stress
 ``tau = 2 eta_eff D(u) + tau_e``, ``sigma = tau - p I`` (p positive in compression);

@@ -34,7 +34,7 @@ version when one breaks.
 Data block layout (entry ``k`` is the address of a contiguous array):
 
 * entry 0: ``int64 cell_offsets[num_owned_cells + 1]`` (CSR, particles sorted by cell);
-* entry 1: ``real weights[n]`` (physical weight / |detJ| at each particle);
+* entry 1: ``real weights[n]`` (physical weight / ``|detJ|`` at each particle);
 * table entries: ``real table[n][ndofs]``, the FFCx table of one modified terminal
   (component element, derivative counts, flat component; same dof layout, offset
   and block size as FFCx chose for the placeholder), tabulated at all particles;

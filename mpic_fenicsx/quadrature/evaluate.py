@@ -71,7 +71,7 @@ def _compile(expr, cellname: str, dtype, field_dtypes: tuple):
 
 
 def evaluate(swarm, expr, dtype=None) -> np.ndarray:
-    """Values of a UFL expression at every local particle, shape (num_local, *value_shape).
+    """Values of a UFL expression at every local particle, shape ``(num_local, *value_shape)``.
 
     ``expr`` may contain Functions and their derivatives, Constants, particle fields
     (``swarm.ufl_field``), ``SpatialCoordinate`` and cell geometry quantities.

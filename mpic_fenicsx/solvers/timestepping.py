@@ -354,7 +354,7 @@ class TimeLoop:
         return float(self.comm.allreduce(h, op=MPI.MIN))
 
     def max_velocity(self) -> float:
-        """Global max of |u| over the velocity nodes."""
+        """Global max of ``|u|`` over the velocity nodes."""
         u = self.solver.u
         bs = u.function_space.dofmap.index_map_bs
         n = u.function_space.dofmap.index_map.size_local

@@ -150,7 +150,7 @@ class CellGeometry:
         return np.einsum("dpn,pni->pid", dphi, self.nodes[cells])
 
     def abs_det_jacobian(self, cells: npt.NDArray[np.int32], X: npt.NDArray[np.float64]) -> np.ndarray:
-        """|det J| (or its pseudo-determinant for manifolds) at reference points.
+        """``|det J|`` (or its pseudo-determinant for manifolds) at reference points.
 
         Not collective.
         """

@@ -484,8 +484,8 @@ class Locator:
             :class:`GlobalHits` for this rank's points.
 
         Raises:
-            Any error of a rank's local search or ``evaluate``, on every rank
-            (:func:`mpic_fenicsx.parallel.agree`).
+            Exception: any error of a rank's local search or of ``evaluate``, on every
+                rank (:func:`mpic_fenicsx.parallel.agree`).
         """
         n = len(x)
         tdim, size = self.geom.tdim, self.comm.size

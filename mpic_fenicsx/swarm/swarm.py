@@ -321,7 +321,7 @@ class Swarm:
 
     @property
     def fields(self) -> Mapping[str, np.ndarray]:
-        """Read-only mapping of field name to array (n, *shape); values may be written.
+        """Read-only mapping of field name to array ``(n, *shape)``; values may be written.
 
         Not collective (reading or writing values in place never communicates).
         """
@@ -352,7 +352,7 @@ class Swarm:
                 to particles added later without this field.
 
         Returns:
-            The field array, shape (num_local, *shape).
+            The field array, shape ``(num_local, *shape)``.
         """
         if not isinstance(name, str) or not name.isidentifier():
             raise ValueError(f"field name must be a Python identifier, got {name!r}")
@@ -416,7 +416,7 @@ class Swarm:
             x: Positions, shape (m, gdim).
             policy: Outside-the-mesh policy, as for the constructor.
             **fields: Values of existing fields for the new particles, each of shape
-                (m, *field_shape); fields not given take their default value.
+                ``(m, *field_shape)``; fields not given take their default value.
 
         Returns:
             Relocation counts of the new particles.
@@ -966,7 +966,7 @@ class Swarm:
         return particle_field(self, name)
 
     def evaluate(self, expr) -> np.ndarray:
-        """Values of a UFL expression at every local particle, (num_local, *shape)."""
+        """Values of a UFL expression at every local particle, ``(num_local, *shape)``."""
         from mpic_fenicsx.quadrature.evaluate import evaluate
 
         return evaluate(self, expr)
