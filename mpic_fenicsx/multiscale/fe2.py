@@ -46,6 +46,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mpic_fenicsx.multiscale.rve import RVE, first_pk_tangent_to_spatial
+from mpic_fenicsx.solvers.increments import IncrementFailed, StepResult
 from mpic_fenicsx.solvers.solid import SolidSolver
 
 __all__ = ["FE2Material", "FE2Solver", "FE2Update"]
@@ -275,13 +276,30 @@ class FE2Solver(SolidSolver):
         self.material.commit()
         super().commit_increment()
 
-    def step(self, t1: float) -> list:
+    def step(self, t1: float, raise_on_failure: bool = True) -> StepResult:
+        """:meth:`SolidSolver.step`; on failure the trial RVE states are dropped and the
+        last RVE failure is named.
+
+        Raises:
+            IncrementFailed: as :meth:`SolidSolver.step` (with ``t_reached`` and the
+                step's result), its message extended by the last RVE failure.
+        """
+        extra = lambda: (f"; last RVE failure: {self.material.last_failure}"  # noqa: E731
+                         if self.material.last_failure else "")
         try:
-            return super().step(t1)
+            result = super().step(t1, raise_on_failure=raise_on_failure)
+        except IncrementFailed as e:
+            self.material.discard_trial()
+            raise IncrementFailed(f"{e}{extra()}", e.index, e.t_start, e.t_target, e.t_reached, e.committed,
+                                  e.result) from None
         except RuntimeError as e:
             self.material.discard_trial()
-            extra = f"; last RVE failure: {self.material.last_failure}" if self.material.last_failure else ""
-            raise RuntimeError(f"{e}{extra}") from None
+            raise RuntimeError(f"{e}{extra()}") from None
+        if not result.converged:
+            self.material.discard_trial()
+            if self.material.last_failure and self.material.last_failure not in result.reason:
+                result.reason = f"{result.reason}{extra()}"
+        return result
 
     def increment(self, t0: float, t1: float, rec) -> None:
         # a failed (cut-back) attempt starts the next one from the committed RVE states

@@ -177,3 +177,22 @@ def test_restart_mid_run_equals_uninterrupted(tmp_path):
     S, S2 = by_id(sw, "stress"), by_id(sw2, "stress")
     assert np.allclose(S2, S, rtol=0, atol=1e-12 * np.abs(S).max())
     assert np.array_equal(by_id(sw2, "rve_plastic"), by_id(sw, "rve_plastic"))
+
+
+def test_failed_macro_step_raises_increment_failed_with_its_progress():
+    from mpic_fenicsx.solvers.increments import IncrementFailed
+
+    msh = mesh.create_rectangle(comm, [[0, 0], [3, 1]], [3, 1], mesh.CellType.triangle)
+    sw = Swarm.gauss(msh, 1)
+    mat = dp_fe2(sw)
+    solver = FE2Solver(sw, mat, degree=1, mode="follow", bcs=_bcs(3.0), rtol=1e-9, max_iterations=1, max_cutbacks=0)
+    with pytest.raises(IncrementFailed) as info:
+        solver.step(STRAINS[0])  # one Newton iteration cannot converge this step
+    e = info.value
+    assert e.t_reached == 0.0 and e.t_target == STRAINS[0] and e.result is not None and not e.result.converged
+    assert solver.t == 0.0 and mat._trial is None
+    res = solver.step(STRAINS[0], raise_on_failure=False)
+    assert not res.converged and res.t_reached == 0.0 and mat._trial is None
+    # the same solver, given its iterations back, takes the step from the untouched state
+    solver.max_iterations = 25
+    assert solver.step(STRAINS[0]).converged
