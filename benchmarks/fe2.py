@@ -11,6 +11,10 @@
   and an elastic-dominated strip;
 * RVE resolution table (cells per side, particles per cell -> P11, its error against a
   fine body-fitted Gauss FEM RVE from ``meshes/dp_unit_cell.geo``, time);
+* ``mpic_vs_fem_max_rel_diff``: the Fig. 9 curves of ``demos/ahss_rve.py`` (``tiny`` with
+  ``--quick``, ``small`` otherwise), max relative difference of each MPIC curve from
+  the body-fitted FEM cell (the full run also solves the FEM cells at half the mesh
+  size, to show how converged that reference is);
 * parallel efficiency of the RVE stage (``FE2Material.update`` on a macro strip whose
   particles are spread over 1 and 2 ranks, in subprocesses under mpiexec with one BLAS
   thread per rank, timed between barriers, best of several runs): T1 / (2 T2).
@@ -38,6 +42,8 @@ from dolfinx import mesh
 from mpic_fenicsx import Swarm
 from mpic_fenicsx.materials.j2 import J2Material, J2Phase, SwiftHardening
 from mpic_fenicsx.multiscale import DP_FRACTIONS, RVE, dp_unit_cell
+
+ROOT = Path(__file__).resolve().parents[1]
 from mpic_fenicsx.multiscale.fe2 import FE2Material, FE2Solver
 from mpic_fenicsx.solvers.solid import DisplacementBC
 
@@ -194,6 +200,40 @@ def parallel_efficiency(nmacro, reps=5, rounds=3):
             "particles_per_rank_2": counts, "balance_bound": float(np.mean(counts) / max(counts))}
 
 
+def fig9_curves(size: str, refine_fem: bool) -> dict:
+    """The Fig. 9 curves of ``demos/ahss_rve.py`` at a size: max relative difference of
+    each MPIC curve from its body-fitted FEM curve (and, with ``refine_fem``, the FEM cell
+    again at half the mesh size, to show how converged that reference is)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("ahss_rve", ROOT / "demos" / "ahss_rve.py")
+    demo = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(demo)
+    prm = dict(demo.SIZES[size])
+    out = {"size": size, "fem": "body-fitted gmsh" if demo.body_fitted() else "Gauss points on the MPIC grid",
+           "curves": {}, "rel_diff": {}}
+    for steel in ("DP", "TRIP"):
+        for bc in ("linear", "periodic"):
+            t0 = time.perf_counter()
+            m, _ = demo.curve(steel, bc, "MPIC", prm)
+            t1 = time.perf_counter()
+            f, _ = demo.curve(steel, bc, "FEM", prm)
+            t2 = time.perf_counter()
+            mv, fv = np.array(m["von_mises"]), np.array(f["von_mises"])
+            key = f"{steel}/{bc}"
+            out["rel_diff"][key] = float(np.max(np.abs(mv - fv) / fv))
+            out["curves"][key] = {"strain": m["strain"], "mpic": m["von_mises"], "fem": f["von_mises"],
+                                  "mpic_s": t1 - t0, "fem_s": t2 - t1, "mpic_fractions": m["fractions"]}
+            if refine_fem:
+                fine = dict(prm, h=prm["h"] / 2)
+                ff, _ = demo.curve(steel, bc, "FEM", fine)
+                out["curves"][key]["fem_half_h"] = ff["von_mises"]
+                out["curves"][key]["mpic_vs_fem_half_h"] = float(
+                    np.max(np.abs(mv - np.array(ff["von_mises"])) / np.array(ff["von_mises"])))
+    out["max_rel_diff"] = max(out["rel_diff"].values())
+    return out
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true")
@@ -253,7 +293,15 @@ def main(argv=None) -> dict:
             f"{len(par['all_t1_s'])} runs x 5): 1 rank {par['t1_s']:.3f} s, 2 ranks {par['t2_s']:.3f} s "
             f"(particles per rank {par['particles_per_rank_2']}) -> efficiency {eff:.2f} "
             f"(CPU-time efficiency {par['cpu_efficiency']:.2f})")
+    fig9 = fig9_curves("tiny" if args.quick else "small", refine_fem=not args.quick)
+    say(f"Fig. 9 curves ({fig9['size']}; FEM: {fig9['fem']}), max relative difference MPIC vs FEM: "
+        + ", ".join(f"{k} {v:.3f}" for k, v in fig9["rel_diff"].items()))
+    if not args.quick:
+        say("  against the FEM cell at half the mesh size: " + ", ".join(
+            f"{k} {c['mpic_vs_fem_half_h']:.3f}" for k, c in fig9["curves"].items()))
     summary = {
+        "mpic_vs_fem_max_rel_diff": fig9["max_rel_diff"],
+        "fig9": fig9,
         "rve_solve_s": costs["rve_solve_s"],
         "tangent_cost_ratio": costs["tangent_cost_ratio"],
         "tangent_fd_rel_err": costs["tangent_fd_rel_err"],
