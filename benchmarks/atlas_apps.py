@@ -24,7 +24,8 @@ def shear_run(size: str, strain: float, ppc: int, weights: str, ratio: float | N
     time step ``dt_e = ratio * eta / mu`` of the sample (default: the demo's, ``dt_max``,
     ratio 30). Returns the last snapshot's band angle and max plastic strain."""
     demo = load_module("atlas_shear_bands", "demos/shear_bands.py")
-    saved = (dict(demo.SIZES[size]), demo.build_scene, demo.PopulationControl, demo.TimeLoop)
+    saved = (dict(demo.SIZES[size]), demo.build_scene, demo.PopulationControl, demo.TimeLoop, demo.SNAPSHOT_STRAINS)
+    demo.SNAPSHOT_STRAINS = tuple(sorted(set(saved[4]) | {float(strain)}))  # a snapshot at the end
     complete = weights.endswith("+c")
     scheme = weights[:-2] if complete else weights
     demo.SIZES[size] = {**saved[0], "per_cell": ppc}
@@ -46,7 +47,7 @@ def shear_run(size: str, strain: float, ppc: int, weights: str, ratio: float | N
         s = demo.main(args)
         wall = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
     finally:
-        demo.SIZES[size], demo.build_scene, demo.PopulationControl, demo.TimeLoop = saved
+        demo.SIZES[size], demo.build_scene, demo.PopulationControl, demo.TimeLoop, demo.SNAPSHOT_STRAINS = saved
     last = s["snapshots"][-1]
     fb = int(last["weight_fallbacks"])
     return {"angle": float(last["mean_low_angle_deg"]), "max_plastic_strain": float(last["max_plastic_strain"]),

@@ -123,21 +123,23 @@ def shear_strain_rows(quick: bool) -> list[dict]:
     rows = []
     for strain in (1.3, 5.0):
         steps = math.ceil(strain / 0.003)
-        if quick or strain > 1.3:
+        if quick:
             rows.append(_row(f"{strain:.0%} shear strain", {
                 "setting": {"size": "tiny", "strain": strain}, "status": "not_run", "error": None, "time_s": None,
-                "failure": f"not run{' in --quick' if quick and strain <= 1.3 else ''}: {steps} steps of 0.003 "
-                           f"(about {steps * 2.5 / 60:.0f} min serial at the measured 2.5 s per tiny step)"}))
+                "failure": f"not run in --quick: {steps} steps of 0.003 (the full run's 130 % took 138 s for "
+                           "434 steps serially)"}))
             continue
 
         def fn(strain=strain):
             r = A.shear_run("tiny", strain, 16, "moment:1")
             return {"errors": {"max_plastic_strain": r["max_plastic_strain"]}, "time_s": r["time_s"],
-                    "steps": r["steps"], "angle": r["angle"], "particles": r["particles"]}
+                    "steps": r["steps"], "band_angle_deg": r["angle"], "particles": r["particles"],
+                    "fallbacks": r["fallbacks_final"]}
 
         p = point({"size": "tiny", "strain": strain}, fn, "max_plastic_strain")
         row = _as_row(f"{strain:.0%} shear strain", p)
         row["error_name"] = "none (no reference): max plastic strain and band angle reported"
+        row["band_angle_deg"] = p.get("band_angle_deg")
         rows.append(row)
     return rows
 
