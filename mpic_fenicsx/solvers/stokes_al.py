@@ -206,8 +206,7 @@ class AugmentedLagrangian:
         """Form ``W^{-1}``, ``K_g`` and the Schur preconditioner from the reduced system
         ``Ar`` (collective; after the cell-mean viscosity was updated)."""
         s = self.solver
-        c = s.constraint
-        is_u, is_p = c.reduced_is(0), c.reduced_is(1)
+        is_p = s.constraint.reduced_is(1)
         s._update_eta_cell()
         Weta_inv = self._reduced_mass_inverse(self._m_eta, is_p)
         if self.weight == "unit" and self._unit_inv is None:

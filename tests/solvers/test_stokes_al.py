@@ -10,7 +10,7 @@ import ufl
 
 from dolfinx import fem, mesh
 
-import dolfinx.fem.petsc
+import dolfinx.fem.petsc  # noqa: F401  (fem.petsc below)
 
 from mpic_fenicsx import Swarm
 from mpic_fenicsx.solvers import StokesSolver, bcs
