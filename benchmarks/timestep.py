@@ -248,12 +248,23 @@ def setup_ratio(comm, n: int) -> dict:
     A.assemble()
     t_asm, p_asm = time.perf_counter() - t0, time.process_time() - p0
     A.destroy()
+    # warm, as the assembly was: the compiled modules the fill and the weights use on
+    # tetrahedra are loaded once per process (a small mesh; cached on disk)
+    small = dolfinx.mesh.create_unit_cube(comm, 2, 2, 2)
+    warm = mpic.Swarm.fill(small, 12, layout="random", seed=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        warm.set_weights("moment:1")
+        _ = warm.weights
+    del warm
     comm.barrier()
     t0, p0 = time.perf_counter(), time.process_time()
     sw = mpic.Swarm.fill(msh, 12, layout="random", seed=0)
     t1 = time.perf_counter()
-    sw.set_weights("moment:1")
-    _ = sw.weights
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # the fallback count is reported, not the point here
+        sw.set_weights("moment:1")
+        _ = sw.weights
     t2, p2 = time.perf_counter(), time.process_time()
     tm = lambda t: float(comm.allreduce(t, op=MPI.MAX))  # noqa: E731
     return {"fill": tm(t1 - t0), "weights": tm(t2 - t1), "assembly": tm(t_asm),

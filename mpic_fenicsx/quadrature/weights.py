@@ -621,6 +621,8 @@ def moment_weights(swarm, k: int, tol: float = MOMENT_TOLERANCE, return_cells: b
     fb = np.sort(np.concatenate(failed)) if failed else np.zeros(0, np.int32)
     if len(fb):
         vw = voronoi_weights(swarm, DEFAULT_VORONOI_RESOLUTION, cells=fb)
-        mask = np.isin(swarm.cells, fb)
+        bad = np.zeros(swarm.locator.num_owned, dtype=bool)
+        bad[fb] = True
+        mask = bad[swarm.cells]
         out[mask] = vw[mask]
     return out, (fb.astype(np.int32) if return_cells else int(len(fb)))

@@ -220,6 +220,7 @@ class _FunctionVelocity:
         comm = loc.comm
         with agreed(comm, "advect"):
             found = loc.walk(x, guess)
+            self.last_cells = found.cells  # where the stage points are (-1: not on this rank)
             here = found.cells >= 0
             miss = np.nonzero(~here)[0]
             if len(miss) == 0:
@@ -345,4 +346,7 @@ def advect(swarm, u, dt: float, order: int = 4, t: float = 0.0, policy: str = "r
             x1 += (dt * bj) * k[j]
     if periodic:
         wrap_periodic(x1, periodic)
-    return swarm._relocate(x1, policy, "advect")
+    # The walks to the new positions start from the cells of the last stage point (nearer
+    # to them than the particles' cells); -1 (not on this rank) starts from the cell.
+    start = getattr(vel, "last_cells", None)
+    return swarm._relocate(x1, policy, "advect", start=start)

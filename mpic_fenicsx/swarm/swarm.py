@@ -595,16 +595,18 @@ class Swarm:
         """
         return self._relocate(self._x, policy, "relocate")
 
-    def _relocate(self, x: np.ndarray, policy: str, what: str) -> RelocationCounts:
+    def _relocate(self, x: np.ndarray, policy: str, what: str, start: np.ndarray | None = None) -> RelocationCounts:
         """Relocate to positions x (the current ones or new ones), then population control.
 
-        Collective; all or nothing (see :meth:`relocate`).
+        Collective; all or nothing (see :meth:`relocate`). ``start``: local cells to
+        start the walks from (default the particles' cells; -1: their cell).
         """
         with self._transaction():
             with agreed(self.comm, what):
                 _check_policy(policy)
                 x = self._check_points(x, "swarm.x")
-            counts = self._place(x, self._cells, self._ids, dict(self._fields), policy, keep=False, what=what)
+            counts = self._place(x, self._cells, self._ids, dict(self._fields), policy, keep=False, what=what,
+                                 start=start)
             if self.population_control is not None:
                 self.population_control.apply(self)
         self._agree_layout()
@@ -661,7 +663,8 @@ class Swarm:
         )
 
     def _place(
-        self, x, guess, ids, fields: dict[str, np.ndarray], policy: str, keep: bool, what: str = "relocate"
+        self, x, guess, ids, fields: dict[str, np.ndarray], policy: str, keep: bool, what: str = "relocate",
+        start: np.ndarray | None = None,
     ) -> RelocationCounts:
         """Locate particles, route them to their owners and store them (collective).
 
@@ -680,7 +683,7 @@ class Swarm:
             full = {}
             for k in names:
                 full[k] = fields[k] if k in fields else np.broadcast_to(self._defaults[k], (n, *self._fields[k].shape[1:]))
-            found = loc.walk(x, guess)
+            found = loc.walk(x, guess if start is None else np.where(start >= 0, start, guess).astype(np.int32))
             cell_owner = np.where(found.cells >= 0, loc.owner_of(np.maximum(found.cells, 0)), -1)
             stay = cell_owner == loc.rank
             to_nbr = (cell_owner >= 0) & ~stay
