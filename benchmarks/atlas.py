@@ -47,7 +47,7 @@ from mpi4py import MPI  # noqa: E402
 import atlas_apps as A  # noqa: E402
 import atlas_extremes as X  # noqa: E402
 import atlas_fem as F  # noqa: E402
-from atlas_common import comm, plot, say  # noqa: E402
+from atlas_common import RUNS, comm, plot, say  # noqa: E402
 
 
 def studies(quick: bool):
@@ -108,6 +108,7 @@ def main(argv=None) -> dict:
         return replot(Path(a.output))
     only = set(a.only.split(",")) if a.only else None
     out = Path(a.output)
+    RUNS["dir"] = out / "runs"
     if comm.rank == 0:
         out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()

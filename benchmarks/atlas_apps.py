@@ -13,7 +13,7 @@ import time
 import numpy as np
 from mpi4py import MPI
 
-from atlas_common import comm, load_module, point, quiet, study
+from atlas_common import RUNS, comm, load_module, point, quiet, study
 
 
 # --------------------------------------------------------------------- shear bands
@@ -42,7 +42,7 @@ def shear_run(size: str, strain: float, ppc: int, weights: str, ratio: float | N
         demo.TimeLoop = lambda *a, **k: saved[3](*a, **{**k, "dt_e": ratio * mat.eta / mat.mu})
     try:
         args = ["--size", size, "--strain", str(strain), "--no-progress", "--picard-rtol", str(picard_rtol),
-                "--nonlinear", nonlinear, "--output", f"output/atlas/runs/shear_{size}"]
+                "--nonlinear", nonlinear, "--output", str(RUNS["dir"] / f"shear_{size}")]
         t0 = time.perf_counter()
         s = demo.main(args)
         wall = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
@@ -99,7 +99,7 @@ def subduction_run(size: str, nx: int, ny: int, ppc: int, dt_e_yr: float, t_end:
         t0 = time.perf_counter()
         s = demo.main(["--size", size, "--nx", str(nx), "--ny", str(ny), "--per-cell", str(ppc), "--t-end", str(t_end),
                        "--max-steps", "100000", "--no-progress", "--no-figures",
-                       "--output", f"output/atlas/runs/subduction_{size}"])
+                       "--output", str(RUNS["dir"] / f"subduction_{size}")])
         wall = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
     finally:
         demo.DT_E_YR = saved

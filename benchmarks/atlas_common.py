@@ -19,6 +19,7 @@ from pathlib import Path
 from mpi4py import MPI
 
 ROOT = Path(__file__).resolve().parents[1]
+RUNS = {"dir": Path("output/atlas/runs")}  # where the demos of a run write (atlas.py sets it under --output)
 OFF_SCALE = 1e2  # a relative error above this is a broken run: neither drawn nor on the front
 comm = MPI.COMM_WORLD
 
