@@ -315,7 +315,7 @@ def main(argv=None) -> dict:
     if a.quick:
         # The full run's particles per cell on a coarser mesh: the per-cell costs (moment
         # fits, their fallbacks, population control) are those of the full run.
-        n, ppc, steps, sub_size, sub_steps, n_setup = 24, 36, 5, "tiny", 2, 16
+        n, ppc, steps, sub_size, sub_steps, n_setup = 24, 36, 10, "tiny", 2, 16
     else:
         n, ppc, steps, sub_size, sub_steps, n_setup = 48, 36, 10, "small", 5, 16
     box = box_loop(comm, n, ppc, steps)
