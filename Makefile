@@ -49,9 +49,10 @@ bench: venv
 atlas: venv
 	$(PY) benchmarks/atlas.py
 
+# Warnings are errors (-W): a docstring or page that does not render fails the build.
 docs: venv
 	$(PY) -m pip install -q -e ".[docs]"
-	$(VENV)/bin/sphinx-build -q -b html docs docs/_build/html
+	$(VENV)/bin/sphinx-build -q -W --keep-going -b html docs docs/_build/html
 
 clean:
 	rm -rf output docs/_build
