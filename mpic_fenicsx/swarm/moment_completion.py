@@ -5,12 +5,14 @@ solution when its particles do not surround the cell's moments well enough (too 
 particles, or all of them on one side). The swarm then falls back to Voronoi weights
 there, which integrate only constants exactly.
 
-Completion adds, to each such cell, one particle at every point of the positive rule
-that defines the cell's moments (:func:`~mpic_fenicsx.quadrature.weights.moment_weights`
-integrates ``q_j |det J|`` with it). Those particles alone carry a non-negative exact
-solution (the rule's own weights, the old particles at 0), so the fit of the completed
-cell is feasible by construction, and the moment fit then chooses the weights closest to
-uniform among all the cell's particles. No particle is moved; the new ones are material
+Completion adds, to each such cell, one particle at every point of a positive Gauss
+rule exact for the cell's moments and for the products of its basis (degree 2k,
+:func:`completion_rule`). Those particles alone carry a non-negative exact solution
+(the rule's own weights, the old particles at 0), so the fit of the completed cell is
+feasible by construction; since the points are unisolvent for P_k, the feasible set is
+not just that one vertex (a minimal rule of degree k gave cells that the fit's solver,
+in floating point, could not tell from infeasible). The moment fit then chooses the
+weights closest to uniform among all the cell's particles. No particle is moved; the new ones are material
 particles like the others from then on (advected, deleted by population control where
 crowded).
 
@@ -41,12 +43,19 @@ __all__ = ["complete_moments", "completion_rule"]
 
 
 def completion_rule(geom, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """The rule whose points complete a cell for ``moment:k`` (the rule of its moments).
+    """The rule whose points complete a cell for ``moment:k``.
+
+    A positive rule exact for ``|det J|`` times polynomials of degree ``2k``: it
+    integrates the cell's moments exactly (so its weights are a solution), and its
+    points are unisolvent for ``P_k`` (the Gram matrix of the basis under the rule is
+    the exact one, positive definite), so any small change of the other particles'
+    weights can be absorbed by these: the feasible set has an interior, and the fit
+    finds a solution numerically, not only in exact arithmetic.
 
     Raises:
         RuntimeError: the rule has a non-positive weight (it then proves nothing).
     """
-    pts, wts = qweights._geometry_degree_rule(geom, extra=k)
+    pts, wts = qweights._geometry_degree_rule(geom, extra=2 * int(k))
     if not np.all(np.asarray(wts) > 0.0):  # pragma: no cover - basix's rules are positive
         raise RuntimeError(f"the degree-{k} moment rule on {geom.basix_cell.name} has non-positive weights")
     return np.asarray(pts, dtype=np.float64), np.asarray(wts, dtype=np.float64)
