@@ -130,3 +130,24 @@ def test_move_mode_moves_particles_onto_the_rule_and_adds_none():
     # every moved particle sits on a rule point of its cell
     d = np.abs(s.X[moved][:, None, :] - pts[None, :, :]).max(axis=2).min(axis=1)
     assert np.all(d < 1e-14)
+
+
+def test_no_fallback_where_the_minimal_rule_left_some():
+    """moment:3 on triangles and a time loop: with a degree-k rule 1-2 % of the completed
+    cells stayed infeasible for the fit's solver; the degree-2k rule leaves none."""
+    msh = dolfinx.mesh.create_unit_square(comm, 16, 16)
+    s = Swarm.fill(msh, 12, seed=3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        s.set_weights("moment:3")
+    assert global_fallbacks(s) > 100
+    PopulationControl(1, 10**4, complete_moments=True).apply(s)
+    assert global_fallbacks(s) == 0
+    t = sparse_swarm(comm, 2, 2)
+    PopulationControl(5, 30, seed=2, complete_moments=True).attach(t)
+    for _ in range(3):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            t.advect(lambda x, tt: np.stack([-(x[:, 1] - 0.5), x[:, 0] - 0.5], axis=1), 0.2, order=2,
+                     policy="clamp")
+        assert t.weight_report()["fallbacks"] == 0
