@@ -17,3 +17,25 @@ def pytest_runtest_logreport(report):
         sys.stderr.write(f"\n[rank {comm.rank}] {report.nodeid} {report.when} failed:\n{report.longreprtext}\n")
         sys.stderr.flush()
         comm.Abort(1)
+
+
+import gc
+
+import pytest
+
+
+@pytest.fixture(autouse=True)
+def _collect_between_tests():
+    """Under mpiexec, free what a test left (meshes, swarms, PETSc objects) on every rank
+    at the same point, after each test.
+
+    The garbage collector would otherwise free their communicators at different times on
+    different ranks; the MPI library then has to find context ids free on all ranks at
+    once, and after some hundred tests it runs out ("Cannot allocate context ID because
+    of fragmentation").
+    """
+    yield
+    comm = MPI.COMM_WORLD
+    if comm.size > 1:
+        gc.collect()
+        comm.barrier()

@@ -111,6 +111,37 @@ def _inside(cell_type: basix.CellType, X: npt.NDArray[np.float64], tol: float = 
     return ok
 
 
+#: Neighbourhood communicators by (world ranks of the communicator, the whole graph).
+#: An MPI library has a few thousand communicator context ids; a program (or a test
+#: suite) that builds many swarms, e.g. one RVE swarm on COMM_SELF per macro particle,
+#: would use one per swarm and run out. Swarms over the same processes with the same
+#: neighbour graph share one instead (they use it one collective operation at a time).
+_NEIGHBOURHOODS: dict[tuple, MPI.Comm] = {}
+
+
+def _neighbourhood_comm(comm: MPI.Comm, nbrs: np.ndarray) -> MPI.Comm:
+    """A distributed-graph communicator over ``nbrs`` (in and out), shared (collective).
+
+    The key is the same on every rank of ``comm`` (its processes and every rank's
+    neighbours), and every rank's cache sees the same sequence of creations over those
+    processes, so all ranks find the same communicator, or all create it together.
+    """
+    group, world = comm.Get_group(), MPI.COMM_WORLD.Get_group()
+    try:
+        ranks = tuple(int(r) for r in MPI.Group.Translate_ranks(group, list(range(comm.size)), world))
+    finally:
+        group.Free()
+        world.Free()
+    mine = tuple(int(r) for r in nbrs)
+    graph = tuple(comm.allgather(mine)) if comm.size > 1 else (mine,)
+    key = (ranks, graph)
+    hit = _NEIGHBOURHOODS.get(key)
+    if hit is None:
+        hit = comm.Create_dist_graph_adjacent(list(nbrs), list(nbrs), reorder=False)
+        _NEIGHBOURHOODS[key] = hit
+    return hit
+
+
 @dataclass
 class GlobalHits:
     """Result of :meth:`Locator.locate_global` for the calling rank's points.
@@ -258,7 +289,7 @@ class Locator:
         incoming = np.asarray(self.comm.alltoall(list(flags)), dtype=np.int32)
         nbrs = np.union1d(dest, np.nonzero(incoming)[0]).astype(np.int32)
         self.nbr_ranks = nbrs
-        self.graph = self.comm.Create_dist_graph_adjacent(list(nbrs), list(nbrs), reorder=False)
+        self.graph = _neighbourhood_comm(self.comm, nbrs)
 
     @property
     def box_padding(self) -> float:
