@@ -43,6 +43,7 @@ import dolfinx
 from mpic_fenicsx.parallel import agreed
 from mpic_fenicsx.swarm import seeding
 from mpic_fenicsx.swarm.locate import pack_rows, unpack_rows
+from mpic_fenicsx.swarm.vtk_output import write_atomically
 
 __all__ = [
     "BLOCK_ROWS",
@@ -165,15 +166,6 @@ def _population_spec(pc) -> dict | None:
     }
 
 
-def _write_text_atomically(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
 
 def _old_pieces(d: Path) -> list[str]:
     """Piece files named by an existing index at d (none if there is no readable index)."""
@@ -259,7 +251,7 @@ def checkpoint(swarm, path: str | os.PathLike) -> Path:
                     "population_control": _population_spec(swarm.population_control),
                 }
                 old = _old_pieces(d)
-                _write_text_atomically(d / INDEX_NAME, json.dumps(meta, indent=1) + "\n")
+                write_atomically(d / INDEX_NAME, json.dumps(meta, indent=1) + "\n")
     except BaseException:
         with contextlib.suppress(OSError):
             piece.unlink(missing_ok=True)

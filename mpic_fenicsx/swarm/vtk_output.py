@@ -209,7 +209,7 @@ def write(swarm, path: str | os.PathLike, t: float = 0.0) -> Path:
             ds = "".join(
                 f'<DataSet timestep="{tt!r}" part="{p}" file="{f}"/>\n' for tt, p, f in entries
             )
-            _write_atomically(
+            write_atomically(
                 base.with_suffix(".pvd"),
                 '<?xml version="1.0"?>\n'
                 '<VTKFile type="Collection" version="1.0" byte_order="LittleEndian">\n'
@@ -221,8 +221,11 @@ def write(swarm, path: str | os.PathLike, t: float = 0.0) -> Path:
     return base.with_suffix(".pvd")
 
 
-def _write_atomically(path: Path, text: str) -> None:
-    """Write a text file through a temporary file and a rename (no half-written index)."""
+def write_atomically(path: Path, text: str) -> None:
+    """Write a text file through a temporary file and a rename (no half-written index).
+
+    Not collective.
+    """
     tmp = path.with_name(path.name + ".tmp")
     try:
         tmp.write_text(text)
