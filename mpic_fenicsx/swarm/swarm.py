@@ -547,11 +547,7 @@ class Swarm:
             self._ids = merged(kid, ids, np.int64)
             self._fields = {k: merged(kf[k], np.asarray(nf[k]), kf[k].dtype) for k in kf}
             self._offsets = off
-            txn = getattr(self, "_txn", None)
-            if txn is not None:
-                txn[0] = True
-            else:
-                self._changed()
+            self._state_changed()
         self._removed_pending += nrem
 
     def _new_ids(self, n: int) -> np.ndarray:
@@ -785,6 +781,11 @@ class Swarm:
         if presorted:
             counts = np.bincount(self._cells, minlength=self._loc.num_owned)
             self._offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        self._state_changed()
+
+    def _state_changed(self) -> None:
+        """The particle arrays were replaced: inside :meth:`_transaction` the version
+        advances once, when the block ends; outside, now."""
         txn = getattr(self, "_txn", None)
         if txn is not None:
             txn[0] = True
