@@ -8,7 +8,7 @@ DEMO ?= demos/shear_bands.py
 PYTEST := -m mpi4py -m pytest -q --strict-markers
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test test-serial test-mpi bench atlas docs clean
+.PHONY: venv demo test test-serial test-mpi bench atlas docs lint clean
 
 venv: $(STAMP)
 
@@ -53,6 +53,12 @@ atlas: venv
 docs: venv
 	$(PY) -m pip install -q -e ".[docs]"
 	$(VENV)/bin/sphinx-build -q -W --keep-going -b html docs docs/_build/html
+
+# DOLFINx's ruff configuration (pyproject.toml [tool.ruff]): findings and formatting.
+lint: venv
+	$(PY) -m pip install -q -e ".[lint]"
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 
 clean:
 	rm -rf output docs/_build
