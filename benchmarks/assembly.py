@@ -136,7 +136,9 @@ def assembly_case(comm, cell: str, n: int, repeats: int) -> dict:
     return res
 
 
-def rebind_case(comm, mesh, swarm: Swarm, a_p, A_p, t_assembly: float, n: int, repeats: int) -> dict:
+def rebind_case(
+    comm, mesh, swarm: Swarm, a_p, A_p, t_assembly: float, n: int, repeats: int
+) -> dict:
     h = 1.0 / n
     out = {}
     for trial in range(2):  # first trial warms up, the second is reported
@@ -157,7 +159,9 @@ def rebind_case(comm, mesh, swarm: Swarm, a_p, A_p, t_assembly: float, n: int, r
         t_weights = time.perf_counter() - t0
         a_p.rebind()  # to the recomputed weights (untimed)
         t_first_after = assemble_into(A_p, a_p)
-        t_assemble_after = min([t_first_after] + [assemble_into(A_p, a_p) for _ in range(repeats - 1)])
+        t_assemble_after = min(
+            [t_first_after] + [assemble_into(A_p, a_p) for _ in range(repeats - 1)]
+        )
         out = {
             "relocate_s": tmax(comm, t_reloc),
             "rebind_s": tmax(comm, t_rebind),
@@ -271,12 +275,19 @@ def error_table(comm, n: int, seed: int = 3) -> list[dict]:
 # ---------------------------------------------------------------------- main
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--quick", action="store_true", help="64x64 / 6^3 / 16x16 meshes instead of 256x256 / 16^3 / 32x32")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="64x64 / 6^3 / 16x16 meshes instead of 256x256 / 16^3 / 32x32",
+    )
     p.add_argument("--repeats", type=int, default=5)
     args = p.parse_args(argv)
     comm = MPI.COMM_WORLD
     n2, n3, ne = (64, 6, 16) if args.quick else (256, 16, 32)
-    cases = [assembly_case(comm, "triangle", n2, args.repeats), assembly_case(comm, "tetrahedron", n3, args.repeats)]
+    cases = [
+        assembly_case(comm, "triangle", n2, args.repeats),
+        assembly_case(comm, "tetrahedron", n3, args.repeats),
+    ]
     table = error_table(comm, ne)
     c2, c3 = cases
     res = {
@@ -292,8 +303,20 @@ def main(argv=None) -> dict:
         "relocate_s": c2["relocate_s"],
         "error_mesh": f"{ne}x{ne} triangles",
         "error_table": [
-            {k: r[k] for k in ("layout", "requested_per_cell", "per_cell", "scheme", "integral_rel_err",
-                               "poisson_energy_rel_err", "fallback_cells", "weights_s", "assemble_s")}
+            {
+                k: r[k]
+                for k in (
+                    "layout",
+                    "requested_per_cell",
+                    "per_cell",
+                    "scheme",
+                    "integral_rel_err",
+                    "poisson_energy_rel_err",
+                    "fallback_cells",
+                    "weights_s",
+                    "assemble_s",
+                )
+            }
             for r in table
         ],
         "ranks": comm.size,
@@ -301,32 +324,46 @@ def main(argv=None) -> dict:
         "versions": versions(),
     }
     if comm.rank == 0:
-        print(f"assembly benchmark on {comm.size} rank(s); P2 vector elasticity, 2nd-degree Gauss points "
-              f"(particle: Swarm.gauss(mesh, 2) + swarm.dx; standard: dx(quadrature_degree=2)); "
-              f"min of {args.repeats} interleaved repeats")
-        hdr = (f"{'mesh':>14} {'cells':>8} {'dofs':>9} {'pts/cell':>8} {'particle s':>11} {'standard s':>11} "
-               f"{'ratio':>6} {'oracle':>9} {'compile p/s s':>14}")
+        print(
+            f"assembly benchmark on {comm.size} rank(s); P2 vector elasticity, 2nd-degree Gauss points "
+            f"(particle: Swarm.gauss(mesh, 2) + swarm.dx; standard: dx(quadrature_degree=2)); "
+            f"min of {args.repeats} interleaved repeats"
+        )
+        hdr = (
+            f"{'mesh':>14} {'cells':>8} {'dofs':>9} {'pts/cell':>8} {'particle s':>11} {'standard s':>11} "
+            f"{'ratio':>6} {'oracle':>9} {'compile p/s s':>14}"
+        )
         print(hdr)
         print("-" * len(hdr))
         for c in cases:
             name = f"{c['cell'][:3]} {c['n']}^{2 if c['cell'] == 'triangle' else 3}"
-            print(f"{name:>14} {c['cells']:>8} {c['dofs']:>9} {c['points_per_cell']:>8} {c['particle_s']:>11.4f} "
-                  f"{c['standard_s']:>11.4f} {c['ratio']:>6.2f} {c['oracle_max_rel_err']:>9.1e} "
-                  f"{c['form_particle_s']:>6.2f}/{c['form_standard_s']:<6.2f}")
-        print(f"\nafter moving all {c2['particles']} particles (2D): relocate {c2['relocate_s']:.4f} s "
-              f"({c2['relocate_time_ratio']:.2f} assemblies), rebind {c2['rebind_s']:.4f} s "
-              f"({c2['rebind_time_ratio']:.2f} assemblies; weights {c2['rebind_weights_s']:.4f} s of it), "
-              f"assembly after the move {c2['assembly_after_move_s']:.4f} s (min; first {c2['first_assembly_after_move_s']:.4f} s)")
-        print(f"\nintegration error on {ne}x{ne} triangles: ∫ exp(x) sin(3y) dx (rel. err.) and P1 Poisson "
-              f"energy-norm error vs degree-8 Gauss FEM; regular layout at the nearest perfect square")
-        hdr = (f"{'layout':>7} {'req':>4} {'ppc':>4} {'scheme':>9} {'integral err':>13} {'poisson err':>12} "
-               f"{'fallback':>9} {'weights s':>10} {'assemble s':>11}")
+            print(
+                f"{name:>14} {c['cells']:>8} {c['dofs']:>9} {c['points_per_cell']:>8} {c['particle_s']:>11.4f} "
+                f"{c['standard_s']:>11.4f} {c['ratio']:>6.2f} {c['oracle_max_rel_err']:>9.1e} "
+                f"{c['form_particle_s']:>6.2f}/{c['form_standard_s']:<6.2f}"
+            )
+        print(
+            f"\nafter moving all {c2['particles']} particles (2D): relocate {c2['relocate_s']:.4f} s "
+            f"({c2['relocate_time_ratio']:.2f} assemblies), rebind {c2['rebind_s']:.4f} s "
+            f"({c2['rebind_time_ratio']:.2f} assemblies; weights {c2['rebind_weights_s']:.4f} s of it), "
+            f"assembly after the move {c2['assembly_after_move_s']:.4f} s (min; first {c2['first_assembly_after_move_s']:.4f} s)"
+        )
+        print(
+            f"\nintegration error on {ne}x{ne} triangles: ∫ exp(x) sin(3y) dx (rel. err.) and P1 Poisson "
+            f"energy-norm error vs degree-8 Gauss FEM; regular layout at the nearest perfect square"
+        )
+        hdr = (
+            f"{'layout':>7} {'req':>4} {'ppc':>4} {'scheme':>9} {'integral err':>13} {'poisson err':>12} "
+            f"{'fallback':>9} {'weights s':>10} {'assemble s':>11}"
+        )
         print(hdr)
         print("-" * len(hdr))
         for r in table:
-            print(f"{r['layout']:>7} {r['requested_per_cell']:>4} {r['per_cell']:>4} {r['scheme']:>9} "
-                  f"{r['integral_rel_err']:>13.2e} {r['poisson_energy_rel_err']:>12.2e} {r['fallback_cells']:>9} "
-                  f"{r['weights_s']:>10.4f} {r['assemble_s']:>11.5f}")
+            print(
+                f"{r['layout']:>7} {r['requested_per_cell']:>4} {r['per_cell']:>4} {r['scheme']:>9} "
+                f"{r['integral_rel_err']:>13.2e} {r['poisson_energy_rel_err']:>12.2e} {r['fallback_cells']:>9} "
+                f"{r['weights_s']:>10.4f} {r['assemble_s']:>11.5f}"
+            )
         print(json.dumps(res))
     return res
 

@@ -42,28 +42,31 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from mpi4py import MPI  # noqa: E402
 
-import atlas_apps as A  # noqa: E402
-import atlas_extremes as X  # noqa: E402
-import atlas_fem as F  # noqa: E402
-from atlas_common import RUNS, comm, plot, say  # noqa: E402
+import atlas_apps as A
+import atlas_extremes as X
+import atlas_fem as F
+from atlas_common import RUNS, comm, plot, say
 
 
 def studies(quick: bool):
     """(name, callable -> study or (study, fallbacks of completed settings)) in run order."""
-    out = [("poisson_2d", lambda: F.mms_study("poisson", 2, quick)),
-           ("elasticity_2d", lambda: F.mms_study("elasticity", 2, quick)),
-           ("poisson_3d", lambda: F.mms_study("poisson", 3, quick)),
-           ("elasticity_3d", lambda: F.mms_study("elasticity", 3, quick)),
-           ("stokes_inclusion", lambda: F.inclusion_study(quick)),
-           ("stratified_rest", lambda: F.rest_study(quick)),
-           ("coupling", lambda: F.coupling_study(quick)),
-           ("shear_bands_tiny", lambda: A.shear_study("tiny", quick))]
-    out += [("solid_plate", lambda: A.plate_study(quick)),
-            ("rve_dp", lambda: A.rve_study(quick)),
-            ("fe2_reuse", lambda: A.fe2_study(quick)),
-            ("subduction", lambda: A.subduction_study(quick))]
+    out = [
+        ("poisson_2d", lambda: F.mms_study("poisson", 2, quick)),
+        ("elasticity_2d", lambda: F.mms_study("elasticity", 2, quick)),
+        ("poisson_3d", lambda: F.mms_study("poisson", 3, quick)),
+        ("elasticity_3d", lambda: F.mms_study("elasticity", 3, quick)),
+        ("stokes_inclusion", lambda: F.inclusion_study(quick)),
+        ("stratified_rest", lambda: F.rest_study(quick)),
+        ("coupling", lambda: F.coupling_study(quick)),
+        ("shear_bands_tiny", lambda: A.shear_study("tiny", quick)),
+    ]
+    out += [
+        ("solid_plate", lambda: A.plate_study(quick)),
+        ("rve_dp", lambda: A.rve_study(quick)),
+        ("fe2_reuse", lambda: A.fe2_study(quick)),
+        ("subduction", lambda: A.subduction_study(quick)),
+    ]
     if not quick:  # the longest runs last: an interrupted full run keeps the rest
         out.append(("shear_bands_small", lambda: A.shear_study("small", quick)))
     return out
@@ -101,8 +104,11 @@ def main(argv=None) -> dict:
     p.add_argument("--quick", action="store_true", help="CI size (about 10 minutes serially)")
     p.add_argument("--only", default=None, help="comma-separated study names (and 'extremes')")
     p.add_argument("--output", default="output/atlas")
-    p.add_argument("--replot", action="store_true",
-                   help="recompute the Pareto fronts, targets and PNGs of OUTPUT/atlas.json without running")
+    p.add_argument(
+        "--replot",
+        action="store_true",
+        help="recompute the Pareto fronts, targets and PNGs of OUTPUT/atlas.json without running",
+    )
     a = p.parse_args(argv)
     if a.replot:
         return replot(Path(a.output))
@@ -112,8 +118,13 @@ def main(argv=None) -> dict:
     if comm.rank == 0:
         out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    result = {"quick": a.quick, "ranks": comm.size, "studies": {}, "extremes": [],
-              "moment_fallbacks_exact_by_study": {}}
+    result = {
+        "quick": a.quick,
+        "ranks": comm.size,
+        "studies": {},
+        "extremes": [],
+        "moment_fallbacks_exact_by_study": {},
+    }
     for name, fn in studies(a.quick):
         if only and name not in only:
             continue
@@ -126,7 +137,9 @@ def main(argv=None) -> dict:
         plot(st, out / f"{st['name']}.png")
         say(summary_line(st) + f" [{st['study_wall_s']:.0f} s]")
         if comm.rank == 0:  # what has finished so far survives an interrupted full run
-            (out / "atlas.json").write_text(json.dumps({**result, "partial": True}, indent=1, default=float))
+            (out / "atlas.json").write_text(
+                json.dumps({**result, "partial": True}, indent=1, default=float)
+            )
     if not only or "extremes" in only:
         ts = time.perf_counter()
         rows, fb = X.extremes(a.quick)
@@ -134,10 +147,14 @@ def main(argv=None) -> dict:
         result["moment_fallbacks_exact_by_study"]["extremes"] = int(fb)
         for r in rows:
             err = f"{r['error']:.2e} ({r.get('error_name')})" if r.get("error") is not None else ""
-            say(f"  extreme {r['case']}: {r['status']} {err} {r.get('failure', '')[:120]} "
-                f"{'' if r.get('time_s') is None else f'{r['time_s']:.2f} s'}")
+            say(
+                f"  extreme {r['case']}: {r['status']} {err} {r.get('failure', '')[:120]} "
+                f"{'' if r.get('time_s') is None else f'{r['time_s']:.2f} s'}"
+            )
         say(f"extremes [{time.perf_counter() - ts:.0f} s]")
-    result["moment_fallbacks_exact_mode"] = int(sum(result["moment_fallbacks_exact_by_study"].values()))
+    result["moment_fallbacks_exact_mode"] = int(
+        sum(result["moment_fallbacks_exact_by_study"].values())
+    )
     result["wall_s"] = time.perf_counter() - t0
     result["load_average"] = list(os.getloadavg())
     if comm.rank == 0:

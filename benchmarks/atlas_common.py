@@ -19,7 +19,9 @@ from pathlib import Path
 from mpi4py import MPI
 
 ROOT = Path(__file__).resolve().parents[1]
-RUNS = {"dir": Path("output/atlas/runs")}  # where the demos of a run write (atlas.py sets it under --output)
+RUNS = {
+    "dir": Path("output/atlas/runs")
+}  # where the demos of a run write (atlas.py sets it under --output)
 OFF_SCALE = 1e2  # a relative error above this is a broken run: neither drawn nor on the front
 comm = MPI.COMM_WORLD
 
@@ -43,7 +45,8 @@ def load_module(name: str, rel: str):
 @contextlib.contextmanager
 def quiet():
     """Silence the RuntimeWarnings (fallback cells, unconverged Picard steps) that a
-    point counts itself."""
+    point counts itself.
+    """
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         yield
@@ -59,7 +62,8 @@ def timed(fn, *args, **kwargs):
 
 def point(settings: dict, fn, primary: str) -> dict:
     """Run ``fn()`` -> dict with ``errors`` (and any counters); time it; record a
-    failure (exception class and message) instead of numbers when it raises."""
+    failure (exception class and message) instead of numbers when it raises.
+    """
     comm.barrier()
     t0 = time.perf_counter()
     try:
@@ -75,8 +79,14 @@ def point(settings: dict, fn, primary: str) -> dict:
     err = errs.get(primary)
     if err is not None and not math.isfinite(err):
         status, failure = "failed", f"non-finite {primary}"
-    out = {"settings": settings, "errors": errs, "error": err if status == "ok" else None, "primary": primary,
-           "time_s": wall, "status": status}
+    out = {
+        "settings": settings,
+        "errors": errs,
+        "error": err if status == "ok" else None,
+        "primary": primary,
+        "time_s": wall,
+        "status": status,
+    }
     if failure:
         out["failure"] = failure
     out.update(res)
@@ -85,9 +95,13 @@ def point(settings: dict, fn, primary: str) -> dict:
 
 def pareto(points: list[dict]) -> list[int]:
     """Indices of the points no other point beats in both time and error (ok points,
-    sorted by time)."""
-    ok = [(p["time_s"], p["error"], i) for i, p in enumerate(points)
-          if p["status"] == "ok" and p["error"] is not None and 0 < p["error"] < OFF_SCALE]
+    sorted by time).
+    """
+    ok = [
+        (p["time_s"], p["error"], i)
+        for i, p in enumerate(points)
+        if p["status"] == "ok" and p["error"] is not None and 0 < p["error"] < OFF_SCALE
+    ]
     front, best = [], math.inf
     for t, e, i in sorted(ok):
         if e < best:
@@ -103,27 +117,53 @@ def cheapest(points: list[dict], targets=TARGETS) -> list[dict]:
     """For each target error, the fastest ok point that reaches it (None if none does)."""
     out = []
     for tgt in targets:
-        ok = [p for p in points if p["status"] == "ok" and p["error"] is not None and p["error"] <= tgt]
+        ok = [
+            p
+            for p in points
+            if p["status"] == "ok" and p["error"] is not None and p["error"] <= tgt
+        ]
         best = min(ok, key=lambda p: p["time_s"]) if ok else None
-        out.append({"target": tgt, "settings": None if best is None else best["settings"],
-                    "error": None if best is None else best["error"], "time_s": None if best is None else best["time_s"]})
+        out.append(
+            {
+                "target": tgt,
+                "settings": None if best is None else best["settings"],
+                "error": None if best is None else best["error"],
+                "time_s": None if best is None else best["time_s"],
+            }
+        )
     return out
 
 
-def study(name: str, title: str, reference: str, points: list[dict], label_keys: list[str],
-          secondary: tuple[str, str] | None = None) -> dict:
+def study(
+    name: str,
+    title: str,
+    reference: str,
+    points: list[dict],
+    label_keys: list[str],
+    secondary: tuple[str, str] | None = None,
+) -> dict:
     """A study entry: points, Pareto front (indices and settings), what the error is
-    measured against."""
+    measured against.
+    """
     front = pareto(points)
-    return {"name": name, "title": title, "reference": reference, "points": points,
-            "pareto": front, "pareto_settings": [points[i]["settings"] for i in front],
-            "label_keys": label_keys, "failed": sum(p["status"] != "ok" for p in points),
-            "cheapest_for_target": cheapest(points), "secondary": secondary}
+    return {
+        "name": name,
+        "title": title,
+        "reference": reference,
+        "points": points,
+        "pareto": front,
+        "pareto_settings": [points[i]["settings"] for i in front],
+        "label_keys": label_keys,
+        "failed": sum(p["status"] != "ok" for p in points),
+        "cheapest_for_target": cheapest(points),
+        "secondary": secondary,
+    }
 
 
 def plot(st: dict, path: Path) -> None:
     """Error against wall time (log-log) of every ok point, coloured by the first
-    label key, marked by the second; the Pareto front as a line. Rank 0 only."""
+    label key, marked by the second; the Pareto front as a line. Rank 0 only.
+    """
     if comm.rank != 0:
         return
     import matplotlib
@@ -131,8 +171,12 @@ def plot(st: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    pts = [p for p in st["points"] if p["status"] == "ok" and p["error"] and 0 < p["error"] < OFF_SCALE]
-    off = sum(1 for p in st["points"] if p["status"] == "ok" and p["error"] and p["error"] >= OFF_SCALE)
+    pts = [
+        p for p in st["points"] if p["status"] == "ok" and p["error"] and 0 < p["error"] < OFF_SCALE
+    ]
+    off = sum(
+        1 for p in st["points"] if p["status"] == "ok" and p["error"] and p["error"] >= OFF_SCALE
+    )
     keys = st["label_keys"]
     colour_of = sorted({str(p["settings"].get(keys[0])) for p in pts})
     marker_of = sorted({str(p["settings"].get(keys[1])) for p in pts}) if len(keys) > 1 else [""]
@@ -146,10 +190,23 @@ def plot(st: dict, path: Path) -> None:
     for p in pts:
         c = colour_of.index(str(p["settings"].get(keys[0])))
         m = marker_of.index(str(p["settings"].get(keys[1]))) if len(keys) > 1 else 0
-        ax.loglog(p["time_s"], p["error"], markers[m % len(markers)], color=cmap(c % cmap.N), ms=5, alpha=0.8)
+        ax.loglog(
+            p["time_s"],
+            p["error"],
+            markers[m % len(markers)],
+            color=cmap(c % cmap.N),
+            ms=5,
+            alpha=0.8,
+        )
         if sec and 0 < p["errors"].get(sec[0], 0) < OFF_SCALE:
-            ax2.loglog(p["time_s"], p["errors"][sec[0]], markers[m % len(markers)], color=cmap(c % cmap.N), ms=5,
-                       alpha=0.8)
+            ax2.loglog(
+                p["time_s"],
+                p["errors"][sec[0]],
+                markers[m % len(markers)],
+                color=cmap(c % cmap.N),
+                ms=5,
+                alpha=0.8,
+            )
     if sec:
         ax2.set_xlabel("wall time [s]")
         ax2.set_ylabel(sec[1], fontsize=8)
@@ -157,7 +214,14 @@ def plot(st: dict, path: Path) -> None:
         ax2.grid(True, which="both", alpha=0.3)
     fr = [st["points"][i] for i in st["pareto"]]
     if fr:
-        ax.loglog([p["time_s"] for p in fr], [p["error"] for p in fr], "k-", lw=1.2, zorder=0, label="Pareto front")
+        ax.loglog(
+            [p["time_s"] for p in fr],
+            [p["error"] for p in fr],
+            "k-",
+            lw=1.2,
+            zorder=0,
+            label="Pareto front",
+        )
     for c, lab in enumerate(colour_of):
         ax.plot([], [], "s", color=cmap(c % cmap.N), label=f"{keys[0]}={lab}")
     if len(keys) > 1:
@@ -165,7 +229,9 @@ def plot(st: dict, path: Path) -> None:
             ax.plot([], [], markers[m % len(markers)], color="0.4", label=f"{keys[1]}={lab}")
     nfail = st["failed"]
     ax.set_xlabel("wall time [s]")
-    ax.set_ylabel(f"{pts[0]['primary'] if pts else 'error'} (against: {st['reference'][:40]})", fontsize=8)
+    ax.set_ylabel(
+        f"{pts[0]['primary'] if pts else 'error'} (against: {st['reference'][:40]})", fontsize=8
+    )
     notes = [f"{nfail} failed" if nfail else "", f"{off} with error > {OFF_SCALE:g}" if off else ""]
     notes = ", ".join(n for n in notes if n)
     ax.set_title(st["title"] + (f"\n(not drawn: {notes})" if notes else ""), fontsize=8)

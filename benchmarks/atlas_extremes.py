@@ -19,11 +19,11 @@ import subprocess
 import sys
 import time
 
-import dolfinx
-import numpy as np
 from mpi4py import MPI
 
 import atlas_fem as F
+import dolfinx
+import numpy as np
 from atlas_common import ROOT, comm, load_module, point, quiet
 
 MIGRATE_TIMEOUT_S = 600
@@ -36,7 +36,8 @@ def _row(case: str, p: dict) -> dict:
 def migrate_child() -> None:
     """Run under ``mpiexec -n 2``: every particle is moved to a position owned by the
     other rank, then one relocate. Prints one JSON line (rank 0): migrated, global count
-    and the field/id checks."""
+    and the field/id checks.
+    """
     import mpic_fenicsx as mpic
 
     msh = dolfinx.mesh.create_unit_square(comm, 16, 16)
@@ -57,11 +58,20 @@ def migrate_child() -> None:
     counts = sw.relocate()
     t = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
     ids1 = np.sort(np.concatenate(comm.allgather(sw.ids)))
-    tag_ok = comm.allreduce(bool(np.array_equal(sw.fields["tag"], sw.ids.astype(float) * 0.5)), op=MPI.LAND)
-    out = {"ranks": comm.size, "particles": int(n0), "migrated": int(counts.migrated),
-           "migrated_fraction": float(counts.migrated) / max(n0, 1), "removed": int(counts.removed),
-           "num_global_after": int(sw.num_global), "ids_kept": bool(np.array_equal(ids0, ids1)),
-           "fields_follow": bool(tag_ok), "relocate_s": float(t)}
+    tag_ok = comm.allreduce(
+        bool(np.array_equal(sw.fields["tag"], sw.ids.astype(float) * 0.5)), op=MPI.LAND
+    )
+    out = {
+        "ranks": comm.size,
+        "particles": int(n0),
+        "migrated": int(counts.migrated),
+        "migrated_fraction": float(counts.migrated) / max(n0, 1),
+        "removed": int(counts.removed),
+        "num_global_after": int(sw.num_global),
+        "ids_kept": bool(np.array_equal(ids0, ids1)),
+        "fields_follow": bool(tag_ok),
+        "relocate_s": float(t),
+    }
     if comm.rank == 0:
         print(json.dumps(out), flush=True)
 
@@ -72,45 +82,83 @@ def migrate_row() -> dict:
     t0 = time.perf_counter()
     if comm.rank == 0:
         mpiexec = os.path.join(os.path.dirname(sys.executable), "mpiexec")
-        code = ("import sys; sys.path.insert(0, %r); from mpi4py import MPI; import atlas_extremes; "
-                "atlas_extremes.migrate_child()" % str(ROOT / "benchmarks"))
-        env = {k: v for k, v in os.environ.items() if not k.startswith(("OMPI_", "PMI", "PMIX", "MPI_", "HYDRA"))}
+        code = (
+            "import sys; sys.path.insert(0, %r); from mpi4py import MPI; import atlas_extremes; "
+            "atlas_extremes.migrate_child()" % str(ROOT / "benchmarks")
+        )
+        env = {
+            k: v
+            for k, v in os.environ.items()
+            if not k.startswith(("OMPI_", "PMI", "PMIX", "MPI_", "HYDRA"))
+        }
         try:
-            cp = subprocess.run([mpiexec, "-n", "2", sys.executable, "-c", code], capture_output=True, text=True,
-                                timeout=MIGRATE_TIMEOUT_S, cwd=str(ROOT), env=env)
+            cp = subprocess.run(
+                [mpiexec, "-n", "2", sys.executable, "-c", code],
+                capture_output=True,
+                text=True,
+                timeout=MIGRATE_TIMEOUT_S,
+                cwd=str(ROOT),
+                env=env,
+            )
             last = [ln for ln in cp.stdout.splitlines() if ln.startswith("{")]
             if cp.returncode == 0 and last:
                 r = json.loads(last[-1])
-                ok = r["ids_kept"] and r["fields_follow"] and r["num_global_after"] == r["particles"]
-                res = {"status": "ok" if ok else "failed", "error": 1.0 - r["migrated_fraction"],
-                       "error_name": "fraction of particles that did not change rank", **r}
+                ok = (
+                    r["ids_kept"] and r["fields_follow"] and r["num_global_after"] == r["particles"]
+                )
+                res = {
+                    "status": "ok" if ok else "failed",
+                    "error": 1.0 - r["migrated_fraction"],
+                    "error_name": "fraction of particles that did not change rank",
+                    **r,
+                }
                 if not ok:
                     res["failure"] = "ids, fields or the global count changed"
             else:
-                res = {"status": "failed", "failure": f"rc {cp.returncode}: {(cp.stderr or cp.stdout)[-300:]}"}
+                res = {
+                    "status": "failed",
+                    "failure": f"rc {cp.returncode}: {(cp.stderr or cp.stdout)[-300:]}",
+                }
         except subprocess.TimeoutExpired:
             res = {"status": "failed", "failure": f"TimeoutExpired after {MIGRATE_TIMEOUT_S} s"}
     res = comm.bcast(res, root=0)
     res["time_s"] = float(comm.bcast(time.perf_counter() - t0, root=0))
-    res["how"] = "mpiexec -n 2 subprocess: every particle given a position of the other rank, one relocate()"
+    res["how"] = (
+        "mpiexec -n 2 subprocess: every particle given a position of the other rank, one relocate()"
+    )
     return _row("every particle leaves its rank in one step", res)
 
 
 def _as_row(case: str, p: dict) -> dict:
-    return _row(case, {"setting": p["settings"], "status": p["status"], "error": p["error"],
-                       "error_name": p["primary"], "errors": p["errors"], "time_s": p["time_s"],
-                       **({"failure": p["failure"]} if "failure" in p else {}),
-                       **{k: p[k] for k in ("fallbacks", "added", "particles", "steps") if k in p}})
+    return _row(
+        case,
+        {
+            "setting": p["settings"],
+            "status": p["status"],
+            "error": p["error"],
+            "error_name": p["primary"],
+            "errors": p["errors"],
+            "time_s": p["time_s"],
+            **({"failure": p["failure"]} if "failure" in p else {}),
+            **{k: p[k] for k in ("fallbacks", "added", "particles", "steps") if k in p},
+        },
+    )
 
 
 def maxwell_rows(ratios) -> list[dict]:
     stokes = load_module("atlas_stokes_bench", "benchmarks/stokes.py")
     rows = []
     for r in ratios:
+
         def fn(r=r):
             m = stokes.maxwell(r)
-            return {"errors": {"tau_rel_vs_exact_maxwell": abs(m["tau_xy"] / m["exact_maxwell"] - 1),
-                               "tau_rel_vs_limit": m["rel_err_vs_limit"]}, "limit": m["limit_kind"]}
+            return {
+                "errors": {
+                    "tau_rel_vs_exact_maxwell": abs(m["tau_xy"] / m["exact_maxwell"] - 1),
+                    "tau_rel_vs_limit": m["rel_err_vs_limit"],
+                },
+                "limit": m["limit_kind"],
+            }
 
         p = point({"mu_dt_e_over_eta": r}, fn, "tau_rel_vs_exact_maxwell")
         rows.append(_as_row(f"mu dt_e / eta = {r:g}", p))
@@ -124,17 +172,31 @@ def shear_strain_rows(quick: bool) -> list[dict]:
     for strain in (1.3, 5.0):
         steps = math.ceil(strain / 0.003)
         if quick:
-            rows.append(_row(f"{strain:.0%} shear strain", {
-                "setting": {"size": "tiny", "strain": strain}, "status": "not_run", "error": None, "time_s": None,
-                "failure": f"not run in --quick: {steps} steps of 0.003 (the full run's 130 % took 138 s for "
-                           "434 steps serially)"}))
+            rows.append(
+                _row(
+                    f"{strain:.0%} shear strain",
+                    {
+                        "setting": {"size": "tiny", "strain": strain},
+                        "status": "not_run",
+                        "error": None,
+                        "time_s": None,
+                        "failure": f"not run in --quick: {steps} steps of 0.003 (the full run's 130 % took 138 s for "
+                        "434 steps serially)",
+                    },
+                )
+            )
             continue
 
         def fn(strain=strain):
             r = A.shear_run("tiny", strain, 16, "moment:1")
-            return {"errors": {"max_plastic_strain": r["max_plastic_strain"]}, "time_s": r["time_s"],
-                    "steps": r["steps"], "band_angle_deg": r["angle"], "particles": r["particles"],
-                    "fallbacks": r["fallbacks_final"]}
+            return {
+                "errors": {"max_plastic_strain": r["max_plastic_strain"]},
+                "time_s": r["time_s"],
+                "steps": r["steps"],
+                "band_angle_deg": r["angle"],
+                "particles": r["particles"],
+                "fallbacks": r["fallbacks_final"],
+            }
 
         p = point({"size": "tiny", "strain": strain}, fn, "max_plastic_strain")
         row = _as_row(f"{strain:.0%} shear strain", p)
@@ -151,20 +213,42 @@ def extremes(quick: bool) -> tuple[list[dict], int]:
     with quiet():
         F.mms(msh, "poisson", 1, 4, "random", "volume")()
         F.mms(msh, "poisson", 2, 4, "random", "volume")()
-    for deg, ppc, w in ((1, 1, "volume"), (1, 1, "moment:1"), (1, 1, "moment:1+c"), (2, 1, "volume"),
-                        (2, 1000, "volume"), (2, 1000, "moment:2"), (2, 1000, "moment:3")):
-        p = point({"degree": deg, "ppc": ppc, "weights": w}, F.mms(msh, "poisson", deg, ppc, "random", w), "energy")
+    for deg, ppc, w in (
+        (1, 1, "volume"),
+        (1, 1, "moment:1"),
+        (1, 1, "moment:1+c"),
+        (2, 1, "volume"),
+        (2, 1000, "volume"),
+        (2, 1000, "moment:2"),
+        (2, 1000, "moment:3"),
+    ):
+        p = point(
+            {"degree": deg, "ppc": ppc, "weights": w},
+            F.mms(msh, "poisson", deg, ppc, "random", w),
+            "energy",
+        )
         rows.append(_as_row(f"{ppc} particle{'s' if ppc > 1 else ''} per cell", p))
     for w in ("volume", "voronoi", "moment:2", "moment:2+c", "moment:2+m"):
-        p = point({"degree": 2, "ppc": 16, "weights": w, "cluster": 0.1},
-                  F.mms(msh, "poisson", 2, 16, "random", w, cluster=0.1), "energy")
+        p = point(
+            {"degree": 2, "ppc": 16, "weights": w, "cluster": 0.1},
+            F.mms(msh, "poisson", 2, 16, "random", w, cluster=0.1),
+            "energy",
+        )
         rows.append(_as_row("particles clustered into a tenth of each cell", p))
     for w in ("moment:2", "moment:2+c"):
-        p = point({"eta_c": 1e10, "ppc": 16, "weights": w}, F.inclusion(16, 1e10, 16, "random", w, "P2-P1"), "u_l2")
+        p = point(
+            {"eta_c": 1e10, "ppc": 16, "weights": w},
+            F.inclusion(16, 1e10, 16, "random", w, "P2-P1"),
+            "u_l2",
+        )
         rows.append(_as_row("viscosity contrast 1e10", p))
     rows += maxwell_rows((1e-8, 1e-4, 1e4, 1e8))
     rows += shear_strain_rows(quick)
     rows += [_as_row("time step 20x the Courant step", p) for p in F.courant_20(quick)]
     rows.append(migrate_row())
-    fb = sum(r.get("fallbacks", 0) for r in rows if str(r.get("setting", {}).get("weights", ""))[-2:] in ("+c", "+m"))
+    fb = sum(
+        r.get("fallbacks", 0)
+        for r in rows
+        if str(r.get("setting", {}).get("weights", ""))[-2:] in ("+c", "+m")
+    )
     return rows, fb

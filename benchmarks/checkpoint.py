@@ -37,9 +37,9 @@ from pathlib import Path
 
 from mpi4py import MPI
 
+import dolfinx
 import numpy as np
 
-import dolfinx
 from mpic_fenicsx import Swarm
 from mpic_fenicsx.compat import versions
 from mpic_fenicsx.swarm.checkpoint import checkpoint, mesh_fingerprint, restart

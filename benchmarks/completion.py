@@ -62,7 +62,9 @@ def rest(comm, n: int, ppc: int, scheme: str, complete: str | None) -> dict:
         added = 0
         ids0, x0 = sw.ids.copy(), sw.x.copy()
         if complete:
-            added = mpic.PopulationControl(1, 10**5, seed=3, complete_moments=complete).apply(sw)["completed"]
+            added = mpic.PopulationControl(1, 10**5, seed=3, complete_moments=complete).apply(sw)[
+                "completed"
+            ]
         _ = qweights.physical_weights(sw)
     t_w = time.perf_counter() - t0
     # how far completion moved particles (mode "move"), in cell sizes
@@ -74,7 +76,11 @@ def rest(comm, n: int, ppc: int, scheme: str, complete: str | None) -> dict:
     dmax = float(comm.allreduce(float(disp.max()) if len(disp) else 0.0, op=MPI.MAX))
     nmov = int(comm.allreduce(int(moved.sum())))
     dmean = float(comm.allreduce(float(disp[moved].sum()))) / max(nmov, 1)
-    fb = int(comm.allreduce(int(sw._attached.get("weight_fallbacks", 0)) if scheme.startswith("moment") else 0))
+    fb = int(
+        comm.allreduce(
+            int(sw._attached.get("weight_fallbacks", 0)) if scheme.startswith("moment") else 0
+        )
+    )
     S = StokesSolver(sw, bcs=[bcs.free_slip("all")], solver="direct")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
@@ -83,11 +89,23 @@ def rest(comm, n: int, ppc: int, scheme: str, complete: str | None) -> dict:
     import ufl
 
     u = S.u
-    vrms = float(np.sqrt(comm.allreduce(dolfinx.fem.assemble_scalar(dolfinx.fem.form(ufl.inner(u, u) * ufl.dx)))))
-    return {"ppc": ppc, "scheme": scheme + (f" + {complete}" if complete else ""), "vrms": vrms,
-            "fallbacks": fb, "completed": int(comm.allreduce(int(added))), "particles": int(sw.num_global),
-            "moved": nmov, "moved_mean_h": dmean, "moved_max_h": dmax,
-            "weights_s": float(comm.allreduce(t_w, op=MPI.MAX))}
+    vrms = float(
+        np.sqrt(
+            comm.allreduce(dolfinx.fem.assemble_scalar(dolfinx.fem.form(ufl.inner(u, u) * ufl.dx)))
+        )
+    )
+    return {
+        "ppc": ppc,
+        "scheme": scheme + (f" + {complete}" if complete else ""),
+        "vrms": vrms,
+        "fallbacks": fb,
+        "completed": int(comm.allreduce(int(added))),
+        "particles": int(sw.num_global),
+        "moved": nmov,
+        "moved_mean_h": dmean,
+        "moved_max_h": dmax,
+        "weights_s": float(comm.allreduce(t_w, op=MPI.MAX)),
+    }
 
 
 def in_time(comm, n: int, ppc: int, steps: int, complete: str | None) -> dict:
@@ -101,7 +119,9 @@ def in_time(comm, n: int, ppc: int, steps: int, complete: str | None) -> dict:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         sw.set_weights("moment:2")
-        pc = mpic.PopulationControl(max(4, ppc // 2), 2 * ppc, seed=2, complete_moments=complete).attach(sw)
+        pc = mpic.PopulationControl(
+            max(4, ppc // 2), 2 * ppc, seed=2, complete_moments=complete
+        ).attach(sw)
         S = StokesSolver(sw, bcs=[bcs.free_slip("all")], solver="direct")
         fallbacks, added, times = [], [], []
         for k in range(steps + 1):
@@ -114,9 +134,14 @@ def in_time(comm, n: int, ppc: int, steps: int, complete: str | None) -> dict:
             times.append(time.perf_counter() - t0)
             added.append(pc.totals["completed"] - before)
             fallbacks.append(int(comm.allreduce(int(sw._attached.get("weight_fallbacks", 0)))))
-    return {"complete": complete, "fallbacks_per_step": fallbacks[1:], "added_per_step": added[1:],
-            "added_total": int(pc.totals["completed"]), "particles": int(sw.num_global),
-            "step_s": float(comm.allreduce(float(np.mean(times[1:])), op=MPI.MAX))}
+    return {
+        "complete": complete,
+        "fallbacks_per_step": fallbacks[1:],
+        "added_per_step": added[1:],
+        "added_total": int(pc.totals["completed"]),
+        "particles": int(sw.num_global),
+        "step_s": float(comm.allreduce(float(np.mean(times[1:])), op=MPI.MAX)),
+    }
 
 
 def main(argv=None) -> dict:
@@ -127,26 +152,44 @@ def main(argv=None) -> dict:
     n, ppcs, nt, steps = (8, [8, 16], 16, 3) if a.quick else (16, [8, 12, 24, 36], 32, 8)
     rows = []
     for ppc in ppcs:
-        for scheme, complete in (("volume", None), ("moment:1", None), ("moment:2", None), ("moment:2", "add"),
-                                 ("moment:2", "move")):
+        for scheme, complete in (
+            ("volume", None),
+            ("moment:1", None),
+            ("moment:2", None),
+            ("moment:2", "add"),
+            ("moment:2", "move"),
+        ):
             rows.append(rest(comm, n, ppc, scheme, complete))
     timed = [in_time(comm, nt, 36, steps, c) for c in (None, "add", "move")]
     exact_fb = sum(r["fallbacks"] for r in rows if r["scheme"].endswith(("add", "move")))
     exact_fb += sum(sum(t["fallbacks_per_step"]) for t in timed if t["complete"])
-    result = {"rest": rows, "in_time": timed, "moment_fallbacks_exact_mode": int(exact_fb),
-              "ranks": comm.size, "quick": a.quick}
+    result = {
+        "rest": rows,
+        "in_time": timed,
+        "moment_fallbacks_exact_mode": int(exact_fb),
+        "ranks": comm.size,
+        "quick": a.quick,
+    }
     if comm.rank == 0:
-        print(f"stratified box at rest, {n} x {n} triangles: spurious rms velocity (exact integration: 0)")
-        print(f"{'ppc':>4} {'weights':>16} {'v_rms':>10} {'fallbacks':>9} {'completed':>9} {'particles':>9} "
-              f"{'moved/h mean':>12} {'max':>6} {'weights s':>9}")
+        print(
+            f"stratified box at rest, {n} x {n} triangles: spurious rms velocity (exact integration: 0)"
+        )
+        print(
+            f"{'ppc':>4} {'weights':>16} {'v_rms':>10} {'fallbacks':>9} {'completed':>9} {'particles':>9} "
+            f"{'moved/h mean':>12} {'max':>6} {'weights s':>9}"
+        )
         for r in rows:
-            print(f"{r['ppc']:>4} {r['scheme']:>16} {r['vrms']:>10.2e} {r['fallbacks']:>9} {r['completed']:>9} "
-                  f"{r['particles']:>9} {r['moved_mean_h']:>12.3f} {r['moved_max_h']:>6.3f} {r['weights_s']:>9.3f}")
+            print(
+                f"{r['ppc']:>4} {r['scheme']:>16} {r['vrms']:>10.2e} {r['fallbacks']:>9} {r['completed']:>9} "
+                f"{r['particles']:>9} {r['moved_mean_h']:>12.3f} {r['moved_max_h']:>6.3f} {r['weights_s']:>9.3f}"
+            )
         print(f"buoyancy-driven box, {nt} x {nt}, 36 per triangle, moment:2, {steps} steps:")
         for t in timed:
-            print(f"  completion={t['complete']!s:5}: fallbacks/step {t['fallbacks_per_step']}, "
-                  f"added/step {t['added_per_step']}, total added {t['added_total']}, "
-                  f"particles {t['particles']}, step {t['step_s']:.3f} s")
+            print(
+                f"  completion={t['complete']!s:5}: fallbacks/step {t['fallbacks_per_step']}, "
+                f"added/step {t['added_per_step']}, total added {t['added_total']}, "
+                f"particles {t['particles']}, step {t['step_s']:.3f} s"
+            )
         print(json.dumps(result))
     return result
 

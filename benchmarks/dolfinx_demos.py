@@ -30,13 +30,13 @@ import time
 import warnings
 
 from mpi4py import MPI
+from petsc4py import PETSc
 
 import dolfinx
 import dolfinx.fem.petsc
 import numpy as np
 import ufl
 from dolfinx import fem, mesh
-from petsc4py import PETSc
 
 import mpic_fenicsx
 from mpic_fenicsx import Swarm
@@ -52,9 +52,13 @@ def _max(x: float) -> float:
 
 def poisson(n: int):
     """demo_poisson: -div grad u = f on [0, 2] x [0, 1], u = 0 at x = 0, 2, du/dn = g."""
-    msh = mesh.create_rectangle(comm, [np.array([0.0, 0.0]), np.array([2.0, 1.0])], [2 * n, n], mesh.CellType.triangle)
+    msh = mesh.create_rectangle(
+        comm, [np.array([0.0, 0.0]), np.array([2.0, 1.0])], [2 * n, n], mesh.CellType.triangle
+    )
     V = fem.functionspace(msh, ("Lagrange", 1))
-    facets = mesh.locate_entities_boundary(msh, 1, lambda x: np.isclose(x[0], 0.0) | np.isclose(x[0], 2.0))
+    facets = mesh.locate_entities_boundary(
+        msh, 1, lambda x: np.isclose(x[0], 0.0) | np.isclose(x[0], 2.0)
+    )
     bc = fem.dirichletbc(0.0, fem.locate_dofs_topological(V, 1, facets), V)
     u, v = ufl.TrialFunction(V), ufl.TestFunction(V)
     x = ufl.SpatialCoordinate(msh)
@@ -62,26 +66,36 @@ def poisson(n: int):
     g = ufl.sin(5 * x[0])
 
     def forms(dx):
-        return ufl.inner(ufl.grad(u), ufl.grad(v)) * dx, ufl.inner(f, v) * dx + ufl.inner(g, v) * ufl.ds
+        return ufl.inner(ufl.grad(u), ufl.grad(v)) * dx, ufl.inner(f, v) * dx + ufl.inner(
+            g, v
+        ) * ufl.ds
 
     return msh, forms, [bc]
 
 
 def elasticity(n: int):
     """demo_elasticity: a box [0, 2] x [0, 1]^2 clamped at x = 0 and y = 1, spun (body force rho w^2 r)."""
-    msh = mesh.create_box(comm, [np.array([0.0, 0.0, 0.0]), np.array([2.0, 1.0, 1.0])], [n, n, n],
-                          mesh.CellType.tetrahedron)
+    msh = mesh.create_box(
+        comm,
+        [np.array([0.0, 0.0, 0.0]), np.array([2.0, 1.0, 1.0])],
+        [n, n, n],
+        mesh.CellType.tetrahedron,
+    )
     V = fem.functionspace(msh, ("Lagrange", 1, (3,)))
     E, nu, omega, rho = 1.0e9, 0.3, 300.0, 10.0
     mu, lmbda = E / (2.0 * (1.0 + nu)), E * nu / ((1.0 + nu) * (1.0 - 2.0 * nu))
     x = ufl.SpatialCoordinate(msh)
     f = ufl.as_vector((rho * omega**2 * x[0], rho * omega**2 * x[1], 0.0))
-    facets = mesh.locate_entities_boundary(msh, 2, lambda y: np.isclose(y[0], 0.0) | np.isclose(y[1], 1.0))
+    facets = mesh.locate_entities_boundary(
+        msh, 2, lambda y: np.isclose(y[0], 0.0) | np.isclose(y[1], 1.0)
+    )
     bc = fem.dirichletbc(np.zeros(3), fem.locate_dofs_topological(V, 2, facets), V)
     u, v = ufl.TrialFunction(V), ufl.TestFunction(V)
 
     def sigma(w):
-        return 2.0 * mu * ufl.sym(ufl.grad(w)) + lmbda * ufl.tr(ufl.sym(ufl.grad(w))) * ufl.Identity(3)
+        return 2.0 * mu * ufl.sym(ufl.grad(w)) + lmbda * ufl.tr(
+            ufl.sym(ufl.grad(w))
+        ) * ufl.Identity(3)
 
     def forms(dx):
         return ufl.inner(sigma(u), ufl.grad(v)) * dx, ufl.inner(f, v) * dx
@@ -90,8 +104,13 @@ def elasticity(n: int):
 
 
 def stokes_spaces(n: int):
-    msh = mesh.create_rectangle(comm, [np.array([0.0, 0.0]), np.array([1.0, 1.0])], [n, n], mesh.CellType.triangle,
-                                diagonal=mesh.DiagonalType.right_left)
+    msh = mesh.create_rectangle(
+        comm,
+        [np.array([0.0, 0.0]), np.array([1.0, 1.0])],
+        [n, n],
+        mesh.CellType.triangle,
+        diagonal=mesh.DiagonalType.right_left,
+    )
     V = fem.functionspace(msh, ("Lagrange", 2, (2,)))
     Q = fem.functionspace(msh, ("Lagrange", 1))
     return msh, V, Q
@@ -113,8 +132,10 @@ def stokes(n: int):
     f = fem.Constant(msh, (PETSc.ScalarType(0), PETSc.ScalarType(0)))
 
     def forms(dx):
-        a = [[ufl.inner(ufl.grad(u), ufl.grad(v)) * dx, ufl.inner(p, ufl.div(v)) * dx],
-             [ufl.inner(ufl.div(u), q) * dx, None]]
+        a = [
+            [ufl.inner(ufl.grad(u), ufl.grad(v)) * dx, ufl.inner(p, ufl.div(v)) * dx],
+            [ufl.inner(ufl.div(u), q) * dx, None],
+        ]
         L = [ufl.inner(f, v) * dx, ufl.inner(fem.Constant(msh, PETSc.ScalarType(0)), q) * dx]
         return a, L
 
@@ -124,7 +145,11 @@ def stokes(n: int):
 def _assemble(a, L, bcs):
     A = dolfinx.fem.petsc.assemble_matrix(a, bcs=bcs, kind="mpi" if isinstance(a, list) else None)
     A.assemble()
-    b = dolfinx.fem.petsc.assemble_vector(L, kind="mpi") if isinstance(L, list) else dolfinx.fem.petsc.assemble_vector(L)
+    b = (
+        dolfinx.fem.petsc.assemble_vector(L, kind="mpi")
+        if isinstance(L, list)
+        else dolfinx.fem.petsc.assemble_vector(L)
+    )
     b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
     return A, b
 
@@ -154,21 +179,31 @@ def compare(name: str, case, n: int, solve: bool) -> dict:
     a_p, L_p = mpic_fenicsx.form(a_p), mpic_fenicsx.form(L_p)
     Ad, bd = _assemble(a_d, L_d, bcs)
     Ap, bp = _assemble(a_p, L_p, bcs)
-    scale_A, scale_b = Ad.norm(PETSc.NormType.INFINITY), max(bd.norm(PETSc.NormType.INFINITY), 1e-300)
+    scale_A, scale_b = (
+        Ad.norm(PETSc.NormType.INFINITY),
+        max(bd.norm(PETSc.NormType.INFINITY), 1e-300),
+    )
     Ap.axpy(-1.0, Ad)
     bp.axpy(-1.0, bd)
     out = {
         "demo": name,
         "cells": int(msh.topology.index_map(msh.topology.dim).size_global),
         "degree": int(degree),
-        "particles_per_cell": int(swarm.num_global // msh.topology.index_map(msh.topology.dim).size_global),
+        "particles_per_cell": int(
+            swarm.num_global // msh.topology.index_map(msh.topology.dim).size_global
+        ),
         "matrix_diff": float(Ap.norm(PETSc.NormType.INFINITY) / scale_A),
         "vector_diff": float(bp.norm(PETSc.NormType.INFINITY) / scale_b),
     }
     if solve:
         sols = []
-        for a, L, cls in ((a_ufl, L_ufl, dolfinx.fem.petsc.LinearProblem), (forms(swarm.dx) + (mpic_fenicsx.LinearProblem,))):
-            pb = cls(a, L, bcs=bcs, petsc_options=LU, petsc_options_prefix=f"demo_{name}_{len(sols)}_")
+        for a, L, cls in (
+            (a_ufl, L_ufl, dolfinx.fem.petsc.LinearProblem),
+            (forms(swarm.dx) + (mpic_fenicsx.LinearProblem,)),
+        ):
+            pb = cls(
+                a, L, bcs=bcs, petsc_options=LU, petsc_options_prefix=f"demo_{name}_{len(sols)}_"
+            )
             sols.append(pb.solve().x.array.copy())
         scale = _max(np.abs(sols[0]).max())
         out["solution_diff"] = _max(np.abs(sols[1] - sols[0]).max()) / scale
@@ -199,16 +234,26 @@ def stokes_nullspace(n: int) -> list[dict]:
             out.append(_max(np.abs(arr[own]).max() if len(own) else 0.0))
         return out[0] / out[1]
 
-    rows.append({"weights": "Gauss (divergence_quadrature='gauss')", "fallbacks": 0,
-                 "residual": residual(ufl.dx(domain=msh, degree=2))})
+    rows.append(
+        {
+            "weights": "Gauss (divergence_quadrature='gauss')",
+            "fallbacks": 0,
+            "residual": residual(ufl.dx(domain=msh, degree=2)),
+        }
+    )
     for per_cell in (12, 30):
         swarm = Swarm.fill(msh, per_cell, seed=3)
         for scheme in ("volume", "moment:1", "moment:2"):
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)
                 swarm.set_weights(scheme)
-            rows.append({"weights": f"{per_cell} particles, {scheme}", "fallbacks": swarm.weight_report()["fallbacks"],
-                         "residual": residual(swarm.dx)})
+            rows.append(
+                {
+                    "weights": f"{per_cell} particles, {scheme}",
+                    "fallbacks": swarm.weight_report()["fallbacks"],
+                    "residual": residual(swarm.dx),
+                }
+            )
     return rows
 
 
@@ -225,16 +270,24 @@ def main() -> None:
     null = stokes_nullspace(32 // s)
     if comm.rank == 0:
         print(f"ranks: {comm.size}, DOLFINx {dolfinx.__version__}")
-        print(f"{'demo':<11} {'cells':>6} {'degree':>6} {'pts/cell':>8} {'|dA|/|A|':>9} {'|db|/|b|':>9} "
-              f"{'|du|/|u|':>9} {'t_p/t_D':>7}")
+        print(
+            f"{'demo':<11} {'cells':>6} {'degree':>6} {'pts/cell':>8} {'|dA|/|A|':>9} {'|db|/|b|':>9} "
+            f"{'|du|/|u|':>9} {'t_p/t_D':>7}"
+        )
         for r in res:
-            print(f"{r['demo']:<11} {r['cells']:>6} {r['degree']:>6} {r['particles_per_cell']:>8} "
-                  f"{r['matrix_diff']:>9.1e} {r['vector_diff']:>9.1e} {r.get('solution_diff', float('nan')):>9.1e} "
-                  f"{r['time_ratio']:>7.2f}")
+            print(
+                f"{r['demo']:<11} {r['cells']:>6} {r['degree']:>6} {r['particles_per_cell']:>8} "
+                f"{r['matrix_diff']:>9.1e} {r['vector_diff']:>9.1e} {r.get('solution_diff', float('nan')):>9.1e} "
+                f"{r['time_ratio']:>7.2f}"
+            )
         print("closed-box Stokes, random particles per triangle: |B^T 1| / |B^T x|")
         for r in null:
             print(f"  {r['weights']:<40} fallbacks {r['fallbacks']:>5}   {r['residual']:.1e}")
-        print(json.dumps({"ranks": comm.size, "quick": args.quick, "demos": res, "stokes_nullspace": null}))
+        print(
+            json.dumps(
+                {"ranks": comm.size, "quick": args.quick, "demos": res, "stokes_nullspace": null}
+            )
+        )
 
 
 if __name__ == "__main__":

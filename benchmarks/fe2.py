@@ -36,7 +36,6 @@ from pathlib import Path
 from mpi4py import MPI
 
 import numpy as np
-
 from dolfinx import mesh
 
 from mpic_fenicsx import Swarm
@@ -48,7 +47,10 @@ from mpic_fenicsx.multiscale.fe2 import FE2Material, FE2Solver
 from mpic_fenicsx.solvers.solid import DisplacementBC
 
 E, NU = 210.0, 0.3  # GPa
-PHASES = [J2Phase(E, NU, SwiftHardening(0.500, 93.0, 0.21)), J2Phase(E, NU, SwiftHardening(2.550, 800.0, 0.20))]
+PHASES = [
+    J2Phase(E, NU, SwiftHardening(0.500, 93.0, 0.21)),
+    J2Phase(E, NU, SwiftHardening(2.550, 800.0, 0.20)),
+]
 F_PL = np.array([[1.02, 0.002], [0.0, 0.99]])
 
 
@@ -75,7 +77,8 @@ def rve_costs(n):
             dF = np.zeros((2, 2))
             dF[k, L] = h
             A[:, :, k, L] = (
-                rve.solve(F_PL + dF, tangent=False, commit=False).P - rve.solve(F_PL - dF, tangent=False, commit=False).P
+                rve.solve(F_PL + dF, tangent=False, commit=False).P
+                - rve.solve(F_PL - dF, tangent=False, commit=False).P
             )[:2, :2] / (2 * h)
     tic = time.perf_counter()
     rve.solve(F_PL, tangent=False, commit=False)
@@ -97,11 +100,16 @@ def strip(nx, n_rve=4, strains=(0.001, 0.004), **policy):
     mat = FE2Material(dp_rve(n_rve), sw, **policy)
     bcs = [
         DisplacementBC(lambda x: np.isclose(x[0], 0.0), None, components=[0], name="left"),
-        DisplacementBC(lambda x: np.isclose(x[0], 0.0) & np.isclose(x[1], 0.0), None, components=[1]),
+        DisplacementBC(
+            lambda x: np.isclose(x[0], 0.0) & np.isclose(x[1], 0.0), None, components=[1]
+        ),
         DisplacementBC(
             lambda x: np.isclose(x[0], nx),
-            lambda x, t0, t1: np.vstack([np.full(x.shape[1], (t1 - t0) * nx), np.zeros(x.shape[1])]),
-            components=[0], name="right",
+            lambda x, t0, t1: np.vstack(
+                [np.full(x.shape[1], (t1 - t0) * nx), np.zeros(x.shape[1])]
+            ),
+            components=[0],
+            name="right",
         ),
     ]
     s = FE2Solver(sw, mat, degree=1, mode="follow", bcs=bcs, rtol=1e-9)
@@ -114,42 +122,69 @@ def strip(nx, n_rve=4, strains=(0.001, 0.004), **policy):
         R.append(s.history[-1].reactions["right"][0])
     cpu = time.process_time() - c0
     macro_its = sum(r.iterations for r in s.history if r.converged)
-    return {"particles": sw.num_global, "step_s": float(np.mean(times)), "total_s": float(sum(times)),
-            "cpu_s": cpu, "reaction": R, "stats": dict(mat.stats), "macro_iterations": macro_its}
+    return {
+        "particles": sw.num_global,
+        "step_s": float(np.mean(times)),
+        "total_s": float(sum(times)),
+        "cpu_s": cpu,
+        "reaction": R,
+        "stats": dict(mat.stats),
+        "macro_iterations": macro_its,
+    }
 
 
 def resolution_table(quick):
     """MPIC RVE (random or regular particles, moment:2 weights, phases per particle) on
     n x n grids with k particles per cell vs a fine body-fitted Gauss FEM RVE (gmsh, meshes/):
-    relative error of P11 at F_PL (periodic BCs) and the solve time (best of 2)."""
+    relative error of P11 at F_PL (periodic BCs) and the solve time (best of 2).
+    """
     from mpic_fenicsx.multiscale import mesh_from_geo
 
     mat = J2Material(PHASES)
     h_ref = 0.04 if quick else 0.025
     msh, ph = mesh_from_geo("dp_unit_cell", h=h_ref)
-    P_ref = RVE(mat, mesh=msh, cell_phase=ph, bc="periodic", particles="gauss", per_cell=2).solve(
-        F_PL, tangent=False).P[0, 0]
+    P_ref = (
+        RVE(mat, mesh=msh, cell_phase=ph, bc="periodic", particles="gauss", per_cell=2)
+        .solve(F_PL, tangent=False)
+        .P[0, 0]
+    )
     ref = {"h": h_ref, "cells": msh.topology.index_map(2).size_local, "P11": float(P_ref)}
     rows = []
-    for layout, n, k in itertools.product(("random", "regular"), (4, 8, 12) if quick else (4, 8, 12, 16, 24), (4, 9)):
-        rve = RVE(mat, phase=dp_unit_cell(), n=n, bc="periodic", particles=layout, per_cell=k, seed=1)
+    for layout, n, k in itertools.product(
+        ("random", "regular"), (4, 8, 12) if quick else (4, 8, 12, 16, 24), (4, 9)
+    ):
+        rve = RVE(
+            mat, phase=dp_unit_cell(), n=n, bc="periodic", particles=layout, per_cell=k, seed=1
+        )
         ts = []
         for _ in range(2):
             tic = time.perf_counter()
             P = rve.solve(F_PL, tangent=False, commit=False).P
             ts.append(time.perf_counter() - tic)
-        rows.append({"layout": layout, "cells_per_side": n, "per_cell": k, "particles": rve.swarm.num_local,
-                     "martensite_fraction_err": float(rve.fractions[1] - DP_FRACTIONS[1]), "P11": float(P[0, 0]),
-                     "rel_err": float(abs(P[0, 0] / P_ref - 1)), "seconds": min(ts)})
+        rows.append(
+            {
+                "layout": layout,
+                "cells_per_side": n,
+                "per_cell": k,
+                "particles": rve.swarm.num_local,
+                "martensite_fraction_err": float(rve.fractions[1] - DP_FRACTIONS[1]),
+                "P11": float(P[0, 0]),
+                "rel_err": float(abs(P[0, 0] / P_ref - 1)),
+                "seconds": min(ts),
+            }
+        )
     return ref, rows
 
 
 def rve_stage(nmacro, reps):
     """The RVE stage of FE² alone: ``FE2Material.update`` on a macro strip of ``nmacro``
     particles distributed over the ranks (each rank solves its own particles' RVEs).
-    Timed between barriers, best of ``reps``; prints one JSON line (rank 0)."""
+    Timed between barriers, best of ``reps``; prints one JSON line (rank 0).
+    """
     comm = MPI.COMM_WORLD
-    msh = mesh.create_rectangle(comm, [[0, 0], [nmacro // 2, 1]], [nmacro // 2, 1], mesh.CellType.triangle)
+    msh = mesh.create_rectangle(
+        comm, [[0, 0], [nmacro // 2, 1]], [nmacro // 2, 1], mesh.CellType.triangle
+    )
     sw = Swarm.gauss(msh, 1)
     sw.add_field("F", shape=(3, 3))  # committed macro F (SolidSolver creates it otherwise)
     sw.fields["F"][:] = np.eye(3)
@@ -182,36 +217,64 @@ SINGLE_THREAD = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_T
 
 def parallel_efficiency(nmacro, reps=5, rounds=3):
     """T1 / (2 T2) of :func:`rve_stage` in subprocesses under mpiexec -n 1 and -n 2,
-    alternated ``rounds`` times, best time of each."""
+    alternated ``rounds`` times, best time of each.
+    """
     mpiexec = str(Path(sys.executable).with_name("mpiexec"))
     env = {**os.environ, **SINGLE_THREAD}
     runs = {1: [], 2: []}
     for _ in range(rounds):
         for n in (1, 2):
-            r = subprocess.run([mpiexec, "-n", str(n), sys.executable, __file__, "--rve-stage", str(nmacro),
-                                "--reps", str(reps)], capture_output=True, text=True, check=True, env=env)
+            r = subprocess.run(
+                [
+                    mpiexec,
+                    "-n",
+                    str(n),
+                    sys.executable,
+                    __file__,
+                    "--rve-stage",
+                    str(nmacro),
+                    "--reps",
+                    str(reps),
+                ],
+                capture_output=True,
+                text=True,
+                check=True,
+                env=env,
+            )
             runs[n].append(json.loads(r.stdout.strip().splitlines()[-1]))
     best = {n: min(runs[n], key=lambda x: x["seconds"]) for n in runs}
     eff = best[1]["seconds"] / (2 * best[2]["seconds"])
     cpu_eff = best[1]["cpu_seconds"] / (2 * min(x["cpu_seconds"] for x in runs[2]))
     counts = best[2]["particles_per_rank"]
-    return {"efficiency": eff, "cpu_efficiency": cpu_eff, "t1_s": best[1]["seconds"], "t2_s": best[2]["seconds"],
-            "all_t1_s": [x["seconds"] for x in runs[1]], "all_t2_s": [x["seconds"] for x in runs[2]],
-            "particles_per_rank_2": counts, "balance_bound": float(np.mean(counts) / max(counts))}
+    return {
+        "efficiency": eff,
+        "cpu_efficiency": cpu_eff,
+        "t1_s": best[1]["seconds"],
+        "t2_s": best[2]["seconds"],
+        "all_t1_s": [x["seconds"] for x in runs[1]],
+        "all_t2_s": [x["seconds"] for x in runs[2]],
+        "particles_per_rank_2": counts,
+        "balance_bound": float(np.mean(counts) / max(counts)),
+    }
 
 
 def fig9_curves(size: str, refine_fem: bool) -> dict:
     """The Fig. 9 curves of ``demos/ahss_rve.py`` at a size: max relative difference of
     each MPIC curve from its body-fitted FEM curve (and, with ``refine_fem``, the FEM cell
-    again at half the mesh size, to show how converged that reference is)."""
+    again at half the mesh size, to show how converged that reference is).
+    """
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("ahss_rve", ROOT / "demos" / "ahss_rve.py")
     demo = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(demo)
     prm = dict(demo.SIZES[size])
-    out = {"size": size, "fem": "body-fitted gmsh" if demo.body_fitted() else "Gauss points on the MPIC grid",
-           "curves": {}, "rel_diff": {}}
+    out = {
+        "size": size,
+        "fem": "body-fitted gmsh" if demo.body_fitted() else "Gauss points on the MPIC grid",
+        "curves": {},
+        "rel_diff": {},
+    }
     for steel in ("DP", "TRIP"):
         for bc in ("linear", "periodic"):
             t0 = time.perf_counter()
@@ -222,14 +285,21 @@ def fig9_curves(size: str, refine_fem: bool) -> dict:
             mv, fv = np.array(m["von_mises"]), np.array(f["von_mises"])
             key = f"{steel}/{bc}"
             out["rel_diff"][key] = float(np.max(np.abs(mv - fv) / fv))
-            out["curves"][key] = {"strain": m["strain"], "mpic": m["von_mises"], "fem": f["von_mises"],
-                                  "mpic_s": t1 - t0, "fem_s": t2 - t1, "mpic_fractions": m["fractions"]}
+            out["curves"][key] = {
+                "strain": m["strain"],
+                "mpic": m["von_mises"],
+                "fem": f["von_mises"],
+                "mpic_s": t1 - t0,
+                "fem_s": t2 - t1,
+                "mpic_fractions": m["fractions"],
+            }
             if refine_fem:
                 fine = dict(prm, h=prm["h"] / 2)
                 ff, _ = demo.curve(steel, bc, "FEM", fine)
                 out["curves"][key]["fem_half_h"] = ff["von_mises"]
                 out["curves"][key]["mpic_vs_fem_half_h"] = float(
-                    np.max(np.abs(mv - np.array(ff["von_mises"])) / np.array(ff["von_mises"])))
+                    np.max(np.abs(mv - np.array(ff["von_mises"])) / np.array(ff["von_mises"]))
+                )
     out["max_rel_diff"] = max(out["rel_diff"].values())
     return out
 
@@ -246,59 +316,89 @@ def main(argv=None) -> dict:
     rank0 = MPI.COMM_WORLD.rank == 0
     say = print if rank0 else (lambda *a, **k: None)
     costs = rve_costs(6)
-    say(f"RVE 6x6 DP periodic: solve {costs['rve_solve_s']:.3f} s, tangent {costs['tangent_s']:.4f} s, "
+    say(
+        f"RVE 6x6 DP periodic: solve {costs['rve_solve_s']:.3f} s, tangent {costs['tangent_s']:.4f} s, "
         f"one Newton iteration {costs['newton_iteration_s']:.4f} s -> ratio {costs['tangent_cost_ratio']:.2f}; "
-        f"tangent vs FD {costs['tangent_fd_rel_err']:.2e}")
+        f"tangent vs FD {costs['tangent_fd_rel_err']:.2e}"
+    )
     sizes = (1, 2) if args.quick else (1, 2, 4)
     scaling = []
     for nx in sizes:
         r = strip(nx, strains=(0.001, 0.004))
         scaling.append({"macro_particles": r["particles"], "step_s": r["step_s"]})
-        say(f"FE2 strip {nx}x1 ({r['particles']} macro particles): {r['step_s']:.3f} s per macro step")
+        say(
+            f"FE2 strip {nx}x1 ({r['particles']} macro particles): {r['step_s']:.3f} s per macro step"
+        )
     reuse = {}
     # two scenes: the plastic tension of the tests (elastic step, then yield), and an
     # elastic-dominated one (4 steps below yield: where (b) and (c) save the most)
     cases = {"plastic": (0.001, 0.004), "elastic": (0.0004, 0.0008, 0.0012, 0.0016)}
-    policies = (("a_skip_elastic", dict(skip_tol=2e-3)), ("b_shared_elastic_tangent", dict(shared_elastic_tangent=True)),
-                ("c_modified_newton", dict(modified_newton=True)))
+    policies = (
+        ("a_skip_elastic", dict(skip_tol=2e-3)),
+        ("b_shared_elastic_tangent", dict(shared_elastic_tangent=True)),
+        ("c_modified_newton", dict(modified_newton=True)),
+    )
     for case, strains in cases.items():
         # best of two runs (CPU time of this process: the shared machine's load inflates wall time)
         full = min((strip(2, strains=strains) for _ in range(2)), key=lambda r: r["cpu_s"])
         for key, pol in policies:
             r = min((strip(2, strains=strains, **pol) for _ in range(2)), key=lambda r: r["cpu_s"])
-            err = float(np.abs(np.array(r["reaction"]) - full["reaction"]).max() / np.abs(full["reaction"]).max())
+            err = float(
+                np.abs(np.array(r["reaction"]) - full["reaction"]).max()
+                / np.abs(full["reaction"]).max()
+            )
             st, fs = r["stats"], full["stats"]
-            entry = {"speedup": full["cpu_s"] / r["cpu_s"], "wall_speedup": full["total_s"] / r["total_s"],
-                     "reaction_rel_err": err, "rve_solves": st["solves"], "tangents": st["tangents"],
-                     "skipped": st["skipped"], "micro_iterations": st["micro_iterations"],
-                     "macro_iterations": r["macro_iterations"], "full_rve_solves": fs["solves"],
-                     "full_tangents": fs["tangents"], "full_micro_iterations": fs["micro_iterations"],
-                     "full_macro_iterations": full["macro_iterations"]}
+            entry = {
+                "speedup": full["cpu_s"] / r["cpu_s"],
+                "wall_speedup": full["total_s"] / r["total_s"],
+                "reaction_rel_err": err,
+                "rve_solves": st["solves"],
+                "tangents": st["tangents"],
+                "skipped": st["skipped"],
+                "micro_iterations": st["micro_iterations"],
+                "macro_iterations": r["macro_iterations"],
+                "full_rve_solves": fs["solves"],
+                "full_tangents": fs["tangents"],
+                "full_micro_iterations": fs["micro_iterations"],
+                "full_macro_iterations": full["macro_iterations"],
+            }
             reuse[key if case == "plastic" else f"{key}_elastic"] = entry
-            say(f"reuse {key} ({case}): speed-up {entry['speedup']:.2f} (CPU; wall {entry['wall_speedup']:.2f}), "
+            say(
+                f"reuse {key} ({case}): speed-up {entry['speedup']:.2f} (CPU; wall {entry['wall_speedup']:.2f}), "
                 f"reaction error {err:.2e}, solves {st['solves']}/{fs['solves']}, tangents {st['tangents']}/"
                 f"{fs['tangents']}, micro its {st['micro_iterations']}/{fs['micro_iterations']}, macro its "
-                f"{r['macro_iterations']}/{full['macro_iterations']}")
+                f"{r['macro_iterations']}/{full['macro_iterations']}"
+            )
     ref, table = resolution_table(args.quick)
-    say(f"reference: body-fitted Gauss FEM (gmsh h = {ref['h']}, {ref['cells']} cells), P11 = {ref['P11']:.6f} GPa")
+    say(
+        f"reference: body-fitted Gauss FEM (gmsh h = {ref['h']}, {ref['cells']} cells), P11 = {ref['P11']:.6f} GPa"
+    )
     for row in table:
-        say(f"RVE {row['layout']:7s} {row['cells_per_side']:2d}x{row['cells_per_side']:<2d} {row['per_cell']} particles/cell: "
+        say(
+            f"RVE {row['layout']:7s} {row['cells_per_side']:2d}x{row['cells_per_side']:<2d} {row['per_cell']} particles/cell: "
             f"martensite fraction error {row['martensite_fraction_err']:+.4f}, P11 = {row['P11']:.6f} GPa, "
-            f"error {row['rel_err']:.2e}, {row['seconds']:.3f} s")
+            f"error {row['rel_err']:.2e}, {row['seconds']:.3f} s"
+        )
     eff, par = float("nan"), {}
     if MPI.COMM_WORLD.size == 1:
         par = parallel_efficiency(16 if args.quick else 32, reps=5, rounds=3 if args.quick else 5)
         eff = par["efficiency"]
-        say(f"RVE stage ({16 if args.quick else 32} macro particles, one thread per rank, best of "
+        say(
+            f"RVE stage ({16 if args.quick else 32} macro particles, one thread per rank, best of "
             f"{len(par['all_t1_s'])} runs x 5): 1 rank {par['t1_s']:.3f} s, 2 ranks {par['t2_s']:.3f} s "
             f"(particles per rank {par['particles_per_rank_2']}) -> efficiency {eff:.2f} "
-            f"(CPU-time efficiency {par['cpu_efficiency']:.2f})")
+            f"(CPU-time efficiency {par['cpu_efficiency']:.2f})"
+        )
     fig9 = fig9_curves("tiny" if args.quick else "small", refine_fem=not args.quick)
-    say(f"Fig. 9 curves ({fig9['size']}; FEM: {fig9['fem']}), max relative difference MPIC vs FEM: "
-        + ", ".join(f"{k} {v:.3f}" for k, v in fig9["rel_diff"].items()))
+    say(
+        f"Fig. 9 curves ({fig9['size']}; FEM: {fig9['fem']}), max relative difference MPIC vs FEM: "
+        + ", ".join(f"{k} {v:.3f}" for k, v in fig9["rel_diff"].items())
+    )
     if not args.quick:
-        say("  against the FEM cell at half the mesh size: " + ", ".join(
-            f"{k} {c['mpic_vs_fem_half_h']:.3f}" for k, c in fig9["curves"].items()))
+        say(
+            "  against the FEM cell at half the mesh size: "
+            + ", ".join(f"{k} {c['mpic_vs_fem_half_h']:.3f}" for k, c in fig9["curves"].items())
+        )
     summary = {
         "mpic_vs_fem_max_rel_diff": fig9["max_rel_diff"],
         "fig9": fig9,

@@ -96,8 +96,12 @@ def time_setup(comm, mesh, per_cell: int, scheme: str, repeats: int) -> dict:
         Locator(mesh)
         t5 = time.perf_counter()
         split = {
-            "setup_s": t3 - t0, "fill_s": t1 - t0, "set_weights_s": t2 - t1, "weights_s": t3 - t2,
-            "locator_s": t5 - t4, "setup_cpu_s": c3 - c0,
+            "setup_s": t3 - t0,
+            "fill_s": t1 - t0,
+            "set_weights_s": t2 - t1,
+            "weights_s": t3 - t2,
+            "locator_s": t5 - t4,
+            "setup_cpu_s": c3 - c0,
         }
         split = {k: tmax(comm, v) for k, v in split.items()}
         if r > 0:
@@ -116,7 +120,9 @@ def time_setup(comm, mesh, per_cell: int, scheme: str, repeats: int) -> dict:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="3 repeats instead of 7 (same case)")
-    p.add_argument("--n", type=int, default=16, help="cells per direction of the unit cube (default 16)")
+    p.add_argument(
+        "--n", type=int, default=16, help="cells per direction of the unit cube (default 16)"
+    )
     p.add_argument("--per-cell", type=int, default=12, help="particles per cell (default 12)")
     p.add_argument("--scheme", default="moment:1", help="weight scheme (default moment:1)")
     args = p.parse_args()
@@ -127,14 +133,16 @@ def main() -> None:
     a = elasticity_form(mesh)
     t_asm, t_pre, t_asm_cpu = time_assembly(comm, a, repeats)
     res = time_setup(comm, mesh, args.per_cell, args.scheme, repeats)
-    res.update({
-        "case": f"P1 elasticity, unit cube {n}^3 tetrahedra, {args.per_cell} random particles per cell, {args.scheme}",
-        "ranks": comm.size,
-        "cells": int(mesh.topology.index_map(3).size_global),
-        "assembly_s": t_asm,
-        "assembly_preallocated_s": t_pre,
-        "assembly_cpu_s": t_asm_cpu,
-    })
+    res.update(
+        {
+            "case": f"P1 elasticity, unit cube {n}^3 tetrahedra, {args.per_cell} random particles per cell, {args.scheme}",
+            "ranks": comm.size,
+            "cells": int(mesh.topology.index_map(3).size_global),
+            "assembly_s": t_asm,
+            "assembly_preallocated_s": t_pre,
+            "assembly_cpu_s": t_asm_cpu,
+        }
+    )
     # The same ratio in CPU time of the process: less sensitive to other jobs sharing the cores.
     res["setup_ratio_cpu"] = res["setup_cpu_s"] / t_asm_cpu
     res["setup_ratio"] = res["setup_s"] / t_asm
@@ -151,12 +159,16 @@ def main() -> None:
             ("DOLFINx assemble_matrix (new matrix)", t_asm),
             ("DOLFINx assemble_matrix (preallocated)", t_pre),
         ]
-        print(f"{res['case']}; {res['cells']} cells, {res['particles']} particles, {comm.size} rank(s); "
-              f"moment fallbacks {res['fallbacks']}")
+        print(
+            f"{res['case']}; {res['cells']} cells, {res['particles']} particles, {comm.size} rank(s); "
+            f"moment fallbacks {res['fallbacks']}"
+        )
         for name, t in rows:
             print(f"  {name:<50s} {1e3 * t:9.2f} ms")
-        print(f"  setup_ratio = {res['setup_ratio']:.2f} (preallocated assembly: {res['setup_ratio_preallocated']:.2f}; "
-              f"in CPU time: {res['setup_ratio_cpu']:.2f})")
+        print(
+            f"  setup_ratio = {res['setup_ratio']:.2f} (preallocated assembly: {res['setup_ratio_preallocated']:.2f}; "
+            f"in CPU time: {res['setup_ratio_cpu']:.2f})"
+        )
         print(json.dumps(res))
 
 

@@ -60,19 +60,26 @@ def _cylinder_solver(comm, cyl, nr, nt, p, q=4):
     from mpic_fenicsx.solvers.solid import DisplacementBC, Pressure, SolidSolver
 
     msh, tags = cyl.quarter_annulus(comm, 1.0, 2.0, nr, nt)
-    bcs = [DisplacementBC(lambda x: np.isclose(x[0], 0), None, components=[0], name="left"),
-           DisplacementBC(lambda x: np.isclose(x[1], 0), None, components=[1], name="bottom")]
-    return SolidSolver(Swarm.gauss(msh, q), J2Material(J2Phase(1.0, 0.3, 1e12)), degree=2, bcs=bcs,
-                       loads=[Pressure(p, where=(tags, cyl.INNER))], rtol=1e-12)
+    bcs = [
+        DisplacementBC(lambda x: np.isclose(x[0], 0), None, components=[0], name="left"),
+        DisplacementBC(lambda x: np.isclose(x[1], 0), None, components=[1], name="bottom"),
+    ]
+    return SolidSolver(
+        Swarm.gauss(msh, q),
+        J2Material(J2Phase(1.0, 0.3, 1e12)),
+        degree=2,
+        bcs=bcs,
+        loads=[Pressure(p, where=(tags, cyl.INNER))],
+        rtol=1e-12,
+    )
 
 
 def _plain_tl_cylinder(comm, cyl, nr, nt, p, times, q=4):
     """Plain DOLFINx TL Hencky + follower pressure, SNES Newton; (seconds, iterations)."""
     import time as _time
 
-    import ufl
-
     import dolfinx.fem.petsc
+    import ufl
     from dolfinx import fem
 
     psi = _load("solid_fem_equivalence", _TESTS / "test_fem_equivalence.py")._hencky_psi
@@ -84,15 +91,26 @@ def _plain_tl_cylinder(comm, cyl, nr, nt, p, times, q=4):
     P = ufl.diff(psi(F, E / (2 * (1 + nu)), E * nu / ((1 + nu) * (1 - 2 * nu))), F)
     pc = fem.Constant(msh, 0.0)
     ds = ufl.Measure("ds", domain=msh, subdomain_data=tags)
-    R = ufl.inner(P, ufl.grad(v)) * ufl.dx(metadata={"quadrature_degree": q}) \
-        + pc * ufl.det(F) * ufl.dot(ufl.dot(ufl.inv(F).T, ufl.FacetNormal(msh)), v) * ds(cyl.INNER)
+    R = ufl.inner(P, ufl.grad(v)) * ufl.dx(metadata={"quadrature_degree": q}) + pc * ufl.det(
+        F
+    ) * ufl.dot(ufl.dot(ufl.inv(F).T, ufl.FacetNormal(msh)), v) * ds(cyl.INNER)
     left = fem.locate_dofs_topological(V.sub(0), 1, tags.find(cyl.LEFT))
     bottom = fem.locate_dofs_topological(V.sub(1), 1, tags.find(cyl.BOTTOM))
     bcs = [fem.dirichletbc(0.0, left, V.sub(0)), fem.dirichletbc(0.0, bottom, V.sub(1))]
-    opts = {"snes_type": "newtonls", "snes_linesearch_type": "none", "snes_rtol": 1e-12, "snes_atol": 1e-14,
-            "snes_stol": 0.0, "snes_max_it": 30, "ksp_type": "preonly", "pc_type": "lu",
-            "pc_factor_mat_solver_type": "mumps"}
-    prob = dolfinx.fem.petsc.NonlinearProblem(R, u, bcs=bcs, petsc_options_prefix="bench_tl_", petsc_options=opts)
+    opts = {
+        "snes_type": "newtonls",
+        "snes_linesearch_type": "none",
+        "snes_rtol": 1e-12,
+        "snes_atol": 1e-14,
+        "snes_stol": 0.0,
+        "snes_max_it": 30,
+        "ksp_type": "preonly",
+        "pc_type": "lu",
+        "pc_factor_mat_solver_type": "mumps",
+    }
+    prob = dolfinx.fem.petsc.NonlinearProblem(
+        R, u, bcs=bcs, petsc_options_prefix="bench_tl_", petsc_options=opts
+    )
     its = 0
     tic = _time.perf_counter()
     for t in times:
@@ -119,7 +137,9 @@ def cylinder(comm, quick: bool) -> dict:
     r = np.hypot(x0[:, 0], x0[:, 1])
     ur = cyl.lame_radial_displacement(r, 1.0, 2.0, p, 1.0, 0.3)
     uex = np.stack([ur * x0[:, 0] / r, ur * x0[:, 1] / r], axis=1)
-    err = comm.allreduce(float(np.abs(s.u.x.array.reshape(-1, 2) - uex).max(initial=0.0)), op=MPI.MAX)
+    err = comm.allreduce(
+        float(np.abs(s.u.x.array.reshape(-1, 2) - uex).max(initial=0.0)), op=MPI.MAX
+    )
     lame = err / comm.allreduce(float(np.abs(uex).max(initial=0.0)), op=MPI.MAX)
 
     n_f = (6, 6) if quick else (12, 12)
@@ -152,7 +172,9 @@ def cylinder(comm, quick: bool) -> dict:
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--quick", action="store_true", help="coarse mesh, few increments, three particle counts")
+    ap.add_argument(
+        "--quick", action="store_true", help="coarse mesh, few increments, three particle counts"
+    )
     ap.add_argument("--stretch", type=float, default=0.02)
     args = ap.parse_args(argv)
     comm = MPI.COMM_WORLD
@@ -181,8 +203,13 @@ def main(argv=None) -> dict:
                 continue
             row = {"ppc": ppc, "scheme": scheme}
             try:
-                r = demo.run("pic", {**p, "per_cell": ppc}, args.stretch, weights=scheme, seed=1, comm=comm)
-            except (RuntimeError, ValueError) as e:  # e.g. singular stiffness with too few particles
+                r = demo.run(
+                    "pic", {**p, "per_cell": ppc}, args.stretch, weights=scheme, seed=1, comm=comm
+                )
+            except (
+                RuntimeError,
+                ValueError,
+            ) as e:  # e.g. singular stiffness with too few particles
                 row.update({"status": "failed", "error": str(e)[:160]})
                 rows.append(row)
                 continue
@@ -190,7 +217,8 @@ def main(argv=None) -> dict:
                 {
                     "status": "ok",
                     "reaction": r["force"][-1],
-                    "reaction_rel_diff_vs_fem": abs(r["force"][-1] - ref["reaction"]) / abs(ref["reaction"]),
+                    "reaction_rel_diff_vs_fem": abs(r["force"][-1] - ref["reaction"])
+                    / abs(ref["reaction"]),
                     "iterations_per_increment": float(np.mean(r["iterations"])),
                     "seconds_per_increment": r["seconds_per_increment"],
                     "cutbacks": r["cutbacks"],
@@ -201,7 +229,10 @@ def main(argv=None) -> dict:
             rows.append(row)
     ok = [r for r in rows if r["status"] == "ok"]
     rates = [r["newton_rate"] for r in ok if math.isfinite(r["newton_rate"])] + [ref["newton_rate"]]
-    ratio = {f"{r['ppc']}/{r['scheme']}": r["seconds_per_increment"] / ref["seconds_per_increment"] for r in ok}
+    ratio = {
+        f"{r['ppc']}/{r['scheme']}": r["seconds_per_increment"] / ref["seconds_per_increment"]
+        for r in ok
+    }
     cyl = cylinder(comm, args.quick)
     result = {
         "lame_rel_err": cyl["lame_rel_err"],
@@ -215,23 +246,33 @@ def main(argv=None) -> dict:
         "parameters": {**p, "stretch": args.stretch, "quick": args.quick, "ranks": comm.size},
     }
     if comm.rank == 0:
-        print(f"plate with hole, {p['nr']}x{p['nt']} (x4 P2 triangles), {p['steps']} increments, stretch {args.stretch}")
-        print(f"FEM (Gauss, {ref['particles']} points): reaction {ref['reaction']:.4f}, "
-              f"{ref['iterations_per_increment']:.2f} it/incr, {ref['seconds_per_increment']:.3f} s/incr, "
-              f"cut-backs {ref['cutbacks']}, rate {ref['newton_rate']:.2f}")
-        print(f"{'ppc':>4} {'scheme':>9} {'reaction':>10} {'rel diff':>9} {'it/incr':>8} {'s/incr':>8} {'cuts':>5} {'rate':>5}")
+        print(
+            f"plate with hole, {p['nr']}x{p['nt']} (x4 P2 triangles), {p['steps']} increments, stretch {args.stretch}"
+        )
+        print(
+            f"FEM (Gauss, {ref['particles']} points): reaction {ref['reaction']:.4f}, "
+            f"{ref['iterations_per_increment']:.2f} it/incr, {ref['seconds_per_increment']:.3f} s/incr, "
+            f"cut-backs {ref['cutbacks']}, rate {ref['newton_rate']:.2f}"
+        )
+        print(
+            f"{'ppc':>4} {'scheme':>9} {'reaction':>10} {'rel diff':>9} {'it/incr':>8} {'s/incr':>8} {'cuts':>5} {'rate':>5}"
+        )
         for r in rows:
             if r["status"] != "ok":
                 print(f"{r['ppc']:>4} {r['scheme']:>9}  failed: {r['error'][:60]}")
                 continue
-            print(f"{r['ppc']:>4} {r['scheme']:>9} {r['reaction']:>10.4f} {r['reaction_rel_diff_vs_fem']:>9.2e} "
-                  f"{r['iterations_per_increment']:>8.2f} {r['seconds_per_increment']:>8.3f} {r['cutbacks']:>5d} {r['newton_rate']:>5.2f}")
+            print(
+                f"{r['ppc']:>4} {r['scheme']:>9} {r['reaction']:>10.4f} {r['reaction_rel_diff_vs_fem']:>9.2e} "
+                f"{r['iterations_per_increment']:>8.2f} {r['seconds_per_increment']:>8.3f} {r['cutbacks']:>5d} {r['newton_rate']:>5.2f}"
+            )
         c = cyl
-        print(f"thick cylinder: Lame rel. error {c['lame_rel_err']:.2e} ({c['lame_mesh'][0]}x{c['lame_mesh'][1]}), "
-              f"follower Newton rate {c['follower_newton_rate']:.2f}, s/Newton iteration "
-              f"{c['seconds_per_newton_iteration']['mpic']:.4f} (SolidSolver) vs "
-              f"{c['seconds_per_newton_iteration']['plain_dolfinx']:.4f} (plain DOLFINx TL), "
-              f"ratio {c['newton_iteration_time_ratio_vs_fem']:.2f}")
+        print(
+            f"thick cylinder: Lame rel. error {c['lame_rel_err']:.2e} ({c['lame_mesh'][0]}x{c['lame_mesh'][1]}), "
+            f"follower Newton rate {c['follower_newton_rate']:.2f}, s/Newton iteration "
+            f"{c['seconds_per_newton_iteration']['mpic']:.4f} (SolidSolver) vs "
+            f"{c['seconds_per_newton_iteration']['plain_dolfinx']:.4f} (plain DOLFINx TL), "
+            f"ratio {c['newton_iteration_time_ratio_vs_fem']:.2f}"
+        )
         print(json.dumps(result))
     return result
 

@@ -51,10 +51,9 @@ import time
 
 from mpi4py import MPI
 
+import dolfinx
 import numpy as np
 import ufl
-
-import dolfinx
 
 from mpic_fenicsx import Swarm
 from mpic_fenicsx.materials import Material, Rheology, drucker_prager_from_angle
@@ -99,29 +98,46 @@ def in_viscous(x: np.ndarray) -> np.ndarray:
 
 def materials(eta_ref_pa_s: float, eta_vp_pa_s: float | None = None) -> list[Material]:
     """The two materials; ``eta_vp_pa_s`` given: the ideal cap (``yield_law="cap"``)
-    with that viscoplastic regularisation instead of the harmonic law."""
+    with that viscoplastic regularisation instead of the harmonic law.
+    """
     c, mu_f = drucker_prager_from_angle(COHESION_PA / TAU0, FRICTION_DEG)
     rho_g = RHO * G * L0 / TAU0
     law = dict(yield_law="harmonic") if eta_vp_pa_s is None else dict(eta_vp=eta_vp_pa_s / ETA0)
     return [
-        Material("upper", eta=eta_ref_pa_s / ETA0, rho=rho_g, cohesion=c, friction=mu_f,
-                 eta_min=ETA_MIN_PA_S / ETA0, **law),
+        Material(
+            "upper",
+            eta=eta_ref_pa_s / ETA0,
+            rho=rho_g,
+            cohesion=c,
+            friction=mu_f,
+            eta_min=ETA_MIN_PA_S / ETA0,
+            **law,
+        ),
         Material("lower", eta=ETA_LOWER_PA_S / ETA0, rho=rho_g),
     ]
 
 
-def scene(nx: int, ny: int, per_cell: int, eta_ref: float, seed: int = 3, eta_vp: float | None = None):
-    msh = dolfinx.mesh.create_rectangle(comm, [[0.0, 0.0], [LX, LY]], [nx, ny], dolfinx.mesh.CellType.triangle,
-                                        diagonal=dolfinx.mesh.DiagonalType.crossed)
+def scene(
+    nx: int, ny: int, per_cell: int, eta_ref: float, seed: int = 3, eta_vp: float | None = None
+):
+    msh = dolfinx.mesh.create_rectangle(
+        comm,
+        [[0.0, 0.0], [LX, LY]],
+        [nx, ny],
+        dolfinx.mesh.CellType.triangle,
+        diagonal=dolfinx.mesh.DiagonalType.crossed,
+    )
     sw = Swarm.fill(msh, per_cell, layout="random", seed=seed)
     sw.set_weights("moment:1")
     rh = Rheology(materials(eta_ref, eta_vp))
     sw.add_field("material", dtype=np.int32)
     sw.fields["material"][:] = in_viscous(sw.x).astype(np.int32)
     rh.allocate(sw)  # eta_eff: the background viscosity (the initial guess)
-    walls = [bcs.prescribed_velocity("left", (1.0, 0.0), components=(0,)),
-             bcs.prescribed_velocity("right", (-1.0, 0.0), components=(0,)),
-             bcs.free_slip("bottom")]
+    walls = [
+        bcs.prescribed_velocity("left", (1.0, 0.0), components=(0,)),
+        bcs.prescribed_velocity("right", (-1.0, 0.0), components=(0,)),
+        bcs.free_slip("bottom"),
+    ]
     st = StokesSolver(sw, walls, solver="direct")
     st.solve()
     coeffs = {"material": sw.ufl_field("material"), "p": st.p}
@@ -162,19 +178,29 @@ def band_area(nx, ny, per_cell, eta_vp, max_it) -> dict:
     """Ideal cap (``eta_vp = 0``) or Kelvin regularisation at ``eta_ref = 1e24``: Newton
     from 5 Picard iterations, and the participation area ``(int e_p)^2 / int e_p^2`` [km^2]
     of the plastic strain rate ``e_p`` in the upper layer (``L w`` for a band of length
-    ``L`` and width ``w``: it shrinks with ``h`` where the band width follows the mesh)."""
+    ``L`` and width ``w``: it shrinks with ``h`` where the band width follows the mesh).
+    """
     from mpic_fenicsx.materials.plasticity import plastic_strain_rate
 
     sw, rh, st, visc = scene(nx, ny, per_cell, 1e24, eta_vp=eta_vp)
     t0 = time.perf_counter()
-    info = st.solve_newton(visc, rtol=RTOL, atol=0.0, max_it=max_it, picard_it=PICARD_START, on_fail="return")
+    info = st.solve_newton(
+        visc, rtol=RTOL, atol=0.0, max_it=max_it, picard_it=PICARD_START, on_fail="return"
+    )
     ev = rh.evaluate(sw.fields, sw.evaluate(ufl.sym(ufl.grad(st.u))), sw.evaluate(st.p).reshape(-1))
-    ep = plastic_strain_rate(ev["eta_eff"], ev["eta_ve"], ev["edot_II"]) * (sw.fields["material"] == 0)
+    ep = plastic_strain_rate(ev["eta_eff"], ev["eta_ve"], ev["edot_II"]) * (
+        sw.fields["material"] == 0
+    )
     w = sw.weights
     a, b = comm.allreduce(float((w * ep).sum())), comm.allreduce(float((w * ep * ep).sum()))
-    return {"mesh": [nx, ny], "iterations": int(info["newton_iterations"]), "converged": bool(info["converged"]),
-            "final_relative_residual": float(info["relative_residual_history"][-1]),
-            "participation_area_km2": a * a / b if b > 0 else 0.0, "time_s": time.perf_counter() - t0}
+    return {
+        "mesh": [nx, ny],
+        "iterations": int(info["newton_iterations"]),
+        "converged": bool(info["converged"]),
+        "final_relative_residual": float(info["relative_residual_history"][-1]),
+        "participation_area_km2": a * a / b if b > 0 else 0.0,
+        "time_s": time.perf_counter() - t0,
+    }
 
 
 BAND_ETA_VP = (0.0, 3e23)  # Pa s: off, and 0.3 eta_ref
@@ -186,9 +212,13 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args(argv)
-    nx, ny, per_cell, picard_cap, newton_cap = (32, 8, 6, 40, 40) if args.quick else (64, 16, 12, 150, 60)
-    say(f"Spiegelman et al. (2016) brick: {nx} x {ny} squares (x4 triangles), P2-P1, {per_cell} particles "
-        f"per triangle, {comm.size} rank(s); iterations to a relative residual of {RTOL:g}")
+    nx, ny, per_cell, picard_cap, newton_cap = (
+        (32, 8, 6, 40, 40) if args.quick else (64, 16, 12, 150, 60)
+    )
+    say(
+        f"Spiegelman et al. (2016) brick: {nx} x {ny} squares (x4 triangles), P2-P1, {per_cell} particles "
+        f"per triangle, {comm.size} rank(s); iterations to a relative residual of {RTOL:g}"
+    )
     table: dict = {}
     t_start = time.perf_counter()
     for eta_ref in ETA_REFS_PA_S:
@@ -199,27 +229,40 @@ def main(argv=None) -> dict:
             r = run_case(nx, ny, per_cell, eta_ref, method, cap)
             table[key][method] = r
             its = r["iterations"] if r["converged"] else f">{r['iterations']}"
-            say(f"  eta_ref {key} Pa s  {method:22s} {its!s:>5} its  final {r['final_relative_residual']:.1e}  "
+            say(
+                f"  eta_ref {key} Pa s  {method:22s} {its!s:>5} its  final {r['final_relative_residual']:.1e}  "
                 f"line-search failures {r['line_search_failures']:2d}  weakened {100 * r['weakened_fraction_upper']:.0f} %  "
-                f"{r['time_s']:.1f} s")
+                f"{r['time_s']:.1f} s"
+            )
     say("")
     say(f"{'eta_ref [Pa s]':>15} | " + " | ".join(f"{m:>20}" for m in METHODS))
     for key, row in table.items():
-        cells = [str(row[m]["iterations"]) if row[m]["converged"] else f">{row[m]['iterations']}" for m in METHODS]
+        cells = [
+            str(row[m]["iterations"]) if row[m]["converged"] else f">{row[m]['iterations']}"
+            for m in METHODS
+        ]
         say(f"{key:>15} | " + " | ".join(f"{c:>20}" for c in cells))
     bands: dict = {}
     if not args.quick:
         say("")
-        say("Ideal cap (yield_law='cap') and its Kelvin regularisation at eta_ref = 1e24 Pa s, "
-            f"{BAND_PER_CELL} particles per triangle, Newton from {PICARD_START} Picard (at most {BAND_MAX_IT} its)")
+        say(
+            "Ideal cap (yield_law='cap') and its Kelvin regularisation at eta_ref = 1e24 Pa s, "
+            f"{BAND_PER_CELL} particles per triangle, Newton from {PICARD_START} Picard (at most {BAND_MAX_IT} its)"
+        )
         for evp in BAND_ETA_VP:
             bands[f"{evp:.0e}"] = []
             for bnx, bny in BAND_MESHES:
                 r = band_area(bnx, bny, BAND_PER_CELL, evp, BAND_MAX_IT)
                 bands[f"{evp:.0e}"].append(r)
-                its = r["iterations"] if r["converged"] else f">{r['iterations']} ({r['final_relative_residual']:.1e})"
-                say(f"  eta_vp {evp:.0e} Pa s  {bnx:4d} x {bny:3d}  Newton {its!s:>14}  "
-                    f"participation area {r['participation_area_km2']:8.1f} km^2  {r['time_s']:.1f} s")
+                its = (
+                    r["iterations"]
+                    if r["converged"]
+                    else f">{r['iterations']} ({r['final_relative_residual']:.1e})"
+                )
+                say(
+                    f"  eta_vp {evp:.0e} Pa s  {bnx:4d} x {bny:3d}  Newton {its!s:>14}  "
+                    f"participation area {r['participation_area_km2']:8.1f} km^2  {r['time_s']:.1f} s"
+                )
     newton_keys = [m for m in METHODS if m != "picard"]
     all_conv = all(table[k][m]["converged"] for k in table for m in ("newton", "picard_newton"))
     max_its = max(table[k][m]["iterations"] for k in table for m in ("newton", "picard_newton"))
@@ -234,14 +277,28 @@ def main(argv=None) -> dict:
         # None if one of them did not converge
         "spiegelman_newton_max_its": max_its if all_conv else None,
         "spiegelman_newton_floor": 30,
-        "iters_table": {k: {m: (row[m]["iterations"] if row[m]["converged"] else None) for m in METHODS}
-                        for k, row in table.items()},
-        "picard_final_relative_residual": {k: row["picard"]["final_relative_residual"] for k, row in table.items()},
+        "iters_table": {
+            k: {m: (row[m]["iterations"] if row[m]["converged"] else None) for m in METHODS}
+            for k, row in table.items()
+        },
+        "picard_final_relative_residual": {
+            k: row["picard"]["final_relative_residual"] for k, row in table.items()
+        },
         "newton_variants": newton_keys,
-        "cases": {k: {m: {kk: vv for kk, vv in r.items() if kk != "relative_residual_history"}
-                      for m, r in row.items()} for k, row in table.items()},
-        "residual_histories": {k: {m: r["relative_residual_history"] for m, r in row.items()} for k, row in table.items()},
-        "band_participation_area_km2": {k: [r["participation_area_km2"] for r in v] for k, v in bands.items()},
+        "cases": {
+            k: {
+                m: {kk: vv for kk, vv in r.items() if kk != "relative_residual_history"}
+                for m, r in row.items()
+            }
+            for k, row in table.items()
+        },
+        "residual_histories": {
+            k: {m: r["relative_residual_history"] for m, r in row.items()}
+            for k, row in table.items()
+        },
+        "band_participation_area_km2": {
+            k: [r["participation_area_km2"] for r in v] for k, v in bands.items()
+        },
         "band_newton_converged": {k: [r["converged"] for r in v] for k, v in bands.items()},
         "band_meshes": [list(m) for m in BAND_MESHES] if bands else [],
         "time_s": time.perf_counter() - t_start,

@@ -66,7 +66,7 @@ from mpic_fenicsx.solvers.stokes import StokesSolver
 from mpic_fenicsx.solvers.timestepping import TimeLoop
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import stokes_cases as cases  # noqa: E402
+import stokes_cases as cases
 
 comm = MPI.COMM_WORLD
 PER_CELL = 16  # random particles per triangle: moment:1 weights fit in every cell (no fallback)
@@ -94,7 +94,9 @@ def maxwell(ratio: float, steps: int = 3) -> dict:
     else:
         mu = 1.0 / dt_e
         eta = mu * dt_e / ratio
-    mesh = dolfinx.mesh.create_rectangle(comm, [[0, 0], [2, 1]], [8, 4], dolfinx.mesh.CellType.triangle)
+    mesh = dolfinx.mesh.create_rectangle(
+        comm, [[0, 0], [2, 1]], [8, 4], dolfinx.mesh.CellType.triangle
+    )
     sw = Swarm.fill(mesh, PER_CELL, seed=1)
     sw.set_weights("moment:1")
     rh = Rheology([Material("maxwell", eta=eta, mu=mu)])
@@ -103,7 +105,9 @@ def maxwell(ratio: float, steps: int = 3) -> dict:
     st = StokesSolver(sw, [simple_shear(0.5), periodic_x()], solver="direct")
     # linear (no yield): 2 Picard iterations suffice; the pressure is round-off here, so
     # the relative solution change of p never drops below a tight tolerance
-    loop = TimeLoop(st, rh, dt_max=dt_e, dt_e=dt_e, progress=False, picard_rtol=1e-8, picard_max_it=2)
+    loop = TimeLoop(
+        st, rh, dt_max=dt_e, dt_e=dt_e, progress=False, picard_rtol=1e-8, picard_max_it=2
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         loop.run(steps=steps)
@@ -117,11 +121,22 @@ def maxwell(ratio: float, steps: int = 3) -> dict:
     # exact Maxwell response to constant shear (for reference): eta (1 - exp(-mu t / eta))
     exact = eta * (1.0 - math.exp(-mu * t / eta))
     lim = elastic if ratio < 1 else viscous
-    got = float(comm.allreduce(float(np.mean(txy)) * len(txy), op=MPI.SUM) / comm.allreduce(len(txy), op=MPI.SUM))
+    got = float(
+        comm.allreduce(float(np.mean(txy)) * len(txy), op=MPI.SUM)
+        / comm.allreduce(len(txy), op=MPI.SUM)
+    )
     spread = float(comm.allreduce(float(np.ptp(txy)) if len(txy) else 0.0, op=MPI.MAX))
-    return {"mu_dt_e_over_eta": ratio, "steps": steps, "t": t, "tau_xy": got, "limit": lim,
-            "rel_err_vs_limit": abs(got - lim) / abs(lim), "exact_maxwell": exact, "spread": spread,
-            "limit_kind": "elastic mu*t" if ratio < 1 else "viscous eta"}
+    return {
+        "mu_dt_e_over_eta": ratio,
+        "steps": steps,
+        "t": t,
+        "tau_xy": got,
+        "limit": lim,
+        "rel_err_vs_limit": abs(got - lim) / abs(lim),
+        "exact_maxwell": exact,
+        "spread": spread,
+        "limit_kind": "elastic mu*t" if ratio < 1 else "viscous eta",
+    }
 
 
 # ---------------------------------------------------------------------- 4
@@ -151,12 +166,18 @@ def picard_vs_newton() -> dict:
     counts = {}
     for tol in (1e-2, 1e-6):
         st = StokesSolver(sw, bcs, solver="direct")
-        loop = TimeLoop(st, rh, dt_max=dt, dt_e=dt_e, picard_rtol=tol, picard_max_it=200, progress=False)
+        loop = TimeLoop(
+            st, rh, dt_max=dt, dt_e=dt_e, picard_rtol=tol, picard_max_it=200, progress=False
+        )
         rh.allocate(sw)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             info = loop.solve(dt)
-        counts[tol] = (info["picard_iterations"], info["picard_converged"], info["residual_history"][-1])
+        counts[tol] = (
+            info["picard_iterations"],
+            info["picard_converged"],
+            info["residual_history"][-1],
+        )
         ures = st.u.x.array.copy()
     out["picard_iterations_1e-2"] = counts[1e-2][0]
     out["picard_iterations_1e-6"] = counts[1e-6][0]
@@ -169,10 +190,16 @@ def picard_vs_newton() -> dict:
     D = ufl.sym(ufl.grad(st.u))
     rh.update(fields, sw.evaluate(D), None, sw.evaluate(st.p).reshape(-1), dt, dt_e)
     st.solve_linear()
-    coeffs = {"material": sw.ufl_field("material"), "tau_hat": sw.ufl_field("tau_hat"),
-              "plastic_strain": sw.ufl_field("plastic_strain"), "p": st.p}
+    coeffs = {
+        "material": sw.ufl_field("material"),
+        "tau_hat": sw.ufl_field("tau_hat"),
+        "plastic_strain": sw.ufl_field("plastic_strain"),
+        "p": st.p,
+    }
     try:
-        info = st.solve_newton(stress=lambda Du: rh.ufl_stress(Du, coeffs, dt_e=dt_e), rtol=1e-8, max_it=50)
+        info = st.solve_newton(
+            stress=lambda Du: rh.ufl_stress(Du, coeffs, dt_e=dt_e), rtol=1e-8, max_it=50
+        )
         out["newton_iterations"] = info["newton_iterations"]
         out["newton_reason"] = info["reason"]
         out["newton_converged"] = True
@@ -183,27 +210,42 @@ def picard_vs_newton() -> dict:
     out["newton_residual_history"] = st.last_info.get("residual_history", [])
     un = st.u.x.array
     den = comm.allreduce(float(np.abs(ures).max()), op=MPI.MAX)
-    out["newton_vs_picard_u_change"] = float(comm.allreduce(float(np.abs(un - ures).max()), op=MPI.MAX) / den)
+    out["newton_vs_picard_u_change"] = float(
+        comm.allreduce(float(np.abs(un - ures).max()), op=MPI.MAX) / den
+    )
     return out
 
 
 # ---------------------------------------------------------------------- 5
 def bytes_per_particle() -> dict:
-    mesh = dolfinx.mesh.create_rectangle(comm, [[0, 0], [1, 1]], [8, 8], dolfinx.mesh.CellType.triangle)
+    mesh = dolfinx.mesh.create_rectangle(
+        comm, [[0, 0], [1, 1]], [8, 8], dolfinx.mesh.CellType.triangle
+    )
     sw = Swarm.fill(mesh, PER_CELL, seed=1)
     Rheology([Material("fluid", eta=1.0)]).allocate(sw)
     visc = swarm_bytes(sw) / sw.num_global
-    visc_fields = comm.allreduce(sum(a.nbytes for a in sw.fields.values()), op=MPI.SUM) / sw.num_global
+    visc_fields = (
+        comm.allreduce(sum(a.nbytes for a in sw.fields.values()), op=MPI.SUM) / sw.num_global
+    )
     _, _, sw2, _ = shear_scene()
     vep = swarm_bytes(sw2) / sw2.num_global
-    vep_fields = comm.allreduce(sum(a.nbytes for a in sw2.fields.values()), op=MPI.SUM) / sw2.num_global
-    return {"viscous": visc, "viscous_fields": visc_fields, "vep": vep, "vep_fields": vep_fields,
-            "vep_field_names": sorted(sw2.fields)}
+    vep_fields = (
+        comm.allreduce(sum(a.nbytes for a in sw2.fields.values()), op=MPI.SUM) / sw2.num_global
+    )
+    return {
+        "viscous": visc,
+        "viscous_fields": visc_fields,
+        "vep": vep,
+        "vep_fields": vep_fields,
+        "vep_field_names": sorted(sw2.fields),
+    }
 
 
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description="Stokes solver benchmark")
-    p.add_argument("--quick", action="store_true", help="CI size: n = 8 base mesh, 8 sinkers, 3 contrasts")
+    p.add_argument(
+        "--quick", action="store_true", help="CI size: n = 8 base mesh, 8 sinkers, 3 contrasts"
+    )
     args = p.parse_args(argv)
     n0 = 8 if args.quick else 16
 
@@ -217,9 +259,14 @@ def main(argv=None) -> dict:
         ("al", "P2-P0", {"schur": "al"}),
         ("al_gamg", "P2-P0", {"schur": "al", "al_velocity": "gamg", "al_gamma": AL_GAMG_GAMMA}),
     ]
-    skip = {"wbfbt": 1e4, "al_gamg": 1e4}  # they fail above (DIVERGED_MAX_IT; capped or NaN GAMG): see the docs
-    say(f"== 1. Multi-sinker: FGMRES iterations vs contrast (n = {n0}, {comm.size} ranks; "
-        "- = not converged or a capped inner solve)")
+    skip = {
+        "wbfbt": 1e4,
+        "al_gamg": 1e4,
+    }  # they fail above (DIVERGED_MAX_IT; capped or NaN GAMG): see the docs
+    say(
+        f"== 1. Multi-sinker: FGMRES iterations vs contrast (n = {n0}, {comm.size} ranks; "
+        "- = not converged or a capped inner solve)"
+    )
     say(f"{'schur':>10} {'pair':>6} {'sinkers':>7} " + " ".join(f"{c:>8.0e}" for c in contrasts))
     runs = []
     iters: dict = {}
@@ -233,17 +280,35 @@ def main(argv=None) -> dict:
                 r["config"] = label
                 runs.append(r)
                 row.append(r)
-                iters.setdefault(label, {}).setdefault(f"sinkers={k}", {})[f"{c:.0e}"] = r["iterations"]
-            say(f"{label:>10} {pair:>6} {k:7d} " + " ".join(f"{(r['iterations'] if r['converged'] else '-')!s:>8}" for r in row))
+                iters.setdefault(label, {}).setdefault(f"sinkers={k}", {})[f"{c:.0e}"] = r[
+                    "iterations"
+                ]
+            say(
+                f"{label:>10} {pair:>6} {k:7d} "
+                + " ".join(f"{(r['iterations'] if r['converged'] else '-')!s:>8}" for r in row)
+            )
 
-    say(f"== 2. Multi-sinker (8 sinkers): iterations and time vs mesh, and MUMPS on the same system ({comm.size} "
-        "ranks, times include the set-up)")
-    say(f"{'schur':>10} {'n':>5} {'contrast':>8} {'dofs':>8} {'its':>5} {'inner':>6} {'fs [s]':>8} {'mumps [s]':>9}")
+    say(
+        f"== 2. Multi-sinker (8 sinkers): iterations and time vs mesh, and MUMPS on the same system ({comm.size} "
+        "ranks, times include the set-up)"
+    )
+    say(
+        f"{'schur':>10} {'n':>5} {'contrast':>8} {'dofs':>8} {'its':>5} {'inner':>6} {'fs [s]':>8} {'mumps [s]':>9}"
+    )
     by_h: dict = {}
     tvm = []
-    c_mesh = 1e2 if args.quick else 1e4  # the contrast of the mesh sweep and of the MUMPS comparison
-    mesh_configs = [("cell_mean", "P2-P1", {}, (n0, 2 * n0, 4 * n0)),
-                    ("al", "P2-P0", {"schur": "al"}, (n0, 2 * n0, 4 * n0) if args.quick else (n0, 2 * n0, 4 * n0, 8 * n0))]
+    c_mesh = (
+        1e2 if args.quick else 1e4
+    )  # the contrast of the mesh sweep and of the MUMPS comparison
+    mesh_configs = [
+        ("cell_mean", "P2-P1", {}, (n0, 2 * n0, 4 * n0)),
+        (
+            "al",
+            "P2-P0",
+            {"schur": "al"},
+            (n0, 2 * n0, 4 * n0) if args.quick else (n0, 2 * n0, 4 * n0, 8 * n0),
+        ),
+    ]
     for label, pair, kw, ns in mesh_configs:
         for n in ns:
             for c in (1.0, c_mesh, 1e8):
@@ -257,15 +322,29 @@ def main(argv=None) -> dict:
                 if c == c_mesh:
                     d = cases.multi_sinker(n, 8, c, elements=pair, solver="direct")
                     tm = d["time_s"] if d["converged"] else None
-                    tvm.append({"config": label, "elements": pair, "n": n, "dofs": r["dofs"],
-                                "fieldsplit_s": r["time_s"] if r["converged"] else None, "mumps_s": tm,
-                                "ratio_fieldsplit_over_mumps": (r["time_s"] / tm) if (tm and r["converged"]) else None,
-                                "iterations": r["iterations"]})
-                say(f"{label:>10} {n:5d} {c:8.0e} {r['dofs']:8d} {r['iterations']!s:>5} {r['inner_iterations']:6d} "
-                    f"{r['time_s']:8.2f} {(f'{tm:9.2f}' if tm is not None else ' ' * 9)}")
+                    tvm.append(
+                        {
+                            "config": label,
+                            "elements": pair,
+                            "n": n,
+                            "dofs": r["dofs"],
+                            "fieldsplit_s": r["time_s"] if r["converged"] else None,
+                            "mumps_s": tm,
+                            "ratio_fieldsplit_over_mumps": (r["time_s"] / tm)
+                            if (tm and r["converged"])
+                            else None,
+                            "iterations": r["iterations"],
+                        }
+                    )
+                say(
+                    f"{label:>10} {n:5d} {c:8.0e} {r['dofs']:8d} {r['iterations']!s:>5} {r['inner_iterations']:6d} "
+                    f"{r['time_s']:8.2f} {(f'{tm:9.2f}' if tm is not None else ' ' * 9)}"
+                )
 
     n3 = (4, 8) if args.quick else (8, 16)
-    say(f"== 2c. 3D multi-sinker (8 spheres of radius {R3D}, P2-P0 tetrahedra, AL, and MUMPS; {comm.size} ranks)")
+    say(
+        f"== 2c. 3D multi-sinker (8 spheres of radius {R3D}, P2-P0 tetrahedra, AL, and MUMPS; {comm.size} ranks)"
+    )
     say(f"{'n':>5} {'contrast':>8} {'dofs':>8} {'its':>5} {'al [s]':>8} {'mumps [s]':>9}")
     by_h_3d: dict = {}
     tvm_3d = []
@@ -277,20 +356,38 @@ def main(argv=None) -> dict:
             by_h_3d.setdefault(f"{c:.0e}", {})[str(n)] = r["iterations"]
             tm = None
             if c == 1e4:
-                d = cases.multi_sinker(n, 8, c, elements="P2-P0", dim=3, radius=R3D, solver="direct")
+                d = cases.multi_sinker(
+                    n, 8, c, elements="P2-P0", dim=3, radius=R3D, solver="direct"
+                )
                 tm = d["time_s"] if d["converged"] else None
-                tvm_3d.append({"n": n, "dofs": r["dofs"], "al_s": r["time_s"] if r["converged"] else None,
-                               "mumps_s": tm, "iterations": r["iterations"],
-                               "ratio_al_over_mumps": (r["time_s"] / tm) if (tm and r["converged"]) else None})
-            say(f"{n:5d} {c:8.0e} {r['dofs']:8d} {r['iterations']!s:>5} {r['time_s']:8.2f} "
-                f"{(f'{tm:9.2f}' if tm is not None else ' ' * 9)}")
+                tvm_3d.append(
+                    {
+                        "n": n,
+                        "dofs": r["dofs"],
+                        "al_s": r["time_s"] if r["converged"] else None,
+                        "mumps_s": tm,
+                        "iterations": r["iterations"],
+                        "ratio_al_over_mumps": (r["time_s"] / tm)
+                        if (tm and r["converged"])
+                        else None,
+                    }
+                )
+            say(
+                f"{n:5d} {c:8.0e} {r['dofs']:8d} {r['iterations']!s:>5} {r['time_s']:8.2f} "
+                f"{(f'{tm:9.2f}' if tm is not None else ' ' * 9)}"
+            )
 
-    say("== 2b. Circular inclusion (Schmid & Podladchikov 2003), MUMPS: relative L2 errors and rates")
+    say(
+        "== 2b. Circular inclusion (Schmid & Podladchikov 2003), MUMPS: relative L2 errors and rates"
+    )
     ns_inc = (16, 32) if args.quick else (32, 64, 128)
     etas = (1e3,) if args.quick else (1e3, 1e6, 1e10)
     inc_rows = []
     rates: dict = {}
-    say(f"{'eta_c':>8} {'quadrature':>10} " + " ".join(f"{'u' + str(n):>9} {'p' + str(n):>9}" for n in ns_inc))
+    say(
+        f"{'eta_c':>8} {'quadrature':>10} "
+        + " ".join(f"{'u' + str(n):>9} {'p' + str(n):>9}" for n in ns_inc)
+    )
     for eta_c in etas:
         for q in ("gauss", "particles"):
             rr = [cases.inclusion(n, eta_c, q) for n in ns_inc]
@@ -298,7 +395,9 @@ def main(argv=None) -> dict:
             eu = [r["u_l2_rel"] for r in rr]
             ep = [r["p_l2_rel"] for r in rr]
             rates[f"{eta_c:.0e}/{q}"] = {
-                "n": list(ns_inc), "u_l2": eu, "p_l2": ep,
+                "n": list(ns_inc),
+                "u_l2": eu,
+                "p_l2": ep,
                 "u_rate": [math.log2(a / b) for a, b in zip(eu[:-1], eu[1:])],
                 "p_rate": [math.log2(a / b) for a, b in zip(ep[:-1], ep[1:])],
             }
@@ -307,18 +406,24 @@ def main(argv=None) -> dict:
     say("== 3. Maxwell limits (simple shear, rate 1, 3 steps dt = dt_e)")
     mx = [maxwell(1e-8), maxwell(1e8)]
     for r in mx:
-        say(f"mu dt_e/eta = {r['mu_dt_e_over_eta']:.0e}: tau_xy = {r['tau_xy']:.6e}, {r['limit_kind']} = "
-            f"{r['limit']:.6e}, rel. err {r['rel_err_vs_limit']:.2e}, spread {r['spread']:.1e}")
+        say(
+            f"mu dt_e/eta = {r['mu_dt_e_over_eta']:.0e}: tau_xy = {r['tau_xy']:.6e}, {r['limit_kind']} = "
+            f"{r['limit']:.6e}, rel. err {r['rel_err_vs_limit']:.2e}, spread {r['spread']:.1e}"
+        )
 
     say("== 4. Picard vs Newton (first step of the shear-band tiny case)")
     pn = picard_vs_newton()
-    say(f"Picard: {pn['picard_iterations_1e-2']} its to 1e-2, {pn['picard_iterations_1e-6']} to 1e-6 "
-        f"(converged {pn['picard_converged_1e-6']}); Newton: {pn['newton_iterations']} its ({pn['newton_reason'][:60]})")
+    say(
+        f"Picard: {pn['picard_iterations_1e-2']} its to 1e-2, {pn['picard_iterations_1e-6']} to 1e-6 "
+        f"(converged {pn['picard_converged_1e-6']}); Newton: {pn['newton_iterations']} its ({pn['newton_reason'][:60]})"
+    )
 
     say("== 5. Bytes per particle")
     bp = bytes_per_particle()
-    say(f"viscous: {bp['viscous']:.1f} B ({bp['viscous_fields']:.0f} in fields); visco-elasto-plastic: "
-        f"{bp['vep']:.1f} B ({bp['vep_fields']:.0f} in fields {bp['vep_field_names']})")
+    say(
+        f"viscous: {bp['viscous']:.1f} B ({bp['viscous_fields']:.0f} in fields); visco-elasto-plastic: "
+        f"{bp['vep']:.1f} B ({bp['vep_fields']:.0f} in fields {bp['vep_field_names']})"
+    )
 
     def growth(a, b):
         return None if a is None or b is None or a == 0 else b / a
@@ -326,11 +431,14 @@ def main(argv=None) -> dict:
     def floors(label):
         t = iters[label]["sinkers=8"]
         h = by_h[label][f"{c_mesh:.0e}"]
-        return {"iteration_growth_1_to_1e8": growth(t["1e+00"], t.get("1e+08")),
-                "iteration_growth_1_to_1e10": growth(t["1e+00"], t.get("1e+10")),
-                "iteration_growth_h_to_h4": growth(h[str(n0)], h[str(4 * n0)]),
-                "iteration_growth_h_to_h4_contrast_1": growth(by_h[label]["1e+00"][str(n0)],
-                                                              by_h[label]["1e+00"][str(4 * n0)])}
+        return {
+            "iteration_growth_1_to_1e8": growth(t["1e+00"], t.get("1e+08")),
+            "iteration_growth_1_to_1e10": growth(t["1e+00"], t.get("1e+10")),
+            "iteration_growth_h_to_h4": growth(h[str(n0)], h[str(4 * n0)]),
+            "iteration_growth_h_to_h4_contrast_1": growth(
+                by_h[label]["1e+00"][str(n0)], by_h[label]["1e+00"][str(4 * n0)]
+            ),
+        }
 
     fl = {"al (P2-P0)": floors("al"), "cell_mean (P2-P1)": floors("cell_mean")}
     res = {
@@ -345,13 +453,26 @@ def main(argv=None) -> dict:
         "iters_by_h_3d": by_h_3d,
         "time_vs_mumps_3d": tvm_3d,
         "capped_inner_solves": int(sum(r["capped_inner_solves"] for r in runs)),
-        "capped_inner_solves_by_config": {lab: int(sum(r["capped_inner_solves"] for r in runs if r["config"] == lab))
-                                          for lab in dict.fromkeys(r["config"] for r in runs)},
-        "failed_solves": [{k: r[k] for k in ("config", "n", "dim", "sinkers", "contrast", "reason")}
-                          for r in runs if not r["converged"]],
+        "capped_inner_solves_by_config": {
+            lab: int(sum(r["capped_inner_solves"] for r in runs if r["config"] == lab))
+            for lab in dict.fromkeys(r["config"] for r in runs)
+        },
+        "failed_solves": [
+            {k: r[k] for k in ("config", "n", "dim", "sinkers", "contrast", "reason")}
+            for r in runs
+            if not r["converged"]
+        ],
         "time_vs_mumps": tvm,
-        "solcx_l2_rates": {"problem": "circular inclusion, Schmid & Podladchikov (2003), P2-P1, MUMPS", **rates},
-        "maxwell": {f"{r['mu_dt_e_over_eta']:.0e}": {k: r[k] for k in ("tau_xy", "limit", "rel_err_vs_limit")} for r in mx},
+        "solcx_l2_rates": {
+            "problem": "circular inclusion, Schmid & Podladchikov (2003), P2-P1, MUMPS",
+            **rates,
+        },
+        "maxwell": {
+            f"{r['mu_dt_e_over_eta']:.0e}": {
+                k: r[k] for k in ("tau_xy", "limit", "rel_err_vs_limit")
+            }
+            for r in mx
+        },
         "picard_vs_newton": {k: v for k, v in pn.items() if k != "newton_residual_history"},
         "bytes_per_particle_viscous": bp["viscous"],
         "bytes_per_particle_vep": bp["vep"],

@@ -44,9 +44,12 @@ comm = MPI.COMM_WORLD
 RC = 0.2  # inclusion radius in the box [-1, 1]^2 (its boundary cuts cells on every mesh)
 
 
-def inclusion_solution(x, y, eta_c: float, eta_m: float = 1.0, rc: float = RC, e: float = 1.0, lib=np):
+def inclusion_solution(
+    x, y, eta_c: float, eta_m: float = 1.0, rc: float = RC, e: float = 1.0, lib=np
+):
     """(u, v, p) of the circular inclusion at points (x, y); ``lib`` is numpy (arrays)
-    or :mod:`ufl` (spatial coordinates)."""
+    or :mod:`ufl` (spatial coordinates).
+    """
     A = eta_m * (eta_c - eta_m) / (eta_c + eta_m)
     B = e * A / eta_m
     r2 = x**2 + y**2
@@ -59,12 +62,20 @@ def inclusion_solution(x, y, eta_c: float, eta_m: float = 1.0, rc: float = RC, e
         inside = r2 < rc**2
         return np.where(inside, k * x, uo), np.where(inside, -k * y, vo), np.where(inside, 0.0, po)
     inside = ufl.lt(r2, rc**2)
-    return ufl.conditional(inside, k * x, uo), ufl.conditional(inside, -k * y, vo), ufl.conditional(inside, 0.0, po)
+    return (
+        ufl.conditional(inside, k * x, uo),
+        ufl.conditional(inside, -k * y, vo),
+        ufl.conditional(inside, 0.0, po),
+    )
 
 
 def _l2(msh, a, degree: int = 8) -> float:
     dxh = ufl.dx(domain=msh, metadata={"quadrature_degree": degree})
-    return float(np.sqrt(msh.comm.allreduce(dolfinx.fem.assemble_scalar(dolfinx.fem.form(ufl.inner(a, a) * dxh)))))
+    return float(
+        np.sqrt(
+            msh.comm.allreduce(dolfinx.fem.assemble_scalar(dolfinx.fem.form(ufl.inner(a, a) * dxh)))
+        )
+    )
 
 
 def inclusion(n: int, eta_c: float, quadrature: str, per_cell: int = 16) -> dict:
@@ -73,8 +84,11 @@ def inclusion(n: int, eta_c: float, quadrature: str, per_cell: int = 16) -> dict
     viscosity is read at Gauss points of degree 4 (``quadrature="gauss"``) or at
     ``per_cell`` random particles with ``moment:2`` weights (``"particles"``).
     Returns the relative L2 errors of velocity and pressure (pressure against the
-    analytic one minus its mean)."""
-    msh = dolfinx.mesh.create_rectangle(comm, [[-1, -1], [1, 1]], [n, n], dolfinx.mesh.CellType.triangle)
+    analytic one minus its mean).
+    """
+    msh = dolfinx.mesh.create_rectangle(
+        comm, [[-1, -1], [1, 1]], [n, n], dolfinx.mesh.CellType.triangle
+    )
     if quadrature == "gauss":
         sw = Swarm.gauss(msh, 4)
     else:
@@ -98,27 +112,51 @@ def inclusion(n: int, eta_c: float, quadrature: str, per_cell: int = 16) -> dict
     ue, ve, pe = inclusion_solution(X[0], X[1], eta_c, lib=ufl)
     area = 4.0
     one = dolfinx.fem.Constant(msh, 1.0)
-    pmean = comm.allreduce(dolfinx.fem.assemble_scalar(dolfinx.fem.form(
-        pe * one * ufl.dx(domain=msh, metadata={"quadrature_degree": 8})))) / area
+    pmean = (
+        comm.allreduce(
+            dolfinx.fem.assemble_scalar(
+                dolfinx.fem.form(pe * one * ufl.dx(domain=msh, metadata={"quadrature_degree": 8}))
+            )
+        )
+        / area
+    )
     uvec = ufl.as_vector([ue, ve])
     eu = _l2(msh, st.u - uvec) / _l2(msh, uvec)
     ep = _l2(msh, st.p - (pe - pmean)) / _l2(msh, pe - pmean)
-    return {"n": n, "eta_c": eta_c, "quadrature": quadrature, "u_l2_rel": eu, "p_l2_rel": ep,
-            "true_residual": info.get("true_residual"), "time_s": dt}
+    return {
+        "n": n,
+        "eta_c": eta_c,
+        "quadrature": quadrature,
+        "u_l2_rel": eu,
+        "p_l2_rel": ep,
+        "true_residual": info.get("true_residual"),
+        "time_s": dt,
+    }
 
 
 def sinker_centres(k: int, seed: int = 2, dim: int = 2) -> np.ndarray:
-    """k centres in [0.1, 0.9]^dim from a seeded generator (the same on every rank)."""
+    """K centres in [0.1, 0.9]^dim from a seeded generator (the same on every rank)."""
     return np.random.default_rng(seed).uniform(0.1, 0.9, size=(k, dim))
 
 
-def multi_sinker(n: int, k: int, contrast: float, solver: str = "fieldsplit", schur: str | None = None,
-                 petsc_options: dict | None = None, radius: float = 0.05, per_cell: int = 16,
-                 elements: str = "P2-P1", dim: int = 2, **solver_kwargs) -> dict:
+def multi_sinker(
+    n: int,
+    k: int,
+    contrast: float,
+    solver: str = "fieldsplit",
+    schur: str | None = None,
+    petsc_options: dict | None = None,
+    radius: float = 0.05,
+    per_cell: int = 16,
+    elements: str = "P2-P1",
+    dim: int = 2,
+    **solver_kwargs,
+) -> dict:
     """One solve of the k-sinker problem on n x n (x n for ``dim=3``) simplices with the
     element pair ``elements``; ``solver_kwargs`` go to :class:`StokesSolver`. Returns
     iterations, inner-solve counts, time and whether it converged (a failure is
-    recorded with its message, never a number)."""
+    recorded with its message, never a number).
+    """
     if dim == 3:
         msh = dolfinx.mesh.create_unit_cube(comm, n, n, n)
     else:
@@ -126,7 +164,11 @@ def multi_sinker(n: int, k: int, contrast: float, solver: str = "fieldsplit", sc
     sw = Swarm.fill(msh, per_cell, seed=1)
     sw.set_weights("moment:1")
     c = sinker_centres(k, dim=dim)
-    d2 = np.min(np.sum((sw.x[:, None, :dim] - c[None, :, :]) ** 2, axis=2), axis=1) if len(sw.x) else np.zeros(0)
+    d2 = (
+        np.min(np.sum((sw.x[:, None, :dim] - c[None, :, :]) ** 2, axis=2), axis=1)
+        if len(sw.x)
+        else np.zeros(0)
+    )
     inside = d2 < radius**2
     sw.add_field("eta_eff")
     sw.fields["eta_eff"][:] = np.where(inside, contrast, 1.0)
@@ -134,23 +176,46 @@ def multi_sinker(n: int, k: int, contrast: float, solver: str = "fieldsplit", sc
     sw.fields["rho"][:] = inside.astype(float)
     opts = {"ksp_max_it": 500, "ksp_rtol": 1e-8}
     opts.update(petsc_options or {})
-    st = StokesSolver(sw, [no_slip("all")], solver=solver, schur=schur, elements=elements,
-                      petsc_options=opts if solver == "fieldsplit" else None, **solver_kwargs)
+    st = StokesSolver(
+        sw,
+        [no_slip("all")],
+        solver=solver,
+        schur=schur,
+        elements=elements,
+        petsc_options=opts if solver == "fieldsplit" else None,
+        **solver_kwargs,
+    )
     comm.barrier()
     t0 = time.perf_counter()
-    out = {"n": n, "sinkers": k, "contrast": contrast, "solver": solver, "schur": st.schur if solver == "fieldsplit" else None,
-           "elements": elements, "dim": dim, "dofs": int(st.constraint.layout.n_global)}
+    out = {
+        "n": n,
+        "sinkers": k,
+        "contrast": contrast,
+        "solver": solver,
+        "schur": st.schur if solver == "fieldsplit" else None,
+        "elements": elements,
+        "dim": dim,
+        "dofs": int(st.constraint.layout.n_global),
+    }
     try:
         info = st.solve()
-        out.update(converged=True, iterations=int(info["ksp_iterations"]), reason=info["reason"],
-                   capped_inner_solves=int(info.get("capped_inner_solves", 0)),
-                   inner_iterations=int(info.get("inner_iterations", 0)),
-                   inner_max_iterations=int(info.get("inner_max_iterations", 0)))
+        out.update(
+            converged=True,
+            iterations=int(info["ksp_iterations"]),
+            reason=info["reason"],
+            capped_inner_solves=int(info.get("capped_inner_solves", 0)),
+            inner_iterations=int(info.get("inner_iterations", 0)),
+            inner_max_iterations=int(info.get("inner_max_iterations", 0)),
+        )
     except RuntimeError as e:
         li = st.last_info
-        out.update(converged=False, iterations=None, reason=str(e)[:300],
-                   capped_inner_solves=int(li.get("capped_inner_solves", 0)),
-                   inner_iterations=int(li.get("inner_iterations", 0)),
-                   inner_max_iterations=int(li.get("inner_max_iterations", 0)))
+        out.update(
+            converged=False,
+            iterations=None,
+            reason=str(e)[:300],
+            capped_inner_solves=int(li.get("capped_inner_solves", 0)),
+            inner_iterations=int(li.get("inner_iterations", 0)),
+            inner_max_iterations=int(li.get("inner_max_iterations", 0)),
+        )
     out["time_s"] = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
     return out

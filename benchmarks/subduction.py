@@ -59,10 +59,19 @@ def _wrap(obj, name: str, acc: dict, key: str) -> None:
     setattr(obj, name, g)
 
 
-def measure(comm, nx: int, ny: int, per_cell: int, t_fix: float, timed_steps: int, out: Path | None) -> dict:
+def measure(
+    comm, nx: int, ny: int, per_cell: int, t_fix: float, timed_steps: int, out: Path | None
+) -> dict:
     """Run case f on an nx x ny mesh to time t_fix; time ``timed_steps`` steps after the first."""
     args = sub.parse(["--case", "f"])
-    cfg = {"nx": nx, "ny": ny, "per_cell": per_cell, "max_steps": 10**6, "t_end": t_fix, "solver": "direct"}
+    cfg = {
+        "nx": nx,
+        "ny": ny,
+        "per_cell": per_cell,
+        "max_steps": 10**6,
+        "t_end": t_fix,
+        "solver": "direct",
+    }
     par = sub.case_parameters("f")
     scene = sub.Scene(comm, cfg, par, args, out)
     loop = scene.loop
@@ -89,23 +98,38 @@ def measure(comm, nx: int, ny: int, per_cell: int, t_fix: float, timed_steps: in
         if len(rows) < timed_steps:
             lin = acc["linear"] - a0.get("linear", 0.0)
             asm = acc["assembly"] - a0.get("assembly", 0.0)
-            rows.append({
-                "stokes_solve": lin - asm,
-                "assembly": asm,
-                "particle_ops": (rec["time_solve"] - lin) + rec["time_advance"] + rec["time_advect"] + rec["time_population"],
-                "output": t3 - t2,
-                "diagnostics": t2 - t1,
-                "total": t3 - t0,
-                "picard_iterations": rec["picard_iterations"],
-            })
+            rows.append(
+                {
+                    "stokes_solve": lin - asm,
+                    "assembly": asm,
+                    "particle_ops": (rec["time_solve"] - lin)
+                    + rec["time_advance"]
+                    + rec["time_advect"]
+                    + rec["time_population"],
+                    "output": t3 - t2,
+                    "diagnostics": t2 - t1,
+                    "total": t3 - t0,
+                    "picard_iterations": rec["picard_iterations"],
+                }
+            )
     tip = sub.diagnostics(scene)["tip_depth"]
     loop.close()
     red = {k: float(comm.allreduce(np.mean([r[k] for r in rows]), op=MPI.MAX)) for k in rows[0]}
-    return {"nx": nx, "ny": ny, "per_cell": per_cell, "particles": int(n0), "cells": 4 * nx * ny,
-            "steps": loop.step_count, "t": loop.t, "tip_depth": float(tip),
-            "per_step_s": red, "per_picard_iteration_s": {
-                "stokes_solve": red["stokes_solve"] / red["picard_iterations"],
-                "assembly": red["assembly"] / red["picard_iterations"]}}
+    return {
+        "nx": nx,
+        "ny": ny,
+        "per_cell": per_cell,
+        "particles": int(n0),
+        "cells": 4 * nx * ny,
+        "steps": loop.step_count,
+        "t": loop.t,
+        "tip_depth": float(tip),
+        "per_step_s": red,
+        "per_picard_iteration_s": {
+            "stokes_solve": red["stokes_solve"] / red["picard_iterations"],
+            "assembly": red["assembly"] / red["picard_iterations"],
+        },
+    }
 
 
 def main(argv=None) -> dict:
@@ -117,40 +141,79 @@ def main(argv=None) -> dict:
     if a.quick:
         base, meshes, t_fix, timed = (36, 6), [(24, 4), (36, 6), (48, 8)], 4 * dt_e, 3
     else:
-        base, meshes, t_fix, timed = (72, 12), [(36, 6), (72, 12), (108, 18), (144, 24)], 8 * dt_e, 5
-    tmp = comm.bcast(tempfile.mkdtemp(prefix="bench_subduction_") if comm.rank == 0 else None, root=0)
+        base, meshes, t_fix, timed = (
+            (72, 12),
+            [(36, 6), (72, 12), (108, 18), (144, 24)],
+            8 * dt_e,
+            5,
+        )
+    tmp = comm.bcast(
+        tempfile.mkdtemp(prefix="bench_subduction_") if comm.rank == 0 else None, root=0
+    )
     ppc_rows = []
     for k, ppc in enumerate((8, 16, 32, 64)):
         ppc_rows.append(measure(comm, *base, ppc, t_fix, timed, Path(tmp) / f"ppc{ppc}"))
     # the mesh sweep and the time split at 16 particles per triangle, the demo's default
     # (at 8, 7 % of the cells lose their moment:1 weights and the tip depth moves by 48 km)
     mesh_ppc = 16
-    mesh_rows = [next(r for r in ppc_rows if r["per_cell"] == mesh_ppc) if (nx, ny) == base
-                 else measure(comm, nx, ny, mesh_ppc, t_fix, timed, Path(tmp) / f"mesh{nx}x{ny}")
-                 for nx, ny in meshes]
+    mesh_rows = [
+        next(r for r in ppc_rows if r["per_cell"] == mesh_ppc)
+        if (nx, ny) == base
+        else measure(comm, nx, ny, mesh_ppc, t_fix, timed, Path(tmp) / f"mesh{nx}x{ny}")
+        for nx, ny in meshes
+    ]
     split = dict(next(r for r in ppc_rows if r["per_cell"] == mesh_ppc)["per_step_s"])
     ref_p, ref_m = ppc_rows[-1]["tip_depth"], mesh_rows[-1]["tip_depth"]
     sens = {
-        "time": t_fix, "time_kyr": t_fix * sub.T0_YR / 1e3,
-        "ppc": [{"per_cell": r["per_cell"], "tip_depth": r["tip_depth"], "delta_vs_64": r["tip_depth"] - ref_p,
-                 "delta_km": (r["tip_depth"] - ref_p) * sub.KM0} for r in ppc_rows],
-        "mesh": [{"nx": r["nx"], "ny": r["ny"], "tip_depth": r["tip_depth"], "delta_vs_finest": r["tip_depth"] - ref_m,
-                  "delta_km": (r["tip_depth"] - ref_m) * sub.KM0} for r in mesh_rows],
+        "time": t_fix,
+        "time_kyr": t_fix * sub.T0_YR / 1e3,
+        "ppc": [
+            {
+                "per_cell": r["per_cell"],
+                "tip_depth": r["tip_depth"],
+                "delta_vs_64": r["tip_depth"] - ref_p,
+                "delta_km": (r["tip_depth"] - ref_p) * sub.KM0,
+            }
+            for r in ppc_rows
+        ],
+        "mesh": [
+            {
+                "nx": r["nx"],
+                "ny": r["ny"],
+                "tip_depth": r["tip_depth"],
+                "delta_vs_finest": r["tip_depth"] - ref_m,
+                "delta_km": (r["tip_depth"] - ref_m) * sub.KM0,
+            }
+            for r in mesh_rows
+        ],
     }
     if comm.rank == 0:
-        print(f"subduction benchmark, case f, {comm.size} rank(s), tip depth at t = {t_fix:.4g} t0 "
-              f"({t_fix * sub.T0_YR / 1e3:.4g} kyr); seconds per step (max over ranks)")
+        print(
+            f"subduction benchmark, case f, {comm.size} rank(s), tip depth at t = {t_fix:.4g} t0 "
+            f"({t_fix * sub.T0_YR / 1e3:.4g} kyr); seconds per step (max over ranks)"
+        )
         hdr = f"{'mesh':>8} {'ppc':>4} {'particles':>9} {'picard':>6} {'solve':>7} {'assem':>7} {'part':>7} {'output':>7} {'diag':>7} {'total':>7} {'tip':>9} {'d_tip km':>8}"
-        for title, rows, ref in (("particles per cell", ppc_rows, ref_p), ("mesh resolution", mesh_rows, ref_m)):
+        for title, rows, ref in (
+            ("particles per cell", ppc_rows, ref_p),
+            ("mesh resolution", mesh_rows, ref_m),
+        ):
             print(f"-- {title}")
             print(hdr)
             for r in rows:
                 s = r["per_step_s"]
-                print(f"{r['nx']:>4}x{r['ny']:<3} {r['per_cell']:>4} {r['particles']:>9} {s['picard_iterations']:>6.1f} "
-                      f"{s['stokes_solve']:>7.3f} {s['assembly']:>7.3f} {s['particle_ops']:>7.3f} {s['output']:>7.3f} "
-                      f"{s['diagnostics']:>7.3f} {s['total']:>7.3f} {r['tip_depth']:>9.5f} {(r['tip_depth'] - ref) * sub.KM0:>8.3f}")
-        result = {"step_time_split": split, "ppc_table": ppc_rows, "mesh_table": mesh_rows,
-                  "tip_depth_sensitivity": sens, "ranks": comm.size, "quick": a.quick}
+                print(
+                    f"{r['nx']:>4}x{r['ny']:<3} {r['per_cell']:>4} {r['particles']:>9} {s['picard_iterations']:>6.1f} "
+                    f"{s['stokes_solve']:>7.3f} {s['assembly']:>7.3f} {s['particle_ops']:>7.3f} {s['output']:>7.3f} "
+                    f"{s['diagnostics']:>7.3f} {s['total']:>7.3f} {r['tip_depth']:>9.5f} {(r['tip_depth'] - ref) * sub.KM0:>8.3f}"
+                )
+        result = {
+            "step_time_split": split,
+            "ppc_table": ppc_rows,
+            "mesh_table": mesh_rows,
+            "tip_depth_sensitivity": sens,
+            "ranks": comm.size,
+            "quick": a.quick,
+        }
         print(json.dumps(result))
         return result
     return {}

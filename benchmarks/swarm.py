@@ -78,7 +78,9 @@ def run(N: int, comm) -> dict:
 
     pts = np.zeros((len(x_new), 3))
     pts[:, :2] = x_new
-    t_dolfinx, data = timed(comm, lambda: dolfinx.geometry.determine_point_ownership(mesh, pts, 1e-10))
+    t_dolfinx, data = timed(
+        comm, lambda: dolfinx.geometry.determine_point_ownership(mesh, pts, 1e-10)
+    )
     dolfinx_lost = comm.allreduce(int((np.asarray(data.src_owner) < 0).sum()))
 
     V = fem.functionspace(mesh, ("Lagrange", 2, (2,)))
@@ -150,14 +152,18 @@ def advect_case(N: int, comm, repeat: int = 3) -> dict:
 
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--quick", action="store_true", help="2e4 and 1e5 particles instead of 1e5 .. 1e6")
+    p.add_argument(
+        "--quick", action="store_true", help="2e4 and 1e5 particles instead of 1e5 .. 1e6"
+    )
     args = p.parse_args(argv)
     comm = MPI.COMM_WORLD
     sizes = [20_000, 100_000] if args.quick else [100_000, 300_000, 1_000_000]
     rows = [run(N, comm) for N in sizes]
     adv = advect_case(sizes[-1], comm)
     if comm.rank == 0:
-        print(f"swarm benchmark on {comm.size} rank(s), {PER_CELL} particles per cell, displacement <= 0.3 h")
+        print(
+            f"swarm benchmark on {comm.size} rank(s), {PER_CELL} particles per cell, displacement <= 0.3 h"
+        )
         hdr = f"{'particles':>10} {'cells':>8} {'relocate s':>11} {'dolfinx s':>10} {'speedup':>8} {'migrated':>9} {'lost':>5} {'rk4 step s':>11} {'B/particle':>11}"
         print(hdr)
         print("-" * len(hdr))
@@ -176,7 +182,15 @@ def main(argv=None) -> dict:
             f"RK4 step {a['rk4_step_s']:.3f} s vs {a['rk4_step_function_eval_s']:.3f} s (x{a['rk4_speedup']:.2f})"
         )
         last = rows[-1]
-        keys = ["particles", "relocate_s", "dolfinx_locate_s", "relocate_speedup_vs_dolfinx", "lost", "rk4_step_s", "bytes_per_particle"]
+        keys = [
+            "particles",
+            "relocate_s",
+            "dolfinx_locate_s",
+            "relocate_speedup_vs_dolfinx",
+            "lost",
+            "rk4_step_s",
+            "bytes_per_particle",
+        ]
         res = {k: last[k] for k in keys}
         res["advect"] = adv
         res["ranks"] = comm.size

@@ -52,9 +52,8 @@ ROOT = Path(__file__).resolve().parents[1]
 # ------------------------------------------------------------------ the box loop
 def box_loop(comm, n: int, per_cell: int, steps: int) -> dict:
     """Run the buoyancy-driven box and return per-step means of the split (max over ranks)."""
-    import ufl
-
     import dolfinx
+    import ufl
 
     import mpic_fenicsx as mpic
     from mpic_fenicsx.solvers import StokesSolver, bcs
@@ -124,11 +123,19 @@ def box_loop(comm, n: int, per_cell: int, steps: int) -> dict:
         c1 = counts()
         if k == 0:
             continue  # JIT, symbolic factorisation
-        rows.append({
-            "solve": t1 - t0, "advect": t2 - t1, "weights": t3 - t2, "rebuild": t4 - t3, "step": t4 - t0,
-            "rebuilds": c1[0] - c0[0], "tabulations": c1[1] - c0[1],
-            "cpu_particles": (p2 - p1) + (p4 - p2), "cpu_step": p4 - p0,
-        })
+        rows.append(
+            {
+                "solve": t1 - t0,
+                "advect": t2 - t1,
+                "weights": t3 - t2,
+                "rebuild": t4 - t3,
+                "step": t4 - t0,
+                "rebuilds": c1[0] - c0[0],
+                "tabulations": c1[1] - c0[1],
+                "cpu_particles": (p2 - p1) + (p4 - p2),
+                "cpu_step": p4 - p0,
+            }
+        )
     u = ufl.sym(ufl.grad(S.u))
     sw.evaluate(u)
     t0 = time.perf_counter()
@@ -152,7 +159,9 @@ def subduction_step(comm, size: str, steps: int) -> dict:
     """Per-step split of demos/subduction.py case f at a size, from the loop's records."""
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("demo_subduction_ts", ROOT / "demos" / "subduction.py")
+    spec = importlib.util.spec_from_file_location(
+        "demo_subduction_ts", ROOT / "demos" / "subduction.py"
+    )
     sub = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(sub)
     from mpic_fenicsx.quadrature.state import quadrature_state
@@ -173,11 +182,17 @@ def subduction_step(comm, size: str, steps: int) -> dict:
         t0 = time.perf_counter()
         rec = loop.step()
         wall = time.perf_counter() - t0
-        rows.append({
-            "step": wall, "solve": rec["time_solve"], "advance": rec["time_advance"],
-            "advect": rec["time_advect"], "population": rec["time_population"],
-            "rebuilds": st.rebuilds - r0, "tabulations": st.tabulations - t0c,
-        })
+        rows.append(
+            {
+                "step": wall,
+                "solve": rec["time_solve"],
+                "advance": rec["time_advance"],
+                "advect": rec["time_advect"],
+                "population": rec["time_population"],
+                "rebuilds": st.rebuilds - r0,
+                "tabulations": st.tabulations - t0c,
+            }
+        )
     loop.close()
     mean = {key: float(np.mean([r[key] for r in rows])) for key in rows[0]}
     red = {key: float(comm.allreduce(v, op=MPI.MAX)) for key, v in mean.items()}
@@ -187,9 +202,12 @@ def subduction_step(comm, size: str, steps: int) -> dict:
 
 
 # ---------------------------------------------------------- flow-transport coupling
-def coupling_study(comm, n: int, per_cell: int, steps: list[int], ref_steps: int, T: float = 20.0) -> list[dict]:
+def coupling_study(
+    comm, n: int, per_cell: int, steps: list[int], ref_steps: int, T: float = 20.0
+) -> list[dict]:
     """Particle-path error (rms, against ref_steps predictor-corrector steps) and wall
-    time of a sinking blob, for the explicit and the predictor-corrector coupling."""
+    time of a sinking blob, for the explicit and the predictor-corrector coupling.
+    """
     import dolfinx
 
     import mpic_fenicsx as mpic
@@ -219,17 +237,24 @@ def coupling_study(comm, n: int, per_cell: int, steps: list[int], ref_steps: int
         for k in steps:
             x, wall = run(k, coupling)
             err = float(np.sqrt((np.linalg.norm(x - ref, axis=1) ** 2).mean()))
-            rows.append({"coupling": coupling, "steps": k, "dt": T / k, "rms_path_error": err, "wall_s": wall})
+            rows.append(
+                {
+                    "coupling": coupling,
+                    "steps": k,
+                    "dt": T / k,
+                    "rms_path_error": err,
+                    "wall_s": wall,
+                }
+            )
     return rows
 
 
 # -------------------------------------------------------------------------- set-up
 def setup_ratio(comm, n: int) -> dict:
     """(fill 12 per cell + moment:1 weights) / one DOLFINx P1 elasticity assembly."""
-    import ufl
-
     import dolfinx
     import dolfinx.fem.petsc
+    import ufl
 
     import mpic_fenicsx as mpic
 
@@ -240,7 +265,9 @@ def setup_ratio(comm, n: int) -> dict:
     def eps(w):
         return ufl.sym(ufl.grad(w))
 
-    a = dolfinx.fem.form(2.0 * ufl.inner(eps(u), eps(v)) * ufl.dx + ufl.div(u) * ufl.div(v) * ufl.dx)
+    a = dolfinx.fem.form(
+        2.0 * ufl.inner(eps(u), eps(v)) * ufl.dx + ufl.div(u) * ufl.div(v) * ufl.dx
+    )
     dolfinx.fem.petsc.assemble_matrix(a).destroy()  # warm
     comm.barrier()
     t0, p0 = time.perf_counter(), time.process_time()
@@ -262,14 +289,21 @@ def setup_ratio(comm, n: int) -> dict:
     sw = mpic.Swarm.fill(msh, 12, layout="random", seed=0)
     t1 = time.perf_counter()
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # the fallback count is reported, not the point here
+        warnings.simplefilter(
+            "ignore", RuntimeWarning
+        )  # the fallback count is reported, not the point here
         sw.set_weights("moment:1")
         _ = sw.weights
     t2, p2 = time.perf_counter(), time.process_time()
     tm = lambda t: float(comm.allreduce(t, op=MPI.MAX))  # noqa: E731
-    return {"fill": tm(t1 - t0), "weights": tm(t2 - t1), "assembly": tm(t_asm),
-            "setup_ratio": tm(t2 - t0) / tm(t_asm), "setup_ratio_cpu": tm(p2 - p0) / tm(p_asm),
-            "cells": int(6 * n**3)}
+    return {
+        "fill": tm(t1 - t0),
+        "weights": tm(t2 - t1),
+        "assembly": tm(t_asm),
+        "setup_ratio": tm(t2 - t0) / tm(t_asm),
+        "setup_ratio_cpu": tm(p2 - p0) / tm(p_asm),
+        "cells": int(6 * n**3),
+    }
 
 
 # ------------------------------------------------------------------------ baseline
@@ -277,11 +311,21 @@ def run_baseline(commit: str, n: int, per_cell: int, steps: int, nprocs: int) ->
     """Run the box loop on the package at `commit`, in a child process of this job."""
     tmp = Path(tempfile.mkdtemp(prefix="bench_timestep_base_"))
     tar = tmp / "pkg.tar"
-    subprocess.run(["git", "-C", str(ROOT), "archive", "-o", str(tar), commit, "mpic_fenicsx"], check=True)
+    subprocess.run(
+        ["git", "-C", str(ROOT), "archive", "-o", str(tar), commit, "mpic_fenicsx"], check=True
+    )
     with tarfile.open(tar) as t:
         t.extractall(tmp, filter="data")
     env = dict(os.environ, PYTHONPATH=str(tmp), MPIC_TIMESTEP_CHILD="1")
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--child", str(n), str(per_cell), str(steps), str(tmp)]
+    cmd = [
+        sys.executable,
+        str(Path(__file__).resolve()),
+        "--child",
+        str(n),
+        str(per_cell),
+        str(steps),
+        str(tmp),
+    ]
     if nprocs > 1:
         cmd = [str(Path(sys.executable).parent / "mpiexec"), "-n", str(nprocs), *cmd]
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
@@ -296,7 +340,9 @@ def child(argv) -> None:
     import mpic_fenicsx
 
     if not str(Path(mpic_fenicsx.__file__).resolve()).startswith(str(Path(pkg).resolve())):
-        raise RuntimeError(f"baseline child imported {mpic_fenicsx.__file__}, not the package in {pkg}")
+        raise RuntimeError(
+            f"baseline child imported {mpic_fenicsx.__file__}, not the package in {pkg}"
+        )
     res = box_loop(MPI.COMM_WORLD, n, per_cell, steps)
     if MPI.COMM_WORLD.rank == 0:
         print(json.dumps(res))
@@ -319,8 +365,11 @@ def main(argv=None) -> dict:
     else:
         n, ppc, steps, sub_size, sub_steps, n_setup = 48, 36, 10, "small", 5, 16
     box = box_loop(comm, n, ppc, steps)
-    coupling = (coupling_study(comm, 10, 12, [6, 12], 48) if a.quick
-                else coupling_study(comm, 16, 16, [6, 12, 24, 48], 384))
+    coupling = (
+        coupling_study(comm, 10, 12, [6, 12], 48)
+        if a.quick
+        else coupling_study(comm, 16, 16, [6, 12, 24, 48], 384)
+    )
     sub = subduction_step(comm, sub_size, sub_steps)
     setup = setup_ratio(comm, n_setup)
     base = None
@@ -348,25 +397,35 @@ def main(argv=None) -> dict:
         result["step_speedup_vs_baseline"] = base["step"] / box["step"]
     if comm.rank == 0:
         print(f"time-step benchmark, {comm.size} rank(s); seconds per step (max over ranks)")
-        print(f"{'case':>22} {'particles':>9} {'step':>8} {'solve':>8} {'advect':>8} {'weights':>8} "
-              f"{'rebuild':>8} {'share':>6} {'rebuilds':>8} {'tabs':>5}")
+        print(
+            f"{'case':>22} {'particles':>9} {'step':>8} {'solve':>8} {'advect':>8} {'weights':>8} "
+            f"{'rebuild':>8} {'share':>6} {'rebuilds':>8} {'tabs':>5}"
+        )
         rows = [("box (this code)", box)]
         if base is not None:
             rows.append((f"box ({a.baseline[:10]})", base))
         for name, r in rows:
-            print(f"{name:>22} {r['particles']:>9} {r['step']:>8.3f} {r['solve']:>8.3f} {r['advect']:>8.3f} "
-                  f"{r['weights']:>8.3f} {r['rebuild']:>8.3f} {r['particle_share']:>6.2f} "
-                  f"{r['rebuilds']:>8.1f} {r['tabulations']:>5.1f}")
-        print(f"{'subduction ' + sub_size:>22} {sub['particles']:>9} {sub['step']:>8.3f} {sub['solve']:>8.3f} "
-              f"{sub['advect']:>8.3f} {'':>8} {'':>8} {sub['particle_share']:>6.2f} {sub['rebuilds']:>8.1f} "
-              f"{sub['tabulations']:>5.1f}")
-        print(f"set-up on {setup['cells']} tetrahedra: fill {setup['fill']:.3f} s, moment:1 {setup['weights']:.3f} s, "
-              f"assembly {setup['assembly']:.4f} s, ratio {setup['setup_ratio']:.2f} (CPU time: {setup['setup_ratio_cpu']:.2f})")
+            print(
+                f"{name:>22} {r['particles']:>9} {r['step']:>8.3f} {r['solve']:>8.3f} {r['advect']:>8.3f} "
+                f"{r['weights']:>8.3f} {r['rebuild']:>8.3f} {r['particle_share']:>6.2f} "
+                f"{r['rebuilds']:>8.1f} {r['tabulations']:>5.1f}"
+            )
+        print(
+            f"{'subduction ' + sub_size:>22} {sub['particles']:>9} {sub['step']:>8.3f} {sub['solve']:>8.3f} "
+            f"{sub['advect']:>8.3f} {'':>8} {'':>8} {sub['particle_share']:>6.2f} {sub['rebuilds']:>8.1f} "
+            f"{sub['tabulations']:>5.1f}"
+        )
+        print(
+            f"set-up on {setup['cells']} tetrahedra: fill {setup['fill']:.3f} s, moment:1 {setup['weights']:.3f} s, "
+            f"assembly {setup['assembly']:.4f} s, ratio {setup['setup_ratio']:.2f} (CPU time: {setup['setup_ratio_cpu']:.2f})"
+        )
         print(f"evaluate: {box['evaluate_ms_per_call']:.2f} ms per call")
         print("flow-transport coupling, sinking blob (rms particle-path error against a fine run):")
         print(f"{'coupling':>20} {'steps':>6} {'dt':>8} {'error':>10} {'wall s':>8}")
         for r in coupling:
-            print(f"{r['coupling']:>20} {r['steps']:>6} {r['dt']:>8.3f} {r['rms_path_error']:>10.3e} {r['wall_s']:>8.2f}")
+            print(
+                f"{r['coupling']:>20} {r['steps']:>6} {r['dt']:>8.3f} {r['rms_path_error']:>10.3e} {r['wall_s']:>8.2f}"
+            )
         if base is not None:
             print(f"step speed-up vs {a.baseline}: {result['step_speedup_vs_baseline']:.2f}")
         print(json.dumps(result))

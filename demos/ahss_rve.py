@@ -37,7 +37,6 @@ from pathlib import Path
 from mpi4py import MPI
 
 import numpy as np
-
 from dolfinx import mesh
 
 from mpic_fenicsx import Swarm
@@ -60,18 +59,38 @@ FERRITE = J2Phase(E, NU, SwiftHardening(0.500, 93.0, 0.21))
 AUSTENITE = J2Phase(E, NU, SwiftHardening(0.780, 50.0, 0.22))
 MARTENSITE = J2Phase(E, NU, SwiftHardening(2.550, 800.0, 0.20))
 SIZES = {
-    "tiny": dict(n=4, per_cell=4, h=0.25, strains=[0.002, 0.01, 0.02], strip=1, strip_strains=[0.001, 0.004]),
-    "small": dict(n=8, per_cell=9, h=0.1, strains=list(np.linspace(0.002, 0.05, 8)), strip=4,
-                  strip_strains=[0.001, 0.002, 0.004, 0.006]),
-    "paper": dict(n=16, per_cell=16, h=0.05, strains=list(np.linspace(0.002, 0.1, 20)), strip=8,
-                  strip_strains=list(np.linspace(0.001, 0.01, 8))),
+    "tiny": dict(
+        n=4, per_cell=4, h=0.25, strains=[0.002, 0.01, 0.02], strip=1, strip_strains=[0.001, 0.004]
+    ),
+    "small": dict(
+        n=8,
+        per_cell=9,
+        h=0.1,
+        strains=list(np.linspace(0.002, 0.05, 8)),
+        strip=4,
+        strip_strains=[0.001, 0.002, 0.004, 0.006],
+    ),
+    "paper": dict(
+        n=16,
+        per_cell=16,
+        h=0.05,
+        strains=list(np.linspace(0.002, 0.1, 20)),
+        strip=8,
+        strip_strains=list(np.linspace(0.001, 0.01, 8)),
+    ),
 }
-POLICIES = {"none": {}, "a_skip_elastic": dict(skip_tol=2e-3), "b_shared_elastic_tangent": dict(shared_elastic_tangent=True),
-            "c_modified_newton": dict(modified_newton=True)}
+POLICIES = {
+    "none": {},
+    "a_skip_elastic": dict(skip_tol=2e-3),
+    "b_shared_elastic_tangent": dict(shared_elastic_tangent=True),
+    "c_modified_newton": dict(modified_newton=True),
+}
 
 
 def parse(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description="DP/TRIP unit cells: MPIC vs FEM RVEs, linear and periodic BCs, FE2 strip")
+    p = argparse.ArgumentParser(
+        description="DP/TRIP unit cells: MPIC vs FEM RVEs, linear and periodic BCs, FE2 strip"
+    )
     p.add_argument("--size", choices=list(SIZES), default="tiny")
     p.add_argument("--output", default="output/ahss_rve")
     return p.parse_args(argv)
@@ -79,6 +98,7 @@ def parse(argv=None) -> argparse.Namespace:
 
 # %% [markdown]
 # ## Effective curves of one unit cell
+
 
 # %%
 def body_fitted() -> bool:
@@ -97,7 +117,15 @@ def curve(steel, bc, method, prm):
         else (J2Material([FERRITE, AUSTENITE, MARTENSITE]), trip_unit_cell(), TRIP_FRACTIONS)
     )
     if method == "MPIC":
-        rve = RVE(mat, phase=phase, n=prm["n"], bc=bc, particles="random", per_cell=prm["per_cell"], seed=2)
+        rve = RVE(
+            mat,
+            phase=phase,
+            n=prm["n"],
+            bc=bc,
+            particles="random",
+            per_cell=prm["per_cell"],
+            seed=2,
+        )
     elif body_fitted():
         msh, cell_phase = mesh_from_geo(f"{steel.lower()}_unit_cell", h=prm["h"])
         rve = RVE(mat, mesh=msh, cell_phase=cell_phase, bc=bc, particles="gauss", per_cell=2)
@@ -107,8 +135,12 @@ def curve(steel, bc, method, prm):
     for e in prm["strains"]:
         res = rve.solve(np.diag([1 + e, 1 / (1 + e)]), tangent=False, nsteps=2)
         out.append(float(von_mises(res.cauchy[None])[0]))
-    return {"strain": [float(np.log(1 + e)) for e in prm["strains"]], "von_mises": out,
-            "fractions": rve.fractions.tolist(), "target_fractions": list(fr)}, rve
+    return {
+        "strain": [float(np.log(1 + e)) for e in prm["strains"]],
+        "von_mises": out,
+        "fractions": rve.fractions.tolist(),
+        "target_fractions": list(fr),
+    }, rve
 
 
 # %% [markdown]
@@ -119,19 +151,32 @@ def curve(steel, bc, method, prm):
 # Gauss point per triangle is a macro particle whose RVE (periodic DP cell, 4 x 4 grid)
 # supplies P and dP/dF.  The same loading runs without and with each reuse policy.
 
+
 # %%
 def fe2_strip(prm, policy=None):
     comm = MPI.COMM_WORLD
     nx = prm["strip"]
     msh = mesh.create_rectangle(comm, [[0, 0], [nx, 1]], [nx, 1], mesh.CellType.triangle)
     sw = Swarm.gauss(msh, 1)
-    rve = RVE(J2Material([FERRITE, MARTENSITE]), phase=dp_unit_cell(), n=4, bc="periodic", per_cell=4, seed=1)
+    rve = RVE(
+        J2Material([FERRITE, MARTENSITE]),
+        phase=dp_unit_cell(),
+        n=4,
+        bc="periodic",
+        per_cell=4,
+        seed=1,
+    )
     mat = FE2Material(rve, sw, **POLICIES[policy or "none"])
     bcs = [
         DisplacementBC(lambda x: np.isclose(x[0], 0.0), None, name="left"),  # clamped
-        DisplacementBC(lambda x: np.isclose(x[0], nx),
-                       lambda x, t0, t1: np.vstack([np.full(x.shape[1], (t1 - t0) * nx), np.zeros(x.shape[1])]),
-                       components=[0], name="right"),
+        DisplacementBC(
+            lambda x: np.isclose(x[0], nx),
+            lambda x, t0, t1: np.vstack(
+                [np.full(x.shape[1], (t1 - t0) * nx), np.zeros(x.shape[1])]
+            ),
+            components=[0],
+            name="right",
+        ),
     ]
     s = FE2Solver(sw, mat, degree=1, mode="follow", bcs=bcs, rtol=1e-9)
     R, secs = [], []
@@ -145,15 +190,22 @@ def fe2_strip(prm, policy=None):
     gather = lambda a: np.concatenate(comm.allgather(np.asarray(a)))  # noqa: E731
     order = np.argsort(gather(sw.ids))
     stats = {k: comm.allreduce(v) for k, v in mat.stats.items()}
-    return {"strain": list(prm["strip_strains"]), "reaction": R, "macro_particles": sw.num_global,
-            "seconds_per_increment": float(np.mean(secs)), "stats": stats,
-            "macro_iterations": sum(r.iterations for r in s.history if r.converged),
-            "x": gather(sw.x[:, :2])[order].tolist(), "von_mises": gather(vm)[order].tolist(),
-            "eps_p": gather(sw.fields["rve_eps_p"])[order].tolist()}
+    return {
+        "strain": list(prm["strip_strains"]),
+        "reaction": R,
+        "macro_particles": sw.num_global,
+        "seconds_per_increment": float(np.mean(secs)),
+        "stats": stats,
+        "macro_iterations": sum(r.iterations for r in s.history if r.converged),
+        "x": gather(sw.x[:, :2])[order].tolist(),
+        "von_mises": gather(vm)[order].tolist(),
+        "eps_p": gather(sw.fields["rve_eps_p"])[order].tolist(),
+    }
 
 
 # %% [markdown]
 # ## Figures: effective curves (Fig. 9), von Mises maps (Fig. 8c,d), macro strip
+
 
 # %%
 def plot(out: Path, curves: dict, rves: dict, strip: dict) -> None:
@@ -167,7 +219,14 @@ def plot(out: Path, curves: dict, rves: dict, strip: dict) -> None:
         for bc, color in (("linear", "C0"), ("periodic", "C3")):
             for method, style in (("FEM", "-"), ("MPIC", "o--")):
                 c = curves[f"{steel}/{bc}/{method}"]
-                ax.plot(c["strain"], c["von_mises"], style, color=color, ms=4, label=f"{method}, {bc} BC")
+                ax.plot(
+                    c["strain"],
+                    c["von_mises"],
+                    style,
+                    color=color,
+                    ms=4,
+                    label=f"{method}, {bc} BC",
+                )
         ax.set_title(f"{steel} unit cell")
         ax.set_xlabel("macro log strain")
         ax.grid(alpha=0.3)
@@ -183,8 +242,14 @@ def plot(out: Path, curves: dict, rves: dict, strip: dict) -> None:
             rve = rves[f"{steel}/periodic/{method}"]
             x = rve.swarm.x
             ax = axes[row, col]
-            sc = ax.scatter(x[:, 0], x[:, 1], c=rve.von_mises(), s=5 if method == "MPIC" else 3, cmap="viridis",
-                            edgecolors="none")
+            sc = ax.scatter(
+                x[:, 0],
+                x[:, 1],
+                c=rve.von_mises(),
+                s=5 if method == "MPIC" else 3,
+                cmap="viridis",
+                edgecolors="none",
+            )
             fig.colorbar(sc, ax=ax, shrink=0.8, label="von Mises (GPa)")
             ax.set_aspect("equal")
             ax.set_xticks([])
@@ -196,13 +261,18 @@ def plot(out: Path, curves: dict, rves: dict, strip: dict) -> None:
 
     fig, axes = plt.subplots(2, 1, figsize=(7, 3.8))
     x = np.array(strip["x"])
-    for ax, key, label in zip(axes, ("von_mises", "eps_p"), ("von Mises (GPa)", "RVE mean plastic strain")):
+    for ax, key, label in zip(
+        axes, ("von_mises", "eps_p"), ("von Mises (GPa)", "RVE mean plastic strain")
+    ):
         sc = ax.scatter(x[:, 0], x[:, 1], c=strip[key], s=90, marker="o", cmap="magma")
         ax.set_xlim(0, x[:, 0].max() + x[:, 0].min())
         ax.set_ylim(0, 1)
         fig.colorbar(sc, ax=ax, label=label)
         ax.set_aspect("equal")
-    axes[0].set_title(f"FE2 strip at strain {strip['strain'][-1]:g} ({strip['macro_particles']} macro particles)", fontsize=9)
+    axes[0].set_title(
+        f"FE2 strip at strain {strip['strain'][-1]:g} ({strip['macro_particles']} macro particles)",
+        fontsize=9,
+    )
     fig.tight_layout()
     fig.savefig(out / "fe2_strip.png", dpi=80)
     plt.close(fig)
@@ -229,12 +299,20 @@ def main(argv=None) -> dict:
     strips = {name: fe2_strip(prm, name) for name in POLICIES}
     strip = strips["none"]
     R0 = np.array(strip["reaction"])
-    reuse = {name: {"seconds_per_increment": r["seconds_per_increment"],
-                    "speedup": strip["seconds_per_increment"] / r["seconds_per_increment"],
-                    "reaction_rel_err": float(np.abs(np.array(r["reaction"]) - R0).max() / np.abs(R0).max()),
-                    "rve_solves": r["stats"]["solves"], "tangents": r["stats"]["tangents"],
-                    "skipped": r["stats"]["skipped"], "macro_iterations": r["macro_iterations"]}
-             for name, r in strips.items()}
+    reuse = {
+        name: {
+            "seconds_per_increment": r["seconds_per_increment"],
+            "speedup": strip["seconds_per_increment"] / r["seconds_per_increment"],
+            "reaction_rel_err": float(
+                np.abs(np.array(r["reaction"]) - R0).max() / np.abs(R0).max()
+            ),
+            "rve_solves": r["stats"]["solves"],
+            "tangents": r["stats"]["tangents"],
+            "skipped": r["stats"]["skipped"],
+            "macro_iterations": r["macro_iterations"],
+        }
+        for name, r in strips.items()
+    }
     if comm.rank == 0 and args.size != "tiny":
         out.mkdir(parents=True, exist_ok=True)
         plot(out, curves, rves, strip)
@@ -244,8 +322,13 @@ def main(argv=None) -> dict:
         "fe2_strip": strip,
         "fe2_reuse": reuse,
         "fem_mesh": "body-fitted gmsh" if body_fitted() else "regular grid",
-        "parameters": {"size": args.size, **{k: v for k, v in prm.items() if k != "strains"},
-                       "strains": [float(e) for e in prm["strains"]], "E_GPa": E, "nu": NU},
+        "parameters": {
+            "size": args.size,
+            **{k: v for k, v in prm.items() if k != "strains"},
+            "strains": [float(e) for e in prm["strains"]],
+            "E_GPa": E,
+            "nu": NU,
+        },
         "ranks": comm.size,
         "versions": versions(),
     }
@@ -253,8 +336,10 @@ def main(argv=None) -> dict:
         out.mkdir(parents=True, exist_ok=True)
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
         for name, r in reuse.items():
-            print(f"FE2 strip, policy {name}: {r['seconds_per_increment']:.3f} s per macro increment "
-                  f"(speed-up {r['speedup']:.2f}), reaction error {r['reaction_rel_err']:.1e}")
+            print(
+                f"FE2 strip, policy {name}: {r['seconds_per_increment']:.3f} s per macro increment "
+                f"(speed-up {r['speedup']:.2f}), reaction error {r['reaction_rel_err']:.1e}"
+            )
         print(json.dumps({"mpic_vs_fem_rel_diff": diff, "fe2_reaction": strip["reaction"]}))
     return summary
 

@@ -52,7 +52,6 @@ import time
 from pathlib import Path
 
 from mpi4py import MPI
-from petsc4py import PETSc
 
 import dolfinx
 import dolfinx.fem.petsc
@@ -70,7 +69,11 @@ SIZES = {
     # coarse cells per side, particles per cell to try, weight schemes to try
     "tiny": {"n": 8, "per_cell": [4, 16], "schemes": ["volume", "voronoi", "moment:1"]},
     "small": {"n": 32, "per_cell": [4, 16, 64], "schemes": ["volume", "voronoi", "moment:1"]},
-    "paper": {"n": 64, "per_cell": [4, 16, 64, 256], "schemes": ["volume", "voronoi", "moment:1", "moment:2"]},
+    "paper": {
+        "n": 64,
+        "per_cell": [4, 16, 64, 256],
+        "schemes": ["volume", "voronoi", "moment:1", "moment:2"],
+    },
 }
 CENTRE = (0.52, 0.47)
 RADIUS = 0.3
@@ -78,7 +81,9 @@ LU = {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mump
 
 
 def parse(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description="Poisson with a particle-carried discontinuous conductivity")
+    p = argparse.ArgumentParser(
+        description="Poisson with a particle-carried discontinuous conductivity"
+    )
     p.add_argument("--size", choices=sorted(SIZES), default="small")
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--k-inside", type=float, default=100.0)
@@ -159,13 +164,18 @@ class Reference:
     def norms(self, w) -> tuple[float, float]:
         comm = self.mesh.comm
         l2 = comm.allreduce(fem.assemble_scalar(fem.form(w * w * self.dx)), op=MPI.SUM)
-        en = comm.allreduce(fem.assemble_scalar(fem.form(self.k * ufl.inner(ufl.grad(w), ufl.grad(w)) * self.dx)), op=MPI.SUM)
+        en = comm.allreduce(
+            fem.assemble_scalar(fem.form(self.k * ufl.inner(ufl.grad(w), ufl.grad(w)) * self.dx)),
+            op=MPI.SUM,
+        )
         return math.sqrt(l2), math.sqrt(en)
 
     def errors(self, uh: fem.Function) -> dict:
         key = id(uh.function_space)
         if key not in self._data:
-            self._data[key] = fem.create_interpolation_data(self.V, uh.function_space, self.cells, padding=1e-10)
+            self._data[key] = fem.create_interpolation_data(
+                self.V, uh.function_space, self.cells, padding=1e-10
+            )
         w = fem.Function(self.V)
         w.interpolate_nonmatching(uh, self.cells, self._data[key])
         w.x.scatter_forward()
@@ -231,7 +241,14 @@ def picture_particles(swarm: Swarm, n: int, path: Path) -> None:
         ax.plot([0, 1], [g, g], color="0.7", lw=0.3)
     for s in np.linspace(-1, 1, 2 * n + 1):
         ax.plot([max(0, -s), min(1, 1 - s)], [max(0, s), min(1, 1 + s)], color="0.85", lw=0.2)
-    ax.scatter(x[:, 0], x[:, 1], c=np.log10(k), s=max(0.3, 3000.0 / max(len(x), 1)), cmap="coolwarm", linewidths=0)
+    ax.scatter(
+        x[:, 0],
+        x[:, 1],
+        c=np.log10(k),
+        s=max(0.3, 3000.0 / max(len(x), 1)),
+        cmap="coolwarm",
+        linewidths=0,
+    )
     ax.set_aspect("equal")
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1)
@@ -247,7 +264,12 @@ def picture_errors(rows: list[dict], baselines: dict, path: Path) -> None:
     for ax, key in zip(axes, ("l2_rel_err", "energy_rel_err")):
         for scheme in sorted({r["scheme"] for r in rows}):
             rr = [r for r in rows if r["scheme"] == scheme]
-            ax.loglog([r["per_cell"] for r in rr], [r[key] for r in rr], "o-", label=f"particles, {scheme}")
+            ax.loglog(
+                [r["per_cell"] for r in rr],
+                [r[key] for r in rr],
+                "o-",
+                label=f"particles, {scheme}",
+            )
         for (name, b), style in zip(baselines.items(), ("k--", "k:")):
             ax.axhline(b[key], ls=style[1:], color="k", label=name)
         ax.set_xlabel("particles per cell")
@@ -321,15 +343,23 @@ def main(argv=None) -> dict:
         swarm.add_field("k")
         swarm.fields["k"][:] = np.where(inside(swarm.x), args.k_inside, 1.0)
         for scheme in cfg["schemes"]:
-            if scheme.startswith("moment:") and moment_dimension(mesh.basix_cell(), int(scheme[7:])) > ppc:
+            if (
+                scheme.startswith("moment:")
+                and moment_dimension(mesh.basix_cell(), int(scheme[7:])) > ppc
+            ):
                 continue  # no cell holds dim P_k particles: set_weights refuses the degree
             swarm.set_weights(scheme)
             ts = time.perf_counter()
             uh = solve(V, swarm.ufl_field("k"), swarm.dx, "u_particles")
             ts = comm.allreduce(time.perf_counter() - ts, op=MPI.MAX)
             rep = weight_report(swarm)
-            row = {"per_cell": ppc, "scheme": scheme, **ref.errors(uh), "fallback_cells": rep["fallbacks"],
-                   "solve_s": ts}
+            row = {
+                "per_cell": ppc,
+                "scheme": scheme,
+                **ref.errors(uh),
+                "fallback_cells": rep["fallbacks"],
+                "solve_s": ts,
+            }
             rows.append(row)
             if best is None or row["energy_rel_err"] < best[0]["energy_rel_err"]:
                 best = (row, uh, swarm)
@@ -342,8 +372,9 @@ def main(argv=None) -> dict:
 
     # %%
     row, uh, _ = best
-    picture_solution(uh, out / "solution.png",
-                     f"u, particles ({row['per_cell']}/cell, {row['scheme']})")
+    picture_solution(
+        uh, out / "solution.png", f"u, particles ({row['per_cell']}/cell, {row['scheme']})"
+    )
     picture_particles(last_swarm, n, out / "particles.png")
     last_swarm.write(str(out / "particles"))
     u_mid = solve(V, k_mid, dx, "u_dg0_midpoint")
@@ -362,20 +393,30 @@ def main(argv=None) -> dict:
         "best": {k: row[k] for k in ("per_cell", "scheme", "l2_rel_err", "energy_rel_err")},
         "runtime_s": runtime,
         "ranks": comm.size,
-        "parameters": {**vars(args), **cfg, "centre": CENTRE, "radius": RADIUS, "element": "P1",
-                       "reference": f"P2 on {args.refine * n}x{args.refine * n}, k at degree-8 points"},
+        "parameters": {
+            **vars(args),
+            **cfg,
+            "centre": CENTRE,
+            "radius": RADIUS,
+            "element": "P1",
+            "reference": f"P2 on {args.refine * n}x{args.refine * n}, k at degree-8 points",
+        },
         "seeds": {"fill": args.seed},
         "versions": versions(),
         "mpic_fenicsx": mpic_fenicsx.__version__,
     }
     if comm.rank == 0:
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
-        print(f"particle_poisson ({args.size}, {comm.size} rank(s)): {ncells} cells, {cut} cut by the interface")
+        print(
+            f"particle_poisson ({args.size}, {comm.size} rank(s)): {ncells} cells, {cut} cut by the interface"
+        )
         print(f"{'variant':>24} {'L2 rel err':>11} {'energy rel err':>15}")
         for name, b in baselines.items():
             print(f"{name:>24} {b['l2_rel_err']:>11.3e} {b['energy_rel_err']:>15.3e}")
         for r in rows:
-            print(f"{str(r['per_cell']) + '/cell ' + r['scheme']:>24} {r['l2_rel_err']:>11.3e} {r['energy_rel_err']:>15.3e}")
+            print(
+                f"{str(r['per_cell']) + '/cell ' + r['scheme']:>24} {r['l2_rel_err']:>11.3e} {r['energy_rel_err']:>15.3e}"
+            )
         print(json.dumps({"best": summary["best"], "runtime_s": runtime}))
     return summary
 

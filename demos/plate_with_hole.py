@@ -38,8 +38,6 @@ from mpi4py import MPI
 
 import basix.ufl
 import numpy as np
-
-import dolfinx
 from dolfinx import fem, mesh
 
 from mpic_fenicsx import Swarm
@@ -81,7 +79,9 @@ def parse(argv=None) -> argparse.Namespace:
 # %%
 def plate_mesh(comm, nr: int, nt: int) -> mesh.Mesh:
     """Quarter plate with a hole, P2 triangles (curved hole), built on rank 0."""
-    serial = mesh.create_unit_square(MPI.COMM_SELF, nr, nt, mesh.CellType.triangle, diagonal=mesh.DiagonalType.crossed)
+    serial = mesh.create_unit_square(
+        MPI.COMM_SELF, nr, nt, mesh.CellType.triangle, diagonal=mesh.DiagonalType.crossed
+    )
     V = fem.functionspace(serial, ("Lagrange", 2))
     rt = V.tabulate_dof_coordinates()[:, :2]
     rho, th = rt[:, 0], rt[:, 1] * np.pi / 2
@@ -126,7 +126,14 @@ def material() -> J2Material:
 
 
 # %%
-def run(kind: str, p: dict, stretch: float, weights: str = "moment:2", seed: int = 1, comm=MPI.COMM_WORLD):
+def run(
+    kind: str,
+    p: dict,
+    stretch: float,
+    weights: str = "moment:2",
+    seed: int = 1,
+    comm=MPI.COMM_WORLD,
+):
     msh = plate_mesh(comm, p["nr"], p["nt"])
     if kind == "fem":
         sw = Swarm.gauss(msh, 2)
@@ -152,7 +159,9 @@ def run(kind: str, p: dict, stretch: float, weights: str = "moment:2", seed: int
         "iterations": [r.iterations for r in conv],
         "cutbacks": sum(1 for r in solver.history if not r.converged),
         "seconds_per_increment": wall / p["steps"],  # per requested increment, cut-backs included
-        "newton_rate": float(np.median([q[-1] for q in rates if q])) if any(rates) else float("nan"),
+        "newton_rate": float(np.median([q[-1] for q in rates if q]))
+        if any(rates)
+        else float("nan"),
         "max_eps_p": float(comm.allreduce(float(sw.fields["eps_p"].max(initial=0.0)), op=MPI.MAX)),
         "particles": sw.num_global,
     }
@@ -185,7 +194,10 @@ def pictures(out: Path, pic: dict, fem_: dict) -> list[str]:
 
     x, vm, ep = data
     files = []
-    for name, val, label in (("von_mises", vm, "von Mises stress [MPa]"), ("plastic_strain", ep, "effective plastic strain")):
+    for name, val, label in (
+        ("von_mises", vm, "von Mises stress [MPa]"),
+        ("plastic_strain", ep, "effective plastic strain"),
+    ):
         fig, ax = plt.subplots(figsize=(5, 4.5))
         sc = ax.scatter(x[:, 0], x[:, 1], c=val, s=6, cmap="viridis")
         fig.colorbar(sc, ax=ax, label=label)
@@ -221,18 +233,54 @@ def main(argv=None) -> dict:
     f_fem, f_pic = fem_["force"][-1], pic["force"][-1]
     summary = {
         "versions": versions(),
-        "parameters": {"size": args.size, **p, "stretch": args.stretch, "weights": args.weights, "seed": args.seed,
-                       "E": E, "nu": NU, "sigma_y0": SY0, "H_swift": HSW, "n_swift": NSW, "L": L, "a": A},
+        "parameters": {
+            "size": args.size,
+            **p,
+            "stretch": args.stretch,
+            "weights": args.weights,
+            "seed": args.seed,
+            "E": E,
+            "nu": NU,
+            "sigma_y0": SY0,
+            "H_swift": HSW,
+            "n_swift": NSW,
+            "L": L,
+            "a": A,
+        },
         "ranks": comm.size,
-        "fem": {k: fem_[k] for k in ("force", "iterations", "cutbacks", "seconds_per_increment", "newton_rate", "max_eps_p", "particles")},
-        "pic": {k: pic[k] for k in ("force", "iterations", "cutbacks", "seconds_per_increment", "newton_rate", "max_eps_p", "particles")},
+        "fem": {
+            k: fem_[k]
+            for k in (
+                "force",
+                "iterations",
+                "cutbacks",
+                "seconds_per_increment",
+                "newton_rate",
+                "max_eps_p",
+                "particles",
+            )
+        },
+        "pic": {
+            k: pic[k]
+            for k in (
+                "force",
+                "iterations",
+                "cutbacks",
+                "seconds_per_increment",
+                "newton_rate",
+                "max_eps_p",
+                "particles",
+            )
+        },
         "force_rel_diff": float(abs(f_pic - f_fem) / abs(f_fem)),
         "files": files,
     }
     if comm.rank == 0:
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
-        print(f"reaction FEM {f_fem:.4f}  PIC {f_pic:.4f}  rel diff {summary['force_rel_diff']:.2e}; "
-              f"max eps_p {pic['max_eps_p']:.4f}; Newton rate FEM {fem_['newton_rate']:.2f} PIC {pic['newton_rate']:.2f}")
+        print(
+            f"reaction FEM {f_fem:.4f}  PIC {f_pic:.4f}  rel diff {summary['force_rel_diff']:.2e}; "
+            f"max eps_p {pic['max_eps_p']:.4f}; Newton rate FEM {fem_['newton_rate']:.2f} PIC {pic['newton_rate']:.2f}"
+        )
     return summary
 
 

@@ -76,9 +76,30 @@ LX, LY = 8.0, 2.0
 SNAPSHOT_STRAINS = (0.006, 0.03, 0.33, 0.66, 1.0, 1.3)
 SIZES = {
     # squares in x and y (each cut into 4 triangles), particles per triangle, largest time step (= strain step), final strain
-    "tiny": {"nx": 32, "ny": 8, "per_cell": 16, "dt_max": 0.003, "strain": 0.03, "solver": "direct"},
-    "small": {"nx": 96, "ny": 24, "per_cell": 16, "dt_max": 0.003, "strain": 0.04, "solver": "direct"},
-    "paper": {"nx": 1024, "ny": 256, "per_cell": 16, "dt_max": 0.002, "strain": 1.3, "solver": "direct"},
+    "tiny": {
+        "nx": 32,
+        "ny": 8,
+        "per_cell": 16,
+        "dt_max": 0.003,
+        "strain": 0.03,
+        "solver": "direct",
+    },
+    "small": {
+        "nx": 96,
+        "ny": 24,
+        "per_cell": 16,
+        "dt_max": 0.003,
+        "strain": 0.04,
+        "solver": "direct",
+    },
+    "paper": {
+        "nx": 1024,
+        "ny": 256,
+        "per_cell": 16,
+        "dt_max": 0.002,
+        "strain": 1.3,
+        "solver": "direct",
+    },
 }
 # MUMPS by default. The fieldsplit solver (`--solver fieldsplit`: Schur complement with
 # the cell-mean 1/eta pressure mass, GMRES + GAMG on the velocity) converges on this
@@ -89,21 +110,40 @@ SIZES = {
 
 
 def parse(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description="Shear bands in a strain-softening VEP layer (paper §5.1)")
+    p = argparse.ArgumentParser(
+        description="Shear bands in a strain-softening VEP layer (paper §5.1)"
+    )
     p.add_argument("--size", choices=sorted(SIZES), default="small")
-    p.add_argument("--strain", type=float, default=None, help="final applied strain (default per size)")
-    p.add_argument("--seed", type=int, default=2, help="seed of the particles, weak seeds, population control")
-    p.add_argument("--seed-fraction", type=float, default=0.04, help="area fraction of the sample in weak seeds")
+    p.add_argument(
+        "--strain", type=float, default=None, help="final applied strain (default per size)"
+    )
+    p.add_argument(
+        "--seed", type=int, default=2, help="seed of the particles, weak seeds, population control"
+    )
+    p.add_argument(
+        "--seed-fraction",
+        type=float,
+        default=0.04,
+        help="area fraction of the sample in weak seeds",
+    )
     p.add_argument("--plate-viscosity", type=float, default=1e4)
     p.add_argument("--solver", choices=["direct", "fieldsplit"], default=None)
     p.add_argument("--courant", type=float, default=0.25)
     p.add_argument("--picard-rtol", type=float, default=1e-2)
     p.add_argument("--picard-max-it", type=int, default=15)
-    p.add_argument("--nonlinear", choices=["picard", "newton"], default="picard",
-                   help="nonlinear solver of each step (newton: consistent tangent, 3 Picard iterations first, "
-                        "line search, relative residual 1e-8)")
-    p.add_argument("--eta-vp", type=float, default=0.0,
-                   help="viscoplastic (Kelvin) regularisation viscosity of the sample (0: ideally plastic)")
+    p.add_argument(
+        "--nonlinear",
+        choices=["picard", "newton"],
+        default="picard",
+        help="nonlinear solver of each step (newton: consistent tangent, 3 Picard iterations first, "
+        "line search, relative residual 1e-8)",
+    )
+    p.add_argument(
+        "--eta-vp",
+        type=float,
+        default=0.0,
+        help="viscoplastic (Kelvin) regularisation viscosity of the sample (0: ideally plastic)",
+    )
     p.add_argument("--output", default="output/shear_bands")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
@@ -133,7 +173,9 @@ def plate_mask(x: np.ndarray) -> np.ndarray:
 
 
 def materials(plate_viscosity: float, eta_vp: float = 0.0) -> list[Material]:
-    sample = dict(eta=100.0, mu=1e6, cohesion=50.0, friction=0.3, eps_0=0.0, eps_1=1.0, eta_vp=eta_vp)
+    sample = dict(
+        eta=100.0, mu=1e6, cohesion=50.0, friction=0.3, eps_0=0.0, eps_1=1.0, eta_vp=eta_vp
+    )
     return [
         Material("sample", softening=0.2, **sample),
         Material("plug", softening=0.0, **sample),
@@ -143,8 +185,13 @@ def materials(plate_viscosity: float, eta_vp: float = 0.0) -> list[Material]:
 
 def make_mesh(comm, cfg):
     """P2-P1 triangles, four per square ("crossed": no preferred diagonal direction)."""
-    return dolfinx.mesh.create_rectangle(comm, [[0.0, 0.0], [LX, LY]], [cfg["nx"], cfg["ny"]],
-                                         dolfinx.mesh.CellType.triangle, diagonal=dolfinx.mesh.DiagonalType.crossed)
+    return dolfinx.mesh.create_rectangle(
+        comm,
+        [[0.0, 0.0], [LX, LY]],
+        [cfg["nx"], cfg["ny"]],
+        dolfinx.mesh.CellType.triangle,
+        diagonal=dolfinx.mesh.DiagonalType.crossed,
+    )
 
 
 def build_scene(mesh, args, cfg, h: float):
@@ -214,13 +261,25 @@ def pixel_images(x, values: dict, nx: int, ny: int) -> dict:
             holes = np.isnan(img)
             if not holes.any():
                 break
-            nb = np.nanmean(np.stack([np.roll(img, 1, 1), np.roll(img, -1, 1), np.roll(img, 1, 0), np.roll(img, -1, 0)]), axis=0)
+            nb = np.nanmean(
+                np.stack(
+                    [
+                        np.roll(img, 1, 1),
+                        np.roll(img, -1, 1),
+                        np.roll(img, 1, 0),
+                        np.roll(img, -1, 0),
+                    ]
+                ),
+                axis=0,
+            )
             img[holes] = nb[holes]
         out[k] = np.nan_to_num(img, nan=float(np.nanmean(img)))
     return out
 
 
-def band_angles(edot_img: np.ndarray, mask: np.ndarray, dx: float, dy: float, quantile: float = 0.8) -> dict:
+def band_angles(
+    edot_img: np.ndarray, mask: np.ndarray, dx: float, dy: float, quantile: float = 0.8
+) -> dict:
     f = _smooth(np.log10(np.maximum(edot_img, 1e-12)), 2.0)  # one cell (two pixels)
     fy, fx = np.gradient(f, dy, dx)
     fyy, fyx = np.gradient(fy, dy, dx)
@@ -282,7 +341,9 @@ def snapshot(loop: TimeLoop, out: Path, cfg: dict, store: list, tag_strain: floa
     parts = comm.gather(
         (sw.x, e, sw.fields["plastic_strain"], sw.fields["stripe"], sw.fields["material"]), root=0
     )
-    eps_max = comm.allreduce(float(sw.fields["plastic_strain"].max()) if sw.num_local else 0.0, op=MPI.MAX)
+    eps_max = comm.allreduce(
+        float(sw.fields["plastic_strain"].max()) if sw.num_local else 0.0, op=MPI.MAX
+    )
     from mpic_fenicsx.quadrature.weights import weight_report
 
     fallbacks = int(weight_report(sw).get("fallbacks", 0))
@@ -307,10 +368,17 @@ def snapshot(loop: TimeLoop, out: Path, cfg: dict, store: list, tag_strain: floa
     mask = (imgs["plate"] < 0.5) & (imgs["plug"] < 0.5) & sample_rows[:, None]
     ang = band_angles(imgs["edot"], mask, LX / nx, LY / ny)
     edot_s = imgs["edot"][mask]
-    store.append({"strain": tag_strain, "t": loop.t, "max_plastic_strain": eps_max, "angles": ang,
-                  "weight_fallbacks": fallbacks,
-                  "edot_sample_mean": float(edot_s.mean()) if edot_s.size else 0.0,
-                  "edot_sample_p99": float(np.quantile(edot_s, 0.99)) if edot_s.size else 0.0})
+    store.append(
+        {
+            "strain": tag_strain,
+            "t": loop.t,
+            "max_plastic_strain": eps_max,
+            "angles": ang,
+            "weight_fallbacks": fallbacks,
+            "edot_sample_mean": float(edot_s.mean()) if edot_s.size else 0.0,
+            "edot_sample_p99": float(np.quantile(edot_s, 0.99)) if edot_s.size else 0.0,
+        }
+    )
 
     import matplotlib
 
@@ -320,16 +388,26 @@ def snapshot(loop: TimeLoop, out: Path, cfg: dict, store: list, tag_strain: floa
 
     fig, axs = plt.subplots(2, 1, figsize=(10, 5.6), dpi=110)
     ext = (0, LX, 0, LY)
-    im = axs[0].imshow(np.clip(imgs["edot"], 0.01, 5.0), origin="lower", extent=ext, cmap="RdYlBu_r",
-                       norm=LogNorm(0.01, 5.0), interpolation="nearest")
+    im = axs[0].imshow(
+        np.clip(imgs["edot"], 0.01, 5.0),
+        origin="lower",
+        extent=ext,
+        cmap="RdYlBu_r",
+        norm=LogNorm(0.01, 5.0),
+        interpolation="nearest",
+    )
     fig.colorbar(im, ax=axs[0], label="strain rate $\\dot\\varepsilon_{II}$", fraction=0.02)
     axs[0].set_title(f"strain rate at applied strain {100 * tag_strain:.3g} %")
     base = 0.55 + 0.35 * imgs["stripe"]  # light stripes on a mid background
     dark = np.clip(imgs["eps"], 0, 1)
-    rgb = np.stack([base * (1 - 0.85 * dark), base * (1 - 0.8 * dark), base * (0.85 - 0.7 * dark)], axis=-1)
+    rgb = np.stack(
+        [base * (1 - 0.85 * dark), base * (1 - 0.8 * dark), base * (0.85 - 0.7 * dark)], axis=-1
+    )
     rgb[imgs["plate"] > 0.5] = (0.35, 0.35, 0.4)
     axs[1].imshow(np.clip(rgb, 0, 1), origin="lower", extent=ext, interpolation="nearest")
-    axs[1].set_title(f"plastic strain (dark at 1) and marker stripes; max plastic strain {eps_max:.3g}")
+    axs[1].set_title(
+        f"plastic strain (dark at 1) and marker stripes; max plastic strain {eps_max:.3g}"
+    )
     sm = plt.cm.ScalarMappable(cmap="Greys", norm=matplotlib.colors.Normalize(0, 1))
     fig.colorbar(sm, ax=axs[1], label="plastic strain", fraction=0.02)
     for a in axs:
@@ -450,8 +528,14 @@ def main(argv=None) -> dict:
                 "weight_fallbacks": s["weight_fallbacks"],
                 "edot_sample_mean": s["edot_sample_mean"],
                 "edot_sample_p99": s["edot_sample_p99"],
-                "picard_iterations_per_step": float(np.mean([r["picard_iterations"] for r in rs])) if rs else 0.0,
-                "krylov_iterations_per_step": float(np.mean([r["ksp_iterations_total"] for r in rs])) if rs else 0.0,
+                "picard_iterations_per_step": float(np.mean([r["picard_iterations"] for r in rs]))
+                if rs
+                else 0.0,
+                "krylov_iterations_per_step": float(
+                    np.mean([r["ksp_iterations_total"] for r in rs])
+                )
+                if rs
+                else 0.0,
                 "picard_unconverged_steps": int(sum(not r["picard_converged"] for r in rs)),
                 "time_per_step_s": float(np.mean([r["wall_time"] for r in rs])) if rs else 0.0,
                 "hist": s["angles"]["hist"],
@@ -489,7 +573,12 @@ def main(argv=None) -> dict:
             "cells": int(mesh.topology.index_map(2).size_global),
             "wall_velocity": LY / 2,
             "materials": [m.__dict__ for m in rheology.materials],
-            "geometry": {"plate": PLATE, "tooth_height": TOOTH_H, "tooth_width": TOOTH_W, "tooth_period": TOOTH_P},
+            "geometry": {
+                "plate": PLATE,
+                "tooth_height": TOOTH_H,
+                "tooth_width": TOOTH_W,
+                "tooth_period": TOOTH_P,
+            },
         },
         "seeds": {"fill": args.seed, "weak_seeds": args.seed, "population": args.seed},
         "versions": versions(),
@@ -497,10 +586,29 @@ def main(argv=None) -> dict:
     }
     if comm.rank == 0:
         (out / "summary.json").write_text(json.dumps(summary, indent=1))
-        print(json.dumps({"steps": summary["steps"], "runtime_s": runtime,
-                          "snapshots": [{k: s[k] for k in ("strain", "dominant_angles_deg", "max_plastic_strain",
-                                                           "picard_iterations_per_step", "krylov_iterations_per_step",
-                                                           "picard_unconverged_steps", "time_per_step_s")} for s in snapshots]}))
+        print(
+            json.dumps(
+                {
+                    "steps": summary["steps"],
+                    "runtime_s": runtime,
+                    "snapshots": [
+                        {
+                            k: s[k]
+                            for k in (
+                                "strain",
+                                "dominant_angles_deg",
+                                "max_plastic_strain",
+                                "picard_iterations_per_step",
+                                "krylov_iterations_per_step",
+                                "picard_unconverged_steps",
+                                "time_per_step_s",
+                            )
+                        }
+                        for s in snapshots
+                    ],
+                }
+            )
+        )
     return summary
 
 

@@ -109,11 +109,32 @@ MANTLE, OUTER, CORE = 0, 1, 2
 SIZES = {
     # squares in x and y (each cut into 4 triangles), particles per triangle, step cap, time cap
     "tiny": {"nx": 36, "ny": 6, "per_cell": 8, "max_steps": 4, "t_end": 1e9, "solver": "direct"},
-    "small": {"nx": 72, "ny": 12, "per_cell": 16, "max_steps": 1500, "t_end": 4000.0, "solver": "direct"},
+    "small": {
+        "nx": 72,
+        "ny": 12,
+        "per_cell": 16,
+        "max_steps": 1500,
+        "t_end": 4000.0,
+        "solver": "direct",
+    },
     # the coarsest mesh that resolves the core (1.8 squares thick; 0.9 at small, which
     # makes the viscous slabs of a-d several times too stiff)
-    "medium": {"nx": 144, "ny": 24, "per_cell": 16, "max_steps": 3000, "t_end": 4000.0, "solver": "direct"},
-    "paper": {"nx": 288, "ny": 48, "per_cell": 16, "max_steps": 20000, "t_end": 4000.0, "solver": "direct"},
+    "medium": {
+        "nx": 144,
+        "ny": 24,
+        "per_cell": 16,
+        "max_steps": 3000,
+        "t_end": 4000.0,
+        "solver": "direct",
+    },
+    "paper": {
+        "nx": 288,
+        "ny": 48,
+        "per_cell": 16,
+        "max_steps": 20000,
+        "t_end": 4000.0,
+        "solver": "direct",
+    },
 }
 
 
@@ -121,10 +142,20 @@ def parse(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description="Viscoelastic free subduction (paper §5.2)")
     p.add_argument("--size", choices=sorted(SIZES), default="small")
     p.add_argument("--case", choices=sorted(CASES), default="f")
-    p.add_argument("--sweep", action="store_true", help="run the six cases and assemble panel figures")
-    p.add_argument("--cases", default=None, help="with --sweep: a comma-separated subset of the cases, e.g. a,f")
-    p.add_argument("--groups", type=int, default=1,
-                   help="with --sweep: split the ranks into this many groups that run their share of the cases at once")
+    p.add_argument(
+        "--sweep", action="store_true", help="run the six cases and assemble panel figures"
+    )
+    p.add_argument(
+        "--cases",
+        default=None,
+        help="with --sweep: a comma-separated subset of the cases, e.g. a,f",
+    )
+    p.add_argument(
+        "--groups",
+        type=int,
+        default=1,
+        help="with --sweep: split the ranks into this many groups that run their share of the cases at once",
+    )
     p.add_argument("--mu", type=float, default=None, help="override the core shear modulus [Pa]")
     p.add_argument("--nx", type=int, default=None)
     p.add_argument("--ny", type=int, default=None)
@@ -135,20 +166,44 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--courant", type=float, default=0.25)
     p.add_argument("--picard-rtol", type=float, default=1e-2)
     p.add_argument("--picard-max-it", type=int, default=8)
-    p.add_argument("--nonlinear", choices=["picard", "newton"], default="picard",
-                   help="nonlinear solver of each step (newton: 3 Picard iterations first, line search, "
-                        "relative residual 1e-8, at most 30 iterations; steps at the cap are counted)")
+    p.add_argument(
+        "--nonlinear",
+        choices=["picard", "newton"],
+        default="picard",
+        help="nonlinear solver of each step (newton: 3 Picard iterations first, line search, "
+        "relative residual 1e-8, at most 30 iterations; steps at the cap are counted)",
+    )
     p.add_argument("--seed", type=int, default=7)
-    p.add_argument("--output-every", type=int, default=0, help="ParaView output cadence in steps (0: auto)")
-    p.add_argument("--rate-tol", type=float, default=0.05, help="steady state: relative rate change over the window")
-    p.add_argument("--window", type=float, default=None, help="shortest steady-state window and rate-fit window [t0] (default 5 dt_e)")
-    p.add_argument("--checkpoint-at", type=int, default=None, help="write a checkpoint after this step")
+    p.add_argument(
+        "--output-every", type=int, default=0, help="ParaView output cadence in steps (0: auto)"
+    )
+    p.add_argument(
+        "--rate-tol",
+        type=float,
+        default=0.05,
+        help="steady state: relative rate change over the window",
+    )
+    p.add_argument(
+        "--window",
+        type=float,
+        default=None,
+        help="shortest steady-state window and rate-fit window [t0] (default 5 dt_e)",
+    )
+    p.add_argument(
+        "--checkpoint-at", type=int, default=None, help="write a checkpoint after this step"
+    )
     p.add_argument("--restart", default=None, help="continue from a checkpoint directory")
     p.add_argument("--no-figures", action="store_true")
-    p.add_argument("--figures-only", action="store_true",
-                   help="redraw the figures of finished cases (--case or --sweep) from their saved output; no solve")
-    p.add_argument("--assemble", action="store_true",
-                   help="with --sweep: only assemble the panel figures from the cases' saved panel.npz")
+    p.add_argument(
+        "--figures-only",
+        action="store_true",
+        help="redraw the figures of finished cases (--case or --sweep) from their saved output; no solve",
+    )
+    p.add_argument(
+        "--assemble",
+        action="store_true",
+        help="with --sweep: only assemble the panel figures from the cases' saved panel.npz",
+    )
     p.add_argument("--output", default="output/subduction")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
@@ -187,7 +242,9 @@ def materials(mu_nd: float | None) -> list[Material]:
     """Mantle, viscoplastic outer layers, (visco)elastic core (nondimensional)."""
     return [
         Material("mantle", eta=1.0, rho=0.0),
-        Material("outer", eta=0.1 * DELTA_ETA, rho=BUOYANCY, cohesion=1.0, friction=0.0, eta_min=1.0),
+        Material(
+            "outer", eta=0.1 * DELTA_ETA, rho=BUOYANCY, cohesion=1.0, friction=0.0, eta_min=1.0
+        ),
         Material("core", eta=DELTA_ETA, rho=BUOYANCY, mu=mu_nd),
     ]
 
@@ -195,24 +252,43 @@ def materials(mu_nd: float | None) -> list[Material]:
 def case_parameters(case: str, mu_pa: float | None = None) -> dict:
     """Nondimensional and physical parameters of a Fig. 5 case (``mu_pa`` overrides mu)."""
     mu = CASES[case]["mu_pa"] if mu_pa is None else float(mu_pa)
-    out = {"case": case, "mu_pa": mu, "caption_alpha_kyr": CASES[case]["caption_alpha_kyr"],
-           "dt_e_yr": DT_E_YR, "dt_e": DT_E_YR / T0_YR, "eta_core_pa_s": ETA_CORE_PA_YR * YEAR,
-           "eta_mantle_pa_s": ETA0, "t0_yr": T0_YR, "velocity_unit_cm_per_yr": CM_PER_YR,
-           "buoyancy": BUOYANCY, "sigma0_pa": SIGMA0, "length_unit_km": KM0}
+    out = {
+        "case": case,
+        "mu_pa": mu,
+        "caption_alpha_kyr": CASES[case]["caption_alpha_kyr"],
+        "dt_e_yr": DT_E_YR,
+        "dt_e": DT_E_YR / T0_YR,
+        "eta_core_pa_s": ETA_CORE_PA_YR * YEAR,
+        "eta_mantle_pa_s": ETA0,
+        "t0_yr": T0_YR,
+        "velocity_unit_cm_per_yr": CM_PER_YR,
+        "buoyancy": BUOYANCY,
+        "sigma0_pa": SIGMA0,
+        "length_unit_km": KM0,
+    }
     if mu is None:
         out.update(mu_nd=None, alpha_kyr=None, alpha=None, eta_eff_core=DELTA_ETA)
     else:
         mu_nd = mu / SIGMA0
         alpha = DELTA_ETA / mu_nd
-        out.update(mu_nd=mu_nd, alpha=alpha, alpha_kyr=alpha * T0_YR / 1e3,
-                   eta_eff_core=DELTA_ETA / (1.0 + alpha / out["dt_e"]))
+        out.update(
+            mu_nd=mu_nd,
+            alpha=alpha,
+            alpha_kyr=alpha * T0_YR / 1e3,
+            eta_eff_core=DELTA_ETA / (1.0 + alpha / out["dt_e"]),
+        )
     return out
 
 
 def make_mesh(comm, cfg):
     """P2-P1 triangles, four per square (no preferred diagonal)."""
-    return dolfinx.mesh.create_rectangle(comm, [[0.0, 0.0], [LX, LY]], [cfg["nx"], cfg["ny"]],
-                                         dolfinx.mesh.CellType.triangle, diagonal=dolfinx.mesh.DiagonalType.crossed)
+    return dolfinx.mesh.create_rectangle(
+        comm,
+        [[0.0, 0.0], [LX, LY]],
+        [cfg["nx"], cfg["ny"]],
+        dolfinx.mesh.CellType.triangle,
+        diagonal=dolfinx.mesh.DiagonalType.crossed,
+    )
 
 
 class Scene:
@@ -227,7 +303,9 @@ class Scene:
         restart: Checkpoint directory to continue from (or None).
     """
 
-    def __init__(self, comm, cfg: dict, par: dict, args, out: Path | None, restart: str | None = None):
+    def __init__(
+        self, comm, cfg: dict, par: dict, args, out: Path | None, restart: str | None = None
+    ):
         self.cfg, self.par = cfg, par
         self.mesh = make_mesh(comm, cfg)
         self.rheology = Rheology(materials(par["mu_nd"]))
@@ -241,14 +319,25 @@ class Scene:
         sw.set_weights("moment:1")
         self.swarm = sw
         self.solver = StokesSolver(sw, [free_slip("all")], elements="P2-P1", solver=cfg["solver"])
-        self.pc = PopulationControl(max(2, cfg["per_cell"] // 2), 2 * cfg["per_cell"], seed=args.seed)
+        self.pc = PopulationControl(
+            max(2, cfg["per_cell"] // 2), 2 * cfg["per_cell"], seed=args.seed
+        )
         elastic = par["mu_nd"] is not None
         self.loop = TimeLoop(
-            self.solver, self.rheology, courant=args.courant,
-            dt_e=par["dt_e"] if elastic else None, dt_max=par["dt_e"],
-            order=2, population=self.pc, picard_rtol=args.picard_rtol, picard_max_it=args.picard_max_it,
+            self.solver,
+            self.rheology,
+            courant=args.courant,
+            dt_e=par["dt_e"] if elastic else None,
+            dt_max=par["dt_e"],
+            order=2,
+            population=self.pc,
+            picard_rtol=args.picard_rtol,
+            picard_max_it=args.picard_max_it,
             nonlinear=getattr(args, "nonlinear", "picard"),
-            output=out, output_every=0, relocate_policy="clamp", progress=False,
+            output=out,
+            output_every=0,
+            relocate_policy="clamp",
+            progress=False,
         )
         if restart is not None:
             self.loop.restore(restart)
@@ -282,7 +371,8 @@ def particle_velocity(loop) -> np.ndarray:
 def weissenberg(sw, D: np.ndarray, rheology: Rheology, mu_nd: float | None) -> np.ndarray:
     """``Wi = (eta / mu) edot_II`` per particle with the material viscosity ``eta``
     (the Maxwell time of the core for its particles; the same modulus is used for every
-    material, so outside the core Wi shows how far from elastic it is)."""
+    material, so outside the core Wi shows how far from elastic it is).
+    """
     eta = np.array([m.eta for m in rheology.materials])[sw.fields["material"]]
     e = invariant_II(D) if len(D) else np.zeros(0)
     mu = mu_nd if mu_nd is not None else CASES["b"]["mu_pa"] / SIGMA0
@@ -307,7 +397,8 @@ def slab_on_bottom(comm, x: np.ndarray, plate: np.ndarray, xt: float) -> dict:
     """Where the slab lies on the bottom, relative to the trench proxy (collective): the
     smallest and largest ``x - x_T`` of plate particles deeper than ``1 - 1.5 H``.
     A slab folded back under the plate has ``behind`` > ``ahead``; a slab draped
-    forward by a retreating trench lies ahead (``ahead`` > 0, ``behind`` small)."""
+    forward by a retreating trench lies ahead (``ahead`` > 0, ``behind`` small).
+    """
     deep = plate & (x[:, 1] < 1.5 * H_PLATE)
     lo = comm.allreduce(float(x[deep, 0].min()) if deep.any() else np.inf, op=MPI.MIN)
     hi = comm.allreduce(float(x[deep, 0].max()) if deep.any() else -np.inf, op=MPI.MAX)
@@ -326,13 +417,23 @@ def diagnostics(scene: Scene) -> dict:
     xt = trench_position(comm, x, plate)
     u = particle_velocity(loop)
     behind = plate & (x[:, 0] < xt - 0.5) & (x[:, 1] > 1.0 - H_PLATE)
-    s = comm.allreduce(np.array([float(u[behind, 0].sum()) if behind.any() else 0.0, float(behind.sum())]), op=MPI.SUM)
+    s = comm.allreduce(
+        np.array([float(u[behind, 0].sum()) if behind.any() else 0.0, float(behind.sum())]),
+        op=MPI.SUM,
+    )
     vp = s[0] / s[1] if s[1] > 0 else 0.0
     D, _, _ = loop.particle_state()
     wi = weissenberg(sw, D, scene.rheology, scene.par["mu_nd"])
     core = mat == CORE
     wmax = comm.allreduce(float(wi[core].max()) if core.any() else 0.0, op=MPI.MAX)
-    return {"t": loop.t, "step": loop.step_count, "tip_depth": tip, "trench_x": xt, "v_plate": vp, "wi_core_max": wmax}
+    return {
+        "t": loop.t,
+        "step": loop.step_count,
+        "tip_depth": tip,
+        "trench_x": xt,
+        "v_plate": vp,
+        "wi_core_max": wmax,
+    }
 
 
 def _slope(t: np.ndarray, y: np.ndarray) -> float:
@@ -362,12 +463,19 @@ def rates(history: list[dict], window: float) -> list[dict]:
 
 def window_at(v_s: float, w_min: float, advance: float) -> float:
     """Steady-state window: the time to subduct ``advance`` of plate at rate ``v_s``,
-    at least ``w_min``."""
+    at least ``w_min``.
+    """
     return max(w_min, advance / abs(v_s)) if v_s != 0 else w_min
 
 
-def steady_state(history: list[dict], R: list[dict], w_min: float, rate_tol: float, advance: float = 0.1,
-                 only_last: bool = False) -> dict | None:
+def steady_state(
+    history: list[dict],
+    R: list[dict],
+    w_min: float,
+    rate_tol: float,
+    advance: float = 0.1,
+    only_last: bool = False,
+) -> dict | None:
     """The first record at which the slab is supported and v_S is steady, or None.
 
     At record ``i`` the window ``W`` is :func:`window_at` of the rate there; steady
@@ -406,8 +514,15 @@ def steady_state(history: list[dict], R: list[dict], w_min: float, rate_tol: flo
         spread = max(abs(float(vs[q].mean()) - m) for q in quarters)
         if a > 0 and m > 0 and spread <= rate_tol * m:
             sel = np.flatnonzero(last)
-            return {"step": h["step"], "t": h["t"], "v_subduction": a, "v_plate": float(np.mean([R[j]["v_plate"] for j in sel])),
-                    "v_trench": float(np.mean([R[j]["v_trench"] for j in sel])), "window": w, "index": i}
+            return {
+                "step": h["step"],
+                "t": h["t"],
+                "v_subduction": a,
+                "v_plate": float(np.mean([R[j]["v_plate"] for j in sel])),
+                "v_trench": float(np.mean([R[j]["v_trench"] for j in sel])),
+                "window": w,
+                "index": i,
+            }
     return None
 
 
@@ -428,10 +543,18 @@ def gather_particles(scene: Scene) -> dict | None:
     """Positions and plotting fields of all particles on rank 0 (collective)."""
     loop, sw = scene.loop, scene.swarm
     D, W, p = loop.particle_state()
-    ev = scene.rheology.evaluate(sw.fields, D, p, scene.loop.dt_e, W, scene.loop.records[-1]["dt"] if loop.records else None)
+    ev = scene.rheology.evaluate(
+        sw.fields, D, p, scene.loop.dt_e, W, scene.loop.records[-1]["dt"] if loop.records else None
+    )
     tau = ev["tau"]
-    eta_vp = np.minimum(np.array([m.eta for m in scene.rheology.materials])[sw.fields["material"]],
-                        np.where(np.isfinite(ev["tau_y"]), ev["tau_y"] / (2 * np.maximum(invariant_II(D), 1e-300)), np.inf))
+    eta_vp = np.minimum(
+        np.array([m.eta for m in scene.rheology.materials])[sw.fields["material"]],
+        np.where(
+            np.isfinite(ev["tau_y"]),
+            ev["tau_y"] / (2 * np.maximum(invariant_II(D), 1e-300)),
+            np.inf,
+        ),
+    )
     eta_vp = np.where(ev["yielding"], ev["eta_eff"], eta_vp)
     wi = weissenberg(sw, D, scene.rheology, scene.par["mu_nd"])
     parts = sw.comm.gather((sw.x, sw.fields["material"], wi, tau, eta_vp, ev["eta_eff"]), root=0)
@@ -441,7 +564,14 @@ def gather_particles(scene: Scene) -> dict | None:
     def cat(k):
         return np.concatenate([q[k] for q in parts])
 
-    return {"x": cat(0), "material": cat(1), "wi": cat(2), "tau": cat(3), "eta_vp": cat(4), "eta_eff": cat(5)}
+    return {
+        "x": cat(0),
+        "material": cat(1),
+        "wi": cat(2),
+        "tau": cat(3),
+        "eta_vp": cat(4),
+        "eta_eff": cat(5),
+    }
 
 
 def bin_image(x, v, nx, ny, reduce="mean"):
@@ -455,7 +585,9 @@ def bin_image(x, v, nx, ny, reduce="mean"):
         img = np.where(cnt > 0, s / np.maximum(cnt, 1), np.nan).reshape(ny, nx)
     else:
         cols = [np.bincount(flat, weights=v[:, k], minlength=nx * ny) for k in range(v.shape[1])]
-        img = np.stack([np.where(cnt > 0, c / np.maximum(cnt, 1), np.nan) for c in cols], -1).reshape(ny, nx, -1)
+        img = np.stack(
+            [np.where(cnt > 0, c / np.maximum(cnt, 1), np.nan) for c in cols], -1
+        ).reshape(ny, nx, -1)
     return img, cnt.reshape(ny, nx)
 
 
@@ -477,12 +609,31 @@ def field_figures(data: dict, cfg: dict, par: dict, out: Path, xt: float, tag: s
     eta, _ = bin_image(x, np.log10(data["eta_vp"]), nx, ny)
     tII, _ = bin_image(x, invariant_II(data["tau"]), nx, ny)
     ext = (0, LX, 0, LY)
-    name = "viscous core" if par["mu_pa"] is None else f"mu = {par['mu_pa']:.2g} Pa, alpha = {par['alpha_kyr']:.4g} kyr"
+    name = (
+        "viscous core"
+        if par["mu_pa"] is None
+        else f"mu = {par['mu_pa']:.2g} Pa, alpha = {par['alpha_kyr']:.4g} kyr"
+    )
     fig, ax = plt.subplots(figsize=(11, 2.6), dpi=110)
-    im = ax.imshow(np.clip(wi, -3, 1), origin="lower", extent=ext, cmap="viridis", vmin=-3, vmax=1, interpolation="nearest")
+    im = ax.imshow(
+        np.clip(wi, -3, 1),
+        origin="lower",
+        extent=ext,
+        cmap="viridis",
+        vmin=-3,
+        vmax=1,
+        interpolation="nearest",
+    )
     xc = (np.arange(nx) + 0.5) * LX / nx
     yc = (np.arange(ny) + 0.5) * LY / ny
-    ax.contour(xc, yc, np.nan_to_num(eta, nan=0.0), levels=[1.0, math.log10(6.3e3)], colors=["w", "k"], linewidths=0.8)
+    ax.contour(
+        xc,
+        yc,
+        np.nan_to_num(eta, nan=0.0),
+        levels=[1.0, math.log10(6.3e3)],
+        colors=["w", "k"],
+        linewidths=0.8,
+    )
     fig.colorbar(im, ax=ax, label="log10 Wi", fraction=0.02)
     ax.set_title(f"case {par['case']} ({name}): Weissenberg number, t = {data['t']:.4g} t0{tag}")
     ax.set_aspect("equal")
@@ -490,7 +641,10 @@ def field_figures(data: dict, cfg: dict, par: dict, out: Path, xt: float, tag: s
     fig.savefig(out / "weissenberg.png")
     plt.close(fig)
 
-    x0, x1 = max(0.0, xt - 1.6), min(LX, xt + 1.6)  # the hinge and the slab, where the axes can be read
+    x0, x1 = (
+        max(0.0, xt - 1.6),
+        min(LX, xt + 1.6),
+    )  # the hinge and the slab, where the axes can be read
     fig, ax = plt.subplots(figsize=(9, 3.3), dpi=120)
     im = ax.imshow(tII, origin="lower", extent=ext, cmap="magma", vmin=0, interpolation="nearest")
     fig.colorbar(im, ax=ax, label=r"$\tau_{II}/\sigma_0$ ($\sigma_0$ = 48 MPa)", fraction=0.02)
@@ -503,13 +657,30 @@ def field_figures(data: dict, cfg: dict, par: dict, out: Path, xt: float, tag: s
         Tm = T[ok].reshape(-1, 2, 2)
         Tm = 0.5 * (Tm + Tm.transpose(0, 2, 1))
         lam, vec = np.linalg.eigh(Tm)
-        cellw = LX / gx  # one scale for every case: a half axis of half a cell per 5 sigma0, clipped at one cell
+        cellw = (
+            LX / gx
+        )  # one scale for every case: a half axis of half a cell per 5 sigma0, clipped at one cell
         for k, col in ((1, "r"), (0, "b")):  # largest eigenvalue: extension; smallest: compression
             a = np.minimum(np.abs(lam[:, k]) / 5.0, 2.0) * 0.5 * cellw
             for s in (1, -1):
-                ax.quiver(px[ok], py[ok], s * vec[:, 0, k] * a, s * vec[:, 1, k] * a, color=col, angles="xy",
-                          scale_units="xy", scale=1, headwidth=0, headlength=0, headaxislength=0, width=0.0015, pivot="tail")
-    ax.set_title(f"case {par['case']}: deviatoric stress invariant, core principal axes (red extension, blue compression)")
+                ax.quiver(
+                    px[ok],
+                    py[ok],
+                    s * vec[:, 0, k] * a,
+                    s * vec[:, 1, k] * a,
+                    color=col,
+                    angles="xy",
+                    scale_units="xy",
+                    scale=1,
+                    headwidth=0,
+                    headlength=0,
+                    headaxislength=0,
+                    width=0.0015,
+                    pivot="tail",
+                )
+    ax.set_title(
+        f"case {par['case']}: deviatoric stress invariant, core principal axes (red extension, blue compression)"
+    )
     ax.set_aspect("equal")
     ax.set_xlim(x0, x1)
     ax.set_ylim(0, LY)
@@ -520,27 +691,46 @@ def field_figures(data: dict, cfg: dict, par: dict, out: Path, xt: float, tag: s
     return {"wi": wi, "eta": eta, "tII": tII, "xt": xt, "par": par, "t": data["t"]}
 
 
-def case_figures(data: dict, cfg: dict, par: dict, out: Path, history: list[dict], R: list[dict],
-                 ss: dict | None) -> dict:
+def case_figures(
+    data: dict, cfg: dict, par: dict, out: Path, history: list[dict], R: list[dict], ss: dict | None
+) -> dict:
     """All figures of one case and its ``panel.npz`` for the sweep figure (rank 0)."""
     panel = field_figures(data, cfg, par, out, history[-1]["trench_x"])
-    np.savez(out / "panel.npz", wi=panel["wi"], eta=panel["eta"], tII=panel["tII"], xt=panel["xt"], t=panel["t"],
-             par=json.dumps(par))
+    np.savez(
+        out / "panel.npz",
+        wi=panel["wi"],
+        eta=panel["eta"],
+        tII=panel["tII"],
+        xt=panel["xt"],
+        t=panel["t"],
+        par=json.dumps(par),
+    )
     history_figures(history, R, ss, out, par)
     return panel
 
 
 def redraw_case(out: Path) -> None:
     """Redraw a finished case's figures from its ``summary.json`` and
-    ``particles_final.npz`` (rank 0; no solve)."""
+    ``particles_final.npz`` (rank 0; no solve).
+    """
     s = json.loads((out / "summary.json").read_text())
     with np.load(out / "particles_final.npz") as f:
         data = {k: f[k] for k in f.files}
     data["t"] = float(data["t"])
-    case_figures(data, s["parameters"], s["case_parameters"], out, s["history"], s["rates"], s["steady_state"])
+    case_figures(
+        data,
+        s["parameters"],
+        s["case_parameters"],
+        out,
+        s["history"],
+        s["rates"],
+        s["steady_state"],
+    )
 
 
-def history_figures(history: list[dict], R: list[dict], ss: dict | None, out: Path, par: dict) -> None:
+def history_figures(
+    history: list[dict], R: list[dict], ss: dict | None, out: Path, par: dict
+) -> None:
     plt = _plt()
     t = np.array([h["t"] for h in history]) * T0_YR / 1e6
     fig, ax = plt.subplots(figsize=(5, 3.2), dpi=110)
@@ -557,7 +747,11 @@ def history_figures(history: list[dict], R: list[dict], ss: dict | None, out: Pa
     fig.savefig(out / "tip_depth.png")
     plt.close(fig)
     fig, ax = plt.subplots(figsize=(5, 3.2), dpi=110)
-    for k, lab in (("v_subduction", "subduction $v_S$"), ("v_plate", "plate $v_P$"), ("v_trench", "trench retreat $v_T$")):
+    for k, lab in (
+        ("v_subduction", "subduction $v_S$"),
+        ("v_plate", "plate $v_P$"),
+        ("v_trench", "trench retreat $v_T$"),
+    ):
         ax.plot(t, [r[k] * CM_PER_YR for r in R], label=lab)
     if ss:
         ax.axvline(ss["t"] * T0_YR / 1e6, color="r", ls="--", lw=0.8)
@@ -573,22 +767,46 @@ def history_figures(history: list[dict], R: list[dict], ss: dict | None, out: Pa
 def sweep_figure(panels: list[dict], out: Path) -> None:
     """The six Weissenberg and stress panels stacked, shifted so the trenches align."""
     plt = _plt()
-    for key, cmap, lab, fn in (("wi", "viridis", "log10 Wi", "sweep_weissenberg.png"),
-                               ("tII", "magma", "tau_II / sigma0", "sweep_stress.png")):
-        fig, axs = plt.subplots(len(panels), 1, figsize=(7.2, 1.75 * len(panels)), dpi=110, squeeze=False)
+    for key, cmap, lab, fn in (
+        ("wi", "viridis", "log10 Wi", "sweep_weissenberg.png"),
+        ("tII", "magma", "tau_II / sigma0", "sweep_stress.png"),
+    ):
+        fig, axs = plt.subplots(
+            len(panels), 1, figsize=(7.2, 1.75 * len(panels)), dpi=110, squeeze=False
+        )
         ref = np.mean([p["xt"] for p in panels])
         for a, p in zip(axs[:, 0], panels):
             sh = ref - p["xt"]
             img = np.clip(p[key], -3, 1) if key == "wi" else p[key]
-            im = a.imshow(img, origin="lower", extent=(sh, LX + sh, 0, LY), cmap=cmap, interpolation="nearest",
-                          vmin=-3 if key == "wi" else 0, vmax=1 if key == "wi" else None)
+            im = a.imshow(
+                img,
+                origin="lower",
+                extent=(sh, LX + sh, 0, LY),
+                cmap=cmap,
+                interpolation="nearest",
+                vmin=-3 if key == "wi" else 0,
+                vmax=1 if key == "wi" else None,
+            )
             ny, nx = p["eta"].shape
-            a.contour((np.arange(nx) + 0.5) * LX / nx + sh, (np.arange(ny) + 0.5) * LY / ny, np.nan_to_num(p["eta"]),
-                      levels=[1.0, math.log10(6.3e3)], colors=["w", "k"], linewidths=0.6)
+            a.contour(
+                (np.arange(nx) + 0.5) * LX / nx + sh,
+                (np.arange(ny) + 0.5) * LY / ny,
+                np.nan_to_num(p["eta"]),
+                levels=[1.0, math.log10(6.3e3)],
+                colors=["w", "k"],
+                linewidths=0.6,
+            )
             par = p["par"]
-            a.set_title(f"({par['case']}) " + ("viscous core" if par["mu_pa"] is None else
-                        f"mu = {par['mu_pa']:.2g} Pa, alpha = {par['alpha_kyr']:.4g} kyr") + f", t = {p['t'] * T0_YR / 1e6:.3g} Myr",
-                        fontsize=8)
+            a.set_title(
+                f"({par['case']}) "
+                + (
+                    "viscous core"
+                    if par["mu_pa"] is None
+                    else f"mu = {par['mu_pa']:.2g} Pa, alpha = {par['alpha_kyr']:.4g} kyr"
+                )
+                + f", t = {p['t'] * T0_YR / 1e6:.3g} Myr",
+                fontsize=8,
+            )
             a.set_xlim(ref - 2.5, ref + 1.8)
             a.set_ylim(0, LY)
             a.set_aspect("equal")
@@ -620,7 +838,11 @@ def run_case(case: str, cfg: dict, args, out: Path, comm=MPI.COMM_WORLD) -> dict
     loop, sw = scene.loop, scene.swarm
     history: list[dict] = []
     if args.restart:
-        history = json.loads((Path(args.restart) / "diagnostics.json").read_text()) if comm.rank == 0 else None
+        history = (
+            json.loads((Path(args.restart) / "diagnostics.json").read_text())
+            if comm.rank == 0
+            else None
+        )
         history = comm.bcast(history, root=0)
     n0 = sw.num_global if not args.restart else history[0]["num_particles"]
     window = args.window if args.window is not None else 5 * par["dt_e"]
@@ -635,7 +857,13 @@ def run_case(case: str, cfg: dict, args, out: Path, comm=MPI.COMM_WORLD) -> dict
     if not args.no_progress and comm.rank == 0 and cfg["max_steps"] > 20:
         from tqdm import tqdm
 
-        bar = tqdm(total=cfg["max_steps"], initial=loop.step_count, desc=f"subduction {case}", unit="step", leave=False)
+        bar = tqdm(
+            total=cfg["max_steps"],
+            initial=loop.step_count,
+            desc=f"subduction {case}",
+            unit="step",
+            leave=False,
+        )
     log = open(out / "steps.jsonl", "a" if args.restart else "w") if comm.rank == 0 else None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # unconverged Picard steps are counted
@@ -646,14 +874,25 @@ def run_case(case: str, cfg: dict, args, out: Path, comm=MPI.COMM_WORLD) -> dict
             history.append(d)
             R.append(rate_at(history, len(history) - 1, window))
             if log is not None:  # one line per step, to follow a long run
-                log.write(json.dumps({**d, **{k: rec[k] for k in ("dt", "picard_iterations", "picard_converged")},
-                                      "v_subduction": R[-1]["v_subduction"], "v_trench": R[-1]["v_trench"]}) + "\n")
+                log.write(
+                    json.dumps(
+                        {
+                            **d,
+                            **{k: rec[k] for k in ("dt", "picard_iterations", "picard_converged")},
+                            "v_subduction": R[-1]["v_subduction"],
+                            "v_trench": R[-1]["v_trench"],
+                        }
+                    )
+                    + "\n"
+                )
                 log.flush()
             if loop.step_count % every == 0:
                 loop.write()
             if bar is not None:
                 bar.update()
-                bar.set_postfix(t=f"{loop.t:.4g}", tip=f"{d['tip_depth']:.3f}", picard=rec["picard_iterations"])
+                bar.set_postfix(
+                    t=f"{loop.t:.4g}", tip=f"{d['tip_depth']:.3f}", picard=rec["picard_iterations"]
+                )
             if args.checkpoint_at is not None and loop.step_count == args.checkpoint_at:
                 ck = out / "checkpoint"
                 loop.checkpoint(ck)
@@ -681,9 +920,21 @@ def run_case(case: str, cfg: dict, args, out: Path, comm=MPI.COMM_WORLD) -> dict
         if not args.no_figures:
             panel = case_figures(data, cfg, par, out, history, R, ss)
     recs = loop.records
-    relo = {k: int(sum(r["relocation"][k] for r in recs)) for k in ("moved", "migrated", "removed", "clamped")}
-    timing = {k: float(sum(r[k] for r in recs)) for k in ("time_solve", "time_advance", "time_advect", "time_population",
-                                                          "time_output", "wall_time")}
+    relo = {
+        k: int(sum(r["relocation"][k] for r in recs))
+        for k in ("moved", "migrated", "removed", "clamped")
+    }
+    timing = {
+        k: float(sum(r[k] for r in recs))
+        for k in (
+            "time_solve",
+            "time_advance",
+            "time_advect",
+            "time_population",
+            "time_output",
+            "wall_time",
+        )
+    }
     last = R[-1]
     summary = {
         "demo": "subduction",
@@ -691,11 +942,15 @@ def run_case(case: str, cfg: dict, args, out: Path, comm=MPI.COMM_WORLD) -> dict
         "steps": loop.step_count,
         "t_end": loop.t,
         "t_end_myr": loop.t * T0_YR / 1e6,
-        "steady_state": None if ss is None else {**{k: v for k, v in ss.items() if k != "index"},
-                                                 "t_myr": ss["t"] * T0_YR / 1e6,
-                                                 "v_subduction_cm_yr": ss["v_subduction"] * CM_PER_YR,
-                                                 "v_plate_cm_yr": ss["v_plate"] * CM_PER_YR,
-                                                 "v_trench_cm_yr": ss["v_trench"] * CM_PER_YR},
+        "steady_state": None
+        if ss is None
+        else {
+            **{k: v for k, v in ss.items() if k != "index"},
+            "t_myr": ss["t"] * T0_YR / 1e6,
+            "v_subduction_cm_yr": ss["v_subduction"] * CM_PER_YR,
+            "v_plate_cm_yr": ss["v_plate"] * CM_PER_YR,
+            "v_trench_cm_yr": ss["v_trench"] * CM_PER_YR,
+        },
         "reached_steady_state": ss is not None,
         "tip_depth_initial": history[0]["tip_depth"],
         "tip_depth_final": history[-1]["tip_depth"],
@@ -716,16 +971,28 @@ def run_case(case: str, cfg: dict, args, out: Path, comm=MPI.COMM_WORLD) -> dict
         "removed": int(relo["removed"]),
         "timing_s": timing,
         "loop": loop.summary(),
-        "picard_iterations_per_step": float(np.mean([r["picard_iterations"] for r in recs])) if recs else 0.0,
+        "picard_iterations_per_step": float(np.mean([r["picard_iterations"] for r in recs]))
+        if recs
+        else 0.0,
         "picard_unconverged_steps": int(sum(not r["picard_converged"] for r in recs)),
         "runtime_s": runtime,
         "ranks": comm.size,
         "cells": int(scene.mesh.topology.index_map(2).size_global),
         "case_parameters": par,
-        "parameters": {**{k: v for k, v in vars(args).items()}, **cfg, "window": window,
-                       "materials": [m.__dict__ for m in scene.rheology.materials],
-                       "geometry": {"H": H_PLATE, "x_left": X_LEFT, "x_trench": X_TRENCH, "R": R_BEND,
-                                    "bend_deg": BEND_DEG, "box": [LX, LY]}},
+        "parameters": {
+            **{k: v for k, v in vars(args).items()},
+            **cfg,
+            "window": window,
+            "materials": [m.__dict__ for m in scene.rheology.materials],
+            "geometry": {
+                "H": H_PLATE,
+                "x_left": X_LEFT,
+                "x_trench": X_TRENCH,
+                "R": R_BEND,
+                "bend_deg": BEND_DEG,
+                "box": [LX, LY],
+            },
+        },
         "versions": versions(),
         "mpic_fenicsx": mpic_fenicsx.__version__,
     }
@@ -737,22 +1004,52 @@ def run_case(case: str, cfg: dict, args, out: Path, comm=MPI.COMM_WORLD) -> dict
 
 def assemble_sweep(base: Path, cases: list[str], comm=MPI.COMM_WORLD, figures: bool = True) -> dict:
     """Panel figures and a sweep summary from the cases' saved outputs (``summary.json``,
-    and ``panel.npz`` for the figures), however the cases were run (collective)."""
-    out = {"demo": "subduction", "sweep": {}, "ranks": comm.size, "versions": versions(),
-           "parameters": {"base": str(base), "cases": list(cases)}}
+    and ``panel.npz`` for the figures), however the cases were run (collective).
+    """
+    out = {
+        "demo": "subduction",
+        "sweep": {},
+        "ranks": comm.size,
+        "versions": versions(),
+        "parameters": {"base": str(base), "cases": list(cases)},
+    }
     if comm.rank == 0:
         panels = []
         out["missing"] = [c for c in cases if not (base / c / "summary.json").exists()]
         for c in [c for c in cases if c not in out["missing"]]:
             s = json.loads((base / c / "summary.json").read_text())
-            out["sweep"][c] = {k: s[k] for k in ("steps", "t_end", "t_end_myr", "reached_steady_state", "steady_state",
-                                                 "tip_depth_final", "trench_x_initial", "trench_x_final", "rates_final_cm_yr",
-                                                 "wi_core_max", "runtime_s", "ranks", "cells", "particles_initial")}
+            out["sweep"][c] = {
+                k: s[k]
+                for k in (
+                    "steps",
+                    "t_end",
+                    "t_end_myr",
+                    "reached_steady_state",
+                    "steady_state",
+                    "tip_depth_final",
+                    "trench_x_initial",
+                    "trench_x_final",
+                    "rates_final_cm_yr",
+                    "wi_core_max",
+                    "runtime_s",
+                    "ranks",
+                    "cells",
+                    "particles_initial",
+                )
+            }
             out["sweep"][c]["slab_on_bottom"] = s.get("slab_on_bottom")
             if figures and (base / c / "panel.npz").exists():
                 with np.load(base / c / "panel.npz") as f:
-                    panels.append({"wi": f["wi"], "eta": f["eta"], "tII": f["tII"], "xt": float(f["xt"]), "t": float(f["t"]),
-                                   "par": json.loads(str(f["par"]))})
+                    panels.append(
+                        {
+                            "wi": f["wi"],
+                            "eta": f["eta"],
+                            "tII": f["tII"],
+                            "xt": float(f["xt"]),
+                            "t": float(f["t"]),
+                            "par": json.loads(str(f["par"])),
+                        }
+                    )
         if panels:
             sweep_figure(panels, base)
         (base / "summary.json").write_text(json.dumps(out, indent=1))
@@ -761,10 +1058,13 @@ def assemble_sweep(base: Path, cases: list[str], comm=MPI.COMM_WORLD, figures: b
 
 def run_sweep(cases: list[str], cfg: dict, args, base: Path, comm=MPI.COMM_WORLD) -> dict:
     """The cases on ``groups`` sub-communicators at once (contiguous blocks of ranks;
-    group ``g`` runs cases ``g, g + groups, ...``), then :func:`assemble_sweep`."""
+    group ``g`` runs cases ``g, g + groups, ...``), then :func:`assemble_sweep`.
+    """
     g = args.groups
     if isinstance(g, bool) or not isinstance(g, int) or not 1 <= g <= comm.size:
-        raise ValueError(f"--groups {g!r}: need an int with 1 <= groups <= the number of ranks ({comm.size})")
+        raise ValueError(
+            f"--groups {g!r}: need an int with 1 <= groups <= the number of ranks ({comm.size})"
+        )
     color = comm.rank * g // comm.size
     sub = comm.Split(color, comm.rank) if g > 1 else comm
     try:
@@ -794,10 +1094,16 @@ def main(argv=None) -> dict:
         cfg["per_cell"] = args.per_cell
     base = Path(args.output)
     if args.sweep:
-        cases = sorted(CASES) if args.cases is None else [c.strip() for c in args.cases.split(",") if c.strip()]
+        cases = (
+            sorted(CASES)
+            if args.cases is None
+            else [c.strip() for c in args.cases.split(",") if c.strip()]
+        )
         bad = [c for c in cases if c not in CASES]
         if bad or not cases:
-            raise ValueError(f"--cases {args.cases!r}: expected a comma-separated subset of {','.join(sorted(CASES))}")
+            raise ValueError(
+                f"--cases {args.cases!r}: expected a comma-separated subset of {','.join(sorted(CASES))}"
+            )
         if args.figures_only and comm.rank == 0:
             for c in cases:
                 if (base / c / "particles_final.npz").exists():
@@ -807,10 +1113,26 @@ def main(argv=None) -> dict:
         else:
             summary = run_sweep(cases, cfg, args, base, comm)
         if comm.rank == 0:
-            print(json.dumps({c: {k: v.get(k) for k in ("steps", "t_end", "reached_steady_state", "tip_depth_final",
-                                                        "wi_core_max", "runtime_s", "rates_final_cm_yr",
-                                                        "picard_unconverged_steps")}
-                              for c, v in summary["sweep"].items()}))
+            print(
+                json.dumps(
+                    {
+                        c: {
+                            k: v.get(k)
+                            for k in (
+                                "steps",
+                                "t_end",
+                                "reached_steady_state",
+                                "tip_depth_final",
+                                "wi_core_max",
+                                "runtime_s",
+                                "rates_final_cm_yr",
+                                "picard_unconverged_steps",
+                            )
+                        }
+                        for c, v in summary["sweep"].items()
+                    }
+                )
+            )
         return summary
     if args.figures_only:
         if comm.rank == 0:
@@ -821,9 +1143,24 @@ def main(argv=None) -> dict:
     summary.pop("_panel")
     if comm.rank == 0:  # the run's summary also at the top of the output folder
         (base / "summary.json").write_text(json.dumps(summary, indent=1))
-        print(json.dumps({k: summary[k] for k in ("case", "steps", "t_end", "reached_steady_state", "tip_depth_final",
-                                                  "wi_core_max", "runtime_s", "rates_final_cm_yr",
-                                                  "picard_unconverged_steps")}))
+        print(
+            json.dumps(
+                {
+                    k: summary[k]
+                    for k in (
+                        "case",
+                        "steps",
+                        "t_end",
+                        "reached_steady_state",
+                        "tip_depth_final",
+                        "wi_core_max",
+                        "runtime_s",
+                        "rates_final_cm_yr",
+                        "picard_unconverged_steps",
+                    )
+                }
+            )
+        )
     return summary
 
 

@@ -78,7 +78,9 @@ def single_vortex(T: float):
     def u(x: np.ndarray, t: float) -> np.ndarray:
         px, py = np.pi * x[:, 0], np.pi * x[:, 1]
         f = np.cos(np.pi * t / T)
-        return np.stack([-np.sin(px) ** 2 * np.sin(2 * py) * f, np.sin(2 * px) * np.sin(py) ** 2 * f], axis=1)
+        return np.stack(
+            [-(np.sin(px) ** 2) * np.sin(2 * py) * f, np.sin(2 * px) * np.sin(py) ** 2 * f], axis=1
+        )
 
     return u
 
@@ -104,7 +106,9 @@ def picture(swarm: Swarm, path: Path, title: str) -> None:
 
     x, m = np.concatenate(x), np.concatenate(m)
     fig, ax = plt.subplots(figsize=(5, 5), dpi=120)
-    ax.scatter(x[:, 0], x[:, 1], c=m, s=max(0.5, 2000.0 / max(len(x), 1)), cmap="viridis", linewidths=0)
+    ax.scatter(
+        x[:, 0], x[:, 1], c=m, s=max(0.5, 2000.0 / max(len(x), 1)), cmap="viridis", linewidths=0
+    )
     ax.set_aspect("equal")
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1)
@@ -140,7 +144,9 @@ def main(argv=None) -> dict:
     swarm = Swarm.fill(mesh, cfg["per_cell"], layout="random", seed=args.seed)
     swarm.add_field("material", dtype=np.int32)
     swarm.add_field("height")
-    swarm.fields["material"][:] = np.minimum((swarm.x[:, 1] * args.stripes).astype(np.int32), args.stripes - 1)
+    swarm.fields["material"][:] = np.minimum(
+        (swarm.x[:, 1] * args.stripes).astype(np.int32), args.stripes - 1
+    )
     swarm.fields["height"][:] = swarm.x[:, 1]
     count_in = swarm.num_global
     first_new_id = swarm._next_id  # particles created later have ids >= this
@@ -205,13 +211,14 @@ def main(argv=None) -> dict:
         "demo": "swarm_flow",
         "count_in": count_in,
         "count_out": count_out,
-        "count_balanced": count_out == count_in + tot["split"] + tot["injected"] - tot["deleted"] - removed,
+        "count_balanced": count_out
+        == count_in + tot["split"] + tot["injected"] - tot["deleted"] - removed,
         "removed_outside": removed,
         "migrated": migrated,
         "min_per_cell": lo,
         "max_per_cell": hi,
         "population": dict(tot),
-        "compared_particles": int(len(err)),
+        "compared_particles": len(err),
         "return_error_max": float(err.max()) if len(err) else 0.0,
         "return_error_rms": float(np.sqrt(np.mean(err**2))) if len(err) else 0.0,
         "runtime_s": runtime,
@@ -230,8 +237,22 @@ def main(argv=None) -> dict:
     }
     if comm.rank == 0:
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
-        print(json.dumps({k: summary[k] for k in ("count_in", "count_out", "min_per_cell", "max_per_cell",
-                                                   "return_error_max", "return_error_rms", "runtime_s")}))
+        print(
+            json.dumps(
+                {
+                    k: summary[k]
+                    for k in (
+                        "count_in",
+                        "count_out",
+                        "min_per_cell",
+                        "max_per_cell",
+                        "return_error_max",
+                        "return_error_rms",
+                        "runtime_s",
+                    )
+                }
+            )
+        )
     return summary
 
 

@@ -32,7 +32,9 @@ sys.path.insert(0, str(ROOT))
 
 import mpic_fenicsx  # noqa: E402
 
-_COLLECTIVE = re.compile(r"(^|\n)\s*Collective\b|\(collective\b|\bis collective\b|\bCollective on\b")
+_COLLECTIVE = re.compile(
+    r"(^|\n)\s*Collective\b|\(collective\b|\bis collective\b|\bCollective on\b"
+)
 _LOCAL = re.compile(
     r"[Nn]ot collective|[Nn]ever communicates?|[Dd]oes not communicate|\(local[);,]|^\s*Local\b|\bis local\b"
     r"|[Nn]othing here communicates",
@@ -56,7 +58,8 @@ _ALL_LOCAL = re.compile(
 
 def _default(doc: str | None) -> str:
     """'local' where a module or class docstring says that all of it is local (with the
-    exceptions saying "Collective" in their own docstrings), else '—'."""
+    exceptions saying "Collective" in their own docstrings), else '—'.
+    """
     return "local" if doc and _ALL_LOCAL.search(doc) else "—"
 
 
@@ -91,7 +94,9 @@ def _rows(mod) -> list[tuple[str, str, str, str]]:
             continue
         kind = _kind(obj)
         doc = inspect.getdoc(obj) if kind in ("class", "function", "callable") else None
-        summary = _summary(obj) if doc else ("—" if kind != "constant" else f"`{type(obj).__name__}`")
+        summary = (
+            _summary(obj) if doc else ("—" if kind != "constant" else f"`{type(obj).__name__}`")
+        )
         mpi = _mpi(doc)
         if mpi == "—" and kind != "constant":
             mpi = mod_default
@@ -107,14 +112,21 @@ def _rows(mod) -> list[tuple[str, str, str, str]]:
                     continue
                 mdoc = inspect.getdoc(member)
                 mpi = _mpi(mdoc)
-                rows.append((f"`{name}.{attr}`", _kind(member) if isinstance(member, property) else "method",
-                             _summary(member) if mdoc else "—", cls_default if mpi == "—" else mpi))
+                rows.append(
+                    (
+                        f"`{name}.{attr}`",
+                        _kind(member) if isinstance(member, property) else "method",
+                        _summary(member) if mdoc else "—",
+                        cls_default if mpi == "—" else mpi,
+                    )
+                )
     return rows
 
 
 def main() -> None:
     mods = [mpic_fenicsx.__name__] + sorted(
-        m.name for m in pkgutil.walk_packages(mpic_fenicsx.__path__, prefix="mpic_fenicsx.")
+        m.name
+        for m in pkgutil.walk_packages(mpic_fenicsx.__path__, prefix="mpic_fenicsx.")
         if not m.name.rsplit(".", 1)[-1].startswith("_")
     )
     out = [
@@ -137,13 +149,20 @@ def main() -> None:
     for name in mods:
         try:
             mod = importlib.import_module(name)
-        except Exception as e:  # noqa: BLE001 - an optional dependency missing here
+        except Exception as e:
             skipped.append((name, f"{type(e).__name__}: {e}"))
             continue
         rows = _rows(mod)
         if not rows:
             continue
-        out += [f"## `{name}`", "", _summary(mod), "", "| name | kind | summary | MPI |", "|---|---|---|---|"]
+        out += [
+            f"## `{name}`",
+            "",
+            _summary(mod),
+            "",
+            "| name | kind | summary | MPI |",
+            "|---|---|---|---|",
+        ]
         out += [f"| {n} | {k} | {s} | {c} |" for n, k, s, c in rows]
         out.append("")
     if skipped:

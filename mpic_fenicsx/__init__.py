@@ -14,8 +14,8 @@ from mpic_fenicsx.compat import check_versions
 
 check_versions()
 
-from mpic_fenicsx.swarm import PopulationControl, Swarm  # noqa: E402
 from mpic_fenicsx.quadrature.forms import LinearProblem, NonlinearProblem, form  # noqa: E402
+from mpic_fenicsx.swarm import PopulationControl, Swarm  # noqa: E402
 
 try:
     __version__ = importlib.metadata.version("mpic_fenicsx")

@@ -34,10 +34,11 @@ def versions() -> dict[str, str]:
     """
     import platform
 
+    import mpi4py
+
     import basix
     import dolfinx
     import ffcx
-    import mpi4py
     import numpy
     import ufl
 

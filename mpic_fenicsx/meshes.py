@@ -4,11 +4,12 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from mpi4py import MPI
+
 import basix.ufl
 import dolfinx
 import numpy as np
 import ufl
-from mpi4py import MPI
 
 __all__ = ["box_mesh", "with_geometry_degree"]
 
@@ -55,7 +56,9 @@ def box_mesh(
 
 
 def with_geometry_degree(
-    mesh: dolfinx.mesh.Mesh, degree: int, transform: Callable[[np.ndarray], np.ndarray] | None = None
+    mesh: dolfinx.mesh.Mesh,
+    degree: int,
+    transform: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> dolfinx.mesh.Mesh:
     """A new mesh with the same cells and Lagrange geometry of the given degree.
 

@@ -93,7 +93,10 @@ def agree(comm: MPI.Comm, error: BaseException | None, what: str = "") -> None:
     bad = [(r, rep) for r, rep in enumerate(reports) if rep is not None]
     first_type = _type_of(bad[0][1][0])
     where = f"{what} failed" if what else "collective operation failed"
-    parts = [f"rank {r}: {msg}" if first_type.__name__ == tname else f"rank {r}: {tname}: {msg}" for r, (tname, msg) in bad]
+    parts = [
+        f"rank {r}: {msg}" if first_type.__name__ == tname else f"rank {r}: {tname}: {msg}"
+        for r, (tname, msg) in bad
+    ]
     ranks = ", ".join(str(r) for r, _ in bad)
     text = f"{where} on rank(s) {ranks} of {comm.size}: " + "; ".join(parts)
     exc = first_type(text)
@@ -116,6 +119,6 @@ def agreed(comm: MPI.Comm, what: str = "") -> Iterator[None]:
     err: BaseException | None = None
     try:
         yield
-    except Exception as e:  # noqa: BLE001 - re-raised on every rank by agree
+    except Exception as e:
         err = e
     agree(comm, err, what)

@@ -14,7 +14,9 @@ from mpi4py import MPI
 def pytest_runtest_logreport(report):
     comm = MPI.COMM_WORLD
     if comm.size > 1 and report.failed:
-        sys.stderr.write(f"\n[rank {comm.rank}] {report.nodeid} {report.when} failed:\n{report.longreprtext}\n")
+        sys.stderr.write(
+            f"\n[rank {comm.rank}] {report.nodeid} {report.when} failed:\n{report.longreprtext}\n"
+        )
         sys.stderr.flush()
         comm.Abort(1)
 

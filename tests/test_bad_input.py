@@ -148,7 +148,9 @@ CASES = [
 ]  # fmt: skip
 
 
-@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # DOLFINx __del__ after a failed __init__
+@pytest.mark.filterwarnings(
+    "ignore::pytest.PytestUnraisableExceptionWarning"
+)  # DOLFINx __del__ after a failed __init__
 @pytest.mark.parametrize("call,exc,fragment", [c[1:] for c in CASES], ids=[c[0] for c in CASES])
 def test_bad_input_names_the_value(call, exc, fragment):
     with pytest.raises(exc) as e:

@@ -1,7 +1,8 @@
 """One rank's error inside a collective is raised on every rank."""
 
-import pytest
 from mpi4py import MPI
+
+import pytest
 
 from mpic_fenicsx.parallel import CollectiveError, agree, agreed
 

@@ -128,7 +128,11 @@ class Material:
         if not (self.eta_min >= 0):
             bad("eta_min", self.eta_min, "the viscosity floor must be >= 0")
         if not (np.isfinite(self.eta_vp) and self.eta_vp >= 0):
-            bad("eta_vp", self.eta_vp, "the viscoplastic regularisation viscosity must be finite and >= 0 (0: off)")
+            bad(
+                "eta_vp",
+                self.eta_vp,
+                "the viscoplastic regularisation viscosity must be finite and >= 0 (0: off)",
+            )
         if self.yield_law not in YIELD_LAWS:
             bad("yield_law", self.yield_law, f"expected one of {YIELD_LAWS}")
         if self.yield_law == "harmonic" and self.eta_vp != 0:
@@ -157,7 +161,8 @@ def _softened_ufl(v0: float, soft: float, eps, e0: float, e1: float):
 
 def _ufl_rotate(tau, W, dt, method: str):
     """UFL twin of :func:`~.tensors.jaumann_rotate` (same formulas and small-angle
-    switch, so array and UFL values agree to round-off)."""
+    switch, so array and UFL values agree to round-off).
+    """
     Ws = ufl.skew(W)
     d = ufl.as_ufl(tau).ufl_shape[0]
     if method == "euler":
@@ -216,7 +221,9 @@ class Rheology:
         if rotation not in ("exact", "euler"):
             raise ValueError(f"rotation must be 'exact' or 'euler', got rotation={rotation!r}")
         if integrator not in ("moresi", "exponential"):
-            raise ValueError(f"integrator must be 'moresi' or 'exponential', got integrator={integrator!r}")
+            raise ValueError(
+                f"integrator must be 'moresi' or 'exponential', got integrator={integrator!r}"
+            )
         self.integrator = integrator
         if not (strain_rate_floor >= 0):
             raise ValueError(f"strain_rate_floor must be >= 0, got {strain_rate_floor!r}")
@@ -353,7 +360,9 @@ class Rheology:
                 raise ValueError(f"field 'tau_hat' must have shape {D.shape}, got {tau_hat.shape}")
             if W is not None:
                 if dt is None or not (float(dt) > 0):
-                    raise ValueError(f"dt must be a positive time step when W is given, got dt={dt!r}")
+                    raise ValueError(
+                        f"dt must be a positive time step when W is given, got dt={dt!r}"
+                    )
                 tau_hat = jaumann_rotate(tau_hat, W, float(dt), method=self.rotation)
             h = self.elastic_step(mat, dt_e, dt)
             eta_ve = eta / (1.0 + eta * comp / h)
@@ -376,7 +385,9 @@ class Rheology:
                 if p is not None:
                     pi = np.asarray(p, dtype=np.float64).reshape(n)[idx]
                 elif np.any(mf != 0):
-                    raise ValueError("pressure p is required: a plastic material has a non-zero friction coefficient")
+                    raise ValueError(
+                        "pressure p is required: a plastic material has a non-zero friction coefficient"
+                    )
                 ty = yield_stress(C, mf, pi, self._tmin[mi])
                 e = invariant_II(D_eff[idx], self.strain_rate_floor)
                 harm = self._harmonic[mi]
@@ -415,7 +426,9 @@ class Rheology:
         if self.integrator == "moresi":
             return dt_e
         if dt is None or not (np.isfinite(float(dt)) and float(dt) > 0):
-            raise ValueError(f"dt (the time step) is required by integrator='exponential', got dt={dt!r}")
+            raise ValueError(
+                f"dt (the time step) is required by integrator='exponential', got dt={dt!r}"
+            )
         tm = self._eta[mat] * self._comp[mat]
         with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
             h = np.where(tm > 0, tm * np.expm1(float(dt) / np.where(tm > 0, tm, 1.0)), np.inf)
@@ -515,7 +528,9 @@ class Rheology:
             phi = history_weight(dt, self._dt_e(dt_e)) if self.integrator == "moresi" else 1.0
             el = self._elastic[mat][:, None, None]
             # (1 - phi) R tau_hat R^T + phi tau, the rotation already done in evaluate
-            fields["tau_hat"][:] = np.where(el, (1.0 - phi) * ev["tau_hat_rot"] + phi * ev["tau"], 0.0)
+            fields["tau_hat"][:] = np.where(
+                el, (1.0 - phi) * ev["tau_hat_rot"] + phi * ev["tau"], 0.0
+            )
             stats["history_weight"] = phi
         if self.plastic:
             rate = plastic_strain_rate(ev["eta_eff"], ev["eta_ve"], ev["edot_II"])
@@ -559,7 +574,9 @@ class Rheology:
             ty = ufl.max_value(C, 0.0)
             if m.friction != 0.0:
                 if "p" not in coefficients:
-                    raise KeyError(f"coefficients needs 'p' (pressure): material {m.name!r} has friction")
+                    raise KeyError(
+                        f"coefficients needs 'p' (pressure): material {m.name!r} has friction"
+                    )
                 mf = _softened_ufl(float(m.friction), m.friction_softening, eps, m.eps_0, m.eps_1)
                 ty = ty + mf * coefficients["p"]
             ty = ufl.max_value(ty, float(m.tau_min))
@@ -581,7 +598,9 @@ class Rheology:
         if len(values) == 1:
             return values[0]
         if "material" not in coefficients:
-            raise KeyError("coefficients needs 'material' (the material index) for more than one material")
+            raise KeyError(
+                "coefficients needs 'material' (the material index) for more than one material"
+            )
         mat = coefficients["material"]
         out = values[-1]
         for i in range(len(values) - 2, -1, -1):
@@ -596,7 +615,9 @@ class Rheology:
             if dt_e is None:
                 raise ValueError("dt_e (elastic time step) is required: some material is elastic")
             if "tau_hat" not in coefficients:
-                raise KeyError("coefficients needs 'tau_hat' (stress history): some material is elastic")
+                raise KeyError(
+                    "coefficients needs 'tau_hat' (stress history): some material is elastic"
+                )
         if any(m.plastic and (m.softening or m.friction_softening) for m in self.materials):
             if "plastic_strain" not in coefficients:
                 raise KeyError("coefficients needs 'plastic_strain': a plastic material softens")
@@ -622,18 +643,25 @@ class Rheology:
         """
         self._ufl_check(D, coefficients, dt_e)
         th = self._ufl_tau_hat(coefficients, dt) if self.elastic else None
-        vals = [self._ufl_branch(i, D, coefficients, dt_e, th, dt)[0] for i in range(len(self.materials))]
+        vals = [
+            self._ufl_branch(i, D, coefficients, dt_e, th, dt)[0]
+            for i in range(len(self.materials))
+        ]
         return self._ufl_dispatch(vals, coefficients)
 
     def ufl_history_term(self, D, coefficients: Mapping[str, Any], dt_e=None, dt=None):
         """``tau_e = eta_eff c/dt_e R tau_hat R^T`` as a UFL (d, d) expression (zero
-        if no material is elastic); arguments as :meth:`ufl_viscosity`."""
+        if no material is elastic); arguments as :meth:`ufl_viscosity`.
+        """
         self._ufl_check(D, coefficients, dt_e)
         sh = ufl.as_ufl(D).ufl_shape
         if not self.elastic:
             return ufl.zero(sh)
         th = self._ufl_tau_hat(coefficients, dt)
-        ks = [self._ufl_branch(i, D, coefficients, dt_e, th, dt)[1] for i in range(len(self.materials))]
+        ks = [
+            self._ufl_branch(i, D, coefficients, dt_e, th, dt)[1]
+            for i in range(len(self.materials))
+        ]
         return self._ufl_dispatch(ks, coefficients) * th
 
     def ufl_stress(self, D, coefficients: Mapping[str, Any], dt_e=None, dt=None):

@@ -98,7 +98,11 @@ class VoceHardening(Hardening):
 
     def value(self, eps_p):
         e = np.asarray(eps_p, dtype=np.float64)
-        return self.sigma_y0 + (self.sigma_inf - self.sigma_y0) * (-np.expm1(-self.delta * e)) + self.H * e
+        return (
+            self.sigma_y0
+            + (self.sigma_inf - self.sigma_y0) * (-np.expm1(-self.delta * e))
+            + self.H * e
+        )
 
     def derivative(self, eps_p):
         e = np.asarray(eps_p, dtype=np.float64)

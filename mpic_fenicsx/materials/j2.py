@@ -55,7 +55,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mpic_fenicsx.materials.hardening import Hardening, LinearHardening, SwiftHardening, VoceHardening
+from mpic_fenicsx.materials.hardening import (
+    Hardening,
+    LinearHardening,
+    SwiftHardening,
+    VoceHardening,
+)
 
 __all__ = [
     "J2Material",
@@ -191,13 +196,20 @@ class J2Material:
 
     kinematics = "finite"
 
-    def __init__(self, phases: J2Phase | Sequence[J2Phase], tol: float = 1e-13, max_iterations: int = 60,
-                 compiled: bool = True):
+    def __init__(
+        self,
+        phases: J2Phase | Sequence[J2Phase],
+        tol: float = 1e-13,
+        max_iterations: int = 60,
+        compiled: bool = True,
+    ):
         if isinstance(phases, J2Phase):
             phases = [phases]
         phases = list(phases)
         if not phases or not all(isinstance(p, J2Phase) for p in phases):
-            raise ValueError(f"phases must be a J2Phase or a non-empty sequence of them, got {phases!r}")
+            raise ValueError(
+                f"phases must be a J2Phase or a non-empty sequence of them, got {phases!r}"
+            )
         self.phases = phases
         self.tol = float(tol)
         self.max_iterations = int(max_iterations)
@@ -218,7 +230,9 @@ class J2Material:
             raise ValueError(f"phase must have shape ({n},), got {phase.shape}")
         if n and (phase.min() < 0 or phase.max() >= len(self.phases)):
             bad = phase[(phase < 0) | (phase >= len(self.phases))][0]
-            raise ValueError(f"material index {int(bad)} out of range: {len(self.phases)} phase(s) defined")
+            raise ValueError(
+                f"material index {int(bad)} out of range: {len(self.phases)} phase(s) defined"
+            )
         return phase.astype(np.int32, copy=False)
 
     def _hardening(self, eps: np.ndarray, phase: np.ndarray):
@@ -239,8 +253,14 @@ class J2Material:
         """Virgin state of n particles: b_e = I, eps_p = 0."""
         return {"be": np.tile(np.eye(3), (n, 1, 1)), "eps_p": np.zeros(n)}
 
-    def return_map(self, q_tr: np.ndarray, G: np.ndarray, eps_p_n: np.ndarray, phase: np.ndarray,
-                   yielded: np.ndarray) -> np.ndarray:
+    def return_map(
+        self,
+        q_tr: np.ndarray,
+        G: np.ndarray,
+        eps_p_n: np.ndarray,
+        phase: np.ndarray,
+        yielded: np.ndarray,
+    ) -> np.ndarray:
         r"""Plastic multipliers of the radial return (shared by the finite- and small-strain models).
 
         Solves :math:`q^{tr} - 3G\Delta\gamma - \sigma_y(\bar\varepsilon_{p,n}+\Delta\gamma) = 0`
@@ -300,15 +320,18 @@ class J2Material:
         if self.compiled:
             from mpic_fenicsx.materials.j2_kernel import update_linear
 
-            tau, be, ep, dg, y, c = update_linear(f, be_n, eps_p_n, K, G, self._sy0[phase], self._H[phase], self.tol,
-                                                  tangent)
+            tau, be, ep, dg, y, c = update_linear(
+                f, be_n, eps_p_n, K, G, self._sy0[phase], self._H[phase], self.tol, tangent
+            )
             return J2Update(tau=tau, be=be, eps_p=ep, dgamma=dg, tangent=c, yielded=y)
 
         bt = f @ be_n @ np.swapaxes(f, 1, 2)
         bt = 0.5 * (bt + np.swapaxes(bt, 1, 2))
         lam, Q = np.linalg.eigh(bt)
         if n and not (np.all(np.isfinite(lam)) and lam.min() > 0.0):
-            raise FloatingPointError("trial elastic left Cauchy-Green tensor is not positive definite (det f <= 0)")
+            raise FloatingPointError(
+                "trial elastic left Cauchy-Green tensor is not positive definite (det f <= 0)"
+            )
         eps_tr = 0.5 * np.log(lam)
         vol = eps_tr.sum(axis=1)
         edev = eps_tr - vol[:, None] / 3.0

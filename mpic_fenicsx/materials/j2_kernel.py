@@ -280,8 +280,26 @@ def update_linear(f, be_n, eps_p_n, K, G, sy0, H, tol: float, tangent: bool = Tr
     y = np.empty(n, dtype=np.int8)
     ct = np.empty((n, 3, 3, 3, 3)) if tangent else np.empty(1)
     d = lambda a: ffi.cast("double*", a.ctypes.data)  # noqa: E731
-    bad = lib.mpic_j2_linear(n, d(f), d(be_n), d(ep_n), d(K), d(G), d(sy0), d(H), float(tol), int(bool(tangent)),
-                             d(tau), d(be), d(ep), d(dg), ffi.cast("int8_t*", y.ctypes.data), d(ct))
+    bad = lib.mpic_j2_linear(
+        n,
+        d(f),
+        d(be_n),
+        d(ep_n),
+        d(K),
+        d(G),
+        d(sy0),
+        d(H),
+        float(tol),
+        int(bool(tangent)),
+        d(tau),
+        d(be),
+        d(ep),
+        d(dg),
+        ffi.cast("int8_t*", y.ctypes.data),
+        d(ct),
+    )
     if bad:
-        raise FloatingPointError("trial elastic left Cauchy-Green tensor is not positive definite (det f <= 0)")
+        raise FloatingPointError(
+            "trial elastic left Cauchy-Green tensor is not positive definite (det f <= 0)"
+        )
     return tau, be, ep, dg, y.astype(bool), (ct if tangent else None)

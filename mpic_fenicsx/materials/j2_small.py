@@ -79,7 +79,9 @@ class J2SmallStrain:
 
     kinematics = "small"
 
-    def __init__(self, phases: J2Phase | Sequence[J2Phase], tol: float = 1e-13, max_iterations: int = 60):
+    def __init__(
+        self, phases: J2Phase | Sequence[J2Phase], tol: float = 1e-13, max_iterations: int = 60
+    ):
         self._j2 = J2Material(phases, tol=tol, max_iterations=max_iterations)
         self.phases = self._j2.phases
         self.tol = self._j2.tol
@@ -92,7 +94,9 @@ class J2SmallStrain:
         """Current yield stress sigma_y(eps_p) per particle."""
         return self._j2.yield_stress(eps_p, phase)
 
-    def update(self, deps, eps_n, eps_pl_n, eps_p_n, phase=None, tangent: bool = True) -> J2SmallUpdate:
+    def update(
+        self, deps, eps_n, eps_pl_n, eps_p_n, phase=None, tangent: bool = True
+    ) -> J2SmallUpdate:
         """Radial return for the strain increments ``deps`` (n, 3, 3).
 
         Args:
@@ -140,11 +144,23 @@ class J2SmallStrain:
         eps_pl = eps_pl_n + (_SQ32 * dgamma)[:, None, None] * N
         c = None
         if tangent:
-            c = K[:, None, None, None, None] * _II + (2.0 * G * beta)[:, None, None, None, None] * _IDEV
+            c = (
+                K[:, None, None, None, None] * _II
+                + (2.0 * G * beta)[:, None, None, None, None] * _IDEV
+            )
             if idx.size:
                 _, dsy = self._j2._hardening(eps_p_n[idx] + dgamma[idx], phase[idx])
                 Gy = G[idx]
                 coef = 6.0 * Gy**2 * (dgamma[idx] / q_tr[idx] - 1.0 / (3.0 * Gy + dsy))
-                c[idx] += coef[:, None, None, None, None] * np.einsum("pij,pkl->pijkl", N[idx], N[idx])
-        return J2SmallUpdate(stress=stress, eps=eps, eps_pl=eps_pl, eps_p=eps_p_n + dgamma, dgamma=dgamma,
-                             tangent=c, yielded=yielded)
+                c[idx] += coef[:, None, None, None, None] * np.einsum(
+                    "pij,pkl->pijkl", N[idx], N[idx]
+                )
+        return J2SmallUpdate(
+            stress=stress,
+            eps=eps,
+            eps_pl=eps_pl,
+            eps_p=eps_p_n + dgamma,
+            dgamma=dgamma,
+            tangent=c,
+            yielded=yielded,
+        )

@@ -69,7 +69,9 @@ def _compliance(mu) -> np.ndarray:
     """1/mu with 1/inf = 0 (an infinitely stiff spring: viscous)."""
     mu = np.asarray(mu, dtype=np.float64)
     if np.any(~(mu > 0)):
-        raise ValueError(f"shear modulus mu must be > 0 (inf for no elasticity), got min(mu)={np.min(mu)!r}")
+        raise ValueError(
+            f"shear modulus mu must be > 0 (inf for no elasticity), got min(mu)={np.min(mu)!r}"
+        )
     return 1.0 / mu
 
 
@@ -97,7 +99,9 @@ def history_coefficient(eta_eff: npt.ArrayLike, mu: npt.ArrayLike, dt_e: float) 
     return np.asarray(eta_eff, dtype=np.float64) * _compliance(mu) / dt_e
 
 
-def history_stress_term(eta_eff: npt.ArrayLike, mu: npt.ArrayLike, dt_e: float, tau_hat: npt.ArrayLike) -> np.ndarray:
+def history_stress_term(
+    eta_eff: npt.ArrayLike, mu: npt.ArrayLike, dt_e: float, tau_hat: npt.ArrayLike
+) -> np.ndarray:
     """Elastic history stress ``tau_e = (eta_eff / (mu dt_e)) tau_hat`` [Pa] (eq. 20).
 
     The total deviatoric stress is ``tau = 2 eta_eff D + tau_e``; ``eta_eff`` may be
@@ -119,9 +123,9 @@ def history_stress_term(eta_eff: npt.ArrayLike, mu: npt.ArrayLike, dt_e: float, 
 
 def maxwell_stress(eta_eff: npt.ArrayLike, D: npt.ArrayLike, tau_e: npt.ArrayLike) -> np.ndarray:
     """Total deviatoric stress ``tau = 2 eta_eff D + tau_e`` [Pa], (n, d, d)."""
-    return 2.0 * np.asarray(eta_eff, dtype=np.float64)[:, None, None] * np.asarray(D, dtype=np.float64) + np.asarray(
-        tau_e, dtype=np.float64
-    )
+    return 2.0 * np.asarray(eta_eff, dtype=np.float64)[:, None, None] * np.asarray(
+        D, dtype=np.float64
+    ) + np.asarray(tau_e, dtype=np.float64)
 
 
 def history_weight(dt: float, dt_e: float) -> float:
@@ -163,7 +167,9 @@ def update_history(
     tau_hat = np.asarray(tau_hat, dtype=np.float64)
     tau_new = np.asarray(tau_new, dtype=np.float64)
     if tau_new.shape != tau_hat.shape:
-        raise ValueError(f"tau_new must have the shape of tau_hat {tau_hat.shape}, got {tau_new.shape}")
+        raise ValueError(
+            f"tau_new must have the shape of tau_hat {tau_hat.shape}, got {tau_new.shape}"
+        )
     rot = tau_hat if W is None else jaumann_rotate(tau_hat, W, dt, method=method)
     return (1.0 - phi) * rot + phi * tau_new
 

@@ -86,9 +86,16 @@ def softening_fraction(eps_p: npt.ArrayLike, eps_0: float, eps_1: float) -> np.n
     return np.clip((e - eps_0) / (eps_1 - eps_0), 0.0, 1.0)
 
 
-def softened(value0: npt.ArrayLike, softening: npt.ArrayLike, eps_p: npt.ArrayLike, eps_0: npt.ArrayLike, eps_1: npt.ArrayLike) -> np.ndarray:
+def softened(
+    value0: npt.ArrayLike,
+    softening: npt.ArrayLike,
+    eps_p: npt.ArrayLike,
+    eps_0: npt.ArrayLike,
+    eps_1: npt.ArrayLike,
+) -> np.ndarray:
     """``value0 (1 - softening s(eps_p))``: linear softening from ``value0`` to
-    ``value0 (1 - softening)`` between ``eps_0`` and ``eps_1`` (arrays broadcast)."""
+    ``value0 (1 - softening)`` between ``eps_0`` and ``eps_1`` (arrays broadcast).
+    """
     e = np.asarray(eps_p, dtype=np.float64)
     e0 = np.asarray(eps_0, dtype=np.float64)
     e1 = np.asarray(eps_1, dtype=np.float64)
@@ -98,10 +105,17 @@ def softened(value0: npt.ArrayLike, softening: npt.ArrayLike, eps_p: npt.ArrayLi
     step = (e >= e0).astype(np.float64)
     safe = np.where(width > 0, width, 1.0)
     s = np.where(width > 0, np.clip((e - e0) / safe, 0.0, 1.0), step)
-    return np.asarray(value0, dtype=np.float64) * (1.0 - np.asarray(softening, dtype=np.float64) * s)
+    return np.asarray(value0, dtype=np.float64) * (
+        1.0 - np.asarray(softening, dtype=np.float64) * s
+    )
 
 
-def yield_stress(cohesion: npt.ArrayLike, friction: npt.ArrayLike, p: npt.ArrayLike | None, tau_min: npt.ArrayLike = 0.0) -> np.ndarray:
+def yield_stress(
+    cohesion: npt.ArrayLike,
+    friction: npt.ArrayLike,
+    p: npt.ArrayLike | None,
+    tau_min: npt.ArrayLike = 0.0,
+) -> np.ndarray:
     """Yield stress ``tau_y = max(max(C, 0) + mu_f p, tau_min)`` [Pa].
 
     Args:
@@ -137,9 +151,13 @@ def _check_law(law: str, eta_vp) -> None:
         raise ValueError(f"law={law!r}: expected one of {YIELD_LAWS}")
     evp = np.asarray(eta_vp, dtype=np.float64)
     if not np.all(np.isfinite(evp) & (evp >= 0)):
-        raise ValueError(f"eta_vp={eta_vp!r}: the viscoplastic regularisation viscosity must be finite and >= 0")
+        raise ValueError(
+            f"eta_vp={eta_vp!r}: the viscoplastic regularisation viscosity must be finite and >= 0"
+        )
     if law == "harmonic" and np.any(evp != 0):
-        raise ValueError(f"eta_vp={eta_vp!r}: the regularisation applies to law='cap' only (law='harmonic' is smooth)")
+        raise ValueError(
+            f"eta_vp={eta_vp!r}: the regularisation applies to law='cap' only (law='harmonic' is smooth)"
+        )
 
 
 def yield_viscosity(
@@ -220,7 +238,9 @@ def yield_viscosity_derivatives(
     return -k * ty / (2.0 * es**2), k / (2.0 * es)
 
 
-def plastic_strain_rate(eta_eff: npt.ArrayLike, eta_ve: npt.ArrayLike, edot_II: npt.ArrayLike) -> np.ndarray:
+def plastic_strain_rate(
+    eta_eff: npt.ArrayLike, eta_ve: npt.ArrayLike, edot_II: npt.ArrayLike
+) -> np.ndarray:
     """``edot_p_II = edot_II (1 - eta_eff/eta_ve)`` [1/s], clipped at 0.
 
     Equal to ``edot_II - tau_II/(2 eta_ve)`` with ``tau_II = 2 eta_eff edot_II``;

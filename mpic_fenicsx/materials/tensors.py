@@ -139,7 +139,9 @@ def rotation_exponential(W: npt.ArrayLike, dt: float | npt.ArrayLike) -> np.ndar
     return np.eye(3)[None] + a[:, None, None] * K + b[:, None, None] * K2
 
 
-def jaumann_rotate(tau: npt.ArrayLike, W: npt.ArrayLike, dt: float | npt.ArrayLike, method: str = "exact") -> np.ndarray:
+def jaumann_rotate(
+    tau: npt.ArrayLike, W: npt.ArrayLike, dt: float | npt.ArrayLike, method: str = "exact"
+) -> np.ndarray:
     """Carry a stress (history) tensor with the material spin over one step.
 
     Sign convention: ``W = (L - L^T)/2`` with ``L_ij = du_i/dx_j``; the stress is
@@ -260,7 +262,8 @@ def mandel_to_tensor4(M: npt.ArrayLike) -> np.ndarray:
 
 def tensor4_to_voigt(C: npt.ArrayLike) -> np.ndarray:
     """Voigt stiffness matrix ``C_KL = C_ijkl`` (no factors; ``s_voigt = C e_voigt``
-    with the engineering-strain Voigt vector)."""
+    with the engineering-strain Voigt vector).
+    """
     return _t4_to_matrix(C, "stress", "stress")
 
 
@@ -276,7 +279,9 @@ def _t4_to_matrix(C, k1: str, k2: str) -> np.ndarray:
     d = C.shape[1]
     P = _pairs(d)
     i, j = np.array([p[0] for p in P]), np.array([p[1] for p in P])
-    Csym = 0.25 * (C + C.transpose(0, 2, 1, 3, 4) + C.transpose(0, 1, 2, 4, 3) + C.transpose(0, 2, 1, 4, 3))
+    Csym = 0.25 * (
+        C + C.transpose(0, 2, 1, 3, 4) + C.transpose(0, 1, 2, 4, 3) + C.transpose(0, 2, 1, 4, 3)
+    )
     M = Csym[:, i[:, None], j[:, None], i[None, :], j[None, :]]
     return M * np.outer(_factors(d, k1), _factors(d, k2))[None]
 

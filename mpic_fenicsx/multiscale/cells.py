@@ -15,9 +15,8 @@ from pathlib import Path
 
 from mpi4py import MPI
 
-import numpy as np
-
 import dolfinx
+import numpy as np
 
 __all__ = [
     "DP_FRACTIONS",
@@ -109,7 +108,9 @@ def phase_from_image(image: np.ndarray, L: float = 1.0) -> Callable[[np.ndarray]
     """
     img = np.asarray(image)
     if img.ndim != 2 or img.size == 0 or not np.issubdtype(img.dtype, np.integer):
-        raise ValueError(f"image must be a non-empty 2D integer array, got shape {img.shape}, dtype {img.dtype}")
+        raise ValueError(
+            f"image must be a non-empty 2D integer array, got shape {img.shape}, dtype {img.dtype}"
+        )
     if img.min() < 0:
         raise ValueError(f"image holds a negative phase index {int(img.min())}")
     ny, nx = img.shape
@@ -131,7 +132,9 @@ def _disjoint(boxes) -> bool:
     return True
 
 
-def cell_phase_fractions(swarm, phase: Callable, nphases: int, resolution: int | None = None) -> np.ndarray:
+def cell_phase_fractions(
+    swarm, phase: Callable, nphases: int, resolution: int | None = None
+) -> np.ndarray:
     """Volume fraction of every phase in every owned cell of a swarm's mesh.
 
     Exact for the box layouts of :func:`dp_unit_cell` / :func:`trip_unit_cell`
@@ -159,7 +162,12 @@ def cell_phase_fractions(swarm, phase: Callable, nphases: int, resolution: int |
     msh = swarm.mesh
     out = np.zeros((nown, int(nphases)))
     boxes = getattr(phase, "boxes", None)
-    if boxes is not None and nown and _disjoint(boxes) and geom.basix_cell.name in ("quadrilateral", "hexahedron"):
+    if (
+        boxes is not None
+        and nown
+        and _disjoint(boxes)
+        and geom.basix_cell.name in ("quadrilateral", "hexahedron")
+    ):
         dm = msh.geometry.dofmap[:nown]
         xs = msh.geometry.x[dm][:, :, : msh.geometry.dim]
         lo, hi = xs.min(axis=1), xs.max(axis=1)
@@ -185,14 +193,16 @@ def cell_phase_fractions(swarm, phase: Callable, nphases: int, resolution: int |
         ph = np.asarray(phase(x), dtype=np.int64)
         if ph.min(initial=0) < 0 or ph.max(initial=0) >= nphases:
             raise ValueError(f"phase map returned index {int(ph.max())} outside 0..{nphases - 1}")
-        acc = np.bincount((crep.astype(np.int64) - c0) * nphases + ph, weights=dv,
-                          minlength=len(cells) * nphases).reshape(len(cells), nphases)
+        acc = np.bincount(
+            (crep.astype(np.int64) - c0) * nphases + ph, weights=dv, minlength=len(cells) * nphases
+        ).reshape(len(cells), nphases)
         out[cells] = acc / acc.sum(axis=1, keepdims=True)
     return out
 
 
-def fill_missing_phases(swarm, phase: Callable, fractions: np.ndarray, field: str = "material",
-                        resolution: int = 16) -> int:
+def fill_missing_phases(
+    swarm, phase: Callable, fractions: np.ndarray, field: str = "material", resolution: int = 16
+) -> int:
     """Add a particle of each phase that has volume in a cell but no particle there.
 
     Weights can give a phase its volume in a cell only through the cell's particles of
@@ -229,7 +239,10 @@ def fill_missing_phases(swarm, phase: Callable, fractions: np.ndarray, field: st
         S = len(Xs)
         crep = np.repeat(cells.astype(np.int32), S)
         x = geom.push_forward(crep, np.tile(Xs, (len(cells), 1))).reshape(len(cells), S, -1)
-        inph = (np.asarray(phase(x.reshape(len(cells) * S, -1))).reshape(len(cells), S) == phases[:, None])
+        inph = (
+            np.asarray(phase(x.reshape(len(cells) * S, -1))).reshape(len(cells), S)
+            == phases[:, None]
+        )
         found = inph.any(axis=1)
         # chosen in reference coordinates: cells with the same phase pattern get the same
         # point whatever their position (no tie broken by round-off of x)
@@ -289,7 +302,6 @@ def mesh_from_geo(
         ImportError: the ``gmsh`` module is missing (``pip install gmsh``, extra ``demos``).
     """
     import gmsh
-
     from dolfinx.io import gmsh as dgmsh
 
     path = Path(geo)
@@ -311,7 +323,11 @@ def mesh_from_geo(
             gmsh.parser.setNumber(k, [float(v)])
         gmsh.merge(str(path))  # (open would reset the parser numbers)
         gmsh.model.mesh.generate(2)
-        untagged = [t for _, t in gmsh.model.getEntities(2) if len(gmsh.model.getPhysicalGroupsForEntity(2, t)) == 0]
+        untagged = [
+            t
+            for _, t in gmsh.model.getEntities(2)
+            if len(gmsh.model.getPhysicalGroupsForEntity(2, t)) == 0
+        ]
         if untagged:
             raise ValueError(f"{path.name}: surfaces {untagged} lie in no physical surface (phase)")
         types = gmsh.model.mesh.getElementTypes(2)

@@ -127,7 +127,14 @@ class FE2Material:
         self._trial = None
         self._iteration = 0  # macro iterations since the last commit
         self.last_failure = ""
-        self.stats = {"solves": 0, "tangents": 0, "skipped": 0, "micro_iterations": 0, "rve_seconds": 0.0, "updates": 0}
+        self.stats = {
+            "solves": 0,
+            "tangents": 0,
+            "skipped": 0,
+            "micro_iterations": 0,
+            "rve_seconds": 0.0,
+            "updates": 0,
+        }
 
     # ------------------------------------------------------ material API
     def initial_state(self, n: int) -> dict[str, np.ndarray]:
@@ -160,7 +167,9 @@ class FE2Material:
         f = np.asarray(f, dtype=np.float64)
         n = f.shape[0]
         if n != sw.num_local:
-            raise ValueError(f"FE2Material.update got {n} particles, the bound swarm has {sw.num_local}")
+            raise ValueError(
+                f"FE2Material.update got {n} particles, the bound swarm has {sw.num_local}"
+            )
         F1 = f @ sw.fields["F"]
         st = sw.fields["rve_state"]
         trial_state = st.copy()
@@ -201,7 +210,9 @@ class FE2Material:
             self.rve.set_state(st[p])
             label = f"macro particle id {int(ids[p])}"
             try:
-                res = self.rve.solve(F1[p], nsteps=self.nsteps, tangent=want_A, commit=True, label=label)
+                res = self.rve.solve(
+                    F1[p], nsteps=self.nsteps, tangent=want_A, commit=True, label=label
+                )
             except RuntimeError as e:
                 self.last_failure = str(e)
                 raise
@@ -222,7 +233,7 @@ class FE2Material:
             # the micro increment is the initial guess of the next iteration from the committed state
             if res.increments == 1:
                 g = self.rve.last_increment
-                st[p][-len(g):] = g
+                st[p][-len(g) :] = g
         self.stats["rve_seconds"] += time.perf_counter() - tic
         self.stats["updates"] += 1
         self._iteration += 1
@@ -231,10 +242,24 @@ class FE2Material:
         for p in range(n):
             c[p, :d, :d, :d, :d] = first_pk_tangent_to_spatial(A[p], P[p], F1[p])
         dF = np.full(n, np.inf) if prev is None else np.abs(F1 - prev["F"]).max(axis=(1, 2))
-        self._trial = {"state": trial_state, "F": F1, "P": P, "A": A, "yielded": yielded, "eps": eps, "solved": solved,
-                       "dF": dF}
+        self._trial = {
+            "state": trial_state,
+            "F": F1,
+            "P": P,
+            "A": A,
+            "yielded": yielded,
+            "eps": eps,
+            "solved": solved,
+            "dF": dF,
+        }
         return FE2Update(
-            tau=tau, be=np.asarray(be_n).copy(), eps_p=eps, dgamma=np.zeros(n), tangent=c, yielded=yielded, P=P
+            tau=tau,
+            be=np.asarray(be_n).copy(),
+            eps_p=eps,
+            dgamma=np.zeros(n),
+            tangent=c,
+            yielded=yielded,
+            P=P,
         )
 
     def _mean_eps_p(self) -> float:
@@ -253,7 +278,9 @@ class FE2Material:
         sw.fields["rve_F"][solved] = t["F"][solved]
         sw.fields["rve_P"][solved] = t["P"][solved]
         sw.fields["rve_A"][solved] = t["A"][solved]
-        sw.fields["rve_plastic"][:] = np.maximum(sw.fields["rve_plastic"], t["yielded"].astype(np.float64))
+        sw.fields["rve_plastic"][:] = np.maximum(
+            sw.fields["rve_plastic"], t["yielded"].astype(np.float64)
+        )
         sw.fields["rve_eps_p"][:] = t["eps"]
         self.discard_trial()
 
@@ -265,7 +292,8 @@ class FE2Material:
 
 class FE2Solver(SolidSolver):
     """:class:`SolidSolver` with an :class:`FE2Material`: commits the RVE states of the
-    converged iterate before the particles move (so they migrate with them)."""
+    converged iterate before the particles move (so they migrate with them).
+    """
 
     def __init__(self, swarm, material: FE2Material, **kwargs):
         if not isinstance(material, FE2Material):
@@ -284,14 +312,18 @@ class FE2Solver(SolidSolver):
             IncrementFailed: as :meth:`SolidSolver.step` (with ``t_reached`` and the
                 step's result), its message extended by the last RVE failure.
         """
-        extra = lambda: (f"; last RVE failure: {self.material.last_failure}"  # noqa: E731
-                         if self.material.last_failure else "")
+        extra = lambda: (
+            f"; last RVE failure: {self.material.last_failure}"
+            if self.material.last_failure
+            else ""
+        )
         try:
             result = super().step(t1, raise_on_failure=raise_on_failure)
         except IncrementFailed as e:
             self.material.discard_trial()
-            raise IncrementFailed(f"{e}{extra()}", e.index, e.t_start, e.t_target, e.t_reached, e.committed,
-                                  e.result) from None
+            raise IncrementFailed(
+                f"{e}{extra()}", e.index, e.t_start, e.t_target, e.t_reached, e.committed, e.result
+            ) from None
         except RuntimeError as e:
             self.material.discard_trial()
             raise RuntimeError(f"{e}{extra()}") from None

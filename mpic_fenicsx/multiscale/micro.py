@@ -16,10 +16,9 @@ import time
 from mpi4py import MPI
 from petsc4py import PETSc
 
-import numpy as np
-
 import dolfinx
 import dolfinx.fem.petsc
+import numpy as np
 
 from mpic_fenicsx.solvers.constraints import LinearConstraint
 from mpic_fenicsx.solvers.solid import IncrementDiverged, IncrementRecord, SolidSolver
@@ -42,14 +41,17 @@ class MicroSolver(SolidSolver):
         self, constraint: LinearConstraint, b_full: np.ndarray, Xb: np.ndarray, cb: np.ndarray
     ) -> None:
         """Reduced dofs of ``constraint``; b_full (full indices), their reference
-        positions Xb and components cb are the prescribed set *b*."""
+        positions Xb and components cb are the prescribed set *b*.
+        """
         self.constraint = C = constraint
         C.finalize()
         self.P = C.P
         lay = C.layout
         idx = lay.create_vector()
         idx.array[:] = np.arange(lay.n_owned, dtype=np.float64)
-        self.red_full = np.rint(C.restrict(idx).array).astype(np.int64)  # full index of reduced dofs
+        self.red_full = np.rint(C.restrict(idx).array).astype(
+            np.int64
+        )  # full index of reduced dofs
         pos = {int(j): k for k, j in enumerate(self.red_full)}
         missing = [int(j) for j in b_full if int(j) not in pos]
         if missing:  # pragma: no cover - construction guarantees it
@@ -107,7 +109,6 @@ class MicroSolver(SolidSolver):
 
     def increment(self, t0: float, t1: float, rec: IncrementRecord) -> None:
 
-
         F0, F1 = self.F_of(t0), self.F_of(t1)
         d = self.gdim
         self.x_dofs = self.V.tabulate_dof_coordinates()[:, :d]
@@ -156,7 +157,9 @@ class MicroSolver(SolidSolver):
             sol = rhs.duplicate()
             self.kspd.solve(rhs, sol)
             if self.kspd.getConvergedReason() < 0:
-                raise IncrementDiverged(f"linear solver failed (reason {self.kspd.getConvergedReason()})")
+                raise IncrementDiverged(
+                    f"linear solver failed (reason {self.kspd.getConvergedReason()})"
+                )
             self.timing["factor_solve"] += time.perf_counter() - tic
             self.timing["iterations"] += 1
             ura = self.ur.array
@@ -164,7 +167,6 @@ class MicroSolver(SolidSolver):
             self._set_du_from_reduced()
 
     def _homogenize(self, fr, t1):
-
 
         d = self.gdim
         V0 = self.V0
@@ -190,8 +192,13 @@ class MicroSolver(SolidSolver):
             A = self._tangent()
             tt = time.perf_counter() - tic
         self.homog = dict(
-            F=F, P=P, P_volume=Pv, A=A, tangent_seconds=tt,
-            yielded=yielded, eps_p_max=float(res.eps_p.max()) if len(res.eps_p) else 0.0,
+            F=F,
+            P=P,
+            P_volume=Pv,
+            A=A,
+            tangent_seconds=tt,
+            yielded=yielded,
+            eps_p_max=float(res.eps_p.max()) if len(res.eps_p) else 0.0,
         )
         self.last_du = self.du.x.array[: len(self.full.array)].copy()
 

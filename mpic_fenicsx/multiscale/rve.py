@@ -48,9 +48,8 @@ from dataclasses import dataclass, field
 
 from mpi4py import MPI
 
-import numpy as np
-
 import dolfinx
+import numpy as np
 from dolfinx import mesh as dmesh
 
 from mpic_fenicsx.multiscale.cells import (
@@ -71,17 +70,18 @@ from mpic_fenicsx.swarm import Swarm
 
 __all__ = [
     "DP_FRACTIONS",
-    "TRIP_FRACTIONS",
     "RVE",
+    "TRIP_FRACTIONS",
     "RVEResult",
     "check_deformation_gradient",
     "dp_unit_cell",
     "embed",
+    "first_pk_tangent_to_spatial",
     "phase_fractions",
     "phase_from_image",
     "trip_unit_cell",
-    "first_pk_tangent_to_spatial",
 ]
+
 
 # ------------------------------------------------------------ kinematics
 def embed(F: np.ndarray) -> np.ndarray:
@@ -116,7 +116,8 @@ def first_pk_tangent_to_spatial(A: np.ndarray, P: np.ndarray, F: np.ndarray) -> 
     With :math:`\tau = P F^T` and :math:`a_{ijkm} = F_{jJ}A_{iJkL}F_{mL}`,
     :math:`c_{ijkm} = a_{ijkm} - \delta_{ik}\tau_{jm}` (the stiffness
     :math:`\nabla^s v : c : \nabla^s\delta u + \nabla v : (\nabla\delta u\,\tau)` of
-    :mod:`mpic_fenicsx.solvers.solid`, per reference volume), minor-symmetrised."""
+    :mod:`mpic_fenicsx.solvers.solid`, per reference volume), minor-symmetrised.
+    """
     d = A.shape[0]
     Fd = F[:d, :d]
     tau = (P @ F.T)[:d, :d]
@@ -231,18 +232,30 @@ class RVE:
         if bc not in ("periodic", "linear"):
             raise ValueError(f"bc must be 'periodic' or 'linear', got bc={bc!r}")
         if particles not in ("random", "regular", "gauss"):
-            raise ValueError(f"particles must be 'random', 'regular' or 'gauss', got particles={particles!r}")
+            raise ValueError(
+                f"particles must be 'random', 'regular' or 'gauss', got particles={particles!r}"
+            )
         self.bc, self.L, self.material = bc, float(L), material
         comm = MPI.COMM_SELF
-        cells2 = {"quadrilateral": dmesh.CellType.quadrilateral, "triangle": dmesh.CellType.triangle}
-        cells3 = {"hexahedron": dmesh.CellType.hexahedron, "tetrahedron": dmesh.CellType.tetrahedron}
+        cells2 = {
+            "quadrilateral": dmesh.CellType.quadrilateral,
+            "triangle": dmesh.CellType.triangle,
+        }
+        cells3 = {
+            "hexahedron": dmesh.CellType.hexahedron,
+            "tetrahedron": dmesh.CellType.tetrahedron,
+        }
         if mesh is None:
             if cell in cells2:
-                mesh = dmesh.create_rectangle(comm, [[0.0, 0.0], [self.L, self.L]], [int(n), int(n)], cells2[cell])
+                mesh = dmesh.create_rectangle(
+                    comm, [[0.0, 0.0], [self.L, self.L]], [int(n), int(n)], cells2[cell]
+                )
             elif cell in cells3:
                 mesh = dmesh.create_box(comm, [[0.0] * 3, [self.L] * 3], [int(n)] * 3, cells3[cell])
             else:
-                raise ValueError(f"cell must be one of {sorted(cells2) + sorted(cells3)}, got cell={cell!r}")
+                raise ValueError(
+                    f"cell must be one of {sorted(cells2) + sorted(cells3)}, got cell={cell!r}"
+                )
         elif mesh.comm.size != 1:
             raise ValueError("an RVE mesh must live on MPI.COMM_SELF (one RVE per rank)")
         self.mesh = mesh
@@ -267,7 +280,9 @@ class RVE:
         if ph.shape != (sw.num_local,):
             raise ValueError(f"phase map returned shape {ph.shape}, expected ({sw.num_local},)")
         if sw.num_local and (ph.min() < 0 or ph.max() >= nph):
-            raise ValueError(f"phase map uses index {int(ph.max())} but the material has {nph} phase(s)")
+            raise ValueError(
+                f"phase map uses index {int(ph.max())} but the material has {nph} phase(s)"
+            )
         sw.add_field("material", dtype=np.int32, value=0)
         sw.fields["material"][:] = ph
         self.phase_misses = 0
@@ -285,7 +300,9 @@ class RVE:
         if fractions is not None:
             fr = np.asarray(fractions, dtype=np.float64)
             if fr.shape != (nph,) or abs(fr.sum() - 1.0) > 1e-6:
-                raise ValueError(f"fractions={list(fractions)} must give one fraction per phase ({nph}) summing to 1")
+                raise ValueError(
+                    f"fractions={list(fractions)} must give one fraction per phase ({nph}) summing to 1"
+                )
             err = np.abs(fr - self.fractions).max()
             if err > fraction_tol:
                 raise ValueError(
@@ -294,8 +311,14 @@ class RVE:
                     f"fraction_tol={fraction_tol})"
                 )
         self.solver = MicroSolver(
-            sw, material, degree=degree, mode="follow", bcs=[], rtol=rtol,
-            max_iterations=max_iterations, max_cutbacks=max_cutbacks,
+            sw,
+            material,
+            degree=degree,
+            mode="follow",
+            bcs=[],
+            rtol=rtol,
+            max_iterations=max_iterations,
+            max_cutbacks=max_cutbacks,
         )
         self.dim = self.solver.gdim
         self.solver.V0 = self.L**self.dim
@@ -343,7 +366,9 @@ class RVE:
                 other = [j for j in range(d) if j != k]
                 dist, j = cKDTree(x[ms][:, other]).query(x[sl][:, other])
                 if np.any(dist > 1e-8 * L):
-                    raise ValueError("periodic RVE: the mesh is not periodic (unmatched boundary nodes)")
+                    raise ValueError(
+                        "periodic RVE: the mesh is not periodic (unmatched boundary nodes)"
+                    )
                 for s_, m_ in zip(sl, ms[j]):
                     for comp in range(d):
                         slaves.append(s_ * d + comp)
@@ -369,9 +394,15 @@ class RVE:
     def get_state(self) -> np.ndarray:
         """Flat float64 state: F_macro, mesh geometry, micro F/be/eps_p/stress, last du."""
         f = self.swarm.fields
-        guess = self.solver.guess if self.solver.guess is not None else np.zeros(len(self.solver.full.array))
+        guess = (
+            self.solver.guess
+            if self.solver.guess is not None
+            else np.zeros(len(self.solver.full.array))
+        )
         return np.concatenate(
-            [self.F.ravel(), self.mesh.geometry.x.ravel()] + [f[k].ravel() for k in self._fields] + [guess]
+            [self.F.ravel(), self.mesh.geometry.x.ravel()]
+            + [f[k].ravel() for k in self._fields]
+            + [guess]
         )
 
     def set_state(self, s: np.ndarray) -> None:
@@ -430,12 +461,18 @@ class RVE:
         import time
 
         if tangent not in (True, False, "if_yielded"):
-            raise ValueError(f"tangent must be True, False or 'if_yielded', got tangent={tangent!r}")
+            raise ValueError(
+                f"tangent must be True, False or 'if_yielded', got tangent={tangent!r}"
+            )
         if self.dim == 3 and np.shape(F_macro) != (3, 3):
             raise ValueError(f"a 3D RVE needs a 3x3 F_macro, got shape {np.shape(F_macro)}")
         F1 = check_deformation_gradient(F_macro)
-        if self.dim == 2 and (abs(F1[2, 2] - 1.0) > 1e-14 or np.any(F1[:2, 2] != 0) or np.any(F1[2, :2] != 0)):
-            raise ValueError(f"F_macro must be plane strain (F33 = 1, no out-of-plane shear), got F_macro={F1.tolist()}")
+        if self.dim == 2 and (
+            abs(F1[2, 2] - 1.0) > 1e-14 or np.any(F1[:2, 2] != 0) or np.any(F1[2, :2] != 0)
+        ):
+            raise ValueError(
+                f"F_macro must be plane strain (F33 = 1, no out-of-plane shear), got F_macro={F1.tolist()}"
+            )
         saved = None if commit else self.get_state()
         F0 = self.F.copy()
         s = self.solver
@@ -455,14 +492,24 @@ class RVE:
             if saved is not None:
                 self.set_state(saved)
             who = f" ({label})" if label else ""
-            raise RuntimeError(f"RVE{who} did not converge for F_macro={F1.tolist()}: {e}") from None
+            raise RuntimeError(
+                f"RVE{who} did not converge for F_macro={F1.tolist()}: {e}"
+            ) from None
         finally:
             s.guess = guess
         h = s.homog
         out = RVEResult(
-            F=F1, P=h["P"], P_volume=h["P_volume"], A=h["A"], iterations=recs[-1].iterations,
-            increments=len(recs), yielded=h["yielded"], eps_p_max=h["eps_p_max"],
-            seconds=time.perf_counter() - tic, tangent_seconds=h["tangent_seconds"], residuals=recs[-1].residuals,
+            F=F1,
+            P=h["P"],
+            P_volume=h["P_volume"],
+            A=h["A"],
+            iterations=recs[-1].iterations,
+            increments=len(recs),
+            yielded=h["yielded"],
+            eps_p_max=h["eps_p_max"],
+            seconds=time.perf_counter() - tic,
+            tangent_seconds=h["tangent_seconds"],
+            residuals=recs[-1].residuals,
         )
         if commit:
             self.F = F1.copy()
@@ -474,7 +521,8 @@ class RVE:
     @property
     def last_increment(self) -> np.ndarray:
         """Micro displacement increment (full dof vector) of the last converged solve:
-        the initial guess that :meth:`set_state` reads from the state's tail."""
+        the initial guess that :meth:`set_state` reads from the state's tail.
+        """
         return self.solver.last_du
 
     def von_mises(self) -> np.ndarray:

@@ -49,11 +49,10 @@ import hashlib
 import typing
 
 import basix
-import numpy as np
-import ufl
-
 import ffcx
 import ffcx.codegeneration.lnodes as L
+import numpy as np
+import ufl
 from ffcx.analysis import analyze_ufl_objects
 from ffcx.codegeneration.access import FFCXBackendAccess
 from ffcx.codegeneration.backend import FFCXBackend
@@ -78,6 +77,7 @@ __all__ = [
     "generate_expression_module",
     "generate_form_module",
 ]
+
 
 def _generator_signature() -> str:
     import pathlib
@@ -148,7 +148,9 @@ class CompiledSource:
         """
         layout = [(e.kind, repr(e.spec), e.width, e.coefficient) for e in self.entries]
         kernels = [(k.cname, k.integral_type, k.subdomain_id, k.is_swarm) for k in self.kernels]
-        return repr((form_signature, layout, kernels, self.cdef, _GENERATOR_SIGNATURE, ffcx.__version__))
+        return repr(
+            (form_signature, layout, kernels, self.cdef, _GENERATOR_SIGNATURE, ffcx.__version__)
+        )
 
 
 class _Layout:
@@ -267,7 +269,11 @@ def _particle_fields_of(integrand) -> list[ParticleField]:
     out = []
     for _, attr in integrand["factorization"].nodes.items():
         mt = attr.get("mt")
-        if mt is not None and isinstance(mt.terminal, ParticleField) and attr.get("status") != "inactive":
+        if (
+            mt is not None
+            and isinstance(mt.terminal, ParticleField)
+            and attr.get("status") != "inactive"
+        ):
             if mt.terminal not in out:
                 out.append(mt.terminal)
     return out
@@ -290,7 +296,8 @@ def _prologue(
     """
     re = (lambda s: f"creal({s})") if complex_mode else (lambda s: s)
     chunks = " | ".join(
-        f"((uintptr_t)({re(f'c[{address_offset + i}]')}) << {16 * i})" for i in range(ADDRESS_CONSTANT_SIZE)
+        f"((uintptr_t)({re(f'c[{address_offset + i}]')}) << {16 * i})"
+        for i in range(ADDRESS_CONSTANT_SIZE)
     )
     lines = [
         "// mpic_fenicsx: runtime particle quadrature data of this cell",
@@ -304,7 +311,9 @@ def _prologue(
         lines.append(f"const {real_t}* {wname} = (const {real_t}*)mpic_blk[1] + mpic_off;")
     # entries in an order that does not depend on FFCx's table names (which follow a
     # hash order): the JIT cache key includes the layout
-    for name, (spec, ndofs) in sorted(rule_tables.items(), key=lambda kv: (repr(kv[1][0]), kv[1][1], kv[0])):
+    for name, (spec, ndofs) in sorted(
+        rule_tables.items(), key=lambda kv: (repr(kv[1][0]), kv[1][1], kv[0])
+    ):
         k = layout.index(Entry("table", spec, ndofs))
         t = f"const {real_t} (*)[1][mpic_np][{ndofs}]"
         lines.append(
@@ -317,11 +326,15 @@ def _prologue(
         sym = f"mpic_pf{k}"
         ctype = field_ctype(dtype)
         if ctype == real_t:
-            lines.append(f"const {real_t}* {sym} = (const {real_t}*)mpic_blk[{k}] + {width} * mpic_off;")
+            lines.append(
+                f"const {real_t}* {sym} = (const {real_t}*)mpic_blk[{k}] + {width} * mpic_off;"
+            )
         else:  # converted per cell into a variable-length array: the field is never copied
             src = f"(const {ctype}*)mpic_blk[{k}] + {width} * mpic_off"
             lines.append(f"{real_t} {sym}[mpic_np * {width} + 1];")
-            lines.append(f"for (int i = 0; i < mpic_np * {width}; ++i) {sym}[i] = ({real_t})(({src})[i]);")
+            lines.append(
+                f"for (int i = 0; i < mpic_np * {width}; ++i) {sym}[i] = ({real_t})(({src})[i]);"
+            )
         pf_symbols[f] = (L.Symbol(sym, dtype=L.DataType.REAL), width)
     return "\n".join("  " + s for s in lines) + "\n", pf_symbols
 
@@ -367,7 +380,11 @@ class SwarmIntegralGenerator(IntegralGenerator):
                 continue
             parts += self.declare_table(name, tables[name])
         return L.commented_code_list(
-            parts, ["Precomputed values of basis functions", "FE* dimensions: [permutation][entities][points][dofs]"]
+            parts,
+            [
+                "Precomputed values of basis functions",
+                "FE* dimensions: [permutation][entities][points][dofs]",
+            ],
         )
 
     def generate_quadrature_loop(self, quadrature_rule, domain):
@@ -512,7 +529,9 @@ def _deterministic(analysis):
     edges = {e: [s for s in e.sub_elements if s in nodes] for e in nodes}
     order = topological_sorting(nodes, edges)
     order.reverse()
-    return analysis._replace(unique_elements=order, element_numbers={e: i for i, e in enumerate(order)})
+    return analysis._replace(
+        unique_elements=order, element_numbers={e: i for i, e in enumerate(order)}
+    )
 
 
 def _ffcx_options(scalar_type, form_compiler_options):
@@ -522,7 +541,9 @@ def _ffcx_options(scalar_type, form_compiler_options):
     return get_options(opts)
 
 
-def generate_form_module(ufl_form: ufl.Form, scalar_type, form_compiler_options=None) -> CompiledSource:
+def generate_form_module(
+    ufl_form: ufl.Form, scalar_type, form_compiler_options=None
+) -> CompiledSource:
     """Generate the C source of all integrals of a form (swarm and standard)."""
     options = _ffcx_options(scalar_type, form_compiler_options)
     if options.get("part", "full") != "full":
@@ -543,7 +564,9 @@ def generate_form_module(ufl_form: ufl.Form, scalar_type, form_compiler_options=
 
     original_coeffs = ufl_form.coefficients()
     positions = list(form_ir.original_coefficient_positions)
-    pf_numbers = [i for i, p in enumerate(positions) if isinstance(original_coeffs[p], ParticleField)]
+    pf_numbers = [
+        i for i, p in enumerate(positions) if isinstance(original_coeffs[p], ParticleField)
+    ]
     pf_set = {c for c in fd.reduced_coefficients if isinstance(c, ParticleField)}
 
     # constants
@@ -592,15 +615,26 @@ def generate_form_module(ufl_form: ufl.Form, scalar_type, form_compiler_options=
             pf_symbols: dict = {}
             if runtime_rules:
                 prologue, pf_symbols = _prologue(
-                    layout, rule_tables, weights_names, fields, ci_offset, num_const, real_t, complex_mode
+                    layout,
+                    rule_tables,
+                    weights_names,
+                    fields,
+                    ci_offset,
+                    num_const,
+                    real_t,
+                    complex_mode,
                 )
             backend = _make_backend(integral_ir, options, pf_symbols)
-            gen = SwarmIntegralGenerator(integral_ir, backend, runtime_rules, set(rule_tables) | skip_tables)
+            gen = SwarmIntegralGenerator(
+                integral_ir, backend, runtime_rules, set(rule_tables) | skip_tables
+            )
             parts = gen.generate(domain)
             body = _format(parts, options["scalar_type"])
             cname = f"mpic_kernel_{k}_{domain.name}"
             source.append(
-                _KERNEL.format(name=cname, scalar_t=scalar_t, real_t=real_t, prologue=prologue, body=body)
+                _KERNEL.format(
+                    name=cname, scalar_t=scalar_t, real_t=real_t, prologue=prologue, body=body
+                )
             )
             cdef.append(_KERNEL_CDEF.format(name=cname, scalar_t=scalar_t, real_t=real_t))
             for sid in ids[e.name]:
@@ -652,7 +686,9 @@ def expression_signature(expr, points: np.ndarray) -> str:
     return compute_signature([(expr, points)], "mpic_eval")
 
 
-def generate_expression_module(expr: ufl.core.expr.Expr, cellname: str, scalar_type) -> CompiledSource:
+def generate_expression_module(
+    expr: ufl.core.expr.Expr, cellname: str, scalar_type
+) -> CompiledSource:
     """Generate the C source evaluating an expression at the particles of a cell."""
     options = _ffcx_options(scalar_type, None)
     scalar_t, real_t, complex_mode = _ctypes(options["scalar_type"])
@@ -677,14 +713,20 @@ def generate_expression_module(expr: ufl.core.expr.Expr, cellname: str, scalar_t
     fields = {}
     for f in _particle_fields_of(integrand):
         fields[f] = (e.coefficient_numbering[f], int(np.prod(f.ufl_shape, dtype=int)), f.mpic_dtype)
-    prologue, pf_symbols = _prologue(layout, rule_tables, [], fields, total, num_const, real_t, complex_mode)
+    prologue, pf_symbols = _prologue(
+        layout, rule_tables, [], fields, total, num_const, real_t, complex_mode
+    )
     backend = _make_backend(expr_ir, options, pf_symbols)
-    gen = SwarmExpressionGenerator(expr_ir, backend, set(rule_tables) | _particle_field_tables(integrand))
+    gen = SwarmExpressionGenerator(
+        expr_ir, backend, set(rule_tables) | _particle_field_tables(integrand)
+    )
     parts = gen.generate()
     body = _format(parts, options["scalar_type"])
     cname = "mpic_expression"
     source = [_HEADER]
-    source.append(_KERNEL.format(name=cname, scalar_t=scalar_t, real_t=real_t, prologue=prologue, body=body))
+    source.append(
+        _KERNEL.format(name=cname, scalar_t=scalar_t, real_t=real_t, prologue=prologue, body=body)
+    )
     source.append(_DRIVER.format(name=cname, scalar_t=scalar_t, real_t=real_t))
     cdef = _KERNEL_CDEF.format(name=cname, scalar_t=scalar_t, real_t=real_t)
     cdef += _DRIVER_CDEF.format(scalar_t=scalar_t, real_t=real_t)
@@ -735,7 +777,10 @@ def check_ffcx_assumptions() -> None:
     need(ExpressionGenerator, "generate_quadrature_loop")
     need(FFCXBackendAccess, "coefficient", ("mt", "tabledata", "quadrature_rule"))
     need(FFCXBackendDefinitions, "coefficient", ("mt", "tabledata", "quadrature_rule", "access"))
-    for cls, fields in ((L.ForRange, ("index", "begin", "end", "body")), (L.Section, ("name", "statements"))):
+    for cls, fields in (
+        (L.ForRange, ("index", "begin", "end", "body")),
+        (L.Section, ("name", "statements")),
+    ):
         init = tuple(inspect.signature(cls.__init__).parameters)[1 : 1 + len(fields)]
         if init != fields:
             problems.append(f"lnodes.{cls.__name__}.__init__ takes {init}, expected {fields}")

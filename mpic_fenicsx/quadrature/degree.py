@@ -93,7 +93,10 @@ def quadrature_degrees(
                 if qd < 0:
                     qd = int(np.max(md["estimated_polynomial_degree"]))
                 sid = idata.subdomain_id
-                key = (idata.integral_type, sid[0] if isinstance(sid, tuple) and len(sid) == 1 else sid)
+                key = (
+                    idata.integral_type,
+                    sid[0] if isinstance(sid, tuple) and len(sid) == 1 else sid,
+                )
                 out.setdefault(key, []).append(qd)
     return {k: sorted(set(v)) for k, v in out.items()}
 
@@ -122,7 +125,12 @@ def cell_quadrature_degree(form: ufl.Form | Sequence, dtype: npt.DTypeLike = np.
         ValueError: the forms have no cell integral with a degree.
         TypeError: ``form`` is not a UFL form.
     """
-    degs = [d for (itype, _), ds in quadrature_degrees(form, dtype).items() if itype == "cell" for d in ds]
+    degs = [
+        d
+        for (itype, _), ds in quadrature_degrees(form, dtype).items()
+        if itype == "cell"
+        for d in ds
+    ]
     if not degs:
         raise ValueError(
             f"form has no cell (dx) integral with a quadrature degree (integral types: "

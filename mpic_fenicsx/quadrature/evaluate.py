@@ -18,11 +18,10 @@ from __future__ import annotations
 
 import threading
 
-import numpy as np
-import ufl
-
 import dolfinx
 import dolfinx.fem
+import numpy as np
+import ufl
 from dolfinx.fem import IntegralType
 
 from mpic_fenicsx.quadrature.codegen import expression_signature, generate_expression_module
@@ -111,7 +110,13 @@ def evaluate(swarm, expr, dtype=None) -> np.ndarray:
     ptr = int(mod.ffi.cast("uintptr_t", getattr(mod.lib, src.kernels[0].cname)))
     active = np.arange(len(coeffs), dtype=np.int8)
     cpp = dolfinx.fem.form_cpp_class(dtype)(
-        [], {IntegralType.cell: [(0, ptr, cells, active)]}, coeffs, constants, False, [], mesh._cpp_object
+        [],
+        {IntegralType.cell: [(0, ptr, cells, active)]},
+        coeffs,
+        constants,
+        False,
+        [],
+        mesh._cpp_object,
     )
     f = dolfinx.fem.Form(cpp)
     if coeffs:
@@ -137,7 +142,12 @@ def evaluate(swarm, expr, dtype=None) -> np.ndarray:
     ffi = mod.ffi
     if consts.size == 0:
         consts = np.zeros(1, dtype=dtype)
-    ctype = {"float64": "double*", "float32": "float*", "complex128": "double _Complex*", "complex64": "float _Complex*"}
+    ctype = {
+        "float64": "double*",
+        "float32": "float*",
+        "complex128": "double _Complex*",
+        "complex64": "float _Complex*",
+    }
     st = ctype[np.dtype(dtype).name]
     rt = ctype[rdt.name]
     mod.lib.mpic_eval_driver(

@@ -26,13 +26,12 @@ from __future__ import annotations
 import threading
 from collections.abc import Sequence
 
-import numpy as np
-import numpy.typing as npt
-import ufl
-
 import dolfinx
 import dolfinx.fem
 import dolfinx.fem.petsc
+import numpy as np
+import numpy.typing as npt
+import ufl
 from dolfinx import cpp as _cpp
 from dolfinx.fem import IntegralType
 
@@ -137,7 +136,8 @@ def _swarm_of_form(a: ufl.Form):
 
 def field_dtypes(coefficients) -> tuple[dict[str, np.dtype], tuple[str, ...]]:
     """The dtypes of the particle fields among coefficients: name -> dtype, and the
-    key (one entry per coefficient, "" for the others) the compiled modules depend on."""
+    key (one entry per coefficient, "" for the others) the compiled modules depend on.
+    """
     named = {c.mpic_name: c.mpic_dtype for c in coefficients if isinstance(c, ParticleField)}
     key = tuple(c.mpic_dtype.name if isinstance(c, ParticleField) else "" for c in coefficients)
     return named, key
@@ -145,7 +145,12 @@ def field_dtypes(coefficients) -> tuple[dict[str, np.dtype], tuple[str, ...]]:
 
 def _compile(a: ufl.Form, dtype, form_compiler_options, comm):
     _, dtypes = field_dtypes(a.coefficients())
-    key = (a.signature(), np.dtype(dtype).name, repr(sorted((form_compiler_options or {}).items())), dtypes)
+    key = (
+        a.signature(),
+        np.dtype(dtype).name,
+        repr(sorted((form_compiler_options or {}).items())),
+        dtypes,
+    )
     with _lock:
         hit = _compiled.get(key)
         if hit is None:
@@ -178,7 +183,9 @@ def _check_same_mesh(a: ufl.Form, mesh) -> None:
     for arg in a.arguments():
         V = arg.ufl_function_space()
         if getattr(V, "mesh", None) is not None and V.mesh._cpp_object is not cpp:
-            where.append(f"the {'test' if arg.number() == 0 else 'trial'} function (argument {arg.number()})")
+            where.append(
+                f"the {'test' if arg.number() == 0 else 'trial'} function (argument {arg.number()})"
+            )
     for c in a.coefficients():
         V = getattr(c, "function_space", None)
         if not isinstance(c, ParticleField) and V is not None and V.mesh._cpp_object is not cpp:
@@ -200,7 +207,9 @@ def _default_entities(mesh, itype: IntegralType) -> np.ndarray:
     top.create_connectivity(tdim - 1, tdim)
     top.create_connectivity(tdim, tdim - 1)
     if itype == IntegralType.exterior_facet:
-        facets = _cpp.mesh.exterior_facet_indices(top._cpp_object if hasattr(top, "_cpp_object") else top)
+        facets = _cpp.mesh.exterior_facet_indices(
+            top._cpp_object if hasattr(top, "_cpp_object") else top
+        )
     elif itype == IntegralType.interior_facet:
         f2c = top.connectivity(tdim - 1, tdim)
         nf = top.index_map(tdim - 1).size_local
@@ -266,7 +275,9 @@ def _swarm_form(a: ufl.Form, dtype, form_compiler_options, jit_options, entity_m
             )
         _check_same_mesh(a, mesh)
         src, mod = _compile(a, dtype, form_compiler_options, comm)
-        coeffs, field_names = kernel_coefficients(swarm, a.coefficients(), src.original_coefficient_positions)
+        coeffs, field_names = kernel_coefficients(
+            swarm, a.coefficients(), src.original_coefficient_positions
+        )
     coeffs.append(cell_index_function(mesh)._cpp_object)  # collective on first use
     block = DataBlock(swarm, src.entries, field_names, field_dtypes(a.coefficients())[0], dtype)
     constants = [c._cpp_object for c in a.constants()] + [block.constant._cpp_object]
@@ -383,7 +394,9 @@ class LinearProblem(dolfinx.fem.petsc.LinearProblem):
         if kwargs.get("u") is None and not isinstance(L, dolfinx.fem.Form):
             # DOLFINx reads the unknown's space from the UFL right-hand side
             if isinstance(L, Sequence):
-                kwargs["u"] = [dolfinx.fem.Function(Li.arguments()[0].ufl_function_space()) for Li in L]
+                kwargs["u"] = [
+                    dolfinx.fem.Function(Li.arguments()[0].ufl_function_space()) for Li in L
+                ]
             else:
                 kwargs["u"] = dolfinx.fem.Function(L.arguments()[0].ufl_function_space())
         a = form(a, dtype, **opts)

@@ -24,7 +24,6 @@ from contextlib import redirect_stdout
 from pathlib import Path
 
 import cffi
-
 import ffcx.codegeneration
 
 __all__ = ["cache_dir", "compile_module", "num_compilations"]
@@ -55,7 +54,13 @@ def _module_name(source: str, cdef: str) -> str:
     import hashlib
 
     h = hashlib.sha1()
-    for s in (source, cdef, str(_COMPILE_ARGS), str(sysconfig.get_config_var("SOABI")), cffi.__version__):
+    for s in (
+        source,
+        cdef,
+        str(_COMPILE_ARGS),
+        str(sysconfig.get_config_var("SOABI")),
+        cffi.__version__,
+    ):
         h.update(s.encode())
         h.update(b"\0")
     return "mpic_module_" + h.hexdigest()[:24]

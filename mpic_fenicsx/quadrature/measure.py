@@ -58,7 +58,8 @@ _RULES: dict[str, tuple[np.ndarray, np.ndarray]] = {}
 
 def _generic(n: int, d: int) -> np.ndarray:
     """Deterministic generic numbers in (0.05, 0.95): fractional parts of multiples of
-    square roots of primes (a Kronecker sequence)."""
+    square roots of primes (a Kronecker sequence).
+    """
     primes = np.array([2.0, 3.0, 5.0, 7.0, 11.0, 13.0, 17.0])[:d]
     k = np.arange(1, n + 1, dtype=np.float64)[:, None]
     u = np.mod(k * np.sqrt(primes)[None, :] + 0.1234, 1.0)
@@ -198,7 +199,9 @@ class ParticleField(ufl.Coefficient):
         """The dtype of the swarm field now (float64 or int32)."""
         sw = self.mpic_swarm
         if self.mpic_name not in sw.fields:
-            raise KeyError(f"the swarm has no field {self.mpic_name!r} any more; fields are {sorted(sw.fields)}")
+            raise KeyError(
+                f"the swarm has no field {self.mpic_name!r} any more; fields are {sorted(sw.fields)}"
+            )
         return np.dtype(sw.fields[self.mpic_name].dtype)
 
     @property

@@ -63,7 +63,12 @@ _rows: dict = {}
 
 def _exponents(tdim: int, k: int) -> np.ndarray:
     """Exponents of the monomials of total degree <= k, shape (m, 3) (unused directions 0)."""
-    ex = [a for deg in range(k + 1) for a in itertools.product(range(deg + 1), repeat=tdim) if sum(a) == deg]
+    ex = [
+        a
+        for deg in range(k + 1)
+        for a in itertools.product(range(deg + 1), repeat=tdim)
+        if sum(a) == deg
+    ]
     out = np.zeros((len(ex), 3), dtype=np.intc)
     out[:, :tdim] = ex
     return out
@@ -71,7 +76,8 @@ def _exponents(tdim: int, k: int) -> np.ndarray:
 
 def _monomial_coefficients(cell_type: basix.CellType, k: int):
     """(exponents, C, centroid) with ``moment_basis = C @ monomials(X - centroid)``, fitted
-    and checked at other points; or None."""
+    and checked at other points; or None.
+    """
     key = (cell_type, k)
     if key not in _rows:
         hit = None
@@ -82,13 +88,16 @@ def _monomial_coefficients(cell_type: basix.CellType, k: int):
             pts, _ = basix.make_quadrature(cell_type, 2 * k + 2)
             rng = np.random.default_rng(5)
             test = basix.geometry(cell_type).min(axis=0) + rng.random((4 * m, tdim)) * np.ptp(
-                basix.geometry(cell_type), axis=0)
+                basix.geometry(cell_type), axis=0
+            )
 
             c0 = np.zeros(3)
             c0[:tdim] = basix.geometry(cell_type).mean(axis=0)
 
             def mono(X):
-                return np.prod((np.asarray(X) - c0[:tdim])[:, None, :] ** expo[None, :, :tdim], axis=2)
+                return np.prod(
+                    (np.asarray(X) - c0[:tdim])[:, None, :] ** expo[None, :, :tdim], axis=2
+                )
 
             if len(pts) >= m:
                 B = moment_basis(cell_type, k, pts).T  # (npts, m)
@@ -101,7 +110,9 @@ def _monomial_coefficients(cell_type: basix.CellType, k: int):
     return _rows[key]
 
 
-def _rows_source(name: str, tdim: int, k: int, expo: np.ndarray, C: np.ndarray, c0: np.ndarray) -> tuple[str, str]:
+def _rows_source(
+    name: str, tdim: int, k: int, expo: np.ndarray, C: np.ndarray, c0: np.ndarray
+) -> tuple[str, str]:
     """Straight-line C of the basis from its monomials about c0 (zero coefficients dropped)."""
     cdef = f"void {name}(int64_t n, const double* X, double* out);"
     m = len(expo)
@@ -160,7 +171,7 @@ def _ok(V: np.ndarray, w: np.ndarray, b: np.ndarray, tol: float) -> np.ndarray:
 
 
 def _ldp_cell(V: np.ndarray, b: np.ndarray, w0: np.ndarray, tol: float) -> np.ndarray | None:
-    """min ||w - w0|| s.t. V w = b, w >= 0 for one cell (scaled to O(1) data), or None.
+    """Min ||w - w0|| s.t. V w = b, w >= 0 for one cell (scaled to O(1) data), or None.
 
     The equality is eliminated with the SVD of V (w = w0 + d_p + N z, N an orthonormal
     null-space basis, d_p in the row space), leaving the least-distance problem

@@ -53,22 +53,34 @@ def set_phase_fractions(swarm, field: str, fractions: npt.ArrayLike) -> None:
             fractions, rows that do not sum to 1, or a particle phase index outside
             0..nphases-1.
     """
-    if field not in swarm.fields or swarm.fields[field].dtype != np.int32 or swarm.fields[field].ndim != 1:
-        raise ValueError(f"phase field {field!r} must be a scalar int32 particle field of the swarm")
+    if (
+        field not in swarm.fields
+        or swarm.fields[field].dtype != np.int32
+        or swarm.fields[field].ndim != 1
+    ):
+        raise ValueError(
+            f"phase field {field!r} must be a scalar int32 particle field of the swarm"
+        )
     phi = np.asarray(fractions, dtype=np.float64)
     nown = swarm.locator.num_owned
     if phi.ndim != 2 or phi.shape[0] != nown or phi.shape[1] < 1:
-        raise ValueError(f"fractions must have shape ({nown}, nphases) (one row per owned cell), got {phi.shape}")
+        raise ValueError(
+            f"fractions must have shape ({nown}, nphases) (one row per owned cell), got {phi.shape}"
+        )
     if not np.all(np.isfinite(phi)) or phi.min() < 0.0:
         raise ValueError("fractions must be finite and non-negative")
     rows = phi.sum(axis=1)
     bad = np.flatnonzero(np.abs(rows - 1.0) > 1e-9)
     if len(bad):
-        raise ValueError(f"the fractions of owned cell {int(bad[0])} sum to {rows[bad[0]]!r}, not 1")
+        raise ValueError(
+            f"the fractions of owned cell {int(bad[0])} sum to {rows[bad[0]]!r}, not 1"
+        )
     ph = swarm.fields[field]
     if len(ph) and (ph.min() < 0 or ph.max() >= phi.shape[1]):
-        raise ValueError(f"particle phase index {int(ph.max()) if ph.max() >= phi.shape[1] else int(ph.min())} "
-                         f"is outside 0..{phi.shape[1] - 1}")
+        raise ValueError(
+            f"particle phase index {int(ph.max()) if ph.max() >= phi.shape[1] else int(ph.min())} "
+            f"is outside 0..{phi.shape[1] - 1}"
+        )
     swarm._attached[_KEY] = (field, phi, swarm.cell_offsets)
     swarm._changed()
 

@@ -33,12 +33,10 @@ import weakref
 from collections.abc import Sequence
 
 import basix
-import numpy as np
-import numpy.typing as npt
-from mpi4py import MPI
-
 import dolfinx
 import dolfinx.fem
+import numpy as np
+import numpy.typing as npt
 
 from mpic_fenicsx.quadrature.tabulate import has_closed_form, tabulate
 
@@ -132,7 +130,9 @@ class QuadratureState:
             self._weights[dt] = w
         return w
 
-    def table(self, element, derivatives: Sequence[int], component: int, dtype: npt.DTypeLike) -> np.ndarray:
+    def table(
+        self, element, derivatives: Sequence[int], component: int, dtype: npt.DTypeLike
+    ) -> np.ndarray:
         """Values of one scalar component element's basis at every particle.
 
         Args:
@@ -180,7 +180,9 @@ class QuadratureState:
         """The field array (read in place by the kernels)."""
         sw = self.swarm
         if name not in sw.fields:
-            raise KeyError(f"the swarm has no field {name!r} any more; fields are {sorted(sw.fields)}")
+            raise KeyError(
+                f"the swarm has no field {name!r} any more; fields are {sorted(sw.fields)}"
+            )
         return sw.fields[name]
 
     # ---------------------------------------------------------- empty cells
@@ -230,8 +232,16 @@ def raise_empty_cells(swarm, empty: np.ndarray, num_global: int | None) -> None:
     """Raise the ValueError for cells of the swarm measure without particles."""
     cells = ", ".join(str(int(c)) for c in empty[:8])
     more = "" if len(empty) <= 8 else f" (and {len(empty) - 8} more)"
-    here = f"local cells {cells}{more} on rank {swarm.comm.rank}" if len(empty) else "none on this rank"
-    count = f"{num_global} owned cell(s)" if num_global is not None else f"{len(empty)} owned cell(s) on this rank"
+    here = (
+        f"local cells {cells}{more} on rank {swarm.comm.rank}"
+        if len(empty)
+        else "none on this rank"
+    )
+    count = (
+        f"{num_global} owned cell(s)"
+        if num_global is not None
+        else f"{len(empty)} owned cell(s) on this rank"
+    )
     raise ValueError(
         f"{count} of the swarm measure have no particles ({here}). Integration at the "
         "particles would be singular there; add particles or attach population control "
@@ -263,7 +273,9 @@ class DataBlock:
         dtype: Scalar type of the kernels.
     """
 
-    def __init__(self, swarm, entries, field_names: dict[int, str], field_dtypes: dict[str, np.dtype], dtype):
+    def __init__(
+        self, swarm, entries, field_names: dict[int, str], field_dtypes: dict[str, np.dtype], dtype
+    ):
         self.state = quadrature_state(swarm)
         self.entries = list(entries)
         self.field_names = dict(field_names)
@@ -320,6 +332,8 @@ class DataBlock:
         block = np.array([a.ctypes.data for a in arrays] or [0], dtype=np.uintp)
         self._arrays = arrays
         self.block = block
-        self.constant.value = _address_chunks(int(block.ctypes.data)).astype(self.constant.value.dtype)
+        self.constant.value = _address_chunks(int(block.ctypes.data)).astype(
+            self.constant.value.dtype
+        )
         self.version = st.version
         self.rebuilds += 1

@@ -113,7 +113,11 @@ def _polynomials(tdim: int, degree: int, ders: list[tuple[int, ...]], nodes) -> 
                     add(poly, (b,), 4.0 * g(a, axes[0]))
                     add(poly, (a,), 4.0 * g(b, axes[0]))
                 else:
-                    add(poly, (), 4.0 * (g(a, axes[0]) * g(b, axes[1]) + g(a, axes[1]) * g(b, axes[0])))
+                    add(
+                        poly,
+                        (),
+                        4.0 * (g(a, axes[0]) * g(b, axes[1]) + g(a, axes[1]) * g(b, axes[0])),
+                    )
             row.append({m: c for m, c in poly.items() if c != 0.0})
         out.append(row)
     return out
@@ -150,8 +154,14 @@ def _source(cell: basix.CellType, tdim: int, degree: int, order: int) -> tuple[s
     nd = len(exprs[0])
     fname = f"mpic_lagrange_t{tdim}_p{degree}_d{order}"
     cdef = f"void {fname}(int64_t n, int64_t stride, const double* X, double* out);"
-    lines = ["#include <stdint.h>", cdef[:-1], "{", "  for (int64_t p = 0; p < n; ++p)", "  {",
-             f"    const double* Xp = X + p * {tdim};"]
+    lines = [
+        "#include <stdint.h>",
+        cdef[:-1],
+        "{",
+        "  for (int64_t p = 0; p < n; ++p)",
+        "  {",
+        f"    const double* Xp = X + p * {tdim};",
+    ]
     lines += ["    " + d for d in defs]
     for k, row in enumerate(exprs):
         lines.append(f"    double* o{k} = out + ({k} * stride + p) * {nd};")
@@ -164,8 +174,14 @@ def _source(cell: basix.CellType, tdim: int, degree: int, order: int) -> tuple[s
 _modules: dict = {}
 
 
-def _compiled(cell: basix.CellType, tdim: int, degree: int, order: int, X: np.ndarray,
-              out: np.ndarray | None = None) -> np.ndarray:
+def _compiled(
+    cell: basix.CellType,
+    tdim: int,
+    degree: int,
+    order: int,
+    X: np.ndarray,
+    out: np.ndarray | None = None,
+) -> np.ndarray:
     """The closed form: straight-line C for this (cell, degree, order), one loop over the points.
 
     ``out`` (nderivatives, capacity >= n, ndofs), if given and of that layout, receives
@@ -178,12 +194,24 @@ def _compiled(cell: basix.CellType, tdim: int, degree: int, order: int, X: np.nd
 
         fname, source, cdef = _source(cell, tdim, degree, order)
         module = compile_module(None, source, cdef)
-        hit = (module, getattr(module.lib, fname), len(_derivatives(tdim, order)), len(_nodes(cell, degree)))
+        hit = (
+            module,
+            getattr(module.lib, fname),
+            len(_derivatives(tdim, order)),
+            len(_nodes(cell, degree)),
+        )
         _modules[key] = hit
     module, fn, nder, nd = hit
     n = len(X)
-    if (out is None or out.dtype != np.float64 or not out.flags.c_contiguous or out.ndim != 3
-            or out.shape[0] != nder or out.shape[2] != nd or out.shape[1] < n):
+    if (
+        out is None
+        or out.dtype != np.float64
+        or not out.flags.c_contiguous
+        or out.ndim != 3
+        or out.shape[0] != nder
+        or out.shape[2] != nd
+        or out.shape[1] < n
+    ):
         out = np.empty((nder, n, nd))
     ffi = module.ffi
     fn(n, out.shape[1], ffi.cast("double*", X.ctypes.data), ffi.cast("double*", out.ctypes.data))

@@ -578,6 +578,7 @@ void mpic_voronoi_affine(int ncells, const int* counts, int S, int gdim, int tdi
 }
 """
 
+
 def _lib():
     from mpic_fenicsx.quadrature.jit import compile_module
 
@@ -589,7 +590,13 @@ def _ptr(ffi, a: np.ndarray, ctype: str = "double*"):
 
 
 def moment_fit(
-    QT: np.ndarray, start: np.ndarray, c, b: np.ndarray, scale: np.ndarray, tol: float, maxit: int,
+    QT: np.ndarray,
+    start: np.ndarray,
+    c,
+    b: np.ndarray,
+    scale: np.ndarray,
+    tol: float,
+    maxit: int,
     out: np.ndarray,
 ) -> np.ndarray:
     """Non-negative moment weights of the cells whose ``c`` particles start at ``start``.
@@ -625,9 +632,19 @@ def moment_fit(
         raise TypeError("out must be a contiguous float64 array")
     mod = _lib()
     ffi = mod.ffi
-    rc = mod.lib.mpic_moment_fit(nc, m, _ptr(ffi, counts, "int*"), _ptr(ffi, QT), _ptr(ffi, start, "int64_t*"), _ptr(ffi, b),
-                                 _ptr(ffi, scale), float(tol), int(maxit), _ptr(ffi, out),
-                                 _ptr(ffi, status, "int*"))
+    rc = mod.lib.mpic_moment_fit(
+        nc,
+        m,
+        _ptr(ffi, counts, "int*"),
+        _ptr(ffi, QT),
+        _ptr(ffi, start, "int64_t*"),
+        _ptr(ffi, b),
+        _ptr(ffi, scale),
+        float(tol),
+        int(maxit),
+        _ptr(ffi, out),
+        _ptr(ffi, status, "int*"),
+    )
     if rc != 0:
         raise ValueError(
             f"moment fitting kernel: {int(counts.max())} particles and {m} moments per cell exceed its limits (512, 128)"
@@ -636,8 +653,16 @@ def moment_fit(
 
 
 def voronoi_affine(
-    x0: np.ndarray, J: np.ndarray, detJ: np.ndarray, vol: np.ndarray, Xs: np.ndarray, ws: np.ndarray,
-    x: np.ndarray, start: np.ndarray, c, out: np.ndarray,
+    x0: np.ndarray,
+    J: np.ndarray,
+    detJ: np.ndarray,
+    vol: np.ndarray,
+    Xs: np.ndarray,
+    ws: np.ndarray,
+    x: np.ndarray,
+    start: np.ndarray,
+    c,
+    out: np.ndarray,
 ) -> None:
     """Add the discrete Voronoi volumes of the particles of affine cells to ``out``.
 
@@ -657,21 +682,38 @@ def voronoi_affine(
         c: Particles per cell (1..512): one int for all cells, or one per cell.
         out: Weights of every local particle, added to in place (float64, contiguous).
     """
-    x0, J, detJ, vol, Xs, ws, x = (np.ascontiguousarray(a, dtype=np.float64) for a in (x0, J, detJ, vol, Xs, ws, x))
+    x0, J, detJ, vol, Xs, ws, x = (
+        np.ascontiguousarray(a, dtype=np.float64) for a in (x0, J, detJ, vol, Xs, ws, x)
+    )
     start = np.ascontiguousarray(start, dtype=np.int64)
     nc = len(start)
     if nc == 0:
         return
     counts = np.ascontiguousarray(np.broadcast_to(np.asarray(c, dtype=np.intc), (nc,)))
     if counts.min() < 1 or counts.max() > 512:
-        raise ValueError(f"Voronoi kernel: {int(counts.min())}..{int(counts.max())} particles per cell, "
-                         "outside its limits (1, 512)")
+        raise ValueError(
+            f"Voronoi kernel: {int(counts.min())}..{int(counts.max())} particles per cell, "
+            "outside its limits (1, 512)"
+        )
     if not (out.flags.c_contiguous and out.dtype == np.float64):
         raise TypeError("out must be a contiguous float64 array")
     S, tdim = Xs.shape
     gdim = x.shape[1]
     mod = _lib()
     ffi = mod.ffi
-    mod.lib.mpic_voronoi_affine(nc, _ptr(ffi, counts, "int*"), S, gdim, tdim, _ptr(ffi, x0), _ptr(ffi, J),
-                                _ptr(ffi, Xs), _ptr(ffi, ws), _ptr(ffi, detJ), _ptr(ffi, vol), _ptr(ffi, x),
-                                _ptr(ffi, start, "int64_t*"), _ptr(ffi, out))
+    mod.lib.mpic_voronoi_affine(
+        nc,
+        _ptr(ffi, counts, "int*"),
+        S,
+        gdim,
+        tdim,
+        _ptr(ffi, x0),
+        _ptr(ffi, J),
+        _ptr(ffi, Xs),
+        _ptr(ffi, ws),
+        _ptr(ffi, detJ),
+        _ptr(ffi, vol),
+        _ptr(ffi, x),
+        _ptr(ffi, start, "int64_t*"),
+        _ptr(ffi, out),
+    )

@@ -66,39 +66,40 @@ import os
 import warnings
 from typing import Any
 
+from mpi4py import MPI
+
 import basix
 import numpy as np
 import numpy.typing as npt
-from mpi4py import MPI
 
 from mpic_fenicsx.parallel import agree, agreed
 from mpic_fenicsx.quadrature import weight_kernels
-from mpic_fenicsx.quadrature.phase_volumes import apply_phase_fractions
-from mpic_fenicsx.quadrature.moment_fit import (  # noqa: F401  (_ldp_cell, _active_set_batched: the references tests use)
+from mpic_fenicsx.quadrature.moment_fit import (
     _ACTIVE_SET_ITERATIONS,
     _active_set_batched,
     _ldp_cell,
     moment_basis,
     moment_basis_rows,
 )
+from mpic_fenicsx.quadrature.phase_volumes import apply_phase_fractions
 
 __all__ = [
-    "SCHEMES",
     "DEFAULT_VORONOI_RESOLUTION",
     "MOMENT_TOLERANCE",
-    "set_weights",
-    "weight_scheme",
+    "SCHEMES",
+    "agree_fallbacks",
+    "cell_volumes",
+    "moment_basis",
+    "moment_dimension",
+    "moment_weights",
     "physical_weights",
     "reference_weights",
-    "weight_report",
-    "agree_fallbacks",
-    "moment_dimension",
-    "cell_volumes",
+    "set_weights",
     "volume_weights",
-    "voronoi_weights",
-    "moment_weights",
-    "moment_basis",
     "voronoi_samples",
+    "voronoi_weights",
+    "weight_report",
+    "weight_scheme",
 ]
 
 #: Valid scheme spellings (``n`` and ``k`` are integers).
@@ -196,7 +197,11 @@ def set_weights(swarm, scheme: str) -> None:
             kmax = 0
             while moment_dimension(cell, kmax + 1) <= most:
                 kmax += 1
-            hint = f"use k <= {kmax} for this swarm, or " if kmax >= 1 else "use 'volume' or 'voronoi', or "
+            hint = (
+                f"use k <= {kmax} for this swarm, or "
+                if kmax >= 1
+                else "use 'volume' or 'voronoi', or "
+            )
             raise ValueError(
                 f"weight scheme {scheme!r}: k={arg} fits dim P_{arg} = {m} moments per {cell.name}, "
                 f"but the fullest cell holds {most} particle(s), so every cell would fall back to "
@@ -214,12 +219,13 @@ def set_weights(swarm, scheme: str) -> None:
 def _local_fallbacks(swarm) -> tuple[int, int, BaseException | None]:
     """(local fallback cells, 1 if rebuilt since the last warning, error) (local).
 
-    For ``moment:k`` the weights of the current version are computed now."""
+    For ``moment:k`` the weights of the current version are computed now.
+    """
     if not weight_scheme(swarm).startswith("moment"):
         return 0, 0, None
     try:
         c = _cache(swarm)
-    except Exception as e:  # noqa: BLE001 - agreed by the caller
+    except Exception as e:
         return 0, 0, e
     new = 0 if swarm._attached.get("weight_warned") is c else 1
     return int(swarm._attached.get("weight_fallbacks", 0)), new, None
@@ -349,7 +355,9 @@ def weight_report(swarm) -> dict[str, Any]:
     w = physical_weights(swarm)
     comm = swarm.comm
     empty = int(np.count_nonzero(swarm.particles_per_cell == 0))
-    ints = comm.allreduce(np.array([swarm._attached.get("weight_fallbacks", 0), empty, len(w)], np.int64), op=MPI.SUM)
+    ints = comm.allreduce(
+        np.array([swarm._attached.get("weight_fallbacks", 0), empty, len(w)], np.int64), op=MPI.SUM
+    )
     sums = comm.allreduce(np.array([w.sum(), cell_volumes(swarm).sum()]), op=MPI.SUM)
     wmin = comm.allreduce(float(w.min()) if len(w) else np.inf, op=MPI.MIN)
     wmax = comm.allreduce(float(w.max()) if len(w) else -np.inf, op=MPI.MAX)
@@ -369,7 +377,11 @@ def weight_report(swarm) -> dict[str, Any]:
 def _geometry_degree_rule(geom, extra: int = 0):
     """A basix rule exact for |det J| times a polynomial of degree ``extra``."""
     p = geom.degree
-    d = 0 if geom.affine else (geom.tdim * p if geom.basix_cell not in _SIMPLICES else geom.tdim * (p - 1))
+    d = (
+        0
+        if geom.affine
+        else (geom.tdim * p if geom.basix_cell not in _SIMPLICES else geom.tdim * (p - 1))
+    )
     return basix.make_quadrature(geom.basix_cell, int(d + extra))
 
 
@@ -457,7 +469,11 @@ _SAMPLES: dict = {}
 
 def _voronoi_samples(cell_type: basix.CellType, n: int) -> tuple[np.ndarray, np.ndarray]:
     tdim = len(basix.topology(cell_type)) - 1
-    g = np.stack(np.meshgrid(*[np.arange(n)] * tdim, indexing="ij"), axis=-1).reshape(-1, tdim).astype(float)
+    g = (
+        np.stack(np.meshgrid(*[np.arange(n)] * tdim, indexing="ij"), axis=-1)
+        .reshape(-1, tdim)
+        .astype(float)
+    )
     if cell_type not in _SIMPLICES or tdim == 1:
         X = (g + 0.5) / n
     else:
@@ -478,7 +494,9 @@ def _voronoi_samples(cell_type: basix.CellType, n: int) -> tuple[np.ndarray, np.
     return X, w
 
 
-def voronoi_weights(swarm, n: int = DEFAULT_VORONOI_RESOLUTION, cells: npt.ArrayLike | None = None) -> np.ndarray:
+def voronoi_weights(
+    swarm, n: int = DEFAULT_VORONOI_RESOLUTION, cells: npt.ArrayLike | None = None
+) -> np.ndarray:
     """Discrete Voronoi weights (affine cells in one compiled call; others vectorised over
     the cells with the same particle count).
 
@@ -507,8 +525,18 @@ def voronoi_weights(swarm, n: int = DEFAULT_VORONOI_RESOLUTION, cells: npt.Array
         one = cells[counts == 1]
         out[off[one]] = vol[one]
         sel = cells[(counts > 1) & (counts <= weight_kernels.MAX_PARTICLES)]
-        weight_kernels.voronoi_affine(geom.x0[sel], geom.J[sel], geom.detJ[sel], vol[sel], Xs, ws_c, x, off[sel],
-                                      np.diff(off)[sel], out)
+        weight_kernels.voronoi_affine(
+            geom.x0[sel],
+            geom.J[sel],
+            geom.detJ[sel],
+            vol[sel],
+            Xs,
+            ws_c,
+            x,
+            off[sel],
+            np.diff(off)[sel],
+            out,
+        )
         cells = cells[counts > weight_kernels.MAX_PARTICLES]
     for c, sel in _count_groups(swarm, cells):
         idx = off[sel][:, None] + np.arange(c)
@@ -547,7 +575,9 @@ def _cell_moments(swarm, k: int) -> np.ndarray:
     return (dj * wts) @ Q.T
 
 
-def moment_weights(swarm, k: int, tol: float = MOMENT_TOLERANCE, return_cells: bool = False) -> tuple[np.ndarray, Any]:
+def moment_weights(
+    swarm, k: int, tol: float = MOMENT_TOLERANCE, return_cells: bool = False
+) -> tuple[np.ndarray, Any]:
     """Non-negative moment-fitted weights of degree k, closest to the volume weights.
 
     Per cell with ``n`` particles and ``m = dim P_k`` moments, ``V[j, p] = q_j(X_p)``
@@ -585,9 +615,12 @@ def moment_weights(swarm, k: int, tol: float = MOMENT_TOLERANCE, return_cells: b
     counts = np.diff(off)[:nown]
     if m <= weight_kernels.MAX_MOMENTS:
         # every cell the C kernel takes, whatever its particle count, in one call
-        sel = np.flatnonzero((counts >= m) & (counts <= weight_kernels.MAX_PARTICLES)).astype(np.int32)
-        status = weight_kernels.moment_fit(QT, off[sel], counts[sel], b_all[sel], vol[sel], tol,
-                                           _ACTIVE_SET_ITERATIONS, out)
+        sel = np.flatnonzero((counts >= m) & (counts <= weight_kernels.MAX_PARTICLES)).astype(
+            np.int32
+        )
+        status = weight_kernels.moment_fit(
+            QT, off[sel], counts[sel], b_all[sel], vol[sel], tol, _ACTIVE_SET_ITERATIONS, out
+        )
         failed.append(sel[status == 0])
         failed.append(np.flatnonzero((counts > 0) & (counts < m)).astype(np.int32))
         rest = np.flatnonzero(counts > weight_kernels.MAX_PARTICLES).astype(np.int32)
@@ -601,8 +634,9 @@ def moment_weights(swarm, k: int, tol: float = MOMENT_TOLERANCE, return_cells: b
             # Per cell, in C (weight_kernels.moment_fit): scaled to unit volume, the
             # active-set iterations of _active_set_batched, then for the cells they
             # leave the exact least-distance solve of _ldp_cell.
-            status = weight_kernels.moment_fit(QT, off[sel], c, b_all[sel], vol[sel], tol, _ACTIVE_SET_ITERATIONS,
-                                               out)
+            status = weight_kernels.moment_fit(
+                QT, off[sel], c, b_all[sel], vol[sel], tol, _ACTIVE_SET_ITERATIONS, out
+            )
             good = status > 0
         else:  # beyond the kernel's fixed sizes: the same algorithms in NumPy/SciPy
             scale = vol[sel]
@@ -625,4 +659,4 @@ def moment_weights(swarm, k: int, tol: float = MOMENT_TOLERANCE, return_cells: b
         bad[fb] = True
         mask = bad[swarm.cells]
         out[mask] = vw[mask]
-    return out, (fb.astype(np.int32) if return_cells else int(len(fb)))
+    return out, (fb.astype(np.int32) if return_cells else len(fb))

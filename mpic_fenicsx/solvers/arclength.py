@@ -34,8 +34,6 @@ from __future__ import annotations
 import math
 import time
 
-import numpy as np
-
 from mpic_fenicsx.solvers.increments import IncrementDiverged, IncrementFailed, IncrementRecord
 
 __all__ = ["ArcLength"]
@@ -56,9 +54,18 @@ class ArcLength:
             (default: the solver's).
     """
 
-    def __init__(self, solver, length: float, psi: float = 0.0, direction: int = 1, target_iterations: int = 5,
-                 grow: float = 1.5, min_length: float | None = None, max_length: float | None = None,
-                 max_cutbacks: int | None = None):
+    def __init__(
+        self,
+        solver,
+        length: float,
+        psi: float = 0.0,
+        direction: int = 1,
+        target_iterations: int = 5,
+        grow: float = 1.5,
+        min_length: float | None = None,
+        max_length: float | None = None,
+        max_cutbacks: int | None = None,
+    ):
         length = float(length)
         if not (math.isfinite(length) and length > 0):
             raise ValueError(f"ArcLength: length={length!r} must be a positive number")
@@ -141,7 +148,9 @@ class ArcLength:
             if rnorm <= s.rtol * ref + s.atol or rnorm == 0.0 or tiny:
                 return lam
             if it == s.max_iterations:
-                raise IncrementDiverged(f"arc-length: no convergence in {s.max_iterations} iterations")
+                raise IncrementDiverged(
+                    f"arc-length: no convergence in {s.max_iterations} iterations"
+                )
             s.assemble_tangent()
             q = self._load_vector(lam)
             qq = q.dot(q)
@@ -154,7 +163,9 @@ class ArcLength:
             a3 = self._dur.dot(self._dur) + psi2 * dlam**2 * qq - dl**2
             disc = a2 * a2 - 4.0 * a1 * a3
             if disc < 0 or a1 <= 0:
-                raise IncrementDiverged(f"arc-length: no real root of the constraint (discriminant {disc:.3e})")
+                raise IncrementDiverged(
+                    f"arc-length: no real root of the constraint (discriminant {disc:.3e})"
+                )
             sq = math.sqrt(disc)
             roots = ((-a2 + sq) / (2 * a1), (-a2 - sq) / (2 * a1))
             # the root whose new increment makes the smaller angle with the current one
@@ -184,13 +195,17 @@ class ArcLength:
         s = self.solver
         t0 = s.t
         if s._set_bc_values(t0, t0 + 1.0):
-            raise ValueError("ArcLength: the solver's DisplacementBCs prescribe nonzero increments; arc-length "
-                             "continuation scales the loads only (use fixed supports and Traction/Pressure loads)")
+            raise ValueError(
+                "ArcLength: the solver's DisplacementBCs prescribe nonzero increments; arc-length "
+                "continuation scales the loads only (use fixed supports and Traction/Pressure loads)"
+            )
         index = s._count
         s._count += 1
         dl = self.length
         for cut in range(self.max_cutbacks + 1):
-            rec = IncrementRecord(index=index, t0=t0, t1=t0, converged=False, iterations=0, cutbacks=cut)
+            rec = IncrementRecord(
+                index=index, t0=t0, t1=t0, converged=False, iterations=0, cutbacks=cut
+            )
             tic = time.perf_counter()
             saved = s._save_state()
             try:
@@ -217,14 +232,22 @@ class ArcLength:
             s.t = lam
             self._prev = (du, lam - t0)
             it = max(rec.iterations, 1)
-            factor = self.grow if it <= self.target_iterations else math.sqrt(self.target_iterations / it)
+            factor = (
+                self.grow
+                if it <= self.target_iterations
+                else math.sqrt(self.target_iterations / it)
+            )
             self.length = min(self.max_length, max(self.min_length, dl * factor))
             return rec
         last = self.history[-1]
         raise IncrementFailed(
             f"arc-length step {index} from t = {t0:g} did not converge after {cut} cut-back(s) (arc {dl * 2:g}): "
             f"{last.reason}; the state is the one at t = {t0:g}",
-            index, t0, float("nan"), t0, [],
+            index,
+            t0,
+            float("nan"),
+            t0,
+            [],
         )
 
     def run(self, steps: int, stop=None) -> list[IncrementRecord]:

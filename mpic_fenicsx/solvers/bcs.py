@@ -19,12 +19,12 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
-import numpy as np
 from mpi4py import MPI
 
 import dolfinx
 import dolfinx.fem
 import dolfinx.mesh
+import numpy as np
 
 __all__ = [
     "BoundaryCondition",
@@ -38,7 +38,14 @@ __all__ = [
 ]
 
 _WALLS_2D = {"left": (0, 0), "right": (0, 1), "bottom": (1, 0), "top": (1, 1)}
-_WALLS_3D = {"left": (0, 0), "right": (0, 1), "front": (1, 0), "back": (1, 1), "bottom": (2, 0), "top": (2, 1)}
+_WALLS_3D = {
+    "left": (0, 0),
+    "right": (0, 1),
+    "front": (1, 0),
+    "back": (1, 1),
+    "bottom": (2, 0),
+    "top": (2, 1),
+}
 
 
 def _walls(gdim: int) -> dict:
@@ -60,7 +67,9 @@ def _check_where(where, gdim: int) -> None:
     names = _walls(gdim)
     if isinstance(where, str):
         if where != "all" and where not in names:
-            raise ValueError(f"where={where!r} is not a wall name; use one of {sorted(names)} or 'all'")
+            raise ValueError(
+                f"where={where!r} is not a wall name; use one of {sorted(names)} or 'all'"
+            )
     elif isinstance(where, tuple) and len(where) == 2 and hasattr(where[0], "find"):
         pass
     elif callable(where):
@@ -82,7 +91,9 @@ def wall_facets(msh, where, tol: float = 1e-10) -> list[tuple[np.ndarray, int | 
     msh.topology.create_connectivity(fdim, msh.topology.dim)
     names = _walls(gdim)
     if isinstance(where, str) or (isinstance(where, Sequence) and not isinstance(where, tuple)):
-        lst = list(names) if where == "all" else ([where] if isinstance(where, str) else list(where))
+        lst = (
+            list(names) if where == "all" else ([where] if isinstance(where, str) else list(where))
+        )
         bb = _bbox(msh)
         scale = max(1.0, float(np.max(bb[1] - bb[0])))
         out = []
@@ -129,7 +140,9 @@ def _value_fn(value, gdim: int, what: str) -> Callable:
     if v.shape == ():
         v = np.full(gdim, float(v))
     if v.shape != (gdim,):
-        raise ValueError(f"{what}={value!r}: expected a scalar, a length-{gdim} vector or a callable")
+        raise ValueError(
+            f"{what}={value!r}: expected a scalar, a length-{gdim} vector or a callable"
+        )
     if not np.all(np.isfinite(v)):
         raise ValueError(f"{what}={value!r} must be finite")
     return lambda x: np.tile(v[:, None], (1, x.shape[1]))
@@ -204,23 +217,25 @@ def _check_where_arg(where, name):
     lst = [where] if isinstance(where, str) else (list(where) if isinstance(where, list) else [])
     for w in lst:
         if not isinstance(w, str) or w not in names:
-            raise ValueError(f"{name}: where={where!r}: {w!r} is not a wall name; use one of {sorted(names)}")
+            raise ValueError(
+                f"{name}: where={where!r}: {w!r} is not a wall name; use one of {sorted(names)}"
+            )
 
 
 def no_slip(where="all") -> BoundaryCondition:
-    """u = 0 on ``where``."""
+    """U = 0 on ``where``."""
     _check_where_arg(where, "no_slip")
     return BoundaryCondition(where, 0.0, None, "no_slip")
 
 
 def free_slip(where="all") -> BoundaryCondition:
-    """u . n = 0 on axis-aligned walls (tangential components and stress free)."""
+    """U . n = 0 on axis-aligned walls (tangential components and stress free)."""
     _check_where_arg(where, "free_slip")
     return BoundaryCondition(where, 0.0, "normal", "free_slip")
 
 
 def prescribed_velocity(where, value, components=None) -> BoundaryCondition:
-    """u = value (constant, vector or callable ``x -> (gdim, n)``) on ``where``.
+    """U = value (constant, vector or callable ``x -> (gdim, n)``) on ``where``.
 
     ``components``: ``None`` (all), ``"normal"`` or a tuple of component indices.
     """
@@ -228,18 +243,24 @@ def prescribed_velocity(where, value, components=None) -> BoundaryCondition:
     if not callable(value):
         v = np.asarray(value, dtype=np.float64)
         if v.ndim > 1 or not np.all(np.isfinite(v)):
-            raise ValueError(f"prescribed_velocity: value={value!r} must be a finite scalar, vector or a callable")
+            raise ValueError(
+                f"prescribed_velocity: value={value!r} must be a finite scalar, vector or a callable"
+            )
     if components is not None and components != "normal":
         try:
             comps = tuple(int(c) for c in components)
         except TypeError as e:
-            raise ValueError(f"prescribed_velocity: components={components!r} must be None, 'normal' or ints") from e
+            raise ValueError(
+                f"prescribed_velocity: components={components!r} must be None, 'normal' or ints"
+            ) from e
         if not comps or any(c < 0 or c > 2 for c in comps):
             raise ValueError(f"prescribed_velocity: components={components!r} must be in 0..gdim-1")
     return BoundaryCondition(where, value, components, "prescribed_velocity")
 
 
-def simple_shear(velocity: float = 1.0, bottom: float | None = None, axis: int = 0) -> list[BoundaryCondition]:
+def simple_shear(
+    velocity: float = 1.0, bottom: float | None = None, axis: int = 0
+) -> list[BoundaryCondition]:
     """Simple shear between the bottom and top walls.
 
     Top wall: tangential velocity ``+velocity`` along ``axis`` (default x), zero normal
@@ -250,7 +271,9 @@ def simple_shear(velocity: float = 1.0, bottom: float | None = None, axis: int =
         V = float(velocity)
         Vb = -V if bottom is None else float(bottom)
     except (TypeError, ValueError) as e:
-        raise ValueError(f"simple_shear: velocity={velocity!r}, bottom={bottom!r} must be numbers") from e
+        raise ValueError(
+            f"simple_shear: velocity={velocity!r}, bottom={bottom!r} must be numbers"
+        ) from e
     if not (np.isfinite(V) and np.isfinite(Vb)):
         raise ValueError(f"simple_shear: velocity={velocity!r}, bottom={bottom!r} must be finite")
     if axis not in (0, 1):

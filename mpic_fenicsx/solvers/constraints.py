@@ -33,13 +33,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-import numpy as np
-import numpy.typing as npt
 from mpi4py import MPI
 from petsc4py import PETSc
 
 import dolfinx
 import dolfinx.fem
+import numpy as np
+import numpy.typing as npt
 
 __all__ = ["DofLayout", "LinearConstraint", "periodic_constraint"]
 
@@ -121,7 +121,8 @@ class DofLayout:
 
 def scalar_components(V) -> list[tuple[np.ndarray, np.ndarray]]:
     """Per scalar component of a (blocked or mixed) space: (coordinates (n, 3), local
-    unrolled dofs of V) for every local (owned and ghost) node of that component."""
+    unrolled dofs of V) for every local (owned and ghost) node of that component.
+    """
     nsub = V.num_sub_spaces
     bs = int(V.dofmap.index_map_bs)
     if nsub > 0 and bs == 1:  # mixed space: recurse through collapsed sub-spaces
@@ -151,7 +152,11 @@ class LinearConstraint:
     """
 
     def __init__(self, spaces_or_layout):
-        self.layout = spaces_or_layout if isinstance(spaces_or_layout, DofLayout) else DofLayout(spaces_or_layout)
+        self.layout = (
+            spaces_or_layout
+            if isinstance(spaces_or_layout, DofLayout)
+            else DofLayout(spaces_or_layout)
+        )
         self.comm = self.layout.comm
         self._rows: list[tuple] = []  # (slaves, offsets, masters, coeffs, g, priority)
         self._P = None
@@ -189,13 +194,17 @@ class LinearConstraint:
         c = np.asarray(coeffs, dtype=np.float64).reshape(-1)
         gv = np.broadcast_to(np.asarray(g, dtype=np.float64), s.shape).copy()
         if len(o) != len(s) + 1 or o[0] != 0 or np.any(np.diff(o) < 0) or o[-1] != len(m):
-            raise ValueError(f"offsets must be CSR offsets of length {len(s) + 1} ending at {len(m)}, got {o!r}")
+            raise ValueError(
+                f"offsets must be CSR offsets of length {len(s) + 1} ending at {len(m)}, got {o!r}"
+            )
         if len(c) != len(m):
             raise ValueError(f"coeffs has length {len(c)}, masters {len(m)}: they must match")
         N = self.layout.n_global
         for name, a in (("slaves", s), ("masters", m)):
             if a.size and (a.min() < 0 or a.max() >= N):
-                raise ValueError(f"{name} contain indices outside [0, {N}): min {a.min()}, max {a.max()}")
+                raise ValueError(
+                    f"{name} contain indices outside [0, {N}): min {a.min()}, max {a.max()}"
+                )
         self._rows.append((s, o, m, c, gv, int(priority)))
         self._invalidate()
 
@@ -207,7 +216,9 @@ class LinearConstraint:
         s = self.layout.global_indices(block, d[own])
         self.add_affine(s, np.zeros(len(s) + 1, dtype=np.int64), [], [], vals[own], priority=1)
 
-    def add_dirichlet_function(self, block: int, dofs: npt.ArrayLike, fn: dolfinx.fem.Function) -> None:
+    def add_dirichlet_function(
+        self, block: int, dofs: npt.ArrayLike, fn: dolfinx.fem.Function
+    ) -> None:
         """Prescribe dofs of a block to the values of a Function on that block's space."""
         d = np.asarray(dofs, dtype=np.int64).reshape(-1)
         self.add_dirichlet(block, d, fn.x.array[d])
@@ -348,7 +359,8 @@ class LinearConstraint:
     # ------------------------------------------------------------- solving
     def reduce_matrix(self, A: PETSc.Mat, reuse: bool = True) -> PETSc.Mat:
         """A_r = P^T A P (MatPtAP; the symbolic product is reused when ``reuse`` and the
-        same A object with an unchanged pattern is passed again)."""
+        same A object with an unchanged pattern is passed again).
+        """
         self.finalize()
         if reuse and self._Ar is not None and self._Ar_src is A:
             A.PtAP(self._P, result=self._Ar)
@@ -374,7 +386,7 @@ class LinearConstraint:
         return self.reduce_matrix(A, reuse=reuse), self.reduce_vector(A, b)
 
     def expand(self, u_r: PETSc.Vec, out: PETSc.Vec | None = None) -> PETSc.Vec:
-        """u = P u_r + g (a plain full vector, or ``out``'s owned part if given)."""
+        """U = P u_r + g (a plain full vector, or ``out``'s owned part if given)."""
         self.finalize()
         t = self.layout.create_vector()
         self._P.multAdd(u_r, self._g, t)
@@ -524,7 +536,9 @@ def periodic_constraint(
             if len(sg) == 0:
                 continue
             if len(mg) == 0:
-                raise ValueError(f"periodic axis={axis}: no dofs on the face x={lo}; is the mesh [lo, hi]?")
+                raise ValueError(
+                    f"periodic axis={axis}: no dofs on the face x={lo}; is the mesh [lo, hi]?"
+                )
             if len(other) == 0:
                 dist = np.zeros(len(sg))
                 idx = np.zeros(len(sg), dtype=np.int64)

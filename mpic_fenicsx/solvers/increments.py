@@ -108,7 +108,8 @@ class StepResult:
 
 class IncrementDiverged(Exception):
     """Raised inside an increment (by :meth:`SolidSolver.increment` or the material
-    update) to make :meth:`SolidSolver.step` halve the increment and retry."""
+    update) to make :meth:`SolidSolver.step` halve the increment and retry.
+    """
 
 
 class IncrementFailed(RuntimeError):
@@ -126,8 +127,16 @@ class IncrementFailed(RuntimeError):
         result: The :class:`StepResult` of the step.
     """
 
-    def __init__(self, message: str, index: int, t_start: float, t_target: float, t_reached: float,
-                 committed: list[IncrementRecord], result: StepResult | None = None):
+    def __init__(
+        self,
+        message: str,
+        index: int,
+        t_start: float,
+        t_target: float,
+        t_reached: float,
+        committed: list[IncrementRecord],
+        result: StepResult | None = None,
+    ):
         super().__init__(message)
         self.index = index
         self.t_start = t_start
@@ -139,7 +148,8 @@ class IncrementFailed(RuntimeError):
 
 def newton_rates(residuals: Sequence[float], floor: float = 1e-13) -> list[float]:
     """Observed convergence orders log(r_{k+1}/r_k)/log(r_k/r_{k-1}), from residuals
-    above ``floor * max(residuals)`` (round-off)."""
+    above ``floor * max(residuals)`` (round-off).
+    """
     r = np.asarray([x for x in residuals if x > floor * max(residuals)], dtype=np.float64)
     out = []
     for k in range(1, len(r) - 1):
@@ -172,12 +182,17 @@ def save_state(solver) -> SavedState:
     """Copy of everything an increment or its commit may change (local)."""
     sw = solver.swarm
     return SavedState(
-        x=sw.x.copy(), X=sw.X.copy(), cells=sw.cells.copy(), ids=sw.ids.copy(),
+        x=sw.x.copy(),
+        X=sw.X.copy(),
+        cells=sw.cells.copy(),
+        ids=sw.ids.copy(),
         fields={k: v.copy() for k, v in sw.fields.items()},
         defaults={k: np.array(v, copy=True) for k, v in sw._defaults.items()},
-        next_id=int(sw._next_id), removed_total=int(sw.removed_total),
+        next_id=int(sw._next_id),
+        removed_total=int(sw.removed_total),
         removed_pending=getattr(sw, "_removed_pending", None),
-        mesh_x=solver.mesh.geometry.x.copy(), trial=solver._trial,
+        mesh_x=solver.mesh.geometry.x.copy(),
+        trial=solver._trial,
         extra={"u": solver.u.x.array.copy()},
     )
 
@@ -185,7 +200,8 @@ def save_state(solver) -> SavedState:
 def restore_state(solver, st: SavedState) -> None:
     """Put back a :func:`save_state` copy bit for bit (local; every rank calls it after
     the same failure). Arrays are written in place where the particle set is unchanged,
-    so bound forms see the values without a rebuild."""
+    so bound forms see the values without a rebuild.
+    """
     sw = solver.swarm
     solver.du.x.array[:] = 0.0
     solver.u.x.array[:] = st.extra["u"]
@@ -196,9 +212,14 @@ def restore_state(solver, st: SavedState) -> None:
         xg[:] = st.mesh_x
         sw.locator.geometry_changed()
     same_set = (
-        sw.num_local == len(st.ids) and np.array_equal(sw.ids, st.ids) and np.array_equal(sw.cells, st.cells)
+        sw.num_local == len(st.ids)
+        and np.array_equal(sw.ids, st.ids)
+        and np.array_equal(sw.cells, st.cells)
         and list(sw.fields) == list(st.fields)
-        and all(sw.fields[k].shape == v.shape and sw.fields[k].dtype == v.dtype for k, v in st.fields.items())
+        and all(
+            sw.fields[k].shape == v.shape and sw.fields[k].dtype == v.dtype
+            for k, v in st.fields.items()
+        )
     )
     sw._next_id = st.next_id
     sw.removed_total = st.removed_total

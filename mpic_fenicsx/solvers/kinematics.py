@@ -52,7 +52,9 @@ class FiniteStrain:
 
     def __init__(self, material):
         if getattr(material, "kinematics", "finite") != "finite":
-            raise TypeError(f"kinematics='finite' needs a finite-strain material, got {type(material).__name__}")
+            raise TypeError(
+                f"kinematics='finite' needs a finite-strain material, got {type(material).__name__}"
+            )
         self.material = material
 
     def setup_fields(self, swarm) -> None:
@@ -75,13 +77,17 @@ class FiniteStrain:
 
         i, jj, k, l_ = ufl.indices(4)
         Cw = ufl.as_tensor(C[i, jj, k, l_] * ufl.sym(gx(w))[k, l_], (i, jj))
-        a = ufl.inner(Cw, ufl.sym(gx(v))) * j * dxp + ufl.inner(ufl.dot(gx(w), sig), gx(v)) * j * dxp
+        a = (
+            ufl.inner(Cw, ufl.sym(gx(v))) * j * dxp
+            + ufl.inner(ufl.dot(gx(w), sig), gx(v)) * j * dxp
+        )
         return a, ufl.inner(sig, gx(v)) * j * dxp, f
 
     def update(self, swarm, g: np.ndarray):
         """Material update for the gradients g (n, d, d) of du; returns (Cauchy stress
         (n, 3, 3), in-plane form tangent c/J (n, d, d, d, d), trial state) or None if a
-        particle inverted or went non-finite."""
+        particle inverted or went non-finite.
+        """
         n, d = g.shape[0], g.shape[1]
         f = np.zeros((n, 3, 3))
         f[:, [0, 1, 2], [0, 1, 2]] = 1.0
@@ -89,13 +95,19 @@ class FiniteStrain:
         fl = swarm.fields
         # The committed history is read-only to the material: a model that wrote into
         # it would change the state of a step that may still fail.
-        res = self.material.update(f, _read_only(fl["be"]), _read_only(fl["eps_p"]), _read_only(fl["material"]))
+        res = self.material.update(
+            f, _read_only(fl["be"]), _read_only(fl["eps_p"]), _read_only(fl["material"])
+        )
         Fn1 = f @ fl["F"]
         J = np.linalg.det(Fn1)
         if np.any(J <= 0) or not np.all(np.isfinite(res.tau)):
             return None
         sigma = res.tau / J[:, None, None]
-        return sigma, res.tangent[:, :d, :d, :d, :d] / J[:, None, None, None, None], (res, Fn1, sigma)
+        return (
+            sigma,
+            res.tangent[:, :d, :d, :d, :d] / J[:, None, None, None, None],
+            (res, Fn1, sigma),
+        )
 
     def commit(self, swarm, trial) -> None:
         res, Fn1, sigma = trial
@@ -118,7 +130,9 @@ class SmallStrain:
         from mpic_fenicsx.materials.j2_small import J2SmallStrain
 
         if isinstance(material, J2Material):
-            material = J2SmallStrain(material.phases, tol=material.tol, max_iterations=material.max_iterations)
+            material = J2SmallStrain(
+                material.phases, tol=material.tol, max_iterations=material.max_iterations
+            )
         if getattr(material, "kinematics", None) != "small":
             raise TypeError(
                 f"kinematics='small' needs a small-strain material (J2SmallStrain or a J2Material to convert), "
@@ -144,8 +158,13 @@ class SmallStrain:
         deps = np.zeros((n, 3, 3))
         deps[:, :d, :d] = 0.5 * (g + np.swapaxes(g, 1, 2))
         fl = swarm.fields
-        res = self.material.update(deps, _read_only(fl["eps"]), _read_only(fl["eps_pl"]), _read_only(fl["eps_p"]),
-                                   _read_only(fl["material"]))
+        res = self.material.update(
+            deps,
+            _read_only(fl["eps"]),
+            _read_only(fl["eps_pl"]),
+            _read_only(fl["eps_p"]),
+            _read_only(fl["material"]),
+        )
         if not np.all(np.isfinite(res.stress)):
             return None
         return res.stress, res.tangent[:, :d, :d, :d, :d], (res, None, res.stress)

@@ -42,10 +42,16 @@ from mpi4py import MPI
 
 import numpy as np
 import ufl
-
 from dolfinx import fem
 
-__all__ = ["BodyForce", "DirichletConditions", "DisplacementBC", "Pressure", "Traction", "affine_increment"]
+__all__ = [
+    "BodyForce",
+    "DirichletConditions",
+    "DisplacementBC",
+    "Pressure",
+    "Traction",
+    "affine_increment",
+]
 
 
 @dataclass
@@ -109,7 +115,8 @@ class DirichletConditions:
 
     def set_increments(self, t0: float, t1: float) -> bool:
         """Fill the increment BC values over [t0, t1]; True if any is nonzero (on any
-        rank).  Collective."""
+        rank).  Collective.
+        """
         nonzero = 0
         for bc, comp, dofs, Vi, dofs_i, _, g, _ in self.entries:
             g.x.array[:] = 0.0
@@ -122,7 +129,8 @@ class DirichletConditions:
 
     def reactions(self, b) -> dict:
         """Reaction force per BC name: the sums of the residual vector ``b`` over the
-        owned dofs assigned to each BC.  Collective."""
+        owned dofs assigned to each BC.  Collective.
+        """
         arr = b.array_r
         out: dict = {}
         for _, comp, _, _, _, name, _, react in self.entries:
@@ -133,7 +141,8 @@ class DirichletConditions:
 
 def affine_increment(F_of_t: Callable[[float], np.ndarray]) -> Callable:
     """BC value for a homogeneous deformation x = F(t) X: the increment at the
-    current position x is (F(t1) F(t0)^{-1} - I) x (valid in both mesh modes)."""
+    current position x is (F(t1) F(t0)^{-1} - I) x (valid in both mesh modes).
+    """
 
     def value(x, t0, t1):
         F0 = np.asarray(F_of_t(t0), dtype=np.float64)
@@ -218,7 +227,8 @@ def _n_args(fn) -> int:
 
 def _value(value, shape: tuple, ctx: LoadContext, what: str, updaters: list):
     """UFL expression of a load value (see module doc); old-style ``value(t)`` callables
-    get a Constant refreshed by ``updaters``."""
+    get a Constant refreshed by ``updaters``.
+    """
     mesh = ctx.mesh
     if isinstance(value, ufl.core.expr.Expr):
         expr = value
@@ -228,7 +238,9 @@ def _value(value, shape: tuple, ctx: LoadContext, what: str, updaters: list):
         def update(t, c=c, fn=value):
             val = np.asarray(fn(t), dtype=np.float64)
             if val.shape != shape or not np.all(np.isfinite(val)):
-                raise ValueError(f"{what}: value({t!r}) = {val!r}; expected finite numbers of shape {shape}")
+                raise ValueError(
+                    f"{what}: value({t!r}) = {val!r}; expected finite numbers of shape {shape}"
+                )
             c.value[...] = val
 
         updaters.append(update)
@@ -237,18 +249,28 @@ def _value(value, shape: tuple, ctx: LoadContext, what: str, updaters: list):
         try:
             expr = value(ufl.SpatialCoordinate(mesh), ctx.time)
         except TypeError as e:
-            raise TypeError(f"{what}: value(x, t) must build a UFL expression from the UFL x and t "
-                            f"(ufl.sin, not numpy): {e}") from e
+            raise TypeError(
+                f"{what}: value(x, t) must build a UFL expression from the UFL x and t "
+                f"(ufl.sin, not numpy): {e}"
+            ) from e
         if not isinstance(expr, ufl.core.expr.Expr):
             try:
-                expr = ufl.as_ufl(expr) if shape == () else ufl.as_vector(list(np.asarray(expr, float)))
+                expr = (
+                    ufl.as_ufl(expr)
+                    if shape == ()
+                    else ufl.as_vector(list(np.asarray(expr, float)))
+                )
             except (TypeError, ValueError) as e:
-                raise TypeError(f"{what}: value(x, t) must return a UFL expression, got {expr!r}") from e
+                raise TypeError(
+                    f"{what}: value(x, t) must return a UFL expression, got {expr!r}"
+                ) from e
     else:
         try:
             arr = np.asarray(value, dtype=np.float64)
         except (TypeError, ValueError) as e:
-            raise TypeError(f"{what}: value={value!r} is not numbers, a UFL expression or a callable") from e
+            raise TypeError(
+                f"{what}: value={value!r} is not numbers, a UFL expression or a callable"
+            ) from e
         if arr.shape != shape or not np.all(np.isfinite(arr)):
             raise ValueError(f"{what}: value={value!r}; expected finite numbers of shape {shape}")
         c = fem.Constant(mesh, arr)
@@ -260,19 +282,27 @@ def _value(value, shape: tuple, ctx: LoadContext, what: str, updaters: list):
 
 def _surface(load, mesh, what: str):
     if load.ds is not None and load.where is not None:
-        raise ValueError(f"{what}: give ds or where, not both (ds={load.ds!r}, where={load.where!r})")
+        raise ValueError(
+            f"{what}: give ds or where, not both (ds={load.ds!r}, where={load.where!r})"
+        )
     if load.where is not None:
         w = load.where
-        if not (isinstance(w, tuple) and len(w) == 2 and hasattr(w[0], "find") and hasattr(w[0], "dim")):
+        if not (
+            isinstance(w, tuple) and len(w) == 2 and hasattr(w[0], "find") and hasattr(w[0], "dim")
+        ):
             raise ValueError(f"{what}: where={w!r}; expected (facet meshtags, id or ids)")
         tags, ids = w
         if tags.dim != mesh.topology.dim - 1:
-            raise ValueError(f"{what}: where has meshtags of dimension {tags.dim}; facet tags have "
-                             f"dimension {mesh.topology.dim - 1}")
+            raise ValueError(
+                f"{what}: where has meshtags of dimension {tags.dim}; facet tags have "
+                f"dimension {mesh.topology.dim - 1}"
+            )
         ids_t = (int(ids),) if np.ndim(ids) == 0 else tuple(int(i) for i in ids)
         if not ids_t:
             raise ValueError(f"{what}: where={w!r} names no ids")
-        return ufl.Measure("ds", domain=mesh, subdomain_data=tags)(ids_t if len(ids_t) > 1 else ids_t[0])
+        return ufl.Measure("ds", domain=mesh, subdomain_data=tags)(
+            ids_t if len(ids_t) > 1 else ids_t[0]
+        )
     if load.ds is not None:
         if not isinstance(load.ds, ufl.Measure) or load.ds.integral_type() != "exterior_facet":
             raise ValueError(f"{what}: ds={load.ds!r} is not an exterior-facet ufl.Measure")
@@ -282,7 +312,8 @@ def _surface(load, mesh, what: str):
 
 def external_forms(loads: Sequence, ctx: LoadContext):
     """UFL external virtual work of ``loads``: (all terms, the terms that depend on
-    the displacement increment (follower loads), value updaters ``u(t)``)."""
+    the displacement increment (follower loads), value updaters ``u(t)``).
+    """
     d = ctx.mesh.geometry.dim
     total = follower = None
     updaters: list = []
@@ -290,7 +321,9 @@ def external_forms(loads: Sequence, ctx: LoadContext):
     for k, load in enumerate(loads):
         what = f"loads[{k}] ({type(load).__name__})"
         if isinstance(load, Traction):
-            term = ufl.dot(_value(load.value, (d,), ctx, what, updaters), v) * _surface(load, ctx.mesh, what)
+            term = ufl.dot(_value(load.value, (d,), ctx, what, updaters), v) * _surface(
+                load, ctx.mesh, what
+            )
             dep = False
         elif isinstance(load, Pressure):
             p = _value(load.value, (), ctx, what, updaters)

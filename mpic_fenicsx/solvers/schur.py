@@ -40,20 +40,26 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-import numpy as np
-import ufl
 from petsc4py import PETSc
 
 import dolfinx
 import dolfinx.fem
 import dolfinx.fem.petsc
+import numpy as np
+import ufl
 
 from mpic_fenicsx.quadrature.forms import form as _form
 
 if TYPE_CHECKING:
     from mpic_fenicsx.solvers.stokes import StokesSolver
 
-__all__ = ["SCHUR_APPROXIMATIONS", "InnerSolveMonitor", "WeightedBFBT", "default_schur", "schur_options"]
+__all__ = [
+    "SCHUR_APPROXIMATIONS",
+    "InnerSolveMonitor",
+    "WeightedBFBT",
+    "default_schur",
+    "schur_options",
+]
 
 #: Names accepted by ``StokesSolver(schur=...)``.
 SCHUR_APPROXIMATIONS = ("cell_mean", "particle", "wbfbt", "al")
@@ -88,7 +94,8 @@ def default_schur(velocity_degree: int, pressure_family: str, pressure_degree: i
 
 def schur_options(kind: str) -> dict:
     """PETSc options (without prefix) of the Schur split for the approximation ``kind``,
-    on top of :func:`mpic_fenicsx.solvers.stokes._default_fieldsplit_options`."""
+    on top of :func:`mpic_fenicsx.solvers.stokes._default_fieldsplit_options`.
+    """
     if kind not in SCHUR_APPROXIMATIONS:
         raise ValueError(f"schur={kind!r}: expected one of {SCHUR_APPROXIMATIONS}")
     if kind == "al":
@@ -116,7 +123,8 @@ def schur_options(kind: str) -> dict:
 
 class InnerSolveMonitor:
     """Counts the solves and iterations of sub-KSPs and the solves that ended at their
-    iteration cap (or diverged otherwise); ``reset`` before each outer solve."""
+    iteration cap (or diverged otherwise); ``reset`` before each outer solve.
+    """
 
     def __init__(self) -> None:
         self.solves = 0
@@ -179,8 +187,12 @@ class WeightedBFBT:
         w = ufl.sqrt(solver.eta)
         zero = dolfinx.fem.Constant(solver.mesh, 0.0)
         # the pressure block only gives the matrix the full [V, Q] layout (P^T M P)
-        self.form = _form([[w * ufl.inner(u, v) * solver.swarm.dx, None],
-                           [None, zero * p * q * ufl.dx(domain=solver.mesh)]])
+        self.form = _form(
+            [
+                [w * ufl.inner(u, v) * solver.swarm.dx, None],
+                [None, zero * p * q * ufl.dx(domain=solver.mesh)],
+            ]
+        )
         self.M = dolfinx.fem.petsc.create_matrix(self.form, kind="mpi")
         self.Mr = None
         self.Qscale: PETSc.Mat | None = None
@@ -189,7 +201,8 @@ class WeightedBFBT:
 
     def _boundary_dofs_scale(self, is_u: PETSc.IS) -> np.ndarray:
         """Per free velocity dof of ``is_u`` (owned): ``boundary_factor`` on the facets
-        where the velocity is constrained (not periodic ones), 1 elsewhere."""
+        where the velocity is constrained (not periodic ones), 1 elsewhere.
+        """
         s = self.solver
         c = s.constraint
         lay = c.layout
@@ -202,8 +215,11 @@ class WeightedBFBT:
             dm = s.V.dofmap
             fdim = tdim - 1
             msh.topology.create_connectivity(fdim, tdim)
-            facets = [np.asarray(item[0], dtype=np.int32) for item in s._covered
-                      if not (isinstance(item[0], str) and item[0] == "periodic")]
+            facets = [
+                np.asarray(item[0], dtype=np.int32)
+                for item in s._covered
+                if not (isinstance(item[0], str) and item[0] == "periodic")
+            ]
             facets = np.unique(np.concatenate(facets)) if facets else np.zeros(0, dtype=np.int32)
             dofs = dolfinx.fem.locate_dofs_topological(s.V, fdim, facets)
             dofs = dofs[dofs < nV // bs]
@@ -218,7 +234,8 @@ class WeightedBFBT:
 
     def update(self, is_u: PETSc.IS, is_p: PETSc.IS) -> None:
         """Assemble the weighted mass with the current particle fields, reduce it, and
-        set the diagonal of ``Qscale`` (collective)."""
+        set the diagonal of ``Qscale`` (collective).
+        """
         c = self.solver.constraint
         M = self.M
         M.zeroEntries()

@@ -48,11 +48,10 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 import basix.ufl
-import numpy as np
-import ufl
-
 import dolfinx
 import dolfinx.fem.petsc
+import numpy as np
+import ufl
 from dolfinx import fem
 
 from mpic_fenicsx.parallel import agree
@@ -168,8 +167,11 @@ class SolidSolver:
             raise ValueError(f"SolidSolver needs a 2D (plane strain) or 3D mesh, got gdim={d}")
         self.rtol, self.etol, self.atol = float(rtol), float(etol), float(atol)
         self.max_iterations, self.max_cutbacks = int(max_iterations), int(max_cutbacks)
-        for name, val in (("max_iterations", max_iterations), ("max_line_search", max_line_search),
-                          ("regrow_after", regrow_after)):
+        for name, val in (
+            ("max_iterations", max_iterations),
+            ("max_line_search", max_line_search),
+            ("regrow_after", regrow_after),
+        ):
             if int(val) < 1:
                 raise ValueError(f"{name} must be >= 1, got {name}={val!r}")
         if int(max_cutbacks) < 0:
@@ -195,7 +197,9 @@ class SolidSolver:
         self._grad_du = ufl.grad(du)
         v, w = ufl.TestFunction(V), ufl.TrialFunction(V)
         dxp = swarm.dx
-        a, Fint, f = self.kin.forms(du, v, w, swarm.ufl_field("mpic_sigma"), swarm.ufl_field("mpic_ctan"), dxp)
+        a, Fint, f = self.kin.forms(
+            du, v, w, swarm.ufl_field("mpic_sigma"), swarm.ufl_field("mpic_ctan"), dxp
+        )
         self.time = fem.Constant(mesh, 0.0)
         all_loads = list(tractions) + list(loads)
         if body_force is not None:
@@ -233,7 +237,9 @@ class SolidSolver:
 
         # coordinate space for moving the mesh
         cmap = mesh.geometry.cmaps[0]
-        el = basix.ufl.element("Lagrange", mesh.basix_cell(), cmap.degree, lagrange_variant=cmap.variant, shape=(d,))
+        el = basix.ufl.element(
+            "Lagrange", mesh.basix_cell(), cmap.degree, lagrange_variant=cmap.variant, shape=(d,)
+        )
         self._Vx = fem.functionspace(mesh, el)
         self._ux = fem.Function(self._Vx)
         self._trial = None
@@ -255,12 +261,14 @@ class SolidSolver:
             out = self.kin.update(sw, sw.evaluate(self._grad_du))
         except (IncrementDiverged, FloatingPointError, RuntimeError, np.linalg.LinAlgError):
             out = None
-        except Exception as e:  # noqa: BLE001 - raised on every rank by agree
+        except Exception as e:
             err = e
         # A material that raises anything else on one rank raises on every rank.
         agree(self.mesh.comm, err, "material update")
         if self.mesh.comm.allreduce(int(out is not None), op=MPI.MIN) == 0:
-            raise IncrementDiverged("material update failed (inverted or non-finite particle state)")
+            raise IncrementDiverged(
+                "material update failed (inverted or non-finite particle state)"
+            )
         sigma, ctan, self._trial = out
         sw.fields["mpic_sigma"][:] = sigma[:, :d, :d]
         sw.fields["mpic_ctan"][:] = ctan
@@ -279,12 +287,14 @@ class SolidSolver:
 
     def assemble_residual(self) -> tuple[float, float, dict]:
         """Assemble the residual F_int - F_ext into :attr:`b` (zero on the Dirichlet dofs
-        of ``bcs``); returns (||F_int||, ||F_ext||, reactions by BC name).  Collective."""
+        of ``bcs``); returns (||F_int||, ||F_ext||, reactions by BC name).  Collective.
+        """
         return self._assemble_residual()
 
     def assemble_tangent(self) -> None:
         """Assemble the stiffness (material, geometric and load stiffness) into :attr:`A`
-        with identity rows on the Dirichlet dofs.  Collective."""
+        with identity rows on the Dirichlet dofs.  Collective.
+        """
         A = self.A
         A.zeroEntries()
         dolfinx.fem.petsc.assemble_matrix(A, self.a, bcs=self.bcs0)
@@ -292,7 +302,8 @@ class SolidSolver:
 
     def assemble_external(self, t: float, out) -> None:
         """External force at load time t and the current iterate into the PETSc vector
-        ``out`` (zero on the Dirichlet dofs); leaves the loads set to time t.  Collective."""
+        ``out`` (zero on the Dirichlet dofs); leaves the loads set to time t.  Collective.
+        """
         self.set_time(t)
         _zero(out)
         if self.L_ext is not None:
@@ -308,7 +319,9 @@ class SolidSolver:
         """
         self.ksp.solve(rhs, out)
         if self.ksp.getConvergedReason() < 0:
-            raise IncrementDiverged(f"linear solver failed (reason {self.ksp.getConvergedReason()})")
+            raise IncrementDiverged(
+                f"linear solver failed (reason {self.ksp.getConvergedReason()})"
+            )
 
     def set_time(self, t: float) -> None:
         """Set the load time of every load (not collective)."""
@@ -319,19 +332,22 @@ class SolidSolver:
     @property
     def trial_state(self):
         """(material result, F_{n+1} (n, 3, 3) or None (small strain), Cauchy stress
-        (n, 3, 3)) of the last :meth:`update_material`, or None before the first one."""
+        (n, 3, 3)) of the last :meth:`update_material`, or None before the first one.
+        """
         return self._trial
 
     def increment(self, t0: float, t1: float, rec: IncrementRecord) -> None:
         """Newton iterations of one (sub-)increment t0 -> t1, filling ``rec``; the override
         point for solvers with other constraints.  Raise :class:`IncrementDiverged` to make
-        :meth:`step` cut back."""
+        :meth:`step` cut back.
+        """
         self._increment(t0, t1, rec)
 
     def commit_increment(self) -> None:
         """Accept the converged iterate: particle state from :attr:`trial_state`, then move
         the mesh (``"follow"``) or the particles (``"reset"``); the override point for
-        state that must be committed before particles move."""
+        state that must be committed before particles move.
+        """
         self._commit()
 
     def _set_loads(self, t: float) -> None:  # former name
@@ -369,7 +385,8 @@ class SolidSolver:
 
     def _line_search(self, r_old: float, rec: IncrementRecord):
         """Backtrack along dU from the current du; leaves du at the accepted point and
-        :attr:`b` holding its residual."""
+        :attr:`b` holding its residual.
+        """
         du = self.du.x.petsc_vec
         u0 = du.copy()
         best = None
@@ -400,7 +417,8 @@ class SolidSolver:
     def _increment(self, t0: float, t1: float, rec: IncrementRecord) -> None:
         """Newton iterations of one increment.  Iteration 0 is the predictor from
         du = 0 with the prescribed increments imposed on the correction (lifting),
-        so that the boundary values enter smoothly; later corrections are homogeneous."""
+        so that the boundary values enter smoothly; later corrections are homogeneous.
+        """
         du = self.du
         du.x.array[:] = 0.0
         prescribed = self._set_bc_values(t0, t1)
@@ -516,7 +534,9 @@ class SolidSolver:
         while self.t < t_end - 1e-14 * max(1.0, abs(t_end)):
             t0 = self.t
             te = min(t0 + dt, t_end)
-            rec = IncrementRecord(index=index, t0=t0, t1=te, converged=False, iterations=0, cutbacks=cuts)
+            rec = IncrementRecord(
+                index=index, t0=t0, t1=te, converged=False, iterations=0, cutbacks=cuts
+            )
             tic = time.perf_counter()
             saved = self._save_state()
             try:
@@ -540,8 +560,15 @@ class SolidSolver:
                         f"sub-increment(s) committed, the particles and the mesh are those at t = {self.t:g}"
                     )
                     if raise_on_failure:
-                        raise IncrementFailed(result.reason, index, t_start, t_end, self.t, list(result.committed),
-                                              result) from None
+                        raise IncrementFailed(
+                            result.reason,
+                            index,
+                            t_start,
+                            t_end,
+                            self.t,
+                            list(result.committed),
+                            result,
+                        ) from None
                     return result
                 dt *= 0.5
                 continue

@@ -51,8 +51,6 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 
-import numpy as np
-import ufl
 from mpi4py import MPI  # noqa: F401  (MPI before PETSc)
 from petsc4py import PETSc
 
@@ -60,14 +58,13 @@ import basix.ufl
 import dolfinx
 import dolfinx.fem
 import dolfinx.fem.petsc
+import numpy as np
+import ufl
 
 from mpic_fenicsx.parallel import agreed
 from mpic_fenicsx.quadrature.forms import form as _form
 from mpic_fenicsx.solvers.bcs import BoundaryCondition, Periodic
 from mpic_fenicsx.solvers.constraints import LinearConstraint, periodic_constraint
-from mpic_fenicsx.solvers.stokes_elements import ELEMENT_PAIRS, check_pair as _check_pair
-from mpic_fenicsx.solvers.stokes_al import AL_VELOCITY_SOLVES, AL_WEIGHTS, AugmentedLagrangian, al_options
-from mpic_fenicsx.solvers.stokes_nullspace import NullSpaceMixin
 from mpic_fenicsx.solvers.schur import (
     SCHUR_APPROXIMATIONS,
     InnerSolveMonitor,
@@ -75,8 +72,18 @@ from mpic_fenicsx.solvers.schur import (
     default_schur,
     schur_options,
 )
+from mpic_fenicsx.solvers.stokes_al import (
+    AL_VELOCITY_SOLVES,
+    AL_WEIGHTS,
+    AugmentedLagrangian,
+    al_options,
+)
+from mpic_fenicsx.solvers.stokes_elements import ELEMENT_PAIRS
+from mpic_fenicsx.solvers.stokes_elements import check_pair as _check_pair
+from mpic_fenicsx.solvers.stokes_nullspace import NullSpaceMixin
 
 __all__ = ["ELEMENT_PAIRS", "StokesSolver", "reason_name"]
+
 
 def reason_name(reason: int, kind: str = "KSP") -> str:
     cls = PETSc.KSP.ConvergedReason if kind == "KSP" else PETSc.SNES.ConvergedReason
@@ -211,7 +218,9 @@ class StokesSolver(NullSpaceMixin):
         if al_weight not in AL_WEIGHTS:
             raise ValueError(f"al_weight={al_weight!r}: expected one of {AL_WEIGHTS}")
         if divergence_quadrature not in ("gauss", "particles"):
-            raise ValueError(f"divergence_quadrature={divergence_quadrature!r}: expected 'gauss' or 'particles'")
+            raise ValueError(
+                f"divergence_quadrature={divergence_quadrature!r}: expected 'gauss' or 'particles'"
+            )
         if not (np.isfinite(true_residual_tol) and true_residual_tol > 0):
             raise ValueError(f"true_residual_tol={true_residual_tol!r} must be a positive number")
         if schur is None:
@@ -221,7 +230,9 @@ class StokesSolver(NullSpaceMixin):
         if fields:
             bad = set(fields) - set(names)
             if bad:
-                raise ValueError(f"fields={fields!r}: unknown keys {sorted(bad)}; valid keys are {sorted(names)}")
+                raise ValueError(
+                    f"fields={fields!r}: unknown keys {sorted(bad)}; valid keys are {sorted(names)}"
+                )
             names.update(fields)
         if names["eta"] not in swarm.fields:
             raise ValueError(
@@ -238,18 +249,24 @@ class StokesSolver(NullSpaceMixin):
         cell = msh.basix_cell()
         if isinstance(elements, str):
             if elements not in ELEMENT_PAIRS:
-                raise ValueError(f"elements={elements!r}: expected one of {sorted(ELEMENT_PAIRS)} or a pair")
+                raise ValueError(
+                    f"elements={elements!r}: expected one of {sorted(ELEMENT_PAIRS)} or a pair"
+                )
             (fu, ku), (fp, kp) = ELEMENT_PAIRS[elements]
         else:
             try:
                 (fu, ku), (fp, kp) = elements
                 ku, kp = int(ku), int(kp)
             except (TypeError, ValueError) as e:
-                raise ValueError(f"elements={elements!r}: expected ((family, degree), (family, degree))") from e
+                raise ValueError(
+                    f"elements={elements!r}: expected ((family, degree), (family, degree))"
+                ) from e
         _check_pair(str(fu), ku, str(fp), kp, cell)
         if schur == "al" and fp not in ("DG", "DPC"):
-            raise ValueError(f"schur='al' needs a discontinuous pressure (block-diagonal mass), got elements="
-                             f"{elements!r}; use 'P2-P0', 'P3-P1disc' or 'Q2-P1disc'")
+            raise ValueError(
+                f"schur='al' needs a discontinuous pressure (block-diagonal mass), got elements="
+                f"{elements!r}; use 'P2-P0', 'P3-P1disc' or 'Q2-P1disc'"
+            )
         Ve = basix.ufl.element(fu, cell, ku, shape=(gdim,))
         Qe = basix.ufl.element(fp, cell, kp, discontinuous=fp in ("DG", "DPC"))
         self.V = dolfinx.fem.functionspace(msh, Ve)
@@ -266,7 +283,10 @@ class StokesSolver(NullSpaceMixin):
         # --------------------------------------------------------- forms
         dxp = swarm.dx
         if divergence_quadrature == "gauss":
-            simplex = msh.topology.cell_type in (dolfinx.mesh.CellType.triangle, dolfinx.mesh.CellType.tetrahedron)
+            simplex = msh.topology.cell_type in (
+                dolfinx.mesh.CellType.triangle,
+                dolfinx.mesh.CellType.tetrahedron,
+            )
             self.dx_div = ufl.dx(domain=msh, degree=int(ku - 1 + kp if simplex else ku + kp))
         else:
             self.dx_div = dxp
@@ -282,7 +302,9 @@ class StokesSolver(NullSpaceMixin):
             [-q * ufl.div(u) * dxd, None],
         ]
         if self.schur_weight == "cell_mean":
-            self.eta_cell = dolfinx.fem.Function(dolfinx.fem.functionspace(msh, ("DG", 0)), name="eta_cell")
+            self.eta_cell = dolfinx.fem.Function(
+                dolfinx.fem.functionspace(msh, ("DG", 0)), name="eta_cell"
+            )
             mq = (1.0 / self.eta_cell) * p * q * ufl.dx(domain=msh, degree=2 * kp)
         else:
             self.eta_cell = None
@@ -309,7 +331,9 @@ class StokesSolver(NullSpaceMixin):
         self._a_ufl, self._L_ufl, self._pre_ufl = a, [L0, L1], pre
         self.a = _form(a)
         self.L = _form([L0, L1])
-        self.a_pre = _form(pre) if (solver == "fieldsplit" and schur not in ("wbfbt", "al")) else None
+        self.a_pre = (
+            _form(pre) if (solver == "fieldsplit" and schur not in ("wbfbt", "al")) else None
+        )
 
         # ------------------------------------------------- constraints
         self.constraint = LinearConstraint([self.V, self.Q])
@@ -334,7 +358,10 @@ class StokesSolver(NullSpaceMixin):
         self.options_prefix = options_prefix
         self.petsc_options = _merge_options(
             options_prefix,
-            {**_default_fieldsplit_options(), **(al_options(al_velocity) if schur == "al" else schur_options(schur))}
+            {
+                **_default_fieldsplit_options(),
+                **(al_options(al_velocity) if schur == "al" else schur_options(schur)),
+            }
             if solver == "fieldsplit"
             else _default_direct_options(),
             petsc_options,
@@ -346,10 +373,16 @@ class StokesSolver(NullSpaceMixin):
         self._Pre_r_src = None
         self._P_pre_reuse = None
         self.inner_monitor = InnerSolveMonitor()
-        self._wbfbt = (WeightedBFBT(self, wbfbt_boundary_factor)
-                       if (solver == "fieldsplit" and schur == "wbfbt") else None)
-        self._al = (AugmentedLagrangian(self, al_gamma, al_weight)
-                    if (solver == "fieldsplit" and schur == "al") else None)
+        self._wbfbt = (
+            WeightedBFBT(self, wbfbt_boundary_factor)
+            if (solver == "fieldsplit" and schur == "wbfbt")
+            else None
+        )
+        self._al = (
+            AugmentedLagrangian(self, al_gamma, al_weight)
+            if (solver == "fieldsplit" and schur == "al")
+            else None
+        )
 
     # ------------------------------------------------------------- pieces
     def _rhs_terms(self, v) -> list:
@@ -377,14 +410,17 @@ class StokesSolver(NullSpaceMixin):
                 periodic_constraint(self.constraint, axis=bc.axis, bounds=bc.bounds, tol=bc.tol)
                 covered.append(("periodic", bc.axis))
             else:
-                raise ValueError(f"bcs: {bc!r} is not a boundary condition from mpic_fenicsx.solvers.bcs")
+                raise ValueError(
+                    f"bcs: {bc!r} is not a boundary condition from mpic_fenicsx.solvers.bcs"
+                )
         return covered
 
     def assemble(self):
         """Assemble A (and the preconditioner) and b with the current particle fields;
         reduce them. Returns (A_r, b_r). Collective; a negative or non-finite viscosity
         on any rank raises ``ValueError`` on every rank (0 is allowed: a fully softened,
-        cohesionless particle carries no viscous stress)."""
+        cohesionless particle carries no viscous stress).
+        """
         with agreed(self.comm, "StokesSolver.assemble"):
             eta = self.swarm.fields[self.field_names["eta"]]
             flat = eta.reshape(len(eta), -1)
@@ -425,7 +461,8 @@ class StokesSolver(NullSpaceMixin):
 
     def _update_eta_cell(self, f=None, eta=None) -> None:
         """eta_K = sum_p w_p eta_p / sum_p w_p over the particles of each owned cell,
-        into ``f`` (default ``self.eta_cell``) from ``eta`` (default the viscosity field)."""
+        into ``f`` (default ``self.eta_cell``) from ``eta`` (default the viscosity field).
+        """
         sw = self.swarm
         f = self.eta_cell if f is None else f
         ncell = f.function_space.dofmap.index_map.size_local
@@ -474,7 +511,9 @@ class StokesSolver(NullSpaceMixin):
                 is_u.compose("nullspace", PETSc.NullSpace().create(vectors=sub, comm=self.comm))
         ksp.setFromOptions()
         if self._wbfbt is not None:
-            ksp.getPC().setFieldSplitSchurPreType(PETSc.PC.FieldSplitSchurPreType.USER, self._wbfbt.Sp)
+            ksp.getPC().setFieldSplitSchurPreType(
+                PETSc.PC.FieldSplitSchurPreType.USER, self._wbfbt.Sp
+            )
         if self._al is not None:
             self._al.attach(ksp)
         if self._attach_ns:
@@ -523,8 +562,12 @@ class StokesSolver(NullSpaceMixin):
             info.update(self.inner_monitor.summary())
         self.last_info = info
         if reason < 0:
-            inner = (f"; {info['capped_inner_solves']} inner solve(s) failed first "
-                     f"({', '.join(info['inner_failure_reasons'])})" if info.get("capped_inner_solves") else "")
+            inner = (
+                f"; {info['capped_inner_solves']} inner solve(s) failed first "
+                f"({', '.join(info['inner_failure_reasons'])})"
+                if info.get("capped_inner_solves")
+                else ""
+            )
             raise RuntimeError(
                 f"Stokes linear solve ({self.solver_type}) did not converge: {info['reason']} after "
                 f"{info['ksp_iterations']} iterations (residual {info['residual_norm']:.3e}){inner}"
@@ -563,7 +606,8 @@ class StokesSolver(NullSpaceMixin):
 
     def residual(self) -> float:
         """Relative residual ||A_r(fields) x_r - b_r|| / ||b_r|| of the last solution with
-        the current particle fields (re-assembled)."""
+        the current particle fields (re-assembled).
+        """
         Ar, br = self.assemble()
         # the reduced solution as solved (before the null components were removed from
         # u, p: with pinned dofs or inexact null vectors the shifted state differs)
@@ -610,7 +654,9 @@ class StokesSolver(NullSpaceMixin):
             info.update(picard_iterations=1, residual_history=[], converged=True, hit_cap=False)
             return info
         if not callable(update_viscosity):
-            raise ValueError(f"update_viscosity={update_viscosity!r} must be a callable (u, p) -> None")
+            raise ValueError(
+                f"update_viscosity={update_viscosity!r} must be a callable (u, p) -> None"
+            )
         if not (max_it >= 1):
             raise ValueError(f"max_it={max_it!r} must be >= 1")
         hist = []
@@ -655,16 +701,28 @@ class StokesSolver(NullSpaceMixin):
     ) -> dict:
         """Newton (Picard start, line search, optional SPD tangent) on the reduced system; see
         :func:`mpic_fenicsx.solvers.stokes_newton.solve_newton` for the arguments
-        (``picard_it``, ``spd``, ``max_backtracks``, ``residual_reference``, ``on_fail``)."""
+        (``picard_it``, ``spd``, ``max_backtracks``, ``residual_reference``, ``on_fail``).
+        """
         from mpic_fenicsx.solvers.stokes_newton import solve_newton
 
-        return solve_newton(self, viscosity, rtol=rtol, atol=atol, max_it=max_it, linear_solver=linear_solver,
-                            petsc_options=petsc_options, stress=stress, tangent=tangent, **kwargs)
+        return solve_newton(
+            self,
+            viscosity,
+            rtol=rtol,
+            atol=atol,
+            max_it=max_it,
+            linear_solver=linear_solver,
+            petsc_options=petsc_options,
+            stress=stress,
+            tangent=tangent,
+            **kwargs,
+        )
 
 
 def _merge_options(prefix: str, defaults: dict, user: dict | None) -> dict:
     """Defaults, then what the options database already holds under ``prefix`` (the
-    command line), then ``user``."""
+    command line), then ``user``.
+    """
     db = PETSc.Options()
     out = {}
     for k, v in defaults.items():

@@ -45,20 +45,26 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-import numpy as np
-import ufl
 from petsc4py import PETSc
 
 import dolfinx
 import dolfinx.fem
 import dolfinx.fem.petsc
+import numpy as np
+import ufl
 
 from mpic_fenicsx.parallel import agreed
 
 if TYPE_CHECKING:
     from mpic_fenicsx.solvers.stokes import StokesSolver
 
-__all__ = ["AL_VELOCITY_SOLVES", "AL_WEIGHTS", "AugmentedLagrangian", "al_options", "block_diagonal_inverse"]
+__all__ = [
+    "AL_VELOCITY_SOLVES",
+    "AL_WEIGHTS",
+    "AugmentedLagrangian",
+    "al_options",
+    "block_diagonal_inverse",
+]
 
 #: Velocity-block solvers of the augmented-Lagrangian option.
 AL_VELOCITY_SOLVES = ("direct", "gamg")
@@ -83,22 +89,26 @@ def al_options(velocity: str) -> dict:
         "fieldsplit_p_pc_type": "mat",
     }
     if velocity == "direct":
-        opts.update({
-            "fieldsplit_u_ksp_type": "preonly",
-            "fieldsplit_u_pc_type": "cholesky",
-            "fieldsplit_u_pc_factor_mat_solver_type": "mumps",
-        })
+        opts.update(
+            {
+                "fieldsplit_u_ksp_type": "preonly",
+                "fieldsplit_u_pc_type": "cholesky",
+                "fieldsplit_u_pc_factor_mat_solver_type": "mumps",
+            }
+        )
     else:
-        opts.update({
-            "fieldsplit_u_ksp_type": "cg",
-            "fieldsplit_u_ksp_pc_side": "left",
-            "fieldsplit_u_ksp_rtol": 1e-3,
-            "fieldsplit_u_pc_type": "gamg",
-            "fieldsplit_u_pc_gamg_threshold": 0.02,
-            "fieldsplit_u_mg_levels_ksp_type": "chebyshev",
-            "fieldsplit_u_mg_levels_pc_type": "jacobi",
-            "fieldsplit_u_mg_levels_ksp_max_it": 3,
-        })
+        opts.update(
+            {
+                "fieldsplit_u_ksp_type": "cg",
+                "fieldsplit_u_ksp_pc_side": "left",
+                "fieldsplit_u_ksp_rtol": 1e-3,
+                "fieldsplit_u_pc_type": "gamg",
+                "fieldsplit_u_pc_gamg_threshold": 0.02,
+                "fieldsplit_u_mg_levels_ksp_type": "chebyshev",
+                "fieldsplit_u_mg_levels_pc_type": "jacobi",
+                "fieldsplit_u_mg_levels_ksp_max_it": 3,
+            }
+        )
     return opts
 
 
@@ -127,9 +137,13 @@ def block_diagonal_inverse(W: PETSc.Mat) -> PETSc.Mat:
         nnz = np.diff(ai)
         nb = int(nnz[0]) if n else 0
         if n and not np.all(nnz == nb):
-            raise ValueError(f"block_diagonal_inverse: rows have {sorted(set(nnz.tolist()))} entries; expected equal blocks")
+            raise ValueError(
+                f"block_diagonal_inverse: rows have {sorted(set(nnz.tolist()))} entries; expected equal blocks"
+            )
         if n % max(nb, 1):
-            raise ValueError(f"block_diagonal_inverse: {n} rows are not a whole number of blocks of {nb}")
+            raise ValueError(
+                f"block_diagonal_inverse: {n} rows are not a whole number of blocks of {nb}"
+            )
         cols = aj.reshape(n, nb)
         vals = av.reshape(n, nb)
         rows = np.arange(r0, r1)
@@ -137,14 +151,18 @@ def block_diagonal_inverse(W: PETSc.Mat) -> PETSc.Mat:
         R = rows[order].reshape(-1, nb)
         C = cols[order].reshape(-1, nb, nb)
         if not (np.all(C == R[:, None, :]) and np.all((cols >= r0) & (cols < r1))):
-            raise ValueError("block_diagonal_inverse: the matrix is not block diagonal with rank-local blocks "
-                             "(a continuous pressure space?)")
+            raise ValueError(
+                "block_diagonal_inverse: the matrix is not block diagonal with rank-local blocks "
+                "(a continuous pressure space?)"
+            )
         blocks = vals[order].reshape(-1, nb, nb)
         det = np.linalg.det(blocks) if len(blocks) else np.ones(0)
         scale = np.abs(blocks).max(axis=(1, 2)) ** nb if len(blocks) else np.ones(0)
         if np.any(~np.isfinite(det) | (np.abs(det) <= 1e-14 * scale)):
             i = int(np.flatnonzero(~np.isfinite(det) | (np.abs(det) <= 1e-14 * scale))[0])
-            raise ValueError(f"block_diagonal_inverse: the block of rows {R[i].tolist()} is singular ({blocks[i].tolist()})")
+            raise ValueError(
+                f"block_diagonal_inverse: the block of rows {R[i].tolist()} is singular ({blocks[i].tolist()})"
+            )
         inv = np.linalg.inv(blocks).reshape(-1, nb)
     out = np.empty_like(vals)
     out[order] = inv
@@ -194,8 +212,10 @@ class AugmentedLagrangian:
         nq = s.Q.dofmap.index_map.size_local
         with agreed(s.comm, "AugmentedLagrangian: pressure numbering"):
             if is_p.getLocalSize() != nq:
-                raise ValueError(f"schur='al': {nq - is_p.getLocalSize()} pressure dofs are constrained on this rank; "
-                                 "the augmented Lagrangian needs every pressure dof free")
+                raise ValueError(
+                    f"schur='al': {nq - is_p.getLocalSize()} pressure dofs are constrained on this rank; "
+                    "the augmented Lagrangian needs every pressure dof free"
+                )
         # the reduced pressure dofs are the owned pressure dofs in DOLFINx's order (all
         # free), so the pressure sub-space numbering of Q's matrix is that of is_p
         inv = block_diagonal_inverse(M)
@@ -204,7 +224,8 @@ class AugmentedLagrangian:
 
     def update(self, Ar: PETSc.Mat) -> None:
         """Form ``W^{-1}``, ``K_g`` and the Schur preconditioner from the reduced system
-        ``Ar`` (collective; after the cell-mean viscosity was updated)."""
+        ``Ar`` (collective; after the cell-mean viscosity was updated).
+        """
         s = self.solver
         is_p = s.constraint.reduced_is(1)
         s._update_eta_cell()
@@ -241,7 +262,8 @@ class AugmentedLagrangian:
 
     def transform(self, r: PETSc.Vec, out: PETSc.Vec) -> None:
         """``out = r + g [B^T W^{-1} r_p; 0]``: the row operation that turns ``K`` into
-        ``K_g`` (``K_g = T K``), applied to a residual."""
+        ``K_g`` (``K_g = T K``), applied to a residual.
+        """
         is_p = self.solver.constraint.reduced_is(1) if self._is_p is None else self._is_p
         rp = r.getSubVector(is_p)
         if self._t is None:
@@ -263,7 +285,8 @@ class AugmentedLagrangian:
     def attach(self, ksp: PETSc.KSP) -> None:
         """Make the preconditioner of ``ksp`` (whose operator is the plain ``K``) the
         fieldsplit PC of ``K_g`` after the row operation ``T``: ``K_g^{-1} T = K^{-1}``,
-        so the outer Krylov method and its tolerance see the original residual."""
+        so the outer Krylov method and its tolerance see the original residual.
+        """
         pc = self._pc
         pc.setFromOptions()
         pc.setFieldSplitSchurPreType(PETSc.PC.FieldSplitSchurPreType.USER, self.Sp)

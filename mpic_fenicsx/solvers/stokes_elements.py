@@ -43,7 +43,9 @@ def check_pair(fu: str, ku: int, fp: str, kp: int, cell: basix.CellType) -> None
     """
     pair = f"(({fu!r}, {ku}), ({fp!r}, {kp}))"
     if fu not in ("Lagrange", "P", "CG", "Q"):
-        raise ValueError(f"elements={pair}: the velocity must be a continuous Lagrange element, got {fu!r}")
+        raise ValueError(
+            f"elements={pair}: the velocity must be a continuous Lagrange element, got {fu!r}"
+        )
     if fp in ("Lagrange", "P", "CG", "Q") and kp >= ku:
         raise ValueError(
             f"elements={pair}: equal-order (or higher-order) continuous pressure is not inf-sup stable "
@@ -51,15 +53,21 @@ def check_pair(fu: str, ku: int, fp: str, kp: int, cell: basix.CellType) -> None
         )
     simplex = cell in (basix.CellType.triangle, basix.CellType.tetrahedron)
     if fp == "DPC" and simplex:
-        raise ValueError(f"elements={pair}: DPC pressures exist on quadrilaterals/hexahedra only, not on {cell.name}; "
-                         "use 'P2-P0' or 'P2-P1' on simplices")
+        raise ValueError(
+            f"elements={pair}: DPC pressures exist on quadrilaterals/hexahedra only, not on {cell.name}; "
+            "use 'P2-P0' or 'P2-P1' on simplices"
+        )
     # discontinuous pressures: P_k-P_{k-2}disc (P2-P0, P3-P1disc) and Q_k-P_{k-1}disc are
     # stable; P_k-P_{k-1}disc on simplices (P2-P1disc) is not for k < 4 in 2D (Scott-Vogelius
     # needs special meshes), nor Q1-P0
     if fp == "DPC" and (ku < 2 or kp > ku - 1):
-        raise ValueError(f"elements={pair}: a DPC{kp} pressure with a Q{ku} velocity is not inf-sup stable; "
-                         "use 'Q2-P1disc'")
+        raise ValueError(
+            f"elements={pair}: a DPC{kp} pressure with a Q{ku} velocity is not inf-sup stable; "
+            "use 'Q2-P1disc'"
+        )
     if fp == "DG" and kp > ku - 2:
-        raise ValueError(f"elements={pair}: a discontinuous degree-{kp} pressure with a degree-{ku} velocity is not "
-                         "inf-sup stable (P2-P1disc locks or shows spurious pressure modes); use 'P2-P0' "
-                         "(or 'P3-P1disc'), or 'Q2-P1disc' on quadrilaterals")
+        raise ValueError(
+            f"elements={pair}: a discontinuous degree-{kp} pressure with a degree-{ku} velocity is not "
+            "inf-sup stable (P2-P1disc locks or shows spurious pressure modes); use 'P2-P0' "
+            "(or 'P3-P1disc'), or 'Q2-P1disc' on quadrilaterals"
+        )

@@ -48,11 +48,11 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
-import numpy as np
-import ufl
 from petsc4py import PETSc
 
 import dolfinx.fem.petsc
+import numpy as np
+import ufl
 
 from mpic_fenicsx.quadrature.forms import form as _form
 
@@ -64,7 +64,18 @@ __all__ = ["solve_newton"]
 _ARMIJO = 1e-4
 
 
-def _check_args(solver, viscosity, stress, tangent, linear_solver, picard_it, max_it, spd, max_backtracks, on_fail):
+def _check_args(
+    solver,
+    viscosity,
+    stress,
+    tangent,
+    linear_solver,
+    picard_it,
+    max_it,
+    spd,
+    max_backtracks,
+    on_fail,
+):
     if linear_solver not in ("direct", "fieldsplit"):
         raise ValueError(f"linear_solver={linear_solver!r}: expected 'direct' or 'fieldsplit'")
     if linear_solver == "direct" and solver._attach_ns:
@@ -80,16 +91,26 @@ def _check_args(solver, viscosity, stress, tangent, linear_solver, picard_it, ma
     beta = float(tangent)
     if not (0.0 <= beta <= 1.0):
         raise ValueError(f"tangent={tangent!r} must lie in [0, 1]")
-    if stress is not None and viscosity is None and (beta < 1.0 or spd is not None or picard_it > 0):
+    if (
+        stress is not None
+        and viscosity is None
+        and (beta < 1.0 or spd is not None or picard_it > 0)
+    ):
         raise ValueError(
             f"tangent={tangent!r}, spd={spd!r}, picard_it={picard_it!r} with stress= needs viscosity= too "
             "(the frozen Picard viscosity)"
         )
-    for name, val, lo in (("max_it", max_it, 1), ("picard_it", picard_it, 0), ("max_backtracks", max_backtracks, 0)):
+    for name, val, lo in (
+        ("max_it", max_it, 1),
+        ("picard_it", picard_it, 0),
+        ("max_backtracks", max_backtracks, 0),
+    ):
         if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < lo:
             raise ValueError(f"{name}={val!r} must be an int >= {lo}")
     if spd is not None and not (0.0 < float(spd) <= 1.0):
-        raise ValueError(f"spd={spd!r}: the SPD safety factor lies in (0, 1] (None: the exact tangent)")
+        raise ValueError(
+            f"spd={spd!r}: the SPD safety factor lies in (0, 1] (None: the exact tangent)"
+        )
     if on_fail not in ("raise", "return"):
         raise ValueError(f"on_fail={on_fail!r}: expected 'raise' or 'return'")
     return beta
@@ -134,7 +155,11 @@ def _forms(solver, viscosity, stress, beta, spd, linear_solver):
         b = ufl.diff(eta, Dv)
         na, nb, ab = ufl.sqrt(ufl.inner(a, a)), ufl.sqrt(ufl.inner(b, b)), ufl.inner(a, b)
         den = na * nb - ab
-        alpha = ufl.conditional(ufl.gt(den, 0.0), ufl.min_value(1.0, float(spd) * 2 * eta / ufl.max_value(den, 1e-300)), 1.0)
+        alpha = ufl.conditional(
+            ufl.gt(den, 0.0),
+            ufl.min_value(1.0, float(spd) * 2 * eta / ufl.max_value(den, 1e-300)),
+            1.0,
+        )
         Ddu, Dvv = D(du), D(v)
         sym_term = ufl.inner(b, Ddu) * ufl.inner(a, Dvv) + ufl.inner(a, Ddu) * ufl.inner(b, Dvv)
         J_uu = 2 * eta * ufl.inner(Ddu, Dvv) * dxp + beta * alpha * sym_term * dxp
@@ -143,8 +168,11 @@ def _forms(solver, viscosity, stress, beta, spd, linear_solver):
     eta_cell = None
     if linear_solver == "fieldsplit":
         if solver.schur_weight == "cell_mean":  # as in StokesSolver, from the current eta(D(u))
-            eta_cell = dolfinx.fem.Function(solver.eta_cell.function_space if solver.eta_cell is not None
-                                            else dolfinx.fem.functionspace(solver.mesh, ("DG", 0)))
+            eta_cell = dolfinx.fem.Function(
+                solver.eta_cell.function_space
+                if solver.eta_cell is not None
+                else dolfinx.fem.functionspace(solver.mesh, ("DG", 0))
+            )
             kp = solver.Q.element.basix_element.degree
             mq = (1.0 / eta_cell) * dp * q * ufl.dx(domain=solver.mesh, degree=2 * kp)
         else:
@@ -196,12 +224,20 @@ class _Operator:
 
 
 def _make_ksp(solver, linear_solver, petsc_options, prefix):
-    from mpic_fenicsx.solvers.stokes import _clear_options, _default_direct_options, _default_fieldsplit_options
+    from mpic_fenicsx.solvers.stokes import (
+        _clear_options,
+        _default_direct_options,
+        _default_fieldsplit_options,
+    )
 
     c = solver.constraint
     ksp = PETSc.KSP().create(solver.comm)
     ksp.setOptionsPrefix(prefix)
-    lopts = _default_fieldsplit_options() if linear_solver == "fieldsplit" else _default_direct_options()
+    lopts = (
+        _default_fieldsplit_options()
+        if linear_solver == "fieldsplit"
+        else _default_direct_options()
+    )
     lopts["ksp_rtol"] = min(1e-10, lopts.get("ksp_rtol", 1e-10))
     lopts.update(petsc_options or {})
     opts = PETSc.Options()
@@ -283,19 +319,36 @@ def solve_newton(
         RuntimeError: a linear solve failed, or (``on_fail="raise"``) no convergence.
     """
     linear_solver = solver.solver_type if linear_solver is None else linear_solver
-    beta = _check_args(solver, viscosity, stress, tangent, linear_solver, picard_it, max_it, spd, max_backtracks, on_fail)
+    beta = _check_args(
+        solver,
+        viscosity,
+        stress,
+        tangent,
+        linear_solver,
+        picard_it,
+        max_it,
+        spd,
+        max_backtracks,
+        on_fail,
+    )
     if not (np.isfinite(rtol) and rtol >= 0 and np.isfinite(atol) and atol >= 0):
         raise ValueError(f"rtol={rtol!r}, atol={atol!r} must be finite and >= 0")
     if residual_reference is None:
         residual_reference = "initial"
     if isinstance(residual_reference, str):
         if residual_reference not in ("initial", "zero"):
-            raise ValueError(f"residual_reference={residual_reference!r}: expected 'initial', 'zero' or a number")
+            raise ValueError(
+                f"residual_reference={residual_reference!r}: expected 'initial', 'zero' or a number"
+            )
     elif not (np.isfinite(residual_reference) and residual_reference > 0):
-        raise ValueError(f"residual_reference={residual_reference!r} must be a positive number, 'initial' or 'zero'")
+        raise ValueError(
+            f"residual_reference={residual_reference!r} must be a positive number, 'initial' or 'zero'"
+        )
     Fu, J, J_P, pre, eta, eta_cell = _forms(solver, viscosity, stress, beta, spd, linear_solver)
     # the Picard operator (start, and fallback of a failed line search) needs eta(D)
-    need_picard = picard_it > 0 or (max_backtracks > 0 and not (stress is not None and viscosity is None))
+    need_picard = picard_it > 0 or (
+        max_backtracks > 0 and not (stress is not None and viscosity is None)
+    )
     c = solver.constraint
     lay = c.layout
 
@@ -303,9 +356,16 @@ def solve_newton(
         if eta_cell is not None:
             solver._update_eta_cell(eta_cell, solver.swarm.evaluate(eta))
 
-    newton_op = _Operator(solver, J, None if pre is None else [[pre[0], None], [None, pre[2]]], update_eta_cell)
-    picard_op = (_Operator(solver, J_P, None if pre is None else [[pre[1], None], [None, pre[2]]], update_eta_cell)
-                 if need_picard else None)
+    newton_op = _Operator(
+        solver, J, None if pre is None else [[pre[0], None], [None, pre[2]]], update_eta_cell
+    )
+    picard_op = (
+        _Operator(
+            solver, J_P, None if pre is None else [[pre[1], None], [None, pre[2]]], update_eta_cell
+        )
+        if need_picard
+        else None
+    )
     Fc = _form(Fu)
     Fv = dolfinx.fem.petsc.create_vector([solver.V, solver.Q], kind="mpi")
     tmp = lay.create_vector()
@@ -326,7 +386,9 @@ def solve_newton(
         c.P.multTranspose(full, m_r)
         mq_owned = mq.array[: lay.n_owned - nV] / vol
         # d_r = P^T [-int div v dx; 0]: the momentum residual of a unit pressure shift
-        dv = dolfinx.fem.petsc.assemble_vector(_form(-ufl.div(ufl.TestFunction(solver.V)) * getattr(solver, "dx_div", solver.swarm.dx)))
+        dv = dolfinx.fem.petsc.assemble_vector(
+            _form(-ufl.div(ufl.TestFunction(solver.V)) * getattr(solver, "dx_div", solver.swarm.dx))
+        )
         dv.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
         full.set(0.0)
         full.array[:nV] = dv.array[:nV]
@@ -401,7 +463,9 @@ def solve_newton(
     target = max(rtol * ref, atol)
     steps, lits = [], []
     n_picard = ls_fail = 0
-    reason = "CONVERGED_ATOL" if hist[0] <= atol else ("CONVERGED_RTOL" if hist[0] <= target else "")
+    reason = (
+        "CONVERGED_ATOL" if hist[0] <= atol else ("CONVERGED_RTOL" if hist[0] <= target else "")
+    )
 
     def lsolve(b, out):
         out.set(0.0)
@@ -409,8 +473,10 @@ def solve_newton(
         kr = ksp.getConvergedReason()
         lits.append(int(ksp.getIterationNumber()))
         if kr < 0:
-            raise RuntimeError(f"Newton: the linear solve ({linear_solver}) failed: {reason_name(kr)} "
-                               f"after {lits[-1]} iterations")
+            raise RuntimeError(
+                f"Newton: the linear solve ({linear_solver}) failed: {reason_name(kr)} "
+                f"after {lits[-1]} iterations"
+            )
 
     def direction(op):
         Jr, Pr = op.assemble()
@@ -498,7 +564,9 @@ def solve_newton(
         "time": time.perf_counter() - t0,
         "solver": f"newton+{linear_solver}",
     }
-    for obj in (ksp, x, F, dx, xt, Ft, best_x, Fv, tmp) + ((m_r, d_r, ones_p, w_full, w_r, y_r) if shift else ()):
+    for obj in (ksp, x, F, dx, xt, Ft, best_x, Fv, tmp) + (
+        (m_r, d_r, ones_p, w_full, w_r, y_r) if shift else ()
+    ):
         obj.destroy()
     newton_op.destroy()
     if picard_op is not None:

@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import warnings
 
-import numpy as np
-import ufl
 from mpi4py import MPI
 from petsc4py import PETSc
 
 import dolfinx
 import dolfinx.fem
+import numpy as np
+import ufl
 
 __all__ = ["NullSpaceMixin", "rigid_modes"]
 
@@ -31,13 +31,20 @@ class NullSpaceMixin:
         fdim = msh.topology.dim - 1
         msh.topology.create_connectivity(fdim, msh.topology.dim)
         ext = dolfinx.mesh.exterior_facet_indices(msh.topology)
-        ok = np.zeros(msh.topology.index_map(fdim).size_local + msh.topology.index_map(fdim).num_ghosts, dtype=bool)
+        ok = np.zeros(
+            msh.topology.index_map(fdim).size_local + msh.topology.index_map(fdim).num_ghosts,
+            dtype=bool,
+        )
         from mpic_fenicsx.solvers.bcs import wall_facets
 
         for item in covered:
             if isinstance(item[0], str) and item[0] == "periodic":
                 ax = item[1]
-                for w in ("left", "right") if ax == 0 else (("bottom", "top") if self.gdim == 2 else ("front", "back")):
+                for w in (
+                    ("left", "right")
+                    if ax == 0
+                    else (("bottom", "top") if self.gdim == 2 else ("front", "back"))
+                ):
                     for f, _ in wall_facets(msh, w):
                         ok[f] = True
                 continue
@@ -52,7 +59,8 @@ class NullSpaceMixin:
     def _nullspace(self):
         """Null space of the reduced operator: the rigid body modes admitted by the
         constraints (e.g. the x translation of a periodic free-slip box) and, in a
-        closed box, the constant pressure (orthonormal reduced vectors)."""
+        closed box, the constant pressure (orthonormal reduced vectors).
+        """
         c = self.constraint
         vecs = []
         if self.pressure_nullspace:
@@ -82,7 +90,8 @@ class NullSpaceMixin:
 
     def _find_velocity_null_modes(self) -> list:
         """Rigid body modes that satisfy the homogeneous constraints (P R m = m); they
-        have D(m) = 0, so they are in the kernel of the velocity operator."""
+        have D(m) = 0, so they are in the kernel of the velocity operator.
+        """
         c = self.constraint
         lay = c.layout
         nV = lay.block_offsets[1]
@@ -155,7 +164,8 @@ class NullSpaceMixin:
 
     def _owned_dof_keys(self) -> np.ndarray:
         """(n_owned, 4) sort keys of the owned dofs of the layout: the dof's point
-        (x, y, z) and its block component (velocity component; ``gdim`` for pressure)."""
+        (x, y, z) and its block component (velocity component; ``gdim`` for pressure).
+        """
         lay = self.constraint.layout
         nV = lay.block_offsets[1]
         bs = self.V.dofmap.index_map_bs
@@ -168,7 +178,8 @@ class NullSpaceMixin:
     def _first_by_coordinates(self, local: np.ndarray, keys: np.ndarray) -> int:
         """Global index of the candidate dof (``local``: owned indices on this rank)
         with the lexicographically smallest (x, y, z, component) over all ranks, so that
-        the choice does not depend on the partition (collective)."""
+        the choice does not depend on the partition (collective).
+        """
         lay = self.constraint.layout
         best = None
         if len(local):
@@ -179,7 +190,13 @@ class NullSpaceMixin:
         return int(min(found)[1])
 
     def _l2(self, a, b) -> float:
-        return float(self.comm.allreduce(dolfinx.fem.assemble_scalar(dolfinx.fem.form(ufl.inner(a, b) * ufl.dx(domain=self.mesh)))))
+        return float(
+            self.comm.allreduce(
+                dolfinx.fem.assemble_scalar(
+                    dolfinx.fem.form(ufl.inner(a, b) * ufl.dx(domain=self.mesh))
+                )
+            )
+        )
 
     def _near_nullspace(self, is_u):
         """Rigid body modes on the free velocity dofs (orthonormalised)."""
@@ -220,7 +237,8 @@ class NullSpaceMixin:
         scaled to the Euclidean norm of ``1_p`` (collective; defined by the mesh
         geometry, so it does not depend on the partition). It is round-off with the
         default ``divergence_quadrature="gauss"``; otherwise the pinned (direct) and
-        projected (fieldsplit) solutions differ, and a RuntimeWarning says so once."""
+        projected (fieldsplit) solutions differ, and a RuntimeWarning says so once.
+        """
         c = self.constraint
         lay = c.layout
         nV = lay.block_offsets[1]
@@ -277,7 +295,9 @@ class NullSpaceMixin:
             one = dolfinx.fem.Constant(msh, 1.0)
             self._pmean_forms = (
                 dolfinx.fem.form(self.p * ufl.dx(domain=msh)),
-                msh.comm.allreduce(dolfinx.fem.assemble_scalar(dolfinx.fem.form(one * ufl.dx(domain=msh)))),
+                msh.comm.allreduce(
+                    dolfinx.fem.assemble_scalar(dolfinx.fem.form(one * ufl.dx(domain=msh)))
+                ),
             )
         fp, vol = self._pmean_forms
         mean = msh.comm.allreduce(dolfinx.fem.assemble_scalar(fp)) / vol

@@ -42,17 +42,23 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-import ufl
 from mpi4py import MPI
 
 import dolfinx
 import dolfinx.fem
 import dolfinx.mesh
+import numpy as np
+import ufl
 
 from mpic_fenicsx.solvers.bcs import Periodic
 
-__all__ = ["TimeLoop", "configure_fieldsplit", "restart_swarm", "function_by_coordinates", "set_function_by_coordinates"]
+__all__ = [
+    "TimeLoop",
+    "configure_fieldsplit",
+    "function_by_coordinates",
+    "restart_swarm",
+    "set_function_by_coordinates",
+]
 
 _STATE_VERSION = 1
 
@@ -63,7 +69,9 @@ def _finite_positive(name: str, v, allow_inf: bool = False) -> float:
     except (TypeError, ValueError) as e:
         raise ValueError(f"{name}={v!r} must be a positive number") from e
     if not (f > 0) or (not allow_inf and not math.isfinite(f)) or math.isnan(f):
-        raise ValueError(f"{name}={v!r} must be a positive {'number' if allow_inf else 'finite number'}")
+        raise ValueError(
+            f"{name}={v!r} must be a positive {'number' if allow_inf else 'finite number'}"
+        )
     return f
 
 
@@ -95,7 +103,9 @@ def function_by_coordinates(f: dolfinx.fem.Function) -> dict[str, np.ndarray] | 
     return {"coords": x[order], "values": vals[order]}
 
 
-def set_function_by_coordinates(f: dolfinx.fem.Function, data: dict[str, np.ndarray] | None) -> None:
+def set_function_by_coordinates(
+    f: dolfinx.fem.Function, data: dict[str, np.ndarray] | None
+) -> None:
     """Inverse of :func:`function_by_coordinates` on any partition (collective).
 
     ``data`` is read on rank 0 and broadcast; every local (owned and ghost) dof of ``f``
@@ -126,7 +136,9 @@ def set_function_by_coordinates(f: dolfinx.fem.Function, data: dict[str, np.ndar
             "was written for another mesh or element"
         )
     if data["values"].shape[1] != bs:
-        raise ValueError(f"saved values of {f.name!r} have block size {data['values'].shape[1]}, the space has {bs}")
+        raise ValueError(
+            f"saved values of {f.name!r} have block size {data['values'].shape[1]}, the space has {bs}"
+        )
     f.x.array.reshape(-1, bs)[: len(src)] = data["values"][src]
 
 
@@ -146,7 +158,9 @@ def configure_fieldsplit(solver) -> None:
     """
     from petsc4py import PETSc
 
-    if getattr(solver, "solver_type", None) != "fieldsplit" or getattr(solver, "_fieldsplit_configured", False):
+    if getattr(solver, "solver_type", None) != "fieldsplit" or getattr(
+        solver, "_fieldsplit_configured", False
+    ):
         return
     solver.assemble()
     if solver.ksp is None:
@@ -268,7 +282,9 @@ class TimeLoop:
         self.dt_max = _finite_positive("dt_max", dt_max, allow_inf=True)
         if rheology is not None and getattr(rheology, "elastic", False):
             if dt_e is None:
-                raise ValueError("dt_e is required: the rheology has an elastic material (choose dt_e, e.g. eta/mu)")
+                raise ValueError(
+                    "dt_e is required: the rheology has an elastic material (choose dt_e, e.g. eta/mu)"
+                )
         self.dt_e = None if dt_e is None else _finite_positive("dt_e", dt_e)
         if isinstance(order, bool) or order not in TABLEAUS:
             raise ValueError(f"order={order!r} must be one of {sorted(TABLEAUS)}")
@@ -279,7 +295,11 @@ class TimeLoop:
         self.periodic = _check_periodic(periodic, gdim)
         self.population = population
         self.picard_rtol = _finite_positive("picard_rtol", picard_rtol)
-        if isinstance(picard_max_it, bool) or not isinstance(picard_max_it, (int, np.integer)) or picard_max_it < 1:
+        if (
+            isinstance(picard_max_it, bool)
+            or not isinstance(picard_max_it, (int, np.integer))
+            or picard_max_it < 1
+        ):
             raise ValueError(f"picard_max_it={picard_max_it!r} must be an int >= 1")
         self.picard_max_it = int(picard_max_it)
         if on_picard_fail not in ("warn", "raise"):
@@ -291,14 +311,25 @@ class TimeLoop:
         if nonlinear not in ("picard", "newton"):
             raise ValueError(f"nonlinear={nonlinear!r}: expected 'picard' or 'newton'")
         self.nonlinear = nonlinear
-        self.newton_options = {"picard_it": 3, "max_it": 30, "rtol": 1e-8, "residual_reference": "zero",
-                               **dict(newton_options or {})}
+        self.newton_options = {
+            "picard_it": 3,
+            "max_it": 30,
+            "rtol": 1e-8,
+            "residual_reference": "zero",
+            **dict(newton_options or {}),
+        }
         bad = set(self.newton_options) & {"viscosity", "stress", "on_fail"}
         if bad:
-            raise ValueError(f"newton_options={newton_options!r}: {sorted(bad)} are set by the time loop")
+            raise ValueError(
+                f"newton_options={newton_options!r}: {sorted(bad)} are set by the time loop"
+            )
         self._newton_dt = None
         self.output = None if output is None else Path(output)
-        if isinstance(output_every, bool) or not isinstance(output_every, (int, np.integer)) or output_every < 0:
+        if (
+            isinstance(output_every, bool)
+            or not isinstance(output_every, (int, np.integer))
+            or output_every < 0
+        ):
             raise ValueError(f"output_every={output_every!r} must be an int >= 0")
         self.output_every = int(output_every)
         ot = np.asarray(sorted(float(t) for t in output_times), dtype=np.float64)
@@ -337,8 +368,12 @@ class TimeLoop:
                     lo, hi = bc.bounds
                 else:
                     a = bc.axis
-                    lo = self.comm.allreduce(float(x[:, a].min()) if len(x) else math.inf, op=MPI.MIN)
-                    hi = self.comm.allreduce(float(x[:, a].max()) if len(x) else -math.inf, op=MPI.MAX)
+                    lo = self.comm.allreduce(
+                        float(x[:, a].min()) if len(x) else math.inf, op=MPI.MIN
+                    )
+                    hi = self.comm.allreduce(
+                        float(x[:, a].max()) if len(x) else -math.inf, op=MPI.MAX
+                    )
                 out[int(bc.axis)] = (float(lo), float(hi))
         return out
 
@@ -409,11 +444,19 @@ class TimeLoop:
                 info = self._newton(dt, update)
             elif self.picard_norm == "residual":
                 try:
-                    info = dict(st.solve(update_viscosity=update, rtol=self.picard_rtol, max_it=self.picard_max_it))
+                    info = dict(
+                        st.solve(
+                            update_viscosity=update,
+                            rtol=self.picard_rtol,
+                            max_it=self.picard_max_it,
+                        )
+                    )
                     info["picard_converged"] = True
                 except RuntimeError:
                     info = dict(st.last_info)
-                    linear_failed = "residual_history" not in info or str(info.get("reason", "")).startswith("DIVERGED")
+                    linear_failed = "residual_history" not in info or str(
+                        info.get("reason", "")
+                    ).startswith("DIVERGED")
                     if linear_failed or self.on_picard_fail == "raise":
                         raise
                     info["picard_converged"] = False
@@ -421,9 +464,19 @@ class TimeLoop:
                 info = self._picard_velocity(update)
             if not info["picard_converged"]:
                 if self.nonlinear == "newton":
-                    what, tol, cap, norm = "Newton", self.newton_options["rtol"], self.newton_options["max_it"], "residual"
+                    what, tol, cap, norm = (
+                        "Newton",
+                        self.newton_options["rtol"],
+                        self.newton_options["max_it"],
+                        "residual",
+                    )
                 else:
-                    what, tol, cap, norm = "Picard", self.picard_rtol, self.picard_max_it, self.picard_norm
+                    what, tol, cap, norm = (
+                        "Picard",
+                        self.picard_rtol,
+                        self.picard_max_it,
+                        self.picard_norm,
+                    )
                 if self.on_picard_fail == "raise":
                     raise RuntimeError(
                         f"step {self.step_count}: {what} did not reach rtol={tol:g} in "
@@ -445,29 +498,42 @@ class TimeLoop:
         """Newton on the rheology's UFL stress for a step of length ``dt`` (collective)."""
         st, rh, sw = self.solver, self.rheology, self.swarm
         if self._newton_dt is None:  # Constants: one compiled form for every dt
-            self._newton_dt = (dolfinx.fem.Constant(self.mesh, 1.0), dolfinx.fem.Constant(self.mesh, 1.0))
+            self._newton_dt = (
+                dolfinx.fem.Constant(self.mesh, 1.0),
+                dolfinx.fem.Constant(self.mesh, 1.0),
+            )
         c_dt, c_dte = self._newton_dt
         c_dt.value = float(dt)
         c_dte.value = float(self.dt_e) if self.dt_e is not None else 1.0
         dt_e = c_dte if self.dt_e is not None else None
-        coeffs = {k: sw.ufl_field(k) for k in ("material", "tau_hat", "plastic_strain") if k in sw.fields}
+        coeffs = {
+            k: sw.ufl_field(k) for k in ("material", "tau_hat", "plastic_strain") if k in sw.fields
+        }
         coeffs["p"] = st.p
         if rh.elastic:
             coeffs["W"] = self._W
-        info = dict(st.solve_newton(
-            stress=lambda D: rh.ufl_stress(D, coeffs, dt_e, c_dt),
-            viscosity=lambda D: rh.ufl_viscosity(D, coeffs, dt_e, c_dt),
-            on_fail="return", **self.newton_options))
+        info = dict(
+            st.solve_newton(
+                stress=lambda D: rh.ufl_stress(D, coeffs, dt_e, c_dt),
+                viscosity=lambda D: rh.ufl_viscosity(D, coeffs, dt_e, c_dt),
+                on_fail="return",
+                **self.newton_options,
+            )
+        )
         update(st.u, st.p)  # the particle fields of the last iterate
-        info.update(picard_converged=info["converged"], picard_iterations=info["newton_iterations"],
-                    ksp_iterations_per_picard=info["ksp_iterations_per_newton"],
-                    residual_history=info["relative_residual_history"])
+        info.update(
+            picard_converged=info["converged"],
+            picard_iterations=info["newton_iterations"],
+            ksp_iterations_per_picard=info["ksp_iterations_per_newton"],
+            residual_history=info["relative_residual_history"],
+        )
         return info
 
     def _picard_velocity(self, update) -> dict[str, Any]:
         """Picard iterations stopped by the relative change of the solution,
         ``max(||u_k - u_{k-1}||_inf / ||u_k||_inf, ||p_k - p_{k-1}||_inf / ||p_k||_inf)``
-        (collective); the rheology fields are updated after each linear solve."""
+        (collective); the rheology fields are updated after each linear solve.
+        """
         st = self.solver
         hist, its = [], []
         converged = False
@@ -488,7 +554,9 @@ class TimeLoop:
                 break
             ch = []
             for new, old in ((st.u.x.array, u_old), (st.p.x.array, p_old)):
-                num = self.comm.allreduce(float(np.abs(new - old).max()) if new.size else 0.0, op=MPI.MAX)
+                num = self.comm.allreduce(
+                    float(np.abs(new - old).max()) if new.size else 0.0, op=MPI.MAX
+                )
                 den = self.comm.allreduce(float(np.abs(new).max()) if new.size else 0.0, op=MPI.MAX)
                 ch.append(num / den if den > 0 else 0.0)
             # the first iterate is measured against the previous step's solution
@@ -529,11 +597,19 @@ class TimeLoop:
         t2 = time.perf_counter()
         if self.coupling == "predictor_corrector":
             counts, info_pred = self._predictor_corrector(dt)
-            rec["predictor"] = {k: info_pred[k] for k in ("picard_iterations", "picard_converged") if k in info_pred}
+            rec["predictor"] = {
+                k: info_pred[k] for k in ("picard_iterations", "picard_converged") if k in info_pred
+            }
             info["solve_time"] += info_pred["solve_time"]
         else:
-            counts = advect(self.swarm, self.solver.u, dt, order=self.order, policy=self.relocate_policy,
-                            periodic=self.periodic or None)
+            counts = advect(
+                self.swarm,
+                self.solver.u,
+                dt,
+                order=self.order,
+                policy=self.relocate_policy,
+                periodic=self.periodic or None,
+            )
         t3 = time.perf_counter()
         pop = None
         pc = self.population
@@ -584,7 +660,11 @@ class TimeLoop:
         u_n = st.u.x.array.copy()
         snap = sw._snapshot()
         pc = self.population
-        kw = {"order": self.order, "policy": self.relocate_policy, "periodic": self.periodic or None}
+        kw = {
+            "order": self.order,
+            "policy": self.relocate_policy,
+            "periodic": self.periodic or None,
+        }
         advect(sw, st.u, dt, **kw)  # predictor: the configuration at t + dt
         if pc is not None and sw.population_control is not pc:
             pc.apply(sw)
@@ -598,12 +678,18 @@ class TimeLoop:
         comm = self.comm
         out = {
             "n_yielding": int(comm.allreduce(int(stats.get("n_yielding", 0)), op=MPI.SUM)),
-            "eta_eff_min": float(comm.allreduce(float(stats.get("eta_eff_min", math.inf)), op=MPI.MIN)),
-            "eta_eff_max": float(comm.allreduce(float(stats.get("eta_eff_max", -math.inf)), op=MPI.MAX)),
+            "eta_eff_min": float(
+                comm.allreduce(float(stats.get("eta_eff_min", math.inf)), op=MPI.MIN)
+            ),
+            "eta_eff_max": float(
+                comm.allreduce(float(stats.get("eta_eff_max", -math.inf)), op=MPI.MAX)
+            ),
             "tau_II_max": float(comm.allreduce(float(stats.get("tau_II_max", 0.0)), op=MPI.MAX)),
         }
         if "plastic_strain_max" in stats:
-            out["plastic_strain_max"] = float(comm.allreduce(float(stats["plastic_strain_max"]), op=MPI.MAX))
+            out["plastic_strain_max"] = float(
+                comm.allreduce(float(stats["plastic_strain_max"]), op=MPI.MAX)
+            )
         return out
 
     def run(
@@ -632,10 +718,16 @@ class TimeLoop:
             raise ValueError("run: give t_end, steps and/or until")
         if until is not None and not callable(until):
             raise TypeError(f"until={until!r} must be callable (record -> bool)")
-        if steps is not None and (isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0):
+        if steps is not None and (
+            isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0
+        ):
             raise ValueError(f"steps={steps!r} must be an int >= 0")
         t_end = None if t_end is None else float(t_end)
-        if t_end is not None and self.t < t_end and not np.any(np.isclose(self.output_times, t_end)):
+        if (
+            t_end is not None
+            and self.t < t_end
+            and not np.any(np.isclose(self.output_times, t_end))
+        ):
             self.output_times = np.sort(np.append(self.output_times, t_end))
         bar = None
         if self.progress and self.comm.rank == 0:
@@ -652,8 +744,12 @@ class TimeLoop:
                 r = self.step()
                 recs.append(r)
                 if bar is not None:
-                    bar.set_postfix(t=f"{self.t:.4g}", dt=f"{r['dt']:.2e}", picard=r["picard_iterations"],
-                                    ksp=r["ksp_iterations_total"])
+                    bar.set_postfix(
+                        t=f"{self.t:.4g}",
+                        dt=f"{r['dt']:.2e}",
+                        picard=r["picard_iterations"],
+                        ksp=r["ksp_iterations_total"],
+                    )
                     bar.update()
                 if until is not None and self.comm.allreduce(bool(until(r)), op=MPI.LOR):
                     break
@@ -685,7 +781,9 @@ class TimeLoop:
 
                 for name, f in (("velocity", self.solver.u), ("pressure", self.solver.p)):
                     if name not in self._writers:
-                        self._writers[name] = VTXWriter(self.comm, str(self.output / f"{name}.bp"), [f], engine="BP4")
+                        self._writers[name] = VTXWriter(
+                            self.comm, str(self.output / f"{name}.bp"), [f], engine="BP4"
+                        )
                     self._writers[name].write(self.t)
         self.outputs.append({"step": self.step_count, "t": self.t})
         for cb in self.on_output:
@@ -725,7 +823,9 @@ class TimeLoop:
                 "t": self.t,
                 "step_count": self.step_count,
                 "solved": self._solved,
-                "population": None if pc is None else {"calls": pc.calls, "totals": dict(pc.totals)},
+                "population": None
+                if pc is None
+                else {"calls": pc.calls, "totals": dict(pc.totals)},
                 "records": self.records,
                 "outputs": self.outputs,
                 "ranks": self.comm.size,
@@ -746,7 +846,8 @@ class TimeLoop:
 
     def restore(self, path: str | os.PathLike) -> None:
         """Load u, p, time, step count, population counters and records saved by
-        :meth:`checkpoint` into this loop (built on the restored swarm; collective)."""
+        :meth:`checkpoint` into this loop (built on the restored swarm; collective).
+        """
         path = Path(path)
         data = None
         err = None
@@ -762,10 +863,16 @@ class TimeLoop:
         meta = json.loads(data.pop("meta").tobytes().decode()) if self.comm.rank == 0 else None
         meta = self.comm.bcast(meta, root=0)
         if meta.get("state_version") != _STATE_VERSION:
-            raise ValueError(f"checkpoint state_version={meta.get('state_version')}, this code reads {_STATE_VERSION}")
+            raise ValueError(
+                f"checkpoint state_version={meta.get('state_version')}, this code reads {_STATE_VERSION}"
+            )
         r0 = self.comm.rank == 0
-        set_function_by_coordinates(self.solver.u, {"coords": data["u_coords"], "values": data["u_values"]} if r0 else None)
-        set_function_by_coordinates(self.solver.p, {"coords": data["p_coords"], "values": data["p_values"]} if r0 else None)
+        set_function_by_coordinates(
+            self.solver.u, {"coords": data["u_coords"], "values": data["u_values"]} if r0 else None
+        )
+        set_function_by_coordinates(
+            self.solver.p, {"coords": data["p_coords"], "values": data["p_values"]} if r0 else None
+        )
         self.solver.u.x.scatter_forward()
         self.solver.p.x.scatter_forward()
         self.t = float(meta["t"])
@@ -776,7 +883,9 @@ class TimeLoop:
         pc = self._pc()
         if meta["population"] is not None:
             if pc is None:
-                raise ValueError("the checkpoint has population-control counters but this loop has no population control")
+                raise ValueError(
+                    "the checkpoint has population-control counters but this loop has no population control"
+                )
             pc.calls = int(meta["population"]["calls"])
             pc.totals.update(dict(meta["population"]["totals"]))
 

@@ -33,15 +33,16 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from mpi4py import MPI
+
 import basix
 import dolfinx
 import numpy as np
-from mpi4py import MPI
 
 from mpic_fenicsx.parallel import agreed
 from mpic_fenicsx.swarm.geometry import clamp_to_reference_cell
 
-__all__ = ["advect", "wrap_periodic", "TABLEAUS"]
+__all__ = ["TABLEAUS", "advect", "wrap_periodic"]
 
 #: Butcher tableaus (A, b, c) of the explicit schemes, by order.
 TABLEAUS: dict[int, tuple[list[list[float]], list[float], list[float]]] = {
@@ -52,7 +53,11 @@ TABLEAUS: dict[int, tuple[list[list[float]], list[float], list[float]]] = {
     # Shu-Osher strong-stability-preserving RK3
     3: ([[], [1.0], [0.25, 0.25]], [1 / 6, 1 / 6, 2 / 3], [0.0, 1.0, 0.5]),
     # classic RK4
-    4: ([[], [0.5], [0.0, 0.5], [0.0, 0.0, 1.0]], [1 / 6, 1 / 3, 1 / 3, 1 / 6], [0.0, 0.5, 0.5, 1.0]),
+    4: (
+        [[], [0.5], [0.0, 0.5], [0.0, 0.0, 1.0]],
+        [1 / 6, 1 / 3, 1 / 3, 1 / 6],
+        [0.0, 0.5, 0.5, 1.0],
+    ),
 }
 
 
@@ -63,7 +68,9 @@ def _check_periodic(periodic, gdim: int) -> dict[int, tuple[float, float]]:
     try:
         items = dict(periodic).items()
     except (TypeError, ValueError) as e:
-        raise ValueError(f"periodic={periodic!r}: expected a mapping {{axis: (lo, hi)}}, e.g. {{0: (0.0, 8.0)}}") from e
+        raise ValueError(
+            f"periodic={periodic!r}: expected a mapping {{axis: (lo, hi)}}, e.g. {{0: (0.0, 8.0)}}"
+        ) from e
     out = {}
     for ax, bounds in items:
         if isinstance(ax, bool) or not isinstance(ax, (int, np.integer)) or not 0 <= int(ax) < gdim:
@@ -73,7 +80,9 @@ def _check_periodic(periodic, gdim: int) -> dict[int, tuple[float, float]]:
         except (TypeError, ValueError) as e:
             raise ValueError(f"periodic={periodic!r}: bounds of axis {ax} must be (lo, hi)") from e
         if not (np.isfinite(lo) and np.isfinite(hi) and hi > lo):
-            raise ValueError(f"periodic={periodic!r}: bounds of axis {ax} must be finite with lo < hi")
+            raise ValueError(
+                f"periodic={periodic!r}: bounds of axis {ax} must be finite with lo < hi"
+            )
         out[int(ax)] = (lo, hi)
     return out
 
@@ -101,7 +110,11 @@ def wrap_periodic(x: np.ndarray, periodic) -> np.ndarray:
 
 
 def _check(order, dt, t) -> tuple[int, float, float]:
-    if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or int(order) not in TABLEAUS:
+    if (
+        isinstance(order, bool)
+        or not isinstance(order, (int, np.integer))
+        or int(order) not in TABLEAUS
+    ):
         raise ValueError(f"order must be one of {sorted(TABLEAUS)}, got order={order!r}")
     try:
         dtf = float(dt)
@@ -132,12 +145,18 @@ class _FunctionVelocity:
         self.u = u
         V = u.function_space
         mesh = V.mesh
-        if mesh is not swarm.mesh and mesh.topology.index_map(mesh.topology.dim).size_global != swarm.locator.num_cells_global:
+        if (
+            mesh is not swarm.mesh
+            and mesh.topology.index_map(mesh.topology.dim).size_global
+            != swarm.locator.num_cells_global
+        ):
             raise ValueError("the velocity Function must live on the swarm's mesh")
         gdim = swarm.mesh.geometry.dim
         vs = int(np.prod(V.value_shape, dtype=np.int64))
         if vs != gdim:
-            raise ValueError(f"velocity Function must have value size gdim={gdim}, got value shape {V.value_shape}")
+            raise ValueError(
+                f"velocity Function must have value size gdim={gdim}, got value shape {V.value_shape}"
+            )
         self.gdim = gdim
         self._coeffs: np.ndarray | None = None
         self._fast = self._fast_element(V)
@@ -169,7 +188,9 @@ class _FunctionVelocity:
         if self._coeffs is None:
             be, bs = self._fast
             dm = np.asarray(self.u.function_space.dofmap.list)
-            dofs = np.asarray(self.u.x.array, dtype=np.float64).reshape(-1, bs)[dm]  # (nc, ndofs, bs)
+            dofs = np.asarray(self.u.x.array, dtype=np.float64).reshape(-1, bs)[
+                dm
+            ]  # (nc, ndofs, bs)
             C = np.asarray(be.coefficient_matrix)  # (ndofs, npoly)
             self._coeffs = np.ascontiguousarray(np.einsum("dk,cdb->ckb", C, dofs))
         return self._coeffs
@@ -192,8 +213,12 @@ class _FunctionVelocity:
             # P1/P2 on simplices: the basis in closed form, inline in one C loop with the dofs
             from mpic_fenicsx.swarm.kernels import lagrange_values
 
-            return lagrange_values(self._closed, cells, X, self.u.function_space.dofmap.list, self.u.x.array, bs)
-        P = basix.polynomials.tabulate_polynomial_set(be.cell_type, be.polyset_type, be.embedded_superdegree, 0, X)[0]
+            return lagrange_values(
+                self._closed, cells, X, self.u.function_space.dofmap.list, self.u.x.array, bs
+            )
+        P = basix.polynomials.tabulate_polynomial_set(
+            be.cell_type, be.polyset_type, be.embedded_superdegree, 0, X
+        )[0]
         a = self._cell_coeffs()[cells]  # (n, npoly, gdim)
         return np.einsum("pk,pkb->pb", np.ascontiguousarray(P.T), a)
 
@@ -256,7 +281,9 @@ class _CallableVelocity:
             if v.ndim == 2 and v.shape == (len(x), 3) and self.gdim < 3:
                 v = v[:, : self.gdim]
             if v.shape != (len(x), self.gdim):
-                raise ValueError(f"velocity callable must return shape ({len(x)}, {self.gdim}), got {v.shape}")
+                raise ValueError(
+                    f"velocity callable must return shape ({len(x)}, {self.gdim}), got {v.shape}"
+                )
         return v
 
 
@@ -272,7 +299,9 @@ def _check_finite(swarm, k: np.ndarray, stage: int) -> None:
         )
 
 
-def advect(swarm, u, dt: float, order: int = 4, t: float = 0.0, policy: str = "remove", periodic=None):
+def advect(
+    swarm, u, dt: float, order: int = 4, t: float = 0.0, policy: str = "remove", periodic=None
+):
     """Move the particles one explicit Runge-Kutta step in a velocity field, then relocate.
 
     Collective. All or nothing: if any rank fails (invalid arguments, a callable that
@@ -319,7 +348,9 @@ def advect(swarm, u, dt: float, order: int = 4, t: float = 0.0, policy: str = "r
         elif callable(u):
             vel = _CallableVelocity(swarm, u)
         else:
-            raise TypeError(f"u must be a dolfinx.fem.Function or a callable u(x, t), got {type(u).__name__}")
+            raise TypeError(
+                f"u must be a dolfinx.fem.Function or a callable u(x, t), got {type(u).__name__}"
+            )
     A, b, c = TABLEAUS[order]
     x0 = swarm.x
     guess = swarm.cells

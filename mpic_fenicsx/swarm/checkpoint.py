@@ -37,9 +37,9 @@ from pathlib import Path
 
 from mpi4py import MPI
 
+import dolfinx
 import numpy as np
 
-import dolfinx
 from mpic_fenicsx.parallel import agreed
 from mpic_fenicsx.swarm import seeding
 from mpic_fenicsx.swarm.locate import pack_rows, unpack_rows
@@ -164,7 +164,6 @@ def _population_spec(pc) -> dict | None:
         "calls": int(pc.calls),
         "totals": {k: int(v) for k, v in pc.totals.items()},
     }
-
 
 
 def _old_pieces(d: Path) -> list[str]:

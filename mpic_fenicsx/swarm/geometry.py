@@ -12,7 +12,7 @@ import dolfinx
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["CellGeometry", "inside_reference_cell", "clamp_to_reference_cell"]
+__all__ = ["CellGeometry", "clamp_to_reference_cell", "inside_reference_cell"]
 
 _SIMPLICES = (basix.CellType.interval, basix.CellType.triangle, basix.CellType.tetrahedron)
 
@@ -149,7 +149,9 @@ class CellGeometry:
         dphi = self.element.tabulate(1, X)[1 : self.tdim + 1, :, :, 0]  # (tdim, n, nnodes)
         return np.einsum("dpn,pni->pid", dphi, self.nodes[cells])
 
-    def abs_det_jacobian(self, cells: npt.NDArray[np.int32], X: npt.NDArray[np.float64]) -> np.ndarray:
+    def abs_det_jacobian(
+        self, cells: npt.NDArray[np.int32], X: npt.NDArray[np.float64]
+    ) -> np.ndarray:
         """``|det J|`` (or its pseudo-determinant for manifolds) at reference points.
 
         Not collective.

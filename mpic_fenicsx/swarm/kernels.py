@@ -174,6 +174,7 @@ void mpic_affine_push_forward(int64_t n, int gdim, int tdim, const int32_t* cell
 }
 """
 
+
 def _lib():
     from mpic_fenicsx.quadrature.jit import compile_module
 
@@ -213,8 +214,23 @@ def affine_walk(x, guess, K, x0, facet_a, facet_b, facet_nbr, tol: float, max_ho
     X = np.empty((n, tdim), dtype=np.float64)
     d = lambda a: ffi.cast("double*", a.ctypes.data)  # noqa: E731
     i = lambda a: ffi.cast("int32_t*", a.ctypes.data)  # noqa: E731
-    lib.lib.mpic_affine_walk(n, gdim, tdim, d(x), i(guess), d(K), d(x0), fn.shape[1], d(fa), d(fb), i(fn),
-                             int(max_hops), float(tol), i(cells), d(X))
+    lib.lib.mpic_affine_walk(
+        n,
+        gdim,
+        tdim,
+        d(x),
+        i(guess),
+        d(K),
+        d(x0),
+        fn.shape[1],
+        d(fa),
+        d(fb),
+        i(fn),
+        int(max_hops),
+        float(tol),
+        i(cells),
+        d(X),
+    )
     return cells, X
 
 
@@ -268,18 +284,28 @@ def lagrange_values(element, cells, X, dofmap, u, bs: int) -> np.ndarray:
         nd = len(exprs[0])
         tdim = len(defs) - 1
         fname = f"mpic_lagrange_values_t{tdim}_p{int(element.degree)}_b{int(bs)}"
-        cdef = (f"void {fname}(int64_t n, const int32_t* cells, const double* X, const int32_t* dofmap, "
-                "const double* u, double* out);")
+        cdef = (
+            f"void {fname}(int64_t n, const int32_t* cells, const double* X, const int32_t* dofmap, "
+            "const double* u, double* out);"
+        )
         body = [
-            "#include <stdint.h>", cdef[:-1], "{", "  for (int64_t p = 0; p < n; ++p)", "  {",
+            "#include <stdint.h>",
+            cdef[:-1],
+            "{",
+            "  for (int64_t p = 0; p < n; ++p)",
+            "  {",
             f"    const double* Xp = X + p * {tdim};",
             *["    " + d for d in defs],
             f"    const int32_t* dofs = dofmap + (int64_t)cells[p] * {nd};",
             *[f"    const double f{i} = {e};" for i, e in enumerate(exprs[0])],
             f"    for (int b = 0; b < {int(bs)}; ++b)",
-            "      out[p * " + str(int(bs)) + " + b] = "
-            + " + ".join(f"f{i} * u[(int64_t)dofs[{i}] * {int(bs)} + b]" for i in range(nd)) + ";",
-            "  }", "}",
+            "      out[p * "
+            + str(int(bs))
+            + " + b] = "
+            + " + ".join(f"f{i} * u[(int64_t)dofs[{i}] * {int(bs)} + b]" for i in range(nd))
+            + ";",
+            "  }",
+            "}",
         ]
         module = compile_module(None, "\n".join(body) + "\n", cdef)
         hit = (module.ffi, getattr(module.lib, fname), nd, tdim)
@@ -288,12 +314,19 @@ def lagrange_values(element, cells, X, dofmap, u, bs: int) -> np.ndarray:
     cells, X = _c(cells, np.int32), _c(X, np.float64)
     dofmap, u = _c(dofmap, np.int32), _c(u, np.float64)
     if dofmap.ndim != 2 or dofmap.shape[1] != nd or X.shape[1:] != (tdim,) or len(X) != len(cells):
-        raise ValueError(f"lagrange_values: dofmap {dofmap.shape}, X {X.shape}, cells {cells.shape} do not match "
-                         f"{nd} dofs per cell in {tdim}D")
+        raise ValueError(
+            f"lagrange_values: dofmap {dofmap.shape}, X {X.shape}, cells {cells.shape} do not match "
+            f"{nd} dofs per cell in {tdim}D"
+        )
     out = np.empty((len(cells), int(bs)), dtype=np.float64)
-    fn(len(cells), ffi.cast("int32_t*", cells.ctypes.data), ffi.cast("double*", X.ctypes.data),
-       ffi.cast("int32_t*", dofmap.ctypes.data), ffi.cast("double*", u.ctypes.data),
-       ffi.cast("double*", out.ctypes.data))
+    fn(
+        len(cells),
+        ffi.cast("int32_t*", cells.ctypes.data),
+        ffi.cast("double*", X.ctypes.data),
+        ffi.cast("int32_t*", dofmap.ctypes.data),
+        ffi.cast("double*", u.ctypes.data),
+        ffi.cast("double*", out.ctypes.data),
+    )
     return out
 
 
@@ -318,9 +351,14 @@ def cell_id_order(cells, ids, ncells: int) -> tuple[np.ndarray, np.ndarray] | No
     n = len(cells)
     order = np.empty(n, dtype=np.int64)
     offsets = np.empty(int(ncells) + 1, dtype=np.int64)
-    rc = lib.lib.mpic_cell_id_order(n, int(ncells), ffi.cast("int32_t*", cells.ctypes.data),
-                                    ffi.cast("int64_t*", ids.ctypes.data), ffi.cast("int64_t*", order.ctypes.data),
-                                    ffi.cast("int64_t*", offsets.ctypes.data))
+    rc = lib.lib.mpic_cell_id_order(
+        n,
+        int(ncells),
+        ffi.cast("int32_t*", cells.ctypes.data),
+        ffi.cast("int64_t*", ids.ctypes.data),
+        ffi.cast("int64_t*", order.ctypes.data),
+        ffi.cast("int64_t*", offsets.ctypes.data),
+    )
     return None if rc != 0 else (order, offsets)
 
 
@@ -346,7 +384,14 @@ def affine_push_forward(cells, X, J, x0) -> np.ndarray:
         raise ValueError(f"affine_push_forward: X has shape {X.shape}, expected ({n}, {tdim})")
     x = np.empty((n, gdim), dtype=np.float64)
     if n:
-        lib.lib.mpic_affine_push_forward(n, gdim, tdim, ffi.cast("int32_t*", cells.ctypes.data),
-                                         ffi.cast("double*", X.ctypes.data), ffi.cast("double*", J.ctypes.data),
-                                         ffi.cast("double*", x0.ctypes.data), ffi.cast("double*", x.ctypes.data))
+        lib.lib.mpic_affine_push_forward(
+            n,
+            gdim,
+            tdim,
+            ffi.cast("int32_t*", cells.ctypes.data),
+            ffi.cast("double*", X.ctypes.data),
+            ffi.cast("double*", J.ctypes.data),
+            ffi.cast("double*", x0.ctypes.data),
+            ffi.cast("double*", x.ctypes.data),
+        )
     return x

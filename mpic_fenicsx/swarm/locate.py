@@ -15,16 +15,25 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from mpi4py import MPI
+
 import basix
 import dolfinx
 import numpy as np
 import numpy.typing as npt
-from mpi4py import MPI
 
 from mpic_fenicsx.parallel import agree
-from mpic_fenicsx.swarm.geometry import CellGeometry, clamp_to_reference_cell, inside_reference_cell
+from mpic_fenicsx.swarm.geometry import CellGeometry, inside_reference_cell
 
-__all__ = ["BOX_PAD", "INSIDE_TOL", "GlobalHits", "Locator", "expand_csr", "pack_rows", "unpack_rows"]
+__all__ = [
+    "BOX_PAD",
+    "INSIDE_TOL",
+    "GlobalHits",
+    "Locator",
+    "expand_csr",
+    "pack_rows",
+    "unpack_rows",
+]
 
 #: Tolerance on reference coordinates for a point to count as inside a cell. This is
 #: the one rule of the package: a point is *in the domain* if and only if some cell
@@ -52,7 +61,11 @@ def expand_csr(
     counts = offsets[rows + 1] - starts
     pos = np.repeat(np.arange(len(rows), dtype=np.int64), counts)
     first = np.cumsum(counts) - counts
-    idx = np.arange(int(counts.sum()), dtype=np.int64) - np.repeat(first, counts) + np.repeat(starts, counts)
+    idx = (
+        np.arange(int(counts.sum()), dtype=np.int64)
+        - np.repeat(first, counts)
+        + np.repeat(starts, counts)
+    )
     return pos, data[idx]
 
 
@@ -89,7 +102,9 @@ def unpack_rows(buf: np.ndarray, templates: list[np.ndarray]) -> list[np.ndarray
 _SIMPLICES = (basix.CellType.interval, basix.CellType.triangle, basix.CellType.tetrahedron)
 
 
-def _inside(cell_type: basix.CellType, X: npt.NDArray[np.float64], tol: float = INSIDE_TOL) -> npt.NDArray[np.bool_]:
+def _inside(
+    cell_type: basix.CellType, X: npt.NDArray[np.float64], tol: float = INSIDE_TOL
+) -> npt.NDArray[np.bool_]:
     """:func:`inside_reference_cell`, column by column (faster for few columns); local."""
     n, tdim = X.shape
     if tdim == 0 or n == 0:
@@ -128,7 +143,9 @@ def _neighbourhood_comm(comm: MPI.Comm, nbrs: np.ndarray) -> MPI.Comm:
     """
     group, world = comm.Get_group(), MPI.COMM_WORLD.Get_group()
     try:
-        ranks = tuple(int(r) for r in MPI.Group.Translate_ranks(group, list(range(comm.size)), world))
+        ranks = tuple(
+            int(r) for r in MPI.Group.Translate_ranks(group, list(range(comm.size)), world)
+        )
     finally:
         group.Free()
         world.Free()
@@ -304,7 +321,9 @@ class Locator:
             tdim = self.mesh.topology.dim
             n = self.num_local if kind == "local" else self.num_owned
             cells = np.arange(n, dtype=np.int32)
-            self._trees[kind] = dolfinx.geometry.bb_tree(self.mesh, tdim, entities=cells, padding=self.box_padding)
+            self._trees[kind] = dolfinx.geometry.bb_tree(
+                self.mesh, tdim, entities=cells, padding=self.box_padding
+            )
         return self._trees[kind]
 
     def geometry_changed(self) -> None:
@@ -318,7 +337,11 @@ class Locator:
 
     # ---------------------------------------------------------------- location
     def test_pairs(
-        self, x: npt.NDArray[np.float64], cells: npt.NDArray[np.int32], tol: float = INSIDE_TOL, prefilter: bool = True
+        self,
+        x: npt.NDArray[np.float64],
+        cells: npt.NDArray[np.int32],
+        tol: float = INSIDE_TOL,
+        prefilter: bool = True,
     ) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.float64]]:
         """Whether each point x[i] lies in cells[i], and its reference coordinates.
 
@@ -376,8 +399,16 @@ class Locator:
             # point in one compiled loop (the same rule as below).
             from mpic_fenicsx.swarm.kernels import affine_walk
 
-            cells, X = affine_walk(x, guess, self.geom.K, self.geom.x0, self.facet_a, self.facet_b,
-                                   self.facet_nbr, INSIDE_TOL)
+            cells, X = affine_walk(
+                x,
+                guess,
+                self.geom.K,
+                self.geom.x0,
+                self.facet_a,
+                self.facet_b,
+                self.facet_nbr,
+                INSIDE_TOL,
+            )
             res = Found(cells, X)
             rest = np.nonzero(cells < 0)[0]
             res.X[rest] = 0.0
@@ -406,7 +437,8 @@ class Locator:
 
     def _fallbacks(self, x, guess, rest, res: Found) -> Found:
         """After the walk: the vertex neighbours of the guess for the points ``rest``
-        the walk gave up on, then a tree search for any point still not found."""
+        the walk gave up on, then a tree search for any point still not found.
+        """
         if len(rest):
             pos, cand = expand_csr(self.nbr_offsets, self.nbr, guess[rest].astype(np.int64))
             f = self._first_hit(x[rest], pos, cand, len(rest))
@@ -445,7 +477,9 @@ class Locator:
             idx, cur, X = idx[~ok], cur[~ok], X[~ok]
         return np.sort(np.concatenate(stuck + [idx]))
 
-    def search(self, x: npt.NDArray[np.float64], kind: str = "local", tol: float = INSIDE_TOL) -> Found:
+    def search(
+        self, x: npt.NDArray[np.float64], kind: str = "local", tol: float = INSIDE_TOL
+    ) -> Found:
         """Bounding-box tree search among this rank's local ('local') or owned cells.
 
         Not collective.
@@ -524,7 +558,9 @@ class Locator:
             np.full(n, -1, np.int32),
             np.full(n, -1, np.int64),
             np.zeros((n, tdim)),
-            None if evaluate is None else np.zeros((n, *value_template.shape[1:]), value_template.dtype),
+            None
+            if evaluate is None
+            else np.zeros((n, *value_template.shape[1:]), value_template.dtype),
         )
         if size == 1:
             return hits
@@ -532,30 +568,46 @@ class Locator:
         err = None
         try:
             if n:
-                inbox = np.all((x[:, None, :] >= boxes[None, :, 0, :]) & (x[:, None, :] <= boxes[None, :, 1, :]), axis=2)
+                inbox = np.all(
+                    (x[:, None, :] >= boxes[None, :, 0, :])
+                    & (x[:, None, :] <= boxes[None, :, 1, :]),
+                    axis=2,
+                )
                 inbox[:, self.rank] = False  # the caller's own cells were searched already
             else:
                 inbox = np.zeros((0, size), dtype=bool)
             pi, ri = np.nonzero(inbox)
             rows = pack_rows([x[pi], pi.astype(np.int64), np.full(len(pi), self.rank, np.int32)])
-        except Exception as e:  # noqa: BLE001 - agreed below
+        except Exception as e:
             err, rows, ri = e, np.zeros((0, 0), np.uint8), np.zeros(0, np.int64)
         agree(self.comm, err, what)
         recv = self.exchange_global(rows, ri.astype(np.int32))
         try:
-            rx, ridx, rsrc = unpack_rows(recv, [x[:0], np.zeros(0, np.int64), np.zeros(0, np.int32)])
+            rx, ridx, rsrc = unpack_rows(
+                recv, [x[:0], np.zeros(0, np.int64), np.zeros(0, np.int32)]
+            )
             f = self.search(rx, "owned")
             ok = np.nonzero(f.cells >= 0)[0]
-            cols = [ridx[ok], np.full(len(ok), self.rank, np.int32), self.to_global_cell(f.cells[ok]), f.X[ok]]
+            cols = [
+                ridx[ok],
+                np.full(len(ok), self.rank, np.int32),
+                self.to_global_cell(f.cells[ok]),
+                f.X[ok],
+            ]
             if evaluate is not None:
                 vals = np.asarray(evaluate(f.cells[ok], f.X[ok]), dtype=value_template.dtype)
                 cols.append(vals.reshape((len(ok), *value_template.shape[1:])))
             reply, rdest = pack_rows(cols), rsrc[ok]
-        except Exception as e:  # noqa: BLE001 - agreed below
+        except Exception as e:
             err, reply, rdest = e, np.zeros((0, 0), np.uint8), np.zeros(0, np.int32)
         agree(self.comm, err, what)
         back = self.exchange_global(reply, rdest)
-        tmpl = [np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros(0, np.int64), np.zeros((0, tdim))]
+        tmpl = [
+            np.zeros(0, np.int64),
+            np.zeros(0, np.int32),
+            np.zeros(0, np.int64),
+            np.zeros((0, tdim)),
+        ]
         if evaluate is not None:
             tmpl.append(value_template[:0])
         b = unpack_rows(back, tmpl)
@@ -607,7 +659,8 @@ class Locator:
 
     def _gauss_newton_on(self, p, cells, V0, M, s, clamp, iterations: int = 6) -> np.ndarray:
         """Minimise |x(V0 + M s) - p| over parameters s, projecting s by ``clamp`` after
-        each step (None: unconstrained). Returns s. Local."""
+        each step (None: unconstrained). Returns s. Local.
+        """
         for _ in range(iterations):
             X = V0 + np.einsum("pij,pj->pi", M, s)
             r = p - self.geom.push_forward(cells, X)
@@ -639,7 +692,9 @@ class Locator:
         verts = np.asarray(basix.geometry(cell_type))
         fv = [list(v) for v in basix.topology(cell_type)[tdim - 1]]
         V0 = np.array([verts[v[0]] for v in fv])  # (nf, tdim)
-        M = np.array([[verts[v[j]] - verts[v[0]] for j in range(1, tdim)] for v in fv])  # (nf, tdim-1, tdim)
+        M = np.array(
+            [[verts[v[j]] - verts[v[0]] for j in range(1, tdim)] for v in fv]
+        )  # (nf, tdim-1, tdim)
         M = np.swapaxes(M, 1, 2)  # (nf, tdim, tdim-1)
         Mi, V0i = M[local], V0[local]
         n = len(p)
@@ -653,14 +708,22 @@ class Locator:
             return X, np.linalg.norm(p - self.geom.push_forward(cells, X), axis=1)
         tri = len(fv[0]) == 3
         facet_type = basix.CellType.triangle if tri else basix.CellType.quadrilateral
-        sp = self._gauss_newton_on(p, cells, V0i, Mi, np.full((n, 2), 1.0 / 3.0 if tri else 0.5), None)
+        sp = self._gauss_newton_on(
+            p, cells, V0i, Mi, np.full((n, 2), 1.0 / 3.0 if tri else 0.5), None
+        )
         X = V0i + np.einsum("pij,pj->pi", Mi, sp)
         inside = inside_reference_cell(facet_type, sp, 0.0)
-        dist = np.where(inside, np.linalg.norm(p - self.geom.push_forward(cells, X), axis=1), np.inf)
+        dist = np.where(
+            inside, np.linalg.norm(p - self.geom.push_forward(cells, X), axis=1), np.inf
+        )
         X = np.where(inside[:, None], X, 0.0)
         out = np.nonzero(~inside)[0]
         if len(out):
-            corners = [(0.0, 0.0), (1.0, 0.0), (0.0, 1.0)] if tri else [(0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0)]
+            corners = (
+                [(0.0, 0.0), (1.0, 0.0), (0.0, 1.0)]
+                if tri
+                else [(0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0)]
+            )
             po, co, Mo, Vo = p[out], cells[out], Mi[out], V0i[out]
             for a, b in zip(corners, corners[1:] + corners[:1]):
                 e0, de = np.array(a), np.array(b) - np.array(a)
@@ -731,19 +794,28 @@ class Locator:
         counts = self.comm.allgather(len(x))
         gd, tdim = self.geom.gdim, self.geom.tdim
         if sum(counts) == 0:
-            return np.zeros((0, gd)), np.zeros(0, np.int32), np.zeros(0, np.int64), np.zeros((0, tdim))
-        allx = np.concatenate(self.comm.allgather(np.ascontiguousarray(x, dtype=np.float64).reshape(-1, gd)))
+            return (
+                np.zeros((0, gd)),
+                np.zeros(0, np.int32),
+                np.zeros(0, np.int64),
+                np.zeros((0, tdim)),
+            )
+        allx = np.concatenate(
+            self.comm.allgather(np.ascontiguousarray(x, dtype=np.float64).reshape(-1, gd))
+        )
         err = None
         try:
             dist, clamped, cell, Xc = self._clamp_local(allx)
             gcell = np.where(cell >= 0, self.to_global_cell(np.maximum(cell, 0)), -1)
-        except Exception as e:  # noqa: BLE001 - agreed below
+        except Exception as e:
             err = e
         agree(self.comm, err, what)
         # Min-location over ranks with deterministic tie-breaking (lowest rank).
         best = np.empty_like(dist)
         self.comm.Allreduce(dist, best, op=MPI.MIN)
-        mine = np.where((dist == best) & np.isfinite(dist), self.rank, self.comm.size).astype(np.int32)
+        mine = np.where((dist == best) & np.isfinite(dist), self.rank, self.comm.size).astype(
+            np.int32
+        )
         winner = np.empty_like(mine)
         self.comm.Allreduce(mine, winner, op=MPI.MIN)
         # The winner's clamped point, cell and reference point travel back to the asker.
@@ -823,5 +895,7 @@ class Locator:
         recv = np.empty((int(rcount.sum()), width), dtype=np.uint8)
         sdispl = (np.cumsum(scount) - scount) * width
         rdispl = (np.cumsum(rcount) - rcount) * width
-        self.comm.Alltoallv([send, (scount * width, sdispl), MPI.BYTE], [recv, (rcount * width, rdispl), MPI.BYTE])
+        self.comm.Alltoallv(
+            [send, (scount * width, sdispl), MPI.BYTE], [recv, (rcount * width, rdispl), MPI.BYTE]
+        )
         return recv

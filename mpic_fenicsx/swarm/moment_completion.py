@@ -32,8 +32,9 @@ Collective (:func:`complete_moments`).
 
 from __future__ import annotations
 
-import numpy as np
 from mpi4py import MPI
+
+import numpy as np
 
 from mpic_fenicsx.parallel import agreed
 from mpic_fenicsx.quadrature import weights as qweights
@@ -57,7 +58,9 @@ def completion_rule(geom, k: int) -> tuple[np.ndarray, np.ndarray]:
     """
     pts, wts = qweights._geometry_degree_rule(geom, extra=2 * int(k))
     if not np.all(np.asarray(wts) > 0.0):  # pragma: no cover - basix's rules are positive
-        raise RuntimeError(f"the degree-{k} moment rule on {geom.basix_cell.name} has non-positive weights")
+        raise RuntimeError(
+            f"the degree-{k} moment rule on {geom.basix_cell.name} has non-positive weights"
+        )
     return np.asarray(pts, dtype=np.float64), np.asarray(wts, dtype=np.float64)
 
 

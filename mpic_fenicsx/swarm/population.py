@@ -39,8 +39,9 @@ left exactly as they were before the call.
 
 from __future__ import annotations
 
-import numpy as np
 from mpi4py import MPI
+
+import numpy as np
 
 from mpic_fenicsx.parallel import agreed
 from mpic_fenicsx.swarm import seeding
@@ -84,7 +85,12 @@ class PopulationControl:
     """
 
     def __init__(
-        self, min_per_cell: int, max_per_cell: int, seed: int = 0, jitter: float = 0.1, rounds: int = 3,
+        self,
+        min_per_cell: int,
+        max_per_cell: int,
+        seed: int = 0,
+        jitter: float = 0.1,
+        rounds: int = 3,
         complete_moments: bool | str = False,
     ):
         if not _is_int(min_per_cell) or not _is_int(max_per_cell):
@@ -122,8 +128,10 @@ class PopulationControl:
     def __repr__(self) -> str:
         """Not collective."""
         extra = f", complete_moments={self.complete_moments!r}" if self.complete_moments else ""
-        return (f"PopulationControl(min_per_cell={self.min_per_cell}, max_per_cell={self.max_per_cell}, "
-                f"seed={self.seed}{extra})")
+        return (
+            f"PopulationControl(min_per_cell={self.min_per_cell}, max_per_cell={self.max_per_cell}, "
+            f"seed={self.seed}{extra})"
+        )
 
     def attach(self, swarm) -> PopulationControl:
         """Run this control after every relocation of swarm (and return self).
@@ -161,15 +169,26 @@ class PopulationControl:
                 with agreed(comm, "population control"):
                     swarm._edit_located(remove, *new)
                 injected = self._inject(swarm, stream + 2)
-                completed = complete_moments(swarm, _ordered_ids, self.complete_moments) if self.complete_moments else 0
-                local = np.array([split, deleted, injected, completed, swarm._removed_pending], dtype=np.int64)
+                completed = (
+                    complete_moments(swarm, _ordered_ids, self.complete_moments)
+                    if self.complete_moments
+                    else 0
+                )
+                local = np.array(
+                    [split, deleted, injected, completed, swarm._removed_pending], dtype=np.int64
+                )
                 tot = comm.allreduce(local, op=MPI.SUM) if comm.size > 1 else local
                 swarm._removed_agreed += int(tot[4])
                 swarm._removed_pending = 0
         except BaseException:
             self.calls, self.totals = saved
             raise
-        out = {"split": int(tot[0]), "deleted": int(tot[1]), "injected": int(tot[2]), "completed": int(tot[3])}
+        out = {
+            "split": int(tot[0]),
+            "deleted": int(tot[1]),
+            "injected": int(tot[2]),
+            "completed": int(tot[3]),
+        }
         for k, v in out.items():
             self.totals[k] += v
         return out
@@ -184,7 +203,9 @@ class PopulationControl:
         with agreed(swarm.comm, "population control (delete)"):
             # Only the particles of crowded cells draw keys (grouped by cell already).
             _, idx = expand_csr(
-                swarm.cell_offsets, np.arange(swarm.num_local, dtype=np.int64), np.nonzero(crowded)[0].astype(np.int64)
+                swarm.cell_offsets,
+                np.arange(swarm.num_local, dtype=np.int64),
+                np.nonzero(crowded)[0].astype(np.int64),
             )
             ids = swarm.ids[idx]
             key = seeding.hashed_uniform(self.seed, ids, 1, stream)[:, 0]
@@ -243,7 +264,9 @@ class PopulationControl:
                 x = loc.geom.push_forward(cells, X)
                 # Candidate cells of injected particle i = facet neighbours of its cell.
                 pp, pc = expand_csr(
-                    np.concatenate([[0], np.cumsum(np.bincount(epos, minlength=len(empty)))]).astype(np.int64),
+                    np.concatenate(
+                        [[0], np.cumsum(np.bincount(epos, minlength=len(empty)))]
+                    ).astype(np.int64),
                     enb,
                     np.repeat(np.arange(len(empty), dtype=np.int64), m),
                 )
@@ -344,7 +367,9 @@ def _neighbourhood_particles(swarm, nb: np.ndarray):
     ghost_nb = nb[nb >= loc.num_owned]
     # Local donors.
     with agreed(swarm.comm, "population control (donors)"):
-        _, pidx = expand_csr(swarm.cell_offsets, np.arange(swarm.num_local, dtype=np.int64), own_nb.astype(np.int64))
+        _, pidx = expand_csr(
+            swarm.cell_offsets, np.arange(swarm.num_local, dtype=np.int64), own_nb.astype(np.int64)
+        )
         dx = [swarm.x[pidx]]
         dfl = {k: [swarm.fields[k][pidx]] for k in names}
         did = [swarm.ids[pidx]]
@@ -357,17 +382,24 @@ def _neighbourhood_particles(swarm, nb: np.ndarray):
         with agreed(swarm.comm, "population control (donors)"):
             gcell, gsrc = unpack_rows(got, [np.zeros(0, np.int64), np.zeros(0, np.int32)])
             lcell = (gcell - loc.cell_range[0]).astype(np.int64)
-            rpos, ridx = expand_csr(swarm.cell_offsets, np.arange(swarm.num_local, dtype=np.int64), lcell)
+            rpos, ridx = expand_csr(
+                swarm.cell_offsets, np.arange(swarm.num_local, dtype=np.int64), lcell
+            )
             reply = pack_rows(
-                [swarm.x[ridx], swarm.ids[ridx], gcell[rpos]] + [swarm.fields[k][ridx] for k in names]
+                [swarm.x[ridx], swarm.ids[ridx], gcell[rpos]]
+                + [swarm.fields[k][ridx] for k in names]
             )
         back = loc.exchange_neighbours(reply, gsrc[rpos])
-        tmpl = [swarm.x[:0], swarm.ids[:0], np.zeros(0, np.int64)] + [swarm.fields[k][:0] for k in names]
+        tmpl = [swarm.x[:0], swarm.ids[:0], np.zeros(0, np.int64)] + [
+            swarm.fields[k][:0] for k in names
+        ]
         r = unpack_rows(back, tmpl)
         # Global cell -> local ghost index.
         order = np.argsort(loc.ghost_global)
         at = np.searchsorted(loc.ghost_global, r[2], sorter=order)
-        ghost_local = (order[at] + loc.num_owned).astype(np.int32) if len(r[2]) else np.zeros(0, np.int32)
+        ghost_local = (
+            (order[at] + loc.num_owned).astype(np.int32) if len(r[2]) else np.zeros(0, np.int32)
+        )
         dx.append(r[0])
         did.append(r[1])
         dcell.append(ghost_local)

@@ -10,7 +10,13 @@ import basix
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["LAYOUTS", "check_seed", "hashed_uniform", "random_reference_points", "regular_reference_points"]
+__all__ = [
+    "LAYOUTS",
+    "check_seed",
+    "hashed_uniform",
+    "random_reference_points",
+    "regular_reference_points",
+]
 
 LAYOUTS = ("random", "regular")
 
@@ -53,14 +59,18 @@ def check_seed(seed, name: str = "seed") -> int:
         ValueError: negative, or 2**64 or more.
     """
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
-        raise TypeError(f"{name} must be an int in [0, 2**64), got {name}={seed!r} ({type(seed).__name__})")
+        raise TypeError(
+            f"{name} must be an int in [0, 2**64), got {name}={seed!r} ({type(seed).__name__})"
+        )
     seed = int(seed)
     if not 0 <= seed < 2**64:
         raise ValueError(f"{name} must be an int in [0, 2**64), got {name}={seed}")
     return seed
 
 
-def hashed_uniform(seed: int, keys: npt.NDArray[np.integer], ncols: int, stream: int = 0) -> np.ndarray:
+def hashed_uniform(
+    seed: int, keys: npt.NDArray[np.integer], ncols: int, stream: int = 0
+) -> np.ndarray:
     """Uniform numbers in [0, 1) that depend only on (seed, stream, key, column).
 
     Not collective.
@@ -83,7 +93,11 @@ def hashed_uniform(seed: int, keys: npt.NDArray[np.integer], ncols: int, stream:
     with np.errstate(over="ignore"):
         base = _splitmix64(np.uint64(seed) * _M1 + np.uint64(stream) * _M2)
         z = np.empty((len(keys), ncols), dtype=np.uint64)
-        np.add((keys.astype(np.uint64) * np.uint64(ncols))[:, None], np.arange(ncols, dtype=np.uint64), out=z)
+        np.add(
+            (keys.astype(np.uint64) * np.uint64(ncols))[:, None],
+            np.arange(ncols, dtype=np.uint64),
+            out=z,
+        )
         z ^= base
         z += _GOLD
         _splitmix64_inplace(z)  # one (n, ncols) array throughout
@@ -115,7 +129,9 @@ def _simplex_from_cube(cell: basix.CellType, U: np.ndarray) -> np.ndarray:
     return U
 
 
-def random_reference_points(cell: basix.CellType, tdim: int, seed: int, keys: np.ndarray) -> np.ndarray:
+def random_reference_points(
+    cell: basix.CellType, tdim: int, seed: int, keys: np.ndarray
+) -> np.ndarray:
     """One uniformly random reference point per key (rank-independent).
 
     Not collective.
@@ -132,7 +148,9 @@ def _kuhn_centroids(tdim: int, k: int) -> np.ndarray:
     """
     import itertools
 
-    corners = np.stack(np.meshgrid(*([np.arange(k)] * tdim), indexing="ij"), axis=-1).reshape(-1, tdim)
+    corners = np.stack(np.meshgrid(*([np.arange(k)] * tdim), indexing="ij"), axis=-1).reshape(
+        -1, tdim
+    )
     pts = []
     for perm in itertools.permutations(range(tdim)):
         # vertices corner + e_{p1}, corner + e_{p1} + e_{p2}, ...: centroid offset

@@ -15,11 +15,12 @@ from dataclasses import asdict, dataclass
 from types import MappingProxyType
 from typing import Any
 
+from mpi4py import MPI
+
 import basix
 import dolfinx
 import numpy as np
 import numpy.typing as npt
-from mpi4py import MPI
 
 from mpic_fenicsx.parallel import agreed
 from mpic_fenicsx.swarm import kernels, seeding
@@ -109,7 +110,9 @@ class Swarm:
             x = self._check_points(points, "points")
         ids = self._new_ids(len(x))
         #: Counts of the creation (outside points removed or clamped).
-        self.creation_counts = self._place(x, np.full(len(x), -1, np.int32), ids, {}, policy, keep=False, what="Swarm")
+        self.creation_counts = self._place(
+            x, np.full(len(x), -1, np.int32), ids, {}, policy, keep=False, what="Swarm"
+        )
 
     # ---------------------------------------------------------------- creation
     def _init_empty(self, mesh: dolfinx.mesh.Mesh) -> None:
@@ -148,7 +151,9 @@ class Swarm:
         return self
 
     @classmethod
-    def fill(cls, mesh: dolfinx.mesh.Mesh, per_cell: int, layout: str = "random", seed: int = 0) -> Swarm:
+    def fill(
+        cls, mesh: dolfinx.mesh.Mesh, per_cell: int, layout: str = "random", seed: int = 0
+    ) -> Swarm:
         """Seed per_cell particles in every cell.
 
         Collective.
@@ -336,7 +341,13 @@ class Swarm:
         return self._loc
 
     # ---------------------------------------------------------------- fields
-    def add_field(self, name: str, shape: tuple[int, ...] | int = (), dtype: npt.DTypeLike = np.float64, value=0) -> np.ndarray:
+    def add_field(
+        self,
+        name: str,
+        shape: tuple[int, ...] | int = (),
+        dtype: npt.DTypeLike = np.float64,
+        value=0,
+    ) -> np.ndarray:
         """Add a per-particle field.
 
         Not collective: any rank may call it alone, but every rank must hold the same
@@ -367,9 +378,15 @@ class Swarm:
         try:
             given = np.asarray(value, dtype=np.float64)
         except (TypeError, ValueError) as e:
-            raise TypeError(f"field {name!r}: value must be a number or an array of numbers, got {value!r}") from e
-        if dt == np.int32 and not (np.all(np.isfinite(given)) and np.array_equal(given, np.round(given))):
-            raise ValueError(f"field {name!r} is int32: value must be integral, got value={value!r}")
+            raise TypeError(
+                f"field {name!r}: value must be a number or an array of numbers, got {value!r}"
+            ) from e
+        if dt == np.int32 and not (
+            np.all(np.isfinite(given)) and np.array_equal(given, np.round(given))
+        ):
+            raise ValueError(
+                f"field {name!r} is int32: value must be integral, got value={value!r}"
+            )
         if not np.all(np.isfinite(given)):
             raise ValueError(f"field {name!r}: value must be finite, got value={value!r}")
         try:
@@ -402,11 +419,15 @@ class Swarm:
         if arr.shape != want:
             raise ValueError(f"field {name!r} needs shape {want}, got {arr.shape}")
         if arr.dtype != ref.dtype and not np.can_cast(arr.dtype, ref.dtype, casting="same_kind"):
-            raise TypeError(f"field {name!r} has dtype {ref.dtype}, got values of dtype {arr.dtype}")
+            raise TypeError(
+                f"field {name!r} has dtype {ref.dtype}, got values of dtype {arr.dtype}"
+            )
         return arr.astype(ref.dtype, copy=False)
 
     # ------------------------------------------------------- adding / removing
-    def add_particles(self, x: npt.ArrayLike, policy: str = "error", **fields: npt.ArrayLike) -> RelocationCounts:
+    def add_particles(
+        self, x: npt.ArrayLike, policy: str = "error", **fields: npt.ArrayLike
+    ) -> RelocationCounts:
         """Add particles at positions x.
 
         Collective (ranks may pass none). All or nothing: an error on any rank is
@@ -427,7 +448,9 @@ class Swarm:
                 x = self._check_points(x, "x")
                 vals = {k: self._check_field_values(k, v, len(x)) for k, v in fields.items()}
             ids = self._new_ids(len(x))
-            return self._place(x, np.full(len(x), -1, np.int32), ids, vals, policy, keep=True, what="add_particles")
+            return self._place(
+                x, np.full(len(x), -1, np.int32), ids, vals, policy, keep=True, what="add_particles"
+            )
 
     def remove(self, mask: npt.ArrayLike) -> int:
         """Remove the local particles where mask is True.
@@ -440,7 +463,9 @@ class Swarm:
         """
         mask = np.asarray(mask)
         if mask.dtype != np.bool_ or mask.shape != (self.num_local,):
-            raise ValueError(f"mask must be a bool array of shape ({self.num_local},), got {mask.dtype} {mask.shape}")
+            raise ValueError(
+                f"mask must be a bool array of shape ({self.num_local},), got {mask.dtype} {mask.shape}"
+            )
         keep = ~mask
         n = int(mask.sum())
         if n == 0:
@@ -475,7 +500,9 @@ class Swarm:
     def _agree_removed(self) -> int:
         """Fold the local removals into :attr:`removed_total` (collective); return it."""
         pending = self._removed_pending
-        self._removed_agreed += int(self.comm.allreduce(pending, op=MPI.SUM)) if self.comm.size > 1 else pending
+        self._removed_agreed += (
+            int(self.comm.allreduce(pending, op=MPI.SUM)) if self.comm.size > 1 else pending
+        )
         self._removed_pending = 0
         return self._removed_agreed
 
@@ -486,7 +513,9 @@ class Swarm:
             return
         new_fields = {}
         for k, v in self._fields.items():
-            add = fields[k] if k in fields else np.broadcast_to(self._defaults[k], (m, *v.shape[1:]))
+            add = (
+                fields[k] if k in fields else np.broadcast_to(self._defaults[k], (m, *v.shape[1:]))
+            )
             new_fields[k] = np.concatenate([v, add])
         self._set_state(
             np.concatenate([self._x, x]),
@@ -496,7 +525,9 @@ class Swarm:
             new_fields,
         )
 
-    def _edit_located(self, remove: np.ndarray | None, x, cells, X, ids, fields: dict[str, np.ndarray]) -> None:
+    def _edit_located(
+        self, remove: np.ndarray | None, x, cells, X, ids, fields: dict[str, np.ndarray]
+    ) -> None:
         """Remove the particles where ``remove`` is True and add particles already known
         to lie in owned cells, in one pass (no communication).
 
@@ -516,18 +547,25 @@ class Swarm:
         ids = np.asarray(ids, dtype=np.int64)
         nf = {}
         for k, v in self._fields.items():
-            nf[k] = fields[k] if k in fields else np.broadcast_to(self._defaults[k], (m, *v.shape[1:]))
+            nf[k] = (
+                fields[k] if k in fields else np.broadcast_to(self._defaults[k], (m, *v.shape[1:]))
+            )
         ncell = self._loc.num_owned
         o = np.lexsort((ids, cells))
         nc, nid = cells[o], ids[o]
         kcount = np.bincount(kc, minlength=ncell)
         ncount = np.bincount(nc, minlength=ncell)
         koff = np.concatenate([[0], np.cumsum(kcount)])
-        last_kept = np.where(kcount[nc] > 0, kid[np.maximum(koff[nc + 1] - 1, 0)], np.iinfo(np.int64).min)
+        last_kept = np.where(
+            kcount[nc] > 0, kid[np.maximum(koff[nc + 1] - 1, 0)], np.iinfo(np.int64).min
+        )
         if not np.all(nid > last_kept):
             self._set_state(
-                np.concatenate([kx, x]), np.concatenate([kc, cells]), np.concatenate([kX, X]),
-                np.concatenate([kid, ids]), {k: np.concatenate([kf[k], nf[k]]) for k in kf},
+                np.concatenate([kx, x]),
+                np.concatenate([kc, cells]),
+                np.concatenate([kX, X]),
+                np.concatenate([kid, ids]),
+                {k: np.concatenate([kf[k], nf[k]]) for k in kf},
             )
         else:
             off = np.concatenate([[0], np.cumsum(kcount + ncount)]).astype(np.int64)
@@ -591,7 +629,9 @@ class Swarm:
         """
         return self._relocate(self._x, policy, "relocate")
 
-    def _relocate(self, x: np.ndarray, policy: str, what: str, start: np.ndarray | None = None) -> RelocationCounts:
+    def _relocate(
+        self, x: np.ndarray, policy: str, what: str, start: np.ndarray | None = None
+    ) -> RelocationCounts:
         """Relocate to positions x (the current ones or new ones), then population control.
 
         Collective; all or nothing (see :meth:`relocate`). ``start``: local cells to
@@ -601,8 +641,16 @@ class Swarm:
             with agreed(self.comm, what):
                 _check_policy(policy)
                 x = self._check_points(x, "swarm.x")
-            counts = self._place(x, self._cells, self._ids, dict(self._fields), policy, keep=False, what=what,
-                                 start=start)
+            counts = self._place(
+                x,
+                self._cells,
+                self._ids,
+                dict(self._fields),
+                policy,
+                keep=False,
+                what=what,
+                start=start,
+            )
             if self.population_control is not None:
                 self.population_control.apply(self)
         self._agree_layout()
@@ -659,7 +707,14 @@ class Swarm:
         )
 
     def _place(
-        self, x, guess, ids, fields: dict[str, np.ndarray], policy: str, keep: bool, what: str = "relocate",
+        self,
+        x,
+        guess,
+        ids,
+        fields: dict[str, np.ndarray],
+        policy: str,
+        keep: bool,
+        what: str = "relocate",
         start: np.ndarray | None = None,
     ) -> RelocationCounts:
         """Locate particles, route them to their owners and store them (collective).
@@ -678,15 +733,22 @@ class Swarm:
         with agreed(comm, what):
             full = {}
             for k in names:
-                full[k] = fields[k] if k in fields else np.broadcast_to(self._defaults[k], (n, *self._fields[k].shape[1:]))
-            found = loc.walk(x, guess if start is None else np.where(start >= 0, start, guess).astype(np.int32))
+                full[k] = (
+                    fields[k]
+                    if k in fields
+                    else np.broadcast_to(self._defaults[k], (n, *self._fields[k].shape[1:]))
+                )
+            found = loc.walk(
+                x, guess if start is None else np.where(start >= 0, start, guess).astype(np.int32)
+            )
             cell_owner = np.where(found.cells >= 0, loc.owner_of(np.maximum(found.cells, 0)), -1)
             stay = cell_owner == loc.rank
             to_nbr = (cell_owner >= 0) & ~stay
             lost = np.nonzero(cell_owner < 0)[0]
             ni = np.nonzero(to_nbr)[0]
             nbr_rows = pack_rows(
-                [x[ni], found.X[ni], ids[ni], loc.to_global_cell(found.cells[ni])] + [full[k][ni] for k in names]
+                [x[ni], found.X[ni], ids[ni], loc.to_global_cell(found.cells[ni])]
+                + [full[k][ni] for k in names]
             )
         any_lost = int(comm.allreduce(len(lost), op=MPI.MAX)) if comm.size > 1 else len(lost)
 
@@ -716,7 +778,8 @@ class Swarm:
                 removed = int((~keepg).sum())
                 gi = lost[keepg]
                 g_rows = pack_rows(
-                    [xg[keepg], hits.X[keepg], ids[gi], hits.gcell[keepg]] + [full[k][gi] for k in names]
+                    [xg[keepg], hits.X[keepg], ids[gi], hits.gcell[keepg]]
+                    + [full[k][gi] for k in names]
                 )
                 g_dest = hits.owner[keepg]
 
@@ -724,14 +787,20 @@ class Swarm:
         recv = loc.exchange_neighbours(nbr_rows, cell_owner[ni])
         grecv = loc.exchange_global(g_rows, g_dest) if any_lost else g_rows
         with agreed(comm, what):
-            templates = [x[:0], found.X[:0], ids[:0], np.zeros(0, np.int64)] + [full[k][:0] for k in names]
+            templates = [x[:0], found.X[:0], ids[:0], np.zeros(0, np.int64)] + [
+                full[k][:0] for k in names
+            ]
             r = unpack_rows(np.concatenate([recv, grecv]), templates)
             rx, rX, rids, rgc, rf = r[0], r[1], r[2], r[3], r[4:]
             rcells = rgc - loc.cell_range[0]
             if len(rcells) and (rcells.min() < 0 or rcells.max() >= loc.num_owned):
-                raise RuntimeError(f"received particles for cells {rgc.min()}..{rgc.max()} not owned by this rank")
+                raise RuntimeError(
+                    f"received particles for cells {rgc.min()}..{rgc.max()} not owned by this rank"
+                )
             st = np.nonzero(stay)[0]
-            if len(st) == n and len(rcells) == 0:  # nothing leaves or arrives: no copies before the sort
+            if (
+                len(st) == n and len(rcells) == 0
+            ):  # nothing leaves or arrives: no copies before the sort
                 nf, cat_x, cat_c, cat_X, cat_i = full, x, found.cells, found.X, ids
                 moved_local = int(np.count_nonzero(found.cells != guess))
             else:
@@ -746,13 +815,19 @@ class Swarm:
                 self._append_located(cat_x, cat_c, cat_X, cat_i, nf)
             else:
                 self._set_state(cat_x, cat_c, cat_X, cat_i, nf)
-        local = np.array([moved_local, migrated_local, removed, clamped, self._removed_pending], dtype=np.int64)
+        local = np.array(
+            [moved_local, migrated_local, removed, clamped, self._removed_pending], dtype=np.int64
+        )
         tot = comm.allreduce(local, op=MPI.SUM) if comm.size > 1 else local
         self._removed_agreed += int(tot[2] + tot[4])
         self._removed_pending = 0
-        return RelocationCounts(moved=int(tot[0]), migrated=int(tot[1]), removed=int(tot[2]), clamped=int(tot[3]))
+        return RelocationCounts(
+            moved=int(tot[0]), migrated=int(tot[1]), removed=int(tot[2]), clamped=int(tot[3])
+        )
 
-    def _set_state(self, x, cells, X, ids, fields: dict[str, np.ndarray], presorted: bool = False) -> None:
+    def _set_state(
+        self, x, cells, X, ids, fields: dict[str, np.ndarray], presorted: bool = False
+    ) -> None:
         """Store particles sorted by (cell, id) and rebuild the cell offsets (local).
 
         With ``presorted=True`` the caller guarantees the order (and fresh arrays),
@@ -776,7 +851,9 @@ class Swarm:
             self._cells = np.ascontiguousarray(np.take(cells, order), dtype=np.int32)
             self._X = np.ascontiguousarray(np.take(X, order, axis=0), dtype=np.float64)
             self._ids = np.ascontiguousarray(np.take(ids, order), dtype=np.int64)
-            self._fields = {k: np.ascontiguousarray(np.take(v, order, axis=0)) for k, v in fields.items()}
+            self._fields = {
+                k: np.ascontiguousarray(np.take(v, order, axis=0)) for k, v in fields.items()
+            }
             self._offsets = offsets
         if presorted:
             counts = np.bincount(self._cells, minlength=self._loc.num_owned)
@@ -785,7 +862,8 @@ class Swarm:
 
     def _state_changed(self) -> None:
         """The particle arrays were replaced: inside :meth:`_transaction` the version
-        advances once, when the block ends; outside, now."""
+        advances once, when the block ends; outside, now.
+        """
         txn = getattr(self, "_txn", None)
         if txn is not None:
             txn[0] = True
@@ -798,7 +876,8 @@ class Swarm:
     def _capture(self, copy: bool) -> tuple:
         """Everything a relocation changes (local). With ``copy`` the arrays that can be
         written in place (positions through the x setter, field values) are copied;
-        the others are replaced, never written, by the operations."""
+        the others are replaced, never written, by the operations.
+        """
         x, fields = self._x, dict(self._fields)
         if copy:
             x, fields = x.copy(), {k: v.copy() for k, v in fields.items()}
@@ -816,7 +895,8 @@ class Swarm:
     def _snapshot(self) -> tuple:
         """Everything a relocation changes, with copies of what can be written in
         place (local). For a time loop that moves the particles tentatively (a
-        predictor) and then starts again from the same state; see :meth:`_restore`."""
+        predictor) and then starts again from the same state; see :meth:`_restore`.
+        """
         return self._capture(copy=True)
 
     def _restore(self, snap: tuple) -> None:
@@ -827,12 +907,23 @@ class Swarm:
         state, such as the quadrature state and the weights, is then seen as stale.
         """
         x, cells, X, ids, fields, defaults, *rest = snap
-        self._put_back((x.copy(), cells, X, ids, {k: v.copy() for k, v in fields.items()}, dict(defaults), *rest))
+        self._put_back(
+            (
+                x.copy(),
+                cells,
+                X,
+                ids,
+                {k: v.copy() for k, v in fields.items()},
+                dict(defaults),
+                *rest,
+            )
+        )
         self._changed()
 
     def _agree_layout(self) -> None:
         """Agree on the empty cells of the current layout (collective; one allreduce),
-        so that every rank, or none, refuses to assemble with them."""
+        so that every rank, or none, refuses to assemble with them.
+        """
         from mpic_fenicsx.quadrature.state import quadrature_state
 
         quadrature_state(self).agree_empty_cells()
@@ -841,7 +932,9 @@ class Swarm:
         try:
             x = np.asarray(points, dtype=np.float64)
         except (TypeError, ValueError) as e:
-            raise TypeError(f"{name} must be an array of floats, got {type(points).__name__}") from e
+            raise TypeError(
+                f"{name} must be an array of floats, got {type(points).__name__}"
+            ) from e
         gdim = self.mesh.geometry.dim
         if x.ndim == 1 and x.size == 0:
             x = x.reshape(0, gdim)
@@ -851,8 +944,14 @@ class Swarm:
         # its shape gives it away, and its rows of coordinates are then named.
         transposed = x.ndim == 2 and x.shape[0] in (gdim, 3) and x.shape[1] not in (gdim, 3)
         if x.ndim != 2 or x.shape[1] not in (gdim, 3):
-            hint = f"; it looks like one coordinate per row (DOLFINx's x[i]): pass {name}.T" if transposed else ""
-            raise ValueError(f"{name} must have shape (n, {gdim}) or (n, 3), one point per row, got {x.shape}{hint}")
+            hint = (
+                f"; it looks like one coordinate per row (DOLFINx's x[i]): pass {name}.T"
+                if transposed
+                else ""
+            )
+            raise ValueError(
+                f"{name} must have shape (n, {gdim}) or (n, 3), one point per row, got {x.shape}{hint}"
+            )
         if x.shape[1] == 3 and gdim < 3:
             extra = x[:, gdim:]
             off = np.flatnonzero(np.any(extra != 0.0, axis=1))
@@ -860,7 +959,9 @@ class Swarm:
                 i = int(off[0])
                 hint = (
                     f"; if {name} holds one coordinate per row (DOLFINx's x[i], shape ({x.shape[0]}, n)), "
-                    f"pass {name}.T" if x.shape[0] in (gdim, 3) else ""
+                    f"pass {name}.T"
+                    if x.shape[0] in (gdim, 3)
+                    else ""
                 )
                 raise ValueError(
                     f"{name} has {len(off)} point(s) off the {gdim}D mesh's plane (a nonzero coordinate "
@@ -872,7 +973,9 @@ class Swarm:
         bad = ~np.isfinite(x).all(axis=1)
         if bad.any():
             i = int(np.nonzero(bad)[0][0])
-            raise ValueError(f"{name} has {int(bad.sum())} non-finite position(s), e.g. {name}[{i}] = {x[i].tolist()}")
+            raise ValueError(
+                f"{name} has {int(bad.sum())} non-finite position(s), e.g. {name}[{i}] = {x[i].tolist()}"
+            )
         return x
 
     # ---------------------------------------------------------------- geometry
@@ -895,7 +998,9 @@ class Swarm:
         return self.relocate()
 
     # --------------------------------------------------- delegated operations
-    def advect(self, u, dt: float, order: int = 4, t: float = 0.0, policy: str = "remove") -> RelocationCounts:
+    def advect(
+        self, u, dt: float, order: int = 4, t: float = 0.0, policy: str = "remove"
+    ) -> RelocationCounts:
         """Move particles by explicit Runge-Kutta in a velocity field and relocate.
 
         Collective. All or nothing: a failure on any rank is raised on every rank and

@@ -29,11 +29,11 @@ reference coordinates are known).
 
 from __future__ import annotations
 
-import numpy as np
-
 import dolfinx
 import dolfinx.fem.petsc
+import numpy as np
 import ufl
+
 from mpic_fenicsx.parallel import agreed
 
 __all__ = ["MASS_CHOICES", "interpolate", "project"]

@@ -40,7 +40,10 @@ def check(s: dict) -> None:
         # realised phase fractions: exact on the body-fitted mesh and, with the cell-wise phase
         # volumes of the particle weights, for the random particles
         tol = 1e-9 if (key.endswith("FEM") and body_fitted) or key.endswith("MPIC") else 0.012
-        assert max(abs(a - b) for a, b in zip(c["fractions"], c["target_fractions"])) < tol, (key, c["fractions"])
+        assert max(abs(a - b) for a, b in zip(c["fractions"], c["target_fractions"])) < tol, (
+            key,
+            c["fractions"],
+        )
     for steel in ("DP", "TRIP"):
         for method in ("MPIC", "FEM"):
             lin = curves[f"{steel}/linear/{method}"]["von_mises"]
@@ -64,10 +67,16 @@ def check(s: dict) -> None:
     assert none["rve_solves"] == none["tangents"] == 20 and none["macro_iterations"] == 8
     # (a): measured error 4.6e-4, 10 solves, 8 skipped
     a = reuse["a_skip_elastic"]
-    assert a["skipped"] > 0 and a["rve_solves"] < none["rve_solves"] and a["reaction_rel_err"] < 2e-3
+    assert (
+        a["skipped"] > 0 and a["rve_solves"] < none["rve_solves"] and a["reaction_rel_err"] < 2e-3
+    )
     # (b): exact response (2.5e-12), half the tangents (the elastic step's)
     b = reuse["b_shared_elastic_tangent"]
-    assert b["rve_solves"] == none["rve_solves"] and b["tangents"] == 10 and b["reaction_rel_err"] < 1e-8
+    assert (
+        b["rve_solves"] == none["rve_solves"]
+        and b["tangents"] == 10
+        and b["reaction_rel_err"] < 1e-8
+    )
     # (c): more macro iterations (11 vs 8), 6 tangents, converged response (5.5e-11)
     c = reuse["c_modified_newton"]
     assert c["tangents"] < none["tangents"] and c["macro_iterations"] > none["macro_iterations"]

@@ -11,7 +11,10 @@ import math
 # tip depth 0.27394403782, trench 4.2152849786, Wi 2.4164886658, v_plate 8.9913210262e-04,
 # v_trench 1.5380862588e-03.
 TIP_DEPTH = (0.25115139382, 0.27331295027)  # initial, after 4 steps
-TRENCH_X = (4.2294565917, 4.2147075084)  # slab at 125 km depth: the bent tip steepens, the trench retreats
+TRENCH_X = (
+    4.2294565917,
+    4.2147075084,
+)  # slab at 125 km depth: the bent tip steepens, the trench retreats
 WI_CORE_MAX = 2.0618968677
 V_PLATE = 9.3519494528e-04  # mean over the window (4 steps)
 V_TRENCH = 1.6356750234e-03  # retreat: minus the least-squares slope of x_T over the window
@@ -21,11 +24,16 @@ RTOL = 1e-8  # round-off, amplified by Picard stopping at a solution change of 1
 def check(s: dict) -> None:
     """Assert the tiny summary of the subduction demo."""
     assert s["case"] == "f" and s["steps"] == 4
-    assert math.isclose(s["t_end"], 4 * 2e4 / 9000.0, rel_tol=1e-12)  # dt = dt_e, not Courant-limited yet
+    assert math.isclose(
+        s["t_end"], 4 * 2e4 / 9000.0, rel_tol=1e-12
+    )  # dt = dt_e, not Courant-limited yet
     assert s["particles_initial"] == 36 * 6 * 4 * 8
     pop = s["population"]
     assert s["removed"] == 0
-    assert s["particles_final"] == s["particles_initial"] + pop["split"] + pop["injected"] - pop["deleted"]
+    assert (
+        s["particles_final"]
+        == s["particles_initial"] + pop["split"] + pop["injected"] - pop["deleted"]
+    )
     assert s["picard_unconverged_steps"] == 0
     assert not s["reached_steady_state"] and s["steady_state"] is None
     assert math.isclose(s["tip_depth_initial"], TIP_DEPTH[0], rel_tol=RTOL)

@@ -1,10 +1,10 @@
 """Run every demo at --size tiny, in-process on all ranks, and check its summary."""
 
-from mpi4py import MPI
-
 import importlib.util
 import math
 from pathlib import Path
+
+from mpi4py import MPI
 
 import pytest
 
@@ -15,7 +15,13 @@ comm = MPI.COMM_WORLD
 def _swarm_flow(s: dict) -> None:
     assert s["count_balanced"]
     assert s["removed_outside"] == 0
-    assert s["count_out"] == s["count_in"] + s["population"]["split"] + s["population"]["injected"] - s["population"]["deleted"]
+    assert (
+        s["count_out"]
+        == s["count_in"]
+        + s["population"]["split"]
+        + s["population"]["injected"]
+        - s["population"]["deleted"]
+    )
     assert s["count_in"] == 10 * 10 * 2 * 6
     assert s["min_per_cell"] >= s["parameters"]["min_per_cell"]
     assert s["max_per_cell"] <= s["parameters"]["max_per_cell"]
@@ -86,7 +92,11 @@ SHEAR_BANDS_EPS_TINY = (1.007641914969, 1.045102319278)
 
 #: Per-demo checks of the summary, by demo name; demos without an entry get the
 #: generic checks only.
-CHECKS = {"swarm_flow": _swarm_flow, "particle_poisson": _particle_poisson, "shear_bands": _shear_bands}
+CHECKS = {
+    "swarm_flow": _swarm_flow,
+    "particle_poisson": _particle_poisson,
+    "shear_bands": _shear_bands,
+}
 
 
 def _check_for(stem: str):

@@ -1,10 +1,10 @@
 """Scene tests of demos/subduction.py (paper §5.2): restart, elastic limit, particle count."""
 
-from mpi4py import MPI
-
 import importlib.util
 import math
 from pathlib import Path
+
+from mpi4py import MPI
 
 import numpy as np
 import pytest
@@ -25,7 +25,9 @@ sub = _demo()
 
 
 def _run(out: Path, *extra: str) -> dict:
-    return sub.main(["--size", "tiny", "--no-figures", "--no-progress", "--output", str(out), *extra])
+    return sub.main(
+        ["--size", "tiny", "--no-figures", "--no-progress", "--output", str(out), *extra]
+    )
 
 
 @pytest.fixture(scope="module")
@@ -77,7 +79,10 @@ def test_particle_count_conserved(base):
     pop = base["population"]
     assert base["removed"] == 0
     assert base["particles_initial"] == 36 * 6 * 4 * 8
-    assert base["particles_final"] == base["particles_initial"] + pop["split"] + pop["injected"] - pop["deleted"]
+    assert (
+        base["particles_final"]
+        == base["particles_initial"] + pop["split"] + pop["injected"] - pop["deleted"]
+    )
     for h in base["history"]:
         assert h["num_particles"] > 0.9 * base["particles_initial"]
 
@@ -100,19 +105,28 @@ def test_no_particle_lost_at_walls():
     assert comm.allreduce(int(counts.clamped), op=MPI.MAX) > 0
     assert scene.swarm.num_global == n0
     x = scene.swarm.x
-    assert np.all((x[:, 0] >= -1e-12) & (x[:, 0] <= sub.LX + 1e-12) & (x[:, 1] >= -1e-12) & (x[:, 1] <= sub.LY + 1e-12))
+    assert np.all(
+        (x[:, 0] >= -1e-12)
+        & (x[:, 0] <= sub.LX + 1e-12)
+        & (x[:, 1] >= -1e-12)
+        & (x[:, 1] <= sub.LY + 1e-12)
+    )
     ids = np.concatenate(comm.allgather(scene.swarm.ids))
     assert len(np.unique(ids)) == n0
 
 
 def _synthetic(rate, n=200, dt=1.0, tip=lambda t: 0.99):
     """History with trench fixed, plate velocity rate(t), tip depth tip(t)."""
-    return [{"t": k * dt, "step": k, "tip_depth": tip(k * dt), "trench_x": 4.0, "v_plate": rate(k * dt)} for k in range(n)]
+    return [
+        {"t": k * dt, "step": k, "tip_depth": tip(k * dt), "trench_x": 4.0, "v_plate": rate(k * dt)}
+        for k in range(n)
+    ]
 
 
 def test_steady_state_detection():
     """Steady only with the slab at the bottom and a constant subduction rate."""
     w = 5.0
+
     def det(h):
         return sub.steady_state(h, sub.rates(h, w), w, 0.05)
 
@@ -148,10 +162,19 @@ def test_sweep_on_rank_groups_equals_single_runs(base, tmp_path):
     sw = _run(out, "--sweep", "--cases", "a,f", "--groups", str(groups), "--max-steps", "1")
     assert sorted(sw["sweep"]) == ["a", "f"] and not sw["missing"]
     f = sw["sweep"]["f"]
-    group_of_f = 1 if groups == 2 else 0  # cases in order a, f; group g runs cases g, g + groups, ...
-    assert f["steps"] == 1 and f["ranks"] == sum(r * groups // comm.size == group_of_f for r in range(comm.size))
-    assert _close(f["tip_depth_final"], base["history"][1]["tip_depth"], 1e-10), (f["tip_depth_final"], base["history"][1])
-    assert sw["sweep"]["a"]["tip_depth_final"] < f["tip_depth_final"]  # the stiff viscous core sinks slower
+    group_of_f = (
+        1 if groups == 2 else 0
+    )  # cases in order a, f; group g runs cases g, g + groups, ...
+    assert f["steps"] == 1 and f["ranks"] == sum(
+        r * groups // comm.size == group_of_f for r in range(comm.size)
+    )
+    assert _close(f["tip_depth_final"], base["history"][1]["tip_depth"], 1e-10), (
+        f["tip_depth_final"],
+        base["history"][1],
+    )
+    assert (
+        sw["sweep"]["a"]["tip_depth_final"] < f["tip_depth_final"]
+    )  # the stiff viscous core sinks slower
     with pytest.raises(ValueError, match="--groups"):
         _run(out, "--sweep", "--cases", "f", "--groups", str(comm.size + 1))
     with pytest.raises(ValueError, match="--cases"):

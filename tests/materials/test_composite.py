@@ -3,11 +3,10 @@ viscosity against the array viscosity at the particles, Rheology time stepping."
 
 from mpi4py import MPI
 
+import dolfinx
 import numpy as np
 import pytest
 import ufl
-
-import dolfinx
 from dolfinx import fem
 
 from mpic_fenicsx import Swarm
@@ -15,7 +14,9 @@ from mpic_fenicsx.materials import Material, Rheology, invariant_II, rotation_ex
 
 VISC = Material("mantle", eta=1e21, rho=3300.0)
 VE = Material("slab", eta=1e23, rho=3350.0, mu=5e10)
-VP = Material("crust", eta=1e22, rho=2800.0, cohesion=2e7, friction=0.6, softening=0.5, eps_0=0.0, eps_1=1.0)
+VP = Material(
+    "crust", eta=1e22, rho=2800.0, cohesion=2e7, friction=0.6, softening=0.5, eps_0=0.0, eps_1=1.0
+)
 
 
 def _swarm():
@@ -71,14 +72,20 @@ def test_dispatch_by_material_index():
     st = rh.update(f, D, None, np.full(n, 1e8), 1e10, dt_e=1e11)
     ee = f["eta_eff"]
     ve = 1e23 * 5e10 * 1e11 / (1e23 + 5e10 * 1e11)
-    assert np.allclose(ee[m == 0], 1e21) and np.allclose(ee[m == 1], ve) and np.allclose(ee[m == 2], 1e22)
+    assert (
+        np.allclose(ee[m == 0], 1e21)
+        and np.allclose(ee[m == 1], ve)
+        and np.allclose(ee[m == 2], 1e22)
+    )
     assert np.all(f["tau_e"] == 0.0)  # no history yet
     assert st["n"] == n and st["n_yielding"] == 0
     f["material"][:1] = 7
     with pytest.raises(ValueError, match="material index out of range"):
         rh.update(f, D, None, np.full(n, 1e8), 1e10, dt_e=1e11)
     with pytest.raises(ValueError, match="dt_e"):
-        Rheology([VE]).update({"material": np.zeros(1, np.int32), "tau_hat": np.zeros((1, 2, 2))}, np.zeros((1, 2, 2)))
+        Rheology([VE]).update(
+            {"material": np.zeros(1, np.int32), "tau_hat": np.zeros((1, 2, 2))}, np.zeros((1, 2, 2))
+        )
     with pytest.raises(ValueError, match="eta"):
         Material("bad", eta=-1.0)
 
@@ -92,9 +99,17 @@ def _problem(d):
     V = fem.functionspace(msh, ("Lagrange", 2, (d,)))
     u = fem.Function(V)
     if d == 2:
-        u.interpolate(lambda x: np.stack([np.sin(2 * x[1]) + x[0] ** 2, 0.5 * np.cos(3 * x[0]) - 2 * x[0] * x[1]]))
+        u.interpolate(
+            lambda x: np.stack(
+                [np.sin(2 * x[1]) + x[0] ** 2, 0.5 * np.cos(3 * x[0]) - 2 * x[0] * x[1]]
+            )
+        )
     else:
-        u.interpolate(lambda x: np.stack([np.sin(2 * x[1]) + x[2] ** 2, np.cos(3 * x[0]) * x[2], x[0] * x[1] - x[2]]))
+        u.interpolate(
+            lambda x: np.stack(
+                [np.sin(2 * x[1]) + x[2] ** 2, np.cos(3 * x[0]) * x[2], x[0] * x[1] - x[2]]
+            )
+        )
     Q = fem.functionspace(msh, ("Lagrange", 1))
     p = fem.Function(Q)
     p.interpolate(lambda x: 4.0 * (x[0] - 0.3) + x[1])  # negative and positive
@@ -105,8 +120,29 @@ def _problem(d):
 MATS_ND = [
     Material("v", eta=1.0, rho=1.0),
     Material("ve", eta=3.0, rho=2.0, mu=2.0),
-    Material("vp", eta=5.0, rho=3.0, cohesion=1.5, friction=0.4, softening=0.3, eps_0=0.2, eps_1=0.8, tau_min=0.1),
-    Material("vep", eta=8.0, rho=4.0, mu=5.0, cohesion=2.0, friction=0.2, softening=0.5, friction_softening=0.5, eps_0=0.0, eps_1=0.5),
+    Material(
+        "vp",
+        eta=5.0,
+        rho=3.0,
+        cohesion=1.5,
+        friction=0.4,
+        softening=0.3,
+        eps_0=0.2,
+        eps_1=0.8,
+        tau_min=0.1,
+    ),
+    Material(
+        "vep",
+        eta=8.0,
+        rho=4.0,
+        mu=5.0,
+        cohesion=2.0,
+        friction=0.2,
+        softening=0.5,
+        friction_softening=0.5,
+        eps_0=0.0,
+        eps_1=0.5,
+    ),
 ]
 
 
@@ -158,7 +194,10 @@ def test_ufl_derivative_matches_finite_difference():
     deta = sw.evaluate(ufl.derivative(rh.ufl_viscosity(Du, coeffs, 0.5), u, du))
     D0, dD, pp = sw.evaluate(Du), sw.evaluate(ufl.sym(ufl.grad(du))), sw.evaluate(p)
     h = 1e-6
-    fd = (rh.evaluate(f, D0 + h * dD, pp, 0.5)["eta_eff"] - rh.evaluate(f, D0 - h * dD, pp, 0.5)["eta_eff"]) / (2 * h)
+    fd = (
+        rh.evaluate(f, D0 + h * dD, pp, 0.5)["eta_eff"]
+        - rh.evaluate(f, D0 - h * dD, pp, 0.5)["eta_eff"]
+    ) / (2 * h)
     assert np.all(np.isfinite(deta))
     if n:
         assert rh.evaluate(f, D0, pp, 0.5)["yielding"].sum() > n // 2
@@ -196,7 +235,12 @@ def test_rheology_prestressed_block_in_rigid_rotation(rotation, nsteps, tol):
     rh = Rheology([Material("rock", eta=1e300, mu=1.0)], rotation=rotation)
     n, omega = 3, 1.0
     tau0 = np.array([[2.0, 0.5], [0.5, -2.0]])
-    f = {"material": np.zeros(n, np.int32), "eta_eff": np.zeros(n), "rho": np.zeros(n), "tau_e": np.zeros((n, 2, 2))}
+    f = {
+        "material": np.zeros(n, np.int32),
+        "eta_eff": np.zeros(n),
+        "rho": np.zeros(n),
+        "tau_e": np.zeros((n, 2, 2)),
+    }
     f["tau_hat"] = np.broadcast_to(tau0, (n, 2, 2)).copy()
     W = np.zeros((n, 2, 2))
     W[:, 0, 1], W[:, 1, 0] = -omega, omega

@@ -49,7 +49,9 @@ def test_limits():
     # mu dt_e / eta << 1: elastic, eta_eff = mu dt_e, tau = tau_hat + 2 mu dt_e D
     dte = 1e-8 * tM
     assert np.isclose(M.effective_viscosity(eta, mu, dte), mu * dte, rtol=1e-7)
-    assert np.isclose(M.history_coefficient(M.effective_viscosity(eta, mu, dte), mu, dte), 1.0, rtol=1e-7)
+    assert np.isclose(
+        M.history_coefficient(M.effective_viscosity(eta, mu, dte), mu, dte), 1.0, rtol=1e-7
+    )
     # no elasticity
     assert M.effective_viscosity(eta, np.inf, 1.0) == eta
     assert M.history_coefficient(eta, np.inf, 1.0) == 0.0
@@ -79,7 +81,9 @@ def test_buildup_sweep(s):
     tau, _ = integrate(eta, mu, dt_e, dt, gdot, n)
     exact = eta * gdot * (1 - np.exp(-mu * dt * np.arange(1, n + 1) / eta))
     # the implementation is the scheme (closed form to round-off)
-    assert np.allclose(tau, discrete_buildup(eta, mu, dt_e, dt, gdot, np.arange(1, n + 1)), rtol=1e-10, atol=0)
+    assert np.allclose(
+        tau, discrete_buildup(eta, mu, dt_e, dt, gdot, np.arange(1, n + 1)), rtol=1e-10, atol=0
+    )
     err5 = abs(tau[-1] / exact[-1] - 1)
     if s <= 0.1 or s >= 100:
         assert err5 < 0.01, err5

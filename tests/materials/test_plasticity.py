@@ -15,14 +15,21 @@ def test_softening_curve_exact():
     assert C[0] == C[1] == C[2] == 50.0 and C[-1] == C[-2] == 40.0
     assert np.isclose(C[4], 45.0)
     # step softening (eps_0 == eps_1)
-    assert np.array_equal(P.softened(10.0, 1.0, np.array([0.0, 0.5, 1.0]), 0.5, 0.5), [10.0, 0.0, 0.0])
+    assert np.array_equal(
+        P.softened(10.0, 1.0, np.array([0.0, 0.5, 1.0]), 0.5, 0.5), [10.0, 0.0, 0.0]
+    )
     assert np.array_equal(P.softening_fraction(eps, 0.1, 0.6), s)
     with pytest.raises(ValueError, match="eps_0"):
         P.softening_fraction(eps, 1.0, 0.5)
 
 
 def test_yield_stress_guards():
-    ty = P.yield_stress([10.0, 10.0, -5.0, 10.0], [0.5, 0.5, 0.0, 0.5], [4.0, -100.0, 0.0, -100.0], [0.0, 0.0, 0.0, 2.0])
+    ty = P.yield_stress(
+        [10.0, 10.0, -5.0, 10.0],
+        [0.5, 0.5, 0.0, 0.5],
+        [4.0, -100.0, 0.0, -100.0],
+        [0.0, 0.0, 0.0, 2.0],
+    )
     assert np.array_equal(ty, [12.0, 0.0, 0.0, 2.0])  # friction, tension floor, C >= 0, tau_min
     with pytest.raises(ValueError, match="pressure"):
         P.yield_stress([1.0], [0.3], None)
@@ -32,9 +39,13 @@ def test_yield_stress_guards():
 
 def test_yield_viscosity_zero_strain_rate():
     with np.errstate(all="raise"):
-        eta, y = P.yield_viscosity(np.array([1.0, 1.0, 1.0]), np.array([0.0, 0.0, 2.0]), np.array([1.0, 0.0, 1.0]))
+        eta, y = P.yield_viscosity(
+            np.array([1.0, 1.0, 1.0]), np.array([0.0, 0.0, 2.0]), np.array([1.0, 0.0, 1.0])
+        )
     assert np.array_equal(eta, [1.0, 1.0, 0.25]) and np.array_equal(y, [False, False, True])
-    assert np.array_equal(P.plastic_strain_rate(eta, [1.0, 1.0, 1.0], [0.0, 0.0, 2.0]), [0.0, 0.0, 1.5])
+    assert np.array_equal(
+        P.plastic_strain_rate(eta, [1.0, 1.0, 1.0], [0.0, 0.0, 2.0]), [0.0, 0.0, 1.5]
+    )
 
 
 def _random_state(rng, n, d):
@@ -50,8 +61,29 @@ def _random_state(rng, n, d):
 MATS = [
     Material("viscous", eta=5.0, rho=1.0),
     Material("vonmises", eta=100.0, rho=2.0, cohesion=30.0),
-    Material("dp_soft", eta=100.0, rho=3.0, cohesion=50.0, friction=0.3, softening=0.2, eps_0=0.0, eps_1=0.5, tau_min=1.0),
-    Material("vep_soft", eta=100.0, rho=4.0, mu=1e3, cohesion=50.0, friction=0.6, softening=0.5, friction_softening=0.5, eps_0=0.1, eps_1=0.3),
+    Material(
+        "dp_soft",
+        eta=100.0,
+        rho=3.0,
+        cohesion=50.0,
+        friction=0.3,
+        softening=0.2,
+        eps_0=0.0,
+        eps_1=0.5,
+        tau_min=1.0,
+    ),
+    Material(
+        "vep_soft",
+        eta=100.0,
+        rho=4.0,
+        mu=1e3,
+        cohesion=50.0,
+        friction=0.6,
+        softening=0.5,
+        friction_softening=0.5,
+        eps_0=0.1,
+        eps_1=0.3,
+    ),
     Material("ve", eta=10.0, rho=5.0, mu=100.0),
 ]
 
@@ -77,7 +109,9 @@ def test_stress_below_yield_everywhere(d):
     C0 = np.array([0, 30, 50, 50, 0.0])[mat]
     soft = np.array([0, 0, 0.2, 0.5, 0])[mat]
     e0, e1 = np.array([0, 0, 0, 0.1, 0])[mat], np.array([1, 1, 0.5, 0.3, 1.0])[mat]
-    mf = np.array([0, 0, 0.3, 0.6, 0])[mat] * (1 - np.array([0, 0, 0, 0.5, 0])[mat] * np.clip((eps - e0) / (e1 - e0), 0, 1))
+    mf = np.array([0, 0, 0.3, 0.6, 0])[mat] * (
+        1 - np.array([0, 0, 0, 0.5, 0])[mat] * np.clip((eps - e0) / (e1 - e0), 0, 1)
+    )
     C = C0 * (1 - soft * np.clip((eps - e0) / (e1 - e0), 0, 1))
     ty = np.maximum(C + mf * p, np.array([0, 0, 1.0, 0, 0])[mat])
     assert np.allclose(ev["tau_y"][plastic], ty[plastic], rtol=1e-14, atol=0)
@@ -96,7 +130,12 @@ def test_plastic_strain_accumulates_in_simple_shear():
     tau_II = C, edot_p = edot_II - C/(2 eta); eps_p = t edot_p after n steps."""
     rh = Rheology([Material("vm", eta=10.0, cohesion=2.0, softening=0.5, eps_0=10.0, eps_1=20.0)])
     n = 3
-    fields = {"material": np.zeros(n, np.int32), "eta_eff": np.zeros(n), "rho": np.zeros(n), "plastic_strain": np.zeros(n)}
+    fields = {
+        "material": np.zeros(n, np.int32),
+        "eta_eff": np.zeros(n),
+        "rho": np.zeros(n),
+        "plastic_strain": np.zeros(n),
+    }
     gdot = np.array([0.0, 0.1, 1.0])  # 2 eta edot_II = 0, 1, 10  vs  C = 2
     D = np.zeros((n, 2, 2))
     D[:, 0, 1] = D[:, 1, 0] = gdot / 2

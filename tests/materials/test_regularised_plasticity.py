@@ -6,11 +6,10 @@ the UFL twin in :class:`Rheology`, and the guards.
 
 from mpi4py import MPI
 
+import dolfinx
 import numpy as np
 import pytest
 import ufl
-
-import dolfinx
 from dolfinx import fem
 
 from mpic_fenicsx import Swarm
@@ -31,10 +30,14 @@ def test_derivatives_match_finite_differences(law, eta_vp):
     eta_ve, e, ty = _points()
     de, dty = P.yield_viscosity_derivatives(eta_ve, e, ty, eta_vp, law=law)
     h = 1e-6
-    fe = (P.yield_viscosity(eta_ve, e * (1 + h), ty, eta_vp, law)[0]
-          - P.yield_viscosity(eta_ve, e * (1 - h), ty, eta_vp, law)[0]) / (2 * h * e)
-    ft = (P.yield_viscosity(eta_ve, e, ty * (1 + h), eta_vp, law)[0]
-          - P.yield_viscosity(eta_ve, e, ty * (1 - h), eta_vp, law)[0]) / (2 * h * ty)
+    fe = (
+        P.yield_viscosity(eta_ve, e * (1 + h), ty, eta_vp, law)[0]
+        - P.yield_viscosity(eta_ve, e * (1 - h), ty, eta_vp, law)[0]
+    ) / (2 * h * e)
+    ft = (
+        P.yield_viscosity(eta_ve, e, ty * (1 + h), eta_vp, law)[0]
+        - P.yield_viscosity(eta_ve, e, ty * (1 - h), eta_vp, law)[0]
+    ) / (2 * h * ty)
     # away from the kink of the cap (trial stress within 1e-4 of the yield stress)
     far = np.abs(2 * eta_ve * e / ty - 1) > 1e-4
     assert far.sum() > 300
@@ -88,12 +91,23 @@ def test_guards():
     with pytest.raises(ValueError, match="eta_vp"):
         Material("m", eta=1.0, cohesion=1.0, eta_vp=1.0, yield_law="harmonic")
     with np.errstate(all="raise"):  # no 0/0 at zero strain rate or zero yield stress
-        eta, y = P.yield_viscosity([2.0, 2.0, 2.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0], law="harmonic")
+        eta, y = P.yield_viscosity(
+            [2.0, 2.0, 2.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0], law="harmonic"
+        )
     assert np.array_equal(eta, [2.0, 2.0, 0.0]) and np.array_equal(y, [False, False, True])
 
 
 MATS = [
-    Material("vp_reg", eta=5.0, cohesion=1.5, friction=0.4, softening=0.3, eps_0=0.2, eps_1=0.8, eta_vp=2.0),
+    Material(
+        "vp_reg",
+        eta=5.0,
+        cohesion=1.5,
+        friction=0.4,
+        softening=0.3,
+        eps_0=0.2,
+        eps_1=0.8,
+        eta_vp=2.0,
+    ),
     Material("vep_reg", eta=8.0, mu=5.0, cohesion=2.0, friction=0.2, eta_vp=0.5),
     Material("harmonic", eta=6.0, cohesion=1.0, friction=0.5, yield_law="harmonic", eta_min=0.05),
 ]
@@ -107,7 +121,9 @@ def test_rheology_ufl_matches_arrays_and_finite_differences():
     sw = Swarm.fill(msh, 6, seed=2)
     V = fem.functionspace(msh, ("Lagrange", 2, (2,)))
     u, du = fem.Function(V), fem.Function(V)
-    u.interpolate(lambda x: np.stack([np.sin(2 * x[1]) + x[0] ** 2, 0.5 * np.cos(3 * x[0]) - 2 * x[0] * x[1]]))
+    u.interpolate(
+        lambda x: np.stack([np.sin(2 * x[1]) + x[0] ** 2, 0.5 * np.cos(3 * x[0]) - 2 * x[0] * x[1]])
+    )
     du.interpolate(lambda x: np.stack([x[1] ** 2, np.sin(x[0])]))
     Q = fem.functionspace(msh, ("Lagrange", 1))
     p, dp = fem.Function(Q), fem.Function(Q)
@@ -127,7 +143,12 @@ def test_rheology_ufl_matches_arrays_and_finite_differences():
     coeffs["p"] = p
     Du = ufl.sym(ufl.grad(u))
     eta_ufl = rh.ufl_viscosity(Du, coeffs, dt_e)
-    D0, dD, p0, dpp = sw.evaluate(Du), sw.evaluate(ufl.sym(ufl.grad(du))), sw.evaluate(p), sw.evaluate(dp)
+    D0, dD, p0, dpp = (
+        sw.evaluate(Du),
+        sw.evaluate(ufl.sym(ufl.grad(du))),
+        sw.evaluate(p),
+        sw.evaluate(dp),
+    )
     ev = rh.evaluate(f, D0, p0, dt_e)
     ny = MPI.COMM_WORLD.allreduce(int(ev["yielding"].sum()))
     nt = MPI.COMM_WORLD.allreduce(n)
@@ -139,13 +160,22 @@ def test_rheology_ufl_matches_arrays_and_finite_differences():
     for i in (0, 1):
         sel = ev["yielding"] & (mat == i)
         ep = P.plastic_strain_rate(ev["eta_eff"][sel], ev["eta_ve"][sel], ev["edot_II"][sel])
-        assert np.allclose(invariant_II(tau[sel]), ev["tau_y"][sel] + 2 * MATS[i].eta_vp * ep, rtol=1e-10)
+        assert np.allclose(
+            invariant_II(tau[sel]), ev["tau_y"][sel] + 2 * MATS[i].eta_vp * ep, rtol=1e-10
+        )
     h = 1e-6
     for dirn, (dDh, dph) in {"u": (dD, 0 * dpp), "p": (0 * dD, dpp)}.items():
-        fd = (rh.evaluate(f, D0 + h * dDh, p0 + h * dph, dt_e)["eta_eff"]
-              - rh.evaluate(f, D0 - h * dDh, p0 - h * dph, dt_e)["eta_eff"]) / (2 * h)
+        fd = (
+            rh.evaluate(f, D0 + h * dDh, p0 + h * dph, dt_e)["eta_eff"]
+            - rh.evaluate(f, D0 - h * dDh, p0 - h * dph, dt_e)["eta_eff"]
+        ) / (2 * h)
         target, dir_f = (u, du) if dirn == "u" else (p, dp)
         deta = sw.evaluate(ufl.derivative(eta_ufl, target, dir_f))
-        assert np.allclose(deta, fd, rtol=1e-6, atol=1e-8 * max(np.abs(fd).max(initial=0), 1.0)), dirn
+        assert np.allclose(deta, fd, rtol=1e-6, atol=1e-8 * max(np.abs(fd).max(initial=0), 1.0)), (
+            dirn
+        )
         if dirn == "p":
-            assert MPI.COMM_WORLD.allreduce(int(np.count_nonzero(np.abs(fd) > 1e-3)), op=MPI.SUM) > 0.1 * nt
+            assert (
+                MPI.COMM_WORLD.allreduce(int(np.count_nonzero(np.abs(fd) > 1e-3)), op=MPI.SUM)
+                > 0.1 * nt
+            )

@@ -127,14 +127,20 @@ def test_voigt_mandel(d):
         v = T.tensor_to_voigt(A, kind)
         assert v.shape == (4, m)
         assert np.allclose(T.voigt_to_tensor(v, kind), A)
-    assert np.allclose(np.einsum("ni,ni->n", T.tensor_to_mandel(A), T.tensor_to_mandel(B)), T.double_contraction(A, B))
     assert np.allclose(
-        np.einsum("ni,ni->n", T.tensor_to_voigt(A, "stress"), T.tensor_to_voigt(B, "strain")), T.double_contraction(A, B)
+        np.einsum("ni,ni->n", T.tensor_to_mandel(A), T.tensor_to_mandel(B)),
+        T.double_contraction(A, B),
+    )
+    assert np.allclose(
+        np.einsum("ni,ni->n", T.tensor_to_voigt(A, "stress"), T.tensor_to_voigt(B, "strain")),
+        T.double_contraction(A, B),
     )
     # isotropic stiffness C = lam I x I + 2 mu I_sym
     lam, mu = 1.7, 0.6
     I = np.eye(d)
-    C = lam * np.einsum("ij,kl->ijkl", I, I) + mu * (np.einsum("ik,jl->ijkl", I, I) + np.einsum("il,jk->ijkl", I, I))
+    C = lam * np.einsum("ij,kl->ijkl", I, I) + mu * (
+        np.einsum("ik,jl->ijkl", I, I) + np.einsum("il,jk->ijkl", I, I)
+    )
     C = np.broadcast_to(C, (4, d, d, d, d))
     CA = np.einsum("nijkl,nkl->nij", C, A)
     M = T.tensor4_to_mandel(C)
@@ -142,7 +148,9 @@ def test_voigt_mandel(d):
     assert np.allclose(np.einsum("nij,nj->ni", M, T.tensor_to_mandel(A)), T.tensor_to_mandel(CA))
     assert np.allclose(T.mandel_to_tensor4(M), C)
     V = T.tensor4_to_voigt(C)
-    assert np.allclose(np.einsum("nij,nj->ni", V, T.tensor_to_voigt(A, "strain")), T.tensor_to_voigt(CA, "stress"))
+    assert np.allclose(
+        np.einsum("nij,nj->ni", V, T.tensor_to_voigt(A, "strain")), T.tensor_to_voigt(CA, "stress")
+    )
     assert np.allclose(T.voigt_to_tensor4(V), C)
     assert np.isclose(V[0, -1, -1], mu) and np.isclose(M[0, -1, -1], 2 * mu)
 

@@ -5,7 +5,6 @@ from mpi4py import MPI
 
 import numpy as np
 import pytest
-
 from dolfinx import mesh
 
 from mpic_fenicsx import Swarm
@@ -24,10 +23,17 @@ STRAINS = [0.001, 0.006]
 def _bcs(length):
     return [
         DisplacementBC(lambda x: np.isclose(x[0], 0.0), None, components=[0], name="left"),
-        DisplacementBC(lambda x: np.isclose(x[0], 0.0) & np.isclose(x[1], 0.0), None, components=[1], name="pin"),
+        DisplacementBC(
+            lambda x: np.isclose(x[0], 0.0) & np.isclose(x[1], 0.0),
+            None,
+            components=[1],
+            name="pin",
+        ),
         DisplacementBC(
             lambda x: np.isclose(x[0], length),
-            lambda x, t0, t1: np.vstack([np.full(x.shape[1], (t1 - t0) * length), np.zeros(x.shape[1])]),
+            lambda x, t0, t1: np.vstack(
+                [np.full(x.shape[1], (t1 - t0) * length), np.zeros(x.shape[1])]
+            ),
             components=[0],
             name="right",
         ),
@@ -51,7 +57,14 @@ def macro_strip(material_factory, fe2=True):
 
 
 def dp_fe2(sw, **kw):
-    rve = RVE(J2Material([FERRITE, MARTENSITE]), phase=dp_unit_cell(), n=4, bc="periodic", per_cell=4, seed=1)
+    rve = RVE(
+        J2Material([FERRITE, MARTENSITE]),
+        phase=dp_unit_cell(),
+        n=4,
+        bc="periodic",
+        per_cell=4,
+        seed=1,
+    )
     return FE2Material(rve, sw, **kw)
 
 
@@ -78,7 +91,9 @@ def test_same_response_on_any_rank_count():
 
 def test_one_phase_fe2_equals_direct_j2():
     def one_phase(sw):
-        return FE2Material(RVE(J2Material([FERRITE]), n=2, bc="periodic", particles="regular", per_cell=4), sw)
+        return FE2Material(
+            RVE(J2Material([FERRITE]), n=2, bc="periodic", particles="regular", per_cell=4), sw
+        )
 
     R, S, _, _ = macro_strip(one_phase)
     Rd, Sd, _, _ = macro_strip(lambda sw: J2Material([FERRITE]), fe2=False)
@@ -87,7 +102,9 @@ def test_one_phase_fe2_equals_direct_j2():
 
 
 @pytest.mark.parametrize(
-    "policy", [dict(skip_tol=2e-3), dict(shared_elastic_tangent=True), dict(modified_newton=True)], ids=["a", "b", "c"]
+    "policy",
+    [dict(skip_tol=2e-3), dict(shared_elastic_tangent=True), dict(modified_newton=True)],
+    ids=["a", "b", "c"],
 )
 def test_reuse_policies_close_to_full(policy):
     R0, _, _, m0 = macro_strip(dp_fe2)
@@ -109,6 +126,7 @@ def test_state_is_in_the_swarm_and_survives_checkpoint(tmp_path):
     path = comm.bcast(str(tmp_path / "fe2.h5") if comm.rank == 0 else None, root=0)
     sw.checkpoint(path)
     sw2 = Swarm.restart(path, sw.mesh)
+
     def by_id(swarm):
         ids = np.concatenate(comm.allgather(swarm.ids))
         st = np.concatenate(comm.allgather(swarm.fields["rve_state"]))
@@ -185,11 +203,18 @@ def test_failed_macro_step_raises_increment_failed_with_its_progress():
     msh = mesh.create_rectangle(comm, [[0, 0], [3, 1]], [3, 1], mesh.CellType.triangle)
     sw = Swarm.gauss(msh, 1)
     mat = dp_fe2(sw)
-    solver = FE2Solver(sw, mat, degree=1, mode="follow", bcs=_bcs(3.0), rtol=1e-9, max_iterations=1, max_cutbacks=0)
+    solver = FE2Solver(
+        sw, mat, degree=1, mode="follow", bcs=_bcs(3.0), rtol=1e-9, max_iterations=1, max_cutbacks=0
+    )
     with pytest.raises(IncrementFailed) as info:
         solver.step(STRAINS[0])  # one Newton iteration cannot converge this step
     e = info.value
-    assert e.t_reached == 0.0 and e.t_target == STRAINS[0] and e.result is not None and not e.result.converged
+    assert (
+        e.t_reached == 0.0
+        and e.t_target == STRAINS[0]
+        and e.result is not None
+        and not e.result.converged
+    )
     assert solver.t == 0.0 and mat._trial is None
     res = solver.step(STRAINS[0], raise_on_failure=False)
     assert not res.converged and res.t_reached == 0.0 and mat._trial is None

@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 
 from mpic_fenicsx.materials.j2 import J2Material, J2Phase, SwiftHardening
-from mpic_fenicsx.multiscale import DP_FRACTIONS, MESHES_DIR, RVE, TRIP_FRACTIONS, dp_unit_cell, mesh_from_geo
+from mpic_fenicsx.multiscale import (
+    DP_FRACTIONS,
+    MESHES_DIR,
+    RVE,
+    TRIP_FRACTIONS,
+    dp_unit_cell,
+    mesh_from_geo,
+)
 
 E, NU = 210.0, 0.3
 FERRITE = J2Phase(E, NU, SwiftHardening(0.500, 93.0, 0.21))
@@ -16,14 +23,24 @@ MARTENSITE = J2Phase(E, NU, SwiftHardening(2.550, 800.0, 0.20))
 F_PL = np.array([[1.02, 0.003], [0.001, 0.99]])
 
 
-@pytest.mark.parametrize("name, fractions", [("dp_unit_cell", DP_FRACTIONS), ("trip_unit_cell", TRIP_FRACTIONS)])
+@pytest.mark.parametrize(
+    "name, fractions", [("dp_unit_cell", DP_FRACTIONS), ("trip_unit_cell", TRIP_FRACTIONS)]
+)
 @pytest.mark.parametrize("quad", [False, True], ids=["tri", "quad"])
 def test_body_fitted_fractions_are_exact(name, fractions, quad):
     msh, phase = mesh_from_geo(name, h=0.2, quad=quad)
     assert msh.comm.size == 1
     assert msh.topology.cell_name() == ("quadrilateral" if quad else "triangle")
     mat = J2Material([FERRITE] * len(fractions))
-    rve = RVE(mat, mesh=msh, cell_phase=phase, bc="periodic", particles="gauss", per_cell=2, fractions=fractions)
+    rve = RVE(
+        mat,
+        mesh=msh,
+        cell_phase=phase,
+        bc="periodic",
+        particles="gauss",
+        per_cell=2,
+        fractions=fractions,
+    )
     # Gauss weights integrate the cell areas exactly: fractions to round-off
     assert np.allclose(rve.fractions, fractions, rtol=0, atol=1e-12), rve.fractions
 
@@ -33,7 +50,9 @@ def test_body_fitted_one_material_is_the_material(bc):
     """All phases the same material: the homogenized P is the pointwise one."""
     msh, phase = mesh_from_geo("dp_unit_cell", h=0.25)
     mat = J2Material([FERRITE, FERRITE])
-    res = RVE(mat, mesh=msh, cell_phase=phase, bc=bc, particles="gauss", per_cell=2).solve(F_PL, commit=False)
+    res = RVE(mat, mesh=msh, cell_phase=phase, bc=bc, particles="gauss", per_cell=2).solve(
+        F_PL, commit=False
+    )
     F = np.eye(3)
     F[:2, :2] = F_PL
     r = mat.update(F[None], np.eye(3)[None], np.zeros(1))
@@ -48,9 +67,15 @@ def test_body_fitted_fem_close_to_mpic_grid():
     and the two-phase cell is stiffer than pure ferrite."""
     mat = J2Material([FERRITE, MARTENSITE])
     msh, phase = mesh_from_geo(MESHES_DIR / "dp_unit_cell.geo", h=0.1)
-    fem = RVE(mat, mesh=msh, cell_phase=phase, bc="periodic", particles="gauss", per_cell=2).solve(F_PL, tangent=False)
-    mpic = RVE(mat, phase=dp_unit_cell(), n=8, bc="periodic", per_cell=9, seed=2).solve(F_PL, tangent=False)
-    pure = RVE(J2Material([FERRITE]), n=1, bc="periodic", particles="gauss", per_cell=1).solve(F_PL, tangent=False)
+    fem = RVE(mat, mesh=msh, cell_phase=phase, bc="periodic", particles="gauss", per_cell=2).solve(
+        F_PL, tangent=False
+    )
+    mpic = RVE(mat, phase=dp_unit_cell(), n=8, bc="periodic", per_cell=9, seed=2).solve(
+        F_PL, tangent=False
+    )
+    pure = RVE(J2Material([FERRITE]), n=1, bc="periodic", particles="gauss", per_cell=1).solve(
+        F_PL, tangent=False
+    )
     assert abs(mpic.P[0, 0] / fem.P[0, 0] - 1) < 0.03, (mpic.P[0, 0], fem.P[0, 0])
     assert fem.P[0, 0] > 1.05 * pure.P[0, 0]
 

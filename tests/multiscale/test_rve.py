@@ -2,7 +2,6 @@
 phase layouts and bad input.  RVEs live on MPI.COMM_SELF, so every rank runs the same
 tiny problems (serial and under mpiexec)."""
 
-from mpi4py import MPI
 
 import numpy as np
 import pytest
@@ -122,7 +121,10 @@ def test_periodic_softer_than_linear_between_reuss_and_voigt():
     assert np.all(dp <= dl * (1 + 1e-12))
     assert np.all(np.diag(reuss) <= dp) and np.all(dl <= np.diag(voigt))
     # as matrices: Voigt - linear and periodic - Reuss positive semi-definite
-    assert np.linalg.eigvalsh(0.5 * (voigt - out["linear"]) + 0.5 * (voigt - out["linear"]).T).min() > -1e-9
+    assert (
+        np.linalg.eigvalsh(0.5 * (voigt - out["linear"]) + 0.5 * (voigt - out["linear"]).T).min()
+        > -1e-9
+    )
     assert np.linalg.eigvalsh(out["periodic"] - reuss).min() > -1e-9
 
 
@@ -149,14 +151,23 @@ def test_objectivity(bc):
 
 def test_unit_cells_and_image():
     mat = J2Material([FERRITE, MARTENSITE])
-    rve = RVE(mat, phase=dp_unit_cell(), n=5, per_cell=9, particles="regular", fractions=DP_FRACTIONS)
+    rve = RVE(
+        mat, phase=dp_unit_cell(), n=5, per_cell=9, particles="regular", fractions=DP_FRACTIONS
+    )
     assert np.allclose(rve.fractions, DP_FRACTIONS, atol=0.04)
     # phases follow the particles, not the cells: some cells hold two phases
     ph, cells = rve.swarm.fields["material"], rve.swarm.cells
     mixed = [c for c in np.unique(cells) if len(np.unique(ph[cells == c])) > 1]
     assert mixed
     mat3 = J2Material([FERRITE, AUSTENITE, MARTENSITE])
-    rve3 = RVE(mat3, phase=trip_unit_cell(), n=8, per_cell=16, particles="regular", fractions=TRIP_FRACTIONS)
+    rve3 = RVE(
+        mat3,
+        phase=trip_unit_cell(),
+        n=8,
+        per_cell=16,
+        particles="regular",
+        fractions=TRIP_FRACTIONS,
+    )
     assert np.allclose(rve3.fractions, TRIP_FRACTIONS, atol=0.02), rve3.fractions
     img = np.zeros((10, 10), dtype=np.int32)
     img[:5, :] = 1  # top half

@@ -46,8 +46,15 @@ def test_one_phase_3d_is_the_phase(cell, bc):
 
 def two_phase(bc, shift=0.0):
     dp = dp_unit_cell()
-    return RVE(J2Material([FERRITE, MARTENSITE]), phase=lambda X: dp(np.mod(X + shift, 1.0)), n=3,
-               cell="hexahedron", bc=bc, particles="regular", per_cell=8)
+    return RVE(
+        J2Material([FERRITE, MARTENSITE]),
+        phase=lambda X: dp(np.mod(X + shift, 1.0)),
+        n=3,
+        cell="hexahedron",
+        bc=bc,
+        particles="regular",
+        per_cell=8,
+    )
 
 
 @pytest.mark.parametrize("bc", ["linear", "periodic"])
@@ -61,8 +68,10 @@ def test_tangent_3d_vs_central_differences(bc):
         for L in range(3):
             dF = np.zeros((3, 3))
             dF[k, L] = h
-            A[:, :, k, L] = (rve.solve(F_PL + dF, tangent=False, commit=False).P
-                             - rve.solve(F_PL - dF, tangent=False, commit=False).P) / (2 * h)
+            A[:, :, k, L] = (
+                rve.solve(F_PL + dF, tangent=False, commit=False).P
+                - rve.solve(F_PL - dF, tangent=False, commit=False).P
+            ) / (2 * h)
     assert rel(res.A, A) <= 1e-6, rel(res.A, A)
 
 
@@ -72,14 +81,20 @@ def test_periodic_3d_invariant_under_periodic_shift_of_the_phases():
     out = {}
     for bc in ("periodic", "linear"):
         a = two_phase(bc).solve(F_PL, tangent=False, commit=False).P
-        b = two_phase(bc, shift=np.array([1.0, 2.0, 0.0]) / 3).solve(F_PL, tangent=False, commit=False).P
+        b = (
+            two_phase(bc, shift=np.array([1.0, 2.0, 0.0]) / 3)
+            .solve(F_PL, tangent=False, commit=False)
+            .P
+        )
         out[bc] = rel(b, a)
     assert out["periodic"] < 1e-9, out
     assert out["linear"] > 1e-4, out
 
 
 def test_3d_bad_input():
-    rve = RVE(J2Material([FERRITE]), n=1, cell="hexahedron", bc="linear", particles="gauss", per_cell=1)
+    rve = RVE(
+        J2Material([FERRITE]), n=1, cell="hexahedron", bc="linear", particles="gauss", per_cell=1
+    )
     with pytest.raises(ValueError, match="3x3 F_macro"):
         rve.solve(np.eye(2))
     with pytest.raises(ValueError, match="F_macro"):

@@ -38,7 +38,10 @@ def test_degrees_of_demo_poisson():
     L = ufl.inner(f, v) * ufl.dx + ufl.inner(g, v) * ufl.ds
     assert quadrature_degrees(a) == {("cell", "otherwise"): [0]}
     # exp of a quadratic: 2 + 2, times the P1 test function
-    assert quadrature_degrees(L) == {("cell", "otherwise"): [5], ("exterior_facet", "otherwise"): [4]}
+    assert quadrature_degrees(L) == {
+        ("cell", "otherwise"): [5],
+        ("exterior_facet", "otherwise"): [4],
+    }
     assert cell_quadrature_degree([a, L]) == 5
     # the measure's degree wins over the estimate; integrals with it stay separate
     b = a + u * v * ufl.dx(degree=7)
@@ -65,7 +68,9 @@ def test_degree_is_the_one_dolfinx_uses(cell):
         default = total(integrand * ufl.dx)
         assert abs(total(integrand * ufl.dx(degree=q)) - default) <= 1e-15 * abs(default)
         lower = q - 1  # Gauss-Jacobi rules of degrees 2n - 2 and 2n - 1 are the same
-        while len(basix.make_quadrature(mesh.basix_cell(), lower)[1]) == len(basix.make_quadrature(mesh.basix_cell(), q)[1]):
+        while len(basix.make_quadrature(mesh.basix_cell(), lower)[1]) == len(
+            basix.make_quadrature(mesh.basix_cell(), q)[1]
+        ):
             lower -= 1
         assert abs(total(integrand * ufl.dx(degree=lower)) - default) > 1e-12 * abs(default)
 
@@ -112,6 +117,8 @@ def test_gauss_needs_one_of_degree_and_form():
     with pytest.raises(ValueError, match="exactly one of degree and form"):
         Swarm.gauss(mesh, 2, form=ufl.SpatialCoordinate(mesh)[0] * ufl.dx(domain=mesh))
     with pytest.raises(TypeError, match="not a compiled dolfinx.fem.Form"):
-        Swarm.gauss(mesh, form=dolfinx.fem.form(ufl.SpatialCoordinate(mesh)[0] * ufl.dx(domain=mesh)))
+        Swarm.gauss(
+            mesh, form=dolfinx.fem.form(ufl.SpatialCoordinate(mesh)[0] * ufl.dx(domain=mesh))
+        )
     with pytest.raises(ValueError, match="no cell"):
         Swarm.gauss(mesh, form=ufl.SpatialCoordinate(mesh)[0] * ufl.ds(domain=mesh))

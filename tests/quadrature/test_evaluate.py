@@ -6,8 +6,6 @@ import basix
 import numpy as np
 import pytest
 import ufl
-
-import dolfinx
 from dolfinx import fem, mesh
 
 from mpic_fenicsx import Swarm

@@ -3,12 +3,11 @@
 from mpi4py import MPI
 from petsc4py import PETSc
 
+import dolfinx
+import dolfinx.fem.petsc
 import numpy as np
 import pytest
 import ufl
-
-import dolfinx
-import dolfinx.fem.petsc
 from dolfinx import fem, mesh
 
 import mpic_fenicsx
@@ -130,7 +129,9 @@ def test_population_control_is_applied():
     A.scatter_reverse()
     assert np.all(np.diff(sw.cell_offsets) > 0)
     # the mass matrix integrates 1 exactly with volume weights: sum of entries = |domain|
-    total = msh.comm.allreduce(A.to_scipy().sum() if msh.comm.size == 1 else _owned_sum(A, V), op=MPI.SUM)
+    total = msh.comm.allreduce(
+        A.to_scipy().sum() if msh.comm.size == 1 else _owned_sum(A, V), op=MPI.SUM
+    )
     assert abs(total - 1.0) < 1e-12
 
 
@@ -146,12 +147,16 @@ def test_linear_and_nonlinear_problem():
     V = fem.functionspace(msh, ("Lagrange", 1))
     u, v = ufl.TrialFunction(V), ufl.TestFunction(V)
     fdim = msh.topology.dim - 1
-    facets = mesh.locate_entities_boundary(msh, fdim, lambda x: np.isclose(x[0], 0.0) | np.isclose(x[0], 1.0))
+    facets = mesh.locate_entities_boundary(
+        msh, fdim, lambda x: np.isclose(x[0], 0.0) | np.isclose(x[0], 1.0)
+    )
     bc = fem.dirichletbc(0.0, fem.locate_dofs_topological(V, fdim, facets), V)
     a = ufl.inner(ufl.grad(u), ufl.grad(v)) * sw.dx
     L = fem.Constant(msh, 1.0) * v * sw.dx
     opts = {"ksp_type": "preonly", "pc_type": "lu"}
-    problem = mpic_fenicsx.LinearProblem(a, L, bcs=[bc], petsc_options=opts, petsc_options_prefix="mpic_lp_")
+    problem = mpic_fenicsx.LinearProblem(
+        a, L, bcs=[bc], petsc_options=opts, petsc_options_prefix="mpic_lp_"
+    )
     uh = problem.solve()
     dxq = ufl.dx(metadata={"quadrature_degree": 2})
     ref = dolfinx.fem.petsc.LinearProblem(
@@ -167,7 +172,9 @@ def test_linear_and_nonlinear_problem():
     w = fem.Function(V)
     F = (1 + w**2) * ufl.inner(ufl.grad(w), ufl.grad(v)) * sw.dx - v * sw.dx
     nl_opts = {"snes_type": "newtonls", "snes_rtol": 1e-12, "snes_atol": 1e-12, **opts}
-    problem = mpic_fenicsx.NonlinearProblem(F, w, bcs=[bc], petsc_options=nl_opts, petsc_options_prefix="mpic_nl_")
+    problem = mpic_fenicsx.NonlinearProblem(
+        F, w, bcs=[bc], petsc_options=nl_opts, petsc_options_prefix="mpic_nl_"
+    )
     problem.solve()
     assert problem.solver.getConvergedReason() > 0
     w_ref = fem.Function(V)
@@ -245,6 +252,10 @@ def test_interior_facet_terms_with_particle_volume_terms():
     assert y2.norm() > 1.0
     assert y1.norm() < 1e-12 * y2.norm(), y1.norm() / y2.norm()
     # the rank-0 form: energy of w
-    ep = MPI.COMM_WORLD.allreduce(fem.assemble_scalar(pform(ufl.replace(sipg(sw.dx), {u: w, v: w}))))
-    eg = MPI.COMM_WORLD.allreduce(fem.assemble_scalar(fem.form(ufl.replace(sipg(ufl.dx(degree=2)), {u: w, v: w}))))
+    ep = MPI.COMM_WORLD.allreduce(
+        fem.assemble_scalar(pform(ufl.replace(sipg(sw.dx), {u: w, v: w})))
+    )
+    eg = MPI.COMM_WORLD.allreduce(
+        fem.assemble_scalar(fem.form(ufl.replace(sipg(ufl.dx(degree=2)), {u: w, v: w})))
+    )
     assert abs(ep - eg) < 1e-12 * abs(eg)

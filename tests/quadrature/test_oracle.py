@@ -9,12 +9,11 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 import basix.ufl
+import dolfinx
+import dolfinx.fem.petsc
 import numpy as np
 import pytest
 import ufl
-
-import dolfinx
-import dolfinx.fem.petsc
 from dolfinx import fem, mesh
 
 from mpic_fenicsx import Swarm
@@ -197,7 +196,10 @@ def test_stokes_blocks(cellname, gdeg):
 
     def blocks(eta, dx_):
         a = [
-            [2 * eta * ufl.inner(ufl.sym(ufl.grad(u)), ufl.sym(ufl.grad(v))) * dx_, -ufl.div(v) * p * dx_],
+            [
+                2 * eta * ufl.inner(ufl.sym(ufl.grad(u)), ufl.sym(ufl.grad(v))) * dx_,
+                -ufl.div(v) * p * dx_,
+            ],
             [-q * ufl.div(u) * dx_, None],
         ]
         L = [ufl.inner(eta * f, v) * dx_, ufl.inner(fem.Constant(msh, 0.0), q) * dx_]
@@ -223,7 +225,11 @@ def test_nonlinear_viscosity_jacobian(cellname, gdeg):
     V = fem.functionspace(msh, ("Lagrange", 2, (d,)))
     v, du = ufl.TestFunction(V), ufl.TrialFunction(V)
     uh = fem.Function(V)
-    uh.interpolate(lambda y: np.vstack([np.sin(y[0] + 2 * y[1]), y[0] * y[1]] + ([y[2] ** 2] if d == 3 else [])))
+    uh.interpolate(
+        lambda y: np.vstack(
+            [np.sin(y[0] + 2 * y[1]), y[0] * y[1]] + ([y[2] ** 2] if d == 3 else [])
+        )
+    )
     _particle_values(sw, "eta0", (), lambda xp: 2.0 + np.cos(xp[:, 1]))
     x = ufl.SpatialCoordinate(msh)
     n_exp = fem.Constant(msh, 0.5)

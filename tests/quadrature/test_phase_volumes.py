@@ -126,8 +126,14 @@ def test_rve_realises_the_exact_phase_fractions(phase_volumes):
 
     ferrite = J2Phase(210.0, 0.3, SwiftHardening(0.500, 93.0, 0.21))
     martensite = J2Phase(210.0, 0.3, SwiftHardening(2.550, 800.0, 0.20))
-    rve = RVE(J2Material([ferrite, martensite]), phase=dp_unit_cell(), n=8, per_cell=9, seed=2,
-              phase_volumes=phase_volumes)
+    rve = RVE(
+        J2Material([ferrite, martensite]),
+        phase=dp_unit_cell(),
+        n=8,
+        per_cell=9,
+        seed=2,
+        phase_volumes=phase_volumes,
+    )
     err = np.abs(rve.fractions - DP_FRACTIONS).max()
     if phase_volumes:
         assert err < 1e-12 and rve.phase_misses == 0 and rve.phase_particles_added > 0

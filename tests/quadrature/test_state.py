@@ -2,12 +2,11 @@
 
 from mpi4py import MPI
 
+import dolfinx
+import dolfinx.fem.petsc
 import numpy as np
 import pytest
 import ufl
-
-import dolfinx
-import dolfinx.fem.petsc
 from dolfinx import fem, mesh
 
 import mpic_fenicsx
@@ -112,7 +111,9 @@ def test_getters_and_evaluate_never_communicate():
     comm.barrier()
 
 
-@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # DOLFINx __del__ after a failed __init__
+@pytest.mark.filterwarnings(
+    "ignore::pytest.PytestUnraisableExceptionWarning"
+)  # DOLFINx __del__ after a failed __init__
 def test_dolfinx_form_with_swarm_measure_names_mpic_form():
     msh = mesh.create_unit_square(comm, 3, 3)
     sw = Swarm.fill(msh, 3)
@@ -126,7 +127,9 @@ def test_dolfinx_form_with_swarm_measure_names_mpic_form():
     with pytest.raises(exc, match=msg):
         fem.form(u * v * sw.dx)
     with pytest.raises(exc, match=msg):
-        dolfinx.fem.petsc.LinearProblem(u * v * sw.dx, v * sw.dx, petsc_options_prefix="t_state_lp_")
+        dolfinx.fem.petsc.LinearProblem(
+            u * v * sw.dx, v * sw.dx, petsc_options_prefix="t_state_lp_"
+        )
 
 
 def test_dolfinx_problem_accepts_compiled_swarm_forms():
@@ -137,7 +140,9 @@ def test_dolfinx_problem_accepts_compiled_swarm_forms():
     uh = fem.Function(V)
     opts = {"ksp_type": "preonly", "pc_type": "lu"}
     a, L = mpic_fenicsx.form(u * v * sw.dx), mpic_fenicsx.form(2.0 * v * sw.dx)
-    p = dolfinx.fem.petsc.LinearProblem(a, L, u=uh, petsc_options=opts, petsc_options_prefix="t_state_ok_")
+    p = dolfinx.fem.petsc.LinearProblem(
+        a, L, u=uh, petsc_options=opts, petsc_options_prefix="t_state_ok_"
+    )
     p.solve()
     assert np.allclose(uh.x.array, 2.0, atol=1e-10)
 
@@ -162,7 +167,9 @@ def test_tagged_subdomains_match_dolfinx(how):
     tdim = msh.topology.dim
     nc = msh.topology.index_map(tdim).size_local
     mid = dolfinx.mesh.compute_midpoints(msh, tdim, np.arange(nc, dtype=np.int32))
-    marker = np.where(mid[:, 0] < 0.5, 1, 2).astype(np.int32) + (mid[:, 1] > 0.7).astype(np.int32) * 2
+    marker = (
+        np.where(mid[:, 0] < 0.5, 1, 2).astype(np.int32) + (mid[:, 1] > 0.7).astype(np.int32) * 2
+    )
     tags = mesh.meshtags(msh, tdim, np.arange(nc, dtype=np.int32), marker)
     sw = Swarm.gauss(msh, 2)
     V = fem.functionspace(msh, ("Lagrange", 1))
@@ -170,16 +177,26 @@ def test_tagged_subdomains_match_dolfinx(how):
     x = ufl.SpatialCoordinate(msh)
     dxg = ufl.Measure("dx", domain=msh, subdomain_data=tags, metadata={"quadrature_degree": 2})
     for i in (1, 2, 3, 4):
-        dxs = sw.dx(i, subdomain_data=tags) if how == "call" else sw.dx(subdomain_data=tags, subdomain_id=i)
+        dxs = (
+            sw.dx(i, subdomain_data=tags)
+            if how == "call"
+            else sw.dx(subdomain_data=tags, subdomain_id=i)
+        )
         A = fem.assemble_matrix(mpic_fenicsx.form(u * v * dxs + x[0] * u * v * dxs))
         B = fem.assemble_matrix(fem.form(u * v * dxg(i) + x[0] * u * v * dxg(i)))
         A.scatter_reverse()
         B.scatter_reverse()
-        diff = comm.allreduce(float(np.abs((A.to_scipy() - B.to_scipy()).toarray()).max(initial=0.0)), op=MPI.MAX)
+        diff = comm.allreduce(
+            float(np.abs((A.to_scipy() - B.to_scipy()).toarray()).max(initial=0.0)), op=MPI.MAX
+        )
         norm = comm.allreduce(float(np.abs(B.to_scipy().toarray()).max(initial=0.0)), op=MPI.MAX)
         assert norm > 1e-3 and diff < 1e-12 * norm
     # two subdomains and the whole domain in one form
-    s = _sum(mpic_fenicsx.form(x[1] * sw.dx(1, subdomain_data=tags) + x[1] * sw.dx(3, subdomain_data=tags)))
+    s = _sum(
+        mpic_fenicsx.form(
+            x[1] * sw.dx(1, subdomain_data=tags) + x[1] * sw.dx(3, subdomain_data=tags)
+        )
+    )
     ref = _sum(fem.form(x[1] * dxg(1) + x[1] * dxg(3)))
     assert abs(s - ref) < 1e-13 and ref > 0.05
 

@@ -32,7 +32,13 @@ def _reference(V, b, tol):
         (lambda: dolfinx.mesh.create_unit_cube(comm, 6, 6, 6), 12, 1),
         (lambda: dolfinx.mesh.create_unit_cube(comm, 4, 4, 4), 24, 2),
         (lambda: dolfinx.mesh.create_unit_square(comm, 16, 16), 7, 2),
-        (lambda: dolfinx.mesh.create_unit_square(comm, 8, 8, cell_type=dolfinx.mesh.CellType.quadrilateral), 9, 2),
+        (
+            lambda: dolfinx.mesh.create_unit_square(
+                comm, 8, 8, cell_type=dolfinx.mesh.CellType.quadrilateral
+            ),
+            9,
+            2,
+        ),
     ],
 )
 def test_moment_kernel_matches_python_reference(make, per_cell, k):
@@ -44,7 +50,9 @@ def test_moment_kernel_matches_python_reference(make, per_cell, k):
     QT = np.ascontiguousarray(W.moment_basis(geom.basix_cell, k, s.X).T)
     sel = np.arange(nown, dtype=np.int32)
     out = np.zeros(s.num_local)
-    status = weight_kernels.moment_fit(QT, s.cell_offsets[sel], per_cell, b, vol, W.MOMENT_TOLERANCE, 12, out)
+    status = weight_kernels.moment_fit(
+        QT, s.cell_offsets[sel], per_cell, b, vol, W.MOMENT_TOLERANCE, 12, out
+    )
     idx = s.cell_offsets[sel][:, None] + np.arange(per_cell)
     V = np.transpose(QT.T[:, idx], (1, 0, 2))
     w_ref, good = _reference(V, b / vol[:, None], W.MOMENT_TOLERANCE)
@@ -82,7 +90,9 @@ def test_moment_kernel_least_distance_path():
     start = np.arange(n, dtype=np.int64) * 6
     for maxit in (1, 12):
         out[:] = 0.0
-        status = weight_kernels.moment_fit(np.ascontiguousarray(Q.T), start, 6, b, np.ones(n), 1e-12, maxit, out)
+        status = weight_kernels.moment_fit(
+            np.ascontiguousarray(Q.T), start, 6, b, np.ones(n), 1e-12, maxit, out
+        )
         V = np.transpose(Q.reshape(3, n, 6), (1, 0, 2))
         w_ref, good = _reference(V, b, 1e-12)
         assert np.array_equal(status > 0, good)
@@ -90,14 +100,19 @@ def test_moment_kernel_least_distance_path():
         assert np.allclose(w[good], w_ref[good], rtol=0, atol=1e-12)
         found = int((status == 2).sum())
         if maxit == 1:
-            assert found > 10  # one active-set round settles few cells: the exact solve does the rest
+            assert (
+                found > 10
+            )  # one active-set round settles few cells: the exact solve does the rest
     assert 0 < int((status == 0).sum()) < n
 
 
 @pytest.mark.parametrize("cell", ["triangle", "tetrahedron"])
 def test_voronoi_kernel_owners_by_brute_force(cell):
-    mesh = (dolfinx.mesh.create_unit_square(comm, 5, 5) if cell == "triangle"
-            else dolfinx.mesh.create_unit_cube(comm, 3, 3, 3))
+    mesh = (
+        dolfinx.mesh.create_unit_square(comm, 5, 5)
+        if cell == "triangle"
+        else dolfinx.mesh.create_unit_cube(comm, 3, 3, 3)
+    )
     s = Swarm.fill(mesh, 7, seed=2)
     geom = s.locator.geom
     w = W.voronoi_weights(s, 6)
@@ -128,11 +143,17 @@ def test_cells_beyond_the_kernel_sizes_use_the_numpy_algorithms():
     sums = np.add.reduceat(v, s.cell_offsets[:-1]) if s.num_local else np.zeros(0)
     assert np.allclose(sums, W.cell_volumes(s), rtol=1e-13, atol=0)
     # 4**2 samples per cell: at most 16 particles of a cell own one
-    nz = np.add.reduceat((v > 0).astype(int), s.cell_offsets[:-1]) if s.num_local else np.zeros(0, int)
+    nz = (
+        np.add.reduceat((v > 0).astype(int), s.cell_offsets[:-1])
+        if s.num_local
+        else np.zeros(0, int)
+    )
     assert np.all((nz >= 1) & (nz <= 16))
 
 
-@pytest.mark.parametrize("cell", ["interval", "triangle", "tetrahedron", "quadrilateral", "hexahedron"])
+@pytest.mark.parametrize(
+    "cell", ["interval", "triangle", "tetrahedron", "quadrilateral", "hexahedron"]
+)
 @pytest.mark.parametrize("k", [0, 1, 2, 3, 4])
 def test_compiled_moment_basis_equals_basix(cell, k):
     from mpic_fenicsx.quadrature.moment_fit import moment_basis, moment_basis_rows
@@ -146,4 +167,6 @@ def test_compiled_moment_basis_equals_basix(cell, k):
     got = moment_basis_rows(ct, k, X)
     assert got.shape == want.shape and got.flags.c_contiguous
     assert np.abs(got - want).max() <= 1e-12 * max(1.0, np.abs(want).max())
-    assert np.array_equal(moment_basis_rows(ct, k, X[:10]), np.ascontiguousarray(want[:10]))  # few points: basix
+    assert np.array_equal(
+        moment_basis_rows(ct, k, X[:10]), np.ascontiguousarray(want[:10])
+    )  # few points: basix

@@ -126,7 +126,11 @@ def test_infeasible_moment_cells_fall_back_and_are_counted():
     mesh = make_mesh("triangle")
     s = Swarm.fill(mesh, 1, layout="random", seed=1)
     # one cell gets 8 more particles (6 moments of degree 2): the scheme can be set
-    s.add_particles(np.array([[0.03 + 0.01 * i, 0.02] for i in range(8)]) if comm.rank == 0 else np.zeros((0, 2)))
+    s.add_particles(
+        np.array([[0.03 + 0.01 * i, 0.02] for i in range(8)])
+        if comm.rank == 0
+        else np.zeros((0, 2))
+    )
     with pytest.warns(RuntimeWarning) if comm.rank == 0 else contextlib.nullcontext():
         set_weights(s, "moment:2")
     w = s.weights
@@ -147,7 +151,11 @@ class _Tripwire:
 
 
 def fallback_warnings(record):
-    return [str(r.message) for r in record if issubclass(r.category, RuntimeWarning) and "Voronoi" in str(r.message)]
+    return [
+        str(r.message)
+        for r in record
+        if issubclass(r.category, RuntimeWarning) and "Voronoi" in str(r.message)
+    ]
 
 
 def test_fallback_warning_on_rank_0_once_per_set_weights_and_relocation():
@@ -201,7 +209,9 @@ def test_no_warning_without_fallback_and_none_from_local_rebuilds():
     assert fallback_warnings(rec) == []
 
 
-@pytest.mark.parametrize("scheme,fragment", [("moment:0", "k=0"), ("moment:30", "k=30"), ("moment:3", "k=3")])
+@pytest.mark.parametrize(
+    "scheme,fragment", [("moment:0", "k=0"), ("moment:30", "k=30"), ("moment:3", "k=3")]
+)
 def test_moment_degrees_the_particles_cannot_carry_raise(scheme, fragment):
     # 9 particles per triangle: dim P_2 = 6 fits, dim P_3 = 10 does not, in any cell
     s = Swarm.fill(make_mesh("triangle"), 9, layout="random", seed=1)
@@ -262,7 +272,11 @@ def test_voronoi_nearest_particle_brute_force():
     lo, hi = s.cell_offsets[c], s.cell_offsets[c + 1]
     xs = geom.push_forward(np.zeros(len(Xs), np.int32), Xs)
     d = np.linalg.norm(xs[:, None, :] - s.x[None, lo:hi, :], axis=2)
-    expect = np.bincount(np.argmin(d, axis=1), weights=ws * geom.abs_det_jacobian(np.zeros(len(Xs), np.int32), Xs), minlength=hi - lo)
+    expect = np.bincount(
+        np.argmin(d, axis=1),
+        weights=ws * geom.abs_det_jacobian(np.zeros(len(Xs), np.int32), Xs),
+        minlength=hi - lo,
+    )
     assert np.allclose(w[lo:hi], expect, rtol=1e-13, atol=0)
 
 
@@ -293,7 +307,9 @@ def test_gauss_on_non_affine_cells():
     mesh = distorted_quad_mesh()
     s = Swarm.gauss(mesh, 4)
     geom = s.locator.geom
-    assert np.allclose(s.weights, s.fields["gauss_weight"] * geom.abs_det_jacobian(s.cells, s.X), rtol=1e-15)
+    assert np.allclose(
+        s.weights, s.fields["gauss_weight"] * geom.abs_det_jacobian(s.cells, s.X), rtol=1e-15
+    )
     assert abs(integral(s.weights, 1.0) - 1.0) < 1e-13
 
 
@@ -349,7 +365,9 @@ def test_set_weights_changes_version_and_bound_forms_follow():
     # the compiled form reads the new weights without being compiled or bound again:
     # moment:2 integrates x^2 exactly where the fit is feasible, volume weights do not
     after = s.mesh.comm.allreduce(dolfinx.fem.assemble_scalar(m))
-    exact = s.mesh.comm.allreduce(dolfinx.fem.assemble_scalar(dolfinx.fem.form(x[0] ** 2 * ufl.dx(degree=2))))
+    exact = s.mesh.comm.allreduce(
+        dolfinx.fem.assemble_scalar(dolfinx.fem.form(x[0] ** 2 * ufl.dx(degree=2)))
+    )
     assert abs(before - exact) > 1e-5
     assert abs(after - exact) < 1e-13
     # A first explicit choice that differs from the default also counts as a change.
@@ -359,7 +377,9 @@ def test_set_weights_changes_version_and_bound_forms_follow():
     assert t.version == v + 1
 
 
-@pytest.mark.parametrize("bad", ["volumes", "moment", "moment:x", "moment:-1", "voronoi:0", "gauss:2", "", 3, "moment:0"])
+@pytest.mark.parametrize(
+    "bad", ["volumes", "moment", "moment:x", "moment:-1", "voronoi:0", "gauss:2", "", 3, "moment:0"]
+)
 def test_unknown_scheme_raises(bad):
     s = Swarm.fill(make_mesh("triangle"), 2)
     with pytest.raises(ValueError, match="weight scheme") as e:
@@ -373,7 +393,11 @@ def test_swarm_delegation():
     assert s._attached["weight_scheme"] == "moment:1"
     assert s.weights is physical_weights(s)
     rep = weight_report(s)
-    assert rep["num_particles"] == 64 and abs(rep["total"] - 1.0) < 1e-13 and abs(rep["volume"] - 1.0) < 1e-13
+    assert (
+        rep["num_particles"] == 64
+        and abs(rep["total"] - 1.0) < 1e-13
+        and abs(rep["volume"] - 1.0) < 1e-13
+    )
     assert s.weight_report() == rep
 
 

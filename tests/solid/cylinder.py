@@ -3,7 +3,6 @@ with curved P2 edges and facet tags, and Lame's elastic solution (used by the te
 by benchmarks/solid.py)."""
 
 import numpy as np
-
 from dolfinx import mesh
 
 from mpic_fenicsx.meshes import box_mesh

@@ -30,7 +30,13 @@ def integrate(F_list, E, nu, sigma_y, H=0.0):
         q = np.sqrt(1.5 * np.sum(s * s))
         sy = sigma_y + H * ep
         if q > sy:
-            g = brentq(lambda x: q - 3 * G * x - (sigma_y + H * (ep + x)), 0.0, q / (3 * G), xtol=1e-15, rtol=1e-15)
+            g = brentq(
+                lambda x: q - 3 * G * x - (sigma_y + H * (ep + x)),
+                0.0,
+                q / (3 * G),
+                xtol=1e-15,
+                rtol=1e-15,
+            )
             nrm = s / np.sqrt(np.sum(s * s))
             eps = eps - g * np.sqrt(1.5) * nrm
             ep += g

@@ -6,16 +6,20 @@ from mpi4py import MPI
 
 import numpy as np
 import pytest
-
+from cylinder import INNER, quarter_annulus
 from dolfinx import mesh
 
 from mpic_fenicsx import Swarm
 from mpic_fenicsx.materials.hardening import LinearHardening
 from mpic_fenicsx.materials.j2 import J2Material, J2Phase
 from mpic_fenicsx.solvers.arclength import ArcLength
-from mpic_fenicsx.solvers.solid import DisplacementBC, IncrementFailed, Pressure, SolidSolver, Traction
-
-from cylinder import INNER, quarter_annulus
+from mpic_fenicsx.solvers.solid import (
+    DisplacementBC,
+    IncrementFailed,
+    Pressure,
+    SolidSolver,
+    Traction,
+)
 
 comm = MPI.COMM_WORLD
 E, NU, SY, HS = 200.0, 0.3, 0.5, -20.0  # linear softening
@@ -26,11 +30,22 @@ def _bar(**kw):
     homogeneous uniaxial stress sigma_xx = lambda."""
     msh = mesh.create_unit_cube(comm, 1, 1, 1, mesh.CellType.tetrahedron)
     right = mesh.locate_entities_boundary(msh, 2, lambda x: np.isclose(x[0], 1))
-    tags = mesh.meshtags(msh, 2, np.sort(right).astype(np.int32), np.full(len(right), 1, dtype=np.int32))
-    bcs = [DisplacementBC(lambda x, k=k: np.isclose(x[k], 0), None, components=[k], name=f"roller{k}")
-           for k in range(3)]
-    s = SolidSolver(Swarm.gauss(msh, 1), J2Material(J2Phase(E, NU, LinearHardening(SY, HS))), kinematics="small",
-                    bcs=bcs, loads=[Traction([1.0, 0.0, 0.0], where=(tags, 1))], rtol=1e-11, **kw)
+    tags = mesh.meshtags(
+        msh, 2, np.sort(right).astype(np.int32), np.full(len(right), 1, dtype=np.int32)
+    )
+    bcs = [
+        DisplacementBC(lambda x, k=k: np.isclose(x[k], 0), None, components=[k], name=f"roller{k}")
+        for k in range(3)
+    ]
+    s = SolidSolver(
+        Swarm.gauss(msh, 1),
+        J2Material(J2Phase(E, NU, LinearHardening(SY, HS))),
+        kinematics="small",
+        bcs=bcs,
+        loads=[Traction([1.0, 0.0, 0.0], where=(tags, 1))],
+        rtol=1e-11,
+        **kw,
+    )
     return s
 
 
@@ -47,7 +62,9 @@ def _closed_form_strain(lam, plastic):
     return lam / E + (np.where(plastic, (lam - SY) / HS, 0.0))
 
 
-@pytest.mark.parametrize("psi", [0.0, 1e-2], ids=["cylindrical", "spherical"])  # 1e-2: load term ~ 1/4 of the arc
+@pytest.mark.parametrize(
+    "psi", [0.0, 1e-2], ids=["cylindrical", "spherical"]
+)  # 1e-2: load term ~ 1/4 of the arc
 def test_arclength_passes_the_limit_point_of_a_softening_bar(psi):
     s = _bar()
     al = ArcLength(s, length=1e-3, max_length=3e-3, psi=psi)
@@ -94,7 +111,10 @@ def test_arclength_rejects_prescribed_displacements_and_bad_input():
     def pull(x, t0, t1):
         return np.vstack([np.full(x.shape[1], 0.01 * (t1 - t0)), np.zeros(x.shape[1])])
 
-    bcs = [DisplacementBC(lambda x: np.isclose(x[0], 0)), DisplacementBC(lambda x: np.isclose(x[0], 1), pull)]
+    bcs = [
+        DisplacementBC(lambda x: np.isclose(x[0], 0)),
+        DisplacementBC(lambda x: np.isclose(x[0], 1), pull),
+    ]
     s = SolidSolver(Swarm.gauss(msh, 1), J2Material(J2Phase(E, NU, SY)), bcs=bcs)
     with pytest.raises(ValueError, match="nonzero increments"):
         ArcLength(s, 0.1).step()
@@ -108,12 +128,22 @@ def test_arclength_passes_the_pressure_maximum_of_an_inflated_cylinder():
     """Finite strain, follower pressure lambda on the inner wall of an elastic (Hencky)
     thick cylinder: the pressure peaks near 0.147 E. Arc-length continuation passes the
     peak; before it, its points are the load-control solutions; load control stops."""
+
     def solver(**kw):
         msh, tags = quarter_annulus(comm, 1.0, 2.0, 2, 3)
-        bcs = [DisplacementBC(lambda x: np.isclose(x[0], 0), None, components=[0]),
-               DisplacementBC(lambda x: np.isclose(x[1], 0), None, components=[1])]
-        return SolidSolver(Swarm.gauss(msh, 4), J2Material(J2Phase(1.0, 0.3, 1e12)), degree=2, bcs=bcs,
-                           loads=[Pressure(1.0, where=(tags, INNER))], rtol=1e-11, **kw)
+        bcs = [
+            DisplacementBC(lambda x: np.isclose(x[0], 0), None, components=[0]),
+            DisplacementBC(lambda x: np.isclose(x[1], 0), None, components=[1]),
+        ]
+        return SolidSolver(
+            Swarm.gauss(msh, 4),
+            J2Material(J2Phase(1.0, 0.3, 1e12)),
+            degree=2,
+            bcs=bcs,
+            loads=[Pressure(1.0, where=(tags, INNER))],
+            rtol=1e-11,
+            **kw,
+        )
 
     s = solver()
     al = ArcLength(s, 0.2)

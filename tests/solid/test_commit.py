@@ -6,12 +6,17 @@ from mpi4py import MPI
 
 import numpy as np
 import pytest
-
 from dolfinx import mesh
 
 from mpic_fenicsx import Swarm
 from mpic_fenicsx.materials.j2 import J2Material, J2Phase, LinearHardening
-from mpic_fenicsx.solvers.solid import DisplacementBC, IncrementDiverged, IncrementFailed, SolidSolver, StepResult
+from mpic_fenicsx.solvers.solid import (
+    DisplacementBC,
+    IncrementDiverged,
+    IncrementFailed,
+    SolidSolver,
+    StepResult,
+)
 
 comm = MPI.COMM_WORLD
 E, NU, SY, H = 200.0, 0.3, 0.5, 2.0
@@ -60,8 +65,13 @@ def _solver(mode="follow", **kw):
 def _state(s: SolidSolver) -> dict:
     """Bitwise copy of everything a step may change, on this rank."""
     sw = s.swarm
-    out = {"x": sw.x.copy(), "X": sw.X.copy(), "cells": sw.cells.copy(), "ids": sw.ids.copy(),
-           "mesh_x": s.mesh.geometry.x.copy()}
+    out = {
+        "x": sw.x.copy(),
+        "X": sw.X.copy(),
+        "cells": sw.cells.copy(),
+        "ids": sw.ids.copy(),
+        "mesh_x": s.mesh.geometry.x.copy(),
+    }
     out.update({f"field:{k}": v.copy() for k, v in sw.fields.items()})
     return out
 
@@ -125,7 +135,11 @@ def test_partial_progress_is_committed_and_reported(mode):
     assert s.t == 0.5 and e.value.t_reached == 0.5
     assert [(r.t0, r.t1) for r in e.value.committed] == [(0.0, 0.5)]
     assert [(r.t0, r.t1, r.converged) for r in s.history] == [
-        (0.0, 1.0, False), (0.0, 0.5, True), (0.5, 1.0, False), (0.5, 0.75, False)]
+        (0.0, 1.0, False),
+        (0.0, 0.5, True),
+        (0.5, 1.0, False),
+        (0.5, 0.75, False),
+    ]
     _assert_same(s.committed_state, _state(s))
     ref = _solver(mode)
     ref.step(0.5)  # the committed sub-increment on its own
@@ -167,7 +181,9 @@ def test_failed_commit_restores_particles_fields_and_mesh(mode, monkeypatch):
         moved["x"] = s.mesh.geometry.x.copy() if mode == "follow" else sw.x.copy()
         raise RuntimeError("no rank has a cell containing the particle (forced)")
 
-    monkeypatch.setattr(sw, "geometry_changed" if mode == "follow" else "relocate", fail_after_moving)
+    monkeypatch.setattr(
+        sw, "geometry_changed" if mode == "follow" else "relocate", fail_after_moving
+    )
     with pytest.raises(RuntimeError, match="forced") as e:
         s.step(0.4)
     assert not isinstance(e.value, IncrementFailed)
@@ -212,7 +228,9 @@ class StepLimited(J2Material):
 
     def update(self, f, be_n, eps_p_n, phase=None, tangent=True):
         if len(f) and np.abs(f[:, 0, 1]).max() > self.limit:
-            raise IncrementDiverged(f"incremental shear {np.abs(f[:, 0, 1]).max():.3f} above {self.limit}")
+            raise IncrementDiverged(
+                f"incremental shear {np.abs(f[:, 0, 1]).max():.3f} above {self.limit}"
+            )
         return super().update(f, be_n, eps_p_n, phase, tangent)
 
 
@@ -222,17 +240,29 @@ def test_step_regrows_after_cutbacks_and_reports_how_far_it_got(mode):
     0.125 pass, the size doubles again (0.25 fails), 0.125 + 0.125 pass. The StepResult
     says so."""
     msh = mesh.create_rectangle(comm, [[0, 0], [1, 1]], [3, 3], mesh.CellType.triangle)
-    s = SolidSolver(Swarm.fill(msh, 6, seed=3), StepLimited(J2Phase(E, NU, LinearHardening(SY, H)), limit=0.15 * SHEAR),
-                    mode=mode, bcs=_shear_bcs(), max_cutbacks=2)
+    s = SolidSolver(
+        Swarm.fill(msh, 6, seed=3),
+        StepLimited(J2Phase(E, NU, LinearHardening(SY, H)), limit=0.15 * SHEAR),
+        mode=mode,
+        bcs=_shear_bcs(),
+        max_cutbacks=2,
+    )
     res = s.step(0.5)
     assert isinstance(res, StepResult) and res.converged and res.t_reached == 0.5 == s.t
     assert [(r.t0, r.t1) for r in res] == [(0, 0.125), (0.125, 0.25), (0.25, 0.375), (0.375, 0.5)]
     assert [(r.t0, r.t1) for r in res.failed] == [(0, 0.5), (0, 0.25), (0.25, 0.5)]
     assert res.cutbacks == 3 and len(res) == 4 and s.last_step is res
     # without regrowth (regrow_after larger than the step) the size stays at 0.125
-    s2 = SolidSolver(Swarm.fill(mesh.create_rectangle(comm, [[0, 0], [1, 1]], [3, 3], mesh.CellType.triangle), 6, seed=3),
-                     StepLimited(J2Phase(E, NU, LinearHardening(SY, H)), limit=0.15 * SHEAR), mode=mode,
-                     bcs=_shear_bcs(), max_cutbacks=2, regrow_after=10)
+    s2 = SolidSolver(
+        Swarm.fill(
+            mesh.create_rectangle(comm, [[0, 0], [1, 1]], [3, 3], mesh.CellType.triangle), 6, seed=3
+        ),
+        StepLimited(J2Phase(E, NU, LinearHardening(SY, H)), limit=0.15 * SHEAR),
+        mode=mode,
+        bcs=_shear_bcs(),
+        max_cutbacks=2,
+        regrow_after=10,
+    )
     res2 = s2.step(0.5)
     assert res2.cutbacks == 2 and len(res2) == 4
     for k in ("F", "be", "eps_p", "stress"):

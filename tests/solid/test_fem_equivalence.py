@@ -3,10 +3,9 @@ DOLFINx Gauss-point implementation of the same (Hencky) elastic law to round-off
 
 from mpi4py import MPI
 
+import dolfinx.fem.petsc
 import numpy as np
 import ufl
-
-import dolfinx.fem.petsc
 from dolfinx import fem, mesh
 
 from mpic_fenicsx import Swarm
@@ -50,9 +49,19 @@ def _total_lagrangian(steps):
     top = fem.locate_dofs_geometrical(V, lambda x: np.isclose(x[1], 1))
     gtop = fem.Constant(msh, np.zeros(2))
     bcs = [fem.dirichletbc(np.zeros(2), bot, V), fem.dirichletbc(gtop, top, V)]
-    opts = {"snes_type": "newtonls", "snes_linesearch_type": "none", "snes_rtol": 1e-14, "snes_atol": 1e-14,
-            "snes_stol": 0.0, "snes_max_it": 30, "ksp_type": "preonly", "pc_type": "lu"}
-    prob = dolfinx.fem.petsc.NonlinearProblem(R, u, bcs=bcs, petsc_options_prefix="solid_tl_", petsc_options=opts)
+    opts = {
+        "snes_type": "newtonls",
+        "snes_linesearch_type": "none",
+        "snes_rtol": 1e-14,
+        "snes_atol": 1e-14,
+        "snes_stol": 0.0,
+        "snes_max_it": 30,
+        "ksp_type": "preonly",
+        "pc_type": "lu",
+    }
+    prob = dolfinx.fem.petsc.NonlinearProblem(
+        R, u, bcs=bcs, petsc_options_prefix="solid_tl_", petsc_options=opts
+    )
     for t in steps:
         gtop.value[:] = [UX * t, UY * t]
         prob.solve()
@@ -70,8 +79,13 @@ def test_gauss_follow_equals_total_lagrangian_fem():
     def top(x, t0, t1):
         return np.outer([UX, UY], np.full(x.shape[1], t1 - t0))
 
-    bcs = [DisplacementBC(lambda x: np.isclose(x[1], 0)), DisplacementBC(lambda x: np.isclose(x[1], 1), top)]
-    s = SolidSolver(sw, J2Material(J2Phase(E, NU, 1e12)), degree=1, mode="follow", bcs=bcs, rtol=1e-13)
+    bcs = [
+        DisplacementBC(lambda x: np.isclose(x[1], 0)),
+        DisplacementBC(lambda x: np.isclose(x[1], 1), top),
+    ]
+    s = SolidSolver(
+        sw, J2Material(J2Phase(E, NU, 1e12)), degree=1, mode="follow", bcs=bcs, rtol=1e-13
+    )
     s.solve(steps)
     assert all(r.converged for r in s.history)
     gx = msh.geometry.dofmaps[0]

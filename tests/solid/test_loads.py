@@ -4,19 +4,24 @@ boundaries, reactions without double counting, bad input. Serial and MPI."""
 
 from mpi4py import MPI
 
+import dolfinx.fem.petsc
 import numpy as np
 import pytest
 import ufl
-
-import dolfinx.fem.petsc
+from cylinder import INNER, lame_radial_displacement, quarter_annulus
 from dolfinx import fem, mesh
+from test_fem_equivalence import _hencky_psi
 
 from mpic_fenicsx import Swarm
 from mpic_fenicsx.materials.j2 import J2Material, J2Phase
-from mpic_fenicsx.solvers.solid import BodyForce, DisplacementBC, Pressure, SolidSolver, Traction, newton_rates
-
-from cylinder import INNER, lame_radial_displacement, quarter_annulus
-from test_fem_equivalence import _hencky_psi
+from mpic_fenicsx.solvers.solid import (
+    BodyForce,
+    DisplacementBC,
+    Pressure,
+    SolidSolver,
+    Traction,
+    newton_rates,
+)
 
 comm = MPI.COMM_WORLD
 A, B, E, NU = 1.0, 2.0, 1.0, 0.3
@@ -24,15 +29,24 @@ ELASTIC = J2Phase(E, NU, 1e12)
 
 
 def _symmetry_bcs():
-    return [DisplacementBC(lambda x: np.isclose(x[0], 0), None, components=[0], name="left"),
-            DisplacementBC(lambda x: np.isclose(x[1], 0), None, components=[1], name="bottom")]
+    return [
+        DisplacementBC(lambda x: np.isclose(x[0], 0), None, components=[0], name="left"),
+        DisplacementBC(lambda x: np.isclose(x[1], 0), None, components=[1], name="bottom"),
+    ]
 
 
 def _cylinder(p, nr, nt, kinematics="finite", q=4, **kw):
     msh, tags = quarter_annulus(comm, A, B, nr, nt)
     sw = Swarm.gauss(msh, q)
-    s = SolidSolver(sw, J2Material(ELASTIC), degree=2, bcs=_symmetry_bcs(),
-                    loads=[Pressure(p, where=(tags, INNER))], kinematics=kinematics, **kw)
+    s = SolidSolver(
+        sw,
+        J2Material(ELASTIC),
+        degree=2,
+        bcs=_symmetry_bcs(),
+        loads=[Pressure(p, where=(tags, INNER))],
+        kinematics=kinematics,
+        **kw,
+    )
     return s, tags
 
 
@@ -72,11 +86,19 @@ def test_follower_pressure_newton_rate_large_deformation():
     ux = s.u.x.array.reshape(-1, 2)
     x0 = s.V.tabulate_dof_coordinates()[:, :2] - ux
     inner = np.isclose(np.hypot(x0[:, 0], x0[:, 1]), A)
-    growth = comm.allreduce(float(np.max(np.hypot(*(x0 + ux)[inner].T), initial=0.0)), op=MPI.MAX) - A
+    growth = (
+        comm.allreduce(float(np.max(np.hypot(*(x0 + ux)[inner].T), initial=0.0)), op=MPI.MAX) - A
+    )
     assert growth > 0.25
     msh, tags = quarter_annulus(comm, A, B, 3, 6)
-    dead = SolidSolver(Swarm.gauss(msh, 4), J2Material(ELASTIC), degree=2, bcs=_symmetry_bcs(),
-                       loads=[Pressure(0.12 * E, where=(tags, INNER), follower=False)], rtol=1e-12)
+    dead = SolidSolver(
+        Swarm.gauss(msh, 4),
+        J2Material(ELASTIC),
+        degree=2,
+        bcs=_symmetry_bcs(),
+        loads=[Pressure(0.12 * E, where=(tags, INNER), follower=False)],
+        rtol=1e-12,
+    )
     dead.solve([0.5, 1.0])
     assert _max(dead.u.x.array - s.u.x.array) > 1e-2 * _max(s.u.x.array)
 
@@ -107,15 +129,26 @@ def _tl_cylinder(p, nr, nt, q):
     P = ufl.diff(_hencky_psi(F, mu, lmbda), F)
     N = ufl.FacetNormal(msh)
     ds = ufl.Measure("ds", domain=msh, subdomain_data=tags)
-    R = ufl.inner(P, ufl.grad(v)) * ufl.dx(metadata={"quadrature_degree": q}) \
-        + p * ufl.det(F) * ufl.dot(ufl.dot(ufl.inv(F).T, N), v) * ds(INNER)
+    R = ufl.inner(P, ufl.grad(v)) * ufl.dx(metadata={"quadrature_degree": q}) + p * ufl.det(
+        F
+    ) * ufl.dot(ufl.dot(ufl.inv(F).T, N), v) * ds(INNER)
     fdim = msh.topology.dim - 1
     left = fem.locate_dofs_topological(V.sub(0), fdim, tags.find(3))
     bottom = fem.locate_dofs_topological(V.sub(1), fdim, tags.find(4))
     bcs = [fem.dirichletbc(0.0, left, V.sub(0)), fem.dirichletbc(0.0, bottom, V.sub(1))]
-    opts = {"snes_type": "newtonls", "snes_linesearch_type": "none", "snes_rtol": 1e-14, "snes_atol": 1e-15,
-            "snes_stol": 0.0, "snes_max_it": 30, "ksp_type": "preonly", "pc_type": "lu"}
-    prob = dolfinx.fem.petsc.NonlinearProblem(R, u, bcs=bcs, petsc_options_prefix="solid_tlp_", petsc_options=opts)
+    opts = {
+        "snes_type": "newtonls",
+        "snes_linesearch_type": "none",
+        "snes_rtol": 1e-14,
+        "snes_atol": 1e-15,
+        "snes_stol": 0.0,
+        "snes_max_it": 30,
+        "ksp_type": "preonly",
+        "pc_type": "lu",
+    }
+    prob = dolfinx.fem.petsc.NonlinearProblem(
+        R, u, bcs=bcs, petsc_options_prefix="solid_tlp_", petsc_options=opts
+    )
     prob.solve()
     assert prob.solver.getConvergedReason() > 0
     return V.tabulate_dof_coordinates()[:, :2], u.x.array.reshape(-1, 2)
@@ -149,15 +182,34 @@ def _tl_square(traction, body, q=2):
     x = ufl.SpatialCoordinate(msh)
     one = fem.Constant(msh, 1.0)
     top = mesh.locate_entities_boundary(msh, 1, lambda y: np.isclose(y[1], 1))
-    tags = mesh.meshtags(msh, 1, np.sort(top).astype(np.int32), np.full(len(top), 7, dtype=np.int32))
+    tags = mesh.meshtags(
+        msh, 1, np.sort(top).astype(np.int32), np.full(len(top), 7, dtype=np.int32)
+    )
     ds = ufl.Measure("ds", domain=msh, subdomain_data=tags)
     dxq = ufl.dx(metadata={"quadrature_degree": q})
-    R = ufl.inner(P, ufl.grad(v)) * dxq - ufl.dot(traction(x, one), v) * ds(7) - ufl.dot(body(x, one), v) * dxq
+    R = (
+        ufl.inner(P, ufl.grad(v)) * dxq
+        - ufl.dot(traction(x, one), v) * ds(7)
+        - ufl.dot(body(x, one), v) * dxq
+    )
     bot = fem.locate_dofs_geometrical(V, lambda y: np.isclose(y[1], 0))
-    opts = {"snes_type": "newtonls", "snes_linesearch_type": "none", "snes_rtol": 1e-14, "snes_atol": 1e-15,
-            "snes_stol": 0.0, "snes_max_it": 30, "ksp_type": "preonly", "pc_type": "lu"}
-    prob = dolfinx.fem.petsc.NonlinearProblem(R, u, bcs=[fem.dirichletbc(np.zeros(2), bot, V)],
-                                              petsc_options_prefix="solid_tlt_", petsc_options=opts)
+    opts = {
+        "snes_type": "newtonls",
+        "snes_linesearch_type": "none",
+        "snes_rtol": 1e-14,
+        "snes_atol": 1e-15,
+        "snes_stol": 0.0,
+        "snes_max_it": 30,
+        "ksp_type": "preonly",
+        "pc_type": "lu",
+    }
+    prob = dolfinx.fem.petsc.NonlinearProblem(
+        R,
+        u,
+        bcs=[fem.dirichletbc(np.zeros(2), bot, V)],
+        petsc_options_prefix="solid_tlt_",
+        petsc_options=opts,
+    )
     prob.solve()
     assert prob.solver.getConvergedReason() > 0
     return u.x.array.reshape(-1, 2)
@@ -176,18 +228,30 @@ def test_spatially_varying_traction_and_body_force_equal_gauss_fem():
     one increment: equal to a plain DOLFINx TL form with the same loads at Gauss points."""
     msh = _square()
     top = mesh.locate_entities_boundary(msh, 1, lambda y: np.isclose(y[1], 1))
-    tags = mesh.meshtags(msh, 1, np.sort(top).astype(np.int32), np.full(len(top), 7, dtype=np.int32))
+    tags = mesh.meshtags(
+        msh, 1, np.sort(top).astype(np.int32), np.full(len(top), 7, dtype=np.int32)
+    )
     sw = Swarm.gauss(msh, 2)
-    s = SolidSolver(sw, J2Material(ELASTIC), bcs=[DisplacementBC(lambda y: np.isclose(y[1], 0))],
-                    loads=[Traction(_traction, where=(tags, 7)), BodyForce(_body)], rtol=1e-13)
+    s = SolidSolver(
+        sw,
+        J2Material(ELASTIC),
+        bcs=[DisplacementBC(lambda y: np.isclose(y[1], 0))],
+        loads=[Traction(_traction, where=(tags, 7)), BodyForce(_body)],
+        rtol=1e-13,
+    )
     s.step(1.0)
     u_tl = _tl_square(_traction, _body)
     err = _max(s.u.x.array.reshape(-1, 2) - u_tl) / _max(u_tl)
     assert _max(u_tl) > 0.01
     assert err < 1e-10, err
     # the loads scale with the load time: half the load is another solution
-    s2 = SolidSolver(Swarm.gauss(_square(), 2), J2Material(ELASTIC), bcs=[DisplacementBC(lambda y: np.isclose(y[1], 0))],
-                     loads=[Traction(_traction, where=(tags, 7))], rtol=1e-13)
+    s2 = SolidSolver(
+        Swarm.gauss(_square(), 2),
+        J2Material(ELASTIC),
+        bcs=[DisplacementBC(lambda y: np.isclose(y[1], 0))],
+        loads=[Traction(_traction, where=(tags, 7))],
+        rtol=1e-13,
+    )
     s2.step(0.5)
     assert _max(s2.u.x.array) < 0.7 * _max(u_tl)
 
@@ -204,8 +268,13 @@ def test_reactions_assign_shared_dofs_to_the_first_bc(first):
 
     def solve(order):
         msh = _square()
-        s = SolidSolver(Swarm.gauss(msh, 1), J2Material(ELASTIC), bcs=order,
-                        loads=[Traction(load, ds=ufl.Measure("ds", domain=msh))], rtol=1e-12)
+        s = SolidSolver(
+            Swarm.gauss(msh, 1),
+            J2Material(ELASTIC),
+            bcs=order,
+            loads=[Traction(load, ds=ufl.Measure("ds", domain=msh))],
+            rtol=1e-12,
+        )
         s.step(1.0)
         return s.history[-1].reactions
 
@@ -215,7 +284,9 @@ def test_reactions_assign_shared_dofs_to_the_first_bc(first):
     assert np.allclose(total, -load * perimeter, rtol=1e-9, atol=0)
     # the left reaction when the corner belongs to the other BC
     other = solve(bcs[::-1])
-    assert np.allclose(np.array(other["bottom"]) + np.array(other["left"]), -load * perimeter, rtol=1e-9, atol=0)
+    assert np.allclose(
+        np.array(other["bottom"]) + np.array(other["left"]), -load * perimeter, rtol=1e-9, atol=0
+    )
     corner = abs(R["left"][0] - other["left"][0])
     assert corner > 1e-3 * np.abs(load).max()  # the shared corner really carries force
 

@@ -2,11 +2,10 @@
 
 import numpy as np
 import pytest
+from j2_reference import integrate
 
 from mpic_fenicsx.materials.hardening import LinearHardening, SwiftHardening, VoceHardening
 from mpic_fenicsx.materials.j2 import J2Material, J2Phase, elastic_tangent, von_mises
-
-from j2_reference import integrate
 
 E, NU = 200.0, 0.3
 
@@ -39,7 +38,12 @@ def _run(mat, Fs, phase=None, n=1):
 
 @pytest.mark.parametrize(
     "hardening",
-    [LinearHardening(0.5, 3.0), VoceHardening(0.5, 0.9, 20.0, 0.5), SwiftHardening(0.5, 20.0, 0.2), 0.5],
+    [
+        LinearHardening(0.5, 3.0),
+        VoceHardening(0.5, 0.9, 20.0, 0.5),
+        SwiftHardening(0.5, 20.0, 0.2),
+        0.5,
+    ],
     ids=["linear", "voce", "swift", "perfect"],
 )
 def test_tangent_finite_differences(hardening):
@@ -138,7 +142,11 @@ def test_phases():
 
 def test_hardening_laws():
     e = np.linspace(0, 0.5, 7)
-    for h in (LinearHardening(0.5, 3.0), VoceHardening(0.5, 0.9, 20.0, 0.5), SwiftHardening(0.5, 93.0, 0.21)):
+    for h in (
+        LinearHardening(0.5, 3.0),
+        VoceHardening(0.5, 0.9, 20.0, 0.5),
+        SwiftHardening(0.5, 93.0, 0.21),
+    ):
         d_fd = (h.value(e + 1e-7) - h.value(e - 1e-7)) / 2e-7
         assert np.allclose(h.derivative(e + 0 * 1e-7), d_fd, rtol=1e-6)
         assert h.value(0.0) == pytest.approx(0.5)
@@ -190,7 +198,12 @@ def test_compiled_kernel_equals_numpy_path():
         f[3:6] = np.diag([1.01, 0.995, 0.995])
         a, b = fast.update(f, be, ep, phase), slow.update(f, be, ep, phase)
         for k in ("tau", "be", "eps_p", "dgamma"):
-            assert np.allclose(getattr(a, k), getattr(b, k), rtol=0, atol=1e-13 * max(1.0, np.abs(getattr(b, k)).max())), k
+            assert np.allclose(
+                getattr(a, k),
+                getattr(b, k),
+                rtol=0,
+                atol=1e-13 * max(1.0, np.abs(getattr(b, k)).max()),
+            ), k
         assert np.array_equal(a.yielded, b.yielded)
         assert np.abs(a.tangent - b.tangent).max() <= 1e-12 * 3 * E
         be, ep = b.be, b.eps_p

@@ -6,7 +6,6 @@ from mpi4py import MPI
 
 import numpy as np
 import pytest
-
 from dolfinx import mesh
 
 from mpic_fenicsx import Swarm
@@ -21,7 +20,13 @@ G, K = E / (2 * (1 + NU)), E / (3 * (1 - 2 * NU))
 
 
 @pytest.mark.parametrize(
-    "hardening", [LinearHardening(SY, 3.0), VoceHardening(SY, 0.9, 20.0, 0.5), SwiftHardening(SY, 20.0, 0.2), SY],
+    "hardening",
+    [
+        LinearHardening(SY, 3.0),
+        VoceHardening(SY, 0.9, 20.0, 0.5),
+        SwiftHardening(SY, 20.0, 0.2),
+        SY,
+    ],
     ids=["linear", "voce", "swift", "perfect"],
 )
 def test_consistent_tangent_finite_differences(hardening):
@@ -31,7 +36,9 @@ def test_consistent_tangent_finite_differences(hardening):
     eps_n = 0.003 * rng.standard_normal((n, 3, 3))
     eps_n = 0.5 * (eps_n + np.swapaxes(eps_n, 1, 2))
     st = mat.initial_state(n)
-    r0 = mat.update(eps_n, st["eps"], st["eps_pl"], st["eps_p"])  # plastic pre-strain on most particles
+    r0 = mat.update(
+        eps_n, st["eps"], st["eps_pl"], st["eps_p"]
+    )  # plastic pre-strain on most particles
     deps = 0.002 * rng.standard_normal((n, 3, 3))
     deps = 0.5 * (deps + np.swapaxes(deps, 1, 2))
     deps[:2] *= 1e-3  # two elastic (unloading-free, inside the surface) particles
@@ -75,13 +82,22 @@ def test_homogeneous_paths_closed_form(path):
     sw = Swarm.fill(msh, 8, seed=7)
     sw.set_weights("voronoi")
     amp = 0.02
-    G_of_t = np.array([[0.0, amp], [0.0, 0.0]]) if path == "shear" else np.array([[amp, 0.0], [0.0, 0.0]])
+    G_of_t = (
+        np.array([[0.0, amp], [0.0, 0.0]])
+        if path == "shear"
+        else np.array([[amp, 0.0], [0.0, 0.0]])
+    )
 
     def value(x, t0, t1):  # small kinematics: the grid does not move, increments (t1 - t0) G X
         return (t1 - t0) * (G_of_t @ x[:2])
 
-    s = SolidSolver(sw, J2Material(J2Phase(E, NU, LinearHardening(SY, H))), kinematics="small",
-                    bcs=[DisplacementBC(_boundary, value)], rtol=1e-12)
+    s = SolidSolver(
+        sw,
+        J2Material(J2Phase(E, NU, LinearHardening(SY, H))),
+        kinematics="small",
+        bcs=[DisplacementBC(_boundary, value)],
+        rtol=1e-12,
+    )
     s.solve(np.linspace(0, 1, 6)[1:])
     assert all(r.converged for r in s.history)
     st = sw.fields["stress"]
@@ -92,8 +108,12 @@ def test_homogeneous_paths_closed_form(path):
     else:
         sxx, syy, ep = _uniaxial_strain_closed_form(amp)
         assert ep > 0.01
-        err = max(np.abs(st[:, 0, 0] - sxx).max(initial=0.0) / sxx, np.abs(st[:, 1, 1] - syy).max(initial=0.0) / sxx,
-                  np.abs(st[:, 2, 2] - syy).max(initial=0.0) / sxx, np.abs(sw.fields["eps_p"] - ep).max(initial=0.0) / ep)
+        err = max(
+            np.abs(st[:, 0, 0] - sxx).max(initial=0.0) / sxx,
+            np.abs(st[:, 1, 1] - syy).max(initial=0.0) / sxx,
+            np.abs(st[:, 2, 2] - syy).max(initial=0.0) / sxx,
+            np.abs(sw.fields["eps_p"] - ep).max(initial=0.0) / ep,
+        )
     err = comm.allreduce(err, op=MPI.MAX)
     assert err < 1e-10, err
     assert "F" not in sw.fields and "eps_pl" in sw.fields
@@ -106,16 +126,24 @@ def _block_shear(kinematics, scale):
     msh = mesh.create_rectangle(comm, [[0, 0], [1, 1]], [4, 4], mesh.CellType.triangle)
     sw = Swarm.fill(msh, 6, seed=5)
     sw.set_weights("voronoi")
-    ph = [J2Phase(E, NU, LinearHardening(SY * scale, H)), J2Phase(3 * E, 0.25, LinearHardening(3 * SY * scale, H))]
+    ph = [
+        J2Phase(E, NU, LinearHardening(SY * scale, H)),
+        J2Phase(3 * E, 0.25, LinearHardening(3 * SY * scale, H)),
+    ]
 
     def top(x, t0, t1):
         v = np.zeros((2, x.shape[1]))
         v[0], v[1] = 0.02 * scale * (t1 - t0), 0.006 * scale * (t1 - t0)
         return v
 
-    bcs = [DisplacementBC(lambda x: np.isclose(x[1], 0)), DisplacementBC(lambda x: np.isclose(x[1], 1), top)]
+    bcs = [
+        DisplacementBC(lambda x: np.isclose(x[1], 0)),
+        DisplacementBC(lambda x: np.isclose(x[1], 1), top),
+    ]
     s = SolidSolver(sw, J2Material(ph), kinematics=kinematics, bcs=bcs, rtol=1e-12)
-    sw.fields["material"][:] = (np.hypot(sw.x[:, 0] - 0.5, sw.x[:, 1] - 0.5) < 0.25).astype(np.int32)
+    sw.fields["material"][:] = (np.hypot(sw.x[:, 0] - 0.5, sw.x[:, 1] - 0.5) < 0.25).astype(
+        np.int32
+    )
     s.solve([0.25, 0.5, 0.75, 1.0])
     assert all(r.converged for r in s.history)
     return s
@@ -126,7 +154,10 @@ def test_small_strain_is_the_limit_of_finite_strain():
     diffs = []
     for scale in (1e-2, 1e-3):
         fin, sml = _block_shear("finite", scale), _block_shear("small", scale)
-        assert comm.allreduce(float(sml.swarm.fields["eps_p"].max(initial=0.0)), op=MPI.MAX) > 5e-3 * scale
+        assert (
+            comm.allreduce(float(sml.swarm.fields["eps_p"].max(initial=0.0)), op=MPI.MAX)
+            > 5e-3 * scale
+        )
         d = np.abs(fin.swarm.fields["stress"] - sml.swarm.fields["stress"]).max(initial=0.0)
         ref = np.abs(sml.swarm.fields["stress"]).max(initial=0.0)
         diffs.append(comm.allreduce(d, op=MPI.MAX) / comm.allreduce(ref, op=MPI.MAX))

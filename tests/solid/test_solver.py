@@ -3,19 +3,17 @@ elastic limit, Gauss-FEM equivalence, cut-back failure. Tiny meshes (serial and 
 
 from mpi4py import MPI
 
+import dolfinx
+import dolfinx.fem.petsc
 import numpy as np
 import pytest
 import ufl
-
-import dolfinx
-import dolfinx.fem.petsc
 from dolfinx import fem, mesh
+from j2_reference import integrate
 
 from mpic_fenicsx import Swarm
 from mpic_fenicsx.materials.j2 import J2Material, J2Phase, LinearHardening, VoceHardening
 from mpic_fenicsx.solvers.solid import DisplacementBC, SolidSolver, affine_increment, newton_rates
-
-from j2_reference import integrate
 
 comm = MPI.COMM_WORLD
 E, NU, SY, H = 200.0, 0.3, 0.5, 2.0
@@ -71,7 +69,12 @@ def _homogeneous(path, mode, nsteps=6, rotation=None):
 
 @pytest.mark.parametrize(
     "path, mode",
-    [("tension", "follow"), ("shear", "follow"), ("nonproportional", "follow"), ("compression", "reset")],
+    [
+        ("tension", "follow"),
+        ("shear", "follow"),
+        ("nonproportional", "follow"),
+        ("compression", "reset"),
+    ],
 )
 def test_homogeneous_paths(path, mode):
     s, sw, ref, _ = _homogeneous(path, mode)
@@ -120,9 +123,14 @@ def test_newton_quadratic_two_phases():
     msh = _block(3)
     sw = Swarm.fill(msh, 12, seed=3)
     sw.set_weights("moment:1")
-    ph = [J2Phase(E, NU, LinearHardening(SY, H)), J2Phase(2 * E, 0.25, VoceHardening(0.8, 1.2, 30.0))]
+    ph = [
+        J2Phase(E, NU, LinearHardening(SY, H)),
+        J2Phase(2 * E, 0.25, VoceHardening(0.8, 1.2, 30.0)),
+    ]
     s = SolidSolver(sw, J2Material(ph), degree=1, bcs=_shear_bcs(0.06, 0.03))
-    sw.fields["material"][:] = (sw.x[:, 0] > 0.4 + 0.2 * sw.x[:, 1]).astype(np.int32)  # phases cut cells
+    sw.fields["material"][:] = (sw.x[:, 0] > 0.4 + 0.2 * sw.x[:, 1]).astype(
+        np.int32
+    )  # phases cut cells
     s.solve([0.25, 0.5, 0.75, 1.0])
     assert all(r.converged for r in s.history)
     assert comm.allreduce(float(sw.fields["eps_p"].max(initial=0.0)), op=MPI.MAX) > 0.01
@@ -149,9 +157,16 @@ def test_elastic_limit_matches_linear_elasticity():
     L = ufl.dot(fem.Constant(msh2, np.zeros(2)), v) * ufl.dx
     bots = fem.locate_dofs_geometrical(V, lambda x: np.isclose(x[1], 0))
     tops = fem.locate_dofs_geometrical(V, lambda x: np.isclose(x[1], 1))
-    bcs = [fem.dirichletbc(np.zeros(2), bots, V), fem.dirichletbc(np.array([eps, 0.5 * eps]), tops, V)]
+    bcs = [
+        fem.dirichletbc(np.zeros(2), bots, V),
+        fem.dirichletbc(np.array([eps, 0.5 * eps]), tops, V),
+    ]
     prob = dolfinx.fem.petsc.LinearProblem(
-        a, L, bcs=bcs, petsc_options_prefix="solid_lin_", petsc_options={"ksp_type": "preonly", "pc_type": "lu"}
+        a,
+        L,
+        bcs=bcs,
+        petsc_options_prefix="solid_lin_",
+        petsc_options={"ksp_type": "preonly", "pc_type": "lu"},
     )
     uh = prob.solve()
     # nodal displacement of the UL solution vs the linear one at the geometry nodes
@@ -171,8 +186,13 @@ def test_elastic_limit_matches_linear_elasticity():
 def test_cutback_failure_names_increment():
     msh = _block(2)
     sw = Swarm.fill(msh, 6, seed=1)
-    s = SolidSolver(sw, J2Material(J2Phase(E, NU, LinearHardening(SY, H))), bcs=_shear_bcs(0.3, 0.0),
-                    max_iterations=1, max_cutbacks=2)
+    s = SolidSolver(
+        sw,
+        J2Material(J2Phase(E, NU, LinearHardening(SY, H))),
+        bcs=_shear_bcs(0.3, 0.0),
+        max_iterations=1,
+        max_cutbacks=2,
+    )
     with pytest.raises(RuntimeError, match=r"increment 0 .*2 cut-backs.*residual norm"):
         s.step(1.0)
     failed = [r for r in s.history if not r.converged]
@@ -185,17 +205,26 @@ def test_homogeneous_3d_tension_shear():
     msh = mesh.create_unit_cube(comm, 2, 2, 2, mesh.CellType.tetrahedron)
     sw = Swarm.fill(msh, 5, seed=2)
     sw.set_weights("moment:1")
-    keys = [np.eye(3), np.diag([1.05, 0.985, 0.99]), np.array([[1.05, 0.04, 0.0], [0.0, 0.985, 0.02], [0.0, 0.0, 0.99]])]
+    keys = [
+        np.eye(3),
+        np.diag([1.05, 0.985, 0.99]),
+        np.array([[1.05, 0.04, 0.0], [0.0, 0.985, 0.02], [0.0, 0.0, 0.99]]),
+    ]
 
     def bnd(x):
         return np.any([np.isclose(x[i], 0) | np.isclose(x[i], 1) for i in range(3)], axis=0)
 
     mat = J2Material(J2Phase(E, NU, LinearHardening(SY, H)))
-    s = SolidSolver(sw, mat, bcs=[DisplacementBC(bnd, affine_increment(lambda t: _interp(keys, t)))])
+    s = SolidSolver(
+        sw, mat, bcs=[DisplacementBC(bnd, affine_increment(lambda t: _interp(keys, t)))]
+    )
     times = np.linspace(0, 2, 9)
     s.solve(times[1:])
     assert all(r.converged for r in s.history)
     sig_ref, ep_ref = integrate([_interp(keys, t) for t in times], E, NU, SY, H)[-1]
     assert ep_ref > 0.01
-    err = comm.allreduce(np.abs(sw.fields["stress"] - sig_ref).max(initial=0.0), op=MPI.MAX) / np.abs(sig_ref).max()
+    err = (
+        comm.allreduce(np.abs(sw.fields["stress"] - sig_ref).max(initial=0.0), op=MPI.MAX)
+        / np.abs(sig_ref).max()
+    )
     assert err <= 1e-8, err

@@ -4,12 +4,11 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 import basix.ufl
+import dolfinx
+import dolfinx.fem.petsc
 import numpy as np
 import pytest
 import ufl
-
-import dolfinx
-import dolfinx.fem.petsc
 from dolfinx import fem, mesh
 
 from mpic_fenicsx.solvers.constraints import DofLayout, LinearConstraint, periodic_constraint
@@ -53,7 +52,9 @@ def _poisson(comm, n, jump=0.0):
     f = -ufl.div(ufl.grad(ue))
     A, b = _assemble(ufl.inner(ufl.grad(u), ufl.grad(v)) * ufl.dx, f * v * ufl.dx)
     lc = LinearConstraint(V)
-    facets = mesh.locate_entities_boundary(msh, 1, lambda y: np.isclose(y[1], 0.0) | np.isclose(y[1], 1.0))
+    facets = mesh.locate_entities_boundary(
+        msh, 1, lambda y: np.isclose(y[1], 0.0) | np.isclose(y[1], 1.0)
+    )
     dofs = fem.locate_dofs_topological(V, 1, facets)
     ub = fem.Function(V)
     ub.interpolate(ue_np)
@@ -76,7 +77,9 @@ def _poisson(comm, n, jump=0.0):
     ur = _solve(Ar, br)
     uh = fem.Function(V)
     lc.expand_to_functions(ur, uh)
-    err = np.sqrt(comm.allreduce(fem.assemble_scalar(fem.form((uh - ue) ** 2 * ufl.dx)), op=MPI.SUM))
+    err = np.sqrt(
+        comm.allreduce(fem.assemble_scalar(fem.form((uh - ue) ** 2 * ufl.dx)), op=MPI.SUM)
+    )
     func = comm.allreduce(fem.assemble_scalar(fem.form((uh**2 + uh * x[0]) * ufl.dx)), op=MPI.SUM)
     return msh, V, uh, err, func, lc
 
@@ -145,7 +148,9 @@ def test_chain_resolution_and_cycle():
     lc = LinearConstraint(V)
     if comm.rank == 0:
         # u0 = 2 u1 + 1, u1 = u2 - u3, u2 prescribed 3 (chain), u4 = 0.5 u5 + 0.5 u6
-        lc.add_affine([0, 1, 4], [0, 1, 3, 5], [1, 2, 3, 5, 6], [2.0, 1.0, -1.0, 0.5, 0.5], [1.0, 0.0, 0.0])
+        lc.add_affine(
+            [0, 1, 4], [0, 1, 3, 5], [1, 2, 3, 5, 6], [2.0, 1.0, -1.0, 0.5, 0.5], [1.0, 0.0, 0.0]
+        )
         lc.add_affine([2], [0, 0], [], [], [3.0], priority=1)
     u = lc.expand(_zero(lc))
     vals = _global_values(u, comm)
@@ -235,7 +240,9 @@ def test_periodic_taylor_hood_blocked(cell):
     assert ntot == 2 * 9 + 5
     assert lc.num_reduced == lc.layout.n_global - ntot
     up, pp = fem.Function(V), fem.Function(Q)
-    up.interpolate(lambda y: np.vstack([np.sin(2 * PI * y[0]) + y[1], np.cos(2 * PI * y[0]) * y[1]]))
+    up.interpolate(
+        lambda y: np.vstack([np.sin(2 * PI * y[0]) + y[1], np.cos(2 * PI * y[0]) * y[1]])
+    )
     pp.interpolate(lambda y: np.sin(2 * PI * y[0]) * y[1])
     un, pn = fem.Function(V), fem.Function(Q)
     un.interpolate(lambda y: np.vstack([y[0], y[1]]))
@@ -255,7 +262,9 @@ def test_periodic_mixed_space():
     n = comm.allreduce(periodic_constraint(lc, axis=0))
     assert n == 2 * 9 + 5
     wp, wn = fem.Function(W), fem.Function(W)
-    wp.sub(0).interpolate(lambda y: np.vstack([np.sin(2 * PI * y[0]), y[1] * np.cos(2 * PI * y[0])]))
+    wp.sub(0).interpolate(
+        lambda y: np.vstack([np.sin(2 * PI * y[0]), y[1] * np.cos(2 * PI * y[0])])
+    )
     wp.sub(1).interpolate(lambda y: np.cos(2 * PI * y[0]) + y[1])
     wn.sub(0).interpolate(lambda y: np.vstack([y[0], 0 * y[0]]))
     wn.sub(1).interpolate(lambda y: y[0] ** 2)

@@ -26,8 +26,19 @@ def _bench():
 
 def test_seed_geometry():
     S = _bench()
-    x = np.array([[60.0, 9.9], [60.0, 10.1], [57.6, 9.9], [57.45, 7.55], [57.0, 7.55], [10.0, 7.4], [10.0, 7.6],
-                  [62.4, 9.9], [62.55, 7.55]])
+    x = np.array(
+        [
+            [60.0, 9.9],
+            [60.0, 10.1],
+            [57.6, 9.9],
+            [57.45, 7.55],
+            [57.0, 7.55],
+            [10.0, 7.4],
+            [10.0, 7.6],
+            [62.4, 9.9],
+            [62.55, 7.55],
+        ]
+    )
     # the block's top, above it, a rounded top corner (outside), the fillet (inside), beside
     # the fillet, the layer, above it, the other corner, the other fillet
     assert S.in_viscous(x).tolist() == [True, False, False, True, False, True, False, False, True]

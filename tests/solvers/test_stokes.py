@@ -5,7 +5,6 @@ from mpi4py import MPI
 import numpy as np
 import pytest
 import ufl
-
 from dolfinx import fem, mesh
 
 from mpic_fenicsx import Swarm
@@ -44,7 +43,10 @@ def _channel(n, aligned, scheme="moment:1", per_cell=20, solver="direct"):
     sw.add_field("rho", value=1.0)
     sw.fields["eta_eff"][:] = np.where(sw.x[:, 1] < Y0, E1, E2)
     S = StokesSolver(
-        sw, bcs=[bcs.periodic_x(), bcs.no_slip("top"), bcs.no_slip("bottom")], gravity=(1.0, 0.0), solver=solver
+        sw,
+        bcs=[bcs.periodic_x(), bcs.no_slip("top"), bcs.no_slip("bottom")],
+        gravity=(1.0, 0.0),
+        solver=solver,
     )
     S.solve()
     X = ufl.SpatialCoordinate(msh)
@@ -87,14 +89,20 @@ def test_picard_matches_linear_and_reports():
 
 # --------------------------------------------------------------- periodic box
 def _buoyancy_box(width, n):
-    msh = mesh.create_rectangle(COMM, [[0.0, 0.0], [float(width), 1.0]], [n * width, n], mesh.CellType.quadrilateral)
+    msh = mesh.create_rectangle(
+        COMM, [[0.0, 0.0], [float(width), 1.0]], [n * width, n], mesh.CellType.quadrilateral
+    )
     sw = Swarm.gauss(msh, 4)  # symmetric tensor rule: the same points in every cell
     sw.add_field("eta_eff")
     sw.add_field("rho")
     x = sw.x
     sw.fields["eta_eff"][:] = 1.0 + 0.5 * np.sin(2 * np.pi * x[:, 0]) ** 2
-    sw.fields["rho"][:] = np.cos(2 * np.pi * x[:, 0] + 0.4) * np.sin(np.pi * x[:, 1]) + 0.3 * np.sin(4 * np.pi * x[:, 0])
-    S = StokesSolver(sw, bcs=[bcs.periodic_x(), bcs.free_slip("top"), bcs.free_slip("bottom")], solver="direct")
+    sw.fields["rho"][:] = np.cos(2 * np.pi * x[:, 0] + 0.4) * np.sin(
+        np.pi * x[:, 1]
+    ) + 0.3 * np.sin(4 * np.pi * x[:, 0])
+    S = StokesSolver(
+        sw, bcs=[bcs.periodic_x(), bcs.free_slip("top"), bcs.free_slip("bottom")], solver="direct"
+    )
     S.solve()
     return S
 
@@ -141,7 +149,9 @@ def _sinker(solver, contrast=100.0, n=8, options=None, closed=False, elements="P
     sw.fields["eta_eff"][:] = np.where(inside, contrast, 1.0)
     sw.fields["rho"][:] = np.where(inside, 1.0, 0.0)
     walls = "all" if closed else ["left", "right", "bottom"]  # open: stress-free top
-    S = StokesSolver(sw, bcs=[bcs.free_slip(walls)], solver=solver, petsc_options=options, elements=elements)
+    S = StokesSolver(
+        sw, bcs=[bcs.free_slip(walls)], solver=solver, petsc_options=options, elements=elements
+    )
     info = S.solve()
     return S, info
 
@@ -169,7 +179,10 @@ def test_fieldsplit_high_contrast_equals_direct(contrast):
     Sf, info = _sinker("fieldsplit", contrast=contrast)
     _, info1 = _sinker("fieldsplit", contrast=1.0)
     assert info["reason"].startswith("CONVERGED") and info["true_residual"] < 1e-6
-    assert info["ksp_iterations"] <= 3 * info1["ksp_iterations"], (info["ksp_iterations"], info1["ksp_iterations"])
+    assert info["ksp_iterations"] <= 3 * info1["ksp_iterations"], (
+        info["ksp_iterations"],
+        info1["ksp_iterations"],
+    )
     for a, b in ((Sf.u, Sd.u), (Sf.p, Sd.p)):
         d = COMM.allreduce(float(np.sum((a.x.array - b.x.array) ** 2)))
         nb = COMM.allreduce(float(np.sum(b.x.array**2)))
@@ -204,7 +217,12 @@ def test_fieldsplit_equals_direct_3d(closed):
         nb = COMM.allreduce(float(np.sum(b.x.array**2)))
         assert np.sqrt(d) < 1e-6 * np.sqrt(nb), np.sqrt(d / nb)
     # the sinker sinks
-    assert COMM.allreduce(float(Sf.u.x.array.reshape(-1, 3)[:, 2].min()) if Sf.u.x.array.size else 0.0, op=MPI.MIN) < 0
+    assert (
+        COMM.allreduce(
+            float(Sf.u.x.array.reshape(-1, 3)[:, 2].min()) if Sf.u.x.array.size else 0.0, op=MPI.MIN
+        )
+        < 0
+    )
 
 
 def test_inexact_pressure_nullspace_is_reported():
@@ -222,7 +240,9 @@ def test_inexact_pressure_nullspace_is_reported():
     # the default integrates div v by Gauss: exact whatever the weights
     info = StokesSolver(sw, bcs=[bcs.free_slip("all")], solver="direct").solve()
     assert info["pressure_nullspace_residual"] < 1e-12
-    S = StokesSolver(sw, bcs=[bcs.free_slip("all")], solver="direct", divergence_quadrature="particles")
+    S = StokesSolver(
+        sw, bcs=[bcs.free_slip("all")], solver="direct", divergence_quadrature="particles"
+    )
     with warnings.catch_warnings(record=True) as rec:
         warnings.simplefilter("always")
         info = S.solve()
@@ -241,7 +261,9 @@ def test_nullspace_residual_does_not_depend_on_partition():
         sw = Swarm.fill(msh, 6, seed=5)
         sw.add_field("eta_eff", value=1.0)
         sw.add_field("rho", value=1.0)
-        S = StokesSolver(sw, bcs=[bcs.free_slip("all")], solver="direct", divergence_quadrature="particles")
+        S = StokesSolver(
+            sw, bcs=[bcs.free_slip("all")], solver="direct", divergence_quadrature="particles"
+        )
         S.assemble()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
@@ -271,8 +293,13 @@ def _closed_box(comm, solver, **kw):
 
     info["fallbacks"] = weight_report(sw)["fallbacks"]
     x = ufl.SpatialCoordinate(msh)
-    return [_l2(msh, S.u), _l2(msh, S.u[0] * x[1]), _l2(msh, S.u[1] * x[0]), _l2(msh, S.p),
-            _l2(msh, S.p * x[0])], info
+    return [
+        _l2(msh, S.u),
+        _l2(msh, S.u[0] * x[1]),
+        _l2(msh, S.u[1] * x[0]),
+        _l2(msh, S.p),
+        _l2(msh, S.p * x[0]),
+    ], info
 
 
 @pytest.mark.parametrize("solver", ["direct", "fieldsplit"])
@@ -290,8 +317,11 @@ def test_closed_box_after_population_control_does_not_depend_on_partition(solver
     assert info["fallbacks"] > 0
     assert dist[0] > 1e-4 and dist[3] > 1e-2
     assert np.allclose(dist, serial, rtol=1e-8, atol=0.0), (dist, serial)
-    other, _ = _closed_box(COMM, "fieldsplit" if solver == "direct" else "direct",
-                           petsc_options=opts if solver == "direct" else None)
+    other, _ = _closed_box(
+        COMM,
+        "fieldsplit" if solver == "direct" else "direct",
+        petsc_options=opts if solver == "direct" else None,
+    )
     assert np.allclose(dist, other, rtol=1e-7, atol=0.0), (dist, other)
 
 
@@ -327,8 +357,13 @@ def test_true_residual_check_raises():
     sw = Swarm.gauss(msh, 4)
     sw.add_field("eta_eff", value=1.0)
     sw.add_field("rho", value=1.0)
-    S = StokesSolver(sw, bcs=[bcs.free_slip(["left", "right", "bottom"])], solver="fieldsplit",
-                     petsc_options={"ksp_rtol": 1e-3}, true_residual_tol=1e-12)
+    S = StokesSolver(
+        sw,
+        bcs=[bcs.free_slip(["left", "right", "bottom"])],
+        solver="fieldsplit",
+        petsc_options={"ksp_rtol": 1e-3},
+        true_residual_tol=1e-12,
+    )
     with pytest.raises(RuntimeError, match="true relative residual"):
         S.solve()
 
@@ -345,7 +380,9 @@ def test_command_line_options_override_defaults():
         msh = mesh.create_unit_square(COMM, 4, 4)
         sw = Swarm.gauss(msh, 4)
         sw.add_field("eta_eff", value=1.0)
-        S = StokesSolver(sw, bcs=[bcs.no_slip("all")], solver="fieldsplit", petsc_options={"ksp_max_it": 55})
+        S = StokesSolver(
+            sw, bcs=[bcs.no_slip("all")], solver="fieldsplit", petsc_options={"ksp_max_it": 55}
+        )
         S.solve()
         rtol, _, _, max_it = S.ksp.getTolerances()
         assert rtol == 1e-5 and max_it == 55
@@ -373,7 +410,11 @@ def test_elastic_history_term():
     sw.set_weights("moment:2")
     sw.add_field("eta_eff")
     sw.fields["eta_eff"][:] = 1.0 + sw.x[:, 1] ** 2
-    shear = [bcs.simple_shear(1.0), bcs.no_slip("left"), bcs.prescribed_velocity("right", (0.0, 0.0))]
+    shear = [
+        bcs.simple_shear(1.0),
+        bcs.no_slip("left"),
+        bcs.prescribed_velocity("right", (0.0, 0.0)),
+    ]
     S1 = StokesSolver(sw, bcs=shear, solver="direct", pressure_nullspace=True)
     S1.solve()
     c = 0.7
@@ -427,7 +468,9 @@ def test_picard_and_newton_power_law():
     Sn.solve()  # Newton from the Newtonian solution
     inn = Sn.solve_newton(viscosity, rtol=1e-10)
     if COMM.rank == 0:
-        print(f"power law n={nexp}: Picard {ip['picard_iterations']} its, Newton {inn['newton_iterations']} its")
+        print(
+            f"power law n={nexp}: Picard {ip['picard_iterations']} its, Newton {inn['newton_iterations']} its"
+        )
     assert inn["newton_iterations"] < ip["picard_iterations"]
     assert np.all(np.diff(ip["residual_history"][-3:]) < 0)
     assert _l2(msh, Sn.u - Sp.u) < 1e-5 * _l2(msh, Sp.u)
@@ -458,10 +501,20 @@ def test_picard_and_newton_power_law():
         S = StokesSolver(sg, bcs=shear, solver=kind)
         sg.fields["eta_eff"][:] = 1.0
         S.solve()
-        out[kind] = (S, S.solve_newton(lambda D: eta0g * (eps + ufl.inner(D, D)) ** ((nexp - 1) / 2), rtol=1e-10))
+        out[kind] = (
+            S,
+            S.solve_newton(
+                lambda D: eta0g * (eps + ufl.inner(D, D)) ** ((nexp - 1) / 2), rtol=1e-10
+            ),
+        )
     (Sgd, igd), (Sgf, igf) = out["direct"], out["fieldsplit"]
-    assert igf["solver"] == "newton+fieldsplit" and igf["newton_iterations"] <= igd["newton_iterations"] + 1
-    assert _l2(msh, Sgf.u - Sgd.u) < 1e-7 * _l2(msh, Sgd.u), _l2(msh, Sgf.u - Sgd.u) / _l2(msh, Sgd.u)
+    assert (
+        igf["solver"] == "newton+fieldsplit"
+        and igf["newton_iterations"] <= igd["newton_iterations"] + 1
+    )
+    assert _l2(msh, Sgf.u - Sgd.u) < 1e-7 * _l2(msh, Sgd.u), _l2(msh, Sgf.u - Sgd.u) / _l2(
+        msh, Sgd.u
+    )
     with pytest.raises(RuntimeError, match="Picard"):
         sw.fields["eta_eff"][:] = 1.0
         Sp.solve(update_viscosity=update, rtol=1e-12, max_it=2)
@@ -506,7 +559,9 @@ def test_linear_rheology_is_solved_once_per_step():
     sw.set_weights("moment:1")
     rh = Rheology([Material("matrix", eta=1.0, rho=0.0), Material("blob", eta=10.0, rho=1.0)])
     sw.add_field("material", dtype=np.int32)
-    sw.fields["material"][:] = (np.hypot(sw.x[:, 0] - 0.4, sw.x[:, 1] - 0.6) < 0.25).astype(np.int32)
+    sw.fields["material"][:] = (np.hypot(sw.x[:, 0] - 0.4, sw.x[:, 1] - 0.6) < 0.25).astype(
+        np.int32
+    )
     rh.allocate(sw)
     S = StokesSolver(sw, bcs=[bcs.free_slip("all")], solver="direct")
     loop = TimeLoop(S, rh, dt_max=0.01, progress=False)
@@ -537,7 +592,9 @@ def test_wbfbt_equals_direct_and_reports_inner_solves(closed):
     walls = [bcs.free_slip("all" if closed else ["left", "right", "bottom"])]
     Sd = StokesSolver(sw, bcs=walls, solver="direct")
     Sd.solve()
-    Sw = StokesSolver(sw, bcs=walls, solver="fieldsplit", schur="wbfbt", petsc_options={"ksp_rtol": 1e-11})
+    Sw = StokesSolver(
+        sw, bcs=walls, solver="fieldsplit", schur="wbfbt", petsc_options={"ksp_rtol": 1e-11}
+    )
     info = Sw.solve()
     assert info["schur"] == "wbfbt" and info["capped_inner_solves"] == 0
     assert info["inner_solves"] >= info["ksp_iterations"] > 0

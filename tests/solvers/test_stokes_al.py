@@ -4,13 +4,11 @@ inverse, and the refusal of unstable pairs and bad arguments."""
 
 from mpi4py import MPI
 
+import dolfinx.fem.petsc  # noqa: F401  (fem.petsc below)
 import numpy as np
 import pytest
 import ufl
-
 from dolfinx import fem, mesh
-
-import dolfinx.fem.petsc  # noqa: F401  (fem.petsc below)
 
 from mpic_fenicsx import Swarm
 from mpic_fenicsx.solvers import StokesSolver, bcs
@@ -20,19 +18,34 @@ COMM = MPI.COMM_WORLD
 
 
 def _rel(a, b) -> float:
-    d = COMM.allreduce(float(np.sum((a.x.array[: a.x.index_map.size_local * a.x.block_size]
-                                     - b.x.array[: b.x.index_map.size_local * b.x.block_size]) ** 2)))
+    d = COMM.allreduce(
+        float(
+            np.sum(
+                (
+                    a.x.array[: a.x.index_map.size_local * a.x.block_size]
+                    - b.x.array[: b.x.index_map.size_local * b.x.block_size]
+                )
+                ** 2
+            )
+        )
+    )
     nb = COMM.allreduce(float(np.sum(b.x.array[: b.x.index_map.size_local * b.x.block_size] ** 2)))
     return float(np.sqrt(d / nb))
 
 
-def _sinkers(solver, contrast, elements="P2-P0", cell=mesh.CellType.triangle, n=8, walls=None, **kw):
+def _sinkers(
+    solver, contrast, elements="P2-P0", cell=mesh.CellType.triangle, n=8, walls=None, **kw
+):
     """Two particle-carried sinkers of viscosity ``contrast`` (density 1), closed box."""
     msh = mesh.create_unit_square(COMM, n, n, cell_type=cell)
     sw = Swarm.fill(msh, 12, seed=5)
     sw.set_weights("moment:1")
     c = np.array([[0.3, 0.6], [0.7, 0.35]])
-    d2 = np.min(np.sum((sw.x[:, None, :2] - c[None]) ** 2, axis=2), axis=1) if sw.num_local else np.zeros(0)
+    d2 = (
+        np.min(np.sum((sw.x[:, None, :2] - c[None]) ** 2, axis=2), axis=1)
+        if sw.num_local
+        else np.zeros(0)
+    )
     inside = d2 < 0.15**2
     sw.add_field("eta_eff")
     sw.add_field("rho")
@@ -63,6 +76,7 @@ def test_penalty_does_not_change_the_solution(gamma, weight):
     """An inflow through the left wall and outflow at the top (a nonzero divergence
     right-hand side after the lifting): the penalty g B^T W^{-1} (B u - b_p) vanishes at
     the solution whatever g and W, so every AL variant returns the MUMPS solution."""
+
     def inflow(x):
         return np.vstack([x[1] * (1 - x[1]), np.zeros_like(x[0])])
 
@@ -92,9 +106,14 @@ def test_al_gamg_velocity_and_q2p1disc():
     assert _rel(Sq.u, Sd.u) < 1e-8 and _rel(Sq.p, Sd.p) < 1e-8
 
 
-@pytest.mark.parametrize("family, degree, cell", [("DG", 1, mesh.CellType.triangle),
-                                                  ("DPC", 1, mesh.CellType.quadrilateral),
-                                                  ("DG", 0, mesh.CellType.triangle)])
+@pytest.mark.parametrize(
+    "family, degree, cell",
+    [
+        ("DG", 1, mesh.CellType.triangle),
+        ("DPC", 1, mesh.CellType.quadrilateral),
+        ("DG", 0, mesh.CellType.triangle),
+    ],
+)
 def test_block_diagonal_inverse_is_exact(family, degree, cell):
     msh = mesh.create_unit_square(COMM, 5, 4, cell_type=cell)
     Q = fem.functionspace(msh, (family, degree))

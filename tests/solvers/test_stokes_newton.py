@@ -11,7 +11,6 @@ from mpi4py import MPI
 import numpy as np
 import pytest
 import ufl
-
 from dolfinx import fem, mesh
 
 from mpic_fenicsx import Swarm
@@ -31,16 +30,21 @@ def _max(a):
 
 
 def _problem(eta_vp: float):
-    msh = mesh.create_rectangle(COMM, [[0, 0], [4, 1]], [16, 4], mesh.CellType.triangle,
-                                diagonal=mesh.DiagonalType.crossed)
+    msh = mesh.create_rectangle(
+        COMM, [[0, 0], [4, 1]], [16, 4], mesh.CellType.triangle, diagonal=mesh.DiagonalType.crossed
+    )
     sw = Swarm.fill(msh, 12, seed=5)
     sw.set_weights("moment:1")
-    mats = [Material("sample", eta=100.0, rho=20.0, cohesion=90.0, friction=0.3, eta_vp=eta_vp),
-            Material("seed", eta=100.0, rho=20.0, cohesion=36.0, friction=0.3, eta_vp=eta_vp)]
+    mats = [
+        Material("sample", eta=100.0, rho=20.0, cohesion=90.0, friction=0.3, eta_vp=eta_vp),
+        Material("seed", eta=100.0, rho=20.0, cohesion=36.0, friction=0.3, eta_vp=eta_vp),
+    ]
     rh = Rheology(mats)
     sw.add_field("material", dtype=np.int32)
     x = sw.x
-    sw.fields["material"][:] = ((x[:, 0] - 2.0) ** 2 + (x[:, 1] - 0.5) ** 2 < 0.15**2).astype(np.int32)
+    sw.fields["material"][:] = ((x[:, 0] - 2.0) ** 2 + (x[:, 1] - 0.5) ** 2 < 0.15**2).astype(
+        np.int32
+    )
     rh.allocate(sw)
     st = StokesSolver(sw, [bcs.simple_shear(0.5), bcs.periodic_x()], solver="direct")
     coeffs = {"material": sw.ufl_field("material"), "p": st.p}
@@ -108,9 +112,13 @@ def test_cap_is_reported_and_arguments_checked():
     with pytest.raises(RuntimeError, match="DIVERGED_MAX_IT after 3 iterations"):
         st.solve_newton(visc, rtol=1e-12, max_it=3)
     assert st.last_info["hit_cap"] and not st.last_info["converged"]
-    for kw, match in ((dict(spd=1.5), "spd=1.5"), (dict(picard_it=-1), "picard_it=-1"),
-                      (dict(on_fail="warn"), "on_fail='warn'"), (dict(max_backtracks=1.5), "max_backtracks=1.5"),
-                      (dict(residual_reference=0.0), "residual_reference=0.0")):
+    for kw, match in (
+        (dict(spd=1.5), "spd=1.5"),
+        (dict(picard_it=-1), "picard_it=-1"),
+        (dict(on_fail="warn"), "on_fail='warn'"),
+        (dict(max_backtracks=1.5), "max_backtracks=1.5"),
+        (dict(residual_reference=0.0), "residual_reference=0.0"),
+    ):
         with pytest.raises(ValueError, match=match):
             st.solve_newton(visc, **kw)
     with pytest.raises(ValueError, match="viscosity= too"):

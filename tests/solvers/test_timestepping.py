@@ -1,9 +1,9 @@
 """TimeLoop: Courant dt, periodic advection, records, output, checkpoint/restart."""
 
-from mpi4py import MPI
-
 import math
 import warnings
+
+from mpi4py import MPI
 
 import dolfinx
 import numpy as np
@@ -26,7 +26,9 @@ L, H = 2.0, 1.0
 
 
 def _mesh():
-    return dolfinx.mesh.create_rectangle(comm, [[0.0, 0.0], [L, H]], [8, 4], dolfinx.mesh.CellType.quadrilateral)
+    return dolfinx.mesh.create_rectangle(
+        comm, [[0.0, 0.0], [L, H]], [8, 4], dolfinx.mesh.CellType.quadrilateral
+    )
 
 
 RHEOLOGY = Rheology(
@@ -42,13 +44,25 @@ def _scene(mesh, swarm=None, population=True):
         swarm = Swarm.fill(mesh, 6, layout="random", seed=3)
         swarm.add_field("material", dtype=np.int32)
         x = swarm.x
-        swarm.fields["material"][:] = ((x[:, 0] - 1.0) ** 2 + (x[:, 1] - 0.5) ** 2 < 0.15**2).astype(np.int32)
+        swarm.fields["material"][:] = (
+            (x[:, 0] - 1.0) ** 2 + (x[:, 1] - 0.5) ** 2 < 0.15**2
+        ).astype(np.int32)
         RHEOLOGY.allocate(swarm)
     swarm.set_weights("moment:1")
     solver = StokesSolver(swarm, [simple_shear(0.5), periodic_x()], solver="direct")
     pc = PopulationControl(3, 12, seed=5) if population else None
-    loop = TimeLoop(solver, RHEOLOGY, courant=0.5, dt_max=0.05, dt_e=0.05, order=2, population=pc,
-                    picard_rtol=2e-3, picard_max_it=12, progress=False)
+    loop = TimeLoop(
+        solver,
+        RHEOLOGY,
+        courant=0.5,
+        dt_max=0.05,
+        dt_e=0.05,
+        order=2,
+        population=pc,
+        picard_rtol=2e-3,
+        picard_max_it=12,
+        progress=False,
+    )
     return swarm, solver, loop
 
 
@@ -82,14 +96,20 @@ def test_periodic_advection_keeps_particles():
     def u(x, t):
         return np.stack([np.full(len(x), 1.0), np.zeros(len(x))], axis=1)
 
-    x0 = np.concatenate(comm.allgather(swarm.x))[np.argsort(np.concatenate(comm.allgather(swarm.ids)))]
+    x0 = np.concatenate(comm.allgather(swarm.x))[
+        np.argsort(np.concatenate(comm.allgather(swarm.ids)))
+    ]
     for _ in range(5):
         c = advect(swarm, u, 0.3, order=4, periodic={0: (0.0, L)})
         assert c.removed == 0
     assert swarm.num_global == n0
     x1 = _by_id(swarm, [])["x"]
     shift = np.mod(x1[:, 0] - x0[:, 0], L)
-    assert np.allclose(np.minimum(shift, L - shift), np.mod(1.5, L) if np.mod(1.5, L) < L / 2 else L - 1.5, atol=1e-12)
+    assert np.allclose(
+        np.minimum(shift, L - shift),
+        np.mod(1.5, L) if np.mod(1.5, L) < L / 2 else L - 1.5,
+        atol=1e-12,
+    )
     assert np.allclose(x1[:, 1], x0[:, 1])
 
 
@@ -225,7 +245,9 @@ def test_maxwell_simple_shear_through_the_time_loop(s):
     nsteps = int(round(5 * tM / dt))
     err = {}
     for integrator in ("exponential", "moresi"):
-        mesh = dolfinx.mesh.create_rectangle(comm, [[0.0, 0.0], [L, H]], [4, 2], dolfinx.mesh.CellType.triangle)
+        mesh = dolfinx.mesh.create_rectangle(
+            comm, [[0.0, 0.0], [L, H]], [4, 2], dolfinx.mesh.CellType.triangle
+        )
         sw = Swarm.fill(mesh, 16, layout="regular")
         sw.set_weights("moment:1")
         rh = Rheology([Material("maxwell", eta=eta, mu=mu)], integrator=integrator)
@@ -233,7 +255,9 @@ def test_maxwell_simple_shear_through_the_time_loop(s):
         rh.allocate(sw)
         sw.add_field("tau", shape=(2, 2))  # Rheology.advance stores the stress of the step
         st = StokesSolver(sw, [simple_shear(0.5), periodic_x()], solver="direct")
-        loop = TimeLoop(st, rh, dt_max=dt, dt_e=dt_e, progress=False, picard_rtol=1e-8, picard_max_it=2)
+        loop = TimeLoop(
+            st, rh, dt_max=dt, dt_e=dt_e, progress=False, picard_rtol=1e-8, picard_max_it=2
+        )
         loop.run(steps=nsteps)
         assert math.isclose(loop.t, 5 * tM, rel_tol=1e-12)
         exact = eta * (1.0 - math.exp(-mu * loop.t / eta))
@@ -278,7 +302,9 @@ def test_predictor_corrector_coupling_converges_faster_in_dt():
         for n in (6, 12):
             i, x = _sinking_blob(n, c)
             assert np.array_equal(i, ids)  # no particle lost or created
-            err[c, n] = float(np.sqrt((np.linalg.norm(x - ref, axis=1) ** 2).mean()))  # rms over particles
+            err[c, n] = float(
+                np.sqrt((np.linalg.norm(x - ref, axis=1) ** 2).mean())
+            )  # rms over particles
     assert err["explicit", 6] > 1e-4  # the blob moved: the errors are not round-off
     assert 1.6 < err["explicit", 6] / err["explicit", 12] < 2.6, err
     for n in (6, 12):

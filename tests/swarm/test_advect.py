@@ -24,7 +24,9 @@ def gather_by_id(swarm, arr):
 def disk_swarm(mesh, r=0.3, n=12):
     """Particles on a polar grid in the disk of radius r around (0.5, 0.5), on rank 0."""
     if comm.rank == 0:
-        rr, th = np.meshgrid(np.linspace(0.02, r, n), np.linspace(0, 2 * np.pi, 2 * n, endpoint=False))
+        rr, th = np.meshgrid(
+            np.linspace(0.02, r, n), np.linspace(0, 2 * np.pi, 2 * n, endpoint=False)
+        )
         pts = np.stack([0.5 + (rr * np.cos(th)).ravel(), 0.5 + (rr * np.sin(th)).ravel()], axis=1)
     else:
         pts = np.zeros((0, 2))
@@ -62,7 +64,9 @@ def vortex(x, t, T=2.0):
     """LeVeque's single-vortex flow: nonlinear in space and time."""
     px, py = np.pi * x[:, 0], np.pi * x[:, 1]
     f = np.cos(np.pi * t / T)
-    return np.stack([-np.sin(px) ** 2 * np.sin(2 * py) * f, np.sin(2 * px) * np.sin(py) ** 2 * f], axis=1)
+    return np.stack(
+        [-(np.sin(px) ** 2) * np.sin(2 * py) * f, np.sin(2 * px) * np.sin(py) ** 2 * f], axis=1
+    )
 
 
 def integrate(order, nsteps, T=0.6):
@@ -93,7 +97,9 @@ def p2_velocity(x, t=0.0):
     return np.stack([-(Y - 0.5) + 0.3 * X**2, (X - 0.5) - 0.4 * X * Y], axis=1)
 
 
-@pytest.mark.parametrize("cell_type", [dolfinx.mesh.CellType.triangle, dolfinx.mesh.CellType.quadrilateral])
+@pytest.mark.parametrize(
+    "cell_type", [dolfinx.mesh.CellType.triangle, dolfinx.mesh.CellType.quadrilateral]
+)
 def test_function_equals_callable(cell_type):
     mesh = dolfinx.mesh.create_unit_square(comm, 6, 5, cell_type=cell_type)
     V = fem.functionspace(mesh, ("Lagrange", 2, (2,)))
@@ -108,7 +114,10 @@ def test_function_equals_callable(cell_type):
     ib, xb = gather_by_id(b, b.x)
     assert np.array_equal(ia, ib)
     assert np.abs(xa - xb).max() < 1e-12
-    assert np.abs(xa - gather_by_id(disk_swarm(mesh, 0.25, 6), disk_swarm(mesh, 0.25, 6).x)[1]).max() > 0.05
+    assert (
+        np.abs(xa - gather_by_id(disk_swarm(mesh, 0.25, 6), disk_swarm(mesh, 0.25, 6).x)[1]).max()
+        > 0.05
+    )
 
 
 def test_function_large_step_stage_points_cross_ranks():

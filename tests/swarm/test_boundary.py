@@ -274,7 +274,11 @@ def test_leaving_through_oblique_and_curved_boundaries(kind, policy):
 @pytest.mark.parametrize("cell", ["tetrahedron", "hexahedron"])
 def test_clamp_in_3d_lands_on_the_boundary_faces(cell):
     """Beyond a face, an edge or a corner of the unit cube: clamped to the closest point."""
-    ct = dolfinx.mesh.CellType.tetrahedron if cell == "tetrahedron" else dolfinx.mesh.CellType.hexahedron
+    ct = (
+        dolfinx.mesh.CellType.tetrahedron
+        if cell == "tetrahedron"
+        else dolfinx.mesh.CellType.hexahedron
+    )
     mesh = dolfinx.mesh.create_unit_cube(comm, 3, 3, 3, cell_type=ct)
     s = Swarm.fill(mesh, 3, seed=4)
     c = np.array([0.5, 0.5, 0.5])
@@ -292,5 +296,7 @@ def test_clamp_in_3d_lands_on_the_boundary_faces(cell):
     xo = x1[np.argsort(ids1)][np.searchsorted(np.sort(ids1), ids_out)]
     assert np.all((xo >= -1e-12) & (xo <= 1 + 1e-12))
     assert np.all(np.minimum(np.abs(xo), np.abs(xo - 1)).min(axis=1) <= 1e-12)  # on the surface
-    assert np.abs(xo - closest).max() <= 1e-12  # at the closest point, also beyond edges and corners
+    assert (
+        np.abs(xo - closest).max() <= 1e-12
+    )  # at the closest point, also beyond edges and corners
     check_consistent(s)

@@ -119,7 +119,9 @@ def test_outside_with_policy_error_on_one_rank():
     if comm.rank == BAD:
         s.x[0] = [1.5, 0.25]
     snap = snapshot(s)
-    with pytest.raises(ValueError, match=r"outside the mesh, e.g. at position \[1\.5, 0\.25\]") as info:
+    with pytest.raises(
+        ValueError, match=r"outside the mesh, e.g. at position \[1\.5, 0\.25\]"
+    ) as info:
         s.relocate(policy="error")
     named(info)
     assert_unchanged(s, snap)
@@ -206,7 +208,11 @@ def test_population_control_failure_on_one_rank(monkeypatch):
     s.relocate()
     assert np.all(s.particles_per_cell >= 3)
     assert s.version == snap["version"] + 1
-    assert control.calls == calls + 1 and control.totals["split"] > 0 and control.totals["injected"] > 0
+    assert (
+        control.calls == calls + 1
+        and control.totals["split"] > 0
+        and control.totals["injected"] > 0
+    )
 
 
 def test_global_search_failure_on_one_rank():
@@ -228,11 +234,15 @@ def test_global_search_failure_on_one_rank():
         assert np.all(hits.owner == -1)  # one rank: the local search was complete
         return
     with pytest.raises(ArithmeticError, match="evaluation failed") as info:
-        loc.locate_global(pts, evaluate=evaluate, value_template=np.zeros((0, 1)), what="the search")
+        loc.locate_global(
+            pts, evaluate=evaluate, value_template=np.zeros((0, 1)), what="the search"
+        )
     named(info)
     assert "the search failed" in str(info.value)
     # Without the failure each point another rank owns is answered by the lowest such rank.
-    hits = loc.locate_global(pts, evaluate=lambda c, X: np.ones((len(c), 1)), value_template=np.zeros((0, 1)))
+    hits = loc.locate_global(
+        pts, evaluate=lambda c, X: np.ones((len(c), 1)), value_template=np.zeros((0, 1))
+    )
     owned = np.array(comm.allgather(loc.search(pts, "owned").cells >= 0))  # (size, npts)
     assert np.all(owned.any(axis=0))
     others = owned.copy()

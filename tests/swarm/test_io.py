@@ -4,10 +4,10 @@ import re
 
 from mpi4py import MPI
 
+import dolfinx
 import numpy as np
 import pytest
 
-import dolfinx
 from mpic_fenicsx.swarm import Swarm
 from mpic_fenicsx.swarm.io import checkpoint, restart, write
 

@@ -14,13 +14,21 @@ from mpic_fenicsx.swarm.locate import INSIDE_TOL, inside_reference_cell
 @pytest.mark.parametrize("tdim", [2, 3])
 def test_affine_walk_finds_the_containing_cell(tdim):
     comm = MPI.COMM_WORLD
-    msh = dolfinx.mesh.create_unit_square(comm, 8, 8) if tdim == 2 else dolfinx.mesh.create_unit_cube(comm, 4, 4, 4)
+    msh = (
+        dolfinx.mesh.create_unit_square(comm, 8, 8)
+        if tdim == 2
+        else dolfinx.mesh.create_unit_cube(comm, 4, 4, 4)
+    )
     sw = Swarm.fill(msh, 5, seed=2)
     loc = sw.locator
     geom = loc.geom
     rng = np.random.default_rng(comm.rank)
-    x = sw.x + rng.normal(scale=0.15, size=sw.x.shape)  # some points several cells away, some outside
-    cells, X = affine_walk(x, sw.cells, geom.K, geom.x0, loc.facet_a, loc.facet_b, loc.facet_nbr, INSIDE_TOL)
+    x = sw.x + rng.normal(
+        scale=0.15, size=sw.x.shape
+    )  # some points several cells away, some outside
+    cells, X = affine_walk(
+        x, sw.cells, geom.K, geom.x0, loc.facet_a, loc.facet_b, loc.facet_nbr, INSIDE_TOL
+    )
     found = cells >= 0
     assert found.mean() > 0.5
     # where it found a cell, the cell contains the point by the locator's rule, and X is its pull-back
@@ -33,7 +41,11 @@ def test_affine_walk_finds_the_containing_cell(tdim):
     assert np.array_equal(res.cells >= 0, ref.cells >= 0)
     same = res.cells[both] == ref.cells[both]
     # a point on a shared facet may be claimed by either neighbour: then both contain it
-    assert np.all(inside_reference_cell(geom.basix_cell, geom.pull_back(ref.cells[both][~same], x[both][~same]), INSIDE_TOL))
+    assert np.all(
+        inside_reference_cell(
+            geom.basix_cell, geom.pull_back(ref.cells[both][~same], x[both][~same]), INSIDE_TOL
+        )
+    )
 
 
 def test_contract_equals_gathered_sum():
@@ -52,7 +64,11 @@ def test_lagrange_values_equal_function_eval(tdim, degree, bs):
     import basix.ufl
 
     comm = MPI.COMM_WORLD
-    msh = dolfinx.mesh.create_unit_square(comm, 5, 4) if tdim == 2 else dolfinx.mesh.create_unit_cube(comm, 3, 2, 2)
+    msh = (
+        dolfinx.mesh.create_unit_square(comm, 5, 4)
+        if tdim == 2
+        else dolfinx.mesh.create_unit_cube(comm, 3, 2, 2)
+    )
     shape = (bs,) if bs > 1 else ()
     V = dolfinx.fem.functionspace(msh, ("Lagrange", degree, shape))
     u = dolfinx.fem.Function(V)
@@ -77,7 +93,9 @@ def test_cell_id_order_equals_lexsort():
     cells = rng.integers(0, ncells - 3, n).astype(np.int32)  # the last cells are empty
     order, offsets = cell_id_order(cells, ids, ncells)
     assert np.array_equal(order, np.lexsort((ids, cells)))
-    assert np.array_equal(offsets, np.concatenate([[0], np.cumsum(np.bincount(cells, minlength=ncells))]))
+    assert np.array_equal(
+        offsets, np.concatenate([[0], np.cumsum(np.bincount(cells, minlength=ncells))])
+    )
     assert cell_id_order(np.array([0, ncells], np.int32), np.array([1, 2]), ncells) is None
     assert cell_id_order(np.array([-1], np.int32), np.array([1]), ncells) is None
     o, off = cell_id_order(np.zeros(0, np.int32), np.zeros(0, np.int64), 3)
@@ -89,7 +107,11 @@ def test_affine_push_forward_is_the_numpy_form_bitwise(tdim):
     from mpic_fenicsx.swarm.kernels import affine_push_forward
 
     comm = MPI.COMM_WORLD
-    msh = dolfinx.mesh.create_unit_square(comm, 5, 3) if tdim == 2 else dolfinx.mesh.create_unit_cube(comm, 3, 2, 2)
+    msh = (
+        dolfinx.mesh.create_unit_square(comm, 5, 3)
+        if tdim == 2
+        else dolfinx.mesh.create_unit_cube(comm, 3, 2, 2)
+    )
     sw = Swarm.fill(msh, 6, seed=1)
     geom = sw.locator.geom
     J, x0 = geom.J, geom.x0

@@ -1,8 +1,9 @@
 """Location against brute force, conservation through random moves with migration."""
 
+from mpi4py import MPI
+
 import numpy as np
 import pytest
-from mpi4py import MPI
 
 from mpic_fenicsx import Swarm
 from mpic_fenicsx.meshes import box_mesh
@@ -67,7 +68,9 @@ def test_conservation_through_random_moves(cell):
     rng = np.random.default_rng(11)
     # Integer-valued fields: sums are exact whatever the summation order.
     swarm.add_field("a", value=0.0)[:] = np.floor(1000 * rng.random(swarm.num_local))
-    swarm.add_field("v", shape=(2, 2), value=0.0)[:] = np.floor(100 * rng.random((swarm.num_local, 2, 2)))
+    swarm.add_field("v", shape=(2, 2), value=0.0)[:] = np.floor(
+        100 * rng.random((swarm.num_local, 2, 2))
+    )
     swarm.add_field("m", dtype=np.int32)[:] = swarm.ids % 7
 
     def snapshot():

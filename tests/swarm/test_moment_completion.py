@@ -18,7 +18,11 @@ comm = MPI.COMM_WORLD
 
 def sparse_swarm(c, tdim, k):
     """Few random particles per cell: many cells cannot carry moment:k weights."""
-    mesh = dolfinx.mesh.create_unit_square(c, 6, 5) if tdim == 2 else dolfinx.mesh.create_unit_cube(c, 3, 2, 2)
+    mesh = (
+        dolfinx.mesh.create_unit_square(c, 6, 5)
+        if tdim == 2
+        else dolfinx.mesh.create_unit_cube(c, 3, 2, 2)
+    )
     s = Swarm.fill(mesh, {(2, 2): 7, (2, 3): 12, (3, 2): 11}[(tdim, k)], seed=3)
     s.add_field("mat", dtype=np.int32, value=0)
     s.add_field("a", shape=(2,))
@@ -42,7 +46,9 @@ def test_completed_cells_integrate_degree_k_exactly(tdim, k):
     before = global_fallbacks(s)
     assert before > 0  # the test means something: fits fail without completion
     counts = PopulationControl(1, 10**4, seed=5, complete_moments=True).apply(s)
-    assert counts["completed"] > 0 and counts["split"] == counts["deleted"] == counts["injected"] == 0
+    assert (
+        counts["completed"] > 0 and counts["split"] == counts["deleted"] == counts["injected"] == 0
+    )
     assert global_fallbacks(s) == 0
     # Every cell integrates every monomial of degree <= k exactly.
     w = W.physical_weights(s)
@@ -52,7 +58,13 @@ def test_completed_cells_integrate_degree_k_exactly(tdim, k):
     cells = np.repeat(np.arange(nown, dtype=np.int32), len(pts))
     xq = geom.push_forward(cells, np.tile(pts, (nown, 1))).reshape(nown, len(pts), -1)
     dv = geom.detJ[:nown, None] * wts[None, :]
-    for e in [(i, j, l) for i in range(k + 1) for j in range(k + 1) for l in range(k + 1) if i + j + l <= k]:
+    for e in [
+        (i, j, l)
+        for i in range(k + 1)
+        for j in range(k + 1)
+        for l in range(k + 1)
+        if i + j + l <= k
+    ]:
         e = e[:tdim] if tdim == 3 or e[2] == 0 else None
         if e is None:
             continue
@@ -148,6 +160,10 @@ def test_no_fallback_where_the_minimal_rule_left_some():
     for _ in range(3):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            t.advect(lambda x, tt: np.stack([-(x[:, 1] - 0.5), x[:, 0] - 0.5], axis=1), 0.2, order=2,
-                     policy="clamp")
+            t.advect(
+                lambda x, tt: np.stack([-(x[:, 1] - 0.5), x[:, 0] - 0.5], axis=1),
+                0.2,
+                order=2,
+                policy="clamp",
+            )
         assert t.weight_report()["fallbacks"] == 0

@@ -32,9 +32,13 @@ def _brute_force(mesh):
     "make",
     [
         lambda: dolfinx.mesh.create_unit_square(comm, 5, 4),
-        lambda: dolfinx.mesh.create_unit_square(comm, 4, 3, cell_type=dolfinx.mesh.CellType.quadrilateral),
+        lambda: dolfinx.mesh.create_unit_square(
+            comm, 4, 3, cell_type=dolfinx.mesh.CellType.quadrilateral
+        ),
         lambda: dolfinx.mesh.create_unit_cube(comm, 3, 2, 2),
-        lambda: dolfinx.mesh.create_unit_square(comm, 6, 6, ghost_mode=dolfinx.mesh.GhostMode.shared_facet),
+        lambda: dolfinx.mesh.create_unit_square(
+            comm, 6, 6, ghost_mode=dolfinx.mesh.GhostMode.shared_facet
+        ),
     ],
 )
 def test_vertex_neighbours_equal_brute_force(make):

@@ -44,7 +44,9 @@ def scenario(c):
 def gathered(s, c=comm):
     """ids, x, original cell and fields of all particles, sorted by id, on every rank."""
     orig = np.asarray(s.mesh.topology.original_cell_index, dtype=np.int64)[s.cells]
-    parts = [s.ids, s.x, orig] + [s.fields[k].reshape(s.num_local, -1).astype(float) for k in ("a", "mat", "v", "T")]
+    parts = [s.ids, s.x, orig] + [
+        s.fields[k].reshape(s.num_local, -1).astype(float) for k in ("a", "mat", "v", "T")
+    ]
     allp = [np.concatenate(c.allgather(p)) for p in parts]
     o = np.argsort(allp[0])
     return [p[o] for p in allp]
@@ -125,7 +127,12 @@ def test_attached_runs_after_relocation():
     assert MIN <= lo and hi <= MAX
     assert pc.calls == 1 and pc.totals["injected"] > 0
     # A second pass has nothing to do.
-    assert PopulationControl(MIN, MAX).apply(s) == {"split": 0, "deleted": 0, "injected": 0, "completed": 0}
+    assert PopulationControl(MIN, MAX).apply(s) == {
+        "split": 0,
+        "deleted": 0,
+        "injected": 0,
+        "completed": 0,
+    }
 
 
 def test_isolated_empty_mesh_gets_defaults():
@@ -139,9 +146,7 @@ def test_isolated_empty_mesh_gets_defaults():
     assert np.all(s.particles_per_cell == 2)
 
 
-@pytest.mark.parametrize(
-    "args", [(0, 3), (4, 3), (2.0, 3), (1, "3"), (True, 2)]
-)
+@pytest.mark.parametrize("args", [(0, 3), (4, 3), (2.0, 3), (1, "3"), (True, 2)])
 def test_invalid(args):
     with pytest.raises(ValueError, match="min_per_cell"):
         PopulationControl(*args)

@@ -1,10 +1,11 @@
 """Seeding, fields and bad input of the Swarm."""
 
+from mpi4py import MPI
+
 import basix
 import dolfinx
 import numpy as np
 import pytest
-from mpi4py import MPI
 
 from mpic_fenicsx import Swarm
 from mpic_fenicsx.meshes import box_mesh
@@ -61,7 +62,9 @@ def test_gauss_layout_is_basix_rule(cell, degree):
     assert np.all(swarm.particles_per_cell == nq)
     X = swarm.X.reshape(-1, nq, pts.shape[1])
     assert np.array_equal(X, np.broadcast_to(pts, X.shape))
-    assert np.array_equal(swarm.fields["gauss_weight"].reshape(-1, nq), np.broadcast_to(wts, (len(X), nq)))
+    assert np.array_equal(
+        swarm.fields["gauss_weight"].reshape(-1, nq), np.broadcast_to(wts, (len(X), nq))
+    )
 
 
 def test_fields_views_and_defaults():
@@ -147,7 +150,9 @@ def test_bad_input_errors():
             swarm.relocate()
 
 
-@pytest.mark.parametrize("cell,per_cell", [("triangle", 9), ("tetrahedron", 8), ("quadrilateral", 9), ("hexahedron", 8)])
+@pytest.mark.parametrize(
+    "cell,per_cell", [("triangle", 9), ("tetrahedron", 8), ("quadrilateral", 9), ("hexahedron", 8)]
+)
 def test_regular_layout_points_stand_for_equal_volumes(cell, per_cell):
     """The mean of a regular layout is the cell centroid: volume weights integrate linears exactly."""
     comm = MPI.COMM_WORLD
@@ -158,14 +163,16 @@ def test_regular_layout_points_stand_for_equal_volumes(cell, per_cell):
         integral = comm.allreduce(float(np.sum(w * swarm.x[:, d])))
         assert abs(integral - 0.5) < 1e-13
     # and no two particles of a cell coincide
-    X = swarm.X[: per_cell]
+    X = swarm.X[:per_cell]
     assert len(np.unique(np.round(X, 12), axis=0)) == per_cell
 
 
 def test_rank_without_cells():
     """A mesh with fewer cells than ranks leaves some ranks empty; everything still works."""
     comm = MPI.COMM_WORLD
-    mesh = dolfinx.mesh.create_rectangle(comm, [[0.0, 0.0], [2.0, 1.0]], [2, 1], dolfinx.mesh.CellType.quadrilateral)
+    mesh = dolfinx.mesh.create_rectangle(
+        comm, [[0.0, 0.0], [2.0, 1.0]], [2, 1], dolfinx.mesh.CellType.quadrilateral
+    )
     swarm = Swarm.gauss(mesh, 1)
     assert swarm.num_global == 2
     s2 = Swarm.fill(mesh, 3, seed=0)
@@ -179,7 +186,9 @@ def test_rank_without_cells():
 
     x = swarm.evaluate(ufl.SpatialCoordinate(mesh))
     assert np.allclose(x, swarm.x)
-    area = comm.allreduce(dolfinx.fem.assemble_scalar(form(dolfinx.fem.Constant(mesh, 1.0) * swarm.dx)))
+    area = comm.allreduce(
+        dolfinx.fem.assemble_scalar(form(dolfinx.fem.Constant(mesh, 1.0) * swarm.dx))
+    )
     assert np.isclose(area, 2.0)
 
 
@@ -197,7 +206,9 @@ def test_bad_points_and_field_values_are_named(tmp_path):
     assert "phase" not in sw.fields
     sw.add_field("phase", dtype=np.int32, value=2.0)
     assert sw.fields["phase"].dtype == np.int32 and np.all(sw.fields["phase"] == 2)
-    with pytest.raises(ValueError, match=r"shape \(3,\) does not fit the per-particle shape \(2,\)"):
+    with pytest.raises(
+        ValueError, match=r"shape \(3,\) does not fit the per-particle shape \(2,\)"
+    ):
         sw.add_field("v", shape=(2,), value=[1.0, 2.0, 3.0])
     with pytest.raises(ValueError, match="finite"):
         sw.add_field("eta", value=np.nan)

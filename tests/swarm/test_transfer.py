@@ -2,11 +2,11 @@
 
 from mpi4py import MPI
 
+import dolfinx
 import numpy as np
 import pytest
-
-import dolfinx
 import ufl
+
 from mpic_fenicsx.swarm import Swarm
 from mpic_fenicsx.swarm.transfer import interpolate, project
 

@@ -5,10 +5,10 @@ from mpi4py import MPI
 # after dolfinx: the DOLFINx wheel bundles its own libadios2 (with MPI), and the PyPI
 # adios2 loaded first would shadow it (``import dolfinx`` then fails)
 import adios2  # the `test` extra installs it
+import dolfinx
 import numpy as np
 import pytest
 
-import dolfinx
 from mpic_fenicsx.swarm import Swarm
 from mpic_fenicsx.swarm.vtk_output import point_arrays
 from mpic_fenicsx.swarm.vtx_output import write_vtx
