@@ -1,5 +1,7 @@
-"""Write docs/api.md: per module, a table of its public names, a one-line summary and
-whether each communicates, read from the docstrings.
+"""Write docs/api.md: per module, its public names, summaries and MPI behaviour.
+
+The table lists each public name, a one-line summary and whether it communicates, all
+read from the docstrings.
 
 Usage: ``.venv/bin/python docs/gen_api.py`` (from the repository root; rewrites
 ``docs/api.md``). Public names are a module's ``__all__``, and the public methods and
@@ -36,8 +38,8 @@ _COLLECTIVE = re.compile(
     r"(^|\n)\s*Collective\b|\(collective\b|\bis collective\b|\bCollective on\b"
 )
 _LOCAL = re.compile(
-    r"[Nn]ot collective|[Nn]ever communicates?|[Dd]oes not communicate|\(local[);,]|^\s*Local\b|\bis local\b"
-    r"|[Nn]othing here communicates",
+    r"[Nn]ot collective|[Nn]ever communicates?|[Dd]oes not communicate|\(local[);,]"
+    r"|^\s*Local\b|\bis local\b|[Nn]othing here communicates",
     re.MULTILINE,
 )
 
@@ -52,13 +54,15 @@ def _mpi(doc: str | None) -> str:
 
 
 _ALL_LOCAL = re.compile(
-    r"Nothing here communicates|Everything here is local|[Nn]ot collective, except|never communicates"
+    r"Nothing here communicates|Everything here is local|[Nn]ot collective, except"
+    r"|never communicates"
 )
 
 
 def _default(doc: str | None) -> str:
-    """'local' where a module or class docstring says that all of it is local (with the
-    exceptions saying "Collective" in their own docstrings), else '—'.
+    """'local' where a module or class docstring says that all of it is local, else '—'.
+
+    The exceptions to such a statement say "Collective" in their own docstrings.
     """
     return "local" if doc and _ALL_LOCAL.search(doc) else "—"
 
@@ -124,11 +128,15 @@ def _rows(mod) -> list[tuple[str, str, str, str]]:
 
 
 def main() -> None:
-    mods = [mpic_fenicsx.__name__] + sorted(
-        m.name
-        for m in pkgutil.walk_packages(mpic_fenicsx.__path__, prefix="mpic_fenicsx.")
-        if not m.name.rsplit(".", 1)[-1].startswith("_")
-    )
+    """Rewrite docs/api.md from the docstrings of every public module of mpic_fenicsx."""
+    mods = [
+        mpic_fenicsx.__name__,
+        *sorted(
+            m.name
+            for m in pkgutil.walk_packages(mpic_fenicsx.__path__, prefix="mpic_fenicsx.")
+            if not m.name.rsplit(".", 1)[-1].startswith("_")
+        ),
+    ]
     out = [
         "# API reference",
         "",
