@@ -57,16 +57,19 @@ EXACT_INTEGRAL = (math.e - 1.0) * (1.0 - math.cos(3.0)) / 3.0
 
 
 def nearest_square(n: int) -> int:
-    k = max(1, int(math.floor(math.sqrt(n))))
+    """The perfect square nearest to ``n`` (the smaller one on a tie), at least 1."""
+    k = max(1, math.floor(math.sqrt(n)))
     return min((k * k, (k + 1) * (k + 1)), key=lambda s: (abs(s - n), s))
 
 
 def tmax(comm, t: float) -> float:
+    """The maximum of the time ``t`` over the ranks of ``comm``. Collective."""
     return comm.allreduce(t, op=MPI.MAX)
 
 
 # ---------------------------------------------------------------- elasticity
 def elasticity(u, v, dx):
+    """The bilinear form of isotropic linear elasticity (mu = 1, lambda = 1.25) over ``dx``."""
     mu, lmbda = 1.0, 1.25
 
     def eps(w):
@@ -76,6 +79,7 @@ def elasticity(u, v, dx):
 
 
 def assemble_into(A: PETSc.Mat, a) -> float:
+    """Zero ``A``, assemble the form ``a`` into it and return the seconds taken. Collective."""
     A.zeroEntries()
     t0 = time.perf_counter()
     dolfinx.fem.petsc.assemble_matrix(A, a)
@@ -84,11 +88,24 @@ def assemble_into(A: PETSc.Mat, a) -> float:
 
 
 def entry_max(comm, A: PETSc.Mat) -> float:
+    """The largest absolute entry of ``A`` over all ranks. Collective."""
     _, _, vals = A.getValuesCSR()
     return comm.allreduce(float(np.max(np.abs(vals))) if len(vals) else 0.0, op=MPI.MAX)
 
 
 def assembly_case(comm, cell: str, n: int, repeats: int) -> dict:
+    """Time particle against standard assembly of P2 elasticity on one mesh. Collective.
+
+    Args:
+        comm: Communicator of the mesh.
+        cell: ``"triangle"`` (unit square, n x n) or ``"tetrahedron"`` (unit cube, n^3).
+        n: Cells per side.
+        repeats: Interleaved assemblies of each form; the minimum time is reported.
+
+    Returns:
+        Sizes, times, their ratio, the oracle error against the standard matrix and, in
+        2D, the relocate/rebind times after moving the particles.
+    """
     if cell == "triangle":
         mesh = dolfinx.mesh.create_unit_square(comm, n, n)
     else:
@@ -139,6 +156,24 @@ def assembly_case(comm, cell: str, n: int, repeats: int) -> dict:
 def rebind_case(
     comm, mesh, swarm: Swarm, a_p, A_p, t_assembly: float, n: int, repeats: int
 ) -> dict:
+    """Time relocation, weight rebinding and reassembly after moving every particle.
+
+    Collective.
+
+    Args:
+        comm: Communicator of the mesh.
+        mesh: The mesh of ``swarm``.
+        swarm: The Gauss swarm of the particle form.
+        a_p: The particle form.
+        A_p: Its preallocated matrix.
+        t_assembly: The time of one particle assembly before the move, for the ratios.
+        n: Cells per side (sets the displacement scale h = 1/n).
+        repeats: Assemblies after the move; the minimum time is reported.
+
+    Returns:
+        The relocate, rebind and weight times, their ratios to ``t_assembly`` and the
+        assembly times after the move.
+    """
     h = 1.0 / n
     out = {}
     for trial in range(2):  # first trial warms up, the second is reported
@@ -179,6 +214,7 @@ class Poisson:
     """P1 Poisson problem on the unit square with a Gauss reference solution."""
 
     def __init__(self, mesh):
+        """Set up the problem on ``mesh`` and solve the reference. Collective."""
         self.mesh = mesh
         self.V = fem.functionspace(mesh, ("Lagrange", 1))
         x = ufl.SpatialCoordinate(mesh)
@@ -191,6 +227,10 @@ class Poisson:
         self.ref_norm = self.energy(self.ref)
 
     def solve(self, dx, compile_form):
+        """Solve the problem with the measure ``dx`` and forms compiled by ``compile_form``.
+
+        Collective.
+        """
         u, v = ufl.TrialFunction(self.V), ufl.TestFunction(self.V)
         a = compile_form(ufl.inner(ufl.grad(u), ufl.grad(v)) * dx)
         L = compile_form(self.f * v * dx)
@@ -213,16 +253,30 @@ class Poisson:
         return uh
 
     def energy(self, w) -> float:
+        """The energy norm of ``w``. Collective."""
         e = fem.form(ufl.inner(ufl.grad(w), ufl.grad(w)) * ufl.dx)
         return math.sqrt(self.mesh.comm.allreduce(fem.assemble_scalar(e), op=MPI.SUM))
 
     def error(self, uh) -> float:
+        """The energy-norm error of ``uh`` relative to the reference. Collective."""
         d = fem.Function(self.V)
         d.x.array[:] = uh.x.array - self.ref.x.array
         return self.energy(d) / self.ref_norm
 
 
 def error_table(comm, n: int, seed: int = 3) -> list[dict]:
+    """Integral and Poisson energy errors per layout, particles per cell and scheme.
+
+    Collective.
+
+    Args:
+        comm: Communicator of the n x n unit square mesh.
+        n: Cells per side.
+        seed: Seed of the random layouts.
+
+    Returns:
+        One row per (layout, particles per cell, weight scheme).
+    """
     mesh = dolfinx.mesh.create_unit_square(comm, n, n)
     poisson = Poisson(mesh)
     x = ufl.SpatialCoordinate(mesh)
@@ -274,6 +328,7 @@ def error_table(comm, n: int, seed: int = 3) -> list[dict]:
 
 # ---------------------------------------------------------------------- main
 def main(argv=None) -> dict:
+    """Run the benchmark, print its tables and the JSON result on rank 0. Collective."""
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument(
         "--quick",
@@ -325,43 +380,47 @@ def main(argv=None) -> dict:
     }
     if comm.rank == 0:
         print(
-            f"assembly benchmark on {comm.size} rank(s); P2 vector elasticity, 2nd-degree Gauss points "
-            f"(particle: Swarm.gauss(mesh, 2) + swarm.dx; standard: dx(quadrature_degree=2)); "
-            f"min of {args.repeats} interleaved repeats"
+            f"assembly benchmark on {comm.size} rank(s); P2 vector elasticity, 2nd-degree Gauss "
+            "points (particle: Swarm.gauss(mesh, 2) + swarm.dx; standard: "
+            f"dx(quadrature_degree=2)); min of {args.repeats} interleaved repeats"
         )
         hdr = (
-            f"{'mesh':>14} {'cells':>8} {'dofs':>9} {'pts/cell':>8} {'particle s':>11} {'standard s':>11} "
-            f"{'ratio':>6} {'oracle':>9} {'compile p/s s':>14}"
+            f"{'mesh':>14} {'cells':>8} {'dofs':>9} {'pts/cell':>8} {'particle s':>11} "
+            f"{'standard s':>11} {'ratio':>6} {'oracle':>9} {'compile p/s s':>14}"
         )
         print(hdr)
         print("-" * len(hdr))
         for c in cases:
             name = f"{c['cell'][:3]} {c['n']}^{2 if c['cell'] == 'triangle' else 3}"
             print(
-                f"{name:>14} {c['cells']:>8} {c['dofs']:>9} {c['points_per_cell']:>8} {c['particle_s']:>11.4f} "
-                f"{c['standard_s']:>11.4f} {c['ratio']:>6.2f} {c['oracle_max_rel_err']:>9.1e} "
+                f"{name:>14} {c['cells']:>8} {c['dofs']:>9} {c['points_per_cell']:>8} "
+                f"{c['particle_s']:>11.4f} {c['standard_s']:>11.4f} {c['ratio']:>6.2f} "
+                f"{c['oracle_max_rel_err']:>9.1e} "
                 f"{c['form_particle_s']:>6.2f}/{c['form_standard_s']:<6.2f}"
             )
         print(
-            f"\nafter moving all {c2['particles']} particles (2D): relocate {c2['relocate_s']:.4f} s "
-            f"({c2['relocate_time_ratio']:.2f} assemblies), rebind {c2['rebind_s']:.4f} s "
-            f"({c2['rebind_time_ratio']:.2f} assemblies; weights {c2['rebind_weights_s']:.4f} s of it), "
-            f"assembly after the move {c2['assembly_after_move_s']:.4f} s (min; first {c2['first_assembly_after_move_s']:.4f} s)"
+            f"\nafter moving all {c2['particles']} particles (2D): relocate {c2['relocate_s']:.4f} "
+            f"s ({c2['relocate_time_ratio']:.2f} assemblies), rebind {c2['rebind_s']:.4f} s "
+            f"({c2['rebind_time_ratio']:.2f} assemblies; weights {c2['rebind_weights_s']:.4f} s of "
+            f"it), assembly after the move {c2['assembly_after_move_s']:.4f} s (min; first "
+            f"{c2['first_assembly_after_move_s']:.4f} s)"
         )
         print(
-            f"\nintegration error on {ne}x{ne} triangles: ∫ exp(x) sin(3y) dx (rel. err.) and P1 Poisson "
-            f"energy-norm error vs degree-8 Gauss FEM; regular layout at the nearest perfect square"
+            f"\nintegration error on {ne}x{ne} triangles: ∫ exp(x) sin(3y) dx (rel. err.) and P1 "
+            "Poisson energy-norm error vs degree-8 Gauss FEM; regular layout at the nearest "
+            "perfect square"
         )
         hdr = (
-            f"{'layout':>7} {'req':>4} {'ppc':>4} {'scheme':>9} {'integral err':>13} {'poisson err':>12} "
-            f"{'fallback':>9} {'weights s':>10} {'assemble s':>11}"
+            f"{'layout':>7} {'req':>4} {'ppc':>4} {'scheme':>9} {'integral err':>13} "
+            f"{'poisson err':>12} {'fallback':>9} {'weights s':>10} {'assemble s':>11}"
         )
         print(hdr)
         print("-" * len(hdr))
         for r in table:
             print(
-                f"{r['layout']:>7} {r['requested_per_cell']:>4} {r['per_cell']:>4} {r['scheme']:>9} "
-                f"{r['integral_rel_err']:>13.2e} {r['poisson_energy_rel_err']:>12.2e} {r['fallback_cells']:>9} "
+                f"{r['layout']:>7} {r['requested_per_cell']:>4} {r['per_cell']:>4} "
+                f"{r['scheme']:>9} {r['integral_rel_err']:>13.2e} "
+                f"{r['poisson_energy_rel_err']:>12.2e} {r['fallback_cells']:>9} "
                 f"{r['weights_s']:>10.4f} {r['assemble_s']:>11.5f}"
             )
         print(json.dumps(res))

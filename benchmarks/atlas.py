@@ -73,10 +73,14 @@ def studies(quick: bool):
 
 
 def summary_line(st: dict) -> str:
+    """One line on a study: its points, failures, Pareto size, best and fastest point."""
     ok = [p for p in st["points"] if p["status"] == "ok" and p["error"] is not None]
     best = min(ok, key=lambda p: p["error"]) if ok else None
     fast = min(ok, key=lambda p: p["time_s"]) if ok else None
-    s = f"{st['name']}: {len(st['points'])} points ({st['failed']} failed), Pareto {len(st['pareto'])}"
+    s = (
+        f"{st['name']}: {len(st['points'])} points ({st['failed']} failed), "
+        f"Pareto {len(st['pareto'])}"
+    )
     if best:
         s += f"; best {best['error']:.2e} in {best['time_s']:.2f} s {best['settings']}"
         s += f"; fastest {fast['time_s']:.2f} s at {fast['error']:.2e}"
@@ -100,6 +104,7 @@ def replot(out: Path) -> dict:
 
 
 def main(argv=None) -> dict:
+    """Run (or replot) the atlas studies, write their JSON and figures. Collective."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="CI size (about 10 minutes serially)")
     p.add_argument("--only", default=None, help="comma-separated study names (and 'extremes')")
@@ -149,7 +154,7 @@ def main(argv=None) -> dict:
             err = f"{r['error']:.2e} ({r.get('error_name')})" if r.get("error") is not None else ""
             say(
                 f"  extreme {r['case']}: {r['status']} {err} {r.get('failure', '')[:120]} "
-                f"{'' if r.get('time_s') is None else f'{r['time_s']:.2f} s'}"
+                f"{'' if r.get('time_s') is None else f'{r["time_s"]:.2f} s'}"
             )
         say(f"extremes [{time.perf_counter() - ts:.0f} s]")
     result["moment_fallbacks_exact_mode"] = int(

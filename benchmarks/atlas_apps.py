@@ -1,8 +1,9 @@
-"""Atlas studies on the demos and the solid/multiscale benchmarks: shear bands,
-subduction, the plate with a hole, the dual-phase RVE and the FE2 strip. Used by
-``benchmarks/atlas.py``. References are the finest run of each study (shear bands,
-subduction), the Gauss-point FEM solution (plate), a body-fitted Gauss FEM RVE (DP
-cell) and the FE2 strip without reuse.
+"""Atlas studies on the demos and the solid/multiscale benchmarks.
+
+The studies: shear bands, subduction, the plate with a hole, the dual-phase RVE and the
+FE2 strip. Used by ``benchmarks/atlas.py``. References are the finest run of each study
+(shear bands, subduction), the Gauss-point FEM solution (plate), a body-fitted Gauss FEM
+RVE (DP cell) and the FE2 strip without reuse.
 """
 
 from __future__ import annotations
@@ -26,10 +27,12 @@ def shear_run(
     picard_rtol: float = 1e-2,
     nonlinear: str = "picard",
 ) -> dict:
-    """One shear-band run (``demos/shear_bands.py``) with its particles per triangle,
-    weights (``moment:k+c``: moment completion in its population control) and elastic
-    time step ``dt_e = ratio * eta / mu`` of the sample (default: the demo's, ``dt_max``,
-    ratio 30). Returns the last snapshot's band angle and max plastic strain.
+    """One shear-band run (``demos/shear_bands.py``) with the given sampling settings.
+
+    The settings are the particles per triangle, the weights (``moment:k+c``: moment
+    completion in its population control) and the elastic time step ``dt_e = ratio * eta
+    / mu`` of the sample (default: the demo's, ``dt_max``, ratio 30). Returns the last
+    snapshot's band angle and max plastic strain.
     """
     demo = load_module("atlas_shear_bands", "demos/shear_bands.py")
     saved = (
@@ -93,6 +96,17 @@ def shear_run(
 
 
 def shear_study(size: str, quick: bool) -> tuple[dict, int]:
+    """The shear-band study: particles per triangle, weights and dt_e against a fine run.
+
+    Collective.
+
+    Args:
+        size: Demo size of the scene.
+        quick: CI grid (fewer settings, earlier snapshot strain).
+
+    Returns:
+        The study entry and the number of failed points.
+    """
     strain = 0.006 if quick else 0.03  # snapshot strains of the demo: its numbers are taken there
     ref = shear_run(size, strain, 32 if quick else 48, "moment:2+c", picard_rtol=1e-4)
     settings = []
@@ -155,6 +169,10 @@ def shear_study(size: str, quick: bool) -> tuple[dict, int]:
 
 # ---------------------------------------------------------------------- subduction
 def subduction_run(size: str, nx: int, ny: int, ppc: int, dt_e_yr: float, t_end: float) -> dict:
+    """One subduction demo run to ``t_end`` on an nx x ny mesh; its slab tip and time.
+
+    Collective.
+    """
     demo = load_module("atlas_subduction", "demos/subduction.py")
     saved = demo.DT_E_YR
     demo.DT_E_YR = dt_e_yr
@@ -195,6 +213,7 @@ def subduction_run(size: str, nx: int, ny: int, ppc: int, dt_e_yr: float, t_end:
 
 
 def subduction_study(quick: bool) -> dict:
+    """The subduction study: mesh, particles per cell and dt_e against a fine run. Collective."""
     size = "tiny" if quick else "small"
     demo = load_module("atlas_subduction", "demos/subduction.py")
     dte0 = demo.DT_E_YR
@@ -206,10 +225,7 @@ def subduction_study(quick: bool) -> dict:
         for p in ((4, 8, 16) if quick else (4, 8, 12, 16, 24))
     ]
     finer = (48, 8) if quick else (108, 18)
-    settings += [
-        {"mesh": f"{finer[0]}x{finer[1]}", "ppc": p, "dt_e_yr": dte0}
-        for p in ((8, 16) if quick else (8, 16))
-    ]
+    settings += [{"mesh": f"{finer[0]}x{finer[1]}", "ppc": p, "dt_e_yr": dte0} for p in (8, 16)]
     settings += [
         {"mesh": f"{base[0]}x{base[1]}", "ppc": 8, "dt_e_yr": d}
         for d in ((dte0 / 2,) if quick else (dte0 / 2, dte0 / 4))
@@ -344,8 +360,9 @@ def rve_study(quick: bool) -> dict:
 
 
 def fe2_study(quick: bool) -> dict:
-    """FE2 strip (benchmarks/fe2.py): reaction error of each reuse policy against the
-    strip without reuse; time is this process's CPU time (loaded machine).
+    """FE2 strip (benchmarks/fe2.py): reaction error of each reuse policy.
+
+    The error is against the strip without reuse; time is this process's CPU time (loaded machine).
     """
     fe2 = load_module("atlas_fe2", "benchmarks/fe2.py")
     strains = (

@@ -27,6 +27,7 @@ comm = MPI.COMM_WORLD
 
 
 def say(*a) -> None:
+    """Print on rank 0 only, flushed."""
     if comm.rank == 0:
         print(*a, flush=True)
 
@@ -44,8 +45,9 @@ def load_module(name: str, rel: str):
 
 @contextlib.contextmanager
 def quiet():
-    """Silence the RuntimeWarnings (fallback cells, unconverged Picard steps) that a
-    point counts itself.
+    """Silence the RuntimeWarnings that a point counts itself.
+
+    These are the fallback cells and the unconverged Picard steps.
     """
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
@@ -61,8 +63,10 @@ def timed(fn, *args, **kwargs):
 
 
 def point(settings: dict, fn, primary: str) -> dict:
-    """Run ``fn()`` -> dict with ``errors`` (and any counters); time it; record a
-    failure (exception class and message) instead of numbers when it raises.
+    """Run and time ``fn()``, which returns a dict with ``errors`` (and any counters).
+
+    When it raises, the point records the failure (exception class and message) instead
+    of numbers.
     """
     comm.barrier()
     t0 = time.perf_counter()
@@ -94,8 +98,9 @@ def point(settings: dict, fn, primary: str) -> dict:
 
 
 def pareto(points: list[dict]) -> list[int]:
-    """Indices of the points no other point beats in both time and error (ok points,
-    sorted by time).
+    """Indices of the points no other point beats in both time and error.
+
+    Only ok points count; the indices are sorted by time.
     """
     ok = [
         (p["time_s"], p["error"], i)
@@ -142,8 +147,9 @@ def study(
     label_keys: list[str],
     secondary: tuple[str, str] | None = None,
 ) -> dict:
-    """A study entry: points, Pareto front (indices and settings), what the error is
-    measured against.
+    """A study entry: points, Pareto front and what the error is measured against.
+
+    The front is given as indices and as settings.
     """
     front = pareto(points)
     return {
@@ -161,14 +167,16 @@ def study(
 
 
 def plot(st: dict, path: Path) -> None:
-    """Error against wall time (log-log) of every ok point, coloured by the first
-    label key, marked by the second; the Pareto front as a line. Rank 0 only.
+    """Plot error against wall time (log-log) of every ok point of a study.
+
+    Points are coloured by the first label key and marked by the second; the Pareto
+    front is drawn as a line. Rank 0 only.
     """
     if comm.rank != 0:
         return
-    import matplotlib
+    import matplotlib as mpl
 
-    matplotlib.use("Agg")
+    mpl.use("Agg")
     import matplotlib.pyplot as plt
 
     pts = [

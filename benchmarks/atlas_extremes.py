@@ -1,5 +1,6 @@
-"""The extremes table of ``benchmarks/atlas.py``: each row succeeds with a stated
-error, or fails with a named error, and has its time.
+"""The extremes table of ``benchmarks/atlas.py``.
+
+Each row succeeds with a stated error, or fails with a named error, and has its time.
 
 Rows: 1 and 1000 particles per cell and particles clustered into a tenth of each cell
 (manufactured Poisson, P1/P2 on 8 x 8 x 2 triangles); viscosity contrast 1e10 (circular
@@ -34,8 +35,9 @@ def _row(case: str, p: dict) -> dict:
 
 
 def migrate_child() -> None:
-    """Run under ``mpiexec -n 2``: every particle is moved to a position owned by the
-    other rank, then one relocate. Prints one JSON line (rank 0): migrated, global count
+    """Move every particle to a position owned by the other rank, then relocate once.
+
+    Run under ``mpiexec -n 2``. Prints one JSON line (rank 0): migrated, global count
     and the field/id checks.
     """
     import mpic_fenicsx as mpic
@@ -82,9 +84,10 @@ def migrate_row() -> dict:
     t0 = time.perf_counter()
     if comm.rank == 0:
         mpiexec = os.path.join(os.path.dirname(sys.executable), "mpiexec")
+        bench_dir = str(ROOT / "benchmarks")
         code = (
-            "import sys; sys.path.insert(0, %r); from mpi4py import MPI; import atlas_extremes; "
-            "atlas_extremes.migrate_child()" % str(ROOT / "benchmarks")
+            f"import sys; sys.path.insert(0, {bench_dir!r}); from mpi4py import MPI; "
+            "import atlas_extremes; atlas_extremes.migrate_child()"
         )
         env = {
             k: v
@@ -146,6 +149,10 @@ def _as_row(case: str, p: dict) -> dict:
 
 
 def maxwell_rows(ratios) -> list[dict]:
+    """Extremes rows of the Maxwell simple shear at each ``mu dt_e / eta`` in ``ratios``.
+
+    Collective.
+    """
     stokes = load_module("atlas_stokes_bench", "benchmarks/stokes.py")
     rows = []
     for r in ratios:
@@ -166,6 +173,10 @@ def maxwell_rows(ratios) -> list[dict]:
 
 
 def shear_strain_rows(quick: bool) -> list[dict]:
+    """Extremes rows of the shear-band demo to 130 % and 500 % strain (not run in quick).
+
+    Collective.
+    """
     import atlas_apps as A
 
     rows = []
@@ -180,8 +191,10 @@ def shear_strain_rows(quick: bool) -> list[dict]:
                         "status": "not_run",
                         "error": None,
                         "time_s": None,
-                        "failure": f"not run in --quick: {steps} steps of 0.003 (the full run's 130 % took 138 s for "
-                        "434 steps serially)",
+                        "failure": (
+                            f"not run in --quick: {steps} steps of 0.003 (the full run's "
+                            "130 % took 138 s for 434 steps serially)"
+                        ),
                     },
                 )
             )

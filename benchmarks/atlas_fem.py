@@ -1,6 +1,8 @@
-"""Atlas studies with exact references: manufactured Poisson/elasticity, the circular
-inclusion (Stokes, particle-carried viscosity jump), the stratified box at rest, and
-flow-transport coupling in time. Used by ``benchmarks/atlas.py``.
+"""Atlas studies with exact references.
+
+The studies: manufactured Poisson/elasticity, the circular inclusion (Stokes,
+particle-carried viscosity jump), the stratified box at rest, and flow-transport
+coupling in time. Used by ``benchmarks/atlas.py``.
 
 Weights are named ``volume``, ``voronoi``, ``moment:k`` and ``moment:k+c`` (``moment:k``
 with moment completion, ``PopulationControl(..., complete_moments=True)``: no cell falls
@@ -33,9 +35,10 @@ def make_swarm(
     gauss_degree: int | None = None,
     cluster: float | None = None,
 ):
-    """Fill, set weights, complete if asked. Returns (swarm, fallback cells, added
-    particles). ``cluster``: the particles of each cell are pulled towards its first
-    vertex into that fraction of its volume.
+    """Fill, set weights, complete if asked.
+
+    Returns (swarm, fallback cells, added particles). ``cluster``: the particles of each
+    cell are pulled towards its first vertex into that fraction of its volume.
     """
     if layout == "gauss":
         sw = mpic.Swarm.gauss(msh, gauss_degree)
@@ -58,14 +61,17 @@ def make_swarm(
 
 
 def gauss_points(cell: str, degree: int) -> int:
+    """Number of points of basix's default quadrature of ``degree`` on ``cell``."""
     import basix
 
     return len(basix.make_quadrature(basix.CellType[cell], degree)[1])
 
 
 def warm_up(fn) -> None:
-    """One untimed run: the JIT compilation of a form signature is paid once per
-    process, not by the first setting that uses it.
+    """One untimed run of ``fn``, so that no setting pays the JIT compilation.
+
+    The compilation of a form signature is paid once per process, otherwise by the first
+    setting that uses it.
     """
     with quiet():
         fn()
@@ -82,8 +88,9 @@ _GAUSS_FE: dict = {}
 
 
 def gauss_fe(msh, problem: str, V, f_ex, k_ex, sig):
-    """The same problem with standard DOLFINx quadrature of degree 8 on the same mesh
-    and space (cached): the particle solution's distance to it is the quadrature error.
+    """The same problem with standard DOLFINx quadrature of degree 8 (cached).
+
+    Same mesh and space: the particle solution's distance to it is the quadrature error.
     """
     key = (id(msh), problem, V.element.basix_element.degree)
     if key in _GAUSS_FE:
@@ -101,11 +108,7 @@ def gauss_fe(msh, problem: str, V, f_ex, k_ex, sig):
         V, dim - 1, dolfinx.mesh.exterior_facet_indices(msh.topology)
     )
     zero = 0.0 if problem == "poisson" else dolfinx.fem.Constant(msh, np.zeros(dim))
-    bc = (
-        dolfinx.fem.dirichletbc(zero, dofs, V)
-        if problem != "poisson"
-        else dolfinx.fem.dirichletbc(zero, dofs, V)
-    )
+    bc = dolfinx.fem.dirichletbc(zero, dofs, V)
     _counter[0] += 1
     from dolfinx.fem.petsc import LinearProblem as FEMProblem
 
@@ -227,8 +230,9 @@ def mms(
 
 
 def mms_study(problem: str, dim: int, quick: bool) -> tuple[dict, int]:
-    """All knobs of the manufactured problem on one mesh; returns (study, fallbacks
-    of the completed settings).
+    """All knobs of the manufactured problem on one mesh.
+
+    Returns (study, fallbacks of the completed settings).
     """
     if dim == 2:
         n = 8 if quick else 16
@@ -303,9 +307,11 @@ def inclusion(
     elements: str,
     gdeg: int | None = None,
 ):
-    """P2-P1 (or P3-P2) Stokes on n x n triangles of [-1, 1]^2, the viscosity of the
-    Schmid & Podladchikov inclusion carried by the particles; analytic velocity on the
-    boundary. Errors: relative L2 of u and p against the analytic solution.
+    """P2-P1 (or P3-P2) Stokes with the Schmid & Podladchikov inclusion on particles.
+
+    n x n triangles of [-1, 1]^2; the viscosity of the inclusion is carried by the
+    particles, the analytic velocity is prescribed on the boundary. Errors: relative L2
+    of u and p against the analytic solution.
     """
     cases = load_module("stokes_cases", "benchmarks/stokes_cases.py")
     from mpic_fenicsx.solvers.bcs import prescribed_velocity
@@ -359,6 +365,11 @@ def inclusion(
 
 
 def inclusion_study(quick: bool) -> tuple[dict, int]:
+    """The inclusion study: particles per cell, weights and degree. Collective.
+
+    Returns:
+        The study entry and the fallbacks of the completed settings.
+    """
     n = 16 if quick else 32
     eta_c = 1e3
     pts = []
@@ -437,11 +448,12 @@ def rest_study(quick: bool) -> tuple[dict, int]:
 
 # ------------------------------------------------------------ flow-transport coupling
 def coupling_study(quick: bool, factors=(4, 2, 1, 0.5, 0.25)) -> dict:
-    """Sinking blob (benchmarks/timestep.py): particle positions at T against a run of
-    predictor-corrector steps at 1/16 the Courant step; dt from 4x to 1/4x the
-    Courant step h / max|u| of the initial flow.
+    """Sinking blob (benchmarks/timestep.py): particle positions at T per coupling and dt.
+
+    The reference is a run of predictor-corrector steps at 1/16 the Courant step; dt
+    from 4x to 1/4x the Courant step h / max|u| of the initial flow.
     """
-    n, ppc = (12, 12) if quick else (24, 16)
+    n = 12 if quick else 24
     h = 1.0 / n
     run, ref = _coupling_setup(quick)
     pts = []
@@ -493,7 +505,7 @@ def _coupling_setup(quick: bool):
         sw.set_weights("moment:1")
         return sw, StokesSolver(sw, bcs=[bcs.free_slip("all")], solver="direct")
 
-    sw, S = build()
+    _sw, S = build()
     S.solve()
     umax = comm.allreduce(float(np.abs(S.u.x.array).max()), op=MPI.MAX)
     dt_c = h / umax
@@ -523,14 +535,15 @@ def _coupling_setup(quick: bool):
 
 
 def courant_20(quick: bool) -> list[dict]:
-    """Extremes: one step of 20x the Courant step, both couplings, against 80
-    predictor-corrector steps over the same time.
+    """Extremes: one step of 20x the Courant step, both couplings.
+
+    The reference is 80 predictor-corrector steps over the same time.
     """
     run, _ = _coupling_setup(quick)
     n = 12 if quick else 24
     T20 = 20 * run.courant_dt
     with quiet():
-        (ref, _, _), t_ref = run(0.25, "predictor_corrector", T20), None
+        ref, _, _ = run(0.25, "predictor_corrector", T20)
     rows = []
     for coupling in ("explicit", "predictor_corrector"):
 

@@ -49,6 +49,7 @@ comm = MPI.COMM_WORLD
 
 
 def make_swarm(n: int) -> Swarm:
+    """24 random particles per cell of an n x n unit square, with three fields. Collective."""
     mesh = dolfinx.mesh.create_unit_square(comm, n, n)
     s = Swarm.fill(mesh, 24, seed=1)
     s.add_field("a")
@@ -63,6 +64,7 @@ def make_swarm(n: int) -> Swarm:
 
 
 def columns(s: Swarm) -> list[np.ndarray]:
+    """The arrays a checkpoint must restore: x, X, original cell, ids and the fields."""
     orig = np.asarray(s.mesh.topology.original_cell_index, dtype=np.int64)[s.cells]
     return [s.x, s.X, orig, s.ids] + [s.fields[k] for k in s.fields]
 
@@ -113,12 +115,17 @@ def baseline_restart(s: Swarm, path: Path) -> tuple[list[np.ndarray], int]:
 
 
 def by_id(cols: list[np.ndarray]) -> list[np.ndarray]:
+    """The columns gathered from all ranks and sorted by particle id. Collective."""
     allc = [np.concatenate(comm.allgather(c)) for c in cols]
     o = np.argsort(allc[3])
     return [c[o] for c in allc]
 
 
 def timed(f, repeats: int = 3):
+    """Best wall time of ``repeats`` calls of ``f`` (between barriers) and its last result.
+
+    Collective.
+    """
     best, out = np.inf, None
     for _ in range(repeats):
         comm.barrier()
@@ -130,6 +137,7 @@ def timed(f, repeats: int = 3):
 
 
 def main() -> None:
+    """Time checkpoint write and restart against the baseline; print the JSON. Collective."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="CI size (48x48 cells)")
     args = ap.parse_args()

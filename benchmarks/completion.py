@@ -145,6 +145,7 @@ def in_time(comm, n: int, ppc: int, steps: int, complete: str | None) -> dict:
 
 
 def main(argv=None) -> dict:
+    """Run the benchmark, print its table and the JSON result on rank 0. Collective."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true")
     a = p.parse_args(argv)
@@ -172,16 +173,18 @@ def main(argv=None) -> dict:
     }
     if comm.rank == 0:
         print(
-            f"stratified box at rest, {n} x {n} triangles: spurious rms velocity (exact integration: 0)"
+            f"stratified box at rest, {n} x {n} triangles: spurious rms velocity (exact "
+            "integration: 0)"
         )
         print(
-            f"{'ppc':>4} {'weights':>16} {'v_rms':>10} {'fallbacks':>9} {'completed':>9} {'particles':>9} "
-            f"{'moved/h mean':>12} {'max':>6} {'weights s':>9}"
+            f"{'ppc':>4} {'weights':>16} {'v_rms':>10} {'fallbacks':>9} {'completed':>9} "
+            f"{'particles':>9} {'moved/h mean':>12} {'max':>6} {'weights s':>9}"
         )
         for r in rows:
             print(
-                f"{r['ppc']:>4} {r['scheme']:>16} {r['vrms']:>10.2e} {r['fallbacks']:>9} {r['completed']:>9} "
-                f"{r['particles']:>9} {r['moved_mean_h']:>12.3f} {r['moved_max_h']:>6.3f} {r['weights_s']:>9.3f}"
+                f"{r['ppc']:>4} {r['scheme']:>16} {r['vrms']:>10.2e} {r['fallbacks']:>9} "
+                f"{r['completed']:>9} {r['particles']:>9} {r['moved_mean_h']:>12.3f} "
+                f"{r['moved_max_h']:>6.3f} {r['weights_s']:>9.3f}"
             )
         print(f"buoyancy-driven box, {nt} x {nt}, 36 per triangle, moment:2, {steps} steps:")
         for t in timed:

@@ -74,7 +74,10 @@ def poisson(n: int):
 
 
 def elasticity(n: int):
-    """demo_elasticity: a box [0, 2] x [0, 1]^2 clamped at x = 0 and y = 1, spun (body force rho w^2 r)."""
+    """demo_elasticity: a box [0, 2] x [0, 1]^2 clamped at x = 0 and y = 1, spun.
+
+    The load is the body force rho w^2 r.
+    """
     msh = mesh.create_box(
         comm,
         [np.array([0.0, 0.0, 0.0]), np.array([2.0, 1.0, 1.0])],
@@ -104,6 +107,7 @@ def elasticity(n: int):
 
 
 def stokes_spaces(n: int):
+    """The unit square mesh of n x n triangles and the P2 velocity, P1 pressure spaces."""
     msh = mesh.create_rectangle(
         comm,
         [np.array([0.0, 0.0]), np.array([1.0, 1.0])],
@@ -168,6 +172,21 @@ def _timed_assembly(a, L, bcs, repeats: int = 3) -> float:
 
 
 def compare(name: str, case, n: int, solve: bool) -> dict:
+    """Assemble (and, with ``solve``, solve) a demo with DOLFINx and with particles.
+
+    Collective.
+
+    Args:
+        name: Demo name, used in the report and the PETSc options prefix.
+        case: Function of the mesh size returning (mesh, forms, bcs); ``forms(dx)``
+            gives the UFL forms over the measure ``dx``.
+        n: Mesh size.
+        solve: Also solve both problems and compare the solutions.
+
+    Returns:
+        Sizes, the quadrature degree, the relative differences of the matrices and
+        vectors (and solutions), and the particle/DOLFINx assembly time ratio.
+    """
     msh, forms, bcs = case(n)
     a_ufl, L_ufl = forms(ufl.dx)
     flat = [f for row in a_ufl for f in row] if isinstance(a_ufl, list) else [a_ufl]
@@ -199,7 +218,7 @@ def compare(name: str, case, n: int, solve: bool) -> dict:
         sols = []
         for a, L, cls in (
             (a_ufl, L_ufl, dolfinx.fem.petsc.LinearProblem),
-            (forms(swarm.dx) + (mpic_fenicsx.LinearProblem,)),
+            (*forms(swarm.dx), mpic_fenicsx.LinearProblem),
         ):
             pb = cls(
                 a, L, bcs=bcs, petsc_options=LU, petsc_options_prefix=f"demo_{name}_{len(sols)}_"
@@ -215,7 +234,7 @@ def compare(name: str, case, n: int, solve: bool) -> dict:
 
 def stokes_nullspace(n: int) -> list[dict]:
     """|B^T 1| / |B^T x| at the particles for several weights, and by Gauss."""
-    msh, V, Q = stokes_spaces(n)
+    msh, V, _Q = stokes_spaces(n)
     msh.topology.create_connectivity(1, 2)
     blocks = fem.locate_dofs_topological(V, 1, mesh.exterior_facet_indices(msh.topology))
     bdofs = np.concatenate([2 * blocks, 2 * blocks + 1])  # unrolled (bs = 2)
@@ -258,6 +277,7 @@ def stokes_nullspace(n: int) -> list[dict]:
 
 
 def main() -> None:
+    """Compare every demo, print the table and the JSON on rank 0. Collective."""
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="half-size meshes")
     args = p.parse_args()
@@ -271,14 +291,14 @@ def main() -> None:
     if comm.rank == 0:
         print(f"ranks: {comm.size}, DOLFINx {dolfinx.__version__}")
         print(
-            f"{'demo':<11} {'cells':>6} {'degree':>6} {'pts/cell':>8} {'|dA|/|A|':>9} {'|db|/|b|':>9} "
-            f"{'|du|/|u|':>9} {'t_p/t_D':>7}"
+            f"{'demo':<11} {'cells':>6} {'degree':>6} {'pts/cell':>8} {'|dA|/|A|':>9} "
+            f"{'|db|/|b|':>9} {'|du|/|u|':>9} {'t_p/t_D':>7}"
         )
         for r in res:
             print(
                 f"{r['demo']:<11} {r['cells']:>6} {r['degree']:>6} {r['particles_per_cell']:>8} "
-                f"{r['matrix_diff']:>9.1e} {r['vector_diff']:>9.1e} {r.get('solution_diff', float('nan')):>9.1e} "
-                f"{r['time_ratio']:>7.2f}"
+                f"{r['matrix_diff']:>9.1e} {r['vector_diff']:>9.1e} "
+                f"{r.get('solution_diff', float('nan')):>9.1e} {r['time_ratio']:>7.2f}"
             )
         print("closed-box Stokes, random particles per triangle: |B^T 1| / |B^T x|")
         for r in null:

@@ -41,10 +41,10 @@ from dolfinx import mesh
 from mpic_fenicsx import Swarm
 from mpic_fenicsx.materials.j2 import J2Material, J2Phase, SwiftHardening
 from mpic_fenicsx.multiscale import DP_FRACTIONS, RVE, dp_unit_cell
-
-ROOT = Path(__file__).resolve().parents[1]
 from mpic_fenicsx.multiscale.fe2 import FE2Material, FE2Solver
 from mpic_fenicsx.solvers.solid import DisplacementBC
+
+ROOT = Path(__file__).resolve().parents[1]
 
 E, NU = 210.0, 0.3  # GPa
 PHASES = [
@@ -55,10 +55,15 @@ F_PL = np.array([[1.02, 0.002], [0.0, 0.99]])
 
 
 def dp_rve(n=6, bc="periodic"):
+    """The dual-phase RVE on n x n cells, 4 particles per cell, boundary conditions ``bc``."""
     return RVE(J2Material(PHASES), phase=dp_unit_cell(), n=n, bc=bc, per_cell=4, seed=1)
 
 
 def rve_costs(n):
+    """RVE costs on n x n cells: solve, tangent and Newton-iteration times, tangent error.
+
+    The tangent is checked against central finite differences of P at F_PL.
+    """
     rve = dp_rve(n)
     rve.solve(np.eye(2), tangent=False)  # JIT warm-up
     t = rve.solver.timing
@@ -94,6 +99,20 @@ def rve_costs(n):
 
 
 def strip(nx, n_rve=4, strains=(0.001, 0.004), **policy):
+    """FE² tension of an nx x 1 strip of dual-phase RVEs under a reuse ``policy``.
+
+    Collective.
+
+    Args:
+        nx: Macro cells along the strip.
+        n_rve: Cells per side of each RVE.
+        strains: The applied macro strains, in order.
+        **policy: Keyword arguments of :class:`FE2Material` (the reuse policy).
+
+    Returns:
+        The reactions at each strain, the step times, the CPU time, the material's
+        counters and the macro Newton iterations.
+    """
     comm = MPI.COMM_WORLD
     msh = mesh.create_rectangle(comm, [[0, 0], [nx, 1]], [nx, 1], mesh.CellType.triangle)
     sw = Swarm.gauss(msh, 1)
@@ -134,8 +153,10 @@ def strip(nx, n_rve=4, strains=(0.001, 0.004), **policy):
 
 
 def resolution_table(quick):
-    """MPIC RVE (random or regular particles, moment:2 weights, phases per particle) on
-    n x n grids with k particles per cell vs a fine body-fitted Gauss FEM RVE (gmsh, meshes/):
+    """MPIC RVE on n x n grids with k particles per cell against a body-fitted FEM RVE.
+
+    The MPIC RVE has random or regular particles, moment:2 weights and phases per
+    particle; the reference is a fine body-fitted Gauss FEM RVE (gmsh, meshes/). Reported:
     relative error of P11 at F_PL (periodic BCs) and the solve time (best of 2).
     """
     from mpic_fenicsx.multiscale import mesh_from_geo
@@ -177,9 +198,11 @@ def resolution_table(quick):
 
 
 def rve_stage(nmacro, reps):
-    """The RVE stage of FE² alone: ``FE2Material.update`` on a macro strip of ``nmacro``
-    particles distributed over the ranks (each rank solves its own particles' RVEs).
-    Timed between barriers, best of ``reps``; prints one JSON line (rank 0).
+    """The RVE stage of FE² alone: ``FE2Material.update`` on a macro strip.
+
+    The strip has ``nmacro`` particles distributed over the ranks (each rank solves its
+    own particles' RVEs). Timed between barriers, best of ``reps``; prints one JSON line
+    (rank 0).
     """
     comm = MPI.COMM_WORLD
     msh = mesh.create_rectangle(
@@ -216,8 +239,9 @@ SINGLE_THREAD = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_T
 
 
 def parallel_efficiency(nmacro, reps=5, rounds=3):
-    """T1 / (2 T2) of :func:`rve_stage` in subprocesses under mpiexec -n 1 and -n 2,
-    alternated ``rounds`` times, best time of each.
+    """T1 / (2 T2) of :func:`rve_stage` in subprocesses under mpiexec -n 1 and -n 2.
+
+    The two are alternated ``rounds`` times; the best time of each counts.
     """
     mpiexec = str(Path(sys.executable).with_name("mpiexec"))
     env = {**os.environ, **SINGLE_THREAD}
@@ -259,9 +283,11 @@ def parallel_efficiency(nmacro, reps=5, rounds=3):
 
 
 def fig9_curves(size: str, refine_fem: bool) -> dict:
-    """The Fig. 9 curves of ``demos/ahss_rve.py`` at a size: max relative difference of
-    each MPIC curve from its body-fitted FEM curve (and, with ``refine_fem``, the FEM cell
-    again at half the mesh size, to show how converged that reference is).
+    """The Fig. 9 curves of ``demos/ahss_rve.py`` at a size against body-fitted FEM.
+
+    Reported: the max relative difference of each MPIC curve from its body-fitted FEM
+    curve (and, with ``refine_fem``, the FEM cell again at half the mesh size, to show
+    how converged that reference is).
     """
     import importlib.util
 
@@ -305,6 +331,10 @@ def fig9_curves(size: str, refine_fem: bool) -> dict:
 
 
 def main(argv=None) -> dict:
+    """Run the FE² benchmark (or, with ``--rve-stage``, one RVE stage); print the JSON.
+
+    Collective.
+    """
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--rve-stage", type=int, default=0, help=argparse.SUPPRESS)
@@ -317,9 +347,9 @@ def main(argv=None) -> dict:
     say = print if rank0 else (lambda *a, **k: None)
     costs = rve_costs(6)
     say(
-        f"RVE 6x6 DP periodic: solve {costs['rve_solve_s']:.3f} s, tangent {costs['tangent_s']:.4f} s, "
-        f"one Newton iteration {costs['newton_iteration_s']:.4f} s -> ratio {costs['tangent_cost_ratio']:.2f}; "
-        f"tangent vs FD {costs['tangent_fd_rel_err']:.2e}"
+        f"RVE 6x6 DP periodic: solve {costs['rve_solve_s']:.3f} s, tangent "
+        f"{costs['tangent_s']:.4f} s, one Newton iteration {costs['newton_iteration_s']:.4f} s -> "
+        f"ratio {costs['tangent_cost_ratio']:.2f}; tangent vs FD {costs['tangent_fd_rel_err']:.2e}"
     )
     sizes = (1, 2) if args.quick else (1, 2, 4)
     scaling = []
@@ -327,7 +357,8 @@ def main(argv=None) -> dict:
         r = strip(nx, strains=(0.001, 0.004))
         scaling.append({"macro_particles": r["particles"], "step_s": r["step_s"]})
         say(
-            f"FE2 strip {nx}x1 ({r['particles']} macro particles): {r['step_s']:.3f} s per macro step"
+            f"FE2 strip {nx}x1 ({r['particles']} macro particles): {r['step_s']:.3f} s per macro "
+            "step"
         )
     reuse = {}
     # two scenes: the plastic tension of the tests (elastic step, then yield), and an
@@ -364,20 +395,23 @@ def main(argv=None) -> dict:
             }
             reuse[key if case == "plastic" else f"{key}_elastic"] = entry
             say(
-                f"reuse {key} ({case}): speed-up {entry['speedup']:.2f} (CPU; wall {entry['wall_speedup']:.2f}), "
-                f"reaction error {err:.2e}, solves {st['solves']}/{fs['solves']}, tangents {st['tangents']}/"
-                f"{fs['tangents']}, micro its {st['micro_iterations']}/{fs['micro_iterations']}, macro its "
+                f"reuse {key} ({case}): speed-up {entry['speedup']:.2f} (CPU; wall "
+                f"{entry['wall_speedup']:.2f}), reaction error {err:.2e}, solves "
+                f"{st['solves']}/{fs['solves']}, tangents {st['tangents']}/{fs['tangents']}, micro "
+                f"its {st['micro_iterations']}/{fs['micro_iterations']}, macro its "
                 f"{r['macro_iterations']}/{full['macro_iterations']}"
             )
     ref, table = resolution_table(args.quick)
     say(
-        f"reference: body-fitted Gauss FEM (gmsh h = {ref['h']}, {ref['cells']} cells), P11 = {ref['P11']:.6f} GPa"
+        f"reference: body-fitted Gauss FEM (gmsh h = {ref['h']}, {ref['cells']} cells), P11 = "
+        f"{ref['P11']:.6f} GPa"
     )
     for row in table:
         say(
-            f"RVE {row['layout']:7s} {row['cells_per_side']:2d}x{row['cells_per_side']:<2d} {row['per_cell']} particles/cell: "
-            f"martensite fraction error {row['martensite_fraction_err']:+.4f}, P11 = {row['P11']:.6f} GPa, "
-            f"error {row['rel_err']:.2e}, {row['seconds']:.3f} s"
+            f"RVE {row['layout']:7s} {row['cells_per_side']:2d}x{row['cells_per_side']:<2d} "
+            f"{row['per_cell']} particles/cell: martensite fraction error "
+            f"{row['martensite_fraction_err']:+.4f}, P11 = {row['P11']:.6f} GPa, error "
+            f"{row['rel_err']:.2e}, {row['seconds']:.3f} s"
         )
     eff, par = float("nan"), {}
     if MPI.COMM_WORLD.size == 1:
@@ -385,9 +419,9 @@ def main(argv=None) -> dict:
         eff = par["efficiency"]
         say(
             f"RVE stage ({16 if args.quick else 32} macro particles, one thread per rank, best of "
-            f"{len(par['all_t1_s'])} runs x 5): 1 rank {par['t1_s']:.3f} s, 2 ranks {par['t2_s']:.3f} s "
-            f"(particles per rank {par['particles_per_rank_2']}) -> efficiency {eff:.2f} "
-            f"(CPU-time efficiency {par['cpu_efficiency']:.2f})"
+            f"{len(par['all_t1_s'])} runs x 5): 1 rank {par['t1_s']:.3f} s, 2 ranks "
+            f"{par['t2_s']:.3f} s (particles per rank {par['particles_per_rank_2']}) -> efficiency "
+            f"{eff:.2f} (CPU-time efficiency {par['cpu_efficiency']:.2f})"
         )
     fig9 = fig9_curves("tiny" if args.quick else "small", refine_fem=not args.quick)
     say(
