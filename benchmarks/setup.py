@@ -41,10 +41,12 @@ from mpic_fenicsx.swarm.locate import Locator
 
 
 def tmax(comm, t: float) -> float:
+    """The maximum of the time ``t`` over the ranks of ``comm``. Collective."""
     return comm.allreduce(t, op=MPI.MAX)
 
 
 def elasticity_form(mesh):
+    """The P1 vector linear-elasticity bilinear form on ``mesh`` (UFL, standard dx)."""
     V = fem.functionspace(mesh, ("Lagrange", 1, (mesh.geometry.dim,)))
     u, v = ufl.TrialFunction(V), ufl.TestFunction(V)
     mu, lmbda = 1.0, 1.25
@@ -57,6 +59,12 @@ def elasticity_form(mesh):
 
 
 def time_assembly(comm, a, repeats: int) -> tuple[float, float, float]:
+    """Best times of assembling the form ``a``. Collective.
+
+    Returns:
+        The wall time into a freshly created matrix, the wall time into a preallocated
+        one, and the CPU time of the fresh assembly (each the max over ranks).
+    """
     fresh, pre, cpu = [], [], []
     A0 = dolfinx.fem.petsc.create_matrix(a)
     for _ in range(repeats):
@@ -78,6 +86,20 @@ def time_assembly(comm, a, repeats: int) -> tuple[float, float, float]:
 
 
 def time_setup(comm, mesh, per_cell: int, scheme: str, repeats: int) -> dict:
+    """Best times of the particle set-up on ``mesh``, after one warm-up. Collective.
+
+    Args:
+        comm: Communicator of the mesh.
+        mesh: The mesh to fill.
+        per_cell: Random particles per cell.
+        scheme: Weight scheme passed to ``Swarm.set_weights``.
+        repeats: Timed repeats.
+
+    Returns:
+        The times of fill, set_weights, the weight computation and the point locator
+        (max over ranks, min over repeats), with the particle count, the fallback cells
+        and the sum of the weights.
+    """
     best: dict[str, float] = {}
     info = {}
     for r in range(repeats + 1):  # the first is a warm-up
@@ -118,6 +140,7 @@ def time_setup(comm, mesh, per_cell: int, scheme: str, repeats: int) -> dict:
 
 
 def main() -> None:
+    """Time the set-up against one assembly and print the JSON on rank 0. Collective."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="3 repeats instead of 7 (same case)")
     p.add_argument(
@@ -135,7 +158,10 @@ def main() -> None:
     res = time_setup(comm, mesh, args.per_cell, args.scheme, repeats)
     res.update(
         {
-            "case": f"P1 elasticity, unit cube {n}^3 tetrahedra, {args.per_cell} random particles per cell, {args.scheme}",
+            "case": (
+                f"P1 elasticity, unit cube {n}^3 tetrahedra, {args.per_cell} random "
+                f"particles per cell, {args.scheme}"
+            ),
             "ranks": comm.size,
             "cells": int(mesh.topology.index_map(3).size_global),
             "assembly_s": t_asm,
@@ -160,14 +186,14 @@ def main() -> None:
             ("DOLFINx assemble_matrix (preallocated)", t_pre),
         ]
         print(
-            f"{res['case']}; {res['cells']} cells, {res['particles']} particles, {comm.size} rank(s); "
-            f"moment fallbacks {res['fallbacks']}"
+            f"{res['case']}; {res['cells']} cells, {res['particles']} particles, {comm.size} "
+            f"rank(s); moment fallbacks {res['fallbacks']}"
         )
         for name, t in rows:
             print(f"  {name:<50s} {1e3 * t:9.2f} ms")
         print(
-            f"  setup_ratio = {res['setup_ratio']:.2f} (preallocated assembly: {res['setup_ratio_preallocated']:.2f}; "
-            f"in CPU time: {res['setup_ratio_cpu']:.2f})"
+            f"  setup_ratio = {res['setup_ratio']:.2f} (preallocated assembly: "
+            f"{res['setup_ratio_preallocated']:.2f}; in CPU time: {res['setup_ratio_cpu']:.2f})"
         )
         print(json.dumps(res))
 

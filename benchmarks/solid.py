@@ -1,5 +1,7 @@
-"""Benchmark: elastoplastic plate with a hole (plane strain, Swift J2, large plastic
-strain), material particles vs Gauss-point FEM; the thick cylinder under pressure.
+"""Benchmark: elastoplastic plate with a hole, material particles vs Gauss-point FEM.
+
+The plate is in plane strain with Swift J2 hardening to large plastic strain; a second
+case is the thick cylinder under pressure.
 
 For particles per cell (1, 3, 6, 12, 24) and weight schemes: Newton iterations per
 increment, time per increment, final reaction force and its difference to the
@@ -171,6 +173,7 @@ def cylinder(comm, quick: bool) -> dict:
 
 
 def main(argv=None) -> dict:
+    """Run the plate and cylinder cases, print the tables and the JSON. Collective."""
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument(
         "--quick", action="store_true", help="coarse mesh, few increments, three particle counts"
@@ -247,31 +250,35 @@ def main(argv=None) -> dict:
     }
     if comm.rank == 0:
         print(
-            f"plate with hole, {p['nr']}x{p['nt']} (x4 P2 triangles), {p['steps']} increments, stretch {args.stretch}"
+            f"plate with hole, {p['nr']}x{p['nt']} (x4 P2 triangles), {p['steps']} increments, "
+            f"stretch {args.stretch}"
         )
         print(
             f"FEM (Gauss, {ref['particles']} points): reaction {ref['reaction']:.4f}, "
-            f"{ref['iterations_per_increment']:.2f} it/incr, {ref['seconds_per_increment']:.3f} s/incr, "
-            f"cut-backs {ref['cutbacks']}, rate {ref['newton_rate']:.2f}"
+            f"{ref['iterations_per_increment']:.2f} it/incr, {ref['seconds_per_increment']:.3f} "
+            f"s/incr, cut-backs {ref['cutbacks']}, rate {ref['newton_rate']:.2f}"
         )
         print(
-            f"{'ppc':>4} {'scheme':>9} {'reaction':>10} {'rel diff':>9} {'it/incr':>8} {'s/incr':>8} {'cuts':>5} {'rate':>5}"
+            f"{'ppc':>4} {'scheme':>9} {'reaction':>10} {'rel diff':>9} {'it/incr':>8} "
+            f"{'s/incr':>8} {'cuts':>5} {'rate':>5}"
         )
         for r in rows:
             if r["status"] != "ok":
                 print(f"{r['ppc']:>4} {r['scheme']:>9}  failed: {r['error'][:60]}")
                 continue
             print(
-                f"{r['ppc']:>4} {r['scheme']:>9} {r['reaction']:>10.4f} {r['reaction_rel_diff_vs_fem']:>9.2e} "
-                f"{r['iterations_per_increment']:>8.2f} {r['seconds_per_increment']:>8.3f} {r['cutbacks']:>5d} {r['newton_rate']:>5.2f}"
+                f"{r['ppc']:>4} {r['scheme']:>9} {r['reaction']:>10.4f} "
+                f"{r['reaction_rel_diff_vs_fem']:>9.2e} {r['iterations_per_increment']:>8.2f} "
+                f"{r['seconds_per_increment']:>8.3f} {r['cutbacks']:>5d} {r['newton_rate']:>5.2f}"
             )
         c = cyl
         print(
-            f"thick cylinder: Lame rel. error {c['lame_rel_err']:.2e} ({c['lame_mesh'][0]}x{c['lame_mesh'][1]}), "
-            f"follower Newton rate {c['follower_newton_rate']:.2f}, s/Newton iteration "
+            f"thick cylinder: Lame rel. error {c['lame_rel_err']:.2e} "
+            f"({c['lame_mesh'][0]}x{c['lame_mesh'][1]}), follower Newton rate "
+            f"{c['follower_newton_rate']:.2f}, s/Newton iteration "
             f"{c['seconds_per_newton_iteration']['mpic']:.4f} (SolidSolver) vs "
-            f"{c['seconds_per_newton_iteration']['plain_dolfinx']:.4f} (plain DOLFINx TL), "
-            f"ratio {c['newton_iteration_time_ratio_vs_fem']:.2f}"
+            f"{c['seconds_per_newton_iteration']['plain_dolfinx']:.4f} (plain DOLFINx TL), ratio "
+            f"{c['newton_iteration_time_ratio_vs_fem']:.2f}"
         )
         print(json.dumps(result))
     return result

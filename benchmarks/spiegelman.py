@@ -1,4 +1,6 @@
-"""Nonlinear solvers on the Spiegelman, May & Wilson (2016) brick: Picard, Newton, Picard-then-Newton.
+"""Nonlinear solvers on the Spiegelman, May & Wilson (2016) brick.
+
+The solvers: Picard, Newton, Picard-then-Newton.
 
 A 120 x 30 km box of incompressible material, shortened from both sides at
 ``U0 = 2.5 cm/yr`` (``u_x = +U0`` on the left wall, ``-U0`` on the right one, the
@@ -79,6 +81,7 @@ PICARD_START = 5
 
 
 def say(*a):
+    """Print on rank 0 only, flushed."""
     if comm.rank == 0:
         print(*a, flush=True)
 
@@ -97,8 +100,10 @@ def in_viscous(x: np.ndarray) -> np.ndarray:
 
 
 def materials(eta_ref_pa_s: float, eta_vp_pa_s: float | None = None) -> list[Material]:
-    """The two materials; ``eta_vp_pa_s`` given: the ideal cap (``yield_law="cap"``)
-    with that viscoplastic regularisation instead of the harmonic law.
+    """The two materials of the brick (viscous layer, plastic upper layer).
+
+    With ``eta_vp_pa_s`` given: the ideal cap (``yield_law="cap"``) with that
+    viscoplastic regularisation instead of the harmonic law.
     """
     c, mu_f = drucker_prager_from_angle(COHESION_PA / TAU0, FRICTION_DEG)
     rho_g = RHO * G * L0 / TAU0
@@ -120,6 +125,12 @@ def materials(eta_ref_pa_s: float, eta_vp_pa_s: float | None = None) -> list[Mat
 def scene(
     nx: int, ny: int, per_cell: int, eta_ref: float, seed: int = 3, eta_vp: float | None = None
 ):
+    """The brick on nx x ny crossed triangles with its particles, solved once. Collective.
+
+    Returns:
+        The swarm, the rheology, the Stokes solver (after a first solve with the
+        background viscosity) and the viscosity as a function of the strain rate.
+    """
     msh = dolfinx.mesh.create_rectangle(
         comm,
         [[0.0, 0.0], [LX, LY]],
@@ -153,6 +164,12 @@ METHODS = {
 
 
 def run_case(nx, ny, per_cell, eta_ref, method, max_it) -> dict:
+    """Solve one brick with one nonlinear method of ``METHODS``. Collective.
+
+    Returns:
+        Iterations, convergence, the residual history, the weakened fraction of the
+        upper layer and the time.
+    """
     sw, rh, st, visc = scene(nx, ny, per_cell, eta_ref)
     kw = dict(METHODS[method])
     kw["picard_it"] = min(kw["picard_it"], max_it)
@@ -175,10 +192,12 @@ def run_case(nx, ny, per_cell, eta_ref, method, max_it) -> dict:
 
 
 def band_area(nx, ny, per_cell, eta_vp, max_it) -> dict:
-    """Ideal cap (``eta_vp = 0``) or Kelvin regularisation at ``eta_ref = 1e24``: Newton
-    from 5 Picard iterations, and the participation area ``(int e_p)^2 / int e_p^2`` [km^2]
-    of the plastic strain rate ``e_p`` in the upper layer (``L w`` for a band of length
-    ``L`` and width ``w``: it shrinks with ``h`` where the band width follows the mesh).
+    """Ideal cap (``eta_vp = 0``) or Kelvin regularisation at ``eta_ref = 1e24``.
+
+    Newton from 5 Picard iterations, and the participation area
+    ``(int e_p)^2 / int e_p^2`` [km^2] of the plastic strain rate ``e_p`` in the upper
+    layer (``L w`` for a band of length ``L`` and width ``w``: it shrinks with ``h``
+    where the band width follows the mesh).
     """
     from mpic_fenicsx.materials.plasticity import plastic_strain_rate
 
@@ -209,6 +228,7 @@ BAND_PER_CELL, BAND_MAX_IT = 6, 40
 
 
 def main(argv=None) -> dict:
+    """Run the method comparison and the regularisation cases; print the JSON. Collective."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args(argv)
@@ -216,8 +236,9 @@ def main(argv=None) -> dict:
         (32, 8, 6, 40, 40) if args.quick else (64, 16, 12, 150, 60)
     )
     say(
-        f"Spiegelman et al. (2016) brick: {nx} x {ny} squares (x4 triangles), P2-P1, {per_cell} particles "
-        f"per triangle, {comm.size} rank(s); iterations to a relative residual of {RTOL:g}"
+        f"Spiegelman et al. (2016) brick: {nx} x {ny} squares (x4 triangles), P2-P1, {per_cell} "
+        f"particles per triangle, {comm.size} rank(s); iterations to a relative residual of "
+        f"{RTOL:g}"
     )
     table: dict = {}
     t_start = time.perf_counter()
@@ -230,9 +251,10 @@ def main(argv=None) -> dict:
             table[key][method] = r
             its = r["iterations"] if r["converged"] else f">{r['iterations']}"
             say(
-                f"  eta_ref {key} Pa s  {method:22s} {its!s:>5} its  final {r['final_relative_residual']:.1e}  "
-                f"line-search failures {r['line_search_failures']:2d}  weakened {100 * r['weakened_fraction_upper']:.0f} %  "
-                f"{r['time_s']:.1f} s"
+                f"  eta_ref {key} Pa s  {method:22s} {its!s:>5} its  final "
+                f"{r['final_relative_residual']:.1e}  line-search failures "
+                f"{r['line_search_failures']:2d}  weakened "
+                f"{100 * r['weakened_fraction_upper']:.0f} %  {r['time_s']:.1f} s"
             )
     say("")
     say(f"{'eta_ref [Pa s]':>15} | " + " | ".join(f"{m:>20}" for m in METHODS))
@@ -247,7 +269,8 @@ def main(argv=None) -> dict:
         say("")
         say(
             "Ideal cap (yield_law='cap') and its Kelvin regularisation at eta_ref = 1e24 Pa s, "
-            f"{BAND_PER_CELL} particles per triangle, Newton from {PICARD_START} Picard (at most {BAND_MAX_IT} its)"
+            f"{BAND_PER_CELL} particles per triangle, Newton from {PICARD_START} Picard (at most "
+            f"{BAND_MAX_IT} its)"
         )
         for evp in BAND_ETA_VP:
             bands[f"{evp:.0e}"] = []
@@ -261,7 +284,8 @@ def main(argv=None) -> dict:
                 )
                 say(
                     f"  eta_vp {evp:.0e} Pa s  {bnx:4d} x {bny:3d}  Newton {its!s:>14}  "
-                    f"participation area {r['participation_area_km2']:8.1f} km^2  {r['time_s']:.1f} s"
+                    f"participation area {r['participation_area_km2']:8.1f} km^2  "
+                    f"{r['time_s']:.1f} s"
                 )
     newton_keys = [m for m in METHODS if m != "picard"]
     all_conv = all(table[k][m]["converged"] for k in table for m in ("newton", "picard_newton"))

@@ -47,8 +47,9 @@ RC = 0.2  # inclusion radius in the box [-1, 1]^2 (its boundary cuts cells on ev
 def inclusion_solution(
     x, y, eta_c: float, eta_m: float = 1.0, rc: float = RC, e: float = 1.0, lib=np
 ):
-    """(u, v, p) of the circular inclusion at points (x, y); ``lib`` is numpy (arrays)
-    or :mod:`ufl` (spatial coordinates).
+    """(u, v, p) of the circular inclusion at points (x, y).
+
+    ``lib`` is numpy (arrays) or :mod:`ufl` (spatial coordinates).
     """
     A = eta_m * (eta_c - eta_m) / (eta_c + eta_m)
     B = e * A / eta_m
@@ -79,12 +80,13 @@ def _l2(msh, a, degree: int = 8) -> float:
 
 
 def inclusion(n: int, eta_c: float, quadrature: str, per_cell: int = 16) -> dict:
-    """P2-P1 on n x n (right-diagonal) triangles of [-1, 1]^2, the analytic
-    velocity on the whole boundary (closed box: zero-mean pressure), MUMPS. The
-    viscosity is read at Gauss points of degree 4 (``quadrature="gauss"``) or at
-    ``per_cell`` random particles with ``moment:2`` weights (``"particles"``).
-    Returns the relative L2 errors of velocity and pressure (pressure against the
-    analytic one minus its mean).
+    """The circular inclusion, P2-P1 on n x n (right-diagonal) triangles of [-1, 1]^2.
+
+    The analytic velocity is on the whole boundary (closed box: zero-mean pressure),
+    solved with MUMPS. The viscosity is read at Gauss points of degree 4
+    (``quadrature="gauss"``) or at ``per_cell`` random particles with ``moment:2``
+    weights (``"particles"``). Returns the relative L2 errors of velocity and pressure
+    (pressure against the analytic one minus its mean).
     """
     msh = dolfinx.mesh.create_rectangle(
         comm, [[-1, -1], [1, 1]], [n, n], dolfinx.mesh.CellType.triangle
@@ -152,10 +154,11 @@ def multi_sinker(
     dim: int = 2,
     **solver_kwargs,
 ) -> dict:
-    """One solve of the k-sinker problem on n x n (x n for ``dim=3``) simplices with the
-    element pair ``elements``; ``solver_kwargs`` go to :class:`StokesSolver`. Returns
-    iterations, inner-solve counts, time and whether it converged (a failure is
-    recorded with its message, never a number).
+    """One solve of the k-sinker problem with the element pair ``elements``.
+
+    The mesh has n x n (x n for ``dim=3``) simplices; ``solver_kwargs`` go to
+    :class:`StokesSolver`. Returns iterations, inner-solve counts, time and whether it
+    converged (a failure is recorded with its message, never a number).
     """
     if dim == 3:
         msh = dolfinx.mesh.create_unit_cube(comm, n, n, n)

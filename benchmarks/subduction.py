@@ -2,11 +2,12 @@
 
 Usage: ``[mpiexec -n P] python benchmarks/subduction.py [--quick]``
 
-1. **Step-time split** at the base setting (case f, 16 particles per cell): the time per step in the Stokes
-   linear solve (MUMPS), the assembly (matrix + vector + constraint reduction), the
-   particle operations (evaluation of D, W, p at the particles, rheology updates inside
-   Picard, stress-history advance, RK2 advection + relocation, population control), the
-   output (particles + VTX fields, one write a step here) and the demo's diagnostics.
+1. **Step-time split** at the base setting (case f, 16 particles per cell): the time
+   per step in the Stokes linear solve (MUMPS), the assembly (matrix + vector +
+   constraint reduction), the particle operations (evaluation of D, W, p at the
+   particles, rheology updates inside Picard, stress-history advance, RK2 advection +
+   relocation, population control), the output (particles + VTX fields, one write a
+   step here) and the demo's diagnostics.
    The first step (JIT, symbolic factorisation) is not timed.
 2. The same split against **particles per cell** (8, 16, 32, 64) on the base mesh and
    against **mesh resolution** at 16 particles per cell (the demo default).
@@ -133,6 +134,7 @@ def measure(
 
 
 def main(argv=None) -> dict:
+    """Run the step-time split and the accuracy tables; print the JSON. Collective."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true")
     a = p.parse_args(argv)
@@ -192,7 +194,10 @@ def main(argv=None) -> dict:
             f"subduction benchmark, case f, {comm.size} rank(s), tip depth at t = {t_fix:.4g} t0 "
             f"({t_fix * sub.T0_YR / 1e3:.4g} kyr); seconds per step (max over ranks)"
         )
-        hdr = f"{'mesh':>8} {'ppc':>4} {'particles':>9} {'picard':>6} {'solve':>7} {'assem':>7} {'part':>7} {'output':>7} {'diag':>7} {'total':>7} {'tip':>9} {'d_tip km':>8}"
+        hdr = (
+            f"{'mesh':>8} {'ppc':>4} {'particles':>9} {'picard':>6} {'solve':>7} {'assem':>7} "
+            f"{'part':>7} {'output':>7} {'diag':>7} {'total':>7} {'tip':>9} {'d_tip km':>8}"
+        )
         for title, rows, ref in (
             ("particles per cell", ppc_rows, ref_p),
             ("mesh resolution", mesh_rows, ref_m),
@@ -202,9 +207,11 @@ def main(argv=None) -> dict:
             for r in rows:
                 s = r["per_step_s"]
                 print(
-                    f"{r['nx']:>4}x{r['ny']:<3} {r['per_cell']:>4} {r['particles']:>9} {s['picard_iterations']:>6.1f} "
-                    f"{s['stokes_solve']:>7.3f} {s['assembly']:>7.3f} {s['particle_ops']:>7.3f} {s['output']:>7.3f} "
-                    f"{s['diagnostics']:>7.3f} {s['total']:>7.3f} {r['tip_depth']:>9.5f} {(r['tip_depth'] - ref) * sub.KM0:>8.3f}"
+                    f"{r['nx']:>4}x{r['ny']:<3} {r['per_cell']:>4} {r['particles']:>9} "
+                    f"{s['picard_iterations']:>6.1f} {s['stokes_solve']:>7.3f} "
+                    f"{s['assembly']:>7.3f} {s['particle_ops']:>7.3f} {s['output']:>7.3f} "
+                    f"{s['diagnostics']:>7.3f} {s['total']:>7.3f} {r['tip_depth']:>9.5f} "
+                    f"{(r['tip_depth'] - ref) * sub.KM0:>8.3f}"
                 )
         result = {
             "step_time_split": split,
