@@ -136,6 +136,7 @@ class CompiledSource:
     name: str = ""
 
     def signature(self) -> str:
+        """Hash of the generated C declarations and source."""
         return hashlib.sha1((self.cdef + self.source).encode()).hexdigest()
 
     def cache_key(self, form_signature: str) -> str:
@@ -169,7 +170,7 @@ class _Layout:
 
 
 def _is_placeholder(rule, cell: basix.CellType) -> bool:
-    pts, wts = placeholder_rule(cell.name)
+    pts, _ = placeholder_rule(cell.name)
     p = np.asarray(rule.points)
     return p.shape == pts.shape and np.array_equal(p, pts)
 
@@ -291,8 +292,8 @@ def _prologue(
 ) -> tuple[str, dict]:
     """C code reading the runtime data of the current cell.
 
-    Args:
-        fields: ParticleField -> (FFCx coefficient number, values per particle, dtype).
+    ``fields`` maps each ParticleField to (FFCx coefficient number, values per particle,
+    dtype); the other arguments are the layout and names of the generated kernel.
     """
     re = (lambda s: f"creal({s})") if complex_mode else (lambda s: s)
     chunks = " | ".join(
@@ -441,7 +442,8 @@ void {name}({scalar_t}* restrict A,
 """
 
 _KERNEL_CDEF = (
-    "void {name}({scalar_t}* A, const {scalar_t}* w, const {scalar_t}* c, const {real_t}* coordinate_dofs,"
+    "void {name}({scalar_t}* A, const {scalar_t}* w, const {scalar_t}* c, const {real_t}* "
+    "coordinate_dofs,"
     " const int* entity_local_index, const uint8_t* quadrature_permutation, void* custom_data);\n"
 )
 

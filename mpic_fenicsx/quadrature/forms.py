@@ -85,6 +85,7 @@ class SwarmForm(dolfinx.fem.Form):
     """
 
     def __init__(self, cpp_form, block: DataBlock, code=None, module=None):
+        """Wrap a compiled C++ form and the data block its kernels read."""
         self.__dict__["_mpic_block"] = block
         super().__init__(cpp_form, None, code, module)
 
@@ -117,6 +118,7 @@ class SwarmForm(dolfinx.fem.Form):
 
 
 def has_swarm_integrals(a) -> bool:
+    """Whether ``a`` is a UFL form with at least one integral over a swarm measure."""
     return isinstance(a, ufl.Form) and any(swarm_of_integral(i) is not None for i in a.integrals())
 
 
@@ -135,8 +137,10 @@ def _swarm_of_form(a: ufl.Form):
 
 
 def field_dtypes(coefficients) -> tuple[dict[str, np.dtype], tuple[str, ...]]:
-    """The dtypes of the particle fields among coefficients: name -> dtype, and the
-    key (one entry per coefficient, "" for the others) the compiled modules depend on.
+    """The dtypes of the particle fields among coefficients.
+
+    Returns name -> dtype, and the key (one entry per coefficient, "" for the others)
+    the compiled modules depend on.
     """
     named = {c.mpic_name: c.mpic_dtype for c in coefficients if isinstance(c, ParticleField)}
     key = tuple(c.mpic_dtype.name if isinstance(c, ParticleField) else "" for c in coefficients)
@@ -169,7 +173,8 @@ def _check_particle_fields(a: ufl.Form) -> None:
         for c in ufl.algorithms.extract_coefficients(itg.integrand()):
             if isinstance(c, ParticleField):
                 raise ValueError(
-                    f"particle field {c.mpic_name!r} is used in an integral of type {itg.integral_type()!r} "
+                    f"particle field {c.mpic_name!r} is used in an integral of type "
+                    f"{itg.integral_type()!r} "
                     f"(subdomain {itg.subdomain_id()!r}) that is not over the swarm measure; "
                     "particle fields have values only at the particles: integrate that term "
                     "with swarm.dx"
@@ -193,7 +198,8 @@ def _check_same_mesh(a: ufl.Form, mesh) -> None:
     if where:
         raise ValueError(
             f"{', '.join(where)} of the form live(s) on another mesh than the swarm's "
-            f"(mesh {mesh.name!r}, {mesh.topology.index_map(mesh.topology.dim).size_global} cells): "
+            f"(mesh {mesh.name!r}, {mesh.topology.index_map(mesh.topology.dim).size_global} "
+            "cells): "
             "a swarm integrates over its own mesh; build the function spaces on swarm.mesh, or "
             "the swarm on the mesh of the spaces"
         )
@@ -331,7 +337,7 @@ def form(
     jit_options: dict | None = None,
     entity_maps=None,
 ):
-    """Compile UFL form(s) to ``dolfinx.fem.Form`` (nested lists for block systems).
+    """Compile UFL forms to ``dolfinx.fem.Form`` objects (nested lists for block systems).
 
     Collective. Forms with integrals over a swarm measure are compiled with runtime
     particle quadrature (see module docstring); all other forms go to

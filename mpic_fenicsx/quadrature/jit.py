@@ -43,6 +43,7 @@ def num_compilations() -> int:
 
 
 def cache_dir() -> Path:
+    """Directory of the JIT cache (``MPIC_FENICSX_CACHE_DIR`` if set)."""
     d = os.environ.get("MPIC_FENICSX_CACHE_DIR")
     if d:
         return Path(d)

@@ -57,8 +57,9 @@ _RULES: dict[str, tuple[np.ndarray, np.ndarray]] = {}
 
 
 def _generic(n: int, d: int) -> np.ndarray:
-    """Deterministic generic numbers in (0.05, 0.95): fractional parts of multiples of
-    square roots of primes (a Kronecker sequence).
+    """Deterministic generic numbers in (0.05, 0.95).
+
+    Fractional parts of multiples of square roots of primes (a Kronecker sequence).
     """
     primes = np.array([2.0, 3.0, 5.0, 7.0, 11.0, 13.0, 17.0])[:d]
     k = np.arange(1, n + 1, dtype=np.float64)[:, None]
@@ -100,16 +101,19 @@ class SwarmTag:
     ufl_signature = "mpic_swarm"
 
     def __init__(self, swarm):
+        """Tag the measure of ``swarm`` (held by a weak reference)."""
         self._swarm = weakref.ref(swarm)
 
     @property
     def swarm(self):
+        """The tagged swarm; raises if it no longer exists."""
         s = self._swarm()
         if s is None:
             raise RuntimeError("the swarm of this measure no longer exists")
         return s
 
     def __repr__(self) -> str:
+        """Fixed text (the tag enters UFL signatures through it)."""
         return "SwarmTag()"
 
 
@@ -122,18 +126,22 @@ class PlaceholderArray:
     """
 
     def __init__(self, array: np.ndarray, what: str):
+        """Hold the fixed placeholder ``array`` standing for ``what``."""
         self.array = array
         self.what = what
         #: Constant UFL signature (the placeholder rule is fixed per cell type).
         self.ufl_signature = f"mpic_placeholder_{what}_{array.shape}"
 
     def __array__(self, dtype=None, copy=None):
+        """Refuse: the real points and weights are runtime data of mpic_fenicsx.form."""
         raise ValueError(_USE_MPIC_FORM)
 
     def __len__(self) -> int:
+        """Refuse, as :meth:`__array__`."""
         raise ValueError(_USE_MPIC_FORM)
 
     def __repr__(self) -> str:
+        """Name of the placeholder."""
         return f"PlaceholderArray({self.what})"
 
 
@@ -183,12 +191,14 @@ class ParticleField(ufl.Coefficient):
     """A UFL coefficient whose value at a particle is read from a swarm field."""
 
     def __init__(self, function_space, swarm, name: str):
+        """A UFL coefficient standing for the swarm's field ``name``."""
         super().__init__(function_space)
         self._mpic_swarm = weakref.ref(swarm)
         self.mpic_name = name
 
     @property
     def mpic_swarm(self):
+        """The field's swarm; raises if it no longer exists."""
         s = self._mpic_swarm()
         if s is None:
             raise RuntimeError(f"the swarm of particle field {self.mpic_name!r} no longer exists")
@@ -200,7 +210,8 @@ class ParticleField(ufl.Coefficient):
         sw = self.mpic_swarm
         if self.mpic_name not in sw.fields:
             raise KeyError(
-                f"the swarm has no field {self.mpic_name!r} any more; fields are {sorted(sw.fields)}"
+                f"the swarm has no field {self.mpic_name!r} any more; fields are "
+                f"{sorted(sw.fields)}"
             )
         return np.dtype(sw.fields[self.mpic_name].dtype)
 
@@ -210,6 +221,7 @@ class ParticleField(ufl.Coefficient):
         raise ValueError(f"particle field {self.mpic_name!r}: {_USE_MPIC_FORM}")
 
     def __str__(self) -> str:
+        """Name in UFL output."""
         return f"particle_field_{self.mpic_name}"
 
 

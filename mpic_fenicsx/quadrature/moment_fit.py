@@ -75,8 +75,10 @@ def _exponents(tdim: int, k: int) -> np.ndarray:
 
 
 def _monomial_coefficients(cell_type: basix.CellType, k: int):
-    """(exponents, C, centroid) with ``moment_basis = C @ monomials(X - centroid)``, fitted
-    and checked at other points; or None.
+    """Monomial form of the moment basis, or None.
+
+    Returns (exponents, C, centroid) with ``moment_basis = C @ monomials(X - centroid)``,
+    fitted and checked at other points.
     """
     key = (cell_type, k)
     if key not in _rows:
@@ -178,7 +180,7 @@ def _ldp_cell(V: np.ndarray, b: np.ndarray, w0: np.ndarray, tol: float) -> np.nd
     min ||z|| s.t. N z >= -(w0 + d_p), solved by Lawson & Hanson's reduction to NNLS
     (Solving Least Squares Problems, ch. 23). The result is polished on its support.
     """
-    m, c = V.shape
+    _, c = V.shape
     U, s, Vt = np.linalg.svd(V, full_matrices=True)
     r = int(np.sum(s > s[0] * 1e-12)) if len(s) and s[0] > 0 else 0
     if r == 0:

@@ -65,6 +65,7 @@ class QuadratureState:
     """
 
     def __init__(self, swarm):
+        """An empty (stale) state of ``swarm``, built on first use."""
         self._swarm = weakref.ref(swarm)
         self.version: int | None = None
         self.rebuilds = 0
@@ -276,6 +277,7 @@ class DataBlock:
     def __init__(
         self, swarm, entries, field_names: dict[int, str], field_dtypes: dict[str, np.dtype], dtype
     ):
+        """The block of a compiled module's ``entries`` over ``swarm``'s state."""
         self.state = quadrature_state(swarm)
         self.entries = list(entries)
         self.field_names = dict(field_names)

@@ -134,8 +134,10 @@ def _c_expression(poly: dict) -> str:
 
 
 def c_basis(cell: basix.CellType, degree: int, order: int) -> tuple[list[str], list[list[str]]]:
-    """The closed form as C: statements defining ``l0..l{tdim}`` from ``Xp`` and one
-    expression per (derivative, dof) in basix's orders.
+    """The closed form as C.
+
+    Statements defining ``l0..l{tdim}`` from ``Xp`` and one expression per (derivative,
+    dof) in basix's orders.
 
     For code that evaluates the basis inline (e.g. a Function at points, with no table).
     Call only for elements :func:`has_closed_form` accepts.

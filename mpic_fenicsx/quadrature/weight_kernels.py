@@ -33,7 +33,8 @@ MAX_PARTICLES = 512
 MAX_MOMENTS = 128
 
 _CDEF = """
-int mpic_moment_fit(int ncells, int m, const int* counts, const double* QT, const int64_t* start, const double* b,
+int mpic_moment_fit(int ncells, int m, const int* counts, const double* QT, const int64_t* start,
+                    const double* b,
                     const double* scale, double tol, int maxit, double* out, int* status);
 void mpic_voronoi_affine(int ncells, const int* counts, int S, int gdim, int tdim, const double* x0,
                          const double* J, const double* Xs, const double* ws, const double* detJ,
@@ -187,7 +188,8 @@ static int min_norm_solve(int m, int n, const double* M, const double* rhs, doub
 /* Least-squares solution x (cols) of min ||A x - f|| for A (rows x cols, column-major,
    copied) of full column rank. Returns 0, or -1 if rank deficient.
    Work: rows*cols + max(rows, cols) + rows. */
-static int lsq_solve(int rows, int cols, const double* Ain, const double* f, double* x, double* work)
+static int lsq_solve(int rows, int cols, const double* Ain, const double* f, double* x,
+                     double* work)
 {
   double* A = work;
   double* tau = A + rows * cols;
@@ -285,7 +287,8 @@ MPIC_INLINE double norm2(int n, const double* x)
 }
 
 /* out = V w - b (V: m x c row-major) */
-MPIC_INLINE void residual(int m, int c, const double* V, const double* w, const double* b, double* out)
+MPIC_INLINE void residual(int m, int c, const double* V, const double* w, const double* b,
+                          double* out)
 {
   for (int j = 0; j < m; ++j) {
     double s = 0.0;
@@ -295,7 +298,8 @@ MPIC_INLINE void residual(int m, int c, const double* V, const double* w, const 
 }
 
 /* weights._ok: w >= 0 and ||V w - b|| <= tol ||b|| */
-MPIC_INLINE int accept(int m, int c, const double* V, const double* w, const double* b, double tol, double* tmp)
+MPIC_INLINE int accept(int m, int c, const double* V, const double* w, const double* b, double tol,
+                       double* tmp)
 {
   for (int p = 0; p < c; ++p) if (!(w[p] >= 0.0)) return 0;
   residual(m, c, V, w, b, tmp);
@@ -303,7 +307,8 @@ MPIC_INLINE int accept(int m, int c, const double* V, const double* w, const dou
 }
 
 /* The active-set iterations of weights._active_set_batched, for one cell. */
-MPIC_INLINE int active_set_m(int m, int c, const double* V, const double* b, double w0, double tol, int maxit,
+MPIC_INLINE int active_set_m(int m, int c, const double* V, const double* b, double w0, double tol,
+                             int maxit,
                              double* w, double* work)
 {
   int F[MPIC_MAXC], negw[MPIC_MAXC], negmu[MPIC_MAXC];
@@ -360,7 +365,8 @@ MPIC_INLINE int active_set_m(int m, int c, const double* V, const double* b, dou
 /* active_set_m with the number of moments a compile-time constant for the common
    sizes (dim P_k in 1-3D for k <= 3), so that its small loops are unrolled; the
    operations and their order are the same. */
-static int active_set(int m, int c, const double* V, const double* b, double w0, double tol, int maxit,
+static int active_set(int m, int c, const double* V, const double* b, double w0, double tol,
+                      int maxit,
                       double* w, double* work)
 {
   switch (m) {
@@ -373,7 +379,8 @@ static int active_set(int m, int c, const double* V, const double* b, double w0,
 }
 
 /* The exact least-distance solve of weights._ldp_cell, for one cell. */
-static int ldp(int m, int c, const double* V, const double* b, double w0, double tol, double* w, double* work)
+static int ldp(int m, int c, const double* V, const double* b, double w0, double tol, double* w,
+               double* work)
 {
   double* A = work;               /* c*m (V^T column-major = V row-major) */
   double* tau = A + c * m;        /* c */
@@ -465,7 +472,8 @@ static int ldp(int m, int c, const double* V, const double* b, double w0, double
   return accept(m, c, V, w, b, tol, tmp);
 }
 
-int mpic_moment_fit(int ncells, int m, const int* counts, const double* QT, const int64_t* start, const double* b,
+int mpic_moment_fit(int ncells, int m, const int* counts, const double* QT, const int64_t* start,
+                    const double* b,
                     const double* scale, double tol, int maxit, double* out, int* status)
 {
   int cmax = 1;
@@ -504,7 +512,8 @@ int mpic_moment_fit(int ncells, int m, const int* counts, const double* QT, cons
 __attribute__((target_clones("avx2", "default")))
 #endif
 static void nearest(int S, int c, const double* restrict xs0, const double* restrict xs1,
-                    const double* restrict xs2, const double* restrict xpT0, const double* restrict xpT1,
+                    const double* restrict xs2, const double* restrict xpT0,
+                    const double* restrict xpT1,
                     const double* restrict xpT2, const double* restrict pp, double* restrict bd,
                     int* restrict best)
 {
@@ -559,7 +568,8 @@ void mpic_voronoi_affine(int ncells, const int* counts, int S, int gdim, int tdi
     for (int d = 0; d < 3; ++d) {
       double* o = xsd[d];
       if (d >= gdim) { for (int s = 0; s < S; ++s) o[s] = 0.0; continue; }
-      double j0 = Ji[d * tdim], j1 = tdim > 1 ? Ji[d * tdim + 1] : 0.0, j2 = tdim > 2 ? Ji[d * tdim + 2] : 0.0;
+      double j0 = Ji[d * tdim], j1 = tdim > 1 ? Ji[d * tdim + 1] : 0.0,
+          j2 = tdim > 2 ? Ji[d * tdim + 2] : 0.0;
       double o0 = x0i[d];
       const double* X0 = XT; const double* X1 = XT + S; const double* X2 = XT + 2 * S;
       if (tdim == 3)
@@ -647,7 +657,8 @@ def moment_fit(
     )
     if rc != 0:
         raise ValueError(
-            f"moment fitting kernel: {int(counts.max())} particles and {m} moments per cell exceed its limits (512, 128)"
+            f"moment fitting kernel: {int(counts.max())} particles and {m} moments per cell exceed "
+            "its limits (512, 128)"
         )
     return status
 

@@ -134,7 +134,8 @@ def _parse(scheme: Any) -> tuple[str, int | None]:
         if val == 0 and name == "moment":
             raise ValueError(
                 f"weight scheme {scheme!r}: k=0 only asks that the weights of a cell sum to its "
-                f"volume, which the 'volume' scheme already does; use 'volume', or 'moment:k' with k >= 1"
+                "volume, which the 'volume' scheme already does; use 'volume', or 'moment:k' with "
+                "k >= 1"
             )
         if val is None or val < 1:
             what = "n" if name == "voronoi" else "k"
@@ -203,7 +204,8 @@ def set_weights(swarm, scheme: str) -> None:
                 else "use 'volume' or 'voronoi', or "
             )
             raise ValueError(
-                f"weight scheme {scheme!r}: k={arg} fits dim P_{arg} = {m} moments per {cell.name}, "
+                f"weight scheme {scheme!r}: k={arg} fits dim P_{arg} = {m} moments per "
+                f"{cell.name}, "
                 f"but the fullest cell holds {most} particle(s), so every cell would fall back to "
                 f"Voronoi weights; {hint}more particles per cell"
             )
@@ -242,8 +244,10 @@ def _warn_fallbacks(swarm, total: int, new: int, what: str) -> None:
         tdim = swarm.mesh.topology.dim
         ncells = int(swarm.mesh.topology.index_map(tdim).size_global)
         warnings.warn(
-            f"{what}: {total} of {ncells} cells ({100.0 * total / max(ncells, 1):.1f} %) cannot carry "
-            f"non-negative {weight_scheme(swarm)} weights (too few particles, or a layout that forces "
+            f"{what}: {total} of {ncells} cells ({100.0 * total / max(ncells, 1):.1f} %) cannot "
+            "carry "
+            f"non-negative {weight_scheme(swarm)} weights (too few particles, or a layout that "
+            "forces "
             "a negative weight) and use Voronoi weights, which integrate only constants exactly; "
             "add particles (population control) or lower k. swarm.weight_report() counts them.",
             RuntimeWarning,
@@ -497,8 +501,10 @@ def _voronoi_samples(cell_type: basix.CellType, n: int) -> tuple[np.ndarray, np.
 def voronoi_weights(
     swarm, n: int = DEFAULT_VORONOI_RESOLUTION, cells: npt.ArrayLike | None = None
 ) -> np.ndarray:
-    """Discrete Voronoi weights (affine cells in one compiled call; others vectorised over
-    the cells with the same particle count).
+    """Discrete Voronoi weights.
+
+    Affine cells in one compiled call; others vectorised over the cells with the same
+    particle count.
 
     Args:
         swarm: The swarm.

@@ -155,7 +155,8 @@ class _FunctionVelocity:
         vs = int(np.prod(V.value_shape, dtype=np.int64))
         if vs != gdim:
             raise ValueError(
-                f"velocity Function must have value size gdim={gdim}, got value shape {V.value_shape}"
+                f"velocity Function must have value size gdim={gdim}, got value shape "
+                f"{V.value_shape}"
             )
         self.gdim = gdim
         self._coeffs: np.ndarray | None = None
@@ -294,7 +295,8 @@ def _check_finite(swarm, k: np.ndarray, stage: int) -> None:
     if bad.any():
         i = int(np.nonzero(bad)[0][0])
         raise ValueError(
-            f"non-finite velocity at {int(bad.sum())} particle(s) in Runge-Kutta stage {stage + 1}, e.g. "
+            f"non-finite velocity at {int(bad.sum())} particle(s) in Runge-Kutta stage "
+            f"{stage + 1}, e.g. "
             f"particle id {int(swarm.ids[i])} at {swarm.x[i].tolist()}: velocity {k[i].tolist()}"
         )
 

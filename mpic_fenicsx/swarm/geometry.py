@@ -67,6 +67,7 @@ class CellGeometry:
     """
 
     def __init__(self, mesh: dolfinx.mesh.Mesh):
+        """Geometry of ``mesh``'s local cells (Jacobians on first use)."""
         self.mesh = mesh
         self.tdim = mesh.topology.dim
         self.gdim = mesh.geometry.dim
@@ -116,7 +117,9 @@ class CellGeometry:
 
     @property
     def K(self) -> np.ndarray:
-        """Inverse (pseudo-inverse for manifolds) of each affine cell's Jacobian, (ncells, tdim, gdim).
+        """Inverse of each affine cell's Jacobian (pseudo-inverse on manifolds).
+
+        Shape (ncells, tdim, gdim).
 
         Computed on first use after :meth:`update` (a swarm that is only created and
         integrated never pulls back).

@@ -1,5 +1,7 @@
-"""Compiled per-particle loops of the swarm: the walk on affine simplices, and the
-value of a blocked Function from per-particle basis values.
+"""Compiled per-particle loops of the swarm.
+
+The walk on affine simplices, and the value of a blocked Function from per-particle basis
+values.
 
 * :func:`affine_walk` - for every point, starting at its guess cell: pull back
   (``X = K (x - x0)``), accept the cell if ``X`` is inside the reference simplex by the
@@ -30,7 +32,8 @@ void mpic_affine_walk(int64_t n, int gdim, int tdim, const double* x, const int3
                       const int32_t* fnbr, int max_hops, double tol, int32_t* cells, double* X);
 void mpic_contract(int64_t n, int ndofs, int bs, const double* phi, const int32_t* cells,
                    const int32_t* dofmap, const double* u, double* out);
-int mpic_cell_id_order(int64_t n, int64_t ncells, const int32_t* cells, const int64_t* ids, int64_t* order,
+int mpic_cell_id_order(int64_t n, int64_t ncells, const int32_t* cells, const int64_t* ids,
+                       int64_t* order,
                        int64_t* offsets);
 void mpic_affine_push_forward(int64_t n, int gdim, int tdim, const int32_t* cells, const double* X,
                               const double* J, const double* x0, double* x);
@@ -112,7 +115,8 @@ void mpic_contract(int64_t n, int ndofs, int bs, const double* phi, const int32_
   }
 }
 
-int mpic_cell_id_order(int64_t n, int64_t ncells, const int32_t* cells, const int64_t* ids, int64_t* order,
+int mpic_cell_id_order(int64_t n, int64_t ncells, const int32_t* cells, const int64_t* ids,
+                       int64_t* order,
                        int64_t* offsets)
 {
   for (int64_t c = 0; c <= ncells; ++c)
@@ -193,7 +197,8 @@ def affine_walk(x, guess, K, x0, facet_a, facet_b, facet_nbr, tol: float, max_ho
         guess: Start cell of each point (>= 0), shape (n,).
         K: Inverse Jacobians of the cells, shape (ncells, tdim, gdim).
         x0: First vertex of each cell, shape (ncells, gdim).
-        facet_a, facet_b: Reference facet planes ``a_f . X <= b_f``.
+        facet_a: Normals ``a_f`` of the reference facet planes ``a_f . X <= b_f``.
+        facet_b: Offsets ``b_f`` of those planes.
         facet_nbr: Neighbour cell across each local facet (-1: none), (ncells, nf).
         tol: Inside tolerance in reference coordinates.
         max_hops: Largest number of steps to neighbours.
@@ -285,7 +290,8 @@ def lagrange_values(element, cells, X, dofmap, u, bs: int) -> np.ndarray:
         tdim = len(defs) - 1
         fname = f"mpic_lagrange_values_t{tdim}_p{int(element.degree)}_b{int(bs)}"
         cdef = (
-            f"void {fname}(int64_t n, const int32_t* cells, const double* X, const int32_t* dofmap, "
+            f"void {fname}(int64_t n, const int32_t* cells, const double* X, const int32_t* "
+            "dofmap, "
             "const double* u, double* out);"
         )
         body = [
@@ -315,7 +321,8 @@ def lagrange_values(element, cells, X, dofmap, u, bs: int) -> np.ndarray:
     dofmap, u = _c(dofmap, np.int32), _c(u, np.float64)
     if dofmap.ndim != 2 or dofmap.shape[1] != nd or X.shape[1:] != (tdim,) or len(X) != len(cells):
         raise ValueError(
-            f"lagrange_values: dofmap {dofmap.shape}, X {X.shape}, cells {cells.shape} do not match "
+            f"lagrange_values: dofmap {dofmap.shape}, X {X.shape}, cells {cells.shape} do not "
+            "match "
             f"{nd} dofs per cell in {tdim}D"
         )
     out = np.empty((len(cells), int(bs)), dtype=np.float64)

@@ -195,6 +195,7 @@ class Locator:
     """
 
     def __init__(self, mesh: dolfinx.mesh.Mesh):
+        """A locator for ``mesh`` (collective: builds the neighbour graph)."""
         self.mesh = mesh
         self.comm: MPI.Intracomm = mesh.comm
         self.rank = self.comm.rank
@@ -436,8 +437,10 @@ class Locator:
         return self._fallbacks(x, guess, rest, res)
 
     def _fallbacks(self, x, guess, rest, res: Found) -> Found:
-        """After the walk: the vertex neighbours of the guess for the points ``rest``
-        the walk gave up on, then a tree search for any point still not found.
+        """After the walk, search the points ``rest`` the walk gave up on.
+
+        First the vertex neighbours of the guess, then a tree search for any point still
+        not found.
         """
         if len(rest):
             pos, cand = expand_csr(self.nbr_offsets, self.nbr, guess[rest].astype(np.int64))
@@ -475,7 +478,7 @@ class Locator:
             res.cells[idx[ok]] = cur[ok]
             res.X[idx[ok]] = X[ok]
             idx, cur, X = idx[~ok], cur[~ok], X[~ok]
-        return np.sort(np.concatenate(stuck + [idx]))
+        return np.sort(np.concatenate([*stuck, idx]))
 
     def search(
         self, x: npt.NDArray[np.float64], kind: str = "local", tol: float = INSIDE_TOL
@@ -658,8 +661,9 @@ class Locator:
         return self._trees["bcells"]
 
     def _gauss_newton_on(self, p, cells, V0, M, s, clamp, iterations: int = 6) -> np.ndarray:
-        """Minimise |x(V0 + M s) - p| over parameters s, projecting s by ``clamp`` after
-        each step (None: unconstrained). Returns s. Local.
+        """Minimise |x(V0 + M s) - p| over parameters s; returns s. Local.
+
+        ``clamp`` projects s after each step (None: unconstrained).
         """
         for _ in range(iterations):
             X = V0 + np.einsum("pij,pj->pi", M, s)

@@ -12,9 +12,9 @@ rule exact for the cell's moments and for the products of its basis (degree 2k,
 feasible by construction; since the points are unisolvent for P_k, the feasible set is
 not just that one vertex (a minimal rule of degree k gave cells that the fit's solver,
 in floating point, could not tell from infeasible). The moment fit then chooses the
-weights closest to uniform among all the cell's particles. No particle is moved; the new ones are material
-particles like the others from then on (advected, deleted by population control where
-crowded).
+weights closest to uniform among all the cell's particles. No particle is moved; the new
+ones are material particles like the others from then on (advected, deleted by population
+control where crowded).
 
 The alternative, ``mode="move"``, adds nothing: the cell's particle nearest to each
 rule point (distinct particles, rule points in order) is moved onto it. The fit is then
@@ -84,8 +84,10 @@ def _assign_in_cell(swarm, failed: np.ndarray, x: np.ndarray, nq: int) -> np.nda
     -1 where the cell has run out of particles.
 
     Args:
+        swarm: The swarm (its cell offsets and positions).
         failed: The cells, shape (nc,).
         x: Physical rule points, shape (nc * nq, gdim), cell-major.
+        nq: Rule points per cell.
     """
     off = swarm.cell_offsets
     nc = len(failed)

@@ -100,7 +100,8 @@ class PopulationControl:
             )
         if not 1 <= min_per_cell <= max_per_cell:
             raise ValueError(
-                f"need 1 <= min_per_cell <= max_per_cell, got min_per_cell={min_per_cell}, max_per_cell={max_per_cell}"
+                f"need 1 <= min_per_cell <= max_per_cell, got min_per_cell={min_per_cell}, "
+                f"max_per_cell={max_per_cell}"
             )
         if not _is_int(seed) or not 0 <= seed < 2**64:
             raise ValueError(f"seed must be an int in [0, 2**64), got seed={seed!r}")
@@ -118,7 +119,8 @@ class PopulationControl:
             complete_moments = None
         elif complete_moments not in ("add", "move"):
             raise ValueError(
-                f"complete_moments must be False, True (= 'add'), 'add' or 'move', got complete_moments={complete_moments!r}"
+                "complete_moments must be False, True (= 'add'), 'add' or 'move', got "
+                f"complete_moments={complete_moments!r}"
             )
         self.rounds = int(rounds)
         self.complete_moments = complete_moments
@@ -129,7 +131,8 @@ class PopulationControl:
         """Not collective."""
         extra = f", complete_moments={self.complete_moments!r}" if self.complete_moments else ""
         return (
-            f"PopulationControl(min_per_cell={self.min_per_cell}, max_per_cell={self.max_per_cell}, "
+            f"PopulationControl(min_per_cell={self.min_per_cell}, "
+            f"max_per_cell={self.max_per_cell}, "
             f"seed={self.seed}{extra})"
         )
 
@@ -417,10 +420,14 @@ def _nearest(loc, npts, ppos, pcell, x, dx, did, dcell) -> np.ndarray:
     """Index of the nearest donor to each point, among the donors in its candidate cells.
 
     Args:
+        loc: The swarm's locator.
         npts: Number of points.
-        ppos, pcell: (point index, candidate local cell) pairs.
+        ppos: Point index of each (point, candidate cell) pair.
+        pcell: Candidate local cell of each pair.
         x: Points, (npts, gdim).
-        dx, did, dcell: Donor positions, ids and local cells.
+        dx: Donor positions.
+        did: Donor ids.
+        dcell: Donor local cells.
 
     Returns:
         Donor index per point, -1 where no candidate cell holds a donor. Ties go to the

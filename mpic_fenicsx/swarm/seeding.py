@@ -181,11 +181,12 @@ def regular_reference_points(cell: basix.CellType, tdim: int, per_cell: int) -> 
     Raises:
         ValueError: if per_cell is not a perfect tdim-th power.
     """
-    k = int(round(per_cell ** (1.0 / tdim)))
+    k = round(per_cell ** (1.0 / tdim))
     if k**tdim != per_cell:
         lo = max(int(np.floor(per_cell ** (1.0 / tdim))), 1)
         raise ValueError(
-            f"layout='regular' needs per_cell to be a perfect power k**{tdim}, got per_cell={per_cell}; "
+            f"layout='regular' needs per_cell to be a perfect power k**{tdim}, got "
+            f"per_cell={per_cell}; "
             f"use e.g. {lo**tdim} or {(lo + 1) ** tdim}, or layout='random'"
         )
     if cell in (basix.CellType.triangle, basix.CellType.tetrahedron):

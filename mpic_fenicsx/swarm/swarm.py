@@ -69,7 +69,8 @@ def _check_mesh(mesh) -> None:
     names = [dolfinx.cpp.mesh.to_string(ct) for ct in mesh.topology.entity_types[-1]]
     if len(names) != 1 or names[0] not in CELL_TYPES:
         raise ValueError(
-            f"a swarm needs a mesh of one cell type among {CELL_TYPES}, got a mesh of {' and '.join(names)} cells"
+            f"a swarm needs a mesh of one cell type among {CELL_TYPES}, got a mesh of "
+            f"{' and '.join(names)} cells"
         )
 
 
@@ -178,7 +179,8 @@ class Swarm:
             raise ValueError(f"per_cell must be >= 1, got per_cell={per_cell}")
         if per_cell > MAX_PER_CELL:
             raise ValueError(
-                f"per_cell={per_cell} is above MAX_PER_CELL={MAX_PER_CELL}; refine the mesh instead "
+                f"per_cell={per_cell} is above MAX_PER_CELL={MAX_PER_CELL}; refine the mesh "
+                "instead "
                 "(the cost of the weights and of the kernels grows with the particles of a cell)"
             )
         if layout not in seeding.LAYOUTS:
@@ -393,7 +395,8 @@ class Swarm:
             default = np.broadcast_to(given.astype(dt), shape).copy()
         except ValueError as e:
             raise ValueError(
-                f"field {name!r}: value of shape {given.shape} does not fit the per-particle shape {shape}"
+                f"field {name!r}: value of shape {given.shape} does not fit the per-particle shape "
+                f"{shape}"
             ) from e
         self._fields[name] = np.broadcast_to(default, (self.num_local, *shape)).copy()
         self._defaults[name] = default
@@ -464,7 +467,8 @@ class Swarm:
         mask = np.asarray(mask)
         if mask.dtype != np.bool_ or mask.shape != (self.num_local,):
             raise ValueError(
-                f"mask must be a bool array of shape ({self.num_local},), got {mask.dtype} {mask.shape}"
+                f"mask must be a bool array of shape ({self.num_local},), got {mask.dtype} "
+                f"{mask.shape}"
             )
         keep = ~mask
         n = int(mask.sum())
@@ -528,8 +532,10 @@ class Swarm:
     def _edit_located(
         self, remove: np.ndarray | None, x, cells, X, ids, fields: dict[str, np.ndarray]
     ) -> None:
-        """Remove the particles where ``remove`` is True and add particles already known
-        to lie in owned cells, in one pass (no communication).
+        """Remove and add particles in one pass (no communication).
+
+        Removes the particles where ``remove`` is True and adds particles already known to
+        lie in owned cells.
 
         The (cell, id) order is kept by a merge, with no sort of the whole swarm, when
         every new particle's id exceeds the ids kept in its cell (new ids are always
@@ -762,7 +768,8 @@ class Swarm:
                 if policy == "error" and outside.any():
                     i = lost[np.nonzero(outside)[0][0]]
                     raise ValueError(
-                        f"{int(outside.sum())} particle(s) outside the mesh, e.g. at position {x[i].tolist()}; "
+                        f"{int(outside.sum())} particle(s) outside the mesh, e.g. at position "
+                        f"{x[i].tolist()}; "
                         f"use policy='remove' or policy='clamp' to drop or clamp them"
                     )
                 xg = x[lost]
@@ -861,8 +868,10 @@ class Swarm:
         self._state_changed()
 
     def _state_changed(self) -> None:
-        """The particle arrays were replaced: inside :meth:`_transaction` the version
-        advances once, when the block ends; outside, now.
+        """Record that the particle arrays were replaced.
+
+        Inside :meth:`_transaction` the version advances once, when the block ends;
+        outside, now.
         """
         txn = getattr(self, "_txn", None)
         if txn is not None:
@@ -874,9 +883,11 @@ class Swarm:
         self.version += 1
 
     def _capture(self, copy: bool) -> tuple:
-        """Everything a relocation changes (local). With ``copy`` the arrays that can be
-        written in place (positions through the x setter, field values) are copied;
-        the others are replaced, never written, by the operations.
+        """Everything a relocation changes (local).
+
+        With ``copy`` the arrays that can be written in place (positions through the x
+        setter, field values) are copied; the others are replaced, never written, by the
+        operations.
         """
         x, fields = self._x, dict(self._fields)
         if copy:
@@ -893,15 +904,17 @@ class Swarm:
         ) = saved  # fmt: skip
 
     def _snapshot(self) -> tuple:
-        """Everything a relocation changes, with copies of what can be written in
-        place (local). For a time loop that moves the particles tentatively (a
-        predictor) and then starts again from the same state; see :meth:`_restore`.
+        """Everything a relocation changes, with copies of what can be written in place.
+
+        Local. For a time loop that moves the particles tentatively (a predictor) and then
+        starts again from the same state; see :meth:`_restore`.
         """
         return self._capture(copy=True)
 
     def _restore(self, snap: tuple) -> None:
-        """Put back a :meth:`_snapshot` (local; every rank restores its own); the
-        snapshot can be restored again.
+        """Put back a :meth:`_snapshot` (local; every rank restores its own).
+
+        The snapshot can be restored again.
 
         The version advances (it is never put back): data cached for the tentative
         state, such as the quadrature state and the weights, is then seen as stale.
@@ -921,8 +934,9 @@ class Swarm:
         self._changed()
 
     def _agree_layout(self) -> None:
-        """Agree on the empty cells of the current layout (collective; one allreduce),
-        so that every rank, or none, refuses to assemble with them.
+        """Agree on the empty cells of the current layout (collective; one allreduce).
+
+        Every rank, or none, then refuses to assemble with them.
         """
         from mpic_fenicsx.quadrature.state import quadrature_state
 
@@ -950,7 +964,8 @@ class Swarm:
                 else ""
             )
             raise ValueError(
-                f"{name} must have shape (n, {gdim}) or (n, 3), one point per row, got {x.shape}{hint}"
+                f"{name} must have shape (n, {gdim}) or (n, 3), one point per row, got "
+                f"{x.shape}{hint}"
             )
         if x.shape[1] == 3 and gdim < 3:
             extra = x[:, gdim:]
@@ -958,14 +973,17 @@ class Swarm:
             if len(off):
                 i = int(off[0])
                 hint = (
-                    f"; if {name} holds one coordinate per row (DOLFINx's x[i], shape ({x.shape[0]}, n)), "
+                    f"; if {name} holds one coordinate per row (DOLFINx's x[i], shape "
+                    f"({x.shape[0]}, n)), "
                     f"pass {name}.T"
                     if x.shape[0] in (gdim, 3)
                     else ""
                 )
                 raise ValueError(
-                    f"{name} has {len(off)} point(s) off the {gdim}D mesh's plane (a nonzero coordinate "
-                    f"beyond {gdim}), e.g. {name}[{i}] = {x[i].tolist()}; pass (n, {gdim}) positions{hint}"
+                    f"{name} has {len(off)} point(s) off the {gdim}D mesh's plane (a nonzero "
+                    "coordinate "
+                    f"beyond {gdim}), e.g. {name}[{i}] = {x[i].tolist()}; pass (n, {gdim}) "
+                    f"positions{hint}"
                 )
             x = np.ascontiguousarray(x[:, :gdim])
         if np.isfinite(x.sum()):  # a sum is finite only if every term is (one pass, no mask)
@@ -974,7 +992,8 @@ class Swarm:
         if bad.any():
             i = int(np.nonzero(bad)[0][0])
             raise ValueError(
-                f"{name} has {int(bad.sum())} non-finite position(s), e.g. {name}[{i}] = {x[i].tolist()}"
+                f"{name} has {int(bad.sum())} non-finite position(s), e.g. {name}[{i}] = "
+                f"{x[i].tolist()}"
             )
         return x
 
@@ -1106,6 +1125,7 @@ class Swarm:
         return physical_weights(self)
 
     def __repr__(self) -> str:
+        """Size, fields, cell type and version (local values)."""
         return (
             f"Swarm(num_local={self.num_local}, fields={sorted(self._fields)}, "
             f"cell={self._loc.geom.cell_type}, version={self.version})"
