@@ -39,7 +39,7 @@ def versions() -> dict[str, str]:
     import basix
     import dolfinx
     import ffcx
-    import numpy
+    import numpy as np
     import ufl
 
     try:
@@ -60,7 +60,7 @@ def versions() -> dict[str, str]:
         "ufl": ufl.__version__,
         "petsc": petsc,
         "mpi4py": mpi4py.__version__,
-        "numpy": numpy.__version__,
+        "numpy": np.__version__,
         "python": platform.python_version(),
     }
 

@@ -108,6 +108,8 @@ class Material:
     yield_law: str = "cap"
 
     def __post_init__(self):
+        """Validate the parameters; raise ValueError naming the first bad one."""
+
         def bad(what, val, need):
             raise ValueError(f"Material {self.name!r}: {what}={val!r}; {need}")
 
@@ -160,8 +162,9 @@ def _softened_ufl(v0: float, soft: float, eps, e0: float, e1: float):
 
 
 def _ufl_rotate(tau, W, dt, method: str):
-    """UFL twin of :func:`~.tensors.jaumann_rotate` (same formulas and small-angle
-    switch, so array and UFL values agree to round-off).
+    """UFL twin of :func:`~.tensors.jaumann_rotate`.
+
+    Same formulas and small-angle switch, so array and UFL values agree to round-off.
     """
     Ws = ufl.skew(W)
     d = ufl.as_ufl(tau).ufl_shape[0]
@@ -212,6 +215,7 @@ class Rheology:
         rotation: str = "exact",
         integrator: str = "moresi",
     ):
+        """Build the rheology of ``materials``; arguments as in the class docstring."""
         materials = list(materials)
         if not materials:
             raise ValueError("Rheology needs at least one Material")
@@ -339,9 +343,10 @@ class Rheology:
             dt: Time step [s] of the rotation (needed with ``W``).
 
         Returns:
-            dict with ``tau_hat_rot`` (the rotated history or None), ``eta_eff``, ``eta_ve`` (n,), ``tau_e`` (n, d, d) or None,
-            ``tau_y`` (n,) (inf where not plastic), ``edot_II`` (n,) effective strain
-            rate invariant (plastic particles; 0 elsewhere), ``yielding`` (n,) bool,
+            dict with ``tau_hat_rot`` (the rotated history or None), ``eta_eff``,
+            ``eta_ve`` (n,), ``tau_e`` (n, d, d) or None, ``tau_y`` (n,) (inf where not
+            plastic), ``edot_II`` (n,) effective strain rate invariant (plastic particles;
+            0 elsewhere), ``yielding`` (n,) bool,
             ``tau`` (n, d, d) total deviatoric stress ``2 eta_eff D + tau_e``.
         """
         mat = np.asarray(fields["material"])
@@ -386,7 +391,8 @@ class Rheology:
                     pi = np.asarray(p, dtype=np.float64).reshape(n)[idx]
                 elif np.any(mf != 0):
                     raise ValueError(
-                        "pressure p is required: a plastic material has a non-zero friction coefficient"
+                        "pressure p is required: a plastic material has a non-zero "
+                        "friction coefficient"
                     )
                 ty = yield_stress(C, mf, pi, self._tmin[mi])
                 e = invariant_II(D_eff[idx], self.strain_rate_floor)
@@ -650,8 +656,9 @@ class Rheology:
         return self._ufl_dispatch(vals, coefficients)
 
     def ufl_history_term(self, D, coefficients: Mapping[str, Any], dt_e=None, dt=None):
-        """``tau_e = eta_eff c/dt_e R tau_hat R^T`` as a UFL (d, d) expression (zero
-        if no material is elastic); arguments as :meth:`ufl_viscosity`.
+        """``tau_e = eta_eff c/dt_e R tau_hat R^T`` as a UFL (d, d) expression.
+
+        Zero if no material is elastic; arguments as :meth:`ufl_viscosity`.
         """
         self._ufl_check(D, coefficients, dt_e)
         sh = ufl.as_ufl(D).ufl_shape
@@ -671,5 +678,6 @@ class Rheology:
         )
 
     def __repr__(self) -> str:
+        """Material names and whether the rheology is elastic and plastic."""
         names = ", ".join(m.name for m in self.materials)
         return f"Rheology([{names}], elastic={self.elastic}, plastic={self.plastic})"

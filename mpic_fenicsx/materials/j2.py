@@ -6,7 +6,8 @@ Model (Simo 1992; de Souza Neto, Peric & Owen 2008, ch. 14):
   the elastic left Cauchy-Green tensor :math:`b_e = F_e F_e^T` (3x3 per particle, also
   in plane strain);
 * Hencky (logarithmic) elasticity: with :math:`\varepsilon_e = \tfrac12\ln b_e`, the
-  Kirchhoff stress is :math:`\tau = K\,\mathrm{tr}\,\varepsilon_e\,I + 2G\,\mathrm{dev}\,\varepsilon_e`;
+  Kirchhoff stress is
+  :math:`\tau = K\,\mathrm{tr}\,\varepsilon_e\,I + 2G\,\mathrm{dev}\,\varepsilon_e`;
 * von Mises yield (eq. 8 of the seed text) written for the Kirchhoff stress,
   :math:`q = \sqrt{3/2}\,\lVert \mathrm{dev}\,\tau\rVert \le \sigma_y(\bar\varepsilon_p)`
   (equal to eq. 8 at small elastic volume change, :math:`\tau = J\sigma`);
@@ -16,13 +17,15 @@ Model (Simo 1992; de Souza Neto, Peric & Owen 2008, ch. 14):
 Return mapping (backward Euler, exponential map), for an incremental deformation
 gradient :math:`f = F_{n+1}F_n^{-1}`:
 
-1. trial :math:`b_e^{tr} = f\,b_{e,n}f^T`; batched ``eigh`` :math:`b_e^{tr} = \sum_a \lambda_a\,n_a\otimes n_a`;
+1. trial :math:`b_e^{tr} = f\,b_{e,n}f^T`; batched ``eigh``
+   :math:`b_e^{tr} = \sum_a \lambda_a\,n_a\otimes n_a`;
    :math:`\varepsilon^{tr}_a = \tfrac12 \ln\lambda_a`;
 2. trial Kirchhoff stress in principal axes, :math:`q^{tr}`; if
    :math:`q^{tr} > \sigma_y(\bar\varepsilon_{p,n})` solve
    :math:`q^{tr} - 3G\Delta\gamma - \sigma_y(\bar\varepsilon_{p,n}+\Delta\gamma)=0` by a
    vectorised scalar Newton iteration (radial return of the deviator);
-3. :math:`\mathrm{dev}\,\tau = \beta\,\mathrm{dev}\,\tau^{tr}`, :math:`\beta = 1-3G\Delta\gamma/q^{tr}`;
+3. :math:`\mathrm{dev}\,\tau = \beta\,\mathrm{dev}\,\tau^{tr}`,
+   :math:`\beta = 1-3G\Delta\gamma/q^{tr}`;
    :math:`\varepsilon_e = \varepsilon^{tr} - \Delta\gamma\sqrt{3/2}\,\bar N`;
    :math:`b_{e,n+1} = \sum_a e^{2\varepsilon_{e,a}} n_a\otimes n_a` (exponential map).
 
@@ -36,7 +39,8 @@ and :math:`\hat l = Q^T l Q`,
 
 .. math::
    \delta\hat\tau_{aa} = \sum_b d_{ab}\hat l_{bb},\qquad
-   \delta\hat\tau_{ab} = G\beta\,\Gamma_{ab}\,(\lambda_b\hat l_{ab} + \lambda_a\hat l_{ba})\ (a\ne b),
+   \delta\hat\tau_{ab} =
+   G\beta\,\Gamma_{ab}\,(\lambda_b\hat l_{ab} + \lambda_a\hat l_{ba})\ (a\ne b),
 
 :math:`\Gamma_{ab} = (\ln\lambda_a-\ln\lambda_b)/(\lambda_a-\lambda_b)` (its limit
 :math:`1/\lambda_a` for equal eigenvalues, evaluated without cancellation), then
@@ -118,6 +122,7 @@ class J2Phase:
     hardening: Hardening | float
 
     def __post_init__(self):
+        """Validate E, nu and the hardening law (a number is a perfectly plastic sigma_y0)."""
         E = float(self.E)
         nu = float(self.nu)
         if not np.isfinite(E) or E <= 0.0:
@@ -134,14 +139,17 @@ class J2Phase:
 
     @property
     def G(self) -> float:
+        """Shear modulus ``E / (2 (1 + nu))`` [Pa]."""
         return self.E / (2.0 * (1.0 + self.nu))
 
     @property
     def K(self) -> float:
+        """Bulk modulus ``E / (3 (1 - 2 nu))`` [Pa]."""
         return self.E / (3.0 * (1.0 - 2.0 * self.nu))
 
     @property
     def lmbda(self) -> float:
+        """First Lame parameter ``E nu / ((1 + nu)(1 - 2 nu))`` [Pa]."""
         return self.E * self.nu / ((1.0 + self.nu) * (1.0 - 2.0 * self.nu))
 
 
@@ -203,6 +211,7 @@ class J2Material:
         max_iterations: int = 60,
         compiled: bool = True,
     ):
+        """Store the phases and their moduli; arguments as in the class docstring."""
         if isinstance(phases, J2Phase):
             phases = [phases]
         phases = list(phases)
@@ -246,6 +255,7 @@ class J2Material:
         return sy, dsy
 
     def yield_stress(self, eps_p, phase=None) -> np.ndarray:
+        """Current yield stress sigma_y(eps_p) of each particle (phase 0 if ``phase`` is None)."""
         eps_p = np.asarray(eps_p, dtype=np.float64).reshape(-1)
         return self._hardening(eps_p, self._phase_index(phase, len(eps_p)))[0]
 
@@ -261,7 +271,7 @@ class J2Material:
         phase: np.ndarray,
         yielded: np.ndarray,
     ) -> np.ndarray:
-        r"""Plastic multipliers of the radial return (shared by the finite- and small-strain models).
+        r"""Plastic multipliers of the radial return (finite- and small-strain models share it).
 
         Solves :math:`q^{tr} - 3G\Delta\gamma - \sigma_y(\bar\varepsilon_{p,n}+\Delta\gamma) = 0`
         by a vectorised scalar Newton iteration for the ``yielded`` particles; 0 elsewhere.

@@ -40,7 +40,8 @@ static int jacobi3(const double* A, double* lam, double* Q)
       a[i][j] = 0.5 * (A[3 * i + j] + A[3 * j + i]);
       v[i][j] = (i == j) ? 1.0 : 0.0;
     }
-  const double scale = fabs(a[0][0]) + fabs(a[1][1]) + fabs(a[2][2]) + fabs(a[0][1]) + fabs(a[0][2]) + fabs(a[1][2]);
+  const double scale = fabs(a[0][0]) + fabs(a[1][1]) + fabs(a[2][2])
+                      + fabs(a[0][1]) + fabs(a[0][2]) + fabs(a[1][2]);
   if (!(scale > 0.0) || !isfinite(scale))
     return 1;
   for (int sweep = 0; sweep < 60; ++sweep)
@@ -254,8 +255,10 @@ def update_linear(f, be_n, eps_p_n, K, G, sy0, H, tol: float, tangent: bool = Tr
         f: Incremental deformation gradients (n, 3, 3).
         be_n: Elastic left Cauchy-Green tensors at the step start (n, 3, 3).
         eps_p_n: Effective plastic strains at the step start (n,).
-        K, G, sy0, H: Bulk and shear moduli, initial yield stress and linear hardening
-            modulus per particle (n,).
+        K: Bulk modulus [Pa] per particle (n,).
+        G: Shear modulus [Pa] per particle (n,).
+        sy0: Initial yield stress [Pa] per particle (n,).
+        H: Linear hardening modulus [Pa] per particle (n,).
         tol: Relative yield tolerance (as ``J2Material.tol``).
         tangent: Also compute the spatial tangent.
 

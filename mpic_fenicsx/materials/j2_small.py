@@ -6,8 +6,10 @@ objects (elastic constants, hardening law):
 
 * additive split :math:`\varepsilon = \varepsilon^e + \varepsilon^p` of the
   infinitesimal strain :math:`\varepsilon = \mathrm{sym}\,\nabla u`;
-* linear isotropic elasticity :math:`\sigma = K\,\mathrm{tr}\,\varepsilon^e I + 2G\,\mathrm{dev}\,\varepsilon^e`;
-* von Mises yield :math:`q = \sqrt{3/2}\,\lVert \mathrm{dev}\,\sigma\rVert \le \sigma_y(\bar\varepsilon_p)`,
+* linear isotropic elasticity
+  :math:`\sigma = K\,\mathrm{tr}\,\varepsilon^e I + 2G\,\mathrm{dev}\,\varepsilon^e`;
+* von Mises yield
+  :math:`q = \sqrt{3/2}\,\lVert \mathrm{dev}\,\sigma\rVert \le \sigma_y(\bar\varepsilon_p)`,
   associative flow, :math:`\Delta\bar\varepsilon_p = \Delta\gamma`.
 
 Radial return for a strain increment :math:`\Delta\varepsilon`: trial
@@ -82,6 +84,7 @@ class J2SmallStrain:
     def __init__(
         self, phases: J2Phase | Sequence[J2Phase], tol: float = 1e-13, max_iterations: int = 60
     ):
+        """Share the phases and return mapping of a :class:`J2Material`; arguments as above."""
         self._j2 = J2Material(phases, tol=tol, max_iterations=max_iterations)
         self.phases = self._j2.phases
         self.tol = self._j2.tol

@@ -93,8 +93,10 @@ def softened(
     eps_0: npt.ArrayLike,
     eps_1: npt.ArrayLike,
 ) -> np.ndarray:
-    """``value0 (1 - softening s(eps_p))``: linear softening from ``value0`` to
-    ``value0 (1 - softening)`` between ``eps_0`` and ``eps_1`` (arrays broadcast).
+    """``value0 (1 - softening s(eps_p))``, linear softening.
+
+    Goes from ``value0`` to ``value0 (1 - softening)`` between ``eps_0`` and ``eps_1``
+    (arrays broadcast).
     """
     e = np.asarray(eps_p, dtype=np.float64)
     e0 = np.asarray(eps_0, dtype=np.float64)
@@ -156,7 +158,8 @@ def _check_law(law: str, eta_vp) -> None:
         )
     if law == "harmonic" and np.any(evp != 0):
         raise ValueError(
-            f"eta_vp={eta_vp!r}: the regularisation applies to law='cap' only (law='harmonic' is smooth)"
+            f"eta_vp={eta_vp!r}: the regularisation applies to law='cap' only "
+            "(law='harmonic' is smooth)"
         )
 
 

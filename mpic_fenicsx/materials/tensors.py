@@ -261,8 +261,9 @@ def mandel_to_tensor4(M: npt.ArrayLike) -> np.ndarray:
 
 
 def tensor4_to_voigt(C: npt.ArrayLike) -> np.ndarray:
-    """Voigt stiffness matrix ``C_KL = C_ijkl`` (no factors; ``s_voigt = C e_voigt``
-    with the engineering-strain Voigt vector).
+    """Voigt stiffness matrix ``C_KL = C_ijkl``.
+
+    No factors: ``s_voigt = C e_voigt`` with the engineering-strain Voigt vector.
     """
     return _t4_to_matrix(C, "stress", "stress")
 
@@ -295,10 +296,10 @@ def _matrix_to_t4(M, k1: str, k2: str) -> np.ndarray:
     P = _pairs(d)
     C = np.zeros((M.shape[0], d, d, d, d))
     for K, (i, j) in enumerate(P):
-        for L, (k, l) in enumerate(P):
+        for L, (k, m) in enumerate(P):
             v = M[:, K, L]
-            C[:, i, j, k, l] = v
-            C[:, j, i, k, l] = v
-            C[:, i, j, l, k] = v
-            C[:, j, i, l, k] = v
+            C[:, i, j, k, m] = v
+            C[:, j, i, k, m] = v
+            C[:, i, j, m, k] = v
+            C[:, j, i, m, k] = v
     return C

@@ -92,6 +92,7 @@ class FE2Material:
         nsteps: int = 1,
         refresh_ratio: float = 0.25,
     ):
+        """Bind the RVE to the macro swarm; arguments as in the class docstring."""
         self.rve = rve
         self.swarm = swarm
         self.skip_tol = None if skip_tol is None else float(skip_tol)
@@ -104,8 +105,8 @@ class FE2Material:
         self.d = d = rve.dim
         if swarm.mesh.geometry.dim != d:
             raise ValueError(
-                f"the RVE is {d}D but the macro mesh is {swarm.mesh.geometry.dim}D (plane-strain macro "
-                "problems need 2D RVEs, 3D ones 3D RVEs)"
+                f"the RVE is {d}D but the macro mesh is {swarm.mesh.geometry.dim}D "
+                "(plane-strain macro problems need 2D RVEs, 3D ones 3D RVEs)"
             )
         rve.reset()
         S = rve.state_size
@@ -153,8 +154,9 @@ class FE2Material:
 
         Args:
             f: (n, 3, 3) incremental deformation gradients of the bound swarm's particles.
-            be_n, eps_p_n: the macro solver's committed state (returned unchanged: the
-                history lives in the RVE states).
+            be_n: The macro solver's committed elastic left Cauchy-Green tensors (n, 3, 3),
+                returned unchanged (the history lives in the RVE states).
+            eps_p_n: The macro solver's committed plastic strains (n,), returned unchanged.
             phase: unused (the phases are in the RVEs).
             tangent: unused (the policies decide which tangents are computed).
 
@@ -230,7 +232,8 @@ class FE2Material:
             yielded[p] = res.yielded
             eps[p] = self._mean_eps_p()
             trial_state[p] = self.rve.get_state()
-            # the micro increment is the initial guess of the next iteration from the committed state
+            # the micro increment is the initial guess of the next iteration from the
+            # committed state
             if res.increments == 1:
                 g = self.rve.last_increment
                 st[p][-len(g) :] = g
@@ -291,32 +294,37 @@ class FE2Material:
 
 
 class FE2Solver(SolidSolver):
-    """:class:`SolidSolver` with an :class:`FE2Material`: commits the RVE states of the
-    converged iterate before the particles move (so they migrate with them).
+    """:class:`SolidSolver` with an :class:`FE2Material`.
+
+    Commits the RVE states of the converged iterate before the particles move (so they
+    migrate with them).
     """
 
     def __init__(self, swarm, material: FE2Material, **kwargs):
+        """Solver of ``swarm`` with ``material``; ``kwargs`` as :class:`SolidSolver`."""
         if not isinstance(material, FE2Material):
             raise TypeError(f"FE2Solver needs an FE2Material, got {type(material).__name__}")
         super().__init__(swarm, material, **kwargs)
 
     def commit_increment(self) -> None:
+        """Commit the trial RVE states, then the macro increment (Collective)."""
         self.material.commit()
         super().commit_increment()
 
     def step(self, t1: float, raise_on_failure: bool = True) -> StepResult:
-        """:meth:`SolidSolver.step`; on failure the trial RVE states are dropped and the
-        last RVE failure is named.
+        """:meth:`SolidSolver.step`, naming the last RVE failure.
+
+        Collective. On failure the trial RVE states are dropped.
 
         Raises:
             IncrementFailed: as :meth:`SolidSolver.step` (with ``t_reached`` and the
                 step's result), its message extended by the last RVE failure.
         """
-        extra = lambda: (
-            f"; last RVE failure: {self.material.last_failure}"
-            if self.material.last_failure
-            else ""
-        )
+
+        def extra() -> str:
+            failure = self.material.last_failure
+            return f"; last RVE failure: {failure}" if failure else ""
+
         try:
             result = super().step(t1, raise_on_failure=raise_on_failure)
         except IncrementFailed as e:
@@ -334,6 +342,7 @@ class FE2Solver(SolidSolver):
         return result
 
     def increment(self, t0: float, t1: float, rec) -> None:
+        """:meth:`SolidSolver.increment` from the committed RVE states."""
         # a failed (cut-back) attempt starts the next one from the committed RVE states
         self.material.discard_trial()
         return super().increment(t0, t1, rec)

@@ -1,12 +1,13 @@
-r"""The micro (RVE) solver: :class:`~mpic_fenicsx.solvers.solid.SolidSolver` with
-``u = P u_r`` constraints, prescribed reduced dofs and homogenization (eqs. 30-46).
+r"""The micro (RVE) solver: :class:`~mpic_fenicsx.solvers.solid.SolidSolver` with constraints.
 
-Used by :class:`mpic_fenicsx.multiscale.rve.RVE`, which builds the constraint and sets
-``F_of``, ``V0`` and ``force_floor``.  The increment (:meth:`MicroSolver.increment`)
-replaces SolidSolver's Dirichlet-BC Newton loop by one on the free reduced dofs *d*:
-:math:`K_{r,dd}\,\delta u_d = -f_{r,d}`, the prescribed dofs *b* carrying
-:math:`(F_M - I)X_b` exactly.  At convergence it stores the homogenized stress and, on
-request, the Schur-complement tangent in :attr:`MicroSolver.homog`.
+The constraints are ``u = P u_r``, with prescribed reduced dofs and homogenization (eqs.
+30-46).  Used by :class:`mpic_fenicsx.multiscale.rve.RVE`, which builds the constraint
+and sets ``F_of``, ``V0`` and ``force_floor``.  The increment
+(:meth:`MicroSolver.increment`) replaces SolidSolver's Dirichlet-BC Newton loop by one
+on the free reduced dofs *d*: :math:`K_{r,dd}\,\delta u_d = -f_{r,d}`, the prescribed
+dofs *b* carrying :math:`(F_M - I)X_b` exactly.  At convergence it stores the
+homogenized stress and, on request, the Schur-complement tangent in
+:attr:`MicroSolver.homog`.
 """
 
 from __future__ import annotations
@@ -40,8 +41,13 @@ class MicroSolver(SolidSolver):
     def setup_constraints(
         self, constraint: LinearConstraint, b_full: np.ndarray, Xb: np.ndarray, cb: np.ndarray
     ) -> None:
-        """Reduced dofs of ``constraint``; b_full (full indices), their reference
-        positions Xb and components cb are the prescribed set *b*.
+        """Reduced dofs of ``constraint`` and the prescribed set *b*.
+
+        Args:
+            constraint: The ``u = P u_r`` constraint of the cell.
+            b_full: Full dof indices of the prescribed set *b*.
+            Xb: Their reference positions.
+            cb: Their displacement components.
         """
         self.constraint = C = constraint
         C.finalize()
@@ -108,7 +114,11 @@ class MicroSolver(SolidSolver):
         self.kspd.setUp()
 
     def increment(self, t0: float, t1: float, rec: IncrementRecord) -> None:
+        """Newton iterations on the free reduced dofs from ``F_of(t0)`` to ``F_of(t1)``.
 
+        Raises:
+            IncrementDiverged: non-finite residual, no convergence or a failed linear solve.
+        """
         F0, F1 = self.F_of(t0), self.F_of(t1)
         d = self.gdim
         self.x_dofs = self.V.tabulate_dof_coordinates()[:, :d]
@@ -177,7 +187,7 @@ class MicroSolver(SolidSolver):
             m = self.cb == k
             P[k, :d] = fb[m] @ self.Xb[m] / V0
         # particle volume average (reference volume dV0 = w_n / J_n)
-        res, Fn1, sigma = self.trial_state
+        res, Fn1, _sigma = self.trial_state
         sw = self.swarm
         w0 = sw.weights / np.linalg.det(sw.fields["F"])
         Pp = np.einsum("pij,pkj->pik", res.tau, np.linalg.inv(Fn1))

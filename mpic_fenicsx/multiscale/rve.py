@@ -1,10 +1,10 @@
-r"""Representative volume elements (RVE) on micro particles: BCs from F_macro, P_macro, tangent.
+r"""Representative volume elements (RVE) on micro particles: BCs, P_macro and tangent from F_macro.
 
 Section 4 of the seed text (Asgari & Moresi 2012, eqs. 24-46).  A square unit cell
-:math:`[0, L]^2` (plane strain) or cube :math:`[0, L]^3` is discretised by a background mesh whose *particles*
-carry the phases (int32 field ``"material"``); the phase layout is a function of the
-particle position only, so refining the background mesh leaves it untouched and one
-cell may hold several phases.  The micro problem is the quasi-static
+:math:`[0, L]^2` (plane strain) or cube :math:`[0, L]^3` is discretised by a background
+mesh whose *particles* carry the phases (int32 field ``"material"``); the phase layout
+is a function of the particle position only, so refining the background mesh leaves it
+untouched and one cell may hold several phases.  The micro problem is the quasi-static
 updated-Lagrangian solver of :mod:`mpic_fenicsx.solvers.solid` (on ``MPI.COMM_SELF``),
 driven by the macroscopic deformation gradient :math:`F_M`.
 
@@ -165,6 +165,7 @@ class RVEResult:
 
     @property
     def cauchy(self) -> np.ndarray:
+        """Cauchy stress tau / det F (3, 3)."""
         return self.tau / np.linalg.det(self.F)
 
 
@@ -301,13 +302,15 @@ class RVE:
             fr = np.asarray(fractions, dtype=np.float64)
             if fr.shape != (nph,) or abs(fr.sum() - 1.0) > 1e-6:
                 raise ValueError(
-                    f"fractions={list(fractions)} must give one fraction per phase ({nph}) summing to 1"
+                    f"fractions={list(fractions)} must give one fraction per phase ({nph}) "
+                    "summing to 1"
                 )
             err = np.abs(fr - self.fractions).max()
             if err > fraction_tol:
                 raise ValueError(
-                    f"phase fractions do not match the particles: expected fractions={fr.round(4).tolist()}, "
-                    f"realised (particle weights) {self.fractions.round(4).tolist()} (max error {err:.3g} > "
+                    "phase fractions do not match the particles: expected "
+                    f"fractions={fr.round(4).tolist()}, realised (particle weights) "
+                    f"{self.fractions.round(4).tolist()} (max error {err:.3g} > "
                     f"fraction_tol={fraction_tol})"
                 )
         self.solver = MicroSolver(
@@ -352,7 +355,7 @@ class RVE:
             if len(c1) != 1 or any(len(c) != 1 for c in ck):
                 names = "(0,0), (L,0), (0,L)" if d == 2 else "0 and L e_k"
                 raise ValueError(f"periodic RVE: the mesh must have nodes at the corners {names}")
-            bnodes = np.concatenate([c1] + ck)
+            bnodes = np.concatenate([c1, *ck])
             from scipy.spatial import cKDTree
 
             slaves, offs, masters, coeffs = [], [0], [], []
@@ -471,7 +474,8 @@ class RVE:
             abs(F1[2, 2] - 1.0) > 1e-14 or np.any(F1[:2, 2] != 0) or np.any(F1[2, :2] != 0)
         ):
             raise ValueError(
-                f"F_macro must be plane strain (F33 = 1, no out-of-plane shear), got F_macro={F1.tolist()}"
+                "F_macro must be plane strain (F33 = 1, no out-of-plane shear), "
+                f"got F_macro={F1.tolist()}"
             )
         saved = None if commit else self.get_state()
         F0 = self.F.copy()
@@ -520,8 +524,9 @@ class RVE:
 
     @property
     def last_increment(self) -> np.ndarray:
-        """Micro displacement increment (full dof vector) of the last converged solve:
-        the initial guess that :meth:`set_state` reads from the state's tail.
+        """Micro displacement increment (full dof vector) of the last converged solve.
+
+        It is the initial guess that :meth:`set_state` reads from the state's tail.
         """
         return self.solver.last_du
 
