@@ -1,6 +1,8 @@
-"""Stokes benchmark: Krylov iterations vs viscosity contrast and mesh size on the
-multi-sinker problem, the circular-inclusion analytic solution, Maxwell limits, Picard
-vs Newton, bytes per particle.
+"""Stokes benchmark: iterations, analytic errors, Maxwell limits, nonlinear solvers, memory.
+
+The parts: Krylov iterations vs viscosity contrast and mesh size on the multi-sinker
+problem, the circular-inclusion analytic solution, Maxwell limits, Picard vs Newton,
+bytes per particle.
 
 Usage: ``[mpiexec -n P] python benchmarks/stokes.py [--quick]``
 
@@ -47,6 +49,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import itertools
 import json
 import math
 import sys
@@ -75,17 +78,30 @@ R3D = 0.1  # sphere radius of the 3D multi-sinker (0.05 would be smaller than a 
 
 
 def say(*a):
+    """Print on rank 0 only, flushed."""
     if comm.rank == 0:
         print(*a, flush=True)
 
 
 def swarm_bytes(s: Swarm) -> int:
-    arrays = [s.x, s.X, s.cells, s.ids] + list(s.fields.values())
+    """Bytes of the particle arrays (x, X, cells, ids, fields) over all ranks. Collective."""
+    arrays = [s.x, s.X, s.cells, s.ids, *s.fields.values()]
     return int(comm.allreduce(sum(a.nbytes for a in arrays), op=MPI.SUM))
 
 
 # ---------------------------------------------------------------------- 3
 def maxwell(ratio: float, steps: int = 3) -> dict:
+    """Maxwell simple shear at ``mu dt_e / eta = ratio`` against its viscous/elastic limit.
+
+    Collective.
+
+    Args:
+        ratio: ``mu dt_e / eta``; below 1 the limit is elastic, above it viscous.
+        steps: Time steps of ``dt = dt_e`` at shear rate 1.
+
+    Returns:
+        The particle shear stress, the limit and exact Maxwell stresses and their errors.
+    """
     # keep eta_ve = eta / (1 + 1/ratio) of order 1 (MUMPS' null-pivot test trips on 1e-8)
     dt_e = 1e-3
     if ratio >= 1:
@@ -111,7 +127,6 @@ def maxwell(ratio: float, steps: int = 3) -> dict:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         loop.run(steps=steps)
-    D, W, p = loop.particle_state()
     # stress of the last step, re-evaluated from the stored history before that step is
     # not available any more; tau_hat after the last advance equals the last stress (phi = 1)
     txy = sw.fields["tau_hat"][:, 0, 1]
@@ -150,6 +165,11 @@ def _demo():
 
 
 def shear_scene():
+    """The tiny shear-band scene of ``demos/shear_bands.py``. Collective.
+
+    Returns:
+        The demo module, its size configuration, the swarm and the rheology.
+    """
     demo = _demo()
     args = demo.parse(["--size", "tiny"])
     cfg = demo.SIZES["tiny"]
@@ -159,6 +179,14 @@ def shear_scene():
 
 
 def picard_vs_newton() -> dict:
+    """Picard iterations at two tolerances against Newton on the shear-band scene.
+
+    Collective.
+
+    Returns:
+        Picard iteration counts and convergence, Newton iterations, reason and residual
+        history, and the relative change of u between the Newton and Picard solutions.
+    """
     demo, cfg, sw, rh = shear_scene()
     dt = dt_e = cfg["dt_max"]
     bcs = [simple_shear(demo.LY / 2), periodic_x()]
@@ -218,6 +246,7 @@ def picard_vs_newton() -> dict:
 
 # ---------------------------------------------------------------------- 5
 def bytes_per_particle() -> dict:
+    """Bytes per particle of a viscous swarm and of a visco-elasto-plastic one. Collective."""
     mesh = dolfinx.mesh.create_rectangle(
         comm, [[0, 0], [1, 1]], [8, 8], dolfinx.mesh.CellType.triangle
     )
@@ -242,6 +271,7 @@ def bytes_per_particle() -> dict:
 
 
 def main(argv=None) -> dict:
+    """Run the five parts, print their tables and the JSON result on rank 0. Collective."""
     p = argparse.ArgumentParser(description="Stokes solver benchmark")
     p.add_argument(
         "--quick", action="store_true", help="CI size: n = 8 base mesh, 8 sinkers, 3 contrasts"
@@ -289,11 +319,12 @@ def main(argv=None) -> dict:
             )
 
     say(
-        f"== 2. Multi-sinker (8 sinkers): iterations and time vs mesh, and MUMPS on the same system ({comm.size} "
-        "ranks, times include the set-up)"
+        "== 2. Multi-sinker (8 sinkers): iterations and time vs mesh, and MUMPS on the same "
+        f"system ({comm.size} ranks, times include the set-up)"
     )
     say(
-        f"{'schur':>10} {'n':>5} {'contrast':>8} {'dofs':>8} {'its':>5} {'inner':>6} {'fs [s]':>8} {'mumps [s]':>9}"
+        f"{'schur':>10} {'n':>5} {'contrast':>8} {'dofs':>8} {'its':>5} {'inner':>6} {'fs [s]':>8} "
+        f"{'mumps [s]':>9}"
     )
     by_h: dict = {}
     tvm = []
@@ -337,13 +368,15 @@ def main(argv=None) -> dict:
                         }
                     )
                 say(
-                    f"{label:>10} {n:5d} {c:8.0e} {r['dofs']:8d} {r['iterations']!s:>5} {r['inner_iterations']:6d} "
-                    f"{r['time_s']:8.2f} {(f'{tm:9.2f}' if tm is not None else ' ' * 9)}"
+                    f"{label:>10} {n:5d} {c:8.0e} {r['dofs']:8d} {r['iterations']!s:>5} "
+                    f"{r['inner_iterations']:6d} {r['time_s']:8.2f} "
+                    f"{(f'{tm:9.2f}' if tm is not None else ' ' * 9)}"
                 )
 
     n3 = (4, 8) if args.quick else (8, 16)
     say(
-        f"== 2c. 3D multi-sinker (8 spheres of radius {R3D}, P2-P0 tetrahedra, AL, and MUMPS; {comm.size} ranks)"
+        f"== 2c. 3D multi-sinker (8 spheres of radius {R3D}, P2-P0 tetrahedra, AL, and MUMPS; "
+        f"{comm.size} ranks)"
     )
     say(f"{'n':>5} {'contrast':>8} {'dofs':>8} {'its':>5} {'al [s]':>8} {'mumps [s]':>9}")
     by_h_3d: dict = {}
@@ -378,7 +411,8 @@ def main(argv=None) -> dict:
             )
 
     say(
-        "== 2b. Circular inclusion (Schmid & Podladchikov 2003), MUMPS: relative L2 errors and rates"
+        "== 2b. Circular inclusion (Schmid & Podladchikov 2003), MUMPS: relative L2 errors and "
+        "rates"
     )
     ns_inc = (16, 32) if args.quick else (32, 64, 128)
     etas = (1e3,) if args.quick else (1e3, 1e6, 1e10)
@@ -398,8 +432,8 @@ def main(argv=None) -> dict:
                 "n": list(ns_inc),
                 "u_l2": eu,
                 "p_l2": ep,
-                "u_rate": [math.log2(a / b) for a, b in zip(eu[:-1], eu[1:])],
-                "p_rate": [math.log2(a / b) for a, b in zip(ep[:-1], ep[1:])],
+                "u_rate": [math.log2(a / b) for a, b in itertools.pairwise(eu)],
+                "p_rate": [math.log2(a / b) for a, b in itertools.pairwise(ep)],
             }
             say(f"{eta_c:8.0e} {q:>10} " + " ".join(f"{a:9.2e} {b:9.2e}" for a, b in zip(eu, ep)))
 
@@ -407,22 +441,25 @@ def main(argv=None) -> dict:
     mx = [maxwell(1e-8), maxwell(1e8)]
     for r in mx:
         say(
-            f"mu dt_e/eta = {r['mu_dt_e_over_eta']:.0e}: tau_xy = {r['tau_xy']:.6e}, {r['limit_kind']} = "
-            f"{r['limit']:.6e}, rel. err {r['rel_err_vs_limit']:.2e}, spread {r['spread']:.1e}"
+            f"mu dt_e/eta = {r['mu_dt_e_over_eta']:.0e}: tau_xy = {r['tau_xy']:.6e}, "
+            f"{r['limit_kind']} = {r['limit']:.6e}, rel. err {r['rel_err_vs_limit']:.2e}, spread "
+            f"{r['spread']:.1e}"
         )
 
     say("== 4. Picard vs Newton (first step of the shear-band tiny case)")
     pn = picard_vs_newton()
     say(
-        f"Picard: {pn['picard_iterations_1e-2']} its to 1e-2, {pn['picard_iterations_1e-6']} to 1e-6 "
-        f"(converged {pn['picard_converged_1e-6']}); Newton: {pn['newton_iterations']} its ({pn['newton_reason'][:60]})"
+        f"Picard: {pn['picard_iterations_1e-2']} its to 1e-2, {pn['picard_iterations_1e-6']} to "
+        f"1e-6 (converged {pn['picard_converged_1e-6']}); Newton: {pn['newton_iterations']} its "
+        f"({pn['newton_reason'][:60]})"
     )
 
     say("== 5. Bytes per particle")
     bp = bytes_per_particle()
     say(
-        f"viscous: {bp['viscous']:.1f} B ({bp['viscous_fields']:.0f} in fields); visco-elasto-plastic: "
-        f"{bp['vep']:.1f} B ({bp['vep_fields']:.0f} in fields {bp['vep_field_names']})"
+        f"viscous: {bp['viscous']:.1f} B ({bp['viscous_fields']:.0f} in fields); "
+        f"visco-elasto-plastic: {bp['vep']:.1f} B ({bp['vep_fields']:.0f} in fields "
+        f"{bp['vep_field_names']})"
     )
 
     def growth(a, b):

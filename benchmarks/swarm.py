@@ -1,5 +1,6 @@
-"""Swarm benchmark: relocation vs DOLFINx point ownership, one RK4 step, memory, and
-the velocity evaluation of advection.
+"""Swarm benchmark: relocation, one RK4 step, memory, and advection's velocity evaluation.
+
+Relocation is compared with DOLFINx point ownership.
 
 Usage: ``[mpiexec -n P] python benchmarks/swarm.py [--quick]``
 
@@ -39,6 +40,10 @@ PER_CELL = 10
 
 
 def timed(comm, f, repeat=1):
+    """Best wall time (max over ranks) of ``repeat`` calls of ``f`` and its last result.
+
+    Collective.
+    """
     best = np.inf
     out = None
     for _ in range(repeat):
@@ -51,12 +56,17 @@ def timed(comm, f, repeat=1):
 
 
 def swarm_bytes(s: Swarm) -> int:
-    arrays = [s.x, s.X, s.cells, s.ids, s.cell_offsets] + list(s.fields.values())
+    """Bytes of this rank's particle arrays (x, X, cells, ids, cell offsets, fields)."""
+    arrays = [s.x, s.X, s.cells, s.ids, s.cell_offsets, *s.fields.values()]
     return int(sum(a.nbytes for a in arrays))
 
 
 def run(N: int, comm) -> dict:
-    n = max(2, int(round(np.sqrt(N / (2 * PER_CELL)))))
+    """Relocation, DOLFINx ownership, one RK4 step and memory for about N particles.
+
+    Collective.
+    """
+    n = max(2, round(np.sqrt(N / (2 * PER_CELL))))
     mesh = dolfinx.mesh.create_unit_square(comm, n, n)
     s = Swarm.fill(mesh, PER_CELL, seed=0)
     s.add_field("material", dtype=np.int32)
@@ -115,7 +125,7 @@ class _EvalVelocity(advect_module._FunctionVelocity):
 
 def advect_case(N: int, comm, repeat: int = 3) -> dict:
     """Velocity evaluation at the particles and RK2/RK4 steps: tabulated vs Function.eval."""
-    n = max(2, int(round(np.sqrt(N / (2 * PER_CELL)))))
+    n = max(2, round(np.sqrt(N / (2 * PER_CELL))))
     mesh = dolfinx.mesh.create_unit_square(comm, n, n)
     s = Swarm.fill(mesh, PER_CELL, seed=0)
     V = fem.functionspace(mesh, ("Lagrange", 2, (2,)))
@@ -151,6 +161,7 @@ def advect_case(N: int, comm, repeat: int = 3) -> dict:
 
 
 def main(argv=None) -> dict:
+    """Run every particle count, print the tables and the JSON on rank 0. Collective."""
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument(
         "--quick", action="store_true", help="2e4 and 1e5 particles instead of 1e5 .. 1e6"
@@ -162,24 +173,31 @@ def main(argv=None) -> dict:
     adv = advect_case(sizes[-1], comm)
     if comm.rank == 0:
         print(
-            f"swarm benchmark on {comm.size} rank(s), {PER_CELL} particles per cell, displacement <= 0.3 h"
+            f"swarm benchmark on {comm.size} rank(s), {PER_CELL} particles per cell, displacement "
+            "<= 0.3 h"
         )
-        hdr = f"{'particles':>10} {'cells':>8} {'relocate s':>11} {'dolfinx s':>10} {'speedup':>8} {'migrated':>9} {'lost':>5} {'rk4 step s':>11} {'B/particle':>11}"
+        hdr = (
+            f"{'particles':>10} {'cells':>8} {'relocate s':>11} {'dolfinx s':>10} "
+            f"{'speedup':>8} {'migrated':>9} {'lost':>5} {'rk4 step s':>11} {'B/particle':>11}"
+        )
         print(hdr)
         print("-" * len(hdr))
         for r in rows:
             print(
-                f"{r['particles']:>10} {r['cells']:>8} {r['relocate_s']:>11.4f} {r['dolfinx_locate_s']:>10.4f} "
-                f"{r['relocate_speedup_vs_dolfinx']:>8.1f} {r['migrated']:>9} {r['lost']:>5} {r['rk4_step_s']:>11.4f} "
+                f"{r['particles']:>10} {r['cells']:>8} {r['relocate_s']:>11.4f} "
+                f"{r['dolfinx_locate_s']:>10.4f} {r['relocate_speedup_vs_dolfinx']:>8.1f} "
+                f"{r['migrated']:>9} {r['lost']:>5} {r['rk4_step_s']:>11.4f} "
                 f"{r['bytes_per_particle']:>11.1f}"
             )
         a = adv
         print(
             f"advection, {a['particles']} particles, P2 velocity: at the particles "
-            f"{a['velocity_tabulated_ms']:.1f} ms tabulated vs {a['velocity_function_eval_ms']:.1f} ms Function.eval "
-            f"(x{a['velocity_speedup']:.1f}, max difference {a['velocity_max_difference']:.1e}); "
-            f"RK2 step {a['rk2_step_s']:.3f} s vs {a['rk2_step_function_eval_s']:.3f} s (x{a['rk2_speedup']:.2f}); "
-            f"RK4 step {a['rk4_step_s']:.3f} s vs {a['rk4_step_function_eval_s']:.3f} s (x{a['rk4_speedup']:.2f})"
+            f"{a['velocity_tabulated_ms']:.1f} ms tabulated vs "
+            f"{a['velocity_function_eval_ms']:.1f} ms Function.eval (x{a['velocity_speedup']:.1f}, "
+            f"max difference {a['velocity_max_difference']:.1e}); RK2 step {a['rk2_step_s']:.3f} s "
+            f"vs {a['rk2_step_function_eval_s']:.3f} s (x{a['rk2_speedup']:.2f}); RK4 step "
+            f"{a['rk4_step_s']:.3f} s vs {a['rk4_step_function_eval_s']:.3f} s "
+            f"(x{a['rk4_speedup']:.2f})"
         )
         last = rows[-1]
         keys = [

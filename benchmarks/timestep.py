@@ -116,7 +116,7 @@ def box_loop(comm, n: int, per_cell: int, steps: int) -> dict:
         qweights.physical_weights(sw)
         if k == 0:
             bound = forms()  # found once: the search of the heap is not part of a step
-        t3, p3 = time.perf_counter(), cpu()
+        t3 = time.perf_counter()
         for f in bound:
             f._cpp_object  # the rebuild the next solve would do first
         t4, p4 = time.perf_counter(), cpu()
@@ -205,8 +205,10 @@ def subduction_step(comm, size: str, steps: int) -> dict:
 def coupling_study(
     comm, n: int, per_cell: int, steps: list[int], ref_steps: int, T: float = 20.0
 ) -> list[dict]:
-    """Particle-path error (rms, against ref_steps predictor-corrector steps) and wall
-    time of a sinking blob, for the explicit and the predictor-corrector coupling.
+    """Particle-path error and wall time of a sinking blob, for both couplings.
+
+    The couplings are the explicit and the predictor-corrector one; the error is the rms
+    particle-path error against ``ref_steps`` predictor-corrector steps.
     """
     import dolfinx
 
@@ -336,6 +338,12 @@ def run_baseline(commit: str, n: int, per_cell: int, steps: int, nprocs: int) ->
 
 
 def child(argv) -> None:
+    """Run the box loop in a baseline checkout and print its JSON (rank 0). Collective.
+
+    Args:
+        argv: Mesh size, particles per cell, steps and the package directory that
+            ``mpic_fenicsx`` must be imported from.
+    """
     n, per_cell, steps, pkg = int(argv[0]), int(argv[1]), int(argv[2]), argv[3]
     import mpic_fenicsx
 
@@ -349,6 +357,11 @@ def child(argv) -> None:
 
 
 def main(argv=None) -> dict:
+    """Run the box loop, the coupling study, the subduction step and the setup ratio.
+
+    With ``--baseline`` the box loop is also run in that commit. Prints the tables and
+    the JSON on rank 0. Collective.
+    """
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true")
     p.add_argument("--baseline", default=None, help="git commit to compare the box loop with")
@@ -406,25 +419,27 @@ def main(argv=None) -> dict:
             rows.append((f"box ({a.baseline[:10]})", base))
         for name, r in rows:
             print(
-                f"{name:>22} {r['particles']:>9} {r['step']:>8.3f} {r['solve']:>8.3f} {r['advect']:>8.3f} "
-                f"{r['weights']:>8.3f} {r['rebuild']:>8.3f} {r['particle_share']:>6.2f} "
-                f"{r['rebuilds']:>8.1f} {r['tabulations']:>5.1f}"
+                f"{name:>22} {r['particles']:>9} {r['step']:>8.3f} {r['solve']:>8.3f} "
+                f"{r['advect']:>8.3f} {r['weights']:>8.3f} {r['rebuild']:>8.3f} "
+                f"{r['particle_share']:>6.2f} {r['rebuilds']:>8.1f} {r['tabulations']:>5.1f}"
             )
         print(
-            f"{'subduction ' + sub_size:>22} {sub['particles']:>9} {sub['step']:>8.3f} {sub['solve']:>8.3f} "
-            f"{sub['advect']:>8.3f} {'':>8} {'':>8} {sub['particle_share']:>6.2f} {sub['rebuilds']:>8.1f} "
-            f"{sub['tabulations']:>5.1f}"
+            f"{'subduction ' + sub_size:>22} {sub['particles']:>9} {sub['step']:>8.3f} "
+            f"{sub['solve']:>8.3f} {sub['advect']:>8.3f} {'':>8} {'':>8} "
+            f"{sub['particle_share']:>6.2f} {sub['rebuilds']:>8.1f} {sub['tabulations']:>5.1f}"
         )
         print(
-            f"set-up on {setup['cells']} tetrahedra: fill {setup['fill']:.3f} s, moment:1 {setup['weights']:.3f} s, "
-            f"assembly {setup['assembly']:.4f} s, ratio {setup['setup_ratio']:.2f} (CPU time: {setup['setup_ratio_cpu']:.2f})"
+            f"set-up on {setup['cells']} tetrahedra: fill {setup['fill']:.3f} s, moment:1 "
+            f"{setup['weights']:.3f} s, assembly {setup['assembly']:.4f} s, ratio "
+            f"{setup['setup_ratio']:.2f} (CPU time: {setup['setup_ratio_cpu']:.2f})"
         )
         print(f"evaluate: {box['evaluate_ms_per_call']:.2f} ms per call")
         print("flow-transport coupling, sinking blob (rms particle-path error against a fine run):")
         print(f"{'coupling':>20} {'steps':>6} {'dt':>8} {'error':>10} {'wall s':>8}")
         for r in coupling:
             print(
-                f"{r['coupling']:>20} {r['steps']:>6} {r['dt']:>8.3f} {r['rms_path_error']:>10.3e} {r['wall_s']:>8.2f}"
+                f"{r['coupling']:>20} {r['steps']:>6} {r['dt']:>8.3f} {r['rms_path_error']:>10.3e} "
+                f"{r['wall_s']:>8.2f}"
             )
         if base is not None:
             print(f"step speed-up vs {a.baseline}: {result['step_speedup_vs_baseline']:.2f}")
