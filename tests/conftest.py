@@ -6,9 +6,12 @@ failure prints its report and aborts every rank: the run fails at once instead o
 hanging.
 """
 
+import gc
 import sys
 
 from mpi4py import MPI
+
+import pytest
 
 
 def pytest_runtest_logreport(report):
@@ -19,11 +22,6 @@ def pytest_runtest_logreport(report):
         )
         sys.stderr.flush()
         comm.Abort(1)
-
-
-import gc
-
-import pytest
 
 
 @pytest.fixture(autouse=True)

@@ -118,17 +118,33 @@ def negative_viscosity_on_rank0():
 
 CASES = [
     # id, call, exception, fragment naming the value
-    ("add_field shape", add_field_wrong_shape, ValueError, "value of shape (3,) does not fit the per-particle shape (2,)"),
+    (
+        "add_field shape", add_field_wrong_shape,
+        ValueError, "value of shape (3,) does not fit the per-particle shape (2,)",
+    ),
     ("add_field int32 1.7", add_field_int32_fraction, ValueError, "value=1.7"),
     ("seed -1", seed(-1), ValueError, "seed=-1"),
     ("seed 2**70", seed(2**70), ValueError, f"seed={2**70}"),
     ("seed 1.5", seed(1.5), TypeError, "seed=1.5"),
     ("seed '7'", seed("7"), TypeError, "seed='7'"),
     ("population seed", population_seed, ValueError, "seed=-3"),
-    ("points (2, 3) off the plane", points(np.array([[0.1, 0.2, 0.3], [0.4, 0.5, 0.6]])), ValueError, "points.T"),
-    ("points (2, 5), DOLFINx layout", points(np.full((2, 5), 0.5)), ValueError, "got (2, 5); it looks like one coordinate per row"),
-    ("points z != 0", points(np.array([[0.1, 0.2, 0.5], [0.3, 0.3, 0.0], [0.4, 0.1, 0.0], [0.2, 0.2, 0.0]])), ValueError, "points[0] = [0.1, 0.2, 0.5]"),
-    ("points on rank 0 only, DOLFINx layout", dolfinx_style_points_on_rank0, ValueError, "points.T"),
+    (
+        "points (2, 3) off the plane", points(np.array([[0.1, 0.2, 0.3], [0.4, 0.5, 0.6]])),
+        ValueError, "points.T",
+    ),
+    (
+        "points (2, 5), DOLFINx layout", points(np.full((2, 5), 0.5)),
+        ValueError, "got (2, 5); it looks like one coordinate per row",
+    ),
+    (
+        "points z != 0",
+        points(np.array([[0.1, 0.2, 0.5], [0.3, 0.3, 0.0], [0.4, 0.1, 0.0], [0.2, 0.2, 0.0]])),
+        ValueError, "points[0] = [0.1, 0.2, 0.5]",
+    ),
+    (
+        "points on rank 0 only, DOLFINx layout", dolfinx_style_points_on_rank0,
+        ValueError, "points.T",
+    ),
     ("points NaN", points(np.array([[0.1, np.nan]])), ValueError, "points[0] = [0.1, nan]"),
     ("per_cell 10**7", too_many_per_cell, ValueError, "per_cell=10000000"),
     ("prism mesh", prism_mesh, ValueError, "got a mesh of prism cells"),
@@ -137,12 +153,28 @@ CASES = [
     ("moment:0", moment(0), ValueError, "'moment:0': k=0"),
     ("moment:30", moment(30), ValueError, "'moment:30': k=30 fits dim P_30 = 496 moments"),
     ("weight scheme typo", weight_scheme_typo, ValueError, "'voronio'"),
-    ("swarm of mesh A in a form on mesh B", form_on_another_mesh, ValueError, "test function (argument 0) of the form live(s) on another mesh"),
-    ("particle field on ds", particle_field_on_ds, ValueError, "particle field 'k' is used in an integral of type 'exterior_facet'"),
-    ("Stokes Q2-P1disc on triangles", stokes("Q2-P1disc"), ValueError, "('DPC', 1)): DPC pressures exist on quadrilaterals/hexahedra only, not on triangle"),
+    (
+        "swarm of mesh A in a form on mesh B", form_on_another_mesh,
+        ValueError, "test function (argument 0) of the form live(s) on another mesh",
+    ),
+    (
+        "particle field on ds", particle_field_on_ds,
+        ValueError, "particle field 'k' is used in an integral of type 'exterior_facet'",
+    ),
+    (
+        "Stokes Q2-P1disc on triangles", stokes("Q2-P1disc"),
+        ValueError,
+        "('DPC', 1)): DPC pressures exist on quadrilaterals/hexahedra only, not on triangle",
+    ),
     ("Stokes N1curl velocity", stokes((("N1curl", 2), ("DG", 0))), ValueError, "got 'N1curl'"),
-    ("Stokes P1-P1", stokes((("Lagrange", 1), ("Lagrange", 1))), ValueError, "(('Lagrange', 1), ('Lagrange', 1)): equal-order"),
-    ("Stokes degree 'two'", stokes((("Lagrange", "two"), ("Lagrange", 1))), ValueError, "elements=(('Lagrange', 'two'), ('Lagrange', 1))"),
+    (
+        "Stokes P1-P1", stokes((("Lagrange", 1), ("Lagrange", 1))),
+        ValueError, "(('Lagrange', 1), ('Lagrange', 1)): equal-order",
+    ),
+    (
+        "Stokes degree 'two'", stokes((("Lagrange", "two"), ("Lagrange", 1))),
+        ValueError, "elements=(('Lagrange', 'two'), ('Lagrange', 1))",
+    ),
     ("Stokes unknown pair name", stokes("P2P1"), ValueError, "elements='P2P1'"),
     ("Stokes negative viscosity on rank 0", negative_viscosity_on_rank0, ValueError, "e.g. [-1.0]"),
 ]  # fmt: skip

@@ -9,6 +9,7 @@ change of the particle weights, the phase layout or the RVE BCs moves these by >
 physics relations with wide margins.
 """
 
+import itertools
 import math
 
 #: effective von Mises stress (GPa) at the three strains, measured
@@ -33,7 +34,8 @@ def check(s: dict) -> None:
     for key, ref in VON_MISES_TINY.items():
         c = curves[key]
         vm = c["von_mises"]
-        assert len(vm) == 3 and all(b > a for a, b in zip(vm, vm[1:])), (key, vm)  # hardening
+        # hardening
+        assert len(vm) == 3 and all(b > a for a, b in itertools.pairwise(vm)), (key, vm)
         if key.endswith("MPIC") or body_fitted:
             for got, want in zip(vm, ref):
                 assert math.isclose(got, want, rel_tol=1e-4), (key, got, want)

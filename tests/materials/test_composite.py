@@ -149,7 +149,7 @@ MATS_ND = [
 @pytest.mark.parametrize("integrator", ["moresi", "exponential"])
 @pytest.mark.parametrize("d", [2, 3])
 def test_ufl_viscosity_equals_array_viscosity(d, integrator):
-    msh, sw, u, p = _problem(d)
+    _msh, sw, u, p = _problem(d)
     rh = Rheology(MATS_ND, integrator=integrator)
     sw.add_field("material", (), np.int32)
     sw.fields["material"][:] = sw.ids % len(MATS_ND)
@@ -176,7 +176,7 @@ def test_ufl_derivative_matches_finite_difference():
     """ufl.derivative of eta_eff(D(u)) (the Newton tangent ingredient) agrees with a
     central difference of the array viscosity along a perturbation du."""
     d = 2
-    msh, sw, u, p = _problem(d)
+    _msh, sw, u, p = _problem(d)
     rh = Rheology([MATS_ND[2], MATS_ND[3]])
     sw.add_field("material", (), np.int32)
     sw.fields["material"][:] = sw.ids % 2

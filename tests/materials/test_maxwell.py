@@ -76,7 +76,7 @@ def test_buildup_sweep(s):
     eta, mu, gdot = 1.0, 1.0, 1.0
     tM = eta / mu
     dt_e = s * tM
-    n = int(round(5 * tM / min(dt_e, tM / 200)))
+    n = round(5 * tM / min(dt_e, tM / 200))
     dt = 5 * tM / n
     tau, _ = integrate(eta, mu, dt_e, dt, gdot, n)
     exact = eta * gdot * (1 - np.exp(-mu * dt * np.arange(1, n + 1) / eta))
@@ -91,7 +91,7 @@ def test_buildup_sweep(s):
         assert err5 < 0.06, err5  # measured up to 5.1 % at s = 10 (see docs/elastic_time_step.md)
     if s <= 1e-2:
         # the transient itself (at t = eta/mu) within ~1.6 s
-        i1 = int(round(tM / dt)) - 1
+        i1 = round(tM / dt) - 1
         assert abs(tau[i1] / exact[i1] - 1) < 1.6 * s + 1e-6
     if s >= 100:
         # viscous limit: 2 eta D (to 1/s) from the first step
@@ -109,9 +109,9 @@ def test_relaxation(s):
     tM = eta / mu
     dt_e = s * tM
     dt = min(dt_e, tM / 200)
-    nb = int(round(5 * tM / dt))
+    nb = round(5 * tM / dt)
     tau_b, th = integrate(eta, mu, dt_e, dt, gdot, nb)
-    nr = int(round(3 * tM / dt))
+    nr = round(3 * tM / dt)
     tau_r, _ = integrate(eta, mu, dt_e, dt, 0.0, nr, tau_hat=th)
     t = dt * np.arange(1, nr + 1)
     exact = tau_b[-1] * np.exp(-mu * t / eta)
@@ -132,7 +132,7 @@ def test_gerya_aspect_buildup():
     t_end = 250e3 * YEAR
     dt_e = 500 * YEAR  # s = 0.0158
     dt = 250 * YEAR
-    n = int(round(t_end / dt))
+    n = round(t_end / dt)
     tau, _ = integrate(eta, mu, dt_e, dt, 2 * edot, n)
     exact = 2 * eta * edot * (1 - np.exp(-mu * t_end / eta))
     assert np.isclose(exact / 1e6, 199.925, atol=1e-3)
@@ -182,7 +182,7 @@ def test_exponential_buildup_and_relaxation_within_1_percent(s):
     eta, mu, gdot = 1e3, 1e2, 1.0
     tM = eta / mu
     dt_e = s * tM
-    n = int(round(5 * tM / min(dt_e, tM / 200)))
+    n = round(5 * tM / min(dt_e, tM / 200))
     dt = 5 * tM / n
     tau, th = _rheology_point(eta, mu, dt_e, dt, gdot, n, "exponential")
     exact = eta * gdot * (1 - np.exp(-mu * dt * np.arange(1, n + 1) / eta))
@@ -191,7 +191,7 @@ def test_exponential_buildup_and_relaxation_within_1_percent(s):
     moresi, _ = _rheology_point(eta, mu, dt_e, dt, gdot, n, "moresi")
     if 0.3 < s < 100:
         assert abs(moresi[-1] / exact[-1] - 1) > 0.01  # the first-order lag the option removes
-    nr = int(round(3 * tM / dt))
+    nr = round(3 * tM / dt)
     tau_r, _ = _rheology_point(eta, mu, dt_e, dt, 0.0, nr, "exponential", tau_hat=th)
     t = dt * np.arange(1, nr + 1)
     assert np.allclose(tau_r, tau[-1] * np.exp(-mu * t / eta), rtol=1e-9, atol=1e-12 * eta)

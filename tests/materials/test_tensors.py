@@ -30,8 +30,8 @@ def test_parts_deviator_invariant(d):
     S[:, 0, 1] = S[:, 1, 0] = [1.5, -2.0, 0.0]
     assert np.allclose(T.invariant_II(S), [1.5, 2.0, 0.0])
     # invariant of the deviator; isotropic part ignored; rotation invariant
-    I = np.broadcast_to(np.eye(d), A.shape)
-    assert np.allclose(T.invariant_II(A + 3.0 * I), T.invariant_II(A))
+    eye = np.broadcast_to(np.eye(d), A.shape)
+    assert np.allclose(T.invariant_II(A + 3.0 * eye), T.invariant_II(A))
     Q = _rand_rot(rng, 7, d)
     assert np.allclose(T.invariant_II(Q @ A @ Q.transpose(0, 2, 1)), T.invariant_II(A))
     assert np.all(T.invariant_II(np.zeros((2, d, d)), floor=1e-30) == 1e-30)
@@ -107,7 +107,7 @@ def _quarter_turn(d, method, nsteps):
 def test_rigid_rotation_quarter_turn(d):
     # exact map: round-off for any step count, invariants preserved
     for n in (1, 7, 100):
-        err, inv, tau, ref = _quarter_turn(d, "exact", n)
+        err, inv, tau, _ref = _quarter_turn(d, "exact", n)
         assert err < 1e-13 and inv < 1e-13
     if d == 2:  # a quarter turn maps xx <-> yy and flips xy
         assert np.allclose([tau[0, 0, 0], tau[0, 1, 1], tau[0, 0, 1]], [-1.0, 3.0, -0.5])
@@ -137,9 +137,9 @@ def test_voigt_mandel(d):
     )
     # isotropic stiffness C = lam I x I + 2 mu I_sym
     lam, mu = 1.7, 0.6
-    I = np.eye(d)
-    C = lam * np.einsum("ij,kl->ijkl", I, I) + mu * (
-        np.einsum("ik,jl->ijkl", I, I) + np.einsum("il,jk->ijkl", I, I)
+    eye = np.eye(d)
+    C = lam * np.einsum("ij,kl->ijkl", eye, eye) + mu * (
+        np.einsum("ik,jl->ijkl", eye, eye) + np.einsum("il,jk->ijkl", eye, eye)
     )
     C = np.broadcast_to(C, (4, d, d, d, d))
     CA = np.einsum("nijkl,nkl->nij", C, A)

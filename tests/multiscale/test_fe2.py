@@ -69,7 +69,7 @@ def dp_fe2(sw, **kw):
 
 
 def test_same_response_on_any_rank_count():
-    R, S, solver, mat = macro_strip(dp_fe2)
+    R, S, solver, _mat = macro_strip(dp_fe2)
     # compare against a serial solve done on rank 0 with COMM_SELF
     if comm.rank == 0:
         msh = mesh.create_rectangle(MPI.COMM_SELF, [[0, 0], [3, 1]], [3, 1], mesh.CellType.triangle)
@@ -108,7 +108,7 @@ def test_one_phase_fe2_equals_direct_j2():
 )
 def test_reuse_policies_close_to_full(policy):
     R0, _, _, m0 = macro_strip(dp_fe2)
-    R1, _, solver, m1 = macro_strip(lambda sw: dp_fe2(sw, **policy))
+    R1, _, _solver, m1 = macro_strip(lambda sw: dp_fe2(sw, **policy))
     err = np.abs(R1 - R0).max() / np.abs(R0).max()
     # (a) linearises the skipped elastic steps; (c) converges linearly and SolidSolver's
     # stagnation floor (residual <= 1e-6 ref, decrease < 2x) accepts it early

@@ -2,7 +2,6 @@
 phase layouts and bad input.  RVEs live on MPI.COMM_SELF, so every rank runs the same
 tiny problems (serial and under mpiexec)."""
 
-
 import numpy as np
 import pytest
 

@@ -1,6 +1,6 @@
 """3D RVEs (cube [0, 1]^3, 2x2x2 cells): one phase returns the phase's own stress and
-tangent; the tangent of a two-phase cell (3x3x3 hexahedra) matches central differences, and periodic BCs
-are blind to a periodic shift of the phase layout (linear BCs are not)."""
+tangent; the tangent of a two-phase cell (3x3x3 hexahedra) matches central differences,
+and periodic BCs are blind to a periodic shift of the phase layout (linear BCs are not)."""
 
 from mpi4py import MPI  # noqa: F401
 

@@ -33,7 +33,7 @@ def poisson_forms(mesh):
 
 def test_degrees_of_demo_poisson():
     mesh = dolfinx.mesh.create_unit_square(comm, 4, 4)
-    V, u, v, f, g = poisson_forms(mesh)
+    _V, u, v, f, g = poisson_forms(mesh)
     a = ufl.inner(ufl.grad(u), ufl.grad(v)) * ufl.dx
     L = ufl.inner(f, v) * ufl.dx + ufl.inner(g, v) * ufl.ds
     assert quadrature_degrees(a) == {("cell", "otherwise"): [0]}
@@ -86,7 +86,9 @@ def solve_poisson(mesh, dx, compile_with_mpic):
     cls = mpic_fenicsx.LinearProblem if compile_with_mpic else dolfinx.fem.petsc.LinearProblem
     problem = cls(
         a, L, bcs=[bc], petsc_options_prefix="degree_poisson_",
-        petsc_options={"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"},
+        petsc_options={
+            "ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"
+        },
     )  # fmt: skip
     uh = problem.solve()
     return uh.x.array.copy()
@@ -95,7 +97,7 @@ def solve_poisson(mesh, dx, compile_with_mpic):
 def test_gauss_swarm_of_the_forms_degree_reproduces_demo_poisson():
     mesh = dolfinx.mesh.create_rectangle(comm, [[0.0, 0.0], [2.0, 1.0]], [16, 8], CT.triangle)
     ref = solve_poisson(mesh, ufl.dx, compile_with_mpic=False)
-    V, u, v, f, g = poisson_forms(mesh)
+    _V, u, v, f, g = poisson_forms(mesh)
     a = ufl.inner(ufl.grad(u), ufl.grad(v)) * ufl.dx
     L = ufl.inner(f, v) * ufl.dx + ufl.inner(g, v) * ufl.ds
     swarm = Swarm.gauss(mesh, form=[a, L])
@@ -116,7 +118,7 @@ def test_gauss_needs_one_of_degree_and_form():
         Swarm.gauss(mesh)
     with pytest.raises(ValueError, match="exactly one of degree and form"):
         Swarm.gauss(mesh, 2, form=ufl.SpatialCoordinate(mesh)[0] * ufl.dx(domain=mesh))
-    with pytest.raises(TypeError, match="not a compiled dolfinx.fem.Form"):
+    with pytest.raises(TypeError, match=r"not a compiled dolfinx\.fem\.Form"):
         Swarm.gauss(
             mesh, form=dolfinx.fem.form(ufl.SpatialCoordinate(mesh)[0] * ufl.dx(domain=mesh))
         )

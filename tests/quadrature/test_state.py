@@ -154,10 +154,10 @@ def test_particle_field_outside_swarm_integral_raises():
     V = fem.functionspace(msh, ("Lagrange", 1))
     v = ufl.TestFunction(V)
     k = sw.ufl_field("k")
-    with pytest.raises(ValueError, match="'k'.*not over the swarm measure"):
+    with pytest.raises(ValueError, match=r"'k'.*not over the swarm measure"):
         mpic_fenicsx.form(k * v * ufl.dx + v * sw.dx)
     # DOLFINx's compiler succeeds (on placeholder points), then asks for the C++ object
-    with pytest.raises(ValueError, match="mpic_fenicsx.form"):
+    with pytest.raises(ValueError, match=r"mpic_fenicsx\.form"):
         fem.form(k * v * ufl.dx)
 
 

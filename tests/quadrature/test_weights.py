@@ -296,7 +296,7 @@ def test_gauss_weights_match_basix():
     mesh = make_mesh("quadrilateral")
     s = Swarm.gauss(mesh, 3)
     assert weight_scheme(s) == "gauss"
-    pts, wts = basix.make_quadrature(basix.CellType.quadrilateral, 3)
+    _pts, wts = basix.make_quadrature(basix.CellType.quadrilateral, 3)
     nown = mesh.topology.index_map(2).size_local
     assert np.allclose(reference_weights(s), np.tile(wts, nown), rtol=1e-14, atol=0)
     assert np.allclose(s.weights, np.tile(wts, nown) / 16, rtol=1e-13, atol=0)

@@ -155,7 +155,7 @@ def test_material_error_on_one_rank_raises_everywhere_and_restores():
     s = _solver("follow", material={"limit": 0.05, "error": ValueError, "ranks": [bad]})
     s.step(0.1)  # F_01 = 0.03
     before = _state(s)
-    with pytest.raises(ValueError, match="above the limit 0.05") as e:
+    with pytest.raises(ValueError, match=r"above the limit 0\.05") as e:
         s.step(0.3)
     if comm.size > 1:
         assert f"rank(s) {bad} of {comm.size}" in str(e.value)
@@ -176,7 +176,7 @@ def test_failed_commit_restores_particles_fields_and_mesh(mode, monkeypatch):
     moved = {}
 
     def fail_after_moving(*args, **kwargs):
-        out = real(*args, **kwargs)
+        real(*args, **kwargs)
         moved["F"] = sw.fields["F"].copy()
         moved["x"] = s.mesh.geometry.x.copy() if mode == "follow" else sw.x.copy()
         raise RuntimeError("no rank has a cell containing the particle (forced)")

@@ -260,7 +260,6 @@ def test_spatially_varying_traction_and_body_force_equal_gauss_fem():
 def test_reactions_assign_shared_dofs_to_the_first_bc(first):
     """The bottom-left corner is in both BCs: its x force counts once, in the first BC
     of the list; the reactions sum to minus the applied load in either order."""
-    msh = _square()
     bottom = DisplacementBC(lambda x: np.isclose(x[1], 0), None, name="bottom")
     left = DisplacementBC(lambda x: np.isclose(x[0], 0), None, components=[0], name="left")
     bcs = [bottom, left] if first == "bottom" else [left, bottom]

@@ -1,5 +1,7 @@
 """Finite-strain J2 material: tangent, objectivity, elastic limit, bad input."""
 
+import itertools
+
 import numpy as np
 import pytest
 from j2_reference import integrate
@@ -28,7 +30,7 @@ def _run(mat, Fs, phase=None, n=1):
     st = mat.initial_state(n)
     be, ep = st["be"], st["eps_p"]
     out = []
-    for Fa, Fb in zip(Fs[:-1], Fs[1:]):
+    for Fa, Fb in itertools.pairwise(Fs):
         f = np.tile(Fb @ np.linalg.inv(Fa), (n, 1, 1))
         r = mat.update(f, be, ep, phase)
         be, ep = r.be, r.eps_p
@@ -63,11 +65,11 @@ def test_tangent_finite_differences(hardening):
     h = 1e-6
     err = 0.0
     for _ in range(3):
-        l = rng.standard_normal((n, 3, 3))
-        rp = mat.update((np.eye(3) + h * l) @ f, be_n, ep_n, tangent=False)
-        rm = mat.update((np.eye(3) - h * l) @ f, be_n, ep_n, tangent=False)
-        lie = (rp.tau - rm.tau) / (2 * h) - l @ r.tau - r.tau @ np.swapaxes(l, 1, 2)
-        pred = np.einsum("pijkl,pkl->pij", r.tangent, l)
+        vel_grad = rng.standard_normal((n, 3, 3))
+        rp = mat.update((np.eye(3) + h * vel_grad) @ f, be_n, ep_n, tangent=False)
+        rm = mat.update((np.eye(3) - h * vel_grad) @ f, be_n, ep_n, tangent=False)
+        lie = (rp.tau - rm.tau) / (2 * h) - vel_grad @ r.tau - r.tau @ np.swapaxes(vel_grad, 1, 2)
+        pred = np.einsum("pijkl,pkl->pij", r.tangent, vel_grad)
         err = max(err, np.abs(lie - pred).max() / np.abs(pred).max())
     assert err < 1e-6
     # minor symmetries (the skew part of l does not load)

@@ -77,7 +77,7 @@ def _homogeneous(path, mode, nsteps=6, rotation=None):
     ],
 )
 def test_homogeneous_paths(path, mode):
-    s, sw, ref, _ = _homogeneous(path, mode)
+    _s, sw, ref, _ = _homogeneous(path, mode)
     sig_ref, ep_ref = ref[-1]
     assert ep_ref > 0.01  # the path is plastic
     err_s = np.abs(sw.fields["stress"] - sig_ref).max(initial=0.0) / np.abs(sig_ref).max()
@@ -88,8 +88,8 @@ def test_homogeneous_paths(path, mode):
 
 
 def test_objectivity_superposed_rotation():
-    s0, sw0, _, F0 = _homogeneous("nonproportional", "follow")
-    s1, sw1, _, F1 = _homogeneous("nonproportional", "follow", rotation=0.35)
+    _s0, sw0, _, F0 = _homogeneous("nonproportional", "follow")
+    _s1, sw1, _, F1 = _homogeneous("nonproportional", "follow", rotation=0.35)
     R = _embed(F1 @ np.linalg.inv(F0))
     assert np.allclose(R.T @ R, np.eye(3), atol=1e-12)
     sig0 = comm.allgather(sw0.fields["stress"][:1])

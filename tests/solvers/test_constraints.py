@@ -105,7 +105,7 @@ def test_periodic_poisson_manufactured_and_exactly_periodic():
     comm = MPI.COMM_WORLD
     errs = []
     for n in (8, 16):
-        msh, V, uh, err, func, lc = _poisson(comm, n)
+        _msh, V, uh, err, _func, _lc = _poisson(comm, n)
         errs.append(err)
     (yl, vl), (yr, vr) = _face_values(V, uh, comm)
     assert np.allclose(yl, yr, atol=1e-12)
@@ -126,8 +126,8 @@ def test_serial_equals_parallel():
 def test_affine_constraint_with_offset():
     comm = MPI.COMM_WORLD
     jump = 1.0
-    msh, V, uh, err, func, lc = _poisson(comm, 12, jump=jump)
-    (yl, vl), (yr, vr) = _face_values(V, uh, comm)
+    _msh, V, uh, err, _func, _lc = _poisson(comm, 12, jump=jump)
+    (_yl, vl), (_yr, vr) = _face_values(V, uh, comm)
     assert np.max(np.abs(vr - vl - jump)) < 1e-12
     assert err < 1e-3  # matches u = x + cos(2 pi x) sin(pi y)
 

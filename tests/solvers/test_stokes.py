@@ -76,7 +76,7 @@ def test_layered_channel_viscosity_jump_convergence():
 
 def test_picard_matches_linear_and_reports():
     """A Picard loop whose update leaves eta unchanged stops after one solve."""
-    err, S = _channel(8, False)
+    _err, S = _channel(8, False)
     eta0 = S.swarm.fields["eta_eff"].copy()
 
     def update(u, p):
@@ -231,7 +231,7 @@ def test_inexact_pressure_nullspace_is_reported():
     not, and the solver says so (the pinned and projected solutions then differ)."""
     import warnings
 
-    Sg, info = _sinker("direct", closed=True)
+    _Sg, info = _sinker("direct", closed=True)
     assert info["pressure_nullspace_residual"] < 1e-12
     msh = mesh.create_unit_square(COMM, 6, 6)
     sw = Swarm.fill(msh, 6, seed=5)  # volume weights
@@ -392,13 +392,13 @@ def test_command_line_options_override_defaults():
 
 
 def test_p2p0_pair_runs():
-    S, info = _sinker("direct", elements="P2-P0")
+    S, _info = _sinker("direct", elements="P2-P0")
     assert S.Q.element.basix_element.degree == 0
     assert _l2(S.mesh, S.u) > 0
 
 
 def test_divergence_raises_with_reason():
-    with pytest.raises(RuntimeError, match="DIVERGED_ITS|DIVERGED_MAX_IT"):
+    with pytest.raises(RuntimeError, match=r"DIVERGED_ITS|DIVERGED_MAX_IT"):
         _sinker("fieldsplit", options={"ksp_max_it": 1, "ksp_rtol": 1e-14})
 
 
@@ -469,7 +469,8 @@ def test_picard_and_newton_power_law():
     inn = Sn.solve_newton(viscosity, rtol=1e-10)
     if COMM.rank == 0:
         print(
-            f"power law n={nexp}: Picard {ip['picard_iterations']} its, Newton {inn['newton_iterations']} its"
+            f"power law n={nexp}: Picard {ip['picard_iterations']} its, "
+            f"Newton {inn['newton_iterations']} its"
         )
     assert inn["newton_iterations"] < ip["picard_iterations"]
     assert np.all(np.diff(ip["residual_history"][-3:]) < 0)

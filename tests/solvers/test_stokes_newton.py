@@ -88,18 +88,18 @@ def test_unregularised_and_spd_tangent():
     """Without regularisation Newton still converges on this problem (semismooth, the
     last step quadratic); the SPD tangent (Fraters et al.) with safety factor 1 reaches
     the same solution, with 0.9 it is a modified Newton that converges linearly."""
-    sw, rh, st, visc = _problem(0.0)
+    _sw, _rh, st, visc = _problem(0.0)
     ex = st.solve_newton(visc, rtol=1e-8, max_it=20, picard_it=2)
     r = ex["relative_residual_history"]
     assert ex["converged"] and ex["newton_iterations"] <= 18  # measured: 15
     # quadratic last step, or the round-off floor (1.5e-4, 1.1e-8, 2.2e-14 with div v by Gauss)
     assert r[-2] < 1e-3 and (r[-1] <= 10 * r[-2] ** 2 or r[-1] < 1e-13)
     u_ex = st.u.x.array.copy()  # the meshes of _problem are built alike: the same dofs
-    sw, rh, st, visc = _problem(0.0)
+    _sw, _rh, st, visc = _problem(0.0)
     sp = st.solve_newton(visc, rtol=1e-8, max_it=30, picard_it=2, spd=1.0)
     assert sp["converged"] and sp["newton_iterations"] <= 26  # measured: 19
     assert _max(st.u.x.array - u_ex) <= 1e-6 * _max(u_ex)
-    sw, rh, st, visc = _problem(0.0)
+    _sw, _rh, st, visc = _problem(0.0)
     s9 = st.solve_newton(visc, rtol=1e-8, max_it=20, picard_it=2, spd=0.9, on_fail="return")
     h = np.array(s9["relative_residual_history"])
     assert s9["hit_cap"] and 1e-5 < h[-1] < 1e-2  # measured: 1.9e-3 after 20
@@ -108,7 +108,7 @@ def test_unregularised_and_spd_tangent():
 
 
 def test_cap_is_reported_and_arguments_checked():
-    sw, rh, st, visc = _problem(2.0)
+    _sw, _rh, st, visc = _problem(2.0)
     with pytest.raises(RuntimeError, match="DIVERGED_MAX_IT after 3 iterations"):
         st.solve_newton(visc, rtol=1e-12, max_it=3)
     assert st.last_info["hit_cap"] and not st.last_info["converged"]

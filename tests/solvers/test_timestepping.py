@@ -116,7 +116,7 @@ def test_periodic_advection_keeps_particles():
 def test_courant_dt_and_records(tmp_path):
     out = comm.bcast(tmp_path, root=0)
     mesh = _mesh()
-    swarm, solver, loop = _scene(mesh)
+    _swarm, _solver, loop = _scene(mesh)
     loop.output = out / "run"
     loop.output_times = np.array([0.03])
     assert loop.periodic == {0: (0.0, L)}
@@ -151,7 +151,7 @@ def test_courant_dt_and_records(tmp_path):
 
 def test_function_by_coordinates_roundtrip():
     mesh = _mesh()
-    swarm, solver, loop = _scene(mesh, population=False)
+    _swarm, solver, _loop = _scene(mesh, population=False)
     solver.u.interpolate(lambda x: np.stack([np.sin(x[0]) + x[1] ** 2, x[0] * x[1]]))
     d = function_by_coordinates(solver.u)
     ref = solver.u.x.array.copy()
@@ -202,7 +202,7 @@ def test_restart_equals_continuous_run(tmp_path):
 
 def test_bad_arguments():
     mesh = _mesh()
-    swarm, solver, _ = _scene(mesh, population=False)
+    _swarm, solver, _ = _scene(mesh, population=False)
     with pytest.raises(ValueError, match="dt_e is required"):
         TimeLoop(solver, RHEOLOGY)
     with pytest.raises(ValueError, match="courant"):
@@ -242,7 +242,7 @@ def test_maxwell_simple_shear_through_the_time_loop(s):
     tM = eta / mu
     dt_e = s * tM
     dt = min(dt_e, tM / 5)
-    nsteps = int(round(5 * tM / dt))
+    nsteps = round(5 * tM / dt)
     err = {}
     for integrator in ("exponential", "moresi"):
         mesh = dolfinx.mesh.create_rectangle(

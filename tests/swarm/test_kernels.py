@@ -31,7 +31,8 @@ def test_affine_walk_finds_the_containing_cell(tdim):
     )
     found = cells >= 0
     assert found.mean() > 0.5
-    # where it found a cell, the cell contains the point by the locator's rule, and X is its pull-back
+    # where it found a cell, the cell contains the point by the locator's rule, and X is its
+    # pull-back
     assert np.all(inside_reference_cell(geom.basix_cell, X[found], INSIDE_TOL))
     assert np.allclose(X[found], geom.pull_back(cells[found], x[found]), atol=1e-13)
     # the full walk (kernel, then the fallbacks) agrees with the bounding-box search

@@ -59,11 +59,11 @@ def test_completed_cells_integrate_degree_k_exactly(tdim, k):
     xq = geom.push_forward(cells, np.tile(pts, (nown, 1))).reshape(nown, len(pts), -1)
     dv = geom.detJ[:nown, None] * wts[None, :]
     for e in [
-        (i, j, l)
+        (i, j, m)
         for i in range(k + 1)
         for j in range(k + 1)
-        for l in range(k + 1)
-        if i + j + l <= k
+        for m in range(k + 1)
+        if i + j + m <= k
     ]:
         e = e[:tdim] if tdim == 3 or e[2] == 0 else None
         if e is None:

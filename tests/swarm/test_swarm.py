@@ -154,7 +154,8 @@ def test_bad_input_errors():
     "cell,per_cell", [("triangle", 9), ("tetrahedron", 8), ("quadrilateral", 9), ("hexahedron", 8)]
 )
 def test_regular_layout_points_stand_for_equal_volumes(cell, per_cell):
-    """The mean of a regular layout is the cell centroid: volume weights integrate linears exactly."""
+    """The mean of a regular layout is the cell centroid: volume weights integrate linears
+    exactly."""
     comm = MPI.COMM_WORLD
     mesh = box_mesh(comm, cell, _n(cell))
     swarm = Swarm.fill(mesh, per_cell, layout="regular")
@@ -201,7 +202,7 @@ def test_bad_points_and_field_values_are_named(tmp_path):
     with pytest.raises(ValueError, match=r"off the 2D mesh's plane.*\[0.25, 0.25, 0.5\]"):
         Swarm(mesh, np.array([[0.25, 0.25, 0.5]]))
     # an int32 field is not given a truncated value; a wrong shape is named
-    with pytest.raises(ValueError, match="int32: value must be integral.*1.7"):
+    with pytest.raises(ValueError, match=r"int32: value must be integral.*1\.7"):
         sw.add_field("phase", dtype=np.int32, value=1.7)
     assert "phase" not in sw.fields
     sw.add_field("phase", dtype=np.int32, value=2.0)

@@ -29,7 +29,7 @@ CASES = [
 def velocity(x: np.ndarray, tdim: int) -> np.ndarray:
     """A smooth field that no element of the cases represents exactly."""
     y = [np.sin(3 * x[0]) * x[1] ** 2 + x[0] ** 3, np.cos(2 * x[1]) * x[0] - x[1] ** 2]
-    return np.stack(y + [x[2] ** 3 * x[0]] if tdim == 3 else y)
+    return np.stack([*y, x[2] ** 3 * x[0]] if tdim == 3 else y)
 
 
 @pytest.mark.parametrize("cell,family,degree,fast", CASES)
