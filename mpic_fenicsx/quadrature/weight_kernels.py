@@ -306,43 +306,61 @@ MPIC_INLINE int accept(int m, int c, const double* V, const double* w, const dou
   return norm2(m, tmp) <= tol * norm2(m, b);
 }
 
-/* The active-set iterations of weights._active_set_batched, for one cell. */
-MPIC_INLINE int active_set_m(int m, int c, const double* V, const double* b, double w0, double tol,
-                             int maxit,
-                             double* w, double* work)
+/* accept() for basis values q stored particle-major (c x m): every particle is read once,
+   and the m sums, each over the particles in their order, are independent. */
+MPIC_INLINE int accept_q(int m, int c, const double* q, const double* w, const double* b,
+                         double tol, double* tmp)
+{
+  for (int p = 0; p < c; ++p) if (!(w[p] >= 0.0)) return 0;
+  for (int j = 0; j < m; ++j) tmp[j] = 0.0;
+  for (int p = 0; p < c; ++p) {
+    const double* v = q + (size_t)p * m;
+    for (int j = 0; j < m; ++j) tmp[j] += v[j] * w[p];
+  }
+  for (int j = 0; j < m; ++j) tmp[j] -= b[j];
+  return norm2(m, tmp) <= tol * norm2(m, b);
+}
+
+/* The active-set iterations of weights._active_set_batched, for one cell, on its basis
+   values q stored particle-major (c x m, as the swarm holds them). The Gram matrix is
+   accumulated particle by particle: its m(m+1)/2 sums are independent (no chain of
+   dependent additions), each is still summed in the order of the particles, and the
+   particles outside the free set F are skipped (their terms were exact zeros). */
+MPIC_INLINE int active_set_m(int m, int c, const double* q, const double* b, double w0,
+                             double tol, int maxit, double* w, double* work)
 {
   int F[MPIC_MAXC], negw[MPIC_MAXC], negmu[MPIC_MAXC];
   double* A = work;          /* m*m */
   double* lam = A + m * m;   /* m */
   double* tmp = lam + m;     /* m */
+  double* vs = tmp + m;      /* m: sums of the basis over F */
   double eps = 1e-13 / c;
-  double* Vf = tmp + m;      /* m*c: V with the columns outside F zeroed */
   int nf = c;
   for (int p = 0; p < c; ++p) F[p] = 1;
   for (int it = 0; it < maxit; ++it) {
-    const double* Vm = V;
-    if (nf < c) {
-      for (int i = 0; i < m; ++i)
-        for (int p = 0; p < c; ++p) Vf[i * c + p] = F[p] ? V[i * c + p] : 0.0;
-      Vm = Vf;
+    for (int i = 0; i < m; ++i) {
+      vs[i] = 0.0;
+      for (int j = 0; j <= i; ++j) A[i * m + j] = 0.0;
+    }
+    for (int p = 0; p < c; ++p) {
+      if (!F[p]) continue;
+      const double* v = q + (size_t)p * m;
+      for (int i = 0; i < m; ++i) {
+        const double vi = v[i];
+        for (int j = 0; j <= i; ++j) A[i * m + j] += vi * v[j];
+        vs[i] += vi;
+      }
     }
     for (int i = 0; i < m; ++i) {
-      const double* vi = Vm + i * c;
-      for (int j = 0; j <= i; ++j) {
-        const double* vj = Vm + j * c;
-        double s = 0.0;
-        for (int p = 0; p < c; ++p) s += vi[p] * vj[p];
-        A[i * m + j] = s; A[j * m + i] = s;
-      }
-      double s = 0.0;
-      for (int p = 0; p < c; ++p) s += vi[p];
-      lam[i] = b[i] - s * w0;
+      for (int j = 0; j < i; ++j) A[j * m + i] = A[i * m + j];
+      lam[i] = b[i] - vs[i] * w0;
     }
     if (chol_solve(m, A, lam) != 0) return 0;
     int finite = 1, anyw = 0, anymu = 0;
     for (int p = 0; p < c; ++p) {
+      const double* v = q + (size_t)p * m;
       double s = 0.0;
-      for (int i = 0; i < m; ++i) s += V[i * c + p] * lam[i];
+      for (int i = 0; i < m; ++i) s += v[i] * lam[i];
       if (!isfinite(s)) finite = 0;
       w[p] = F[p] ? w0 + s : 0.0;
       negw[p] = F[p] && w[p] < 0.0;
@@ -351,7 +369,7 @@ MPIC_INLINE int active_set_m(int m, int c, const double* V, const double* b, dou
       anymu |= negmu[p];
     }
     if (!finite) return 0;
-    if (!anyw && !anymu && accept(m, c, V, w, b, tol, tmp)) return 1;
+    if (!anyw && !anymu && accept_q(m, c, q, w, b, tol, tmp)) return 1;
     nf = 0;
     for (int p = 0; p < c; ++p) {
       F[p] = anyw ? (F[p] && !negw[p]) : (F[p] || negmu[p]);
@@ -365,16 +383,15 @@ MPIC_INLINE int active_set_m(int m, int c, const double* V, const double* b, dou
 /* active_set_m with the number of moments a compile-time constant for the common
    sizes (dim P_k in 1-3D for k <= 3), so that its small loops are unrolled; the
    operations and their order are the same. */
-static int active_set(int m, int c, const double* V, const double* b, double w0, double tol,
-                      int maxit,
-                      double* w, double* work)
+static int active_set(int m, int c, const double* q, const double* b, double w0, double tol,
+                      int maxit, double* w, double* work)
 {
   switch (m) {
-    case 3: return active_set_m(3, c, V, b, w0, tol, maxit, w, work);
-    case 4: return active_set_m(4, c, V, b, w0, tol, maxit, w, work);
-    case 6: return active_set_m(6, c, V, b, w0, tol, maxit, w, work);
-    case 10: return active_set_m(10, c, V, b, w0, tol, maxit, w, work);
-    default: return active_set_m(m, c, V, b, w0, tol, maxit, w, work);
+    case 3: return active_set_m(3, c, q, b, w0, tol, maxit, w, work);
+    case 4: return active_set_m(4, c, q, b, w0, tol, maxit, w, work);
+    case 6: return active_set_m(6, c, q, b, w0, tol, maxit, w, work);
+    case 10: return active_set_m(10, c, q, b, w0, tol, maxit, w, work);
+    default: return active_set_m(m, c, q, b, w0, tol, maxit, w, work);
   }
 }
 
@@ -489,14 +506,17 @@ int mpic_moment_fit(int ncells, int m, const int* counts, const double* QT, cons
     const int c = counts[i];
     const double w0 = 1.0 / c;
     const double* q = QT + (size_t)start[i] * m;
-    for (int p = 0; p < c; ++p)
-      for (int j = 0; j < m; ++j) V[j * c + p] = q[p * m + j];
     /* every cell scaled to unit volume: weights O(1/c), the same tolerances everywhere */
     for (int j = 0; j < m; ++j) bi[j] = b[(size_t)i * m + j] / scale[i];
     int st = 0;
     if (c >= m) {
-      if (active_set(m, c, V, bi, w0, tol, maxit, wi, work)) st = 1;
-      else if (ldp(m, c, V, bi, w0, tol, wi, work)) st = 2;
+      if (active_set(m, c, q, bi, w0, tol, maxit, wi, work)) st = 1;
+      else {
+        /* the exact solve works on the moment-major transpose */
+        for (int p = 0; p < c; ++p)
+          for (int j = 0; j < m; ++j) V[j * c + p] = q[p * m + j];
+        if (ldp(m, c, V, bi, w0, tol, wi, work)) st = 2;
+      }
     }
     status[i] = st;
     if (st) for (int p = 0; p < c; ++p) out[start[i] + p] = wi[p] * scale[i];

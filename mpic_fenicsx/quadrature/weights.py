@@ -245,11 +245,10 @@ def _warn_fallbacks(swarm, total: int, new: int, what: str) -> None:
         ncells = int(swarm.mesh.topology.index_map(tdim).size_global)
         warnings.warn(
             f"{what}: {total} of {ncells} cells ({100.0 * total / max(ncells, 1):.1f} %) cannot "
-            "carry "
-            f"non-negative {weight_scheme(swarm)} weights (too few particles, or a layout that "
-            "forces "
-            "a negative weight) and use Voronoi weights, which integrate only constants exactly; "
-            "add particles (population control) or lower k. swarm.weight_report() counts them.",
+            f"carry non-negative {weight_scheme(swarm)} weights (too few particles, or a layout "
+            "that forces a negative weight) and use Voronoi weights, which integrate only "
+            "constants exactly; add particles (population control) or lower k. "
+            "swarm.weight_report() counts them.",
             RuntimeWarning,
             skip_file_prefixes=(_PACKAGE_DIR,),  # point at the caller's line
         )
