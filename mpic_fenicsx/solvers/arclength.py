@@ -13,7 +13,8 @@ on the increment :math:`(\Delta u, \Delta\lambda)` from the last converged state
 iteration solves :math:`K\,\delta u_R = -R` and :math:`K\,\delta u_q = q` with one
 factorization, then :math:`\delta\lambda` from the quadratic constraint; of its two roots
 the one whose new :math:`\Delta u` makes the smaller angle with the current one is taken.
-The predictor is :math:`\Delta\lambda = \pm\Delta l/\sqrt{\delta u_q\cdot\delta u_q + \psi^2 q\cdot q}`,
+The predictor is
+:math:`\Delta\lambda = \pm\Delta l/\sqrt{\delta u_q\cdot\delta u_q + \psi^2 q\cdot q}`,
 its sign that of :math:`\delta u_q\cdot\Delta u_{prev}` (the previous converged
 increment), so the path turns at a limit point and follows a softening branch.
 
@@ -40,11 +41,11 @@ __all__ = ["ArcLength"]
 
 
 class ArcLength:
-    """Arc-length continuation driver on a :class:`~mpic_fenicsx.solvers.solid.SolidSolver`.
+    r"""Arc-length continuation driver on a :class:`~mpic_fenicsx.solvers.solid.SolidSolver`.
 
     Args:
         solver: The solver (its loads scale with the load time; its BCs fixed).
-        length: Initial arc length :math:`\\Delta l` (displacement norm units).
+        length: Initial arc length :math:`\Delta l` (displacement norm units).
         psi: Load scaling of the constraint (0: cylindrical, 1: spherical).
         direction: +1 (load increases on the first step) or -1.
         target_iterations: Iterations of a step above which the arc shrinks.
@@ -66,6 +67,7 @@ class ArcLength:
         max_length: float | None = None,
         max_cutbacks: int | None = None,
     ):
+        """Validate the controls; arguments as in the class docstring."""
         length = float(length)
         if not (math.isfinite(length) and length > 0):
             raise ValueError(f"ArcLength: length={length!r} must be a positive number")
@@ -196,8 +198,9 @@ class ArcLength:
         t0 = s.t
         if s._set_bc_values(t0, t0 + 1.0):
             raise ValueError(
-                "ArcLength: the solver's DisplacementBCs prescribe nonzero increments; arc-length "
-                "continuation scales the loads only (use fixed supports and Traction/Pressure loads)"
+                "ArcLength: the solver's DisplacementBCs prescribe nonzero increments; "
+                "arc-length continuation scales the loads only (use fixed supports and "
+                "Traction/Pressure loads)"
             )
         index = s._count
         s._count += 1
@@ -241,8 +244,9 @@ class ArcLength:
             return rec
         last = self.history[-1]
         raise IncrementFailed(
-            f"arc-length step {index} from t = {t0:g} did not converge after {cut} cut-back(s) (arc {dl * 2:g}): "
-            f"{last.reason}; the state is the one at t = {t0:g}",
+            f"arc-length step {index} from t = {t0:g} did not converge after {cut} "
+            f"cut-back(s) (arc {dl * 2:g}): {last.reason}; the state is the one at "
+            f"t = {t0:g}",
             index,
             t0,
             float("nan"),
@@ -251,7 +255,10 @@ class ArcLength:
         )
 
     def run(self, steps: int, stop=None) -> list[IncrementRecord]:
-        """Up to ``steps`` arc-length steps; ``stop(solver) -> bool`` ends the run early.  Collective."""
+        """Up to ``steps`` arc-length steps; ``stop(solver) -> bool`` ends the run early.
+
+        Collective.
+        """
         out = []
         for _ in range(int(steps)):
             out.append(self.step())

@@ -79,7 +79,8 @@ def _check_where(where, gdim: int) -> None:
             _check_where(w, gdim)
     else:
         raise ValueError(
-            f"where={where!r}: expected a wall name, a list of names, a marker callable or (meshtags, value)"
+            f"where={where!r}: expected a wall name, a list of names, a marker callable or "
+            "(meshtags, value)"
         )
 
 
@@ -187,8 +188,8 @@ class BoundaryCondition:
             elif self.components == "normal":
                 if ax is None:
                     raise ValueError(
-                        f"{self.name}: the facets of where={self.where!r} are not on one axis-aligned "
-                        "plane; free slip needs axis-aligned walls"
+                        f"{self.name}: the facets of where={self.where!r} are not on one "
+                        "axis-aligned plane; free slip needs axis-aligned walls"
                     )
                 comps = (ax,)
             else:
@@ -244,7 +245,8 @@ def prescribed_velocity(where, value, components=None) -> BoundaryCondition:
         v = np.asarray(value, dtype=np.float64)
         if v.ndim > 1 or not np.all(np.isfinite(v)):
             raise ValueError(
-                f"prescribed_velocity: value={value!r} must be a finite scalar, vector or a callable"
+                f"prescribed_velocity: value={value!r} must be a finite scalar, vector or a "
+                "callable"
             )
     if components is not None and components != "normal":
         try:

@@ -49,6 +49,10 @@ class DofLayout:
     """Global numbering of the DOLFINx block layout of one or several spaces."""
 
     def __init__(self, spaces):
+        """Number the owned dofs of ``spaces`` (one space or a list) consecutively.
+
+        Collective.
+        """
         if isinstance(spaces, dolfinx.fem.FunctionSpace):
             spaces = [spaces]
         spaces = list(spaces)
@@ -76,9 +80,11 @@ class DofLayout:
 
     @property
     def num_blocks(self) -> int:
+        """Number of spaces (blocks) in the layout."""
         return len(self.spaces)
 
     def owned_range(self) -> tuple[int, int]:
+        """Global [start, end) of the full dofs owned by this rank."""
         return self.rank_offset, self.rank_offset + self.n_owned
 
     def global_indices(self, block: int, dofs: npt.ArrayLike) -> np.ndarray:
@@ -120,8 +126,10 @@ class DofLayout:
 
 
 def scalar_components(V) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Per scalar component of a (blocked or mixed) space: (coordinates (n, 3), local
-    unrolled dofs of V) for every local (owned and ghost) node of that component.
+    """(coordinates (n, 3), local unrolled dofs of V) per scalar component of V.
+
+    V may be blocked or mixed; every local (owned and ghost) node of the component is
+    listed.
     """
     nsub = V.num_sub_spaces
     bs = int(V.dofmap.index_map_bs)
@@ -152,6 +160,7 @@ class LinearConstraint:
     """
 
     def __init__(self, spaces_or_layout):
+        """Empty constraint on a :class:`DofLayout`, or on spaces (then collective)."""
         self.layout = (
             spaces_or_layout
             if isinstance(spaces_or_layout, DofLayout)
@@ -225,6 +234,10 @@ class LinearConstraint:
 
     # ---------------------------------------------------------------- build
     def finalize(self) -> None:
+        """Resolve chains and priorities and build P and g (once; later calls return).
+
+        Collective.
+        """
         if self._P is not None:
             return
         lay = self.layout
@@ -317,16 +330,19 @@ class LinearConstraint:
     # ------------------------------------------------------------ accessors
     @property
     def P(self) -> PETSc.Mat:
+        """Prolongation matrix (full x reduced); collective on first use (finalize)."""
         self.finalize()
         return self._P
 
     @property
     def g(self) -> PETSc.Vec:
+        """Inhomogeneous part (full layout); collective on first use (finalize)."""
         self.finalize()
         return self._g
 
     @property
     def num_reduced(self) -> int:
+        """Global number of reduced (free) dofs; collective on first use (finalize)."""
         self.finalize()
         return self._n_red
 
@@ -337,6 +353,7 @@ class LinearConstraint:
         return self._slaves
 
     def create_reduced_vector(self) -> PETSc.Vec:
+        """New vector in the reduced layout. Collective."""
         self.finalize()
         return self._P.createVecRight()
 
@@ -358,8 +375,10 @@ class LinearConstraint:
 
     # ------------------------------------------------------------- solving
     def reduce_matrix(self, A: PETSc.Mat, reuse: bool = True) -> PETSc.Mat:
-        """A_r = P^T A P (MatPtAP; the symbolic product is reused when ``reuse`` and the
-        same A object with an unchanged pattern is passed again).
+        """A_r = P^T A P (MatPtAP).
+
+        The symbolic product is reused when ``reuse`` and the same A object with an
+        unchanged pattern is passed again.
         """
         self.finalize()
         if reuse and self._Ar is not None and self._Ar_src is A:
@@ -485,8 +504,9 @@ def periodic_constraint(
     blocks: Sequence[int] | None = None,
     tol: float = 1e-8,
 ) -> int:
-    """Add periodicity along ``axis``: dofs at x_axis = hi are slaves of their images at
-    x_axis = lo (same component), for every scalar component of the given blocks.
+    """Add periodicity along ``axis`` for every scalar component of the given blocks.
+
+    Dofs at x_axis = hi are slaves of their images at x_axis = lo (same component).
 
     Masters are found by matching the other coordinates globally (the owned master
     candidates of all ranks are gathered: a boundary-sized set). Corner dofs are

@@ -1,4 +1,6 @@
-"""Records, results, errors and transactions of :class:`~mpic_fenicsx.solvers.solid.SolidSolver` increments.
+"""Records, results, errors and transactions of the increments of a solid solver.
+
+The solver is :class:`~mpic_fenicsx.solvers.solid.SolidSolver`.
 
 * :class:`IncrementRecord` - what one (sub-)increment did (iterations, residuals,
   reactions, time);
@@ -61,6 +63,7 @@ class IncrementRecord:
     line_search: list = field(default_factory=list)
 
     def as_dict(self) -> dict:
+        """The record's fields as a plain dict (for JSON output)."""
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
 
@@ -97,18 +100,22 @@ class StepResult:
         return len(self.failed)
 
     def __iter__(self) -> Iterator[IncrementRecord]:
+        """Iterate over the committed records."""
         return iter(self.committed)
 
     def __len__(self) -> int:
+        """Number of committed records."""
         return len(self.committed)
 
     def __getitem__(self, i):
+        """Committed record (or records, for a slice) ``i``."""
         return self.committed[i]
 
 
 class IncrementDiverged(Exception):
-    """Raised inside an increment (by :meth:`SolidSolver.increment` or the material
-    update) to make :meth:`SolidSolver.step` halve the increment and retry.
+    """Raised inside an increment to make :meth:`SolidSolver.step` halve it and retry.
+
+    Raised by :meth:`SolidSolver.increment` or the material update.
     """
 
 
@@ -137,6 +144,7 @@ class IncrementFailed(RuntimeError):
         committed: list[IncrementRecord],
         result: StepResult | None = None,
     ):
+        """Exception with ``message``; the other arguments are stored as attributes."""
         super().__init__(message)
         self.index = index
         self.t_start = t_start
@@ -147,8 +155,9 @@ class IncrementFailed(RuntimeError):
 
 
 def newton_rates(residuals: Sequence[float], floor: float = 1e-13) -> list[float]:
-    """Observed convergence orders log(r_{k+1}/r_k)/log(r_k/r_{k-1}), from residuals
-    above ``floor * max(residuals)`` (round-off).
+    """Observed convergence orders log(r_{k+1}/r_k)/log(r_k/r_{k-1}).
+
+    Only residuals above ``floor * max(residuals)`` (round-off) are used.
     """
     r = np.asarray([x for x in residuals if x > floor * max(residuals)], dtype=np.float64)
     out = []
@@ -198,9 +207,11 @@ def save_state(solver) -> SavedState:
 
 
 def restore_state(solver, st: SavedState) -> None:
-    """Put back a :func:`save_state` copy bit for bit (local; every rank calls it after
-    the same failure). Arrays are written in place where the particle set is unchanged,
-    so bound forms see the values without a rebuild.
+    """Put back a :func:`save_state` copy bit for bit.
+
+    Local; every rank calls it after the same failure. Arrays are written in place
+    where the particle set is unchanged, so bound forms see the values without a
+    rebuild.
     """
     sw = solver.swarm
     solver.du.x.array[:] = 0.0

@@ -12,11 +12,11 @@ of an increment is the displacement increment :math:`\Delta u` on the grid and
   + \int\nabla_x v:(\nabla_x\delta u\,\sigma)\,j\,dv_n` with a material of
   :class:`~mpic_fenicsx.materials.j2.J2Material` type; the mesh (``"follow"``) or the
   particles (``"reset"``) move after each increment.
-* :class:`SmallStrain` (``kinematics="small"``): :math:`\Delta\varepsilon = \mathrm{sym}\,g`,
-  :math:`F_{int} = \int\sigma:\nabla^s v\,dv`, :math:`K = \int\nabla^s v:\mathsf D:\nabla^s\delta u\,dv`
-  on the fixed grid (nothing moves) with a material of
-  :class:`~mpic_fenicsx.materials.j2_small.J2SmallStrain` type (a ``J2Material`` is
-  converted with the same phases).
+* :class:`SmallStrain` (``kinematics="small"``):
+  :math:`\Delta\varepsilon = \mathrm{sym}\,g`, :math:`F_{int} = \int\sigma:\nabla^s v\,dv`,
+  :math:`K = \int\nabla^s v:\mathsf D:\nabla^s\delta u\,dv` on the fixed grid (nothing
+  moves) with a material of :class:`~mpic_fenicsx.materials.j2_small.J2SmallStrain` type
+  (a ``J2Material`` is converted with the same phases).
 """
 
 from __future__ import annotations
@@ -51,6 +51,7 @@ class FiniteStrain:
     FIELDS = ("F", "be", "eps_p", "stress", "material")
 
     def __init__(self, material):
+        """Kinematics of ``material`` (TypeError unless it is a finite-strain one)."""
         if getattr(material, "kinematics", "finite") != "finite":
             raise TypeError(
                 f"kinematics='finite' needs a finite-strain material, got {type(material).__name__}"
@@ -58,6 +59,7 @@ class FiniteStrain:
         self.material = material
 
     def setup_fields(self, swarm) -> None:
+        """Add the missing fields of :attr:`FIELDS` to ``swarm``, in the virgin state."""
         st = self.material.initial_state(swarm.num_local)
         _ensure(swarm, "F", (3, 3), value=np.eye(3))
         _ensure(swarm, "be", (3, 3), value=st["be"])
@@ -84,9 +86,11 @@ class FiniteStrain:
         return a, ufl.inner(sig, gx(v)) * j * dxp, f
 
     def update(self, swarm, g: np.ndarray):
-        """Material update for the gradients g (n, d, d) of du; returns (Cauchy stress
-        (n, 3, 3), in-plane form tangent c/J (n, d, d, d, d), trial state) or None if a
-        particle inverted or went non-finite.
+        """Material update for the gradients g (n, d, d) of du.
+
+        Returns:
+            (Cauchy stress (n, 3, 3), in-plane form tangent c/J (n, d, d, d, d), trial
+            state), or None if a particle inverted or went non-finite.
         """
         n, d = g.shape[0], g.shape[1]
         f = np.zeros((n, 3, 3))
@@ -110,6 +114,7 @@ class FiniteStrain:
         )
 
     def commit(self, swarm, trial) -> None:
+        """Write the trial state of :meth:`update` into the particle fields."""
         res, Fn1, sigma = trial
         fl = swarm.fields
         fl["F"][:] = Fn1
@@ -126,6 +131,7 @@ class SmallStrain:
     FIELDS = ("eps", "eps_pl", "eps_p", "stress", "material")
 
     def __init__(self, material):
+        """Kinematics of ``material``; a ``J2Material`` is converted to ``J2SmallStrain``."""
         from mpic_fenicsx.materials.j2 import J2Material
         from mpic_fenicsx.materials.j2_small import J2SmallStrain
 
@@ -135,12 +141,13 @@ class SmallStrain:
             )
         if getattr(material, "kinematics", None) != "small":
             raise TypeError(
-                f"kinematics='small' needs a small-strain material (J2SmallStrain or a J2Material to convert), "
-                f"got {type(material).__name__}"
+                "kinematics='small' needs a small-strain material (J2SmallStrain or a "
+                f"J2Material to convert), got {type(material).__name__}"
             )
         self.material = material
 
     def setup_fields(self, swarm) -> None:
+        """Add the missing fields of :attr:`FIELDS` to ``swarm`` (zero strains)."""
         _ensure(swarm, "eps", (3, 3))
         _ensure(swarm, "eps_pl", (3, 3))
         _ensure(swarm, "eps_p")
@@ -148,12 +155,14 @@ class SmallStrain:
         _ensure(swarm, "material", dtype=np.int32)
 
     def forms(self, du, v, w, sig, C, dxp):
+        """(stiffness, internal force, None) in UFL on the fixed grid."""
         i, jj, k, l_ = ufl.indices(4)
         Cw = ufl.as_tensor(C[i, jj, k, l_] * ufl.sym(ufl.grad(w))[k, l_], (i, jj))
         a = ufl.inner(Cw, ufl.sym(ufl.grad(v))) * dxp
         return a, ufl.inner(sig, ufl.sym(ufl.grad(v))) * dxp, None
 
     def update(self, swarm, g: np.ndarray):
+        """Material update for the strain increment sym(g) (returns as FiniteStrain.update)."""
         n, d = g.shape[0], g.shape[1]
         deps = np.zeros((n, 3, 3))
         deps[:, :d, :d] = 0.5 * (g + np.swapaxes(g, 1, 2))
@@ -170,6 +179,7 @@ class SmallStrain:
         return res.stress, res.tangent[:, :d, :d, :d, :d], (res, None, res.stress)
 
     def commit(self, swarm, trial) -> None:
+        """Write the trial state of :meth:`update` into the particle fields."""
         res = trial[0]
         fl = swarm.fields
         fl["eps"][:] = res.eps

@@ -86,6 +86,7 @@ class DirichletConditions:
     """
 
     def __init__(self, V, bcs: Sequence[DisplacementBC]):
+        """Locate the dofs of ``bcs`` on ``V`` and build their DOLFINx BCs. Collective."""
         d = V.mesh.geometry.dim
         self.V = V
         self.comm = V.mesh.comm
@@ -114,8 +115,12 @@ class DirichletConditions:
                 self.entries.append((bc, int(c_), dofs[0], Vi, dofs[1], name, g, react))
 
     def set_increments(self, t0: float, t1: float) -> bool:
-        """Fill the increment BC values over [t0, t1]; True if any is nonzero (on any
-        rank).  Collective.
+        """Fill the increment BC values over [t0, t1].
+
+        Collective.
+
+        Returns:
+            True if any value is nonzero (on any rank).
         """
         nonzero = 0
         for bc, comp, dofs, Vi, dofs_i, _, g, _ in self.entries:
@@ -128,8 +133,10 @@ class DirichletConditions:
         return bool(self.comm.allreduce(nonzero, op=MPI.MAX))
 
     def reactions(self, b) -> dict:
-        """Reaction force per BC name: the sums of the residual vector ``b`` over the
-        owned dofs assigned to each BC.  Collective.
+        """Reaction force per BC name.
+
+        Collective. The reaction is the sum of the residual vector ``b`` over the owned
+        dofs assigned to each BC.
         """
         arr = b.array_r
         out: dict = {}
@@ -140,8 +147,10 @@ class DirichletConditions:
 
 
 def affine_increment(F_of_t: Callable[[float], np.ndarray]) -> Callable:
-    """BC value for a homogeneous deformation x = F(t) X: the increment at the
-    current position x is (F(t1) F(t0)^{-1} - I) x (valid in both mesh modes).
+    """BC value for a homogeneous deformation x = F(t) X.
+
+    The increment at the current position x is (F(t1) F(t0)^{-1} - I) x (valid in both
+    mesh modes).
     """
 
     def value(x, t0, t1):
@@ -226,8 +235,9 @@ def _n_args(fn) -> int:
 
 
 def _value(value, shape: tuple, ctx: LoadContext, what: str, updaters: list):
-    """UFL expression of a load value (see module doc); old-style ``value(t)`` callables
-    get a Constant refreshed by ``updaters``.
+    """UFL expression of a load value (see module doc).
+
+    Old-style ``value(t)`` callables get a Constant refreshed by ``updaters``.
     """
     mesh = ctx.mesh
     if isinstance(value, ufl.core.expr.Expr):
@@ -311,8 +321,11 @@ def _surface(load, mesh, what: str):
 
 
 def external_forms(loads: Sequence, ctx: LoadContext):
-    """UFL external virtual work of ``loads``: (all terms, the terms that depend on
-    the displacement increment (follower loads), value updaters ``u(t)``).
+    """UFL external virtual work of ``loads``.
+
+    Returns:
+        (all terms, the terms that depend on the displacement increment (follower
+        loads), value updaters ``u(t)``).
     """
     d = ctx.mesh.geometry.dim
     total = follower = None

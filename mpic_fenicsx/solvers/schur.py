@@ -66,8 +66,10 @@ SCHUR_APPROXIMATIONS = ("cell_mean", "particle", "wbfbt", "al")
 
 
 def default_schur(velocity_degree: int, pressure_family: str, pressure_degree: int) -> str:
-    """The Schur approximation used when ``schur=None``, chosen per element pair by
-    ``benchmarks/stokes.py`` (see ``docs/theory_stokes.md``, "Schur complement").
+    """The Schur approximation used when ``schur=None``.
+
+    Chosen per element pair by ``benchmarks/stokes.py`` (see ``docs/theory_stokes.md``,
+    "Schur complement").
 
     Args:
         velocity_degree: Degree of the (continuous) velocity element.
@@ -93,8 +95,9 @@ def default_schur(velocity_degree: int, pressure_family: str, pressure_degree: i
 
 
 def schur_options(kind: str) -> dict:
-    """PETSc options (without prefix) of the Schur split for the approximation ``kind``,
-    on top of :func:`mpic_fenicsx.solvers.stokes._default_fieldsplit_options`.
+    """PETSc options (without prefix) of the Schur split for the approximation ``kind``.
+
+    They go on top of :func:`mpic_fenicsx.solvers.stokes._default_fieldsplit_options`.
     """
     if kind not in SCHUR_APPROXIMATIONS:
         raise ValueError(f"schur={kind!r}: expected one of {SCHUR_APPROXIMATIONS}")
@@ -122,11 +125,14 @@ def schur_options(kind: str) -> dict:
 
 
 class InnerSolveMonitor:
-    """Counts the solves and iterations of sub-KSPs and the solves that ended at their
-    iteration cap (or diverged otherwise); ``reset`` before each outer solve.
+    """Counts the solves and iterations of sub-KSPs.
+
+    Also counts the solves that ended at their iteration cap (or diverged otherwise);
+    ``reset`` before each outer solve.
     """
 
     def __init__(self) -> None:
+        """Monitor with all counts zero."""
         self.solves = 0
         self.iterations = 0
         self.capped = 0
@@ -134,6 +140,7 @@ class InnerSolveMonitor:
         self.reasons: set[str] = set()
 
     def reset(self) -> None:
+        """Set all counts back to zero."""
         self.solves = self.iterations = self.capped = self.max_iterations = 0
         self.reasons = set()
 
@@ -145,6 +152,7 @@ class InnerSolveMonitor:
         self.record(ksp)
 
     def record(self, ksp: PETSc.KSP) -> None:
+        """Count the last solve of ``ksp`` (its iterations and, if it failed, its reason)."""
         its = int(ksp.getIterationNumber())
         self.solves += 1
         self.iterations += its
@@ -157,6 +165,7 @@ class InnerSolveMonitor:
             self.reasons.add(reason_name(reason))
 
     def summary(self) -> dict:
+        """The counts of this rank's sub-KSPs as a dict (for solve records)."""
         return {
             "inner_solves": self.solves,
             "inner_iterations": self.iterations,
@@ -167,8 +176,9 @@ class InnerSolveMonitor:
 
 
 class WeightedBFBT:
-    """The ``sqrt(eta)``-weighted lumped velocity mass of w-BFBT, reduced and composed
-    on the Schur preconditioning matrix for PCLSC.
+    """The ``sqrt(eta)``-weighted lumped velocity mass of w-BFBT.
+
+    Reduced and composed on the Schur preconditioning matrix for PCLSC.
 
     Args:
         solver: The Stokes solver (its swarm, spaces, constraint and viscosity).
@@ -177,6 +187,7 @@ class WeightedBFBT:
     """
 
     def __init__(self, solver: StokesSolver, boundary_factor: float = 1.0):
+        """Weighted mass form and matrix of ``solver``. Collective."""
         if not (np.isfinite(boundary_factor) and boundary_factor > 0):
             raise ValueError(f"wbfbt_boundary_factor={boundary_factor!r} must be a positive number")
         self.solver = solver
@@ -200,8 +211,10 @@ class WeightedBFBT:
         self._boundary_scale: np.ndarray | None = None
 
     def _boundary_dofs_scale(self, is_u: PETSc.IS) -> np.ndarray:
-        """Per free velocity dof of ``is_u`` (owned): ``boundary_factor`` on the facets
-        where the velocity is constrained (not periodic ones), 1 elsewhere.
+        """Weight factor per free velocity dof of ``is_u`` (owned).
+
+        ``boundary_factor`` on the facets where the velocity is constrained (not
+        periodic ones), 1 elsewhere.
         """
         s = self.solver
         c = s.constraint
@@ -212,7 +225,6 @@ class WeightedBFBT:
         mark = np.zeros(lay.n_owned)
         if self.boundary_factor != 1.0:
             bs = s.V.dofmap.index_map_bs
-            dm = s.V.dofmap
             fdim = tdim - 1
             msh.topology.create_connectivity(fdim, tdim)
             facets = [
@@ -233,8 +245,10 @@ class WeightedBFBT:
         return np.where(m > 0, self.boundary_factor, 1.0)
 
     def update(self, is_u: PETSc.IS, is_p: PETSc.IS) -> None:
-        """Assemble the weighted mass with the current particle fields, reduce it, and
-        set the diagonal of ``Qscale`` (collective).
+        """Assemble the weighted mass with the current fields, reduce it, set ``Qscale``.
+
+        Collective. ``Qscale`` gets the velocity diagonal of the reduced mass (times the
+        boundary factor on constrained facets).
         """
         c = self.solver.constraint
         M = self.M

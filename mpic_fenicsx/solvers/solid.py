@@ -153,6 +153,7 @@ class SolidSolver:
         max_line_search: int = 5,
         regrow_after: int = 2,
     ):
+        """Build the spaces, fields, forms and linear solver. Collective."""
         if mode not in ("follow", "reset"):
             raise ValueError(f"mode must be 'follow' or 'reset', got mode={mode!r}")
         self.kin = make_kinematics(kinematics, material)
@@ -275,10 +276,10 @@ class SolidSolver:
 
     # ---------------------------------------------------------- public hooks
     def update_material(self) -> None:
-        """Material update at the current iterate ``du``: refreshes the particle stress
-        and tangent fields of the forms and the trial state (:attr:`trial_state`).
+        """Material update at the current iterate ``du``.
 
-        Collective.
+        Collective. Refreshes the particle stress and tangent fields of the forms and the
+        trial state (:attr:`trial_state`).
 
         Raises:
             IncrementDiverged: inverted or non-finite particle state (on any rank).
@@ -286,14 +287,19 @@ class SolidSolver:
         self._update_material()
 
     def assemble_residual(self) -> tuple[float, float, dict]:
-        """Assemble the residual F_int - F_ext into :attr:`b` (zero on the Dirichlet dofs
-        of ``bcs``); returns (||F_int||, ||F_ext||, reactions by BC name).  Collective.
+        """Assemble the residual F_int - F_ext into :attr:`b`.
+
+        Collective. The residual is zero on the Dirichlet dofs of ``bcs``.
+
+        Returns:
+            (||F_int||, ||F_ext||, reactions by BC name).
         """
         return self._assemble_residual()
 
     def assemble_tangent(self) -> None:
-        """Assemble the stiffness (material, geometric and load stiffness) into :attr:`A`
-        with identity rows on the Dirichlet dofs.  Collective.
+        """Assemble the stiffness (material, geometric and load stiffness) into :attr:`A`.
+
+        Collective. The Dirichlet dofs get identity rows.
         """
         A = self.A
         A.zeroEntries()
@@ -301,8 +307,10 @@ class SolidSolver:
         A.assemble()
 
     def assemble_external(self, t: float, out) -> None:
-        """External force at load time t and the current iterate into the PETSc vector
-        ``out`` (zero on the Dirichlet dofs); leaves the loads set to time t.  Collective.
+        """External force at load time t and the current iterate into the vector ``out``.
+
+        Collective. ``out`` is zero on the Dirichlet dofs; the loads are left set to
+        time t.
         """
         self.set_time(t)
         _zero(out)
@@ -331,22 +339,27 @@ class SolidSolver:
 
     @property
     def trial_state(self):
-        """(material result, F_{n+1} (n, 3, 3) or None (small strain), Cauchy stress
-        (n, 3, 3)) of the last :meth:`update_material`, or None before the first one.
+        """The trial state of the last :meth:`update_material` (None before the first).
+
+        (material result, F_{n+1} (n, 3, 3) or None (small strain), Cauchy stress
+        (n, 3, 3)).
         """
         return self._trial
 
     def increment(self, t0: float, t1: float, rec: IncrementRecord) -> None:
-        """Newton iterations of one (sub-)increment t0 -> t1, filling ``rec``; the override
-        point for solvers with other constraints.  Raise :class:`IncrementDiverged` to make
-        :meth:`step` cut back.
+        """Newton iterations of one (sub-)increment t0 -> t1, filling ``rec``.
+
+        Collective. The override point for solvers with other constraints; raise
+        :class:`IncrementDiverged` to make :meth:`step` cut back.
         """
         self._increment(t0, t1, rec)
 
     def commit_increment(self) -> None:
-        """Accept the converged iterate: particle state from :attr:`trial_state`, then move
-        the mesh (``"follow"``) or the particles (``"reset"``); the override point for
-        state that must be committed before particles move.
+        """Accept the converged iterate.
+
+        Collective. The particle state comes from :attr:`trial_state`, then the mesh
+        (``"follow"``) or the particles (``"reset"``) move; the override point for state
+        that must be committed before particles move.
         """
         self._commit()
 
@@ -384,8 +397,9 @@ class SolidSolver:
         return fint, fext, reactions, self.b.norm()
 
     def _line_search(self, r_old: float, rec: IncrementRecord):
-        """Backtrack along dU from the current du; leaves du at the accepted point and
-        :attr:`b` holding its residual.
+        """Backtrack along dU from the current du.
+
+        Leaves du at the accepted point and :attr:`b` holding its residual.
         """
         du = self.du.x.petsc_vec
         u0 = du.copy()
@@ -415,9 +429,11 @@ class SolidSolver:
         return self._residual_at()
 
     def _increment(self, t0: float, t1: float, rec: IncrementRecord) -> None:
-        """Newton iterations of one increment.  Iteration 0 is the predictor from
-        du = 0 with the prescribed increments imposed on the correction (lifting),
-        so that the boundary values enter smoothly; later corrections are homogeneous.
+        """Newton iterations of one increment.
+
+        Iteration 0 is the predictor from du = 0 with the prescribed increments imposed
+        on the correction (lifting), so that the boundary values enter smoothly; later
+        corrections are homogeneous.
         """
         du = self.du
         du.x.array[:] = 0.0
@@ -497,8 +513,9 @@ class SolidSolver:
         restore_state(self, st)
 
     def step(self, t1: float, raise_on_failure: bool = True) -> StepResult:
-        """Advance from ``self.t`` to ``t1`` (one increment, halved on failure, regrown
-        after ``regrow_after`` successes).
+        """Advance from ``self.t`` to ``t1``.
+
+        One increment, halved on failure, regrown after ``regrow_after`` successes.
 
         Collective. Each sub-increment is committed (particle state, then the mesh or
         the particles move) only when its Newton iterations converged; a sub-increment
@@ -554,10 +571,11 @@ class SolidSolver:
                 if depth > self.max_cutbacks:
                     last = rec.residuals[-1] if rec.residuals else float("nan")
                     result.reason = (
-                        f"increment {index} (t = {t_start:g} -> {t_end:g}) did not converge after "
-                        f"{self.max_cutbacks} cut-backs: sub-increment {t0:g} -> {te:g} failed "
-                        f"({e}); last residual norm {last:.6e}; reached t = {self.t:g} with {len(result.committed)} "
-                        f"sub-increment(s) committed, the particles and the mesh are those at t = {self.t:g}"
+                        f"increment {index} (t = {t_start:g} -> {t_end:g}) did not converge "
+                        f"after {self.max_cutbacks} cut-backs: sub-increment {t0:g} -> {te:g} "
+                        f"failed ({e}); last residual norm {last:.6e}; reached t = {self.t:g} "
+                        f"with {len(result.committed)} sub-increment(s) committed, the "
+                        f"particles and the mesh are those at t = {self.t:g}"
                     )
                     if raise_on_failure:
                         raise IncrementFailed(
@@ -580,8 +598,9 @@ class SolidSolver:
                 result.failed.append(rec)
                 result.reason = rec.reason
                 e.add_note(
-                    f"SolidSolver.step: increment {index} (t = {t_start:g} -> {t_end:g}) stopped in sub-increment "
-                    f"{t0:g} -> {te:g}; reached t = {self.t:g}, whose state is kept"
+                    f"SolidSolver.step: increment {index} (t = {t_start:g} -> {t_end:g}) "
+                    f"stopped in sub-increment {t0:g} -> {te:g}; reached t = {self.t:g}, "
+                    "whose state is kept"
                 )
                 raise
             rec.converged = True
@@ -607,6 +626,7 @@ class SolidSolver:
     # ---------------------------------------------------------- output
     @property
     def converged_history(self) -> list[IncrementRecord]:
+        """The records of the converged (committed) sub-increments, oldest first."""
         return [r for r in self.history if r.converged]
 
     def von_mises(self) -> np.ndarray:

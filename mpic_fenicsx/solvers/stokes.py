@@ -86,6 +86,7 @@ __all__ = ["ELEMENT_PAIRS", "StokesSolver", "reason_name"]
 
 
 def reason_name(reason: int, kind: str = "KSP") -> str:
+    """Name of a PETSc converged reason (``kind`` "KSP" or "SNES"), else its number as text."""
     cls = PETSc.KSP.ConvergedReason if kind == "KSP" else PETSc.SNES.ConvergedReason
     for k in dir(cls):
         if not k.startswith("_") and getattr(cls, k) == reason:
@@ -207,6 +208,7 @@ class StokesSolver(NullSpaceMixin):
         al_velocity: str = "direct",
         al_weight: str = "viscosity",
     ):
+        """Build the spaces, constraint, forms and linear solver. Collective."""
         if solver not in ("fieldsplit", "direct"):
             raise ValueError(f"solver={solver!r}: expected 'fieldsplit' or 'direct'")
         if schur_weight not in (None, "cell_mean", "particle"):
@@ -236,8 +238,9 @@ class StokesSolver(NullSpaceMixin):
             names.update(fields)
         if names["eta"] not in swarm.fields:
             raise ValueError(
-                f"the swarm has no viscosity field {names['eta']!r} (fields: {sorted(swarm.fields)}); "
-                f"add it with swarm.add_field({names['eta']!r}) and fill it (e.g. by the rheology)"
+                f"the swarm has no viscosity field {names['eta']!r} "
+                f"(fields: {sorted(swarm.fields)}); add it with "
+                f"swarm.add_field({names['eta']!r}) and fill it (e.g. by the rheology)"
             )
         self.swarm = swarm
         self.mesh = msh = swarm.mesh
@@ -416,10 +419,14 @@ class StokesSolver(NullSpaceMixin):
         return covered
 
     def assemble(self):
-        """Assemble A (and the preconditioner) and b with the current particle fields;
-        reduce them. Returns (A_r, b_r). Collective; a negative or non-finite viscosity
-        on any rank raises ``ValueError`` on every rank (0 is allowed: a fully softened,
-        cohesionless particle carries no viscous stress).
+        """Assemble A (and the preconditioner) and b with the current particle fields.
+
+        Collective. A negative or non-finite viscosity on any rank raises ``ValueError``
+        on every rank (0 is allowed: a fully softened, cohesionless particle carries no
+        viscous stress).
+
+        Returns:
+            The reduced (A_r, b_r).
         """
         with agreed(self.comm, "StokesSolver.assemble"):
             eta = self.swarm.fields[self.field_names["eta"]]
@@ -428,8 +435,9 @@ class StokesSolver(NullSpaceMixin):
             if bad.any():
                 i = int(np.flatnonzero(bad)[0])
                 raise ValueError(
-                    f"viscosity field {self.field_names['eta']!r} must be finite and >= 0 at every particle: "
-                    f"{int(bad.sum())} particle(s) are not, e.g. {flat[i].tolist()} at x = {self.swarm.x[i].tolist()}"
+                    f"viscosity field {self.field_names['eta']!r} must be finite and >= 0 at "
+                    f"every particle: {int(bad.sum())} particle(s) are not, e.g. "
+                    f"{flat[i].tolist()} at x = {self.swarm.x[i].tolist()}"
                 )
         A = self.A
         A.zeroEntries()
@@ -460,8 +468,10 @@ class StokesSolver(NullSpaceMixin):
         return self._Ar, self._br
 
     def _update_eta_cell(self, f=None, eta=None) -> None:
-        """eta_K = sum_p w_p eta_p / sum_p w_p over the particles of each owned cell,
-        into ``f`` (default ``self.eta_cell``) from ``eta`` (default the viscosity field).
+        """eta_K = sum_p w_p eta_p / sum_p w_p over the particles of each owned cell.
+
+        Written into ``f`` (default ``self.eta_cell``) from ``eta`` (default the
+        viscosity field).
         """
         sw = self.swarm
         f = self.eta_cell if f is None else f
@@ -569,23 +579,26 @@ class StokesSolver(NullSpaceMixin):
                 else ""
             )
             raise RuntimeError(
-                f"Stokes linear solve ({self.solver_type}) did not converge: {info['reason']} after "
-                f"{info['ksp_iterations']} iterations (residual {info['residual_norm']:.3e}){inner}"
+                f"Stokes linear solve ({self.solver_type}) did not converge: {info['reason']} "
+                f"after {info['ksp_iterations']} iterations "
+                f"(residual {info['residual_norm']:.3e}){inner}"
             )
         if info.get("capped_inner_solves", 0) > 0:
             raise RuntimeError(
-                f"Stokes linear solve (fieldsplit, schur={self.schur!r}): {info['capped_inner_solves']} of "
-                f"{info['inner_solves']} inner solves did not converge ({', '.join(info['inner_failure_reasons'])}; "
-                f"longest {info['inner_max_iterations']} iterations); the outer result is not used. Raise "
-                "fieldsplit_u_ksp_max_it or choose another schur= approximation"
+                f"Stokes linear solve (fieldsplit, schur={self.schur!r}): "
+                f"{info['capped_inner_solves']} of {info['inner_solves']} inner solves did not "
+                f"converge ({', '.join(info['inner_failure_reasons'])}; longest "
+                f"{info['inner_max_iterations']} iterations); the outer result is not used. "
+                "Raise fieldsplit_u_ksp_max_it or choose another schur= approximation"
             )
         true = self._relative_residual(Ar, br, self.x_r)
         info["true_residual"] = true
         if not (true <= self.true_residual_tol):
             raise RuntimeError(
-                f"Stokes linear solve ({self.solver_type}) reported {info['reason']}, but the true relative "
-                f"residual is {true:.3e} > true_residual_tol={self.true_residual_tol:g} (an ill-conditioned "
-                "system: extreme viscosity contrast?)"
+                f"Stokes linear solve ({self.solver_type}) reported {info['reason']}, but the "
+                f"true relative residual is {true:.3e} > "
+                f"true_residual_tol={self.true_residual_tol:g} (an ill-conditioned system: "
+                "extreme viscosity contrast?)"
             )
         self._expand()
         return info
@@ -605,8 +618,9 @@ class StokesSolver(NullSpaceMixin):
         self._remove_null_components()
 
     def residual(self) -> float:
-        """Relative residual ||A_r(fields) x_r - b_r|| / ||b_r|| of the last solution with
-        the current particle fields (re-assembled).
+        """Relative residual ||A_r(fields) x_r - b_r|| / ||b_r|| of the last solution.
+
+        Collective. A_r and b_r are re-assembled with the current particle fields.
         """
         Ar, br = self.assemble()
         # the reduced solution as solved (before the null components were removed from
@@ -636,7 +650,13 @@ class StokesSolver(NullSpaceMixin):
         updated and the residual of the current state is assembled with them; the
         iteration stops when it is below ``rtol``.
 
+        Collective.
+
         Args:
+            update_viscosity: ``update_viscosity(u, p)`` refreshing the particle fields, or
+                None for one linear solve.
+            rtol: Relative residual below which the Picard iterations stop.
+            max_it: Most Picard iterations (>= 1).
             on_fail: ``"raise"`` (RuntimeError when Picard stops at ``max_it``) or
                 ``"return"`` (the info says so: ``converged`` False, ``hit_cap`` True).
 
@@ -682,7 +702,8 @@ class StokesSolver(NullSpaceMixin):
         self.last_info = info
         if hist[-1] >= rtol and on_fail == "raise":
             raise RuntimeError(
-                f"Picard iterations did not converge in max_it={max_it}: residual {hist[-1]:.3e} >= rtol={rtol:g}"
+                f"Picard iterations did not converge in max_it={max_it}: "
+                f"residual {hist[-1]:.3e} >= rtol={rtol:g}"
             )
         return info
 
@@ -699,9 +720,11 @@ class StokesSolver(NullSpaceMixin):
         tangent: float = 1.0,
         **kwargs,
     ) -> dict:
-        """Newton (Picard start, line search, optional SPD tangent) on the reduced system; see
-        :func:`mpic_fenicsx.solvers.stokes_newton.solve_newton` for the arguments
-        (``picard_it``, ``spd``, ``max_backtracks``, ``residual_reference``, ``on_fail``).
+        """Newton (Picard start, line search, optional SPD tangent) on the reduced system.
+
+        Collective. See :func:`mpic_fenicsx.solvers.stokes_newton.solve_newton` for the
+        arguments (``picard_it``, ``spd``, ``max_backtracks``, ``residual_reference``,
+        ``on_fail``).
         """
         from mpic_fenicsx.solvers.stokes_newton import solve_newton
 
@@ -720,9 +743,7 @@ class StokesSolver(NullSpaceMixin):
 
 
 def _merge_options(prefix: str, defaults: dict, user: dict | None) -> dict:
-    """Defaults, then what the options database already holds under ``prefix`` (the
-    command line), then ``user``.
-    """
+    """Defaults, then the options database under ``prefix`` (command line), then ``user``."""
     db = PETSc.Options()
     out = {}
     for k, v in defaults.items():

@@ -113,9 +113,9 @@ def al_options(velocity: str) -> dict:
 
 
 def block_diagonal_inverse(W: PETSc.Mat) -> PETSc.Mat:
-    """The exact inverse of a block-diagonal AIJ matrix whose blocks are owned by one rank
-    (the mass matrix of a discontinuous space: one block per cell).
+    """The exact inverse of a block-diagonal AIJ matrix whose blocks are owned by one rank.
 
+    Such a matrix is the mass matrix of a discontinuous space: one block per cell.
     Collective. The blocks are found from the sparsity pattern: the rows of one block
     have the same (sorted) columns, which are the block's rows.
 
@@ -138,7 +138,8 @@ def block_diagonal_inverse(W: PETSc.Mat) -> PETSc.Mat:
         nb = int(nnz[0]) if n else 0
         if n and not np.all(nnz == nb):
             raise ValueError(
-                f"block_diagonal_inverse: rows have {sorted(set(nnz.tolist()))} entries; expected equal blocks"
+                f"block_diagonal_inverse: rows have {sorted(set(nnz.tolist()))} entries; "
+                "expected equal blocks"
             )
         if n % max(nb, 1):
             raise ValueError(
@@ -161,7 +162,8 @@ def block_diagonal_inverse(W: PETSc.Mat) -> PETSc.Mat:
         if np.any(~np.isfinite(det) | (np.abs(det) <= 1e-14 * scale)):
             i = int(np.flatnonzero(~np.isfinite(det) | (np.abs(det) <= 1e-14 * scale))[0])
             raise ValueError(
-                f"block_diagonal_inverse: the block of rows {R[i].tolist()} is singular ({blocks[i].tolist()})"
+                f"block_diagonal_inverse: the block of rows {R[i].tolist()} is singular "
+                f"({blocks[i].tolist()})"
             )
         inv = np.linalg.inv(blocks).reshape(-1, nb)
     out = np.empty_like(vals)
@@ -182,6 +184,7 @@ class AugmentedLagrangian:
     """
 
     def __init__(self, solver: StokesSolver, gamma: float, weight: str = "viscosity"):
+        """Augmented Lagrangian of ``solver``; arguments as in the class docstring."""
         if not (isinstance(gamma, (int, float)) and np.isfinite(gamma) and gamma > 0):
             raise ValueError(f"al_gamma={gamma!r} must be a positive number")
         if weight not in AL_WEIGHTS:
@@ -213,8 +216,8 @@ class AugmentedLagrangian:
         with agreed(s.comm, "AugmentedLagrangian: pressure numbering"):
             if is_p.getLocalSize() != nq:
                 raise ValueError(
-                    f"schur='al': {nq - is_p.getLocalSize()} pressure dofs are constrained on this rank; "
-                    "the augmented Lagrangian needs every pressure dof free"
+                    f"schur='al': {nq - is_p.getLocalSize()} pressure dofs are constrained on "
+                    "this rank; the augmented Lagrangian needs every pressure dof free"
                 )
         # the reduced pressure dofs are the owned pressure dofs in DOLFINx's order (all
         # free), so the pressure sub-space numbering of Q's matrix is that of is_p
@@ -223,8 +226,9 @@ class AugmentedLagrangian:
         return inv
 
     def update(self, Ar: PETSc.Mat) -> None:
-        """Form ``W^{-1}``, ``K_g`` and the Schur preconditioner from the reduced system
-        ``Ar`` (collective; after the cell-mean viscosity was updated).
+        """Form ``W^{-1}``, ``K_g`` and the Schur preconditioner from the reduced ``Ar``.
+
+        Collective; call it after the cell-mean viscosity was updated.
         """
         s = self.solver
         is_p = s.constraint.reduced_is(1)
@@ -261,8 +265,9 @@ class AugmentedLagrangian:
             Weta_inv.destroy()
 
     def transform(self, r: PETSc.Vec, out: PETSc.Vec) -> None:
-        """``out = r + g [B^T W^{-1} r_p; 0]``: the row operation that turns ``K`` into
-        ``K_g`` (``K_g = T K``), applied to a residual.
+        """``out = r + g [B^T W^{-1} r_p; 0]``, applied to a residual ``r``.
+
+        Collective. It is the row operation that turns ``K`` into ``K_g`` (``K_g = T K``).
         """
         is_p = self.solver.constraint.reduced_is(1) if self._is_p is None else self._is_p
         rp = r.getSubVector(is_p)
@@ -283,9 +288,10 @@ class AugmentedLagrangian:
         return pc
 
     def attach(self, ksp: PETSc.KSP) -> None:
-        """Make the preconditioner of ``ksp`` (whose operator is the plain ``K``) the
-        fieldsplit PC of ``K_g`` after the row operation ``T``: ``K_g^{-1} T = K^{-1}``,
-        so the outer Krylov method and its tolerance see the original residual.
+        """Precondition ``ksp`` (operator: the plain ``K``) by ``K_g``'s fieldsplit PC after ``T``.
+
+        Collective. ``K_g^{-1} T = K^{-1}``, so the outer Krylov method and its
+        tolerance see the original residual.
         """
         pc = self._pc
         pc.setFromOptions()

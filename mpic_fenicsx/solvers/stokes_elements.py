@@ -1,5 +1,7 @@
-"""Velocity/pressure element pairs of :class:`~mpic_fenicsx.solvers.stokes.StokesSolver`
-and the refusal of those that are not inf-sup stable.
+"""Velocity/pressure element pairs of the Stokes solver and the refusal of unstable ones.
+
+The solver is :class:`~mpic_fenicsx.solvers.stokes.StokesSolver`; a pair that is not
+inf-sup stable raises ``ValueError``.
 
 Stable pairs (Boffi, Brezzi & Fortin 2013): Taylor-Hood ``P_k-P_{k-1}`` (k >= 2),
 ``P_k-P_{k-2}disc`` (P2-P0, P3-P1disc) on simplices, ``Q_k-P_{k-1}disc`` (Q2-P1disc)
@@ -48,14 +50,15 @@ def check_pair(fu: str, ku: int, fp: str, kp: int, cell: basix.CellType) -> None
         )
     if fp in ("Lagrange", "P", "CG", "Q") and kp >= ku:
         raise ValueError(
-            f"elements={pair}: equal-order (or higher-order) continuous pressure is not inf-sup stable "
-            "(the pressure would show spurious modes); use 'P2-P1' (Taylor-Hood), 'P3-P2' or 'P2-P0'"
+            f"elements={pair}: equal-order (or higher-order) continuous pressure is not "
+            "inf-sup stable (the pressure would show spurious modes); use 'P2-P1' "
+            "(Taylor-Hood), 'P3-P2' or 'P2-P0'"
         )
     simplex = cell in (basix.CellType.triangle, basix.CellType.tetrahedron)
     if fp == "DPC" and simplex:
         raise ValueError(
-            f"elements={pair}: DPC pressures exist on quadrilaterals/hexahedra only, not on {cell.name}; "
-            "use 'P2-P0' or 'P2-P1' on simplices"
+            f"elements={pair}: DPC pressures exist on quadrilaterals/hexahedra only, not on "
+            f"{cell.name}; use 'P2-P0' or 'P2-P1' on simplices"
         )
     # discontinuous pressures: P_k-P_{k-2}disc (P2-P0, P3-P1disc) and Q_k-P_{k-1}disc are
     # stable; P_k-P_{k-1}disc on simplices (P2-P1disc) is not for k < 4 in 2D (Scott-Vogelius
@@ -67,7 +70,7 @@ def check_pair(fu: str, ku: int, fp: str, kp: int, cell: basix.CellType) -> None
         )
     if fp == "DG" and kp > ku - 2:
         raise ValueError(
-            f"elements={pair}: a discontinuous degree-{kp} pressure with a degree-{ku} velocity is not "
-            "inf-sup stable (P2-P1disc locks or shows spurious pressure modes); use 'P2-P0' "
-            "(or 'P3-P1disc'), or 'Q2-P1disc' on quadrilaterals"
+            f"elements={pair}: a discontinuous degree-{kp} pressure with a degree-{ku} "
+            "velocity is not inf-sup stable (P2-P1disc locks or shows spurious pressure "
+            "modes); use 'P2-P0' (or 'P3-P1disc'), or 'Q2-P1disc' on quadrilaterals"
         )

@@ -1,4 +1,6 @@
-"""Newton (with Picard start and line search) for the particle Stokes problem of a :class:`StokesSolver`.
+"""Newton (Picard start, line search) for the particle Stokes problem of a StokesSolver.
+
+The solver is :class:`~mpic_fenicsx.solvers.stokes.StokesSolver`.
 
 The residual ``F(u, p)`` is integrated at the particles; both it and its Jacobian are
 reduced with the solver's constraint, ``F_r = P^T F(P x_r + g)`` and ``J_r = P^T J P``
@@ -97,8 +99,8 @@ def _check_args(
         and (beta < 1.0 or spd is not None or picard_it > 0)
     ):
         raise ValueError(
-            f"tangent={tangent!r}, spd={spd!r}, picard_it={picard_it!r} with stress= needs viscosity= too "
-            "(the frozen Picard viscosity)"
+            f"tangent={tangent!r}, spd={spd!r}, picard_it={picard_it!r} with stress= needs "
+            "viscosity= too (the frozen Picard viscosity)"
         )
     for name, val, lo in (
         ("max_it", max_it, 1),
@@ -275,6 +277,7 @@ def solve_newton(
     holds the last iterate.
 
     Args:
+        solver: The Stokes solver (its spaces, constraint, particle fields and state).
         viscosity: ``D -> eta`` returning a UFL expression of the strain-rate tensor D
             (and particle fields via ``swarm.ufl_field``, the pressure ``solver.p``);
             the stress is ``2 eta(D) D + tau_e`` with the particle field ``tau_e`` held
@@ -287,7 +290,8 @@ def solve_newton(
             of the Picard operator (needed by ``tangent < 1``, ``spd``,
             ``picard_it > 0``, and by the Picard step that follows a failed line
             search; without it that step is skipped).
-        rtol, atol: Stop at ``||F_r|| <= max(rtol ||F_ref||, atol)``.
+        rtol: Relative tolerance: stop at ``||F_r|| <= max(rtol ||F_ref||, atol)``.
+        atol: Absolute tolerance of the same test.
         max_it: The iteration cap (Picard and Newton iterations together).
         linear_solver: ``"direct"`` (MUMPS) or ``"fieldsplit"``; default: the
             solver type this StokesSolver was built with.
@@ -342,7 +346,8 @@ def solve_newton(
             )
     elif not (np.isfinite(residual_reference) and residual_reference > 0):
         raise ValueError(
-            f"residual_reference={residual_reference!r} must be a positive number, 'initial' or 'zero'"
+            f"residual_reference={residual_reference!r} must be a positive number, "
+            "'initial' or 'zero'"
         )
     Fu, J, J_P, pre, eta, eta_cell = _forms(solver, viscosity, stress, beta, spd, linear_solver)
     # the Picard operator (start, and fallback of a failed line search) needs eta(D)
@@ -575,6 +580,7 @@ def solve_newton(
     if not converged and on_fail == "raise":
         raise RuntimeError(
             f"Newton did not converge: {reason} after {k} iterations, residual {hist[-1]:.3e} "
-            f"(relative {hist[-1] / ref:.3e}, rtol={rtol:g}); pass on_fail='return' to keep the last iterate"
+            f"(relative {hist[-1] / ref:.3e}, rtol={rtol:g}); pass on_fail='return' to keep the "
+            "last iterate"
         )
     return info

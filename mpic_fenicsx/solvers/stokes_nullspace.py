@@ -4,7 +4,8 @@ A mixin of :class:`~mpic_fenicsx.solvers.stokes.StokesSolver` (split from it to 
 one job per module): which rigid body modes the constraints admit, whether the box is
 closed (constant pressure), the orthonormal reduced null vectors, the pinned dofs of
 the direct solver, the partition-independent measure of how far the constant
-pressure is from a null vector, and the removal of the null components after a solve (zero-mean pressure).
+pressure is from a null vector, and the removal of the null components after a solve
+(zero-mean pressure).
 """
 
 from __future__ import annotations
@@ -57,9 +58,10 @@ class NullSpaceMixin:
         return bool(self.comm.allreduce(closed, op=MPI.MIN))
 
     def _nullspace(self):
-        """Null space of the reduced operator: the rigid body modes admitted by the
-        constraints (e.g. the x translation of a periodic free-slip box) and, in a
-        closed box, the constant pressure (orthonormal reduced vectors).
+        """Null space of the reduced operator (orthonormal reduced vectors).
+
+        The rigid body modes admitted by the constraints (e.g. the x translation of a
+        periodic free-slip box) and, in a closed box, the constant pressure.
         """
         c = self.constraint
         vecs = []
@@ -89,8 +91,9 @@ class NullSpaceMixin:
         return self.constraint.restrict(full)
 
     def _find_velocity_null_modes(self) -> list:
-        """Rigid body modes that satisfy the homogeneous constraints (P R m = m); they
-        have D(m) = 0, so they are in the kernel of the velocity operator.
+        """Rigid body modes that satisfy the homogeneous constraints (P R m = m).
+
+        They have D(m) = 0, so they are in the kernel of the velocity operator.
         """
         c = self.constraint
         lay = c.layout
@@ -163,8 +166,10 @@ class NullSpaceMixin:
         return pins
 
     def _owned_dof_keys(self) -> np.ndarray:
-        """(n_owned, 4) sort keys of the owned dofs of the layout: the dof's point
-        (x, y, z) and its block component (velocity component; ``gdim`` for pressure).
+        """(n_owned, 4) sort keys of the owned dofs of the layout.
+
+        A key is the dof's point (x, y, z) and its block component (velocity component;
+        ``gdim`` for pressure).
         """
         lay = self.constraint.layout
         nV = lay.block_offsets[1]
@@ -176,9 +181,11 @@ class NullSpaceMixin:
         return np.vstack([kv, kq]).astype(np.float64)
 
     def _first_by_coordinates(self, local: np.ndarray, keys: np.ndarray) -> int:
-        """Global index of the candidate dof (``local``: owned indices on this rank)
-        with the lexicographically smallest (x, y, z, component) over all ranks, so that
-        the choice does not depend on the partition (collective).
+        """Global index of the candidate dof with the smallest (x, y, z, component).
+
+        Collective. ``local`` holds the owned candidate indices on this rank; the
+        lexicographic minimum over all ranks makes the choice independent of the
+        partition.
         """
         lay = self.constraint.layout
         best = None
@@ -231,7 +238,8 @@ class NullSpaceMixin:
 
     # ----------------------------------------------------------- assembly
     def _pressure_nullspace_residual(self) -> float:
-        """How far the constant pressure is from a null vector of the reduced operator:
+        """How far the constant pressure is from a null vector of the reduced operator.
+
         ``||P^T A 1_p|| / ||P^T A s_p||``, ``s_p`` the interpolant of a smooth
         non-constant pressure (a cosine of the first coordinate over the mesh's extent)
         scaled to the Euclidean norm of ``1_p`` (collective; defined by the mesh
@@ -266,17 +274,20 @@ class NullSpaceMixin:
             if self.comm.rank == 0:
                 ku = self.V.element.basix_element.degree
                 why = (
-                    f"divergence_quadrature='particles' and the weights do not integrate div v exactly (P{ku} "
-                    f"velocity needs moment:{ku - 1} or higher in every cell; mpic_fenicsx.quadrature.weights.weight_report(swarm) counts the "
-                    "cells that fell back to another scheme)"
+                    "divergence_quadrature='particles' and the weights do not integrate div v "
+                    f"exactly (P{ku} velocity needs moment:{ku - 1} or higher in every cell; "
+                    "mpic_fenicsx.quadrature.weights.weight_report(swarm) counts the cells "
+                    "that fell back to another scheme)"
                     if self.divergence_quadrature == "particles"
-                    else "the constraints do not make the boundary flux of every admissible velocity vanish"
+                    else "the constraints do not make the boundary flux of every admissible "
+                    "velocity vanish"
                 )
                 warnings.warn(
-                    f"the constant pressure is not an exact null vector of the Stokes operator (relative residual "
-                    f"{rel:.1e}): {why}. The direct (pinned) solution then carries an O(1) artefact next to the "
-                    "pinned pressure dof, it differs from the fieldsplit (projected) solution, and both depend on "
-                    "the partition; use divergence_quadrature='gauss' (the default)",
+                    "the constant pressure is not an exact null vector of the Stokes operator "
+                    f"(relative residual {rel:.1e}): {why}. The direct (pinned) solution then "
+                    "carries an O(1) artefact next to the pinned pressure dof, it differs from "
+                    "the fieldsplit (projected) solution, and both depend on the partition; "
+                    "use divergence_quadrature='gauss' (the default)",
                     RuntimeWarning,
                     stacklevel=3,
                 )

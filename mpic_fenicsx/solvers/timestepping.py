@@ -137,14 +137,16 @@ def set_function_by_coordinates(
         )
     if data["values"].shape[1] != bs:
         raise ValueError(
-            f"saved values of {f.name!r} have block size {data['values'].shape[1]}, the space has {bs}"
+            f"saved values of {f.name!r} have block size {data['values'].shape[1]}, "
+            f"the space has {bs}"
         )
     f.x.array.reshape(-1, bs)[: len(src)] = data["values"][src]
 
 
 def configure_fieldsplit(solver) -> None:
-    """Set up the KSP of a fieldsplit ``StokesSolver`` with its sub-solver options applied
-    (collective; idempotent).
+    """Set up the KSP of a fieldsplit ``StokesSolver`` with its sub-solver options applied.
+
+    Collective; idempotent.
 
     Workaround: ``StokesSolver._setup_ksp`` removes its options from the PETSc database
     right after ``KSP.setFromOptions``, but PCFieldSplit creates and configures its
@@ -271,6 +273,10 @@ class TimeLoop:
         progress: bool = True,
         coupling: str = "explicit",
     ):
+        """Validate the controls and measure the mesh; arguments as in the class docstring.
+
+        Collective (the smallest cell size and periodic extents are reduced over ranks).
+        """
         from mpic_fenicsx.swarm.advect import TABLEAUS, _check_periodic
 
         self.solver = solver
@@ -283,7 +289,8 @@ class TimeLoop:
         if rheology is not None and getattr(rheology, "elastic", False):
             if dt_e is None:
                 raise ValueError(
-                    "dt_e is required: the rheology has an elastic material (choose dt_e, e.g. eta/mu)"
+                    "dt_e is required: the rheology has an elastic material "
+                    "(choose dt_e, e.g. eta/mu)"
                 )
         self.dt_e = None if dt_e is None else _finite_positive("dt_e", dt_e)
         if isinstance(order, bool) or order not in TABLEAUS:
@@ -414,8 +421,8 @@ class TimeLoop:
             dt = min(dt, tn - self.t)
         if not math.isfinite(dt):
             raise ValueError(
-                "no finite time step: the velocity is zero and dt_max, dt_e and output_times give no bound; "
-                "set dt_max"
+                "no finite time step: the velocity is zero and dt_max, dt_e and output_times "
+                "give no bound; set dt_max"
             )
         return dt
 
@@ -530,9 +537,11 @@ class TimeLoop:
         return info
 
     def _picard_velocity(self, update) -> dict[str, Any]:
-        """Picard iterations stopped by the relative change of the solution,
-        ``max(||u_k - u_{k-1}||_inf / ||u_k||_inf, ||p_k - p_{k-1}||_inf / ||p_k||_inf)``
-        (collective); the rheology fields are updated after each linear solve.
+        """Picard iterations stopped by the relative change of the solution.
+
+        Collective. The change is
+        ``max(||u_k - u_{k-1}||_inf / ||u_k||_inf, ||p_k - p_{k-1}||_inf / ||p_k||_inf)``;
+        the rheology fields are updated after each linear solve.
         """
         st = self.solver
         hist, its = [], []
@@ -699,8 +708,9 @@ class TimeLoop:
         desc: str = "time loop",
         until: Callable[[dict[str, Any]], bool] | None = None,
     ) -> list[dict]:
-        """Step until ``t >= t_end`` (to round-off), ``steps`` more steps, or ``until``
-        says so (collective).
+        """Step until ``t >= t_end`` (to round-off), ``steps`` more steps, or ``until`` says so.
+
+        Collective.
 
         Args:
             t_end: Stop time.
@@ -845,8 +855,9 @@ class TimeLoop:
         return path
 
     def restore(self, path: str | os.PathLike) -> None:
-        """Load u, p, time, step count, population counters and records saved by
-        :meth:`checkpoint` into this loop (built on the restored swarm; collective).
+        """Load u, p, time, step count, population counters and records of :meth:`checkpoint`.
+
+        Collective. The loop must be built on the restored swarm.
         """
         path = Path(path)
         data = None
@@ -864,7 +875,8 @@ class TimeLoop:
         meta = self.comm.bcast(meta, root=0)
         if meta.get("state_version") != _STATE_VERSION:
             raise ValueError(
-                f"checkpoint state_version={meta.get('state_version')}, this code reads {_STATE_VERSION}"
+                f"checkpoint state_version={meta.get('state_version')}, "
+                f"this code reads {_STATE_VERSION}"
             )
         r0 = self.comm.rank == 0
         set_function_by_coordinates(
@@ -884,7 +896,8 @@ class TimeLoop:
         if meta["population"] is not None:
             if pc is None:
                 raise ValueError(
-                    "the checkpoint has population-control counters but this loop has no population control"
+                    "the checkpoint has population-control counters but this loop has no "
+                    "population control"
                 )
             pc.calls = int(meta["population"]["calls"])
             pc.totals.update(dict(meta["population"]["totals"]))
