@@ -27,6 +27,8 @@
 # (``fig9_curves.png``, ``fig8_von_mises.png``, ``fe2_strip.png``).
 
 # %%
+"""Multiscale PIC for DP and TRIP steels: MPIC vs FEM unit-cell RVEs and an FE² strip."""
+
 from __future__ import annotations
 
 import argparse
@@ -88,6 +90,7 @@ POLICIES = {
 
 
 def parse(argv=None) -> argparse.Namespace:
+    """Parse the command line (``--size``, ``--output``)."""
     p = argparse.ArgumentParser(
         description="DP/TRIP unit cells: MPIC vs FEM RVEs, linear and periodic BCs, FE2 strip"
     )
@@ -111,6 +114,19 @@ def body_fitted() -> bool:
 
 
 def curve(steel, bc, method, prm):
+    """Effective von Mises stress-strain curve of one unit cell under isochoric stretch.
+
+    Args:
+        steel: ``"DP"`` or ``"TRIP"``.
+        bc: RVE boundary condition, ``"linear"`` or ``"periodic"``.
+        method: ``"MPIC"`` (random particles on a regular grid) or ``"FEM"`` (Gauss points
+            on the body-fitted gmsh mesh, or on the regular grid without gmsh).
+        prm: The size parameters (``n``, ``per_cell``, ``h``, ``strains``).
+
+    Returns:
+        The curve (logarithmic strain, von Mises stress in GPa, phase fractions against
+        their targets) and the RVE.
+    """
     mat, phase, fr = (
         (J2Material([FERRITE, MARTENSITE]), dp_unit_cell(), DP_FRACTIONS)
         if steel == "DP"
@@ -154,6 +170,16 @@ def curve(steel, bc, method, prm):
 
 # %%
 def fe2_strip(prm, policy=None):
+    """Collective. Pull the macro FE² strip through ``prm["strip_strains"]``.
+
+    Args:
+        prm: The size parameters (``strip``: cells along the strip, ``strip_strains``).
+        policy: A key of ``POLICIES`` (RVE reuse policy); ``None`` is ``"none"``.
+
+    Returns:
+        Reactions, time per macro increment (slowest rank), RVE solve counts, and the
+        macro particles' positions, von Mises stress and plastic strain in global id order.
+    """
     comm = MPI.COMM_WORLD
     nx = prm["strip"]
     msh = mesh.create_rectangle(comm, [[0, 0], [nx, 1]], [nx, 1], mesh.CellType.triangle)
@@ -209,9 +235,10 @@ def fe2_strip(prm, policy=None):
 
 # %%
 def plot(out: Path, curves: dict, rves: dict, strip: dict) -> None:
-    import matplotlib
+    """Write the Fig. 9 curves, the Fig. 8 von Mises maps and the FE² strip as PNGs."""
+    import matplotlib as mpl
 
-    matplotlib.use("Agg")
+    mpl.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.6), sharey=True)
@@ -280,6 +307,7 @@ def plot(out: Path, curves: dict, rves: dict, strip: dict) -> None:
 
 # %%
 def main(argv=None) -> dict:
+    """Collective. Run the demo, write ``summary.json`` (and figures), return the summary."""
     args = parse(argv)
     prm = SIZES[args.size]
     comm = MPI.COMM_WORLD

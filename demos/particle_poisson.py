@@ -42,6 +42,8 @@
 # Run with ``mpiexec -n 2 python demos/particle_poisson.py [--size tiny|small|paper]``.
 
 # %%
+"""Poisson with a particle-carried discontinuous conductivity: particles vs DG0 vs reference."""
+
 from __future__ import annotations
 
 import argparse
@@ -81,6 +83,7 @@ LU = {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mump
 
 
 def parse(argv=None) -> argparse.Namespace:
+    """Parse the command line (size, seed, inside conductivity, refinement, output folder)."""
     p = argparse.ArgumentParser(
         description="Poisson with a particle-carried discontinuous conductivity"
     )
@@ -106,6 +109,7 @@ def inside(x: np.ndarray) -> np.ndarray:
 
 
 def k_ufl(mesh, k_in: float):
+    """The conductivity as a UFL conditional: ``k_in`` inside the disc, 1 outside."""
     x = ufl.SpatialCoordinate(mesh)
     r2 = (x[0] - CENTRE[0]) ** 2 + (x[1] - CENTRE[1]) ** 2
     return ufl.conditional(ufl.lt(r2, RADIUS**2), k_in, 1.0)
@@ -121,6 +125,7 @@ def k_ufl(mesh, k_in: float):
 
 # %%
 def boundary_bc(V):
+    """Homogeneous Dirichlet condition on the whole boundary for the space ``V``."""
     mesh = V.mesh
     mesh.topology.create_connectivity(1, 2)
     facets = dolfinx.mesh.exterior_facet_indices(mesh.topology)
@@ -128,6 +133,17 @@ def boundary_bc(V):
 
 
 def solve(V, k, dx, name: str) -> fem.Function:
+    """Collective. Solve ``-div(k grad u) = 1``, ``u = 0`` on the boundary, by LU.
+
+    Args:
+        V: The P1 or P2 space of ``u``.
+        k: The conductivity (a UFL expression or a particle field).
+        dx: The measure of both forms (``ufl.dx`` with a degree, or ``swarm.dx``).
+        name: The name of the solution, also in its PETSc options prefix.
+
+    Returns:
+        The solution.
+    """
     u, v = ufl.TrialFunction(V), ufl.TestFunction(V)
     a = k * ufl.inner(ufl.grad(u), ufl.grad(v)) * dx
     L = fem.Constant(V.mesh, 1.0) * v * dx
@@ -150,7 +166,16 @@ def solve(V, k, dx, name: str) -> fem.Function:
 
 # %%
 class Reference:
+    """The P2 reference solution on a finer mesh and relative errors against it."""
+
     def __init__(self, comm, n: int, k_in: float):
+        """Collective. Solve on an ``n`` x ``n`` unit square with P2 and degree-8 quadrature.
+
+        Args:
+            comm: The communicator of the mesh.
+            n: Cells per side of the reference mesh.
+            k_in: The conductivity inside the disc.
+        """
         self.mesh = dolfinx.mesh.create_unit_square(comm, n, n)
         self.V = fem.functionspace(self.mesh, ("Lagrange", 2))
         self.k = k_ufl(self.mesh, k_in)
@@ -162,6 +187,7 @@ class Reference:
         self._data = {}
 
     def norms(self, w) -> tuple[float, float]:
+        """Collective. The L2 norm and the energy norm (exact ``k``) of ``w``."""
         comm = self.mesh.comm
         l2 = comm.allreduce(fem.assemble_scalar(fem.form(w * w * self.dx)), op=MPI.SUM)
         en = comm.allreduce(
@@ -171,6 +197,15 @@ class Reference:
         return math.sqrt(l2), math.sqrt(en)
 
     def errors(self, uh: fem.Function) -> dict:
+        """Collective. Relative L2 and energy errors of a coarse solution.
+
+        Args:
+            uh: A solution on a mesh nested in the reference mesh, interpolated exactly
+                into the reference space.
+
+        Returns:
+            ``{"l2_rel_err": ..., "energy_rel_err": ...}``.
+        """
         key = id(uh.function_space)
         if key not in self._data:
             self._data[key] = fem.create_interpolation_data(
@@ -193,9 +228,9 @@ class Reference:
 
 # %%
 def _plt():
-    import matplotlib
+    import matplotlib as mpl
 
-    matplotlib.use("Agg")
+    mpl.use("Agg")
     import matplotlib.pyplot as plt
 
     return plt
@@ -207,6 +242,7 @@ def _circle(ax):
 
 
 def picture_solution(uh: fem.Function, path: Path, title: str) -> None:
+    """Collective. Rank 0 draws a filled contour plot of ``uh`` with the circle to ``path``."""
     V = uh.function_space
     nl = V.dofmap.index_map.size_local
     comm = V.mesh.comm
@@ -228,6 +264,7 @@ def picture_solution(uh: fem.Function, path: Path, title: str) -> None:
 
 
 def picture_particles(swarm: Swarm, n: int, path: Path) -> None:
+    """Collective. Rank 0 draws the particles coloured by log10 k over the n x n mesh."""
     comm = swarm.comm
     x = comm.gather(swarm.x, root=0)
     k = comm.gather(swarm.fields["k"], root=0)
@@ -259,6 +296,7 @@ def picture_particles(swarm: Swarm, n: int, path: Path) -> None:
 
 
 def picture_errors(rows: list[dict], baselines: dict, path: Path) -> None:
+    """Plot the particle errors against particles per cell, with the DG0 baselines."""
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.8), dpi=120)
     for ax, key in zip(axes, ("l2_rel_err", "energy_rel_err")):
@@ -287,6 +325,7 @@ def picture_errors(rows: list[dict], baselines: dict, path: Path) -> None:
 
 # %%
 def main(argv=None) -> dict:
+    """Collective. Run the demo, write its outputs and return the summary."""
     args = parse(argv)
     comm = MPI.COMM_WORLD
     cfg = SIZES[args.size]
@@ -408,14 +447,16 @@ def main(argv=None) -> dict:
     if comm.rank == 0:
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
         print(
-            f"particle_poisson ({args.size}, {comm.size} rank(s)): {ncells} cells, {cut} cut by the interface"
+            f"particle_poisson ({args.size}, {comm.size} rank(s)): {ncells} cells, "
+            f"{cut} cut by the interface"
         )
         print(f"{'variant':>24} {'L2 rel err':>11} {'energy rel err':>15}")
         for name, b in baselines.items():
             print(f"{name:>24} {b['l2_rel_err']:>11.3e} {b['energy_rel_err']:>15.3e}")
         for r in rows:
             print(
-                f"{str(r['per_cell']) + '/cell ' + r['scheme']:>24} {r['l2_rel_err']:>11.3e} {r['energy_rel_err']:>15.3e}"
+                f"{str(r['per_cell']) + '/cell ' + r['scheme']:>24} "
+                f"{r['l2_rel_err']:>11.3e} {r['energy_rel_err']:>15.3e}"
             )
         print(json.dumps({"best": summary["best"], "runtime_s": runtime}))
     return summary

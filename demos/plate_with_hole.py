@@ -27,6 +27,8 @@
 # Run with ``mpiexec -n 2 python demos/plate_with_hole.py [--size tiny|small|paper]``.
 
 # %%
+"""Elastoplastic plate with a hole in plane strain: material particles vs Gauss points."""
+
 from __future__ import annotations
 
 import argparse
@@ -58,6 +60,7 @@ SY0, HSW, NSW = 500.0, 93.0, 0.21
 
 
 def parse(argv=None) -> argparse.Namespace:
+    """Parse the command line (size, stretch, weight scheme, seed, output folder)."""
     p = argparse.ArgumentParser(description="Elastoplastic plate with a hole, PIC vs FEM")
     p.add_argument("--size", choices=sorted(SIZES), default="small")
     p.add_argument("--stretch", type=float, default=0.02, help="top displacement / L")
@@ -101,6 +104,15 @@ def plate_mesh(comm, nr: int, nt: int) -> mesh.Mesh:
 
 
 def boundary_conditions(stretch: float):
+    """Symmetry on the left and bottom edges, the top edge pulled to ``stretch * L`` in y.
+
+    Args:
+        stretch: The final top displacement over ``L``, reached at load factor 1.
+
+    Returns:
+        The ``DisplacementBC`` list ``left``, ``bottom``, ``top``.
+    """
+
     def top_value(x, t0, t1):
         v = np.zeros((2, x.shape[1]))
         v[1] = stretch * L * (t1 - t0)
@@ -114,6 +126,7 @@ def boundary_conditions(stretch: float):
 
 
 def material() -> J2Material:
+    """Finite-strain J2 plasticity with Swift hardening (ferrite parameters)."""
     return J2Material(J2Phase(E, NU, SwiftHardening(SY0, HSW, NSW)))
 
 
@@ -134,6 +147,21 @@ def run(
     seed: int = 1,
     comm=MPI.COMM_WORLD,
 ):
+    """Collective. Stretch the plate in ``p["steps"]`` equal increments.
+
+    Args:
+        kind: ``"fem"`` (particles at the degree-2 Gauss points) or ``"pic"`` (random
+            particles, ``p["per_cell"]`` per cell, with ``weights``).
+        p: The size parameters (``nr``, ``nt``, ``per_cell``, ``steps``).
+        stretch: The final top displacement over ``L``.
+        weights: The weight scheme of the random particles.
+        seed: The seed of the random particle positions.
+        comm: The communicator of the mesh.
+
+    Returns:
+        The solver, swarm and mesh, the force-displacement curve, the Newton iterations
+        and rates, the cut-backs, the time per increment and the largest plastic strain.
+    """
     msh = plate_mesh(comm, p["nr"], p["nt"])
     if kind == "fem":
         sw = Swarm.gauss(msh, 2)
@@ -173,6 +201,11 @@ def run(
 
 # %%
 def gather_particles(res):
+    """Collective. Positions, von Mises stress, plastic strain of all particles on rank 0.
+
+    Returns:
+        ``(x, von_mises, eps_p)`` on rank 0, ``None`` on the other ranks.
+    """
     sw, s = res["swarm"], res["solver"]
     comm = sw.comm
     x = comm.gather(sw.x.copy(), root=0)
@@ -184,12 +217,17 @@ def gather_particles(res):
 
 
 def pictures(out: Path, pic: dict, fem_: dict) -> list[str]:
+    """Collective. Rank 0 writes the particle maps and the force-displacement curves.
+
+    Returns:
+        The names of the files written in ``out`` (empty on the other ranks).
+    """
     data = gather_particles(pic)
     if MPI.COMM_WORLD.rank != 0:
         return []
-    import matplotlib
+    import matplotlib as mpl
 
-    matplotlib.use("Agg")
+    mpl.use("Agg")
     import matplotlib.pyplot as plt
 
     x, vm, ep = data
@@ -220,6 +258,7 @@ def pictures(out: Path, pic: dict, fem_: dict) -> list[str]:
 
 # %%
 def main(argv=None) -> dict:
+    """Collective. Run FEM and PIC, write ``summary.json`` and the figures, return the summary."""
     args = parse(argv)
     comm = MPI.COMM_WORLD
     p = SIZES[args.size]
@@ -279,7 +318,8 @@ def main(argv=None) -> dict:
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
         print(
             f"reaction FEM {f_fem:.4f}  PIC {f_pic:.4f}  rel diff {summary['force_rel_diff']:.2e}; "
-            f"max eps_p {pic['max_eps_p']:.4f}; Newton rate FEM {fem_['newton_rate']:.2f} PIC {pic['newton_rate']:.2f}"
+            f"max eps_p {pic['max_eps_p']:.4f}; "
+            f"Newton rate FEM {fem_['newton_rate']:.2f} PIC {pic['newton_rate']:.2f}"
         )
     return summary
 

@@ -48,6 +48,8 @@
 # (``picard_unconverged_steps``).
 
 # %%
+"""Shear bands in a strain-softening viscoelastic-plastic layer (paper §5.1, Fig. 3)."""
+
 from __future__ import annotations
 
 import argparse
@@ -75,7 +77,8 @@ from mpic_fenicsx.solvers.timestepping import TimeLoop
 LX, LY = 8.0, 2.0
 SNAPSHOT_STRAINS = (0.006, 0.03, 0.33, 0.66, 1.0, 1.3)
 SIZES = {
-    # squares in x and y (each cut into 4 triangles), particles per triangle, largest time step (= strain step), final strain
+    # squares in x and y (each cut into 4 triangles), particles per triangle, largest time
+    # step (= strain step), final strain
     "tiny": {
         "nx": 32,
         "ny": 8,
@@ -110,6 +113,7 @@ SIZES = {
 
 
 def parse(argv=None) -> argparse.Namespace:
+    """Parse the command line (size, strain, seeds, solver and nonlinear options, output)."""
     p = argparse.ArgumentParser(
         description="Shear bands in a strain-softening VEP layer (paper §5.1)"
     )
@@ -135,8 +139,8 @@ def parse(argv=None) -> argparse.Namespace:
         "--nonlinear",
         choices=["picard", "newton"],
         default="picard",
-        help="nonlinear solver of each step (newton: consistent tangent, 3 Picard iterations first, "
-        "line search, relative residual 1e-8)",
+        help="nonlinear solver of each step (newton: consistent tangent, 3 Picard iterations "
+        "first, line search, relative residual 1e-8)",
     )
     p.add_argument(
         "--eta-vp",
@@ -173,6 +177,16 @@ def plate_mask(x: np.ndarray) -> np.ndarray:
 
 
 def materials(plate_viscosity: float, eta_vp: float = 0.0) -> list[Material]:
+    """The three materials: softening sample, non-softening plug, viscous plate.
+
+    Args:
+        plate_viscosity: The viscosity of the plates and their teeth.
+        eta_vp: The viscoplastic regularisation viscosity of sample and plug (0: ideally
+            plastic).
+
+    Returns:
+        ``[sample, plug, plate]``, indexed by the particle field ``material``.
+    """
     sample = dict(
         eta=100.0, mu=1e6, cohesion=50.0, friction=0.3, eps_0=0.0, eps_1=1.0, eta_vp=eta_vp
     )
@@ -213,7 +227,7 @@ def build_scene(mesh, args, cfg, h: float):
     rng = np.random.default_rng(args.seed)
     area = LX * (LY - 2 * (PLATE + TOOTH_H))
     r = max(0.75 * h, 0.02)
-    n_seeds = max(4, int(round(args.seed_fraction * area / (math.pi * r * r))))
+    n_seeds = max(4, round(args.seed_fraction * area / (math.pi * r * r)))
     cx = rng.uniform(plug_w, LX - plug_w, n_seeds)
     cy = rng.uniform(PLATE + TOOTH_H, LY - PLATE - TOOTH_H, n_seeds)
     d2 = (x[:, 0, None] - cx[None]) ** 2 + (x[:, 1, None] - cy[None]) ** 2
@@ -227,13 +241,13 @@ def build_scene(mesh, args, cfg, h: float):
 #
 # Rank 0 bins the particles' strain-rate invariant ``edot_II = sqrt(½ D':D')`` onto a
 # pixel grid of half the cell size (the log of the mean per pixel, lightly smoothed). Bands
-# are ridges of this image (smoothed over one cell): where the Hessian has a strongly negative eigenvalue
-# ``λ1 < 0, |λ1| > |λ2|``, the ridge runs along the eigenvector of ``λ2``. The ridge
-# angles from the horizontal (counter-clockwise positive, folded into (−90°, 90°]) of the
-# pixels in the top 20 % of strain rate inside the sample (plates, teeth and plugs
-# excluded) are histogrammed with weights ``|λ1|`` (ridge sharpness); the dominant angles
-# are the two largest peaks of the (5°-smoothed, 180°-periodic) histogram at least 20°
-# apart.
+# are ridges of this image (smoothed over one cell): where the Hessian has a strongly
+# negative eigenvalue ``λ1 < 0, |λ1| > |λ2|``, the ridge runs along the eigenvector of
+# ``λ2``. The ridge angles from the horizontal (counter-clockwise positive, folded into
+# (−90°, 90°]) of the pixels in the top 20 % of strain rate inside the sample (plates,
+# teeth and plugs excluded) are histogrammed with weights ``|λ1|`` (ridge sharpness); the
+# dominant angles are the two largest peaks of the (5°-smoothed, 180°-periodic) histogram
+# at least 20° apart.
 
 
 # %%
@@ -280,6 +294,20 @@ def pixel_images(x, values: dict, nx: int, ny: int) -> dict:
 def band_angles(
     edot_img: np.ndarray, mask: np.ndarray, dx: float, dy: float, quantile: float = 0.8
 ) -> dict:
+    """Histogram of the ridge directions of the strain-rate image, and its dominant angles.
+
+    Args:
+        edot_img: The strain-rate invariant per pixel (rows along y).
+        mask: The pixels of the sample (plates, teeth and plugs excluded).
+        dx: The pixel width.
+        dy: The pixel height.
+        quantile: Only pixels above this quantile of the sample's strain rate count.
+
+    Returns:
+        The two dominant angles (degrees from the horizontal, counter-clockwise
+        positive), the mean angle and the weight fraction of ridges within 30° of the
+        horizontal, the number of ridge pixels, and the histogram with its bin centres.
+    """
     f = _smooth(np.log10(np.maximum(edot_img, 1e-12)), 2.0)  # one cell (two pixels)
     fy, fx = np.gradient(f, dy, dx)
     fyy, fyx = np.gradient(fy, dy, dx)
@@ -334,6 +362,15 @@ def band_angles(
 
 # %%
 def snapshot(loop: TimeLoop, out: Path, cfg: dict, store: list, tag_strain: float) -> None:
+    """Collective. Record the band angles and draw strain rate and plastic strain (rank 0).
+
+    Args:
+        loop: The time loop at an output time.
+        out: The output folder of the PNG.
+        cfg: The size parameters (``nx``, ``ny``: pixels are half a square).
+        store: Rank 0 appends the snapshot's statistics to it.
+        tag_strain: The applied strain this snapshot stands for.
+    """
     sw = loop.swarm
     comm = sw.comm
     D, _, _ = loop.particle_state()
@@ -380,9 +417,9 @@ def snapshot(loop: TimeLoop, out: Path, cfg: dict, store: list, tag_strain: floa
         }
     )
 
-    import matplotlib
+    import matplotlib as mpl
 
-    matplotlib.use("Agg")
+    mpl.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.colors import LogNorm
 
@@ -408,7 +445,7 @@ def snapshot(loop: TimeLoop, out: Path, cfg: dict, store: list, tag_strain: floa
     axs[1].set_title(
         f"plastic strain (dark at 1) and marker stripes; max plastic strain {eps_max:.3g}"
     )
-    sm = plt.cm.ScalarMappable(cmap="Greys", norm=matplotlib.colors.Normalize(0, 1))
+    sm = plt.cm.ScalarMappable(cmap="Greys", norm=mpl.colors.Normalize(0, 1))
     fig.colorbar(sm, ax=axs[1], label="plastic strain", fraction=0.02)
     for a in axs:
         a.set_aspect("equal")
@@ -418,9 +455,10 @@ def snapshot(loop: TimeLoop, out: Path, cfg: dict, store: list, tag_strain: floa
 
 
 def angle_figure(store: list, path: Path) -> None:
-    import matplotlib
+    """Plot the band-angle histograms of the snapshots, with the Coulomb and Roscoe angles."""
+    import matplotlib as mpl
 
-    matplotlib.use("Agg")
+    mpl.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 3.5), dpi=110)
@@ -444,6 +482,7 @@ def angle_figure(store: list, path: Path) -> None:
 
 # %%
 def main(argv=None) -> dict:
+    """Collective. Run the demo, write the snapshots and ``summary.json``, return the summary."""
     args = parse(argv)
     comm = MPI.COMM_WORLD
     cfg = dict(SIZES[args.size])
@@ -486,7 +525,8 @@ def main(argv=None) -> dict:
         dt_e=cfg["dt_max"],
         order=2,
         population=pc,
-        relocate_policy="clamp",  # a particle that an RK stage carries across a wall stays in the box
+        # a particle that an RK stage carries across a wall stays in the box
+        relocate_policy="clamp",
         picard_rtol=args.picard_rtol,
         picard_max_it=args.picard_max_it,
         nonlinear=args.nonlinear,

@@ -53,6 +53,8 @@
 # rank per case).
 
 # %%
+"""Viscoelastic free subduction (paper §5.2, Figs. 5-6): one case, or the sweep a-f."""
+
 from __future__ import annotations
 
 import argparse
@@ -139,6 +141,7 @@ SIZES = {
 
 
 def parse(argv=None) -> argparse.Namespace:
+    """Parse the command line (case or sweep, size and mesh overrides, solver, output)."""
     p = argparse.ArgumentParser(description="Viscoelastic free subduction (paper §5.2)")
     p.add_argument("--size", choices=sorted(SIZES), default="small")
     p.add_argument("--case", choices=sorted(CASES), default="f")
@@ -154,7 +157,8 @@ def parse(argv=None) -> argparse.Namespace:
         "--groups",
         type=int,
         default=1,
-        help="with --sweep: split the ranks into this many groups that run their share of the cases at once",
+        help="with --sweep: split the ranks into this many groups that run their share of "
+        "the cases at once",
     )
     p.add_argument("--mu", type=float, default=None, help="override the core shear modulus [Pa]")
     p.add_argument("--nx", type=int, default=None)
@@ -197,7 +201,8 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument(
         "--figures-only",
         action="store_true",
-        help="redraw the figures of finished cases (--case or --sweep) from their saved output; no solve",
+        help="redraw the figures of finished cases (--case or --sweep) from their saved "
+        "output; no solve",
     )
     p.add_argument(
         "--assemble",
@@ -348,13 +353,13 @@ class Scene:
 #
 # After every step (collective): the **tip depth** (deepest plate particle), the
 # **trench** position ``x_T`` (a proxy: the mean x of the slab at 125 km depth, weighted
-# with a tent in depth so that it moves continuously; see :func:`trench_position`), the **plate velocity** ``v_P``
-# (mean ``u_x`` of the plate particles more than 0.5 behind the trench) and the largest
-# Weissenberg number in the core. Rates are least-squares slopes over a sliding window
-# ``w`` (default 5 dt_e = 100 kyr): trench retreat ``v_T = -dx_T/dt`` (positive when the
-# hinge rolls back over the plate, towards -x; negative for an advancing trench),
-# tip sinking ``v_tip``, and the subduction rate ``v_S = v_P + v_T`` (plate consumed per
-# unit time, in the trench frame).
+# with a tent in depth so that it moves continuously; see :func:`trench_position`), the
+# **plate velocity** ``v_P`` (mean ``u_x`` of the plate particles more than 0.5 behind the
+# trench) and the largest Weissenberg number in the core. Rates are least-squares slopes
+# over a sliding window ``w`` (default 5 dt_e = 100 kyr): trench retreat ``v_T = -dx_T/dt``
+# (positive when the hinge rolls back over the plate, towards -x; negative for an
+# advancing trench), tip sinking ``v_tip``, and the subduction rate ``v_S = v_P + v_T``
+# (plate consumed per unit time, in the trench frame).
 #
 # **Steady state**: the tip reached ``H/2`` above the bottom (the slab is supported) at
 # least two windows ago, and the subduction rate averaged over each quarter (W/2) of the
@@ -365,13 +370,15 @@ class Scene:
 
 # %%
 def particle_velocity(loop) -> np.ndarray:
+    """The Stokes velocity at the loop's local particles, shape (num_local, 2)."""
     return loop.swarm.evaluate(loop.solver.u).reshape(loop.swarm.num_local, -1)
 
 
 def weissenberg(sw, D: np.ndarray, rheology: Rheology, mu_nd: float | None) -> np.ndarray:
-    """``Wi = (eta / mu) edot_II`` per particle with the material viscosity ``eta``
-    (the Maxwell time of the core for its particles; the same modulus is used for every
-    material, so outside the core Wi shows how far from elastic it is).
+    """``Wi = (eta / mu) edot_II`` per particle with the material viscosity ``eta``.
+
+    ``eta / mu`` is the Maxwell time of the core for its particles; the same modulus is used
+    for every material, so outside the core Wi shows how far from elastic it is.
     """
     eta = np.array([m.eta for m in rheology.materials])[sw.fields["material"]]
     e = invariant_II(D) if len(D) else np.zeros(0)
@@ -394,8 +401,9 @@ def trench_position(comm, x: np.ndarray, plate: np.ndarray) -> float:
 
 
 def slab_on_bottom(comm, x: np.ndarray, plate: np.ndarray, xt: float) -> dict:
-    """Where the slab lies on the bottom, relative to the trench proxy (collective): the
-    smallest and largest ``x - x_T`` of plate particles deeper than ``1 - 1.5 H``.
+    """Collective. Where the slab lies on the bottom, relative to the trench proxy.
+
+    The smallest and largest ``x - x_T`` of plate particles deeper than ``1 - 1.5 H``.
     A slab folded back under the plate has ``behind`` > ``ahead``; a slab draped
     forward by a retreating trench lies ahead (``ahead`` > 0, ``behind`` small).
     """
@@ -462,8 +470,9 @@ def rates(history: list[dict], window: float) -> list[dict]:
 
 
 def window_at(v_s: float, w_min: float, advance: float) -> float:
-    """Steady-state window: the time to subduct ``advance`` of plate at rate ``v_s``,
-    at least ``w_min``.
+    """Steady-state window: the time to subduct ``advance`` of plate at rate ``v_s``.
+
+    Never shorter than ``w_min`` (also the window when ``v_s`` is 0).
     """
     return max(w_min, advance / abs(v_s)) if v_s != 0 else w_min
 
@@ -479,10 +488,11 @@ def steady_state(
     """The first record at which the slab is supported and v_S is steady, or None.
 
     At record ``i`` the window ``W`` is :func:`window_at` of the rate there; steady
-    means: the tip has reached a depth of 1 - H/2 at least 2W before, and the mean v_S over ``(t_i - W, t_i]`` differs from
-    the mean over ``(t_i - 2W, t_i - W]`` by at most ``rate_tol`` of its value, and the
-    least-squares trend of v_S across the last window changes it by at most ``rate_tol``
-    of its value as well (both windows holding at least 3 records).
+    means: the tip has reached a depth of 1 - H/2 at least 2W before, and the mean v_S
+    over ``(t_i - W, t_i]`` differs from the mean over ``(t_i - 2W, t_i - W]`` by at most
+    ``rate_tol`` of its value, and the least-squares trend of v_S across the last window
+    changes it by at most ``rate_tol`` of its value as well (both windows holding at
+    least 3 records).
 
     Args:
         history: Per-record diagnostics (:func:`diagnostics`).
@@ -575,6 +585,19 @@ def gather_particles(scene: Scene) -> dict | None:
 
 
 def bin_image(x, v, nx, ny, reduce="mean"):
+    """Mean of particle values per pixel of an ``nx`` x ``ny`` grid over the box.
+
+    Args:
+        x: Particle positions, shape (n, >= 2).
+        v: Values per particle, shape (n,) or (n, m).
+        nx: Pixels along x.
+        ny: Pixels along y.
+        reduce: Only ``"mean"`` is computed.
+
+    Returns:
+        The image, shape (ny, nx) or (ny, nx, m), NaN in empty pixels, and the particle
+        count per pixel, shape (ny, nx).
+    """
     ix = np.clip((x[:, 0] / LX * nx).astype(int), 0, nx - 1)
     iy = np.clip((x[:, 1] / LY * ny).astype(int), 0, ny - 1)
     flat = iy * nx + ix
@@ -592,9 +615,9 @@ def bin_image(x, v, nx, ny, reduce="mean"):
 
 
 def _plt():
-    import matplotlib
+    import matplotlib as mpl
 
-    matplotlib.use("Agg")
+    mpl.use("Agg")
     import matplotlib.pyplot as plt
 
     return plt
@@ -679,12 +702,13 @@ def field_figures(data: dict, cfg: dict, par: dict, out: Path, xt: float, tag: s
                     pivot="tail",
                 )
     ax.set_title(
-        f"case {par['case']}: deviatoric stress invariant, core principal axes (red extension, blue compression)"
+        f"case {par['case']}: deviatoric stress invariant, core principal axes "
+        "(red extension, blue compression)"
     )
     ax.set_aspect("equal")
     ax.set_xlim(x0, x1)
     ax.set_ylim(0, LY)
-    ax.set_xlabel("x (trench proxy at %.2f)" % xt)
+    ax.set_xlabel(f"x (trench proxy at {xt:.2f})")
     fig.tight_layout()
     fig.savefig(out / "stress.png")
     plt.close(fig)
@@ -710,8 +734,9 @@ def case_figures(
 
 
 def redraw_case(out: Path) -> None:
-    """Redraw a finished case's figures from its ``summary.json`` and
-    ``particles_final.npz`` (rank 0; no solve).
+    """Redraw a finished case's figures from its saved output (rank 0; no solve).
+
+    Reads ``summary.json`` and ``particles_final.npz`` in ``out``.
     """
     s = json.loads((out / "summary.json").read_text())
     with np.load(out / "particles_final.npz") as f:
@@ -731,6 +756,15 @@ def redraw_case(out: Path) -> None:
 def history_figures(
     history: list[dict], R: list[dict], ss: dict | None, out: Path, par: dict
 ) -> None:
+    """Write the tip depth (``tip_depth.png``) and the rates (``rates.png``) over time.
+
+    Args:
+        history: Per-record diagnostics (:func:`diagnostics`).
+        R: :func:`rates` of ``history``.
+        ss: The steady state (:func:`steady_state`), marked if not ``None``.
+        out: The output folder.
+        par: :func:`case_parameters` (for the title).
+    """
     plt = _plt()
     t = np.array([h["t"] for h in history]) * T0_YR / 1e6
     fig, ax = plt.subplots(figsize=(5, 3.2), dpi=110)
@@ -1003,8 +1037,10 @@ def run_case(case: str, cfg: dict, args, out: Path, comm=MPI.COMM_WORLD) -> dict
 
 
 def assemble_sweep(base: Path, cases: list[str], comm=MPI.COMM_WORLD, figures: bool = True) -> dict:
-    """Panel figures and a sweep summary from the cases' saved outputs (``summary.json``,
-    and ``panel.npz`` for the figures), however the cases were run (collective).
+    """Collective. Panel figures and a sweep summary from the cases' saved outputs.
+
+    Reads each case's ``summary.json`` (and ``panel.npz`` for the figures), however the
+    cases were run.
     """
     out = {
         "demo": "subduction",
@@ -1057,8 +1093,10 @@ def assemble_sweep(base: Path, cases: list[str], comm=MPI.COMM_WORLD, figures: b
 
 
 def run_sweep(cases: list[str], cfg: dict, args, base: Path, comm=MPI.COMM_WORLD) -> dict:
-    """The cases on ``groups`` sub-communicators at once (contiguous blocks of ranks;
-    group ``g`` runs cases ``g, g + groups, ...``), then :func:`assemble_sweep`.
+    """Collective. Run the cases on ``args.groups`` sub-communicators at once.
+
+    The groups are contiguous blocks of ranks; group ``g`` runs cases ``g, g + groups,
+    ...``; then :func:`assemble_sweep`.
     """
     g = args.groups
     if isinstance(g, bool) or not isinstance(g, int) or not 1 <= g <= comm.size:
@@ -1083,6 +1121,7 @@ def run_sweep(cases: list[str], cfg: dict, args, base: Path, comm=MPI.COMM_WORLD
 
 # %%
 def main(argv=None) -> dict:
+    """Collective. Run one case or the sweep (or redraw their figures); return the summary."""
     args = parse(argv)
     comm = MPI.COMM_WORLD
     cfg = dict(SIZES[args.size])
@@ -1102,7 +1141,8 @@ def main(argv=None) -> dict:
         bad = [c for c in cases if c not in CASES]
         if bad or not cases:
             raise ValueError(
-                f"--cases {args.cases!r}: expected a comma-separated subset of {','.join(sorted(CASES))}"
+                f"--cases {args.cases!r}: expected a comma-separated subset of "
+                f"{','.join(sorted(CASES))}"
             )
         if args.figures_only and comm.rank == 0:
             for c in cases:

@@ -28,6 +28,8 @@
 # Run with ``mpiexec -n 2 python demos/swarm_flow.py [--size tiny|small|paper]``.
 
 # %%
+"""Material particles in a reversing vortex: RK4 advection, migration, population control."""
+
 from __future__ import annotations
 
 import argparse
@@ -54,6 +56,7 @@ SIZES = {
 
 
 def parse(argv=None) -> argparse.Namespace:
+    """Parse the command line (size, seed, RK order, period, stripes, output folder)."""
     p = argparse.ArgumentParser(description=__doc__ or "Particles in a reversing vortex")
     p.add_argument("--size", choices=sorted(SIZES), default="small")
     p.add_argument("--seed", type=int, default=1)
@@ -75,6 +78,15 @@ def parse(argv=None) -> argparse.Namespace:
 
 # %%
 def single_vortex(T: float):
+    """LeVeque's single vortex, reversed at ``T / 2``.
+
+    Args:
+        T: The period: the flow map from 0 to ``T`` is the identity.
+
+    Returns:
+        The velocity ``u(x, t)`` of points ``x`` of shape (n, >= 2), shape (n, 2).
+    """
+
     def u(x: np.ndarray, t: float) -> np.ndarray:
         px, py = np.pi * x[:, 0], np.pi * x[:, 1]
         f = np.cos(np.pi * t / T)
@@ -94,14 +106,15 @@ def single_vortex(T: float):
 
 # %%
 def picture(swarm: Swarm, path: Path, title: str) -> None:
+    """Collective. Rank 0 draws the particles coloured by material to ``path``."""
     comm = swarm.comm
     x = comm.gather(swarm.x, root=0)
     m = comm.gather(swarm.fields["material"], root=0)
     if comm.rank != 0:
         return
-    import matplotlib
+    import matplotlib as mpl
 
-    matplotlib.use("Agg")
+    mpl.use("Agg")
     import matplotlib.pyplot as plt
 
     x, m = np.concatenate(x), np.concatenate(m)
@@ -119,6 +132,7 @@ def picture(swarm: Swarm, path: Path, title: str) -> None:
 
 
 def per_cell_range(swarm: Swarm) -> tuple[int, int]:
+    """Collective. The fewest and the most particles in any owned cell, over all ranks."""
     ppc = swarm.particles_per_cell
     lo = swarm.comm.allreduce(int(ppc.min()) if len(ppc) else 1 << 30, op=MPI.MIN)
     hi = swarm.comm.allreduce(int(ppc.max()) if len(ppc) else 0, op=MPI.MAX)
@@ -131,6 +145,7 @@ def per_cell_range(swarm: Swarm) -> tuple[int, int]:
 
 # %%
 def main(argv=None) -> dict:
+    """Collective. Run the demo, write pictures, particle files and ``summary.json``."""
     args = parse(argv)
     comm = MPI.COMM_WORLD
     cfg = SIZES[args.size]
