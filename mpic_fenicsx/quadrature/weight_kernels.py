@@ -489,6 +489,25 @@ static int ldp(int m, int c, const double* V, const double* b, double w0, double
   return accept(m, c, V, w, b, tol, tmp);
 }
 
+/* Whether no w >= 0 can meet the moments of a cell to tol: the non-negative least-squares
+   fit min ||V w - b||, w >= 0 (m rows: cheap; q particle-major is V column-major) gives
+   the smallest residual of any non-negative w. The exact least-distance solve costs
+   O(c^4) before it finds the same, so a cell with no solution is refused here. Returns
+   1 only when that residual exceeds tol ||b|| by a margin (0 where NNLS stops early).
+   Used from 2m particles on: below, the exact solve is as cheap. */
+static int nnls_misses(int m, int c, const double* q, const double* b, double tol, double* u,
+                       double* work)
+{
+  double r[MPIC_MAXM];
+  if (nnls(m, c, q, b, u, work) != 0) return 0;
+  for (int j = 0; j < m; ++j) r[j] = -b[j];
+  for (int p = 0; p < c; ++p) {
+    const double* v = q + (size_t)p * m;
+    for (int j = 0; j < m; ++j) r[j] += v[j] * u[p];
+  }
+  return norm2(m, r) > 4.0 * tol * norm2(m, b);
+}
+
 int mpic_moment_fit(int ncells, int m, const int* counts, const double* QT, const int64_t* start,
                     const double* b,
                     const double* scale, double tol, int maxit, double* out, int* status)
@@ -511,7 +530,7 @@ int mpic_moment_fit(int ncells, int m, const int* counts, const double* QT, cons
     int st = 0;
     if (c >= m) {
       if (active_set(m, c, q, bi, w0, tol, maxit, wi, work)) st = 1;
-      else {
+      else if (c < 2 * m || !nnls_misses(m, c, q, bi, tol, wi, work)) {
         /* the exact solve works on the moment-major transpose */
         for (int p = 0; p < c; ++p)
           for (int j = 0; j < m; ++j) V[j * c + p] = q[p * m + j];

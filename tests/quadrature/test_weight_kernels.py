@@ -32,6 +32,8 @@ def _reference(V, b, tol):
         (lambda: dolfinx.mesh.create_unit_cube(comm, 6, 6, 6), 12, 1),
         (lambda: dolfinx.mesh.create_unit_cube(comm, 4, 4, 4), 24, 2),
         (lambda: dolfinx.mesh.create_unit_square(comm, 16, 16), 7, 2),
+        # from 2m particles on, infeasible cells are refused by the NNLS residual first
+        (lambda: dolfinx.mesh.create_unit_square(comm, 16, 16), 12, 2),
         (
             lambda: dolfinx.mesh.create_unit_square(
                 comm, 8, 8, cell_type=dolfinx.mesh.CellType.quadrilateral
