@@ -21,7 +21,8 @@ Usage: ``[mpiexec -n P] python benchmarks/assembly.py [--quick]``
    ``--quick`` 16x16) through ``mpic_fenicsx.form(f * swarm.dx)`` for 1, 3, 6, 12, 24
    and 48 particles per cell, weight schemes volume, voronoi, moment:1, moment:2,
    random layout and the regular layout at the nearest perfect square (1, 4, 4, 9, 25,
-   49 particles). Also the relative energy-norm error of a P1 Poisson solution,
+   49 particles; ``moment:k`` only where a cell has at least dim P_k particles, the
+   fewest ``set_weights`` accepts). Also the relative energy-norm error of a P1 Poisson solution,
    ``-Δu = exp(x) sin(3y)``, u = 0 on the boundary, with both forms over
    ``swarm.dx``, against the same problem with a degree-8 Gauss rule. Times: weight
    computation, and one scalar assembly.
@@ -293,6 +294,10 @@ def error_table(comm, n: int, seed: int = 3) -> list[dict]:
             M = mpic_fenicsx.form(f * swarm.dx)
             these = []
             for scheme in SCHEMES:
+                if scheme.startswith("moment:"):
+                    k = int(scheme.split(":")[1])
+                    if actual < (k + 1) * (k + 2) // 2:
+                        continue  # fewer particles than moments: set_weights refuses it
                 swarm.set_weights(scheme)  # its listener already rebinds the form: time afresh
                 swarm._attached.pop("weight_cache", None)
                 comm.barrier()
