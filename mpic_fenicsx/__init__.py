@@ -14,6 +14,8 @@ from mpic_fenicsx.compat import check_versions
 
 check_versions()
 
+# E402: an unsupported DOLFINx/PETSc stack is refused by check_versions() with a clear
+# ImportError before these modules use its API
 from mpic_fenicsx.quadrature.forms import LinearProblem, NonlinearProblem, form  # noqa: E402
 from mpic_fenicsx.swarm import PopulationControl, Swarm  # noqa: E402
 

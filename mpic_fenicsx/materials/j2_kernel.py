@@ -282,7 +282,10 @@ def update_linear(f, be_n, eps_p_n, K, G, sy0, H, tol: float, tangent: bool = Tr
     ep, dg = np.empty(n), np.empty(n)
     y = np.empty(n, dtype=np.int8)
     ct = np.empty((n, 3, 3, 3, 3)) if tangent else np.empty(1)
-    d = lambda a: ffi.cast("double*", a.ctypes.data)  # noqa: E731
+
+    def d(a):
+        return ffi.cast("double*", a.ctypes.data)
+
     bad = lib.mpic_j2_linear(
         n,
         d(f),

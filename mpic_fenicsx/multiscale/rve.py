@@ -379,7 +379,10 @@ class RVE:
                         coeffs.extend([1.0, 1.0, -1.0])
                         offs.append(len(masters))
                 done[sl] = True
-            gl = lambda a: lay.global_indices(0, np.asarray(a, dtype=np.int64))  # noqa: E731
+
+            def gl(a):
+                return lay.global_indices(0, np.asarray(a, dtype=np.int64))
+
             C.add_affine(gl(slaves), offs, gl(masters), coeffs, 0.0)
         b_full = (bnodes[:, None] * d + np.arange(d)[None, :]).reshape(-1)
         Xb = np.repeat(x[bnodes], d, axis=0)

@@ -298,7 +298,10 @@ class StokesSolver(NullSpaceMixin):
         p, q = ufl.TrialFunction(self.Q), ufl.TestFunction(self.Q)
         eta = swarm.ufl_field(names["eta"])
         self.eta = eta
-        D = lambda w: ufl.sym(ufl.grad(w))  # noqa: E731
+
+        def D(w):
+            return ufl.sym(ufl.grad(w))
+
         self._D = D
         a = [
             [2 * eta * ufl.inner(D(u), D(v)) * dxp, -p * ufl.div(v) * dxd],
