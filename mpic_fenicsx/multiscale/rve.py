@@ -230,6 +230,7 @@ class RVE:
         max_iterations: int = 25,
         max_cutbacks: int = 6,
     ):
+        """Mesh, particles, phases, constraint and micro solver of the cell (see above)."""
         if bc not in ("periodic", "linear"):
             raise ValueError(f"bc must be 'periodic' or 'linear', got bc={bc!r}")
         if particles not in ("random", "regular", "gauss"):
