@@ -166,16 +166,18 @@ def solve(V, k, dx, name: str) -> fem.Function:
 
 # %%
 class Reference:
-    """The P2 reference solution on a finer mesh and relative errors against it."""
+    """The P2 reference solution on a finer mesh and relative errors against it.
+
+    Construction is collective: it solves on an ``n`` x ``n`` unit square with P2 and
+    degree-8 quadrature.
+
+    Args:
+        comm: The communicator of the mesh.
+        n: Cells per side of the reference mesh.
+        k_in: The conductivity inside the disc.
+    """
 
     def __init__(self, comm, n: int, k_in: float):
-        """Collective. Solve on an ``n`` x ``n`` unit square with P2 and degree-8 quadrature.
-
-        Args:
-            comm: The communicator of the mesh.
-            n: Cells per side of the reference mesh.
-            k_in: The conductivity inside the disc.
-        """
         self.mesh = dolfinx.mesh.create_unit_square(comm, n, n)
         self.V = fem.functionspace(self.mesh, ("Lagrange", 2))
         self.k = k_ufl(self.mesh, k_in)
