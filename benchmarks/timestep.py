@@ -16,7 +16,7 @@ Usage: ``[mpiexec -n P] python benchmarks/timestep.py [--quick] [--baseline COMM
    ``--quick``): the same split from the loop's own records.
 3. **Set-up**: ``Swarm.fill`` (12 per cell) + ``set_weights("moment:1")`` with the
    weights computed, against one DOLFINx assembly of P1 elasticity on 16^3 tetrahedra
-   (8^3 with ``--quick``).
+   (8^3 with ``--quick``); five alternating repeats, the fastest of each.
 4. ``evaluate_ms_per_call``: ``swarm.evaluate(sym(grad u))`` on the box, nothing changed.
 5. **Flow-transport coupling** (``TimeLoop(coupling=...)``): a sinking blob, the rms
    particle-path error against a run with many more steps, and the wall time, for the
@@ -252,8 +252,11 @@ def coupling_study(
 
 
 # -------------------------------------------------------------------------- set-up
-def setup_ratio(comm, n: int) -> dict:
-    """(fill 12 per cell + moment:1 weights) / one DOLFINx P1 elasticity assembly."""
+def setup_ratio(comm, n: int, repeats: int = 5) -> dict:
+    """(fill 12 per cell + moment:1 weights) / one DOLFINx P1 elasticity assembly.
+
+    Both are timed ``repeats`` times, alternately; the fastest of each is used.
+    """
     import dolfinx
     import dolfinx.fem.petsc
     import ufl
@@ -271,13 +274,7 @@ def setup_ratio(comm, n: int) -> dict:
         2.0 * ufl.inner(eps(u), eps(v)) * ufl.dx + ufl.div(u) * ufl.div(v) * ufl.dx
     )
     dolfinx.fem.petsc.assemble_matrix(a).destroy()  # warm
-    comm.barrier()
-    t0, p0 = time.perf_counter(), time.process_time()
-    A = dolfinx.fem.petsc.assemble_matrix(a)
-    A.assemble()
-    t_asm, p_asm = time.perf_counter() - t0, time.process_time() - p0
-    A.destroy()
-    # warm, as the assembly was: the compiled modules the fill and the weights use on
+    # warm, as the assembly is: the compiled modules the fill and the weights use on
     # tetrahedra are loaded once per process (a small mesh; cached on disk)
     small = dolfinx.mesh.create_unit_cube(comm, 2, 2, 2)
     warm = mpic.Swarm.fill(small, 12, layout="random", seed=0)
@@ -286,24 +283,49 @@ def setup_ratio(comm, n: int) -> dict:
         warm.set_weights("moment:1")
         _ = warm.weights
     del warm
-    comm.barrier()
-    t0, p0 = time.perf_counter(), time.process_time()
-    sw = mpic.Swarm.fill(msh, 12, layout="random", seed=0)
-    t1 = time.perf_counter()
-    with warnings.catch_warnings():
-        warnings.simplefilter(
-            "ignore", RuntimeWarning
-        )  # the fallback count is reported, not the point here
-        sw.set_weights("moment:1")
-        _ = sw.weights
-    t2, p2 = time.perf_counter(), time.process_time()
-    tm = lambda t: float(comm.allreduce(t, op=MPI.MAX))  # noqa: E731
+
+    def assembly() -> tuple[float, float]:
+        comm.barrier()
+        t0, p0 = time.perf_counter(), time.process_time()
+        A = dolfinx.fem.petsc.assemble_matrix(a)
+        A.assemble()
+        t, p = time.perf_counter() - t0, time.process_time() - p0
+        A.destroy()
+        return t, p
+
+    def setup() -> tuple[float, float, float, float]:
+        comm.barrier()
+        t0, p0 = time.perf_counter(), time.process_time()
+        sw = mpic.Swarm.fill(msh, 12, layout="random", seed=0)
+        t1 = time.perf_counter()
+        with warnings.catch_warnings():
+            # the fallback count is reported elsewhere, not the point here
+            warnings.simplefilter("ignore", RuntimeWarning)
+            sw.set_weights("moment:1")
+            _ = sw.weights
+        t2, p2 = time.perf_counter(), time.process_time()
+        return t1 - t0, t2 - t1, t2 - t0, p2 - p0
+
+    # Alternating repeats, the fastest of each (one 10 ms assembly timed once is at the
+    # mercy of whatever else the machine does at that moment).
+    asm, sets = [], []
+    for _ in range(repeats):
+        asm.append(assembly())
+        sets.append(setup())
+    t_asm = min(t for t, _ in asm)
+    p_asm = min(p for _, p in asm)
+    best = min(sets, key=lambda r: r[2])
+    p_set = min(r[3] for r in sets)
+
+    def tm(t: float) -> float:
+        return float(comm.allreduce(t, op=MPI.MAX))
+
     return {
-        "fill": tm(t1 - t0),
-        "weights": tm(t2 - t1),
+        "fill": tm(best[0]),
+        "weights": tm(best[1]),
         "assembly": tm(t_asm),
-        "setup_ratio": tm(t2 - t0) / tm(t_asm),
-        "setup_ratio_cpu": tm(p2 - p0) / tm(p_asm),
+        "setup_ratio": tm(best[2]) / tm(t_asm),
+        "setup_ratio_cpu": tm(p_set) / tm(p_asm),
         "cells": int(6 * n**3),
     }
 
