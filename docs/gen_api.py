@@ -101,9 +101,12 @@ def _rows(mod) -> list[tuple[str, str, str, str]]:
         summary = (
             _summary(obj) if doc else ("—" if kind != "constant" else f"`{type(obj).__name__}`")
         )
+        # a name re-exported by a package: the default of the module that defines it
+        home = sys.modules.get(getattr(obj, "__module__", None) or "", mod)
+        home_default = mod_default if home is mod else _default(inspect.getdoc(home))
         mpi = _mpi(doc)
         if mpi == "—" and kind != "constant":
-            mpi = mod_default
+            mpi = home_default
         rows.append((f"`{name}`", kind, summary, mpi))
         if inspect.isclass(obj) and obj.__module__ == mod.__name__:
             cls_default = _default(doc) if _default(doc) != "—" else mod_default

@@ -6,6 +6,8 @@ time step and a moving-window stress history), :mod:`.plasticity` (Drucker-Prage
 von Mises yield as a viscosity cap, strain softening) and :mod:`.composite`
 (per-particle material index dispatch, the fields a scene needs, and the UFL viscosity
 for Newton).  See ``docs/theory_stokes.md`` for the equation -> function map.
+
+Nothing here communicates: every function works on the particle arrays it is given.
 """
 
 from __future__ import annotations

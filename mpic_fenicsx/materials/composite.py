@@ -37,6 +37,8 @@ every Stokes solve / Picard iterate) -> solve -> :meth:`Rheology.advance` with t
 converged ``D, W`` (stress history: rotation + moving-window average; plastic strain).
 :meth:`Rheology.ufl_viscosity` builds the same ``eta_eff`` as a UFL expression of
 ``D(u)`` for Newton linearisation (``ufl.derivative``).
+
+Nothing here communicates: every function works on the particle arrays it is given.
 """
 
 from __future__ import annotations

@@ -15,6 +15,8 @@ slope ``H'(eps_p) = d sigma_y / d eps_p``, vectorised over numpy arrays.
 return-mapping equation (and the algorithmic tangent) singular: the slope of the
 return equation is ``-(3 G + H')``, so ``3 G + H'(eps_p) > 0`` is required for every
 ``eps_p >= 0``.
+
+Nothing here communicates: every function works on the particle arrays it is given.
 """
 
 from __future__ import annotations

@@ -27,6 +27,8 @@ Radial return for a strain increment :math:`\Delta\varepsilon`: trial
 
 (last term only where the particle flows).  Plane strain: :math:`\varepsilon_{33} = 0`
 (and :math:`\varepsilon_{i3} = 0`), the state stays 3x3 (:math:`\sigma_{33}\ne 0`).
+
+Nothing here communicates: every function works on the particle arrays it is given.
 """
 
 from __future__ import annotations

@@ -37,6 +37,8 @@ with ``R`` the rotation over the step (:func:`~.tensors.jaumann_rotate`).  For
 ``r = 1 - mu dt/(eta + mu dt_e)``: it relaxes with the time constant
 ``eta/mu + dt_e`` (:func:`discrete_relaxation_time`) instead of ``eta/mu``, a
 first-order error in ``s``; see ``docs/elastic_time_step.md``.
+
+Nothing here communicates: every function works on the particle arrays it is given.
 """
 
 from __future__ import annotations

@@ -51,6 +51,8 @@ Plastic strain rate (the part of ``D_eff`` not taken by the viscoelastic element
 
 zero where not yielding; the accumulated plastic strain on the particles advances as
 ``eps_p <- eps_p + dt * edot_p_II``.
+
+Nothing here communicates: every function works on the particle arrays it is given.
 """
 
 from __future__ import annotations

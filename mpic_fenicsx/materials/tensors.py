@@ -22,6 +22,8 @@ Conventions (used throughout :mod:`mpic_fenicsx.materials`):
   counter-clockwise rotation by ``omega dt``: the tensor turns with the body.
 * Mandel and Voigt vectors of a symmetric tensor order the components
   ``(xx, yy, xy)`` in 2D and ``(xx, yy, zz, yz, xz, xy)`` in 3D.
+
+Nothing here communicates: every function works on the particle arrays it is given.
 """
 
 from __future__ import annotations

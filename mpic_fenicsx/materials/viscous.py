@@ -1,6 +1,8 @@
 """Linear viscous (Newtonian) rheology on particle arrays.
 
 ``tau = 2 eta D`` (seed eq. 14, viscous part) with ``eta`` [Pa s] constant per material.
+
+Nothing here communicates: every function works on the particle arrays it is given.
 """
 
 from __future__ import annotations
