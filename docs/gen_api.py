@@ -105,7 +105,9 @@ def _rows(mod) -> list[tuple[str, str, str, str]]:
         home = sys.modules.get(getattr(obj, "__module__", None) or "", mod)
         home_default = mod_default if home is mod else _default(inspect.getdoc(home))
         mpi = _mpi(doc)
-        if mpi == "—" and kind != "constant":
+        if kind == "constant":
+            mpi = "n/a"  # a value: nothing to call
+        elif mpi == "—":
             mpi = home_default
         rows.append((f"`{name}`", kind, summary, mpi))
         if inspect.isclass(obj) and obj.__module__ == mod.__name__:
@@ -150,8 +152,8 @@ def main() -> None:
         "communicates. **collective**: every rank of the object's communicator must make the",
         "call (an error inside it is raised on every rank); **local**: it never communicates",
         "and a rank may call it alone (stated in its docstring, or for all of the module or",
-        "class in theirs); **collective / local**: the docstring says when it is which; —:",
-        "no docstring says (constants, and docstrings still to complete). The full docstrings",
+        "class in theirs); **collective / local**: the docstring says when it is which; n/a:",
+        "a constant; —: no docstring says (docstrings still to complete). The full docstrings",
         "are in [the rendered reference](api_autodoc.md); regenerate this page with",
         "`.venv/bin/python docs/gen_api.py`.",
         "",

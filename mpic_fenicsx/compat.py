@@ -3,6 +3,8 @@
 mpic_fenicsx generates code with FFCx internals and builds ``dolfinx.fem.Form`` objects
 from raw kernels, both of which change between releases, so the supported versions are
 pinned here and checked once at import.
+
+Nothing here communicates: the versions are read from the packages installed on this process.
 """
 
 from __future__ import annotations

@@ -30,6 +30,8 @@ def box_mesh(
 ) -> dolfinx.mesh.Mesh:
     """Unit square or cube mesh of any cell type, optionally with degree-2 geometry.
 
+    Collective on ``comm`` (DOLFINx creates and partitions the mesh).
+
     Args:
         comm: Communicator.
         cell: ``"triangle"``, ``"quadrilateral"``, ``"tetrahedron"`` or ``"hexahedron"``.
@@ -63,7 +65,8 @@ def with_geometry_degree(
     """A new mesh with the same cells and Lagrange geometry of the given degree.
 
     The geometry nodes are the dof coordinates of a vector Lagrange space of that degree
-    on the input mesh, optionally mapped by ``transform``.
+    on the input mesh, optionally mapped by ``transform``. Collective on the mesh's
+    communicator.
 
     Args:
         mesh: Input mesh (degree-1 geometry).

@@ -40,6 +40,9 @@ Data block layout (entry ``k`` is the address of a contiguous array):
   and block size as FFCx chose for the placeholder), tabulated at all particles;
 * field entries: ``field[n][value_size]`` in the field's own dtype (float64 or int32;
   int32 values are converted per cell in the kernel, so a field is never copied).
+
+Nothing here communicates: code generation runs on each rank (the compilation of what it
+generates is collective: :mod:`mpic_fenicsx.quadrature.jit`, :func:`mpic_fenicsx.form`).
 """
 
 from __future__ import annotations

@@ -103,12 +103,16 @@ class SwarmForm(dolfinx.fem.Form):
 
     @property
     def swarm(self):
-        """The swarm whose particles are this form's integration points."""
+        """The swarm whose particles are this form's integration points. Not collective."""
         return self._mpic_block.state.swarm
 
     @property
     def data_block(self) -> DataBlock:
-        """The data block of this form (addresses of the swarm's runtime arrays)."""
+        """The data block of this form (addresses of the swarm's runtime arrays).
+
+        Not collective: reading it does not rebuild it (the getter of ``_cpp_object``
+        does, locally).
+        """
         return self._mpic_block
 
     def rebind(self) -> None:
@@ -118,7 +122,7 @@ class SwarmForm(dolfinx.fem.Form):
 
 
 def has_swarm_integrals(a) -> bool:
-    """Whether ``a`` is a UFL form with at least one integral over a swarm measure."""
+    """Whether ``a`` is a UFL form with an integral over a swarm measure. Not collective."""
     return isinstance(a, ufl.Form) and any(swarm_of_integral(i) is not None for i in a.integrals())
 
 

@@ -38,12 +38,12 @@ _by_text: dict[tuple[str, str], object] = {}
 
 
 def num_compilations() -> int:
-    """C compilations done by this process (all ranks count their own)."""
+    """C compilations done by this process (all ranks count their own). Not collective."""
     return _counter["compilations"]
 
 
 def cache_dir() -> Path:
-    """Directory of the JIT cache (``MPIC_FENICSX_CACHE_DIR`` if set)."""
+    """Directory of the JIT cache (``MPIC_FENICSX_CACHE_DIR`` if set). Not collective."""
     d = os.environ.get("MPIC_FENICSX_CACHE_DIR")
     if d:
         return Path(d)

@@ -21,6 +21,9 @@ integrating at the placeholder points.
 basix quadrature element with the same placeholder points.  FFCx sees a
 point-varying ("quadrature") table for it; the code generator replaces every access
 to it by a read of the particle's value in the swarm's field array.
+
+Nothing here communicates: the measure, the tags and the particle-field coefficients are
+UFL objects built on each rank.
 """
 
 from __future__ import annotations

@@ -18,6 +18,8 @@ coordinates with its zero terms dropped. On first
 use for an element the closed form is compared with basix at
 random points; any difference above round-off (or any other element) means basix
 tabulates. Not collective.
+
+Nothing here communicates: tabulation works on the points it is given.
 """
 
 from __future__ import annotations

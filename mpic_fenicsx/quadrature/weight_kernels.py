@@ -19,6 +19,8 @@ its slowest cell. These C loops run every cell to completion, with the same algo
 
 The module is compiled once with the project's cffi JIT (:mod:`mpic_fenicsx.quadrature.jit`)
 and cached on disk. Local: no communication.
+
+Nothing here communicates: every kernel works on the local cells it is given.
 """
 
 from __future__ import annotations

@@ -186,8 +186,9 @@ def configure_fieldsplit(solver) -> None:
 def restart_swarm(path: str | os.PathLike, mesh: dolfinx.mesh.Mesh):
     """Restore the swarm of a :meth:`TimeLoop.checkpoint` directory on ``mesh``.
 
-    Set the swarm's weight scheme and rebuild the solver on it before
-    :meth:`TimeLoop.restore` (the weight scheme is not part of the swarm checkpoint).
+    Collective on the mesh's communicator. Set the swarm's weight scheme and rebuild the
+    solver on it before :meth:`TimeLoop.restore` (the weight scheme is not part of the
+    swarm checkpoint).
     """
     from mpic_fenicsx.swarm import Swarm
 

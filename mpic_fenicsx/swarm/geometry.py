@@ -122,7 +122,7 @@ class CellGeometry:
         Shape (ncells, tdim, gdim).
 
         Computed on first use after :meth:`update` (a swarm that is only created and
-        integrated never pulls back).
+        integrated never pulls back). Not collective.
         """
         if self._K is None:
             J = self.J

@@ -18,6 +18,8 @@ values.
 
 Compiled once with the project's cffi JIT (:mod:`mpic_fenicsx.quadrature.jit`) and
 cached on disk. Not collective.
+
+Nothing here communicates: every kernel works on the local cells it is given.
 """
 
 from __future__ import annotations

@@ -163,6 +163,8 @@ def _neighbourhood_comm(comm: MPI.Comm, nbrs: np.ndarray) -> MPI.Comm:
 class GlobalHits:
     """Result of :meth:`Locator.locate_global` for the calling rank's points.
 
+    Plain data: reading it never communicates.
+
     Attributes:
         owner: Rank whose owned cell contains each point (lowest such rank), -1 if none.
         gcell: Global index of that cell (-1 if none).

@@ -44,7 +44,7 @@ __all__ = ["complete_moments", "completion_rule"]
 
 
 def completion_rule(geom, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """The rule whose points complete a cell for ``moment:k``.
+    """The rule whose points complete a cell for ``moment:k``. Not collective.
 
     A positive rule exact for ``|det J|`` times polynomials of degree ``2k``: it
     integrates the cell's moments exactly (so its weights are a solution), and its

@@ -38,6 +38,8 @@ _FIELD_DTYPES = (np.dtype(np.float64), np.dtype(np.int32))
 class RelocationCounts:
     """Global counts of one relocation (summed over all ranks).
 
+    Plain data, the same on every rank: reading it never communicates.
+
     Attributes:
         moved: Particles whose owning cell changed (including migrated ones).
         migrated: Particles that changed rank.
@@ -1082,19 +1084,26 @@ class Swarm:
 
     @property
     def dx(self):
-        """UFL measure integrating at the particles with their weights."""
+        """UFL measure integrating at the particles with their weights.
+
+        Not collective (forms built with it are compiled collectively by
+        :func:`mpic_fenicsx.form`).
+        """
         from mpic_fenicsx.quadrature.measure import swarm_measure
 
         return swarm_measure(self)
 
     def ufl_field(self, name: str):
-        """UFL coefficient standing for a per-particle field."""
+        """UFL coefficient standing for a per-particle field. Not collective."""
         from mpic_fenicsx.quadrature.measure import particle_field
 
         return particle_field(self, name)
 
     def evaluate(self, expr) -> np.ndarray:
-        """Values of a UFL expression at every local particle, ``(num_local, *shape)``."""
+        """Values of a UFL expression at every local particle, ``(num_local, *shape)``.
+
+        Not collective: see :func:`mpic_fenicsx.quadrature.evaluate.evaluate`.
+        """
         from mpic_fenicsx.quadrature.evaluate import evaluate
 
         return evaluate(self, expr)
@@ -1119,7 +1128,11 @@ class Swarm:
 
     @property
     def weights(self) -> np.ndarray:
-        """Physical integration weight of every local particle."""
+        """Physical integration weight of every local particle.
+
+        Not collective: computed from the local particles on first use after a change
+        (the collective operations that change the particles agree on the fallbacks).
+        """
         from mpic_fenicsx.quadrature.weights import physical_weights
 
         return physical_weights(self)
