@@ -72,7 +72,7 @@ from mpic_fenicsx.materials.composite import Material, Rheology
 from mpic_fenicsx.materials.tensors import invariant_II
 from mpic_fenicsx.solvers.bcs import periodic_x, simple_shear
 from mpic_fenicsx.solvers.stokes import StokesSolver
-from mpic_fenicsx.solvers.timestepping import TimeLoop
+from mpic_fenicsx.solvers.timestepping import TimeLoop, restart_swarm
 
 LX, LY = 8.0, 2.0
 SNAPSHOT_STRAINS = (0.006, 0.03, 0.33, 0.66, 1.0, 1.3)
@@ -93,6 +93,14 @@ SIZES = {
         "per_cell": 16,
         "dt_max": 0.003,
         "strain": 0.04,
+        "solver": "direct",
+    },
+    "medium": {
+        "nx": 256,
+        "ny": 64,
+        "per_cell": 16,
+        "dt_max": 0.003,
+        "strain": 1.0,
         "solver": "direct",
     },
     "paper": {
@@ -148,9 +156,29 @@ def parse(argv=None) -> argparse.Namespace:
         default=0.0,
         help="viscoplastic (Kelvin) regularisation viscosity of the sample (0: ideally plastic)",
     )
+    p.add_argument(
+        "--snapshots",
+        type=lambda t: tuple(float(v) for v in t.split(",")),
+        default=SNAPSHOT_STRAINS,
+        help="comma-separated applied strains of the snapshots (default 0.006,0.03,0.33,...)",
+    )
+    p.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=0,
+        help="write OUTPUT/checkpoint every this many steps (0: never)",
+    )
+    p.add_argument(
+        "--restart", default=None, help="continue from a checkpoint directory of this demo"
+    )
     p.add_argument("--output", default="output/shear_bands")
     p.add_argument("--no-progress", action="store_true")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.checkpoint_every < 0:
+        raise ValueError(f"--checkpoint-every={args.checkpoint_every} must be >= 0")
+    if any(not (0 < v < math.inf) for v in args.snapshots):
+        raise ValueError(f"--snapshots={args.snapshots}: strains must be positive and finite")
+    return args
 
 
 # %% [markdown]
@@ -208,15 +236,23 @@ def make_mesh(comm, cfg):
     )
 
 
-def build_scene(mesh, args, cfg, h: float):
-    """Swarm with material, stripe and initial plastic strain."""
+def build_scene(mesh, args, cfg, h: float, restart: str | None = None):
+    """Swarm with material, stripe and initial plastic strain (or the swarm of ``restart``)."""
+    rheology = Rheology(materials(args.plate_viscosity, args.eta_vp))
+    plug_w = max(0.25, 2 * h)
+    area = LX * (LY - 2 * (PLATE + TOOTH_H))
+    r = max(0.75 * h, 0.02)
+    n_seeds = max(4, round(args.seed_fraction * area / (math.pi * r * r)))
+    scene = {"n_seeds": n_seeds, "seed_radius": r, "plug_width": plug_w}
+    if restart is not None:
+        sw = restart_swarm(restart, mesh)
+        sw.set_weights("moment:1")  # the weight scheme is not part of the checkpoint
+        return sw, rheology, scene
     sw = Swarm.fill(mesh, cfg["per_cell"], layout="random", seed=args.seed)
     sw.set_weights("moment:1")
-    rheology = Rheology(materials(args.plate_viscosity, args.eta_vp))
     sw.add_field("material", dtype=np.int32)
     sw.add_field("stripe", dtype=np.int32)
     x = sw.x
-    plug_w = max(0.25, 2 * h)
     mat = np.zeros(len(x), np.int32)
     mat[(x[:, 0] < plug_w / 2) | (x[:, 0] > LX - plug_w / 2)] = 1
     mat[plate_mask(x)] = 2
@@ -225,15 +261,12 @@ def build_scene(mesh, args, cfg, h: float):
     fields = rheology.allocate(sw)
     # weak seeds: the same centres on every rank (one seeded generator)
     rng = np.random.default_rng(args.seed)
-    area = LX * (LY - 2 * (PLATE + TOOTH_H))
-    r = max(0.75 * h, 0.02)
-    n_seeds = max(4, round(args.seed_fraction * area / (math.pi * r * r)))
     cx = rng.uniform(plug_w, LX - plug_w, n_seeds)
     cy = rng.uniform(PLATE + TOOTH_H, LY - PLATE - TOOTH_H, n_seeds)
     d2 = (x[:, 0, None] - cx[None]) ** 2 + (x[:, 1, None] - cy[None]) ** 2
     weak = (d2.min(axis=1) < r * r) & (mat == 0)
     fields["plastic_strain"][:] = np.where(weak, 1.0, 0.0)
-    return sw, rheology, {"n_seeds": n_seeds, "seed_radius": r, "plug_width": plug_w}
+    return sw, rheology, scene
 
 
 # %% [markdown]
@@ -497,19 +530,35 @@ def main(argv=None) -> dict:
 
     mesh = make_mesh(comm, cfg)
     h = LX / cfg["nx"]
-    swarm, rheology, scene = build_scene(mesh, args, cfg, h)
+    swarm, rheology, scene = build_scene(mesh, args, cfg, h, restart=args.restart)
     n0 = swarm.num_global
+    store: list = []
+    if args.restart is not None:
+        # the snapshots so far and the initial particle count (rank 0 keeps the store)
+        demo_state = None
+        if comm.rank == 0:
+            demo_state = json.loads((Path(args.restart) / "shear_bands.json").read_text())
+            store = demo_state["snapshots"]
+        n0 = comm.bcast(demo_state["particles_initial"] if demo_state else None, root=0)
     # mean velocity gradient 1: walls at +-LY/2
     bcs = [simple_shear(LY / 2), periodic_x()]
     solver = StokesSolver(swarm, bcs, elements="P2-P1", solver=cfg["solver"])
     pc = PopulationControl(cfg["per_cell"] * 3 // 4, 2 * cfg["per_cell"], seed=args.seed)
-    snaps = [s for s in SNAPSHOT_STRAINS if s <= strain_end * (1 + 1e-9)]
-    store: list = []
+    snaps = sorted(s for s in args.snapshots if s <= strain_end * (1 + 1e-9))
 
     def on_output(loop):
         near = [s for s in snaps if abs(s - loop.t) <= 1e-9 * max(1.0, s)]
         if near:
             snapshot(loop, out, cfg, store, near[0])
+            if comm.rank == 0:  # what a run stopped before its end has measured so far
+                (out / "snapshots_partial.json").write_text(json.dumps(store))
+
+    def checkpoint(loop):
+        ck = loop.checkpoint(out / "checkpoint")
+        if comm.rank == 0:
+            state = {"snapshots": store, "particles_initial": n0}
+            (ck / "shear_bands.json").write_text(json.dumps(state))
+        comm.barrier()
 
     # %% [markdown]
     # The elastic time step equals the largest time step (``mu dt_e / eta = 10^6 · dt /
@@ -537,7 +586,13 @@ def main(argv=None) -> dict:
     )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # unconverged Picard steps are counted
-        loop.run(t_end=strain_end, desc="shear_bands")
+        if args.restart is not None:
+            loop.restore(args.restart)
+        if args.checkpoint_every:
+            while loop.run(t_end=strain_end, steps=args.checkpoint_every, desc="shear_bands"):
+                checkpoint(loop)
+        else:
+            loop.run(t_end=strain_end, desc="shear_bands")
     loop.close()
     runtime = time.perf_counter() - t0
 
@@ -591,6 +646,9 @@ def main(argv=None) -> dict:
         "strain_end": loop.t,
         "steps": loop.step_count,
         "loop": loop.summary(),
+        # every step whose nonlinear iteration ended at its limit (also those after the
+        # last snapshot, which no snapshot row counts)
+        "nonlinear_unconverged_steps": [int(r["step"]) for r in R if not r["picard_converged"]],
         "particles_initial": n0,
         "particles_final": int(swarm.num_global),
         "population": dict(pc.totals),
@@ -631,6 +689,7 @@ def main(argv=None) -> dict:
                 {
                     "steps": summary["steps"],
                     "runtime_s": runtime,
+                    "nonlinear_unconverged_steps": summary["nonlinear_unconverged_steps"],
                     "snapshots": [
                         {
                             k: s[k]
