@@ -161,8 +161,9 @@ class StokesSolver(NullSpaceMixin):
             of the element pair.
         wbfbt_boundary_factor: w-BFBT only: factor on the weights of the velocity dofs
             of cells touching a constrained boundary.
-        al_gamma: ``schur="al"`` (augmented Lagrangian, discontinuous pressures only;
-            :mod:`~mpic_fenicsx.solvers.stokes_al`): the grad-div penalty.
+        al_gamma: ``schur="al"`` (augmented Lagrangian,
+            :mod:`~mpic_fenicsx.solvers.stokes_al`; the block-diagonal pressure mass of a
+            discontinuous pressure, the lumped one of a continuous pressure): the penalty.
         al_velocity: ``schur="al"``: the velocity-block solve, ``"direct"`` (MUMPS
             Cholesky) or ``"gamg"`` (CG + GAMG).
         al_weight: ``schur="al"``: ``"viscosity"`` (penalty ``al_gamma * eta_K``) or
@@ -265,11 +266,6 @@ class StokesSolver(NullSpaceMixin):
                     f"elements={elements!r}: expected ((family, degree), (family, degree))"
                 ) from e
         _check_pair(str(fu), ku, str(fp), kp, cell)
-        if schur == "al" and fp not in ("DG", "DPC"):
-            raise ValueError(
-                f"schur='al' needs a discontinuous pressure (block-diagonal mass), got elements="
-                f"{elements!r}; use 'P2-P0', 'P3-P1disc' or 'Q2-P1disc'"
-            )
         Ve = basix.ufl.element(fu, cell, ku, shape=(gdim,))
         Qe = basix.ufl.element(fp, cell, kp, discontinuous=fp in ("DG", "DPC"))
         self.V = dolfinx.fem.functionspace(msh, Ve)
@@ -489,7 +485,8 @@ class StokesSolver(NullSpaceMixin):
         bad = ~(np.isfinite(val) & (val > 0))
         if bad.any():  # an empty cell or zero weights: the binding reports it; keep the mass finite
             val[bad] = 1.0
-        f.x.array[:ncell] = val
+        # through the dofmap: DOLFINx may number the DG0 dofs in another order than the cells
+        f.x.array[f.function_space.dofmap.list[:ncell, 0]] = val
         f.x.scatter_forward()
 
     def _setup_ksp(self):
