@@ -44,10 +44,19 @@ _LOCAL = re.compile(
 )
 
 
+_ANY_COLLECTIVE = re.compile(r"\bcollective\b", re.IGNORECASE)
+_NEGATED = re.compile(r"\b(not|non-?)\s*collective\b", re.IGNORECASE)
+
+
 def _mpi(doc: str | None) -> str:
     if not doc:
         return "—"
-    c, lo = bool(_COLLECTIVE.search(doc)), bool(_LOCAL.search(doc))
+    lo = bool(_LOCAL.search(doc))
+    # where no local statement is made, "collective" in any case counts ("collective on
+    # first use"), except where negated
+    c = bool(_COLLECTIVE.search(doc)) or (
+        not lo and bool(_ANY_COLLECTIVE.search(_NEGATED.sub("", doc)))
+    )
     if c and lo:
         return "collective / local"
     return "collective" if c else "local" if lo else "—"
