@@ -313,18 +313,27 @@ def main(argv=None) -> dict:
     comm = MPI.COMM_WORLD
     out = Path(args.output)
     curves, rves = {}, {}
+    t_start = time.perf_counter()
     for steel in ("DP", "TRIP"):
         for bc in ("linear", "periodic"):
             for method in ("MPIC", "FEM"):
                 key = f"{steel}/{bc}/{method}"
+                tic = time.perf_counter()
                 curves[key], rves[key] = curve(steel, bc, method, prm)
+                # the cost of the curve: the RVE build and its solves (every rank runs it)
+                curves[key]["seconds"] = comm.allreduce(time.perf_counter() - tic, op=MPI.MAX)
+                curves[key]["particles"] = rves[key].swarm.num_local
     diff = {}
     for steel in ("DP", "TRIP"):
         for bc in ("linear", "periodic"):
             a = np.array(curves[f"{steel}/{bc}/MPIC"]["von_mises"])
             b = np.array(curves[f"{steel}/{bc}/FEM"]["von_mises"])
             diff[f"{steel}/{bc}"] = float(np.abs(a - b).max() / np.abs(b).max())
-    strips = {name: fe2_strip(prm, name) for name in POLICIES}
+    strips = {}
+    for name in POLICIES:
+        tic = time.perf_counter()
+        strips[name] = fe2_strip(prm, name)
+        strips[name]["seconds"] = comm.allreduce(time.perf_counter() - tic, op=MPI.MAX)
     strip = strips["none"]
     R0 = np.array(strip["reaction"])
     reuse = {
@@ -334,6 +343,7 @@ def main(argv=None) -> dict:
             "reaction_rel_err": float(
                 np.abs(np.array(r["reaction"]) - R0).max() / np.abs(R0).max()
             ),
+            "seconds": r["seconds"],
             "rve_solves": r["stats"]["solves"],
             "tangents": r["stats"]["tangents"],
             "skipped": r["stats"]["skipped"],
@@ -358,11 +368,14 @@ def main(argv=None) -> dict:
             "nu": NU,
         },
         "ranks": comm.size,
+        "seconds": comm.allreduce(time.perf_counter() - t_start, op=MPI.MAX),
         "versions": versions(),
     }
     if comm.rank == 0:
         out.mkdir(parents=True, exist_ok=True)
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
+        for key, c in curves.items():
+            print(f"curve {key}: {c['particles']} particles, {c['seconds']:.1f} s")
         for name, r in reuse.items():
             print(
                 f"FE2 strip, policy {name}: {r['seconds_per_increment']:.3f} s per macro increment "

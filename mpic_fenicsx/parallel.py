@@ -47,7 +47,11 @@ _REBUILDABLE: tuple[type[BaseException], ...] = (
 
 
 class CollectiveError(RuntimeError):
-    """Raised on every rank when a rank failed with an exception of another type."""
+    """Raised on every rank when a rank failed with an exception of another type.
+
+    An exception: raising or reading it never communicates (the agreement that raises it is
+    collective).
+    """
 
 
 def _message(e: BaseException) -> str:

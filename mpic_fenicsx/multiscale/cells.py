@@ -42,6 +42,8 @@ MESHES_DIR = Path(__file__).resolve().parents[2] / "meshes"
 def dp_unit_cell(L: float = 1.0) -> Callable[[np.ndarray], np.ndarray]:
     """Simplified DP unit cell (Fig. 8a).
 
+    Not collective.
+
     A centred square martensite inclusion (phase 1, area fraction 23.24 %) in ferrite
     (phase 0); in 3D the inclusion is a prism along z.
 
@@ -65,6 +67,8 @@ def dp_unit_cell(L: float = 1.0) -> Callable[[np.ndarray], np.ndarray]:
 
 def trip_unit_cell(L: float = 1.0) -> Callable[[np.ndarray], np.ndarray]:
     """Simplified TRIP unit cell (Fig. 8b).
+
+    Not collective.
 
     Ferrite matrix (0), a square austenite inclusion (1, 14.75 %) centred at
     (0.3, 0.3) L and a square martensite inclusion (2, 8.13 %) centred at (0.7, 0.7) L.
@@ -94,6 +98,8 @@ def trip_unit_cell(L: float = 1.0) -> Callable[[np.ndarray], np.ndarray]:
 
 def phase_from_image(image: np.ndarray, L: float = 1.0) -> Callable[[np.ndarray], np.ndarray]:
     """Phase map from an integer image (e.g. a segmented micrograph).
+
+    Not collective.
 
     Args:
         image: 2D integer array of phase indices; rows from the top (y = L) to the
@@ -259,6 +265,8 @@ def fill_missing_phases(
 def phase_fractions(swarm, nphases: int) -> np.ndarray:
     """Weighted (volume) fractions of the phases of a swarm's particles (all ranks).
 
+    Collective.
+
     Args:
         swarm: a :class:`~mpic_fenicsx.swarm.Swarm` with an int field ``"material"``.
         nphases: number of phases.
@@ -281,6 +289,8 @@ def mesh_from_geo(
     **numbers: float,
 ) -> tuple[dolfinx.mesh.Mesh, np.ndarray]:
     """Mesh a body-fitted unit cell with gmsh and return it with its per-cell phases.
+
+    Collective on ``comm``.
 
     The ``.geo`` file defines physical surfaces 1, 2, ... (phase index + 1) and its
     parameters with ``DefineConstant`` (``h``, ``quad``, ``L``, ...; see ``meshes/``).

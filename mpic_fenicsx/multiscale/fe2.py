@@ -54,7 +54,10 @@ __all__ = ["FE2Material", "FE2Solver", "FE2Update"]
 
 @dataclass
 class FE2Update:
-    """What :meth:`FE2Material.update` returns (the fields SolidSolver reads)."""
+    """What :meth:`FE2Material.update` returns (the fields SolidSolver reads).
+
+    Plain data: reading it never communicates.
+    """
 
     tau: np.ndarray
     be: np.ndarray
@@ -67,6 +70,8 @@ class FE2Update:
 
 class FE2Material:
     """Macro material backed by one RVE per macro particle.
+
+    Not collective: its RVEs live on ``MPI.COMM_SELF``, one per local macro particle.
 
     Args:
         rve: the RVE template (its virgin state seeds every macro particle).
@@ -139,7 +144,10 @@ class FE2Material:
 
     # ------------------------------------------------------ material API
     def initial_state(self, n: int) -> dict[str, np.ndarray]:
-        """Macro state of n particles (identity b_e, zero plastic strain)."""
+        """Macro state of n particles (identity b_e, zero plastic strain).
+
+        Not collective.
+        """
         return {"be": np.tile(np.eye(3), (n, 1, 1)), "eps_p": np.zeros(n)}
 
     def update(
@@ -151,6 +159,8 @@ class FE2Material:
         tangent: bool = True,
     ) -> FE2Update:
         """Homogenized stress and tangent of every local macro particle at F = f F_n.
+
+        Not collective: each local macro particle's RVE is solved on ``MPI.COMM_SELF``.
 
         Args:
             f: (n, 3, 3) incremental deformation gradients of the bound swarm's particles.
@@ -271,7 +281,10 @@ class FE2Material:
         return float(np.dot(w, sw.fields["eps_p"]) / w.sum())
 
     def commit(self) -> None:
-        """Make the trial RVE states of the last update the committed ones."""
+        """Make the trial RVE states of the last update the committed ones.
+
+        Not collective.
+        """
         t = self._trial
         if t is None:
             return
@@ -288,13 +301,18 @@ class FE2Material:
         self.discard_trial()
 
     def discard_trial(self) -> None:
-        """Forget the trial RVE states (a failed or restarted macro increment)."""
+        """Forget the trial RVE states (a failed or restarted macro increment).
+
+        Not collective.
+        """
         self._trial = None
         self._iteration = 0
 
 
 class FE2Solver(SolidSolver):
     """:class:`SolidSolver` with an :class:`FE2Material`.
+
+    Collective (as :class:`SolidSolver`); the RVE solves are local.
 
     Commits the RVE states of the converged iterate before the particles move (so they
     migrate with them).
@@ -342,7 +360,10 @@ class FE2Solver(SolidSolver):
         return result
 
     def increment(self, t0: float, t1: float, rec) -> None:
-        """:meth:`SolidSolver.increment` from the committed RVE states."""
+        """:meth:`SolidSolver.increment` from the committed RVE states.
+
+        Collective.
+        """
         # a failed (cut-back) attempt starts the next one from the committed RVE states
         self.material.discard_trial()
         return super().increment(t0, t1, rec)

@@ -30,6 +30,8 @@ __all__ = ["MicroSolver"]
 class MicroSolver(SolidSolver):
     """SolidSolver whose increment imposes u = P u_r with prescribed reduced dofs b.
 
+    Not collective across ranks: an RVE's solver lives on ``MPI.COMM_SELF``.
+
     Attributes set by the owner (:class:`~mpic_fenicsx.multiscale.rve.RVE`):
         F_of: ``F_of(t) -> (3, 3)`` macroscopic deformation gradient at load time t.
         V0: reference volume of the cell.
@@ -42,6 +44,8 @@ class MicroSolver(SolidSolver):
         self, constraint: LinearConstraint, b_full: np.ndarray, Xb: np.ndarray, cb: np.ndarray
     ) -> None:
         """Reduced dofs of ``constraint`` and the prescribed set *b*.
+
+        Not collective.
 
         Args:
             constraint: The ``u = P u_r`` constraint of the cell.
@@ -115,6 +119,8 @@ class MicroSolver(SolidSolver):
 
     def increment(self, t0: float, t1: float, rec: IncrementRecord) -> None:
         """Newton iterations on the free reduced dofs from ``F_of(t0)`` to ``F_of(t1)``.
+
+        Not collective.
 
         Raises:
             IncrementDiverged: non-finite residual, no convergence or a failed linear solve.

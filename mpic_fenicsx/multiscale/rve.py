@@ -85,7 +85,10 @@ __all__ = [
 
 # ------------------------------------------------------------ kinematics
 def embed(F: np.ndarray) -> np.ndarray:
-    """A 2x2 or 3x3 deformation gradient as 3x3 (plane strain: F33 = 1)."""
+    """A 2x2 or 3x3 deformation gradient as 3x3 (plane strain: F33 = 1).
+
+    Not collective.
+    """
     F = np.asarray(F, dtype=np.float64)
     if F.shape == (2, 2):
         G = np.eye(3)
@@ -97,7 +100,10 @@ def embed(F: np.ndarray) -> np.ndarray:
 
 
 def check_deformation_gradient(F: np.ndarray, name: str = "F_macro") -> np.ndarray:
-    """Validate a macroscopic deformation gradient (finite, det F > 0); returns it 3x3."""
+    """Validate a macroscopic deformation gradient (finite, det F > 0); returns it 3x3.
+
+    Not collective.
+    """
     F3 = embed(F)
     if not np.all(np.isfinite(F3)):
         raise ValueError(f"{name} has non-finite entries: {name}={F3.tolist()}")
@@ -112,6 +118,8 @@ def check_deformation_gradient(F: np.ndarray, name: str = "F_macro") -> np.ndarr
 
 def first_pk_tangent_to_spatial(A: np.ndarray, P: np.ndarray, F: np.ndarray) -> np.ndarray:
     r"""The spatial tangent c the solid solver expects from dA = dP/dF (in-plane, d x d).
+
+    Not collective.
 
     With :math:`\tau = P F^T` and :math:`a_{ijkm} = F_{jJ}A_{iJkL}F_{mL}`,
     :math:`c_{ijkm} = a_{ijkm} - \delta_{ik}\tau_{jm}` (the stiffness
@@ -132,6 +140,8 @@ def first_pk_tangent_to_spatial(A: np.ndarray, P: np.ndarray, F: np.ndarray) -> 
 @dataclass
 class RVEResult:
     """Homogenized response of one RVE solve.
+
+    Plain data: reading it never communicates.
 
     Attributes:
         F: macroscopic deformation gradient (3, 3).
@@ -160,18 +170,27 @@ class RVEResult:
 
     @property
     def tau(self) -> np.ndarray:
-        """Kirchhoff stress P F^T (3, 3)."""
+        """Kirchhoff stress P F^T (3, 3).
+
+        Not collective.
+        """
         return self.P @ self.F.T
 
     @property
     def cauchy(self) -> np.ndarray:
-        """Cauchy stress tau / det F (3, 3)."""
+        """Cauchy stress tau / det F (3, 3).
+
+        Not collective.
+        """
         return self.tau / np.linalg.det(self.F)
 
 
 # ------------------------------------------------------------ RVE
 class RVE:
     """A square plane-strain (or cubic 3D) unit cell of micro particles driven by F_macro.
+
+    Not collective: the cell's mesh and solver live on ``MPI.COMM_SELF`` (a mesh on more
+    processes is refused).
 
     Args:
         material: micro constitutive model (e.g. :class:`~mpic_fenicsx.materials.j2.J2Material`
@@ -394,12 +413,18 @@ class RVE:
     # -------------------------------------------------------- state
     @property
     def state_size(self) -> int:
-        """Length of the flat state (:meth:`get_state`)."""
+        """Length of the flat state (:meth:`get_state`).
+
+        Not collective.
+        """
         n = self.swarm.num_local
         return 9 + self.mesh.geometry.x.size + n * 28 + len(self.solver.full.array)
 
     def get_state(self) -> np.ndarray:
-        """Flat float64 state: F_macro, mesh geometry, micro F/be/eps_p/stress, last du."""
+        """Flat float64 state: F_macro, mesh geometry, micro F/be/eps_p/stress, last du.
+
+        Not collective.
+        """
         f = self.swarm.fields
         guess = (
             self.solver.guess
@@ -414,6 +439,8 @@ class RVE:
 
     def set_state(self, s: np.ndarray) -> None:
         """Load a state written by :meth:`get_state` (of an RVE built the same way).
+
+        Not collective.
 
         Raises:
             ValueError: the state has the wrong length.
@@ -437,7 +464,10 @@ class RVE:
         self.swarm.geometry_changed(follow=True)
 
     def reset(self) -> None:
-        """Back to the virgin, undeformed state."""
+        """Back to the virgin, undeformed state.
+
+        Not collective.
+        """
         self.set_state(self._virgin)
 
     # -------------------------------------------------------- solve
@@ -450,6 +480,8 @@ class RVE:
         label: str | None = None,
     ) -> RVEResult:
         """Deform the RVE from its current state to ``F_macro`` in ``nsteps`` increments.
+
+        Not collective.
 
         Args:
             F_macro: 2D RVE: 2x2 or plane-strain 3x3 (F33 = 1) macroscopic deformation
@@ -530,10 +562,15 @@ class RVE:
     def last_increment(self) -> np.ndarray:
         """Micro displacement increment (full dof vector) of the last converged solve.
 
+        Not collective.
+
         It is the initial guess that :meth:`set_state` reads from the state's tail.
         """
         return self.solver.last_du
 
     def von_mises(self) -> np.ndarray:
-        """Von Mises Cauchy stress of every micro particle (committed state)."""
+        """Von Mises Cauchy stress of every micro particle (committed state).
+
+        Not collective.
+        """
         return self.solver.von_mises()

@@ -43,6 +43,8 @@ __all__ = ["ArcLength"]
 class ArcLength:
     r"""Arc-length continuation driver on a :class:`~mpic_fenicsx.solvers.solid.SolidSolver`.
 
+    Collective (the driver's steps solve on the solver's communicator).
+
     Args:
         solver: The solver (its loads scale with the load time; its BCs fixed).
         length: Initial arc length :math:`\Delta l` (displacement norm units).

@@ -85,7 +85,10 @@ def _check_where(where, gdim: int) -> None:
 
 
 def wall_facets(msh, where, tol: float = 1e-10) -> list[tuple[np.ndarray, int | None]]:
-    """Boundary facets of ``where`` as a list of (facets, normal axis or None)."""
+    """Boundary facets of ``where`` as a list of (facets, normal axis or None).
+
+    Collective.
+    """
     gdim = msh.geometry.dim
     fdim = msh.topology.dim - 1
     _check_where(where, gdim)
@@ -153,6 +156,8 @@ def _value_fn(value, gdim: int, what: str) -> Callable:
 class BoundaryCondition:
     """Prescribed velocity components on a part of the boundary.
 
+    A description: creating it never communicates.
+
     Attributes:
         where: see the module docstring.
         value: constant (scalar / gdim vector) or callable ``x -> (gdim, n)``.
@@ -167,7 +172,10 @@ class BoundaryCondition:
     name: str = "prescribed_velocity"
 
     def apply(self, constraint, V, block: int = 0) -> list[tuple[np.ndarray, tuple[int, ...]]]:
-        """Add the prescribed dofs to ``constraint``; return (facets, components, normal axis)."""
+        """Add the prescribed dofs to ``constraint``; return (facets, components, normal axis).
+
+        Collective (the walls' extents and normals are agreed over the mesh's communicator).
+        """
         msh = V.mesh
         gdim = msh.geometry.dim
         fdim = msh.topology.dim - 1
@@ -203,7 +211,10 @@ class BoundaryCondition:
 
 @dataclass
 class Periodic:
-    """Periodicity along ``axis`` (velocity and pressure): x_axis = max slaved to min."""
+    """Periodicity along ``axis`` (velocity and pressure): x_axis = max slaved to min.
+
+    A description: creating it never communicates.
+    """
 
     axis: int = 0
     bounds: tuple[float, float] | None = None
@@ -224,19 +235,27 @@ def _check_where_arg(where, name):
 
 
 def no_slip(where="all") -> BoundaryCondition:
-    """U = 0 on ``where``."""
+    """U = 0 on ``where``.
+
+    Not collective.
+    """
     _check_where_arg(where, "no_slip")
     return BoundaryCondition(where, 0.0, None, "no_slip")
 
 
 def free_slip(where="all") -> BoundaryCondition:
-    """U . n = 0 on axis-aligned walls (tangential components and stress free)."""
+    """U . n = 0 on axis-aligned walls (tangential components and stress free).
+
+    Not collective.
+    """
     _check_where_arg(where, "free_slip")
     return BoundaryCondition(where, 0.0, "normal", "free_slip")
 
 
 def prescribed_velocity(where, value, components=None) -> BoundaryCondition:
     """U = value (constant, vector or callable ``x -> (gdim, n)``) on ``where``.
+
+    Not collective.
 
     ``components``: ``None`` (all), ``"normal"`` or a tuple of component indices.
     """
@@ -264,6 +283,8 @@ def simple_shear(
     velocity: float = 1.0, bottom: float | None = None, axis: int = 0
 ) -> list[BoundaryCondition]:
     """Simple shear between the bottom and top walls.
+
+    Not collective.
 
     Top wall: tangential velocity ``+velocity`` along ``axis`` (default x), zero normal
     velocity; bottom wall: ``-velocity`` if ``bottom is None`` else ``bottom``.
@@ -296,7 +317,10 @@ def simple_shear(
 
 
 def periodic_x(bounds: tuple[float, float] | None = None, tol: float = 1e-8) -> Periodic:
-    """Periodicity in x (the right wall is slaved to the left wall), all fields."""
+    """Periodicity in x (the right wall is slaved to the left wall), all fields.
+
+    Not collective.
+    """
     if bounds is not None:
         try:
             lo, hi = (float(b) for b in bounds)

@@ -46,7 +46,11 @@ __all__ = ["DofLayout", "LinearConstraint", "periodic_constraint"]
 
 # ------------------------------------------------------------------ layout
 class DofLayout:
-    """Global numbering of the DOLFINx block layout of one or several spaces."""
+    """Global numbering of the DOLFINx block layout of one or several spaces.
+
+    Collective (the owned ranges are agreed over the spaces' communicator); its queries are
+    local.
+    """
 
     def __init__(self, spaces):
         """Number the owned dofs of ``spaces`` (one space or a list) consecutively.
@@ -80,15 +84,24 @@ class DofLayout:
 
     @property
     def num_blocks(self) -> int:
-        """Number of spaces (blocks) in the layout."""
+        """Number of spaces (blocks) in the layout.
+
+        Not collective.
+        """
         return len(self.spaces)
 
     def owned_range(self) -> tuple[int, int]:
-        """Global [start, end) of the full dofs owned by this rank."""
+        """Global [start, end) of the full dofs owned by this rank.
+
+        Not collective.
+        """
         return self.rank_offset, self.rank_offset + self.n_owned
 
     def global_indices(self, block: int, dofs: npt.ArrayLike) -> np.ndarray:
-        """Global full indices of local (unrolled, owned or ghost) dofs of a block."""
+        """Global full indices of local (unrolled, owned or ghost) dofs of a block.
+
+        Not collective.
+        """
         if not 0 <= block < self.num_blocks:
             raise ValueError(f"block={block} out of range for {self.num_blocks} block(s)")
         d = np.asarray(dofs, dtype=np.int64).reshape(-1)
@@ -114,12 +127,18 @@ class DofLayout:
         return out
 
     def owned_local(self, block: int, dofs: npt.ArrayLike) -> np.ndarray:
-        """Mask of the local (unrolled) dofs of a block that this rank owns."""
+        """Mask of the local (unrolled) dofs of a block that this rank owns.
+
+        Not collective.
+        """
         d = np.asarray(dofs, dtype=np.int64).reshape(-1)
         return d < self.maps[block].size_local * self.bs[block]
 
     def create_vector(self) -> PETSc.Vec:
-        """A plain (unghosted) PETSc vector with this layout."""
+        """A plain (unghosted) PETSc vector with this layout.
+
+        Collective.
+        """
         v = PETSc.Vec().createMPI((self.n_owned, self.n_global), comm=self.comm)
         v.set(0.0)
         return v
@@ -149,6 +168,9 @@ def scalar_components(V) -> list[tuple[np.ndarray, np.ndarray]]:
 # -------------------------------------------------------------- constraint
 class LinearConstraint:
     """u = P u_r + g on a :class:`DofLayout` (or the spaces that make one).
+
+    Collective when built on spaces (it numbers their dofs); adding rows is local,
+    :meth:`finalize` is collective.
 
     Add constraints with :meth:`add_dirichlet`, :meth:`add_affine`,
     :func:`periodic_constraint`; then :meth:`finalize` (called by the first use of
@@ -189,6 +211,8 @@ class LinearConstraint:
     ) -> None:
         """Constraints u_s = sum_m c_sm u_m + g_s in GLOBAL full indices (CSR).
 
+        Not collective.
+
         Args:
             slaves: (n,) global indices of the constrained dofs (any rank may add any).
             offsets: (n+1,) CSR offsets into masters/coeffs.
@@ -218,7 +242,10 @@ class LinearConstraint:
         self._invalidate()
 
     def add_dirichlet(self, block: int, dofs: npt.ArrayLike, values: npt.ArrayLike | float) -> None:
-        """Prescribe local (unrolled) dofs of a block: u_s = value (priority 1)."""
+        """Prescribe local (unrolled) dofs of a block: u_s = value (priority 1).
+
+        Not collective.
+        """
         d = np.asarray(dofs, dtype=np.int64).reshape(-1)
         vals = np.broadcast_to(np.asarray(values, dtype=np.float64), d.shape)
         own = self.layout.owned_local(block, d)
@@ -228,7 +255,10 @@ class LinearConstraint:
     def add_dirichlet_function(
         self, block: int, dofs: npt.ArrayLike, fn: dolfinx.fem.Function
     ) -> None:
-        """Prescribe dofs of a block to the values of a Function on that block's space."""
+        """Prescribe dofs of a block to the values of a Function on that block's space.
+
+        Not collective.
+        """
         d = np.asarray(dofs, dtype=np.int64).reshape(-1)
         self.add_dirichlet(block, d, fn.x.array[d])
 
@@ -348,7 +378,10 @@ class LinearConstraint:
 
     @property
     def slaves(self) -> np.ndarray:
-        """Global indices of all constrained dofs (sorted; same on all ranks)."""
+        """Global indices of all constrained dofs (sorted; same on all ranks).
+
+        Collective on first use (finalize), then local.
+        """
         self.finalize()
         return self._slaves
 
@@ -358,7 +391,10 @@ class LinearConstraint:
         return self._P.createVecRight()
 
     def reduced_is(self, block: int) -> PETSc.IS:
-        """IS of the reduced dofs that are free dofs of one block (for fieldsplit)."""
+        """IS of the reduced dofs that are free dofs of one block (for fieldsplit).
+
+        Collective.
+        """
         self.finalize()
         lay = self.layout
         fl = self._free_local
@@ -367,7 +403,10 @@ class LinearConstraint:
         return PETSc.IS().createGeneral(idx.astype(PETSc.IntType), comm=self.comm)
 
     def restrict(self, x: PETSc.Vec, out: PETSc.Vec | None = None) -> PETSc.Vec:
-        """Injection full -> reduced (the free entries of x; owned data only)."""
+        """Injection full -> reduced (the free entries of x; owned data only).
+
+        Collective.
+        """
         self.finalize()
         out = self.create_reduced_vector() if out is None else out
         out.array[:] = _owned(x, self.layout.n_owned)[self._free_local]
@@ -376,6 +415,8 @@ class LinearConstraint:
     # ------------------------------------------------------------- solving
     def reduce_matrix(self, A: PETSc.Mat, reuse: bool = True) -> PETSc.Mat:
         """A_r = P^T A P (MatPtAP).
+
+        Collective.
 
         The symbolic product is reused when ``reuse`` and the same A object with an
         unchanged pattern is passed again.
@@ -390,7 +431,10 @@ class LinearConstraint:
         return Ar
 
     def reduce_vector(self, A: PETSc.Mat, b: PETSc.Vec, out: PETSc.Vec | None = None) -> PETSc.Vec:
-        """b_r = P^T (b - A g); b is a (possibly ghosted) full vector, ghosts ignored."""
+        """b_r = P^T (b - A g); b is a (possibly ghosted) full vector, ghosts ignored.
+
+        Collective.
+        """
         self.finalize()
         t = A.createVecLeft()
         A.mult(self._g, t)
@@ -401,11 +445,17 @@ class LinearConstraint:
         return out
 
     def reduce(self, A: PETSc.Mat, b: PETSc.Vec, reuse: bool = True) -> tuple[PETSc.Mat, PETSc.Vec]:
-        """(P^T A P, P^T (b - A g))."""
+        """(P^T A P, P^T (b - A g)).
+
+        Collective.
+        """
         return self.reduce_matrix(A, reuse=reuse), self.reduce_vector(A, b)
 
     def expand(self, u_r: PETSc.Vec, out: PETSc.Vec | None = None) -> PETSc.Vec:
-        """U = P u_r + g (a plain full vector, or ``out``'s owned part if given)."""
+        """U = P u_r + g (a plain full vector, or ``out``'s owned part if given).
+
+        Collective.
+        """
         self.finalize()
         t = self.layout.create_vector()
         self._P.multAdd(u_r, self._g, t)
@@ -418,7 +468,10 @@ class LinearConstraint:
         return out
 
     def expand_to_functions(self, u_r: PETSc.Vec, functions) -> None:
-        """Expand and write into Functions (one per block), ghosts updated."""
+        """Expand and write into Functions (one per block), ghosts updated.
+
+        Collective.
+        """
         t = self.expand(u_r)
         lay = self.layout
         fs = [functions] if isinstance(functions, dolfinx.fem.Function) else list(functions)
@@ -505,6 +558,8 @@ def periodic_constraint(
     tol: float = 1e-8,
 ) -> int:
     """Add periodicity along ``axis`` for every scalar component of the given blocks.
+
+    Collective.
 
     Dofs at x_axis = hi are slaves of their images at x_axis = lo (same component).
 

@@ -35,6 +35,8 @@ __all__ = [
 class IncrementRecord:
     """What one (sub-)increment did.
 
+    Plain data: reading it never communicates.
+
     Attributes:
         index: Step number.
         t0, t1: Load times (load factors) at its start and end.
@@ -63,13 +65,18 @@ class IncrementRecord:
     line_search: list = field(default_factory=list)
 
     def as_dict(self) -> dict:
-        """The record's fields as a plain dict (for JSON output)."""
+        """The record's fields as a plain dict (for JSON output).
+
+        Not collective.
+        """
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
 
 @dataclass
 class StepResult:
     """What :meth:`SolidSolver.step` did.
+
+    Plain data: reading it never communicates.
 
     Iterating, ``len`` and indexing give the committed records (the former return
     value of ``step``).
@@ -96,7 +103,10 @@ class StepResult:
 
     @property
     def cutbacks(self) -> int:
-        """Number of failed attempts (each one halved the sub-increment)."""
+        """Number of failed attempts (each one halved the sub-increment).
+
+        Not collective.
+        """
         return len(self.failed)
 
     def __iter__(self) -> Iterator[IncrementRecord]:
@@ -115,12 +125,16 @@ class StepResult:
 class IncrementDiverged(Exception):
     """Raised inside an increment to make :meth:`SolidSolver.step` halve it and retry.
 
+    An exception: never communicates.
+
     Raised by :meth:`SolidSolver.increment` or the material update.
     """
 
 
 class IncrementFailed(RuntimeError):
     """:meth:`SolidSolver.step` gave up: a sub-increment failed after every cut-back.
+
+    An exception: never communicates.
 
     The sub-increments that converged before stay committed; the particle state and
     the mesh are those at :attr:`t_reached` (``== solver.t``).
@@ -156,6 +170,8 @@ class IncrementFailed(RuntimeError):
 
 def newton_rates(residuals: Sequence[float], floor: float = 1e-13) -> list[float]:
     """Observed convergence orders log(r_{k+1}/r_k)/log(r_k/r_{k-1}).
+
+    Not collective.
 
     Only residuals above ``floor * max(residuals)`` (round-off) are used.
     """

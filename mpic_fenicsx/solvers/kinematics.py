@@ -44,7 +44,11 @@ def _ensure(swarm, name: str, shape=(), dtype=np.float64, value=None) -> None:
 
 
 class FiniteStrain:
-    """Finite-strain updated-Lagrangian kinematics (see module doc)."""
+    """Finite-strain updated-Lagrangian kinematics (see module doc).
+
+    Nothing in it communicates: the forms are UFL and the updates work on the local
+    particles.
+    """
 
     name = "finite"
     moves = True
@@ -59,7 +63,10 @@ class FiniteStrain:
         self.material = material
 
     def setup_fields(self, swarm) -> None:
-        """Add the missing fields of :attr:`FIELDS` to ``swarm``, in the virgin state."""
+        """Add the missing fields of :attr:`FIELDS` to ``swarm``, in the virgin state.
+
+        Not collective.
+        """
         st = self.material.initial_state(swarm.num_local)
         _ensure(swarm, "F", (3, 3), value=np.eye(3))
         _ensure(swarm, "be", (3, 3), value=st["be"])
@@ -68,7 +75,10 @@ class FiniteStrain:
         _ensure(swarm, "material", dtype=np.int32)
 
     def forms(self, du, v, w, sig, C, dxp):
-        """(stiffness, internal force, incremental deformation gradient f) in UFL."""
+        """(stiffness, internal force, incremental deformation gradient f) in UFL.
+
+        Not collective.
+        """
         d = du.ufl_shape[0]
         f = ufl.Identity(d) + ufl.grad(du)
         finv = ufl.inv(f)
@@ -87,6 +97,8 @@ class FiniteStrain:
 
     def update(self, swarm, g: np.ndarray):
         """Material update for the gradients g (n, d, d) of du.
+
+        Not collective.
 
         Returns:
             (Cauchy stress (n, 3, 3), in-plane form tangent c/J (n, d, d, d, d), trial
@@ -114,7 +126,10 @@ class FiniteStrain:
         )
 
     def commit(self, swarm, trial) -> None:
-        """Write the trial state of :meth:`update` into the particle fields."""
+        """Write the trial state of :meth:`update` into the particle fields.
+
+        Not collective.
+        """
         res, Fn1, sigma = trial
         fl = swarm.fields
         fl["F"][:] = Fn1
@@ -147,7 +162,10 @@ class SmallStrain:
         self.material = material
 
     def setup_fields(self, swarm) -> None:
-        """Add the missing fields of :attr:`FIELDS` to ``swarm`` (zero strains)."""
+        """Add the missing fields of :attr:`FIELDS` to ``swarm`` (zero strains).
+
+        Not collective.
+        """
         _ensure(swarm, "eps", (3, 3))
         _ensure(swarm, "eps_pl", (3, 3))
         _ensure(swarm, "eps_p")
@@ -155,7 +173,10 @@ class SmallStrain:
         _ensure(swarm, "material", dtype=np.int32)
 
     def forms(self, du, v, w, sig, C, dxp):
-        """(stiffness, internal force, None) in UFL on the fixed grid."""
+        """(stiffness, internal force, None) in UFL on the fixed grid.
+
+        Not collective.
+        """
         i, jj, k, l_ = ufl.indices(4)
         Cw = ufl.as_tensor(C[i, jj, k, l_] * ufl.sym(ufl.grad(w))[k, l_], (i, jj))
         a = ufl.inner(Cw, ufl.sym(ufl.grad(v))) * dxp
@@ -179,7 +200,10 @@ class SmallStrain:
         return res.stress, res.tangent[:, :d, :d, :d, :d], (res, None, res.stress)
 
     def commit(self, swarm, trial) -> None:
-        """Write the trial state of :meth:`update` into the particle fields."""
+        """Write the trial state of :meth:`update` into the particle fields.
+
+        Not collective.
+        """
         res = trial[0]
         fl = swarm.fields
         fl["eps"][:] = res.eps

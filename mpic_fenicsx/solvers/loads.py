@@ -58,6 +58,8 @@ __all__ = [
 class DisplacementBC:
     """Prescribed displacement increments on grid nodes.
 
+    Collective (its dofs and reactions are agreed over the space's communicator).
+
     Args:
         marker: ``marker(x) -> bool array`` on node coordinates x (3, m) of the
             *initial* mesh (as for ``dolfinx.fem.locate_dofs_geometrical``).
@@ -149,6 +151,8 @@ class DirichletConditions:
 def affine_increment(F_of_t: Callable[[float], np.ndarray]) -> Callable:
     """BC value for a homogeneous deformation x = F(t) X.
 
+    Not collective.
+
     The increment at the current position x is (F(t1) F(t0)^{-1} - I) x (valid in both
     mesh modes).
     """
@@ -167,6 +171,8 @@ def affine_increment(F_of_t: Callable[[float], np.ndarray]) -> Callable:
 class Traction:
     """Surface traction ``t . v ds`` per unit area of the grid at t_n (see module doc).
 
+    A description: creating it never communicates.
+
     Args:
         value: gdim numbers (scaled by the load time t), a UFL vector expression, a
             callable ``value(x, t)`` returning one, or ``value(t) -> gdim floats``.
@@ -179,7 +185,10 @@ class Traction:
     where: tuple | None = None
 
     def at(self, t: float) -> np.ndarray:
-        """Value at load time t of a constant or ``value(t)`` traction."""
+        """Value at load time t of a constant or ``value(t)`` traction.
+
+        Not collective.
+        """
         if callable(self.value):
             return np.asarray(self.value(t), dtype=np.float64)
         return t * np.asarray(self.value, dtype=np.float64)
@@ -188,6 +197,8 @@ class Traction:
 @dataclass
 class Pressure:
     """Pressure ``-p n . v da`` on the current configuration (follower load).
+
+    A description: creating it never communicates.
 
     Args:
         value: A number (scaled by the load time t), a UFL scalar expression, a callable
@@ -206,6 +217,8 @@ class Pressure:
 @dataclass
 class BodyForce:
     """Body force ``b . v dv`` per unit volume of the grid at t_n, at the particles.
+
+    A description: creating it never communicates.
 
     Args:
         value: gdim numbers (scaled by the load time t), a UFL vector expression, a

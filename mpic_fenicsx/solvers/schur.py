@@ -68,6 +68,8 @@ SCHUR_APPROXIMATIONS = ("cell_mean", "particle", "wbfbt", "al")
 def default_schur(velocity_degree: int, pressure_family: str, pressure_degree: int) -> str:
     """The Schur approximation used when ``schur=None``.
 
+    Not collective.
+
     Chosen per element pair by ``benchmarks/stokes.py`` (see ``docs/theory_stokes.md``,
     "Schur complement").
 
@@ -96,6 +98,8 @@ def default_schur(velocity_degree: int, pressure_family: str, pressure_degree: i
 
 def schur_options(kind: str) -> dict:
     """PETSc options (without prefix) of the Schur split for the approximation ``kind``.
+
+    Not collective.
 
     They go on top of :func:`mpic_fenicsx.solvers.stokes._default_fieldsplit_options`.
     """
@@ -127,6 +131,8 @@ def schur_options(kind: str) -> dict:
 class InnerSolveMonitor:
     """Counts the solves and iterations of sub-KSPs.
 
+    Not collective: every rank counts the solves of its own sub-KSPs.
+
     Also counts the solves that ended at their iteration cap (or diverged otherwise);
     ``reset`` before each outer solve.
     """
@@ -140,19 +146,28 @@ class InnerSolveMonitor:
         self.reasons: set[str] = set()
 
     def reset(self) -> None:
-        """Set all counts back to zero."""
+        """Set all counts back to zero.
+
+        Not collective.
+        """
         self.solves = self.iterations = self.capped = self.max_iterations = 0
         self.reasons = set()
 
     def attach(self, ksp: PETSc.KSP) -> None:
-        """Call :meth:`record` after every solve of ``ksp``."""
+        """Call :meth:`record` after every solve of ``ksp``.
+
+        Not collective.
+        """
         ksp.setPostSolve(self._post)
 
     def _post(self, ksp: PETSc.KSP, b: PETSc.Vec, x: PETSc.Vec) -> None:
         self.record(ksp)
 
     def record(self, ksp: PETSc.KSP) -> None:
-        """Count the last solve of ``ksp`` (its iterations and, if it failed, its reason)."""
+        """Count the last solve of ``ksp`` (its iterations and, if it failed, its reason).
+
+        Not collective.
+        """
         its = int(ksp.getIterationNumber())
         self.solves += 1
         self.iterations += its
@@ -165,7 +180,10 @@ class InnerSolveMonitor:
             self.reasons.add(reason_name(reason))
 
     def summary(self) -> dict:
-        """The counts of this rank's sub-KSPs as a dict (for solve records)."""
+        """The counts of this rank's sub-KSPs as a dict (for solve records).
+
+        Not collective.
+        """
         return {
             "inner_solves": self.solves,
             "inner_iterations": self.iterations,
@@ -177,6 +195,8 @@ class InnerSolveMonitor:
 
 class WeightedBFBT:
     """The ``sqrt(eta)``-weighted lumped velocity mass of w-BFBT.
+
+    Collective (it assembles on the solver's communicator).
 
     Reduced and composed on the Schur preconditioning matrix for PCLSC.
 

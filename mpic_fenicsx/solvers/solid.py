@@ -102,6 +102,8 @@ def _zero(vec) -> None:
 class SolidSolver:
     """Incremental-iterative updated-Lagrangian solver on a swarm (particles = integration points).
 
+    Collective: creating it and every solve, step and increment.
+
     Args:
         swarm: The particles; the state fields of the kinematics (finite: ``F``, ``be``,
             ``eps_p``, ``stress``; small: ``eps``, ``eps_pl``, ``eps_p``, ``stress``) and
@@ -340,6 +342,8 @@ class SolidSolver:
     @property
     def trial_state(self):
         """The trial state of the last :meth:`update_material` (None before the first).
+
+        Not collective.
 
         (material result, F_{n+1} (n, 3, 3) or None (small strain), Cauchy stress
         (n, 3, 3)).
@@ -626,11 +630,17 @@ class SolidSolver:
     # ---------------------------------------------------------- output
     @property
     def converged_history(self) -> list[IncrementRecord]:
-        """The records of the converged (committed) sub-increments, oldest first."""
+        """The records of the converged (committed) sub-increments, oldest first.
+
+        Not collective.
+        """
         return [r for r in self.history if r.converged]
 
     def von_mises(self) -> np.ndarray:
-        """Von Mises equivalent Cauchy stress of every local particle."""
+        """Von Mises equivalent Cauchy stress of every local particle.
+
+        Not collective.
+        """
         s = self.swarm.fields["stress"]
         dev = s - np.trace(s, axis1=1, axis2=2)[:, None, None] * np.eye(3) / 3.0
         return np.sqrt(1.5 * np.einsum("pij,pij->p", dev, dev))

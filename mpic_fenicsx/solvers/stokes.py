@@ -86,7 +86,10 @@ __all__ = ["ELEMENT_PAIRS", "StokesSolver", "reason_name"]
 
 
 def reason_name(reason: int, kind: str = "KSP") -> str:
-    """Name of a PETSc converged reason (``kind`` "KSP" or "SNES"), else its number as text."""
+    """Name of a PETSc converged reason (``kind`` "KSP" or "SNES"), else its number as text.
+
+    Not collective.
+    """
     cls = PETSc.KSP.ConvergedReason if kind == "KSP" else PETSc.SNES.ConvergedReason
     for k in dir(cls):
         if not k.startswith("_") and getattr(cls, k) == reason:
@@ -144,6 +147,8 @@ def _default_direct_options() -> dict:
 
 class StokesSolver(NullSpaceMixin):
     """Stokes flow whose coefficients are particle fields of a swarm.
+
+    Collective: creating it and every solve.
 
     Args:
         swarm: The swarm (integration points); must carry the field ``eta_eff``.
@@ -541,7 +546,10 @@ class StokesSolver(NullSpaceMixin):
 
     # -------------------------------------------------------------- solve
     def solve_linear(self):
-        """One linear solve with the current particle fields; updates ``u``, ``p``."""
+        """One linear solve with the current particle fields; updates ``u``, ``p``.
+
+        Collective.
+        """
         t0 = time.perf_counter()
         Ar, br = self.assemble()
         ns_res = self._pressure_nullspace_residual() if self.pressure_nullspace else None

@@ -75,6 +75,8 @@ AL_WEIGHTS = ("viscosity", "unit")
 def al_options(velocity: str) -> dict:
     """PETSc options (without prefix) of ``schur="al"`` on top of the fieldsplit defaults.
 
+    Not collective.
+
     Args:
         velocity: One of :data:`AL_VELOCITY_SOLVES`.
 
@@ -175,6 +177,8 @@ def block_diagonal_inverse(W: PETSc.Mat) -> PETSc.Mat:
 
 class AugmentedLagrangian:
     """The augmented operator, right-hand side and Schur preconditioner of ``schur="al"``.
+
+    Collective.
 
     Args:
         solver: The Stokes solver (spaces, constraint, cell-mean viscosity).
@@ -280,7 +284,10 @@ class AugmentedLagrangian:
 
     # ------------------------------------------------------- PETSc plumbing
     def create_pc(self) -> PETSc.PC:
-        """The fieldsplit PC of ``K_g`` (configured by the caller like the plain one)."""
+        """The fieldsplit PC of ``K_g`` (configured by the caller like the plain one).
+
+        Collective.
+        """
         pc = PETSc.PC().create(self.solver.comm)
         pc.setOptionsPrefix(self.solver.options_prefix)
         pc.setOperators(self.K, self.K)
@@ -302,7 +309,10 @@ class AugmentedLagrangian:
         outer.setPythonContext(_TransformedPC(self))
 
     def refresh(self) -> None:
-        """After :meth:`update`: hand the new ``K_g`` and Schur matrix to the inner PC."""
+        """After :meth:`update`: hand the new ``K_g`` and Schur matrix to the inner PC.
+
+        Collective.
+        """
         self._pc.setOperators(self.K, self.K)
         self._pc.setFieldSplitSchurPreType(PETSc.PC.FieldSplitSchurPreType.USER, self.Sp)
 

@@ -24,7 +24,10 @@ __all__ = ["NullSpaceMixin", "rigid_modes"]
 
 
 class NullSpaceMixin:
-    """Null-space methods of StokesSolver (they use its spaces, constraint and fields)."""
+    """Null-space methods of StokesSolver (they use its spaces, constraint and fields).
+
+    Its methods are collective (they assemble on the solver's communicator).
+    """
 
     def _closed(self, covered) -> bool:
         """Is the normal velocity constrained (or periodic) on every exterior facet?"""
@@ -316,7 +319,10 @@ class NullSpaceMixin:
 
 
 def rigid_modes(gdim: int) -> list:
-    """Rigid body velocity fields x -> (gdim, n): translations, then rotations."""
+    """Rigid body velocity fields x -> (gdim, n): translations, then rotations.
+
+    Not collective.
+    """
 
     def rbm(k):
         def f(x):

@@ -199,6 +199,8 @@ def restart_swarm(path: str | os.PathLike, mesh: dolfinx.mesh.Mesh):
 class TimeLoop:
     """Time stepping of a :class:`~mpic_fenicsx.solvers.stokes.StokesSolver` scene.
 
+    Collective: creating it, every step, solve, output and checkpoint.
+
     Args:
         solver: The Stokes solver (its swarm carries the particles).
         rheology: A :class:`~mpic_fenicsx.materials.composite.Rheology` (allocated on
@@ -397,7 +399,10 @@ class TimeLoop:
         return float(self.comm.allreduce(h, op=MPI.MIN))
 
     def max_velocity(self) -> float:
-        """Global max of ``|u|`` over the velocity nodes."""
+        """Global max of ``|u|`` over the velocity nodes.
+
+        Collective.
+        """
         u = self.solver.u
         bs = u.function_space.dofmap.index_map_bs
         n = u.function_space.dofmap.index_map.size_local
@@ -411,7 +416,10 @@ class TimeLoop:
         return float(later[0]) if later.size else None
 
     def choose_dt(self) -> float:
-        """Courant time step from the current velocity, with the caps (see module doc)."""
+        """Courant time step from the current velocity, with the caps (see module doc).
+
+        Collective.
+        """
         vmax = self.max_velocity()
         dt = self.courant * self.h_min / vmax if vmax > 0 else math.inf
         dt = min(dt, self.dt_max)
@@ -428,13 +436,19 @@ class TimeLoop:
         return dt
 
     def particle_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(D, W, p) of the current velocity/pressure at the particles."""
+        """(D, W, p) of the current velocity/pressure at the particles.
+
+        Not collective.
+        """
         sw = self.swarm
         return sw.evaluate(self._D), sw.evaluate(self._W), sw.evaluate(self._p).reshape(-1)
 
     # ------------------------------------------------------------- solve
     def solve(self, dt: float) -> dict[str, Any]:
-        """Picard-converged Stokes solve for a step of length ``dt`` (no advance)."""
+        """Picard-converged Stokes solve for a step of length ``dt`` (no advance).
+
+        Collective.
+        """
         st, rh, sw = self.solver, self.rheology, self.swarm
         t0 = time.perf_counter()
         configure_fieldsplit(st)
@@ -780,7 +794,10 @@ class TimeLoop:
         return hit
 
     def write(self) -> None:
-        """Write the output files now and run the ``on_output`` callbacks."""
+        """Write the output files now and run the ``on_output`` callbacks.
+
+        Collective.
+        """
         if self.output is not None:
             if self.comm.rank == 0:
                 self.output.mkdir(parents=True, exist_ok=True)
@@ -801,7 +818,10 @@ class TimeLoop:
             cb(self)
 
     def close(self) -> None:
-        """Close the VTX writers."""
+        """Close the VTX writers.
+
+        Collective.
+        """
         for w in self._writers.values():
             w.close()
         self._writers = {}
@@ -905,7 +925,10 @@ class TimeLoop:
 
     # ------------------------------------------------------------ summary
     def summary(self) -> dict[str, Any]:
-        """Totals over :attr:`records`."""
+        """Totals over :attr:`records`.
+
+        Not collective.
+        """
         R = self.records
         if not R:
             return {"steps": 0}
