@@ -323,6 +323,11 @@ def main(argv=None) -> dict:
                 # the cost of the curve: the RVE build and its solves (every rank runs it)
                 curves[key]["seconds"] = comm.allreduce(time.perf_counter() - tic, op=MPI.MAX)
                 curves[key]["particles"] = rves[key].swarm.num_local
+                if comm.rank == 0:
+                    c = curves[key]
+                    print(
+                        f"curve {key}: {c['particles']} particles, {c['seconds']:.1f} s", flush=True
+                    )
     diff = {}
     for steel in ("DP", "TRIP"):
         for bc in ("linear", "periodic"):
@@ -334,6 +339,8 @@ def main(argv=None) -> dict:
         tic = time.perf_counter()
         strips[name] = fe2_strip(prm, name)
         strips[name]["seconds"] = comm.allreduce(time.perf_counter() - tic, op=MPI.MAX)
+        if comm.rank == 0:
+            print(f"FE2 strip, policy {name}: {strips[name]['seconds']:.1f} s", flush=True)
     strip = strips["none"]
     R0 = np.array(strip["reaction"])
     reuse = {
@@ -374,8 +381,6 @@ def main(argv=None) -> dict:
     if comm.rank == 0:
         out.mkdir(parents=True, exist_ok=True)
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
-        for key, c in curves.items():
-            print(f"curve {key}: {c['particles']} particles, {c['seconds']:.1f} s")
         for name, r in reuse.items():
             print(
                 f"FE2 strip, policy {name}: {r['seconds_per_increment']:.3f} s per macro increment "
