@@ -46,8 +46,7 @@ def _ensure(swarm, name: str, shape=(), dtype=np.float64, value=None) -> None:
 class FiniteStrain:
     """Finite-strain updated-Lagrangian kinematics (see module doc).
 
-    Nothing in it communicates: the forms are UFL and the updates work on the local
-    particles.
+    Not collective: the forms are UFL and the updates work on the local particles.
     """
 
     name = "finite"
@@ -139,7 +138,10 @@ class FiniteStrain:
 
 
 class SmallStrain:
-    """Small-strain kinematics on the fixed grid (see module doc)."""
+    """Small-strain kinematics on the fixed grid (see module doc).
+
+    Not collective: the forms are UFL and the updates work on the local particles.
+    """
 
     name = "small"
     moves = False
@@ -183,7 +185,10 @@ class SmallStrain:
         return a, ufl.inner(sig, ufl.sym(ufl.grad(v))) * dxp, None
 
     def update(self, swarm, g: np.ndarray):
-        """Material update for the strain increment sym(g) (returns as FiniteStrain.update)."""
+        """Material update for the strain increment sym(g) (returns as FiniteStrain.update).
+
+        Not collective.
+        """
         n, d = g.shape[0], g.shape[1]
         deps = np.zeros((n, 3, 3))
         deps[:, :d, :d] = 0.5 * (g + np.swapaxes(g, 1, 2))
@@ -213,7 +218,7 @@ class SmallStrain:
 
 
 def make_kinematics(kinematics: str, material):
-    """The kinematics object for ``kinematics`` ("finite" or "small")."""
+    """The kinematics object for ``kinematics`` ("finite" or "small"). Not collective."""
     if kinematics == "finite":
         return FiniteStrain(material)
     if kinematics == "small":
