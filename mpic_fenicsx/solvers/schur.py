@@ -26,9 +26,10 @@ Four approximations are offered (``StokesSolver(schur=...)``):
     ``B D^{-1} B^T`` meets the constrained velocity. No factor from 0.03 to 100 reduced
     the growth of the iteration count with the mesh here, so the default is 1.
 
-``"al"`` (augmented Lagrangian, discontinuous pressures only)
+``"al"`` (augmented Lagrangian)
     The system is augmented by a grad-div penalty and ``S^{-1} ~ -(1 + g) M_p[1/eta_K]^{-1}``
-    is applied exactly (:mod:`~mpic_fenicsx.solvers.stokes_al`).
+    is applied exactly (:mod:`~mpic_fenicsx.solvers.stokes_al`; with a continuous
+    pressure the mass is lumped).
 
 A velocity solve that stops at its iteration cap is a failure, not a result: the
 ``fieldsplit_u`` KSP reports ``DIVERGED_ITS`` (PETSc's fieldsplit does not flag it to

@@ -37,8 +37,13 @@ divergence-free fields, ``g`` times softer than the rest) defeats point smoother
 the rigid body modes as near-null space; ``docs/theory_stokes.md`` has the measured
 iteration counts of both.
 
-Only discontinuous pressures qualify (``W`` must be block diagonal):
-``StokesSolver`` refuses ``schur="al"`` with a continuous pressure.
+A continuous pressure (P2-P1) has no block-diagonal mass; there ``W`` is the lumped
+(row-sum) mass of the reduced pressure space, diagonal and so inverted exactly too
+(Benzi & Olshanskii 2006 use the diagonal of the pressure mass for P2-P1). The identity
+holds for any SPD ``W``; the lumped P1 mass is spectrally equivalent to the consistent
+one, so ``-(1 + g) W^{-1}`` stays a good Schur approximation. The penalty
+``g B^T W^{-1} B`` then couples the velocity dofs of a vertex patch's patch (a wider
+pattern than ``A``'s, more fill-in in the Cholesky factor).
 """
 
 from __future__ import annotations
@@ -64,6 +69,7 @@ __all__ = [
     "AugmentedLagrangian",
     "al_options",
     "block_diagonal_inverse",
+    "lumped_reduced_inverse",
 ]
 
 #: Velocity-block solvers of the augmented-Lagrangian option.
@@ -175,6 +181,62 @@ def block_diagonal_inverse(W: PETSc.Mat) -> PETSc.Mat:
     return Winv
 
 
+def lumped_reduced_inverse(M: PETSc.Mat, constraint, is_p: PETSc.IS) -> PETSc.Mat:
+    """``diag(P_p^T M P_p 1)^{-1}``: the inverse lumped mass of the reduced pressure space.
+
+    Collective. ``M`` is a pressure mass in the numbering of the pressure space, ``P_p``
+    the pressure block of the constraint's prolongation (periodic pressure dofs are
+    summed onto their reduced dof).
+
+    Args:
+        M: Pressure mass matrix (square AIJ, the pressure space's owned rows).
+        constraint: The :class:`~mpic_fenicsx.solvers.constraints.LinearConstraint` of
+            the system, whose second block is the pressure.
+        is_p: The reduced pressure dofs (``constraint.reduced_is(1)``).
+
+    Returns:
+        A diagonal matrix in the numbering of ``is_p``.
+
+    Raises:
+        ValueError: a lumped entry is not positive and finite (on every rank).
+    """
+    P = constraint.P
+    n_v = constraint.layout.block_offsets[1]
+    red = constraint.create_reduced_vector()
+    red.set(0.0)
+    sub = red.getSubVector(is_p)
+    sub.set(1.0)
+    red.restoreSubVector(is_p, sub)
+    full = P.createVecLeft()
+    P.mult(red, full)
+    x, y = M.createVecRight(), M.createVecLeft()
+    x.array[:] = full.array[n_v:]
+    M.mult(x, y)
+    full.set(0.0)
+    full.array[n_v:] = y.array
+    P.multTranspose(full, red)
+    sub = red.getSubVector(is_p)
+    d = sub.copy()
+    red.restoreSubVector(is_p, sub)
+    comm = M.getComm().tompi4py()
+    with agreed(comm, "lumped_reduced_inverse"):
+        bad = ~(np.isfinite(d.array) & (d.array > 0))
+        if bad.any():
+            raise ValueError(
+                f"lumped_reduced_inverse: {int(bad.sum())} lumped pressure mass entries are "
+                f"not positive, e.g. {float(d.array[bad][0])!r}"
+            )
+    d.reciprocal()
+    sizes = (d.getLocalSize(), d.getSize())
+    W = PETSc.Mat().createAIJ((sizes, sizes), nnz=(1, 0), comm=M.getComm())
+    W.setUp()
+    W.setDiagonal(d)
+    W.assemble()
+    for v in (red, full, x, y, d):
+        v.destroy()
+    return W
+
+
 class AugmentedLagrangian:
     """The augmented operator, right-hand side and Schur preconditioner of ``schur="al"``.
 
@@ -202,6 +264,8 @@ class AugmentedLagrangian:
         dxq = ufl.dx(domain=solver.mesh, degree=2 * kp)
         self._m_eta = dolfinx.fem.form((1.0 / solver.eta_cell) * p * q * dxq)
         self._m_one = dolfinx.fem.form(p * q * dxq) if weight == "unit" else None
+        # a continuous pressure has no block-diagonal mass: W is the lumped one
+        self.lumped = not Q.ufl_element().discontinuous
         self.K: PETSc.Mat | None = None
         self.Sp: PETSc.Mat | None = None
         self._B: PETSc.Mat | None = None
@@ -216,6 +280,10 @@ class AugmentedLagrangian:
         s = self.solver
         M = dolfinx.fem.petsc.assemble_matrix(form)
         M.assemble()
+        if self.lumped:
+            inv = lumped_reduced_inverse(M, s.constraint, is_p)
+            M.destroy()
+            return inv
         nq = s.Q.dofmap.index_map.size_local
         with agreed(s.comm, "AugmentedLagrangian: pressure numbering"):
             if is_p.getLocalSize() != nq:

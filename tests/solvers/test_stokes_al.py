@@ -1,6 +1,7 @@
 """StokesSolver(schur="al"): the augmented-Lagrangian preconditioner on discontinuous
-pressures against MUMPS on the same discrete system, its exact block-diagonal mass
-inverse, and the refusal of unstable pairs and bad arguments."""
+pressures and (lumped mass) on P2-P1 against MUMPS on the same discrete system, its
+exact block-diagonal and lumped mass inverses, and the refusal of unstable pairs and bad
+arguments."""
 
 from mpi4py import MPI
 
@@ -92,6 +93,55 @@ def test_penalty_does_not_change_the_solution(gamma, weight):
     assert COMM.allreduce(float(np.abs(div).max(initial=0.0)), op=MPI.MAX) < 1e-9 / 6
 
 
+@pytest.mark.parametrize("contrast", [1.0, 1e6])
+def test_al_equals_mumps_on_p2p1(contrast):
+    """A continuous pressure: W is the lumped pressure mass (diagonal); the augmented
+    system still has the solution of the original one, in a handful of iterations."""
+    Sd, _ = _sinkers("direct", contrast, elements="P2-P1")
+    Sa, info = _sinkers("fieldsplit", contrast, elements="P2-P1", schur="al")
+    assert info["schur"] == "al" and info["capped_inner_solves"] == 0
+    assert info["ksp_iterations"] <= 12
+    assert _rel(Sa.u, Sd.u) < 1e-8
+    assert _rel(Sa.p, Sd.p) < 1e-8
+
+
+def test_al_on_p2p1_in_a_periodic_shear_box():
+    """Periodic pressure dofs are constrained: the lumped mass is that of the reduced
+    pressure space (its entries sum to the integral of 1/eta over the box), and the
+    AL solution equals MUMPS'."""
+    res = {}
+    for solver in ("direct", "fieldsplit"):
+        msh = mesh.create_rectangle(COMM, [[0, 0], [2, 1]], [8, 4])
+        sw = Swarm.fill(msh, 12, seed=3)
+        sw.set_weights("moment:1")
+        sw.add_field("eta_eff")
+        sw.fields["eta_eff"][:] = np.where(np.abs(sw.x[:, 1] - 0.5) < 0.2, 100.0, 1.0)
+        kw = {"schur": "al"} if solver == "fieldsplit" else {}
+        opts = {"ksp_rtol": 1e-12, "ksp_atol": 0.0} if solver == "fieldsplit" else None
+        S = StokesSolver(
+            sw,
+            [bcs.simple_shear(0.5), bcs.periodic_x()],
+            elements="P2-P1",
+            solver=solver,
+            petsc_options=opts,
+            **kw,
+        )
+        info = S.solve()
+        res[solver] = S
+    assert info["ksp_iterations"] <= 12
+    assert _rel(res["fieldsplit"].u, res["direct"].u) < 1e-8
+    W = res["fieldsplit"]._al._Winv_pen
+    d = W.getDiagonal()
+    # int 1/eta_K over the box, eta_K the cell mean of the particles' viscosity
+    eta_cell = res["fieldsplit"].eta_cell
+    expect = fem.assemble_scalar(
+        fem.form((1.0 / eta_cell) * ufl.dx(domain=eta_cell.function_space.mesh))
+    )
+    total = COMM.allreduce(float(np.sum(1.0 / d.array)))
+    assert total == pytest.approx(COMM.allreduce(expect), rel=1e-12)
+    assert d.getSize() == res["fieldsplit"].constraint.reduced_is(1).getSize()
+
+
 def test_al_gamg_velocity_and_q2p1disc():
     """CG + GAMG on the augmented velocity block (P2-P0), and Q2-P1disc on
     quadrilaterals (3 x 3 pressure blocks per cell): both equal MUMPS."""
@@ -152,8 +202,6 @@ def test_unstable_pairs_and_bad_al_arguments_are_refused():
     ):
         with pytest.raises(ValueError, match=match):
             StokesSolver(sw, bcs=walls, elements=pair, solver="direct")
-    with pytest.raises(ValueError, match="schur='al' needs a discontinuous pressure"):
-        StokesSolver(sw, bcs=walls, elements="P2-P1", schur="al")
     with pytest.raises(ValueError, match="al_gamma=-1"):
         StokesSolver(sw, bcs=walls, elements="P2-P0", schur="al", al_gamma=-1.0)
     with pytest.raises(ValueError, match="al_velocity='hypre'"):
