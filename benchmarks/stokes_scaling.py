@@ -47,6 +47,7 @@ CONFIGS = {
     # name: (element pair, StokesSolver keyword arguments)
     "mumps_p2p1": ("P2-P1", {"solver": "direct"}),
     "fieldsplit_p2p1": ("P2-P1", {"schur": "cell_mean"}),
+    "al_p2p1": ("P2-P1", {"schur": "al"}),
     "mumps_p2p0": ("P2-P0", {"solver": "direct"}),
     "al_p2p0": ("P2-P0", {"schur": "al"}),
     "al_gamg_p2p0": ("P2-P0", {"schur": "al", "al_velocity": "gamg", "al_gamma": 10.0}),
@@ -62,6 +63,13 @@ SIZES = {
         2: {"fieldsplit_p2p1": (8,), "*": (8, 16)},
         3: {"fieldsplit_p2p1": (3,), "*": (3, 4)},
     },
+}
+# 2 ranks of an iterative solver on this 2-core machine, shared and oversubscribed, wait
+# in every reduction for the other rank to be scheduled (n = 8, P2-P1 fieldsplit: 0.7 s
+# on 1 rank, over 2 min on 2): the full run takes them at the smallest sizes only
+TWO_RANK_SIZES = {
+    "fieldsplit_p2p1": {2: (8,), 3: (3,)},
+    "al_gamg_p2p0": {2: (16,), 3: (4,)},
 }
 # the targets of the projection: (dim, mesh) -> element pair -> unknowns (dof_count)
 TARGETS = {
@@ -295,7 +303,7 @@ def fits(runs: list) -> dict:
     return out
 
 
-DIRECT = ("mumps_p2p1", "mumps_p2p0", "al_p2p0")  # a factorisation sets their growth
+DIRECT = ("mumps_p2p1", "al_p2p1", "mumps_p2p0", "al_p2p0")  # a factorisation sets their growth
 
 
 def project(
@@ -415,6 +423,9 @@ def main(argv=None) -> dict:
     ap.add_argument(
         "--from-runs", action="store_true", help="fit and project the --runs file, measure nothing"
     )
+    ap.add_argument(
+        "--resume", action="store_true", help="keep the --runs file and measure what it lacks"
+    )
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
@@ -431,27 +442,30 @@ def main(argv=None) -> dict:
     mode = "quick" if args.quick else "full"
     log = Path(args.runs)
     runs = []
-    if args.from_runs:
+    if args.from_runs or args.resume:
         runs = [json.loads(ln) for ln in log.read_text().splitlines() if ln.strip()]
     else:
         log.parent.mkdir(parents=True, exist_ok=True)
         log.write_text("")
+    done = {(x["config"], x["dim"], x["n"], x["ranks"]) for x in runs}
     hdr = f"{'config':>16} {'d':>2} {'n':>4} {'r':>2} {'dofs':>8} {'its':>5} {'wall [s]':>9}"
     print(hdr + f" {'cpu [s]':>8} {'cpu us/dof':>10} {'B/dof':>7} {'solver B/dof':>12} {'load':>5}")
+    for x in runs:
+        _row(x)
     todo = [
         ({"config": cfg, "dim": dim, "n": n, "contrast": args.contrast}, r)
         for dim in args.dims
         for cfg in args.configs
         for n in _sizes(mode, dim, cfg)
         for r in args.ranks
+        if (cfg, dim, n, r) not in done
+        and (r == 1 or args.quick or n in TWO_RANK_SIZES.get(cfg, {}).get(dim, (n,)))
     ]
     for spec, r in todo if not args.from_runs else []:
         x = run_child(spec, r, args.timeout)
         runs.append(x)
         with log.open("a") as f:
             f.write(json.dumps(x) + "\n")
-        _row(x)
-    for x in runs if args.from_runs else []:
         _row(x)
     fit = fits(runs)
     par = {}
