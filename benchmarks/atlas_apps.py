@@ -255,8 +255,12 @@ def subduction_study(quick: bool) -> dict:
 
 
 # ------------------------------------------------------------- solid, RVE and FE2
-def plate_study(quick: bool) -> dict:
-    """Plate with a hole (demos/plate_with_hole.py): reaction against Gauss FEM."""
+def plate_study(quick: bool) -> tuple[dict, int]:
+    """Plate with a hole (demos/plate_with_hole.py): reaction against Gauss FEM.
+
+    Weights ``moment:k+c`` add particles where a cell's fit is infeasible (moment
+    completion). Returns the study and the fallback cells left in those settings.
+    """
     demo = load_module("atlas_plate", "demos/plate_with_hole.py")
     p = {"nr": 3, "nt": 4, "steps": 4} if quick else {"nr": 6, "nt": 8, "steps": 10}
     stretch = 0.02
@@ -269,29 +273,44 @@ def plate_study(quick: bool) -> dict:
     pts = []
     for ppc in (1, 3, 6, 12) if quick else (1, 3, 6, 12, 24):
         for w in (
-            ("volume", "moment:1", "moment:2")
+            ("volume", "moment:1", "moment:2", "moment:2+c")
             if quick
-            else ("volume", "voronoi", "moment:1", "moment:2")
+            else ("volume", "voronoi", "moment:1", "moment:2", "moment:1+c", "moment:2+c")
         ):
-            if w == "moment:2" and ppc < 6:
-                continue
+            k = int(w.split(":")[1][0]) if w.startswith("moment") else 0
+            if ppc < (k + 1) * (k + 2) // 2:
+                continue  # fewer particles than moments: set_weights refuses the scheme
 
             def fn(ppc=ppc, w=w):
-                r = demo.run("pic", {**p, "per_cell": ppc}, stretch, weights=w, seed=1, comm=comm)
-                return {
+                complete = w.endswith("+c")
+                r = demo.run(
+                    "pic",
+                    {**p, "per_cell": ppc},
+                    stretch,
+                    weights=w.removesuffix("+c"),
+                    seed=1,
+                    comm=comm,
+                    complete_moments=complete,
+                )
+                sw = r["swarm"]
+                out = {
                     "errors": {"reaction_rel": abs(r["force"][-1] / ref - 1)},
                     "cutbacks": r["cutbacks"],
                     "particles": r["particles"],
                 }
+                if complete:
+                    out["fallbacks"] = int(sw.weight_report()["fallbacks"])
+                return out
 
             pts.append(point({"ppc": ppc, "weights": w}, fn, "reaction_rel"))
+    fb = sum(q.get("fallbacks", 0) for q in pts if q["settings"]["weights"].endswith("+c"))
     return study(
         "solid_plate",
         f"plate with a hole ({p['nr']}x{p['nt']}, {p['steps']} increments): reaction error",
         f"Gauss FEM on the same mesh ({fem['particles']} points, {t_fem:.2f} s)",
         pts,
         ["weights", "ppc"],
-    )
+    ), fb
 
 
 def rve_study(quick: bool) -> dict:

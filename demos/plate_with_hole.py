@@ -42,7 +42,7 @@ import basix.ufl
 import numpy as np
 from dolfinx import fem, mesh
 
-from mpic_fenicsx import Swarm
+from mpic_fenicsx import PopulationControl, Swarm
 from mpic_fenicsx.compat import versions
 from mpic_fenicsx.materials.hardening import SwiftHardening
 from mpic_fenicsx.materials.j2 import J2Material, J2Phase
@@ -146,6 +146,7 @@ def run(
     weights: str = "moment:2",
     seed: int = 1,
     comm=MPI.COMM_WORLD,
+    complete_moments: bool = False,
 ):
     """Collective. Stretch the plate in ``p["steps"]`` equal increments.
 
@@ -157,6 +158,9 @@ def run(
         weights: The weight scheme of the random particles.
         seed: The seed of the random particle positions.
         comm: The communicator of the mesh.
+        complete_moments: With ``moment:k`` weights, add particles where a cell's fit is
+            infeasible, so that every cell integrates degree k exactly (population
+            control's moment completion, applied once before the solve).
 
     Returns:
         The solver, swarm and mesh, the force-displacement curve, the Newton iterations
@@ -168,6 +172,8 @@ def run(
     else:
         sw = Swarm.fill(msh, p["per_cell"], seed=seed)
         sw.set_weights(weights)
+        if complete_moments:
+            PopulationControl(1, 10**5, seed=seed, complete_moments=True).apply(sw)
     solver = SolidSolver(sw, material(), degree=2, mode="follow", bcs=boundary_conditions(stretch))
     disp, force = [0.0], [0.0]
     tic = time.perf_counter()
