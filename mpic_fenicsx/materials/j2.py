@@ -50,6 +50,8 @@ Updated-Lagrangian stiffness is :math:`\int (\nabla^s_x v : \mathsf c/J : \nabla
 parts), see :mod:`mpic_fenicsx.solvers.solid`.
 
 Phases: per particle ``int`` index into the list of :class:`J2Phase` objects.
+
+Nothing here communicates: every function works on the particle arrays it is given.
 """
 
 from __future__ import annotations
@@ -162,7 +164,8 @@ class J2Update:
         be: elastic left Cauchy-Green tensor at the end of the step (n, 3, 3).
         eps_p: effective plastic strain (n,).
         dgamma: plastic multiplier of the step (n,) (0 where elastic).
-        tangent: spatial Lie-derivative tangent c of tau (n, 3, 3, 3, 3), see module doc.
+        tangent: spatial Lie-derivative tangent c of tau (n, 3, 3, 3, 3), see module doc;
+            its in-plane block (n, 2, 2, 2, 2) when asked with ``tangent_dim=2``.
         yielded: mask of particles that flowed plastically in this step (n,).
     """
 
@@ -229,6 +232,21 @@ class J2Material:
         if linear:
             self._sy0 = np.array([p.hardening.sigma_y0 for p in phases])
             self._H = np.array([p.hardening.H for p in phases])
+
+    # ------------------------------------------------------- solver paths
+    @property
+    def in_plane_tangent(self) -> bool:
+        """Whether :meth:`update` takes ``tangent_dim`` (False where a subclass overrides it)."""
+        return type(self).update is J2Material.update
+
+    @property
+    def incremental(self) -> bool:
+        """Whether :meth:`update_incremental` computes what :meth:`update` would.
+
+        True for a compiled material whose :meth:`update` is not overridden (a subclass
+        that changes :meth:`update` keeps the solver on it).
+        """
+        return self.compiled and self.in_plane_tangent
 
     # ------------------------------------------------------------ helpers
     def _phase_index(self, phase, n: int) -> np.ndarray:
@@ -306,7 +324,9 @@ class J2Material:
         return dgamma
 
     # ------------------------------------------------------------- update
-    def update(self, f, be_n, eps_p_n, phase=None, tangent: bool = True) -> J2Update:
+    def update(
+        self, f, be_n, eps_p_n, phase=None, tangent: bool = True, tangent_dim: int = 3
+    ) -> J2Update:
         """Return mapping for the incremental deformation gradients f (n, 3, 3).
 
         Args:
@@ -315,11 +335,17 @@ class J2Material:
             eps_p_n: effective plastic strains at the step start (n,).
             phase: per-particle phase index (n,) or None (phase 0).
             tangent: also compute the consistent spatial tangent.
+            tangent_dim: 3, or 2: the tangent is only its in-plane block
+                ``c[:, :2, :2, :2, :2]`` (what a plane-strain solver reads; the compiled
+                kernel forms only those components).
 
         Raises:
+            ValueError: ``tangent_dim`` is not 2 or 3.
             FloatingPointError: a trial b_e that is not positive definite (det f <= 0).
             RuntimeError: the scalar return mapping did not converge.
         """
+        if tangent_dim not in (2, 3):
+            raise ValueError(f"tangent_dim must be 2 or 3, got tangent_dim={tangent_dim!r}")
         f = np.asarray(f, dtype=np.float64)
         n = f.shape[0]
         be_n = np.asarray(be_n, dtype=np.float64).reshape(n, 3, 3)
@@ -331,7 +357,16 @@ class J2Material:
             from mpic_fenicsx.materials.j2_kernel import update_linear
 
             tau, be, ep, dg, y, c = update_linear(
-                f, be_n, eps_p_n, K, G, self._sy0[phase], self._H[phase], self.tol, tangent
+                f,
+                be_n,
+                eps_p_n,
+                K,
+                G,
+                self._sy0[phase],
+                self._H[phase],
+                self.tol,
+                tangent,
+                tangent_dim,
             )
             return J2Update(tau=tau, be=be, eps_p=ep, dgamma=dg, tangent=c, yielded=y)
 
@@ -365,7 +400,50 @@ class J2Material:
         c = None
         if tangent:
             c = self._tangent(lam, Q, tau, K, G, beta, dgamma, q_tr, sdev_tr, yielded, eps_p, phase)
+            if tangent_dim == 2:
+                c = np.ascontiguousarray(c[:, :2, :2, :2, :2])
         return J2Update(tau=tau, be=be, eps_p=eps_p, dgamma=dgamma, tangent=c, yielded=yielded)
+
+    def update_incremental(self, g, F_n, be_n, eps_p_n, phase=None):
+        """The finite-strain solver's particle update in one compiled pass.
+
+        What :class:`~mpic_fenicsx.solvers.kinematics.FiniteStrain` does with
+        :meth:`update` (f = I + g, the return mapping, the in-plane tangent block in 2D,
+        F_{n+1} = f F_n, J, sigma = tau/J, c/J), to the bit, in one loop of C (no
+        temporaries per step).  Only for a compiled material (:attr:`compiled`).
+
+        Args:
+            g: Gradients of the displacement increment on the configuration n (n, d, d).
+            F_n: Deformation gradients at the step start (n, 3, 3).
+            be_n: Elastic left Cauchy-Green tensors at the step start (n, 3, 3).
+            eps_p_n: Effective plastic strains at the step start (n,).
+            phase: Per-particle phase index (n,) or None (phase 0).
+
+        Returns:
+            (J2Update with the (n, d, d, d, d) tangent block, F_{n+1}, Cauchy stress
+            (n, 3, 3), c/J (n, d, d, d, d)), or None if a particle inverted (J <= 0) or
+            its stress is not finite.
+
+        Raises:
+            RuntimeError: the material is not compiled (a hardening law other than linear).
+            FloatingPointError: a trial b_e that is not positive definite.
+        """
+        if not self.compiled:
+            raise RuntimeError(
+                "J2Material.update_incremental needs the compiled kernel (linear hardening)"
+            )
+        from mpic_fenicsx.materials.j2_kernel import update_linear_incremental
+
+        g = np.asarray(g, dtype=np.float64)
+        phase = self._phase_index(phase, g.shape[0])
+        out = update_linear_incremental(
+            g, F_n, be_n, eps_p_n, phase, self._K, self._G, self._sy0, self._H, self.tol
+        )
+        if out is None:
+            return None
+        (tau, be, ep, dg, y, c), Fn1, sigma, cd = out
+        res = J2Update(tau=tau, be=be, eps_p=ep, dgamma=dg, tangent=c, yielded=y)
+        return res, Fn1, sigma, cd
 
     def _tangent(self, lam, Q, tau, K, G, beta, dgamma, q_tr, sdev_tr, yielded, eps_p, phase):
         n = len(lam)

@@ -33,6 +33,76 @@ def _read_only(a: np.ndarray) -> np.ndarray:
     return v
 
 
+_CDEF = """
+int mpic_finite_stress(int64_t n, int d, int t, const double* f, const double* Fn,
+                       const double* tau, const double* c, double* Fn1, double* sigma,
+                       double* cd);
+"""
+
+_SOURCE = r"""
+#include <math.h>
+#include <stdint.h>
+
+/* Per particle: F_{n+1} = f F_n, J = det F_{n+1}, sigma = tau / J and the in-plane
+   (d < 3) or full block of c / J (c given as (t, t, t, t) per particle, t >= d).
+   Returns 1 if a particle has J <= 0 or a non-finite tau (outputs then incomplete). */
+int mpic_finite_stress(int64_t n, int d, int t, const double* f, const double* Fn,
+                       const double* tau, const double* c, double* Fn1, double* sigma,
+                       double* cd)
+{
+  const int64_t t4 = (int64_t)t * t * t * t, d4 = (int64_t)d * d * d * d;
+  for (int64_t p = 0; p < n; ++p)
+  {
+    const double* a = f + 9 * p;
+    const double* b = Fn + 9 * p;
+    double* F = Fn1 + 9 * p;
+    for (int i = 0; i < 3; ++i)
+      for (int j = 0; j < 3; ++j)
+        F[3 * i + j] = a[3 * i] * b[j] + a[3 * i + 1] * b[3 + j] + a[3 * i + 2] * b[6 + j];
+    const double J = F[0] * (F[4] * F[8] - F[5] * F[7]) - F[1] * (F[3] * F[8] - F[5] * F[6])
+                     + F[2] * (F[3] * F[7] - F[4] * F[6]);
+    const double* tp = tau + 9 * p;
+    double sum = 0.0;
+    for (int m = 0; m < 9; ++m)
+      sum += tp[m];
+    if (!(J > 0.0) || !isfinite(sum))
+      return 1;
+    for (int m = 0; m < 9; ++m)
+      sigma[9 * p + m] = tp[m] / J;
+    const double* cp = c + t4 * p;
+    double* o = cd + d4 * p;
+    for (int i = 0; i < d; ++i)
+      for (int j = 0; j < d; ++j)
+        for (int k = 0; k < d; ++k)
+          for (int l = 0; l < d; ++l)
+            *o++ = cp[((i * t + j) * t + k) * t + l] / J;
+  }
+  return 0;
+}
+"""
+
+
+def _finite_stress(f, Fn, tau, c, d: int):
+    """(F_{n+1}, sigma, c/J in-plane) per particle, or None if one inverted or went non-finite."""
+    from mpic_fenicsx.quadrature.jit import compile_module
+
+    mod = compile_module(None, _SOURCE, _CDEF)  # cached per process after the first call
+    n = f.shape[0]
+    f, Fn, tau, c = (np.ascontiguousarray(a, dtype=np.float64) for a in (f, Fn, tau, c))
+    t = c.shape[1]
+    Fn1, sigma = np.empty((n, 3, 3)), np.empty((n, 3, 3))
+    cd = np.empty((n, d, d, d, d))
+    ffi = mod.ffi
+
+    def ptr(a):
+        return ffi.cast("double*", a.ctypes.data)
+
+    bad = mod.lib.mpic_finite_stress(
+        n, d, t, ptr(f), ptr(Fn), ptr(tau), ptr(c), ptr(Fn1), ptr(sigma), ptr(cd)
+    )
+    return None if bad else (Fn1, sigma, cd)
+
+
 def _ensure(swarm, name: str, shape=(), dtype=np.float64, value=None) -> None:
     if name not in swarm.fields:
         if shape == ():
@@ -104,25 +174,36 @@ class FiniteStrain:
             state), or None if a particle inverted or went non-finite.
         """
         n, d = g.shape[0], g.shape[1]
+        fl = swarm.fields
+        if getattr(self.material, "incremental", False):
+            # the whole update in one compiled pass (same numbers as below)
+            out = self.material.update_incremental(
+                g, fl["F"], fl["be"], fl["eps_p"], fl["material"]
+            )
+            if out is None:
+                return None
+            res, Fn1, sigma, c = out
+            return sigma, c, (res, Fn1, sigma)
         f = np.zeros((n, 3, 3))
         f[:, [0, 1, 2], [0, 1, 2]] = 1.0
         f[:, :d, :d] += g
-        fl = swarm.fields
+        # A plane-strain solver reads only the in-plane block of the tangent; a
+        # material that can form just that block is asked for it.
+        kw = (
+            {"tangent_dim": d}
+            if d == 2 and getattr(self.material, "in_plane_tangent", False)
+            else {}
+        )
         # The committed history is read-only to the material: a model that wrote into
         # it would change the state of a step that may still fail.
         res = self.material.update(
-            f, _read_only(fl["be"]), _read_only(fl["eps_p"]), _read_only(fl["material"])
+            f, _read_only(fl["be"]), _read_only(fl["eps_p"]), _read_only(fl["material"]), **kw
         )
-        Fn1 = f @ fl["F"]
-        J = np.linalg.det(Fn1)
-        if np.any(J <= 0) or not np.all(np.isfinite(res.tau)):
+        out = _finite_stress(f, fl["F"], res.tau, res.tangent, d)
+        if out is None:
             return None
-        sigma = res.tau / J[:, None, None]
-        return (
-            sigma,
-            res.tangent[:, :d, :d, :d, :d] / J[:, None, None, None, None],
-            (res, Fn1, sigma),
-        )
+        Fn1, sigma, c = out
+        return sigma, c, (res, Fn1, sigma)
 
     def commit(self, swarm, trial) -> None:
         """Write the trial state of :meth:`update` into the particle fields.

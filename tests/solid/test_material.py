@@ -214,3 +214,52 @@ def test_compiled_kernel_equals_numpy_path():
     for m in (fast, slow):
         with pytest.raises(FloatingPointError, match="positive definite"):
             m.update(inv, be, ep, phase)
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_in_plane_tangent_and_incremental_update_are_the_full_path(d):
+    """The in-plane tangent block (tangent_dim=2, compiled and numpy) is the slice of the
+    full tangent, bit for bit (compiled); update_incremental is f = I + g, update, then
+    F_n+1 = f F_n, sigma = tau/J and c/J (to round-off of the determinant and product),
+    on a plastic path of two phases; an inverted particle gives None, a bad
+    tangent_dim a ValueError, a non-compiled material a RuntimeError."""
+    phases = [J2Phase(E, NU, LinearHardening(0.5, 3.0)), J2Phase(2 * E, 0.25, 0.8)]
+    fast, slow = J2Material(phases), J2Material(phases, compiled=False)
+    assert fast.incremental and not slow.incremental
+    rng = np.random.default_rng(5)
+    n = 30
+    phase = (rng.random(n) < 0.5).astype(np.int32)
+    g = 0.01 * rng.standard_normal((n, d, d))
+    Fn = np.eye(3) + 0.05 * rng.standard_normal((n, 3, 3))
+    if d == 2:
+        Fn[:, 2, :2] = Fn[:, :2, 2] = 0.0
+        Fn[:, 2, 2] = 1.0
+    f = np.tile(np.eye(3), (n, 1, 1))
+    f[:, :d, :d] += g
+    st = fast.initial_state(n)
+    be, ep = st["be"], np.abs(0.002 * rng.standard_normal(n))
+    full = fast.update(f, be, ep, phase)
+    assert full.yielded.sum() > n // 3
+    if d == 2:
+        blk = fast.update(f, be, ep, phase, tangent_dim=2)
+        assert blk.tangent.shape == (n, 2, 2, 2, 2)
+        assert np.array_equal(blk.tangent, full.tangent[:, :2, :2, :2, :2])
+        ref = slow.update(f, be, ep, phase, tangent_dim=2).tangent
+        assert np.abs(blk.tangent - ref).max() <= 1e-12 * 3 * E
+    res, Fn1, sigma, cd = fast.update_incremental(g, Fn, be, ep, phase)
+    for k in ("tau", "be", "eps_p", "dgamma", "yielded"):
+        assert np.array_equal(getattr(res, k), getattr(full, k)), k
+    assert np.array_equal(res.tangent, full.tangent[:, :d, :d, :d, :d])
+    F1 = f @ Fn
+    J = np.linalg.det(F1)
+    assert np.allclose(Fn1, F1, rtol=0, atol=1e-15)
+    assert np.allclose(sigma, full.tau / J[:, None, None], rtol=1e-14, atol=0)
+    c_ref = full.tangent[:, :d, :d, :d, :d] / J[:, None, None, None, None]
+    assert np.allclose(cd, c_ref, rtol=1e-14, atol=1e-14 * E)
+    flip = Fn.copy()
+    flip[3, 0] *= -1.0  # det F_n < 0: J <= 0 at that particle
+    assert fast.update_incremental(g, flip, be, ep, phase) is None
+    with pytest.raises(ValueError, match="tangent_dim"):
+        fast.update(f, be, ep, phase, tangent_dim=4)
+    with pytest.raises(RuntimeError, match="compiled"):
+        slow.update_incremental(g, Fn, be, ep, phase)
