@@ -39,6 +39,7 @@ _lock = threading.Lock()
 # with coefficients by identity, so an equal expression has the same signature)
 _signatures: dict = {}
 _MAX_SIGNATURES = 64
+_MAX_PREPARED = 32
 
 
 def _signature(expr, cellname: str, dtype, field_dtypes: tuple) -> tuple:
@@ -69,64 +70,103 @@ def _compile(expr, cellname: str, dtype, field_dtypes: tuple):
     return hit
 
 
+class _Prepared:
+    """What an evaluation of one expression on one swarm reuses from call to call.
+
+    The compiled module, the data block, and the DOLFINx Form holding the kernel with
+    the expression's Functions and Constants (packed again at every call: their values
+    may change, the objects do not).
+    """
+
+    def __init__(self, swarm, expr, dtype):
+        mesh = swarm.mesh
+        self.shape = tuple(expr.ufl_shape)
+        if not ufl.domain.extract_domains(expr):
+            # spatially constant expression: attach the mesh through a zero term
+            x = ufl.SpatialCoordinate(mesh)
+            expr = expr + 0 * x[0] if self.shape == () else expr + ufl.zero(self.shape) * x[0]
+        cellname = dolfinx.cpp.mesh.to_string(mesh.topology.cell_type)
+        original = ufl.algorithms.extract_coefficients(expr)
+        dtypes, fdt = field_dtypes(original)
+        key, src, self.mod = _compile(expr, cellname, dtype, fdt)
+        coeffs, field_names = kernel_coefficients(
+            swarm, original, src.original_coefficient_positions
+        )
+        cache = quadrature_state(swarm).expression_blocks
+        bkey = (key, tuple(sorted(field_names.items())))
+        block = cache.get(bkey)
+        if block is None:
+            block = DataBlock(swarm, src.entries, field_names, dtypes, dtype)
+            cache[bkey] = block
+        self.block = block
+        constants = [c._cpp_object for c in ufl.algorithms.analysis.extract_constants(expr)]
+        constants.append(block.constant._cpp_object)
+        tdim = mesh.topology.dim
+        self.nown = nown = mesh.topology.index_map(tdim).size_local
+        self.cells = np.arange(nown, dtype=np.int32)
+        ptr = int(self.mod.ffi.cast("uintptr_t", getattr(self.mod.lib, src.kernels[0].cname)))
+        active = np.arange(len(coeffs), dtype=np.int8)
+        cpp = dolfinx.fem.form_cpp_class(dtype)(
+            [],
+            {IntegralType.cell: [(0, ptr, self.cells, active)]},
+            coeffs,
+            constants,
+            False,
+            [],
+            mesh._cpp_object,
+        )
+        self.form = dolfinx.fem.Form(cpp)
+        self.has_coefficients = bool(coeffs)
+        self.packed: np.ndarray | None = None  # coefficients and cell index per cell
+
+
+def _prepared(swarm, expr, dtype) -> _Prepared:
+    """The cached :class:`_Prepared` of (expr, dtype) on ``swarm`` (built on a miss)."""
+    cache = quadrature_state(swarm).expression_blocks
+    try:
+        k = ("prepared", expr, np.dtype(dtype).name)
+        hit = cache.get(k)
+    except TypeError:  # unhashable: prepare every time
+        return _Prepared(swarm, expr, dtype)
+    if hit is None:
+        hit = _Prepared(swarm, expr, dtype)
+        old = [c for c in cache if c[0] == "prepared"]
+        if len(old) >= _MAX_PREPARED:
+            del cache[old[0]]
+        cache[k] = hit
+    return hit
+
+
 def evaluate(swarm, expr, dtype=None) -> np.ndarray:
     """Values of a UFL expression at every local particle, shape ``(num_local, *value_shape)``.
 
     ``expr`` may contain Functions and their derivatives, Constants, particle fields
     (``swarm.ufl_field``), ``SpatialCoordinate`` and cell geometry quantities.
     Not collective: the ghost values of the Functions are used as they are (scatter
-    them forward first if they were changed, as for ``Function.eval``).
+    them forward first if they were changed, as for ``Function.eval``).  The kernel
+    and the DOLFINx objects of an expression are kept with the swarm's quadrature
+    state (the last 32 expressions), so that evaluating the same expression again,
+    e.g. once per Newton iterate, only packs its coefficients and runs the kernel.
     """
     mesh = swarm.mesh
     if dtype is None:
         dtype = dolfinx.default_scalar_type
-    expr = ufl.as_ufl(expr)
-    shape = tuple(expr.ufl_shape)
+    pr = _prepared(swarm, ufl.as_ufl(expr), dtype)
+    shape = pr.shape
     n = swarm.num_local
-    if not ufl.domain.extract_domains(expr):
-        # spatially constant expression: attach the mesh through a zero term
-        x = ufl.SpatialCoordinate(mesh)
-        expr = expr + 0 * x[0] if shape == () else expr + ufl.zero(shape) * x[0]
-    cellname = dolfinx.cpp.mesh.to_string(mesh.topology.cell_type)
-    original = ufl.algorithms.extract_coefficients(expr)
-    dtypes, fdt = field_dtypes(original)
-    key, src, mod = _compile(expr, cellname, dtype, fdt)
-
-    coeffs, field_names = kernel_coefficients(swarm, original, src.original_coefficient_positions)
-
-    cache = quadrature_state(swarm).expression_blocks
-    bkey = (key, tuple(sorted(field_names.items())))
-    block = cache.get(bkey)
-    if block is None:
-        block = DataBlock(swarm, src.entries, field_names, dtypes, dtype)
-        cache[bkey] = block
-    block.refresh()
-
-    constants = [c._cpp_object for c in ufl.algorithms.analysis.extract_constants(expr)]
-    constants.append(block.constant._cpp_object)
-    tdim = mesh.topology.dim
-    nown = mesh.topology.index_map(tdim).size_local
-    cells = np.arange(nown, dtype=np.int32)
-    ptr = int(mod.ffi.cast("uintptr_t", getattr(mod.lib, src.kernels[0].cname)))
-    active = np.arange(len(coeffs), dtype=np.int8)
-    cpp = dolfinx.fem.form_cpp_class(dtype)(
-        [],
-        {IntegralType.cell: [(0, ptr, cells, active)]},
-        coeffs,
-        constants,
-        False,
-        [],
-        mesh._cpp_object,
-    )
-    f = dolfinx.fem.Form(cpp)
-    if coeffs:
-        packed = dolfinx.fem.pack_coefficients(f)[(IntegralType.cell, 0)]
-        packed = np.asarray(packed, dtype=dtype)
-        packed = packed.reshape(nown, packed.size // nown if nown else 0)
+    pr.block.refresh()
+    mod, f, nown, cells = pr.mod, pr.form, pr.nown, pr.cells
+    if pr.has_coefficients:
+        coeffs = dolfinx.fem.pack_coefficients(f)[(IntegralType.cell, 0)]
+        coeffs = coeffs.reshape(nown, coeffs.size // nown if nown else 0)
     else:
-        packed = np.zeros((nown, 0), dtype=dtype)
-    # the cell index is the last packed value the kernel reads
-    packed = np.ascontiguousarray(np.column_stack([packed, cells.astype(dtype)]), dtype=dtype)
+        coeffs = np.zeros((nown, 0), dtype=dtype)
+    # the cell index is the last packed value the kernel reads (a column set once)
+    packed = pr.packed
+    if packed is None or packed.shape[1] != coeffs.shape[1] + 1:
+        packed = pr.packed = np.empty((nown, coeffs.shape[1] + 1), dtype=dtype)
+        packed[:, -1] = cells
+    packed[:, :-1] = coeffs
     consts = np.ascontiguousarray(dolfinx.fem.pack_constants(f), dtype=dtype)
     rdt = np.real(np.zeros(1, dtype=dtype)).dtype
     x = mesh.geometry.x
