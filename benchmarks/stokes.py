@@ -13,12 +13,13 @@ Usage: ``[mpiexec -n P] python benchmarks/stokes.py [--quick]``
    ``moment:1``; contrasts 1, 1e2, ..., 1e10 (quick 1, 1e4, 1e8); the fieldsplit solver
    on P2-P1 with ``schur="cell_mean"`` (its default) and ``"wbfbt"`` (up to 1e4), and
    on P2-P0 with ``schur="al"`` (its default: augmented Lagrangian, Cholesky velocity
-   solve) and the AL with CG + GAMG on the velocity (up to 1e4), FGMRES to 1e-8. A
+   solve), on P2-P1 with ``schur="al"`` (lumped pressure mass; ``al_p2p1``) and the AL
+   with CG + GAMG on the velocity (up to 1e4), FGMRES to 1e-8. A
    solve that fails (no convergence, a capped inner solve, a true residual above the
    tolerance) is recorded as failed, never as a number.
 2. *Mesh*: the 8-sinker case at contrast 1 and 1e4 (quick: 1e2) on n, 2n, 4n cells
-   per side (the AL also at 8n and at contrast 1e8), and MUMPS on the same systems at
-   1e4 (quick 1e2; ``time_vs_mumps``).
+   per side (both ALs also at contrast 1e8, the P2-P0 one also at 8n), and MUMPS on the
+   same systems at 1e4 (quick 1e2; ``time_vs_mumps``).
 2c. *3D multi-sinker*: 8 spheres of radius 0.1, P2-P0 tetrahedra on 8^3 and 16^3
    (quick 4^3, 8^3), the AL at contrasts 1, 1e4, 1e8 and MUMPS at 1e4.
 2b. *Circular inclusion* (:func:`stokes_cases.inclusion_solution`, Schmid &
@@ -39,7 +40,7 @@ sections: ``iters_table`` (configuration -> sinkers -> contrast -> iterations or
 ``iters_by_h`` (configuration -> contrast -> n), ``iteration_growth_1_to_1e8`` and
 ``..._1_to_1e10`` (8 sinkers), ``iteration_growth_h_to_h4`` (8 sinkers, contrast 1e4,
 quick 1e2; ``..._contrast_1`` at 1): these four of the P2-P0 default (the AL, named by
-``floor_configuration``), both pairs' under ``floors_by_pair``;
+``floor_configuration``), each P2-P0 and P2-P1 solver's under ``floors_by_pair``;
 ``capped_inner_solves`` (over all fieldsplit solves; ``..._by_config``), ``failed_solves``,
 ``time_vs_mumps``, ``iters_by_h_3d``, ``time_vs_mumps_3d``, ``solcx_l2_rates``.
 Findings: ``docs/theory_stokes.md`` ("Solver").
@@ -287,6 +288,7 @@ def main(argv=None) -> dict:
         ("cell_mean", "P2-P1", {"schur": "cell_mean"}),
         ("wbfbt", "P2-P1", {"schur": "wbfbt", "petsc_options": {"ksp_max_it": 300}}),
         ("al", "P2-P0", {"schur": "al"}),
+        ("al_p2p1", "P2-P1", {"schur": "al"}),
         ("al_gamg", "P2-P0", {"schur": "al", "al_velocity": "gamg", "al_gamma": AL_GAMG_GAMMA}),
     ]
     skip = {
@@ -339,11 +341,12 @@ def main(argv=None) -> dict:
             {"schur": "al"},
             (n0, 2 * n0, 4 * n0) if args.quick else (n0, 2 * n0, 4 * n0, 8 * n0),
         ),
+        ("al_p2p1", "P2-P1", {"schur": "al"}, (n0, 2 * n0, 4 * n0)),
     ]
     for label, pair, kw, ns in mesh_configs:
         for n in ns:
             for c in (1.0, c_mesh, 1e8):
-                if c == 1e8 and (label != "al" or n > 4 * n0):
+                if c == 1e8 and (label not in ("al", "al_p2p1") or n > 4 * n0):
                     continue
                 r = cases.multi_sinker(n, 8, c, elements=pair, **kw)
                 r["config"] = label
@@ -477,7 +480,11 @@ def main(argv=None) -> dict:
             ),
         }
 
-    fl = {"al (P2-P0)": floors("al"), "cell_mean (P2-P1)": floors("cell_mean")}
+    fl = {
+        "al (P2-P0)": floors("al"),
+        "al (P2-P1)": floors("al_p2p1"),
+        "cell_mean (P2-P1)": floors("cell_mean"),
+    }
     res = {
         # the floor keys are those of the default solver of P2-P0, the augmented Lagrangian
         # (the P2-P1 default, cell_mean, is under floors_by_pair)
