@@ -84,8 +84,13 @@ def default_schur(velocity_degree: int, pressure_family: str, pressure_degree: i
         discontinuous pressure (``"DG"``, ``"DPC"``): on 8 particle-carried sinkers
         (P2-P0, direct velocity solve) it needs 4-5 FGMRES iterations from contrast 1 to
         1e8 and on 16 to 64 cells per side, where the cell-mean mass needs 30 and 108 at
-        contrast 1 and 1e4 and fails at 1e8. ``"cell_mean"`` for a continuous pressure
-        (the AL needs a block-diagonal pressure mass). On the particle-carried
+        contrast 1 and 1e4 and fails at 1e8. ``"cell_mean"`` for a continuous pressure;
+        there ``schur="al"`` (lumped pressure mass) needs 4-5 iterations from contrast 1
+        to 1e8 and from 16 to 128 cells per side too, and 20-35 times less CPU time
+        than ``"cell_mean"`` at 16 and 32 cells, but 7 times MUMPS' CPU time at 128
+        and 2.7 times its memory per unknown (``benchmarks/stokes_scaling.py``): its
+        Cholesky velocity solve is a direct method, while ``"cell_mean"`` keeps the
+        velocity solve iterative (GAMG). On the particle-carried
         inclusion of ``benchmarks/stokes.py`` (P2-P1, 16 x 16, GMRES + GAMG to 1e-3 on
         the velocity) the cell-mean mass needs 30 and 69 FGMRES iterations at contrast
         1 and 1e4, w-BFBT 52 and more than 300: its quality depends on an accurate
