@@ -15,9 +15,13 @@
   ``--quick``, ``small`` otherwise), max relative difference of each MPIC curve from
   the body-fitted FEM cell (the full run also solves the FEM cells at half the mesh
   size, to show how converged that reference is);
-* parallel efficiency of the RVE stage (``FE2Material.update`` on a macro strip whose
-  particles are spread over 1 and 2 ranks, in subprocesses under mpiexec with one BLAS
-  thread per rank, timed between barriers, best of several runs): T1 / (2 T2).
+* the RVE stage (``FE2Material.update`` of every macro particle, each solving its RVE
+  with its tangent) on 1 and 2 ranks, in subprocesses under mpiexec with one BLAS
+  thread per rank, timed between barriers, best of several runs, for the same macro
+  problem: ``rve_solves_per_second_per_core`` (macro particles / T1) and
+  ``rve_stage_efficiency_2_ranks`` = T1 / (2 T2); one row for a plane-strain strip of
+  DP RVEs (4 x 4 quadrilaterals) and one, ``*_3d``, for a 3D macro bar of tetrahedra
+  whose particles own 3D DP RVEs (3 x 3 x 3 hexahedra, 8 particles per cell).
 
 Usage: ``python benchmarks/fe2.py [--quick]``.  Last stdout line: one JSON object.
 """
@@ -197,21 +201,44 @@ def resolution_table(quick):
     return ref, rows
 
 
-def rve_stage(nmacro, reps):
-    """The RVE stage of FE² alone: ``FE2Material.update`` on a macro strip.
+def dp_rve_3d(n=3, bc="periodic"):
+    """The 3D dual-phase RVE: martensite prism along z, n^3 hexahedra, 8 regular particles each."""
+    return RVE(
+        J2Material(PHASES),
+        phase=dp_unit_cell(),
+        n=n,
+        bc=bc,
+        cell="hexahedron",
+        particles="regular",
+        per_cell=8,
+    )
 
-    The strip has ``nmacro`` particles distributed over the ranks (each rank solves its
-    own particles' RVEs). Timed between barriers, best of ``reps``; prints one JSON line
+
+def rve_stage(nmacro, reps, dim=2):
+    """The RVE stage of FE² alone: ``FE2Material.update`` on a macro strip or bar.
+
+    2D: a strip of ``nmacro`` triangles (DP RVEs of 4 x 4 cells); 3D: a bar of
+    ``nmacro`` tetrahedra (``nmacro // 6`` cubes; 3D DP RVEs, :func:`dp_rve_3d`). One
+    particle per macro cell, distributed over the ranks (each rank solves its own
+    particles' RVEs). Timed between barriers, best of ``reps``; prints one JSON line
     (rank 0).
     """
     comm = MPI.COMM_WORLD
-    msh = mesh.create_rectangle(
-        comm, [[0, 0], [nmacro // 2, 1]], [nmacro // 2, 1], mesh.CellType.triangle
-    )
+    if dim == 2:
+        msh = mesh.create_rectangle(
+            comm, [[0, 0], [nmacro // 2, 1]], [nmacro // 2, 1], mesh.CellType.triangle
+        )
+        rve = dp_rve(4)
+    else:
+        k = max(1, nmacro // 6)
+        msh = mesh.create_box(
+            comm, [[0.0] * 3, [float(k), 1.0, 1.0]], [k, 1, 1], mesh.CellType.tetrahedron
+        )
+        rve = dp_rve_3d()
     sw = Swarm.gauss(msh, 1)
     sw.add_field("F", shape=(3, 3))  # committed macro F (SolidSolver creates it otherwise)
     sw.fields["F"][:] = np.eye(3)
-    mat = FE2Material(dp_rve(4), sw)
+    mat = FE2Material(rve, sw)
     n = sw.num_local
     f = np.tile(np.eye(3), (n, 1, 1))
     f[:, 0, 0] += 0.003 + 0.0005 * (sw.ids % 4)  # plastic for all, a few micro iterations each
@@ -230,7 +257,17 @@ def rve_stage(nmacro, reps):
     counts = comm.gather(n, root=0)
     cpu = comm.allreduce(cpu, op=MPI.MAX)
     if comm.rank == 0:
-        print(json.dumps({"seconds": best, "cpu_seconds": cpu, "particles_per_rank": counts}))
+        print(
+            json.dumps(
+                {
+                    "seconds": best,
+                    "cpu_seconds": cpu,
+                    "particles_per_rank": counts,
+                    "rve_particles": rve.swarm.num_local,
+                    "rve_dofs": len(rve.solver.full.array),
+                }
+            )
+        )
 
 
 #: one BLAS/OpenMP thread per rank, so that 2 ranks cannot oversubscribe 2 cores with
@@ -238,10 +275,11 @@ def rve_stage(nmacro, reps):
 SINGLE_THREAD = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
-def parallel_efficiency(nmacro, reps=5, rounds=3):
+def parallel_efficiency(nmacro, reps=5, rounds=3, dim=2):
     """T1 / (2 T2) of :func:`rve_stage` in subprocesses under mpiexec -n 1 and -n 2.
 
-    The two are alternated ``rounds`` times; the best time of each counts.
+    The two are alternated ``rounds`` times; the best time of each counts. Also the RVE
+    solves (each with its tangent) per second and per core on 1 and on 2 ranks.
     """
     mpiexec = str(Path(sys.executable).with_name("mpiexec"))
     env = {**os.environ, **SINGLE_THREAD}
@@ -259,6 +297,8 @@ def parallel_efficiency(nmacro, reps=5, rounds=3):
                     str(nmacro),
                     "--reps",
                     str(reps),
+                    "--dim",
+                    str(dim),
                 ],
                 capture_output=True,
                 text=True,
@@ -271,6 +311,14 @@ def parallel_efficiency(nmacro, reps=5, rounds=3):
     cpu_eff = best[1]["cpu_seconds"] / (2 * min(x["cpu_seconds"] for x in runs[2]))
     counts = best[2]["particles_per_rank"]
     return {
+        "dim": dim,
+        "macro_particles": nmacro,
+        "rve_particles": best[1]["rve_particles"],
+        "rve_dofs": best[1]["rve_dofs"],
+        "rve_solves_per_second_per_core": nmacro / best[1]["seconds"],
+        "rve_solves_per_second_per_core_2_ranks": nmacro / (2 * best[2]["seconds"]),
+        # the same per CPU second of one rank (less sensitive to a loaded machine)
+        "rve_solves_per_cpu_second": nmacro / min(x["cpu_seconds"] for x in runs[1]),
         "efficiency": eff,
         "cpu_efficiency": cpu_eff,
         "t1_s": best[1]["seconds"],
@@ -280,6 +328,44 @@ def parallel_efficiency(nmacro, reps=5, rounds=3):
         "particles_per_rank_2": counts,
         "balance_bound": float(np.mean(counts) / max(counts)),
     }
+
+
+def rve_stage_rows(quick: bool) -> dict:
+    """The 2D and 3D RVE-stage rows (:func:`parallel_efficiency`), printed on rank 0.
+
+    Empty when run under mpiexec (the rows start their own 1- and 2-rank runs).
+    """
+    if MPI.COMM_WORLD.size != 1:
+        return {}
+    rows = {}
+    for dim, nmacro in ((2, 16 if quick else 32), (3, 12 if quick else 24)):
+        par = parallel_efficiency(
+            nmacro, reps=5 if dim == 2 else 3, rounds=3 if quick else 5, dim=dim
+        )
+        rows[f"{dim}d"] = par
+        print(
+            f"RVE stage {dim}D ({nmacro} macro particles, RVEs of {par['rve_particles']} "
+            f"particles / {par['rve_dofs']} dofs, one thread per rank, best of "
+            f"{len(par['all_t1_s'])} runs): 1 rank {par['t1_s']:.3f} s, 2 ranks "
+            f"{par['t2_s']:.3f} s (particles per rank {par['particles_per_rank_2']}) -> "
+            f"{par['rve_solves_per_second_per_core']:.1f} RVE solves/s/core "
+            f"({par['rve_solves_per_cpu_second']:.1f} per CPU second), efficiency "
+            f"{par['efficiency']:.2f} (CPU-time efficiency {par['cpu_efficiency']:.2f})"
+        )
+    return rows
+
+
+def stage_keys(stage: dict) -> dict:
+    """The headline keys of the RVE-stage rows (2D plain, 3D with ``_3d``)."""
+    out = {}
+    for dim, suffix in (("2d", ""), ("3d", "_3d")):
+        r = stage.get(dim)
+        nan = float("nan")
+        out[f"rve_solves_per_second_per_core{suffix}"] = (
+            r["rve_solves_per_second_per_core"] if r else nan
+        )
+        out[f"rve_stage_efficiency_2_ranks{suffix}"] = r["efficiency"] if r else nan
+    return out
 
 
 def fig9_curves(size: str, refine_fem: bool) -> dict:
@@ -339,10 +425,22 @@ def main(argv=None) -> dict:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--rve-stage", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--reps", type=int, default=5, help=argparse.SUPPRESS)
+    ap.add_argument("--dim", type=int, default=2, choices=(2, 3), help=argparse.SUPPRESS)
+    ap.add_argument(
+        "--rve-stage-only",
+        action="store_true",
+        help="only the RVE-stage rows (solves per second per core, efficiency on 2 ranks)",
+    )
     args = ap.parse_args(argv)
     if args.rve_stage:
-        rve_stage(args.rve_stage, args.reps)
+        rve_stage(args.rve_stage, args.reps, args.dim)
         return {}
+    if args.rve_stage_only:
+        stage = rve_stage_rows(args.quick)
+        summary = {**stage_keys(stage), "rve_stage": stage, "load_average": list(os.getloadavg())}
+        if MPI.COMM_WORLD.rank == 0:
+            print(json.dumps(summary))
+        return summary
     rank0 = MPI.COMM_WORLD.rank == 0
     say = print if rank0 else (lambda *a, **k: None)
     costs = rve_costs(6)
@@ -413,16 +511,9 @@ def main(argv=None) -> dict:
             f"{row['martensite_fraction_err']:+.4f}, P11 = {row['P11']:.6f} GPa, error "
             f"{row['rel_err']:.2e}, {row['seconds']:.3f} s"
         )
-    eff, par = float("nan"), {}
-    if MPI.COMM_WORLD.size == 1:
-        par = parallel_efficiency(16 if args.quick else 32, reps=5, rounds=3 if args.quick else 5)
-        eff = par["efficiency"]
-        say(
-            f"RVE stage ({16 if args.quick else 32} macro particles, one thread per rank, best of "
-            f"{len(par['all_t1_s'])} runs x 5): 1 rank {par['t1_s']:.3f} s, 2 ranks "
-            f"{par['t2_s']:.3f} s (particles per rank {par['particles_per_rank_2']}) -> efficiency "
-            f"{eff:.2f} (CPU-time efficiency {par['cpu_efficiency']:.2f})"
-        )
+    stage = rve_stage_rows(args.quick)
+    par = stage.get("2d", {})
+    eff = par.get("efficiency", float("nan"))
     fig9 = fig9_curves("tiny" if args.quick else "small", refine_fem=not args.quick)
     say(
         f"Fig. 9 curves ({fig9['size']}; FEM: {fig9['fem']}), max relative difference MPIC vs FEM: "
@@ -443,8 +534,10 @@ def main(argv=None) -> dict:
         "reuse": reuse,
         "rve_resolution_table": table,
         "rve_resolution_reference": ref,
+        **stage_keys(stage),
         "rve_parallel_efficiency_2": eff,
         "rve_parallel": par,
+        "rve_stage": stage,
         "load_average": list(os.getloadavg()),
     }
     say(json.dumps(summary))
