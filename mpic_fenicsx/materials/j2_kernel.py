@@ -55,6 +55,28 @@ static int jacobi3(const double* A, double* lam, double* Q)
                       + fabs(a[0][1]) + fabs(a[0][2]) + fabs(a[1][2]);
   if (!(scale > 0.0) || !isfinite(scale))
     return 1;
+  if (a[0][2] == 0.0 && a[1][2] == 0.0)
+  {
+    /* block diagonal (plane strain): one rotation diagonalises the 2 x 2 block exactly
+       (the sweeps below would only rotate by round-off after it) */
+    const double apq = a[0][1];
+    lam[0] = a[0][0];
+    lam[1] = a[1][1];
+    lam[2] = a[2][2];
+    double c = 1.0, s = 0.0;
+    if (fabs(apq) > 1e-300 && fabs(apq) > 1e-17 * scale)
+    {
+      const double theta = (a[1][1] - a[0][0]) / (2.0 * apq);
+      const double t = (theta >= 0.0 ? 1.0 : -1.0) / (fabs(theta) + sqrt(theta * theta + 1.0));
+      c = 1.0 / sqrt(t * t + 1.0);
+      s = t * c;
+      lam[0] = a[0][0] - t * apq;
+      lam[1] = a[1][1] + t * apq;
+    }
+    const double q[9] = {c, s, 0.0, -s, c, 0.0, 0.0, 0.0, 1.0};
+    memcpy(Q, q, sizeof q);
+    return 0;
+  }
   for (int sweep = 0; sweep < 60; ++sweep)
   {
     const double off = fabs(a[0][1]) + fabs(a[0][2]) + fabs(a[1][2]);
@@ -98,12 +120,16 @@ static int jacobi3(const double* A, double* lam, double* Q)
   return 0;
 }
 
-/* one particle (see update_linear); returns 1 if the trial b_e is not positive definite */
-static int j2_point(const double* fp, const double* bn, double epn, double Kp, double Gp,
-                    double sy0p, double Hp, double tol, int want_tangent, int t, double* tp,
-                    double* bp, double* epo, double* dgo, int8_t* yo, double* cp)
+/* one particle (see update_linear); returns 1 if the trial b_e is not positive definite.
+   Inlined into j2_point for each constant t (2, 3): the tangent loops then have fixed
+   trip counts, and the tangent sums into a local array (no aliasing with the outputs). */
+static inline __attribute__((always_inline)) int
+j2_point_t(const double* fp, const double* bn, double epn, double Kp, double Gp, double sy0p,
+           double Hp, double tol, int want_tangent, const int t, double* tp, double* bp,
+           double* epo, double* dgo, int8_t* yo, double* cout)
 {
   const int t2 = t * t, t4 = t2 * t2;
+  double cp[81];
   double fb[9], bt[9], lam[3], Q[9];
   for (int i = 0; i < 3; ++i)
     for (int j = 0; j < 3; ++j)
@@ -239,7 +265,19 @@ static int j2_point(const double* fp, const double* bn, double epn, double Kp, d
         cp[t2 * (t * i + j) + t * i + l] -= tp[3 * j + l]; /* delta_ik tau_jl */
         cp[t2 * (t * i + j) + t * j + l] -= tp[3 * i + l]; /* tau_il delta_jk */
       }
+  memcpy(cout, cp, t4 * sizeof(double));
   return 0;
+}
+
+static int j2_point(const double* fp, const double* bn, double epn, double Kp, double Gp,
+                    double sy0p, double Hp, double tol, int want_tangent, int t, double* tp,
+                    double* bp, double* epo, double* dgo, int8_t* yo, double* cp)
+{
+  if (t == 2)
+    return j2_point_t(fp, bn, epn, Kp, Gp, sy0p, Hp, tol, want_tangent, 2, tp, bp, epo, dgo, yo,
+                      cp);
+  return j2_point_t(fp, bn, epn, Kp, Gp, sy0p, Hp, tol, want_tangent, 3, tp, bp, epo, dgo, yo,
+                    cp);
 }
 
 int mpic_j2_linear(int64_t n, const double* f, const double* be_n, const double* ep_n,
