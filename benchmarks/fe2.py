@@ -102,15 +102,17 @@ def rve_costs(n):
     }
 
 
-def strip(nx, n_rve=4, strains=(0.001, 0.004), **policy):
+def strip(nx, n_rve=4, strains=(0.001, 0.004), dim=2, **policy):
     """FE² tension of an nx x 1 strip of dual-phase RVEs under a reuse ``policy``.
 
     Collective.
 
     Args:
         nx: Macro cells along the strip.
-        n_rve: Cells per side of each RVE.
+        n_rve: Cells per side of each RVE (2D).
         strains: The applied macro strains, in order.
+        dim: 2 (plane-strain strip of triangles) or 3 (an nx x 1 x 1 bar of tetrahedra
+            whose particles own 3D DP RVEs, :func:`dp_rve_3d`).
         **policy: Keyword arguments of :class:`FE2Material` (the reuse policy).
 
     Returns:
@@ -118,22 +120,33 @@ def strip(nx, n_rve=4, strains=(0.001, 0.004), **policy):
         counters and the macro Newton iterations.
     """
     comm = MPI.COMM_WORLD
-    msh = mesh.create_rectangle(comm, [[0, 0], [nx, 1]], [nx, 1], mesh.CellType.triangle)
+    if dim == 2:
+        msh = mesh.create_rectangle(comm, [[0, 0], [nx, 1]], [nx, 1], mesh.CellType.triangle)
+        rve = dp_rve(n_rve)
+    else:
+        msh = mesh.create_box(
+            comm, [[0.0] * 3, [float(nx), 1.0, 1.0]], [nx, 1, 1], mesh.CellType.tetrahedron
+        )
+        rve = dp_rve_3d()
     sw = Swarm.gauss(msh, 1)
-    mat = FE2Material(dp_rve(n_rve), sw, **policy)
+    mat = FE2Material(rve, sw, **policy)
+
+    def pull(x, t0, t1):
+        n = x.shape[1]
+        return np.vstack([np.full(n, (t1 - t0) * nx)] + [np.zeros(n)] * (dim - 1))
+
+    # x = 0 free to contract; the lines x = 0, y = 0 (and x = 0, z = 0) hold y (z)
     bcs = [
         DisplacementBC(lambda x: np.isclose(x[0], 0.0), None, components=[0], name="left"),
-        DisplacementBC(
-            lambda x: np.isclose(x[0], 0.0) & np.isclose(x[1], 0.0), None, components=[1]
+        *(
+            DisplacementBC(
+                lambda x, k=k: np.isclose(x[0], 0.0) & np.isclose(x[k], 0.0),
+                None,
+                components=[k],
+            )
+            for k in range(1, dim)
         ),
-        DisplacementBC(
-            lambda x: np.isclose(x[0], nx),
-            lambda x, t0, t1: np.vstack(
-                [np.full(x.shape[1], (t1 - t0) * nx), np.zeros(x.shape[1])]
-            ),
-            components=[0],
-            name="right",
-        ),
+        DisplacementBC(lambda x: np.isclose(x[0], nx), pull, components=[0], name="right"),
     ]
     s = FE2Solver(sw, mat, degree=1, mode="follow", bcs=bcs, rtol=1e-9)
     times, R = [], []
@@ -458,6 +471,21 @@ def main(argv=None) -> dict:
             f"FE2 strip {nx}x1 ({r['particles']} macro particles): {r['step_s']:.3f} s per macro "
             "step"
         )
+    r = strip(2, strains=(0.001, 0.004), dim=3)
+    st = r["stats"]
+    macro_3d = {
+        "macro_particles": r["particles"],
+        "step_s": r["step_s"],
+        "cpu_s": r["cpu_s"],
+        "macro_iterations": r["macro_iterations"],
+        "rve_solves": MPI.COMM_WORLD.allreduce(st["solves"]),
+        "reaction": r["reaction"],
+    }
+    say(
+        f"FE2 3D bar 2x1x1 ({r['particles']} tetrahedra, 3D DP RVEs of 3x3x3 hexahedra): "
+        f"{r['step_s']:.3f} s per macro step ({macro_3d['rve_solves']} RVE solves, "
+        f"{r['macro_iterations']} macro iterations in 2 steps)"
+    )
     reuse = {}
     # two scenes: the plastic tension of the tests (elastic step, then yield), and an
     # elastic-dominated one (4 steps below yield: where (b) and (c) save the most)
@@ -531,6 +559,7 @@ def main(argv=None) -> dict:
         "tangent_cost_ratio": costs["tangent_cost_ratio"],
         "tangent_fd_rel_err": costs["tangent_fd_rel_err"],
         "macro_step_scaling": scaling,
+        "macro_step_3d": macro_3d,
         "reuse": reuse,
         "rve_resolution_table": table,
         "rve_resolution_reference": ref,
