@@ -298,6 +298,7 @@ def _cache(swarm) -> dict:
         return c
     name, arg = _parse(scheme)
     fallbacks = 0
+    detj = None
     if name == "volume":
         w = volume_weights(swarm)
     elif name == "voronoi":
@@ -308,11 +309,14 @@ def _cache(swarm) -> dict:
         if "gauss_weight" not in swarm.fields:
             raise ValueError("weight scheme 'gauss' set but the swarm has no 'gauss_weight' field")
         geom = swarm.locator.geom
-        w = swarm.fields["gauss_weight"] * geom.abs_det_jacobian(swarm.cells, swarm.X)
+        detj = geom.abs_det_jacobian(swarm.cells, swarm.X)
+        w = swarm.fields["gauss_weight"] * detj
     w, phase_misses = apply_phase_fractions(swarm, w)
     w = np.ascontiguousarray(w, dtype=np.float64)
     w.flags.writeable = False
     c = {"version": swarm.version, "scheme": scheme, "physical": w, "reference": None}
+    if detj is not None:
+        c["detj"] = detj  # the reference weights divide by the same |det J|
     swarm._attached["weight_cache"] = c
     swarm._attached["weight_fallbacks"] = int(fallbacks)
     swarm._attached["phase_misses"] = int(phase_misses)
@@ -338,7 +342,10 @@ def reference_weights(swarm) -> np.ndarray:
     """
     c = _cache(swarm)
     if c["reference"] is None:
-        r = c["physical"] / swarm.locator.geom.abs_det_jacobian(swarm.cells, swarm.X)
+        detj = c.get("detj")
+        if detj is None:
+            detj = swarm.locator.geom.abs_det_jacobian(swarm.cells, swarm.X)
+        r = c["physical"] / detj
         r.flags.writeable = False
         c["reference"] = r
     return c["reference"]
