@@ -246,6 +246,9 @@ class SolidSolver:
         self._Vx = fem.functionspace(mesh, el)
         self._ux = fem.Function(self._Vx)
         self._trial = None
+        # compile and bind the evaluation of grad(du) at the particles here (setup), not
+        # in the first Newton iterate (local: evaluate does not communicate)
+        swarm.evaluate(self._grad_du)
 
     # ---------------------------------------------------------- material
     def _f_at_particles(self) -> np.ndarray:
