@@ -213,9 +213,13 @@ static int lsq_solve(int rows, int cols, const double* Ain, const double* f, dou
 }
 
 /* Lawson & Hanson's NNLS: min ||E u - f||, u >= 0; E rows x cols, column-major.
-   Returns 0 on success, -1 at the iteration limit. Work: 3*rows*cols + 4*(rows+cols). */
-static int nnls(int rows, int cols, const double* E, const double* f, double* u, double* work)
+   Returns 0 on success, -1 at the iteration limit. Work: 3*rows*cols + 4*(rows+cols).
+   *optimal is set to 0 where it stops early on dependent passive columns (the last
+   iterate is kept: not proven optimal), else 1. */
+static int nnls(int rows, int cols, const double* E, const double* f, double* u, double* work,
+                int* optimal)
 {
+  *optimal = 1;
   int P[MPIC_MAXC], idx[MPIC_MAXC];
   double* r = work;              /* rows */
   double* g = r + rows;          /* cols */
@@ -254,6 +258,7 @@ static int nnls(int rows, int cols, const double* E, const double* f, double* u,
         if (P[j]) { memcpy(EP + np * rows, E + j * rows, sizeof(double) * rows); idx[np++] = j; }
       if (lsq_solve(rows, np, EP, f, zP, lw) != 0) {
         P[t] = 0; /* dependent passive columns: keep the last iterate */
+        *optimal = 0;
         return 0;
       }
       for (int j = 0; j < cols; ++j) z[j] = 0.0;
@@ -446,7 +451,8 @@ static int ldp(int m, int c, const double* V, const double* b, double w0, double
     }
     for (int k = 0; k < rows; ++k) f[k] = 0.0;
     f[nn] = 1.0;
-    if (nnls(rows, c, E, f, u, rest) != 0) return 0;
+    int optimal;
+    if (nnls(rows, c, E, f, u, rest, &optimal) != 0) return 0;
     for (int k = 0; k < rows; ++k) {
       double s = -f[k];
       for (int p = 0; p < c; ++p) s += E[p * rows + k] * u[p];
@@ -495,13 +501,15 @@ static int ldp(int m, int c, const double* V, const double* b, double w0, double
    fit min ||V w - b||, w >= 0 (m rows: cheap; q particle-major is V column-major) gives
    the smallest residual of any non-negative w. The exact least-distance solve costs
    O(c^4) before it finds the same, so a cell with no solution is refused here. Returns
-   1 only when that residual exceeds tol ||b|| by a margin (0 where NNLS stops early).
+   1 only when that residual exceeds tol ||b|| by a margin (0 where NNLS stops early or
+   is not proven optimal).
    Used from 2m particles on: below, the exact solve is as cheap. */
 static int nnls_misses(int m, int c, const double* q, const double* b, double tol, double* u,
                        double* work)
 {
   double r[MPIC_MAXM];
-  if (nnls(m, c, q, b, u, work) != 0) return 0;
+  int optimal;
+  if (nnls(m, c, q, b, u, work, &optimal) != 0 || !optimal) return 0;
   for (int j = 0; j < m; ++j) r[j] = -b[j];
   for (int p = 0; p < c; ++p) {
     const double* v = q + (size_t)p * m;
