@@ -394,7 +394,7 @@ def update_linear(
     ct = np.empty((n, t, t, t, t)) if tangent else np.empty(1)
 
     def d(a):
-        return ffi.cast("double*", a.ctypes.data)
+        return ffi.from_buffer("double[]", a)  # a tenth of the cost of casting a.ctypes.data
 
     bad = lib.mpic_j2_linear(
         n,
@@ -412,7 +412,7 @@ def update_linear(
         d(be),
         d(ep),
         d(dg),
-        ffi.cast("int8_t*", y.ctypes.data),
+        ffi.from_buffer("int8_t[]", y),
         d(ct),
     )
     if bad:
@@ -470,7 +470,7 @@ def update_linear_incremental(g, F_n, be_n, eps_p_n, phase, K, G, sy0, H, tol: f
     ct, cd = np.empty((n, d, d, d, d)), np.empty((n, d, d, d, d))
 
     def p(a):
-        return ffi.cast("double*", a.ctypes.data)
+        return ffi.from_buffer("double[]", a)
 
     code = lib.mpic_j2_linear_ul(
         n,
@@ -479,7 +479,7 @@ def update_linear_incremental(g, F_n, be_n, eps_p_n, phase, K, G, sy0, H, tol: f
         p(F_n),
         p(be_n),
         p(ep_n),
-        ffi.cast("int32_t*", phase.ctypes.data),
+        ffi.from_buffer("int32_t[]", phase),
         p(K),
         p(G),
         p(sy0),
@@ -489,7 +489,7 @@ def update_linear_incremental(g, F_n, be_n, eps_p_n, phase, K, G, sy0, H, tol: f
         p(be),
         p(ep),
         p(dg),
-        ffi.cast("int8_t*", y.ctypes.data),
+        ffi.from_buffer("int8_t[]", y),
         p(ct),
         p(Fn1),
         p(sigma),

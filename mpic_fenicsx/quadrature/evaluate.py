@@ -190,16 +190,21 @@ def evaluate(swarm, expr, dtype=None) -> np.ndarray:
     }
     st = ctype[np.dtype(dtype).name]
     rt = ctype[rdt.name]
+
+    def buf(ptr_type: str, a: np.ndarray):
+        # from_buffer costs a tenth of casting a.ctypes.data (the arrays outlive the call)
+        return ffi.from_buffer(ptr_type[:-1] + "[]", a)
+
     mod.lib.mpic_eval_driver(
         nown,
-        ffi.cast(st, out.ctypes.data),
+        buf(st, out),
         vs,
-        ffi.cast("int64_t*", offsets.ctypes.data),
-        ffi.cast(st, packed.ctypes.data),
+        buf("int64_t*", offsets),
+        buf(st, packed),
         packed.shape[1],
-        ffi.cast(st, consts.ctypes.data),
-        ffi.cast(rt, x.ctypes.data),
-        ffi.cast("int32_t*", dofmap.ctypes.data),
+        buf(st, consts),
+        buf(rt, x),
+        buf("int32_t*", dofmap),
         ncd,
     )
     return out.reshape((n, *shape))

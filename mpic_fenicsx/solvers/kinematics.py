@@ -95,7 +95,7 @@ def _finite_stress(f, Fn, tau, c, d: int):
     ffi = mod.ffi
 
     def ptr(a):
-        return ffi.cast("double*", a.ctypes.data)
+        return ffi.from_buffer("double[]", a)
 
     bad = mod.lib.mpic_finite_stress(
         n, d, t, ptr(f), ptr(Fn), ptr(tau), ptr(c), ptr(Fn1), ptr(sigma), ptr(cd)
