@@ -172,3 +172,51 @@ def test_compiled_moment_basis_equals_basix(cell, k):
     assert np.array_equal(
         moment_basis_rows(ct, k, X[:10]), np.ascontiguousarray(want[:10])
     )  # few points: basix
+
+
+def test_moment_kernel_degenerate_layouts_match_reference():
+    """Cells of 8-12 particles (k=1, so the NNLS refusal applies) whose layouts make the
+    moment matrix rank deficient or nearly so: particles on a segment, repeated points,
+    clusters near a vertex, and some regular cells. The kernel refuses and accepts
+    exactly the cells the reference algorithms do."""
+    rng = np.random.default_rng(12)
+    tri = basix.CellType.triangle
+    cells = []
+    for i in range(600):
+        c = 8 + i % 5
+        kind = i % 4
+        if kind == 0:  # on a segment through the cell
+            a, b = rng.random(2), rng.random(2)
+            t = rng.random((c, 1))
+            X = a + t * (b - a)
+        elif kind == 1:  # few distinct points, repeated
+            base = rng.random((3, 2))
+            X = base[rng.integers(0, 3, c)]
+        elif kind == 2:  # clustered near a vertex
+            X = 0.05 * rng.random((c, 2))
+        else:
+            X = rng.random((c, 2))
+        X[X.sum(axis=1) > 1] = 1 - X[X.sum(axis=1) > 1]
+        cells.append(X)
+    counts = np.array([len(X) for X in cells])
+    X = np.concatenate(cells)
+    Q = W.moment_basis(tri, 1, X)
+    pts, wts = basix.make_quadrature(tri, 2)
+    bq = (W.moment_basis(tri, 1, pts) @ wts) / 0.5
+    n = len(cells)
+    b = np.tile(bq, (n, 1))
+    out = np.zeros(len(X))
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    status = weight_kernels.moment_fit(
+        np.ascontiguousarray(Q.T), start, counts, b, np.ones(n), 1e-12, 12, out
+    )
+    good = np.zeros(n, dtype=bool)
+    for i in range(n):
+        V = Q[:, start[i] : start[i] + counts[i]][None]
+        w_ref, g = _reference(V, b[i : i + 1], 1e-12)
+        good[i] = g[0]
+        if g[0]:
+            w = out[start[i] : start[i] + counts[i]]
+            assert np.allclose(w, w_ref[0], rtol=0, atol=1e-11)
+    assert np.array_equal(status > 0, good)
+    assert 50 < int((~good).sum()) < n - 50  # both outcomes, many times
