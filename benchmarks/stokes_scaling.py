@@ -323,7 +323,8 @@ def project(
     the resident memory grow by
 
     * ``law="measured"``: the local exponents between the two largest sizes (time, and
-      the total memory: mesh, swarm, solver);
+      the total memory: mesh, swarm, solver), at least 1 (below 1 they are the fixed
+      costs of small sizes, which no larger problem repeats);
     * ``law="asymptotic"``: nested dissection for a factorisation (``direct``: time
       ``N^1.5`` and solver memory ``N log N`` in 2D, ``N^2`` and ``N^(4/3)`` in 3D), else
       an optimal multigrid (time ``N`` times the iterations, fitted, and solver memory
@@ -354,11 +355,13 @@ def project(
     big = fit["largest"]
     n0 = big["dofs"]
     s = n_target / n0
-    its = big["iterations"][-1] * s ** fit["iterations"]["exponent"]
+    # iterations that fall with the size at the small sizes measured are not projected to
+    # fall further
+    its = big["iterations"][-1] * s ** max(fit["iterations"]["exponent"], 0.0)
     t0, m_swarm, m_solver = big["cpu_s"][-1], sum(big["mem_swarm_b"]), sum(big["mem_solver_b"])
     if law == "measured":
-        t1 = t0 * s ** fit["last_pair"]["cpu_time"]
-        mem = sum(big["mem_total_b"]) * s ** fit["last_pair"]["memory_total"]
+        t1 = t0 * s ** max(fit["last_pair"]["cpu_time"], 1.0)
+        mem = sum(big["mem_total_b"]) * s ** max(fit["last_pair"]["memory_total"], 1.0)
     elif direct:
         t1 = t0 * s ** (1.5 if dim == 2 else 2.0)
         grow = s * math.log(n_target) / math.log(n0) if dim == 2 else s ** (4 / 3)
