@@ -123,18 +123,32 @@ class _Prepared:
 def _prepared(swarm, expr, dtype) -> _Prepared:
     """The cached :class:`_Prepared` of (expr, dtype) on ``swarm`` (built on a miss)."""
     cache = quadrature_state(swarm).expression_blocks
+    dt = np.dtype(dtype).name
+    # the same expression object again (a solver's iterates): found by identity, which
+    # is safe while the entry holds the object, and costs no structural UFL hash/compare
+    kid = ("prepared-id", id(expr), dt)
+    hit = cache.get(kid)
+    if hit is not None and hit[0] is expr:
+        return hit[1]
     try:
-        k = ("prepared", expr, np.dtype(dtype).name)
+        k = ("prepared", expr, dt)
         hit = cache.get(k)
     except TypeError:  # unhashable: prepare every time
         return _Prepared(swarm, expr, dtype)
     if hit is None:
         hit = _Prepared(swarm, expr, dtype)
-        old = [c for c in cache if c[0] == "prepared"]
+        _bounded_put(cache, "prepared", k, hit)
+    _bounded_put(cache, "prepared-id", kid, (expr, hit))
+    return hit
+
+
+def _bounded_put(cache: dict, kind: str, key, value) -> None:
+    """``cache[key] = value``, first dropping the oldest entry of ``kind`` beyond the bound."""
+    if key not in cache:
+        old = [c for c in cache if c[0] == kind]
         if len(old) >= _MAX_PREPARED:
             del cache[old[0]]
-        cache[k] = hit
-    return hit
+    cache[key] = value
 
 
 def evaluate(swarm, expr, dtype=None) -> np.ndarray:
