@@ -32,6 +32,7 @@ import argparse
 import itertools
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -288,6 +289,38 @@ def rve_stage(nmacro, reps, dim=2):
 SINGLE_THREAD = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
+def _child(cmd: list[str], env: dict, timeout: float = 600.0, attempts: int = 2) -> str:
+    """Stdout of a child run; a run that exceeds ``timeout`` is killed and started again.
+
+    A 2-rank child has been seen to hang in ``MPI_Init`` (one rank never started, on a
+    loaded machine), which would otherwise stop the benchmark for good.
+
+    Raises:
+        RuntimeError: every attempt timed out.
+        subprocess.CalledProcessError: the child failed.
+    """
+    for _ in range(attempts):
+        # own process group: a timeout ends mpiexec and the ranks it started
+        p = subprocess.Popen(
+            cmd,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+            start_new_session=True,
+        )
+        try:
+            out, err = p.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.communicate()
+            continue
+        if p.returncode:
+            raise subprocess.CalledProcessError(p.returncode, cmd, out, err)
+        return out
+    raise RuntimeError(f"{' '.join(cmd)} timed out {attempts} times (timeout={timeout} s)")
+
+
 def parallel_efficiency(nmacro, reps=5, rounds=3, dim=2):
     """T1 / (2 T2) of :func:`rve_stage` in subprocesses under mpiexec -n 1 and -n 2.
 
@@ -299,26 +332,9 @@ def parallel_efficiency(nmacro, reps=5, rounds=3, dim=2):
     runs = {1: [], 2: []}
     for _ in range(rounds):
         for n in (1, 2):
-            r = subprocess.run(
-                [
-                    mpiexec,
-                    "-n",
-                    str(n),
-                    sys.executable,
-                    __file__,
-                    "--rve-stage",
-                    str(nmacro),
-                    "--reps",
-                    str(reps),
-                    "--dim",
-                    str(dim),
-                ],
-                capture_output=True,
-                text=True,
-                check=True,
-                env=env,
-            )
-            runs[n].append(json.loads(r.stdout.strip().splitlines()[-1]))
+            cmd = [mpiexec, "-n", str(n), sys.executable, __file__, "--rve-stage", str(nmacro)]
+            cmd += ["--reps", str(reps), "--dim", str(dim)]
+            runs[n].append(json.loads(_child(cmd, env).strip().splitlines()[-1]))
     best = {n: min(runs[n], key=lambda x: x["seconds"]) for n in runs}
     eff = best[1]["seconds"] / (2 * best[2]["seconds"])
     cpu_eff = best[1]["cpu_seconds"] / (2 * min(x["cpu_seconds"] for x in runs[2]))
