@@ -404,7 +404,7 @@ class J2Material:
                 c = np.ascontiguousarray(c[:, :2, :2, :2, :2])
         return J2Update(tau=tau, be=be, eps_p=eps_p, dgamma=dgamma, tangent=c, yielded=yielded)
 
-    def update_incremental(self, g, F_n, be_n, eps_p_n, phase=None):
+    def update_incremental(self, g, F_n, be_n, eps_p_n, phase=None, out=None):
         """The finite-strain solver's particle update in one compiled pass.
 
         What :class:`~mpic_fenicsx.solvers.kinematics.FiniteStrain` does with
@@ -418,6 +418,9 @@ class J2Material:
             be_n: Elastic left Cauchy-Green tensors at the step start (n, 3, 3).
             eps_p_n: Effective plastic strains at the step start (n,).
             phase: Per-particle phase index (n,) or None (phase 0).
+            out: The arrays of an earlier result of the same n and d, to be
+                overwritten (see :func:`mpic_fenicsx.materials.j2_kernel.
+                update_linear_incremental`), or None.
 
         Returns:
             (J2Update with the (n, d, d, d, d) tangent block, F_{n+1}, Cauchy stress
@@ -436,12 +439,16 @@ class J2Material:
 
         g = np.asarray(g, dtype=np.float64)
         phase = self._phase_index(phase, g.shape[0])
-        out = update_linear_incremental(
-            g, F_n, be_n, eps_p_n, phase, self._K, self._G, self._sy0, self._H, self.tol
+        if out is not None:
+            res, Fn1, sigma, cd = out
+            y = res.yielded.view(np.int8)
+            out = (res.tau, res.be, Fn1, sigma, res.eps_p, res.dgamma, y, res.tangent, cd)
+        r = update_linear_incremental(
+            g, F_n, be_n, eps_p_n, phase, self._K, self._G, self._sy0, self._H, self.tol, out
         )
-        if out is None:
+        if r is None:
             return None
-        (tau, be, ep, dg, y, c), Fn1, sigma, cd = out
+        (tau, be, ep, dg, y, c), Fn1, sigma, cd = r
         res = J2Update(tau=tau, be=be, eps_p=ep, dgamma=dg, tangent=c, yielded=y)
         return res, Fn1, sigma, cd
 

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["update_linear", "update_linear_incremental"]
+__all__ = ["incremental_buffers", "update_linear", "update_linear_incremental"]
 
 _CDEF = """
 int mpic_j2_linear(int64_t n, const double* f, const double* be_n, const double* ep_n,
@@ -422,7 +422,20 @@ def update_linear(
     return tau, be, ep, dg, y.astype(bool), (ct if tangent else None)
 
 
-def update_linear_incremental(g, F_n, be_n, eps_p_n, phase, K, G, sy0, H, tol: float):
+def incremental_buffers(n: int, d: int) -> tuple:
+    """Output arrays of :func:`update_linear_incremental` for n particles in d dimensions.
+
+    (tau, be, F_{n+1}, sigma (n, 3, 3), eps_p, dgamma (n,), yielded (n,) int8, tangent,
+    c / J (n, d, d, d, d)).
+    """
+    t3 = [np.empty((n, 3, 3)) for _ in range(4)]
+    t4 = [np.empty((n, d, d, d, d)) for _ in range(2)]
+    return (*t3, np.empty(n), np.empty(n), np.empty(n, dtype=np.int8), *t4)
+
+
+def update_linear_incremental(
+    g, F_n, be_n, eps_p_n, phase, K, G, sy0, H, tol: float, out: tuple | None = None
+):
     """The finite-strain solver's particle update in one compiled pass (not collective).
 
     ``f = I + g``, the return mapping of :func:`update_linear` with the constants of
@@ -441,6 +454,10 @@ def update_linear_incremental(g, F_n, be_n, eps_p_n, phase, K, G, sy0, H, tol: f
         sy0: Initial yield stress [Pa] per phase.
         H: Linear hardening modulus [Pa] per phase.
         tol: Relative yield tolerance (as ``J2Material.tol``).
+        out: Arrays to write into, as :func:`incremental_buffers` makes them (a solver
+            that keeps only its latest iterate reuses them: fresh pages for the 1.4 MB
+            of outputs of 1728 plane-strain particles cost as much as the update);
+            None: new arrays.
 
     Returns:
         ((tau, be, eps_p, dgamma, yielded, tangent (n, d, d, d, d)), F_{n+1} (n, 3, 3),
@@ -464,10 +481,22 @@ def update_linear_incremental(g, F_n, be_n, eps_p_n, phase, K, G, sy0, H, tol: f
     F_n, be_n = c(F_n, (n, 3, 3)), c(be_n, (n, 3, 3))
     ep_n, phase = c(eps_p_n, (n,)), c(phase, (n,), np.int32)
     K, G, sy0, H = (np.ascontiguousarray(a, dtype=np.float64) for a in (K, G, sy0, H))
-    tau, be, Fn1, sigma = (np.empty((n, 3, 3)) for _ in range(4))
-    ep, dg = np.empty(n), np.empty(n)
-    y = np.empty(n, dtype=np.int8)
-    ct, cd = np.empty((n, d, d, d, d)), np.empty((n, d, d, d, d))
+    if out is None:
+        out = incremental_buffers(n, d)
+    else:
+        want = incremental_buffers(0, d)
+        for a, w in zip(out, want, strict=True):
+            if (
+                not isinstance(a, np.ndarray)
+                or a.shape[1:] != w.shape[1:]
+                or len(a) != n
+                or a.dtype != w.dtype
+                or not (a.flags.c_contiguous and a.flags.writeable)
+            ):
+                raise ValueError(
+                    f"out must be the arrays of incremental_buffers(n, d) for n = {n}, d = {d}"
+                )
+    tau, be, Fn1, sigma, ep, dg, y, ct, cd = out
 
     def p(a):
         return ffi.from_buffer("double[]", a)

@@ -130,6 +130,7 @@ class FiniteStrain:
                 f"kinematics='finite' needs a finite-strain material, got {type(material).__name__}"
             )
         self.material = material
+        self._last = None  # the arrays of the last compiled update (reused)
 
     def setup_fields(self, swarm) -> None:
         """Add the missing fields of :attr:`FIELDS` to ``swarm``, in the virgin state.
@@ -171,15 +172,22 @@ class FiniteStrain:
 
         Returns:
             (Cauchy stress (n, 3, 3), in-plane form tangent c/J (n, d, d, d, d), trial
-            state), or None if a particle inverted or went non-finite.
+            state), or None if a particle inverted or went non-finite.  With a compiled
+            material (``material.incremental``) the arrays are those of the previous
+            call, overwritten: only the latest trial state is valid.
         """
         n, d = g.shape[0], g.shape[1]
         fl = swarm.fields
         if getattr(self.material, "incremental", False):
-            # the whole update in one compiled pass (same numbers as below)
+            # the whole update in one compiled pass (same numbers as below), into the
+            # arrays of the previous iterate: the solver keeps only the latest trial
+            prev = self._last
+            if prev is not None and (len(prev[1]) != n or prev[3].shape[1] != d):
+                prev = None
             out = self.material.update_incremental(
-                g, fl["F"], fl["be"], fl["eps_p"], fl["material"]
+                g, fl["F"], fl["be"], fl["eps_p"], fl["material"], out=prev
             )
+            self._last = out
             if out is None:
                 return None
             res, Fn1, sigma, c = out

@@ -221,8 +221,9 @@ def test_in_plane_tangent_and_incremental_update_are_the_full_path(d):
     """The in-plane tangent block (tangent_dim=2, compiled and numpy) is the slice of the
     full tangent, bit for bit (compiled); update_incremental is f = I + g, update, then
     F_n+1 = f F_n, sigma = tau/J and c/J (to round-off of the determinant and product),
-    on a plastic path of two phases; an inverted particle gives None, a bad
-    tangent_dim a ValueError, a non-compiled material a RuntimeError."""
+    on a plastic path of two phases, also into the arrays of an earlier result; an
+    inverted particle gives None, a bad tangent_dim or mismatched out arrays a ValueError,
+    a non-compiled material a RuntimeError."""
     phases = [J2Phase(E, NU, LinearHardening(0.5, 3.0)), J2Phase(2 * E, 0.25, 0.8)]
     fast, slow = J2Material(phases), J2Material(phases, compiled=False)
     assert fast.incremental and not slow.incremental
@@ -256,6 +257,14 @@ def test_in_plane_tangent_and_incremental_update_are_the_full_path(d):
     assert np.allclose(sigma, full.tau / J[:, None, None], rtol=1e-14, atol=0)
     c_ref = full.tangent[:, :d, :d, :d, :d] / J[:, None, None, None, None]
     assert np.allclose(cd, c_ref, rtol=1e-14, atol=1e-14 * E)
+    again = fast.update_incremental(2 * g, Fn, be, ep, phase, out=(res, Fn1, sigma, cd))
+    assert again[2] is sigma  # written into the arrays of the first result
+    fresh = fast.update_incremental(2 * g, Fn, be, ep, phase)
+    for x, y in zip(again[0].__dict__.values(), fresh[0].__dict__.values(), strict=True):
+        assert np.array_equal(x, y)
+    assert all(np.array_equal(x, y) for x, y in zip(again[1:], fresh[1:], strict=True))
+    with pytest.raises(ValueError, match="incremental_buffers"):
+        fast.update_incremental(g[:5], Fn[:5], be[:5], ep[:5], phase[:5], out=fresh)
     flip = Fn.copy()
     flip[3, 0] *= -1.0  # det F_n < 0: J <= 0 at that particle
     assert fast.update_incremental(g, flip, be, ep, phase) is None
