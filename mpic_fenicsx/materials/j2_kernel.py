@@ -484,13 +484,12 @@ def update_linear_incremental(
     if out is None:
         out = incremental_buffers(n, d)
     else:
-        want = incremental_buffers(0, d)
-        for a, w in zip(out, want, strict=True):
+        shapes = ((3, 3),) * 4 + ((),) * 3 + ((d, d, d, d),) * 2
+        for k, (a, sh) in enumerate(zip(out, shapes, strict=True)):
             if (
                 not isinstance(a, np.ndarray)
-                or a.shape[1:] != w.shape[1:]
-                or len(a) != n
-                or a.dtype != w.dtype
+                or a.shape != (n, *sh)
+                or a.dtype != (np.int8 if k == 6 else np.float64)
                 or not (a.flags.c_contiguous and a.flags.writeable)
             ):
                 raise ValueError(

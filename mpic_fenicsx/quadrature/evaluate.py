@@ -40,6 +40,12 @@ _lock = threading.Lock()
 _signatures: dict = {}
 _MAX_SIGNATURES = 64
 _MAX_PREPARED = 32
+_CTYPES = {
+    "float64": "double*",
+    "float32": "float*",
+    "complex128": "double _Complex*",
+    "complex64": "float _Complex*",
+}
 
 
 def _signature(expr, cellname: str, dtype, field_dtypes: tuple) -> tuple:
@@ -118,6 +124,7 @@ class _Prepared:
         self.form = dolfinx.fem.Form(cpp)
         self.has_coefficients = bool(coeffs)
         self.packed: np.ndarray | None = None  # coefficients and cell index per cell
+        self.real_dtype = np.real(np.zeros(1, dtype=dtype)).dtype
 
 
 def _prepared(swarm, expr, dtype) -> _Prepared:
@@ -182,7 +189,7 @@ def evaluate(swarm, expr, dtype=None) -> np.ndarray:
         packed[:, -1] = cells
     packed[:, :-1] = coeffs
     consts = np.ascontiguousarray(dolfinx.fem.pack_constants(f), dtype=dtype)
-    rdt = np.real(np.zeros(1, dtype=dtype)).dtype
+    rdt = pr.real_dtype
     x = mesh.geometry.x
     if x.dtype != rdt or not x.flags.c_contiguous:
         x = np.ascontiguousarray(x, dtype=rdt)
@@ -196,14 +203,8 @@ def evaluate(swarm, expr, dtype=None) -> np.ndarray:
     ffi = mod.ffi
     if consts.size == 0:
         consts = np.zeros(1, dtype=dtype)
-    ctype = {
-        "float64": "double*",
-        "float32": "float*",
-        "complex128": "double _Complex*",
-        "complex64": "float _Complex*",
-    }
-    st = ctype[np.dtype(dtype).name]
-    rt = ctype[rdt.name]
+    st = _CTYPES[np.dtype(dtype).name]
+    rt = _CTYPES[rdt.name]
 
     def buf(ptr_type: str, a: np.ndarray):
         # from_buffer costs a tenth of casting a.ctypes.data (the arrays outlive the call)
