@@ -347,8 +347,9 @@ def project(
         dim: Space dimension (``law="asymptotic"``).
 
     Returns:
-        Projected 1-core time, memory, nodes needed by memory, and the time per solve
-        on those nodes under both scaling assumptions.
+        Projected 1-core time, memory, nodes needed by memory, the time per solve on
+        those nodes under both scaling assumptions, and the nodes for a one-minute solve
+        under ideal scaling.
     """
     if law not in ("measured", "asymptotic"):
         raise ValueError(f"law={law!r}: expected 'measured' or 'asymptotic'")
@@ -383,6 +384,8 @@ def project(
         "time_ideal_s": t1 / p,
         "time_measured_efficiency_s": t1 / (p * e ** math.log2(p)),
         "efficiency_per_doubling": e,
+        # nodes for one solve per minute if the time scaled ideally (and memory fits)
+        "nodes_for_60s_ideal": max(nodes, math.ceil(t1 / (60.0 * cores))),
         "iterations": its,
     }
 
