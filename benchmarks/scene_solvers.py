@@ -115,42 +115,62 @@ def compare(comm, scene: str, size: str, repeat: int) -> dict:
     fs = StokesSolver(
         sw, bcs, elements="P2-P1", solver="fieldsplit", options_prefix="scene_bench_fs_"
     )
-    configure_fieldsplit(fs)
-    f_infos = [fs.solve_linear() for _ in range(repeat)]
-    u_f, p_f = _owned(fs.u), _owned(fs.p)
-
     t_d = statistics.median(i["time"] for i in d_infos)
-    t_f = statistics.median(i["time"] for i in f_infos[1:] or f_infos)
-    last = f_infos[-1]
-    return {
+    row = {
         "scene": scene,
         "size": size,
         "ranks": comm.size,
         "cells": cells,
-        "reduced_dofs": int(last["num_reduced"]),
+        "reduced_dofs": int(d_infos[-1]["num_reduced"]),
         "eta_min": eta_min,
         "eta_max": eta_max,
         "picard_iterations_first_step": int(picard.get("picard_iterations", 1)),
         "picard_converged": bool(picard["picard_converged"]),
         "t_direct_s": t_d,
-        "t_fieldsplit_s": t_f,
-        "t_fieldsplit_first_s": f_infos[0]["time"],
-        "time_vs_mumps": t_f / t_d,
-        "fgmres_iterations": [int(i["ksp_iterations"]) for i in f_infos],
-        "inner_solves": int(last.get("inner_solves", 0)),
-        "inner_max_iterations": int(last.get("inner_max_iterations", 0)),
-        "capped_inner_solves": int(sum(i.get("capped_inner_solves", 0) for i in f_infos)),
-        "true_residual_fieldsplit": float(last["true_residual"]),
         "true_residual_direct": float(d_infos[-1]["true_residual"]),
-        "u_rel_diff": _gmax(comm, u_f - u_d) / max(_gmax(comm, u_d), 1e-300),
-        "p_rel_diff": _gmax(comm, p_f - p_d) / max(_gmax(comm, p_d), 1e-300),
         "t_build_and_picard_s": t_build,
     }
+    t1 = time.perf_counter()
+    try:
+        configure_fieldsplit(fs)
+        f_infos = [fs.solve_linear() for _ in range(repeat)]
+    except RuntimeError as e:  # raised on every rank (the KSP reason is collective)
+        info = fs.last_info or {}
+        row.update(
+            fieldsplit_error=str(e),
+            t_fieldsplit_s=time.perf_counter() - t1,
+            time_vs_mumps=None,
+            fgmres_iterations=[int(info.get("ksp_iterations", 0))],
+            capped_inner_solves=int(info.get("capped_inner_solves", 0)),
+            u_rel_diff=None,
+            p_rel_diff=None,
+        )
+        return row
+    u_f, p_f = _owned(fs.u), _owned(fs.p)
+    t_f = statistics.median(i["time"] for i in f_infos[1:] or f_infos)
+    last = f_infos[-1]
+    row.update(
+        t_fieldsplit_s=t_f,
+        t_fieldsplit_first_s=f_infos[0]["time"],
+        time_vs_mumps=t_f / t_d,
+        fgmres_iterations=[int(i["ksp_iterations"]) for i in f_infos],
+        inner_solves=int(last.get("inner_solves", 0)),
+        inner_max_iterations=int(last.get("inner_max_iterations", 0)),
+        capped_inner_solves=int(sum(i.get("capped_inner_solves", 0) for i in f_infos)),
+        true_residual_fieldsplit=float(last["true_residual"]),
+        u_rel_diff=_gmax(comm, u_f - u_d) / max(_gmax(comm, u_d), 1e-300),
+        p_rel_diff=_gmax(comm, p_f - p_d) / max(_gmax(comm, p_d), 1e-300),
+    )
+    return row
 
 
 def crossover(rows: list[dict], scene: str) -> str | None:
     """The smallest measured size of ``scene`` at which fieldsplit beats MUMPS, else None."""
-    won = [r for r in rows if r["scene"] == scene and r["time_vs_mumps"] < 1.0]
+    won = [
+        r
+        for r in rows
+        if r["scene"] == scene and r["time_vs_mumps"] is not None and r["time_vs_mumps"] < 1.0
+    ]
     return min(won, key=lambda r: r["cells"])["size"] if won else None
 
 
@@ -182,8 +202,9 @@ def main(argv=None) -> dict:
                         f"{scene:12s} {row['size']:7s} cells {row['cells']:7d} "
                         f"dofs {row['reduced_dofs']:8d} mumps {row['t_direct_s']:.3g} s "
                         f"fieldsplit {row['t_fieldsplit_s']:.3g} s "
-                        f"({row['time_vs_mumps']:.2f}x) its {row['fgmres_iterations']} "
-                        f"capped {row['capped_inner_solves']} du {row['u_rel_diff']:.1e}",
+                        f"({row['time_vs_mumps']}x) its {row['fgmres_iterations']} "
+                        f"capped {row['capped_inner_solves']} du {row['u_rel_diff']} "
+                        f"{row.get('fieldsplit_error', '')}",
                         flush=True,
                     )
     out = {
@@ -193,7 +214,12 @@ def main(argv=None) -> dict:
         "rows": rows,
         "capped_inner_solves": int(sum(r["capped_inner_solves"] for r in rows)),
         "crossover_size": {s: crossover(rows, s) for s in scenes},
-        "max_u_rel_diff": max(r["u_rel_diff"] for r in rows),
+        "max_u_rel_diff": max(
+            (r["u_rel_diff"] for r in rows if r["u_rel_diff"] is not None), default=None
+        ),
+        "fieldsplit_failures": [
+            f"{r['scene']}/{r['size']}" for r in rows if "fieldsplit_error" in r
+        ],
     }
     if comm.rank == 0:
         print(json.dumps(out))

@@ -39,7 +39,14 @@
 # and the orientation of the bands (histogram of the ridge directions of the strain-rate
 # field, from its Hessian). Everything goes to ``output/shear_bands/``.
 #
-# Run with ``mpiexec -n 2 python demos/shear_bands.py [--size tiny|small|paper]``.
+# Run with ``mpiexec -n 2 python demos/shear_bands.py [--size tiny|small|medium|paper]``.
+# ``--checkpoint-every N`` writes ``OUTPUT/checkpoint`` every N steps and ``--restart
+# DIR`` continues from one (``docs/shear_bands.md``). The sample's viscosity is floored
+# at ``--eta-min 1`` (1 % of its viscosity): the tooth corners put the sample in tension
+# (``p`` down to −1486 in the second Picard iterate at 256 × 64), where the yield stress
+# ``max(C + 0.3 p, 0)`` and with it ``eta_eff`` vanish; without the floor 2602 particles
+# had ``eta_eff = 0`` there and both solvers met a singular matrix. ``tiny`` never
+# comes below 2.5, so the floor leaves it unchanged.
 # ``--nonlinear newton --eta-vp 2`` solves every step with Newton (three Picard
 # iterations first, line search, relative residual 1e-8) on the sample regularised by a
 # viscoplastic dashpot of viscosity 2 (Duretz et al. 2019; ``docs/theory_stokes.md``);
@@ -112,12 +119,12 @@ SIZES = {
         "solver": "direct",
     },
 }
-# MUMPS by default. The fieldsplit solver (`--solver fieldsplit`: Schur complement with
-# the cell-mean 1/eta pressure mass, GMRES + GAMG on the velocity) converges on this
-# scene too (plates 1e4 against a yielded sample): `--size tiny` needs about 40 Krylov
-# iterations per Picard iterate, 37.6 s in total serially, and its maximum plastic
-# strain at 3 % agrees with the MUMPS run to 3e-5 (1.04662 vs 1.04665); on these
-# mesh sizes the factorisation is still the faster choice.
+# MUMPS at every size: measured by ``benchmarks/scene_solvers.py`` on the first step's
+# yielded viscosity field (1 rank), the fieldsplit solver (Schur complement with the
+# cell-mean 1/eta pressure mass, GMRES + GAMG on the velocity) converges (33-49 FGMRES
+# iterations, no capped inner solve, the MUMPS answer to 1e-5 in u) but takes 9.6 x
+# (tiny) and 84 x (small) the time of a MUMPS solve; no crossover up to `medium`
+# (``docs/shear_bands.md``, "Solver"). ``--solver fieldsplit`` selects it.
 
 
 def parse(argv=None) -> argparse.Namespace:
@@ -157,6 +164,12 @@ def parse(argv=None) -> argparse.Namespace:
         help="viscoplastic (Kelvin) regularisation viscosity of the sample (0: ideally plastic)",
     )
     p.add_argument(
+        "--eta-min",
+        type=float,
+        default=1.0,
+        help="viscosity floor of the sample (1 %% of its viscosity; 0: none)",
+    )
+    p.add_argument(
         "--snapshots",
         type=lambda t: tuple(float(v) for v in t.split(",")),
         default=SNAPSHOT_STRAINS,
@@ -174,6 +187,8 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--output", default="output/shear_bands")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
+    if not (args.eta_min >= 0 and math.isfinite(args.eta_min)):
+        raise ValueError(f"--eta-min={args.eta_min} must be finite and >= 0")
     if args.checkpoint_every < 0:
         raise ValueError(f"--checkpoint-every={args.checkpoint_every} must be >= 0")
     if any(not (0 < v < math.inf) for v in args.snapshots):
@@ -204,19 +219,27 @@ def plate_mask(x: np.ndarray) -> np.ndarray:
     return bot | top | tb | tt
 
 
-def materials(plate_viscosity: float, eta_vp: float = 0.0) -> list[Material]:
+def materials(plate_viscosity: float, eta_vp: float = 0.0, eta_min: float = 0.0) -> list[Material]:
     """The three materials: softening sample, non-softening plug, viscous plate.
 
     Args:
         plate_viscosity: The viscosity of the plates and their teeth.
         eta_vp: The viscoplastic regularisation viscosity of sample and plug (0: ideally
             plastic).
+        eta_min: The viscosity floor of sample and plug.
 
     Returns:
         ``[sample, plug, plate]``, indexed by the particle field ``material``.
     """
     sample = dict(
-        eta=100.0, mu=1e6, cohesion=50.0, friction=0.3, eps_0=0.0, eps_1=1.0, eta_vp=eta_vp
+        eta=100.0,
+        mu=1e6,
+        cohesion=50.0,
+        friction=0.3,
+        eps_0=0.0,
+        eps_1=1.0,
+        eta_vp=eta_vp,
+        eta_min=eta_min,
     )
     return [
         Material("sample", softening=0.2, **sample),
@@ -238,7 +261,7 @@ def make_mesh(comm, cfg):
 
 def build_scene(mesh, args, cfg, h: float, restart: str | None = None):
     """Swarm with material, stripe and initial plastic strain (or the swarm of ``restart``)."""
-    rheology = Rheology(materials(args.plate_viscosity, args.eta_vp))
+    rheology = Rheology(materials(args.plate_viscosity, args.eta_vp, args.eta_min))
     plug_w = max(0.25, 2 * h)
     area = LX * (LY - 2 * (PLATE + TOOTH_H))
     r = max(0.75 * h, 0.02)

@@ -69,6 +69,7 @@ def _shear_bands(s: dict) -> None:
     assert s["steps"] == 10 and abs(s["strain_end"] - 0.03) < 1e-12
     assert s["particles_initial"] == 32 * 8 * 4 * 16
     assert s["removed"] == 0  # periodic wrap: no particle leaves the box
+    assert s["nonlinear_unconverged_steps"] == []  # every step's Picard converged
     snaps = s["snapshots"]
     assert [sn["strain"] for sn in snaps] == [0.006, 0.03]
     eps = [sn["max_plastic_strain"] for sn in snaps]
@@ -87,8 +88,10 @@ def _shear_bands(s: dict) -> None:
         assert any(abs(a) <= 10.0 for a in sn["dominant_angles_deg"]), sn["dominant_angles_deg"]
 
 
-# (1.007961668768, 1.046606541686) while div v was integrated at the particles
-SHEAR_BANDS_EPS_TINY = (1.007641914969, 1.045102319278)
+# (1.007961668768, 1.046606541686) while div v was integrated at the particles,
+# (1.007641914969, 1.045102319278) before the sample's viscosity floor eta_min = 1 (it
+# bites in early Picard iterates only; the converged ones stay above 2.5)
+SHEAR_BANDS_EPS_TINY = (1.007641952478, 1.045102593935)
 
 #: Per-demo checks of the summary, by demo name; demos without an entry get the
 #: generic checks only.

@@ -21,7 +21,7 @@ def _demo():
 
 sb = _demo()
 # the uninterrupted tiny run's largest plastic strain at 0.6 % (tests/demos/test_demos.py)
-EPS_TINY_0006 = 1.007641914969
+EPS_TINY_0006 = 1.007641952478
 
 
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")
@@ -46,8 +46,10 @@ def test_restart_continues_the_run(tmp_path):
 
 
 def test_bad_options():
-    """Negative checkpoint cadence and non-positive snapshot strains are refused."""
+    """Negative checkpoint cadence, viscosity floor and snapshot strains are refused."""
     with pytest.raises(ValueError, match="checkpoint-every=-1"):
         sb.parse(["--checkpoint-every", "-1"])
+    with pytest.raises(ValueError, match="eta-min=-1"):
+        sb.parse(["--eta-min", "-1"])
     with pytest.raises(ValueError, match="snapshots"):
         sb.parse(["--snapshots", "0.1,-0.2"])
