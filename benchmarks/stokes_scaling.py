@@ -25,6 +25,9 @@ largest sizes of each configuration and projects the shear-band ``paper`` size (
 tetrahedra) onto nodes of ``--cores-per-node`` cores and ``--node-gib`` GiB
 (:func:`project`, whose docstring states the assumptions).
 
+``--quick`` (2D 8 and 16, 3D 3 and 4 cells per side; a few minutes) checks the pipeline;
+its sizes are far too small for the projection to mean anything.
+
 Prints a table, then as the last line one JSON object: ``runs`` (every measurement),
 ``fits`` (configuration -> ranks -> exponents), ``parallel`` (1 -> 2 ranks at the
 largest common size), ``projection`` and ``targets``. Findings: ``docs/theory_stokes.md``
