@@ -236,7 +236,10 @@ class J2Material:
     # ------------------------------------------------------- solver paths
     @property
     def in_plane_tangent(self) -> bool:
-        """Whether :meth:`update` takes ``tangent_dim`` (False where a subclass overrides it)."""
+        """Whether :meth:`update` takes ``tangent_dim`` (False where a subclass overrides it).
+
+        Not collective.
+        """
         return type(self).update is J2Material.update
 
     @property
@@ -244,7 +247,7 @@ class J2Material:
         """Whether :meth:`update_incremental` computes what :meth:`update` would.
 
         True for a compiled material whose :meth:`update` is not overridden (a subclass
-        that changes :meth:`update` keeps the solver on it).
+        that changes :meth:`update` keeps the solver on it). Not collective.
         """
         return self.compiled and self.in_plane_tangent
 
@@ -411,6 +414,7 @@ class J2Material:
         :meth:`update` (f = I + g, the return mapping, the in-plane tangent block in 2D,
         F_{n+1} = f F_n, J, sigma = tau/J, c/J), to the bit, in one loop of C (no
         temporaries per step).  Only for a compiled material (:attr:`compiled`).
+        Not collective.
 
         Args:
             g: Gradients of the displacement increment on the configuration n (n, d, d).

@@ -425,6 +425,8 @@ def update_linear(
 def incremental_buffers(n: int, d: int) -> tuple:
     """Output arrays of :func:`update_linear_incremental` for n particles in d dimensions.
 
+    Not collective.
+
     (tau, be, F_{n+1}, sigma (n, 3, 3), eps_p, dgamma (n,), yielded (n,) int8, tangent,
     c / J (n, d, d, d, d)).
     """
