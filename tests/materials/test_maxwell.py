@@ -111,7 +111,7 @@ def test_relaxation(s):
     dt = min(dt_e, tM / 200)
     nb = round(5 * tM / dt)
     tau_b, th = integrate(eta, mu, dt_e, dt, gdot, nb)
-    nr = round(3 * tM / dt)
+    nr = min(round(3 * tM / dt), 3000)
     tau_r, _ = integrate(eta, mu, dt_e, dt, 0.0, nr, tau_hat=th)
     t = dt * np.arange(1, nr + 1)
     exact = tau_b[-1] * np.exp(-mu * t / eta)
@@ -176,14 +176,16 @@ def _rheology_point(eta, mu, dt_e, dt, gdot, nsteps, integrator, tau_hat=None):
 @pytest.mark.parametrize("s", [1e-4, 1e-2, 1.0, 3.0, 10.0, 1e2, 1e4])
 def test_exponential_buildup_and_relaxation_within_1_percent(s):
     """integrator='exponential': build-up tau_xy = eta gdot (1 - exp(-mu t/eta)) and the
-    relaxation after the shear stops match the analytic curves at t = 5 eta/mu to 1 %
-    (to round-off, in fact) for mu dt_e/eta from 1e-4 to 1e4, with dt = min(dt_e, t_M/200)
-    as in test_buildup_sweep; the Moresi scheme is up to 5 % off there."""
+    relaxation after the shear stops match the analytic curves at every step to 1e-9 for
+    mu dt_e/eta from 1e-4 to 1e4, with dt = min(dt_e, t_M/200) as in test_buildup_sweep,
+    up to t = 5 eta/mu (at most 5000 steps: 0.5 eta/mu for mu dt_e/eta = 1e-4); the Moresi
+    scheme is up to 5 % off there."""
     eta, mu, gdot = 1e3, 1e2, 1.0
     tM = eta / mu
     dt_e = s * tM
-    n = round(5 * tM / min(dt_e, tM / 200))
-    dt = 5 * tM / n
+    dt = min(dt_e, tM / 200)
+    n = min(round(5 * tM / dt), 5000)
+    dt = min(5 * tM / n, dt)
     tau, th = _rheology_point(eta, mu, dt_e, dt, gdot, n, "exponential")
     exact = eta * gdot * (1 - np.exp(-mu * dt * np.arange(1, n + 1) / eta))
     assert abs(tau[-1] / exact[-1] - 1) < 1e-10

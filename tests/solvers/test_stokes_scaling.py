@@ -84,7 +84,9 @@ def test_measure_one_solve_and_its_projection():
         assert r["converged"], r["error"]
         assert r["dofs"] == S.dof_count((n, n), "right", "P2-P0")
         assert len(r["mem_total_b"]) == comm.size
-        assert min(r["mem_total_b"]) > 0
+        # memory beyond the RSS after the imports: a process that already holds freed
+        # pages (earlier tests) may need no new ones, so only the sign is certain here
+        assert min(r["mem_total_b"]) >= 0
         assert r["true_residual"] < 1e-6
         assert len(r["iterations"]) == 2 and min(r["iterations"]) >= 1
     fit = S.fits(out)["al_p2p0/2d"][str(comm.size)]
