@@ -121,10 +121,10 @@ SIZES = {
 }
 # MUMPS at every size: measured by ``benchmarks/scene_solvers.py`` on the first step's
 # yielded viscosity field (1 rank), the fieldsplit solver (Schur complement with the
-# cell-mean 1/eta pressure mass, GMRES + GAMG on the velocity) converges (33-49 FGMRES
-# iterations, no capped inner solve, the MUMPS answer to 1e-5 in u) but takes 9.6 x
-# (tiny) and 84 x (small) the time of a MUMPS solve; no crossover up to `medium`
-# (``docs/shear_bands.md``, "Solver"). ``--solver fieldsplit`` selects it.
+# cell-mean 1/eta pressure mass, GMRES + GAMG on the velocity) converges (33-47 FGMRES
+# iterations, no capped inner solve, the MUMPS answer to 1e-4 in u) but takes 6 x
+# (tiny), 27 x (small) and 26 x (medium) the time of a MUMPS solve: no crossover up to
+# `medium` (``docs/shear_bands.md``, "Solver"). ``--solver fieldsplit`` selects it.
 
 
 def parse(argv=None) -> argparse.Namespace:
