@@ -22,6 +22,7 @@ each other. Usage::
 
     python benchmarks/scene_solvers.py [--quick] [--sizes tiny,small,medium]
     mpiexec -n 2 python benchmarks/scene_solvers.py --scenes shear_bands --sizes medium
+    python benchmarks/scene_solvers.py --schur al    # the augmented Lagrangian instead
 
 The last line of stdout is one JSON object.
 """
@@ -99,8 +100,11 @@ def _owned(f) -> np.ndarray:
     return f.x.array[: im.size_local * bs].copy()
 
 
-def compare(comm, scene: str, size: str, repeat: int) -> dict:
-    """Collective. One row: the scene at ``size``, MUMPS against fieldsplit on frozen fields."""
+def compare(comm, scene: str, size: str, repeat: int, schur: str | None = None) -> dict:
+    """Collective. One row: the scene at ``size``, MUMPS against fieldsplit on frozen fields.
+
+    ``schur`` is the fieldsplit solver's Schur approximation (None: its default).
+    """
     build = _shear_bands_state if scene == "shear_bands" else _subduction_state
     t0 = time.perf_counter()
     sw, bcs, direct, picard, cells = build(comm, size)
@@ -113,12 +117,18 @@ def compare(comm, scene: str, size: str, repeat: int) -> dict:
     u_d, p_d = _owned(direct.u), _owned(direct.p)
 
     fs = StokesSolver(
-        sw, bcs, elements="P2-P1", solver="fieldsplit", options_prefix="scene_bench_fs_"
+        sw,
+        bcs,
+        elements="P2-P1",
+        solver="fieldsplit",
+        schur=schur,
+        options_prefix="scene_bench_fs_",
     )
     t_d = statistics.median(i["time"] for i in d_infos)
     row = {
         "scene": scene,
         "size": size,
+        "schur": fs.schur,
         "ranks": comm.size,
         "cells": cells,
         "reduced_dofs": int(d_infos[-1]["num_reduced"]),
@@ -132,7 +142,8 @@ def compare(comm, scene: str, size: str, repeat: int) -> dict:
     }
     t1 = time.perf_counter()
     try:
-        configure_fieldsplit(fs)
+        if fs.schur != "al":  # configure_fieldsplit expects PCFieldSplit as the outer PC
+            configure_fieldsplit(fs)
         f_infos = [fs.solve_linear() for _ in range(repeat)]
     except RuntimeError as e:  # raised on every rank (the KSP reason is collective)
         info = fs.last_info or {}
@@ -181,6 +192,7 @@ def main(argv=None) -> dict:
     p.add_argument("--scenes", default=",".join(SCENES))
     p.add_argument("--sizes", default=None, help="default tiny,small (quick: tiny)")
     p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--schur", default=None, help="Schur approximation (default: the solver's)")
     args = p.parse_args(argv)
     scenes = [s.strip() for s in args.scenes.split(",") if s.strip()]
     bad = [s for s in scenes if s not in SCENES]
@@ -195,7 +207,7 @@ def main(argv=None) -> dict:
         warnings.simplefilter("ignore", RuntimeWarning)  # Voronoi weight fallbacks
         for scene in scenes:
             for size in sizes:
-                row = compare(comm, scene, size.strip(), args.repeat)
+                row = compare(comm, scene, size.strip(), args.repeat, args.schur)
                 rows.append(row)
                 if comm.rank == 0:
                     print(
