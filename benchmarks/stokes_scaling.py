@@ -289,14 +289,16 @@ def fits(runs: list) -> dict:
             "dofs": n,
             "time": power_fit(n, [x["wall_s"][-1] for x in ok]),
             "cpu_time": power_fit(n, [x["cpu_s"][-1] for x in ok]),
-            "memory_total": power_fit(n, [sum(x["mem_total_b"]) for x in ok]),
+            # at least one byte, as for the solver memory: a process that already holds
+            # freed pages can measure 0 beyond its post-import RSS
+            "memory_total": power_fit(n, [max(sum(x["mem_total_b"]), 1) for x in ok]),
             "memory_solver": power_fit(n, [max(sum(x["mem_solver_b"]), 1) for x in ok]),
             "iterations": power_fit(n, [max(x["iterations"][-1], 1) for x in ok]),
             # the local exponents between the two largest sizes (the fixed costs of the
             # small sizes pull the three-point fit down)
             "last_pair": {
                 "cpu_time": power_fit(n[-2:], [x["cpu_s"][-1] for x in ok[-2:]])["exponent"],
-                "memory_total": power_fit(n[-2:], [sum(x["mem_total_b"]) for x in ok[-2:]])[
+                "memory_total": power_fit(n[-2:], [max(sum(x["mem_total_b"]), 1) for x in ok[-2:]])[
                     "exponent"
                 ],
             },
@@ -365,7 +367,7 @@ def project(
     t0, m_swarm, m_solver = big["cpu_s"][-1], sum(big["mem_swarm_b"]), sum(big["mem_solver_b"])
     if law == "measured":
         t1 = t0 * s ** max(fit["last_pair"]["cpu_time"], 1.0)
-        mem = sum(big["mem_total_b"]) * s ** max(fit["last_pair"]["memory_total"], 1.0)
+        mem = max(sum(big["mem_total_b"]), 1) * s ** max(fit["last_pair"]["memory_total"], 1.0)
     elif direct:
         t1 = t0 * s ** (1.5 if dim == 2 else 2.0)
         grow = s * math.log(n_target) / math.log(n0) if dim == 2 else s ** (4 / 3)

@@ -93,5 +93,6 @@ def test_measure_one_solve_and_its_projection():
     # projected onto the largest measured size the projection returns the measurement
     p = S.project(fit, out[1]["dofs"], cores=1, node_gib=1e6, eff2=1.0)
     assert p["time_1core_s"] == pytest.approx(out[1]["cpu_s"][-1], rel=1e-12)
-    assert p["memory_gib"] * 2**30 == pytest.approx(sum(out[1]["mem_total_b"]), rel=1e-12)
+    mem = max(sum(out[1]["mem_total_b"]), 1)  # the benchmark's floor of one byte
+    assert p["memory_gib"] * 2**30 == pytest.approx(mem, rel=1e-12)
     assert p["nodes_by_memory"] == 1
