@@ -17,6 +17,7 @@ compiles it (a file lock, no MPI).
 from __future__ import annotations
 
 import threading
+import weakref
 
 import dolfinx
 import dolfinx.fem
@@ -34,11 +35,12 @@ __all__ = ["evaluate"]
 
 _compiled: dict = {}
 _lock = threading.Lock()
-# expression -> signature key: FFCx's signature renumbers the whole expression tree, a
-# cost paid on every call otherwise (UFL hashes and compares expressions structurally,
-# with coefficients by identity, so an equal expression has the same signature)
-_signatures: dict = {}
-_MAX_SIGNATURES = 64
+# expression -> {(cell, dtype, field dtypes): signature key}: FFCx's signature renumbers
+# the whole expression tree, a cost paid on every call otherwise (UFL hashes and compares
+# expressions structurally, with coefficients by identity, so an equal expression has the
+# same signature). Weak keys: an entry must not keep the expression's Functions, and so
+# their meshes and communicators, alive after the caller dropped them.
+_signatures: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 _MAX_PREPARED = 32
 _CTYPES = {
     "float64": "double*",
@@ -49,18 +51,19 @@ _CTYPES = {
 
 
 def _signature(expr, cellname: str, dtype, field_dtypes: tuple) -> tuple:
-    k = (expr, cellname, np.dtype(dtype).name, field_dtypes)
+    k = (cellname, np.dtype(dtype).name, field_dtypes)
     try:
-        hit = _signatures.get(k)
-    except TypeError:  # unhashable: compute every time
-        hit, k = None, None
+        per_expr = _signatures.get(expr)
+    except TypeError:  # unhashable or not weakly referenceable: compute every time
+        per_expr = None
+    hit = None if per_expr is None else per_expr.get(k)
     if hit is None:
         pts, _ = placeholder_rule(cellname)
         hit = (expression_signature(expr, pts), np.dtype(dtype).name, field_dtypes)
-        if k is not None:
-            if len(_signatures) >= _MAX_SIGNATURES:
-                _signatures.pop(next(iter(_signatures)))
-            _signatures[k] = hit
+        try:
+            _signatures.setdefault(expr, {})[k] = hit
+        except TypeError:
+            pass
     return hit
 
 
