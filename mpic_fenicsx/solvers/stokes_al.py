@@ -48,6 +48,7 @@ pattern than ``A``'s, more fill-in in the Cholesky factor).
 
 from __future__ import annotations
 
+import weakref
 from typing import TYPE_CHECKING
 
 from petsc4py import PETSc
@@ -386,17 +387,30 @@ class AugmentedLagrangian:
 
 
 class _TransformedPC:
-    """petsc4py shell context: ``y = P_g^{-1} T r``."""
+    """petsc4py shell context: ``y = P_g^{-1} T r``.
+
+    It holds its augmented Lagrangian weakly: the solver holds the KSP, whose PC holds
+    this context from C, where the garbage collector cannot see a cycle back to the
+    solver (a strong reference leaked every solver, its mesh and its communicators).
+    """
 
     def __init__(self, al: AugmentedLagrangian):
-        self.al = al
+        self._al = weakref.ref(al)
         self._w: PETSc.Vec | None = None
+
+    @property
+    def al(self) -> AugmentedLagrangian:
+        al = self._al()
+        if al is None:
+            raise RuntimeError("the augmented Lagrangian of this preconditioner no longer exists")
+        return al
 
     def setUp(self, pc: PETSc.PC) -> None:
         self.al._pc.setUp()
 
     def apply(self, pc: PETSc.PC, x: PETSc.Vec, y: PETSc.Vec) -> None:
+        al = self.al
         if self._w is None or self._w.getSizes() != x.getSizes():
             self._w = x.duplicate()
-        self.al.transform(x, self._w)
-        self.al._pc.apply(self._w, y)
+        al.transform(x, self._w)
+        al._pc.apply(self._w, y)
