@@ -72,6 +72,13 @@ def test_moment_kernel_matches_python_reference(make, per_cell, k):
     assert n_good > 0 and n_bad > 0
 
 
+def _unit_triangle_moments(n: int) -> np.ndarray:
+    """The k=1 moments of the reference triangle scaled to unit volume, for n cells."""
+    tri = basix.CellType.triangle
+    pts, wts = basix.make_quadrature(tri, 2)
+    return np.tile((W.moment_basis(tri, 1, pts) @ wts) / 0.5, (n, 1))
+
+
 def test_moment_kernel_least_distance_path():
     """Cells the active-set iterations leave to the exact solve: a cell whose minimiser
     has a zero weight that the first iterations drop and must free again."""
@@ -84,10 +91,8 @@ def test_moment_kernel_least_distance_path():
         cells.append(X)
     X = np.concatenate(cells)
     Q = W.moment_basis(tri, 1, X)
-    pts, wts = basix.make_quadrature(tri, 2)
-    bq = (W.moment_basis(tri, 1, pts) @ wts) / 0.5
     n = len(cells)
-    b = np.tile(bq, (n, 1))
+    b = _unit_triangle_moments(n)
     out = np.zeros(len(X))
     start = np.arange(n, dtype=np.int64) * 6
     for maxit in (1, 12):
@@ -201,10 +206,8 @@ def test_moment_kernel_degenerate_layouts_match_reference():
     counts = np.array([len(X) for X in cells])
     X = np.concatenate(cells)
     Q = W.moment_basis(tri, 1, X)
-    pts, wts = basix.make_quadrature(tri, 2)
-    bq = (W.moment_basis(tri, 1, pts) @ wts) / 0.5
     n = len(cells)
-    b = np.tile(bq, (n, 1))
+    b = _unit_triangle_moments(n)
     out = np.zeros(len(X))
     start = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
     status = weight_kernels.moment_fit(
