@@ -39,6 +39,7 @@ from mpic_fenicsx.parallel import agreed
 from mpic_fenicsx.quadrature.codegen import CompiledSource, generate_form_module
 from mpic_fenicsx.quadrature.jit import compile_module
 from mpic_fenicsx.quadrature.measure import ParticleField, compilable, swarm_of_integral
+from mpic_fenicsx.quadrature.solve_check import check_solve
 from mpic_fenicsx.quadrature.state import DataBlock, quadrature_state
 
 __all__ = ["LinearProblem", "NonlinearProblem", "SwarmForm", "form", "has_swarm_integrals"]
@@ -396,9 +397,24 @@ class LinearProblem(dolfinx.fem.petsc.LinearProblem):
     Collective. Takes the arguments of DOLFINx's class; ``a``, ``L`` and ``P`` may
     contain swarm integrals. DOLFINx's own class works as well when given forms
     compiled by :func:`form`.
+
+    Unlike DOLFINx's, :meth:`solve` checks its result: a KSP that did not converge, or
+    a direct solve that leaves ``|b - A x| / |b| > residual_tol`` (a singular matrix,
+    for example a degree-2 element with one particle per cell), raises
+    ``RuntimeError`` on every rank, naming the cells with too few particles.
+    ``residual_tol=None`` (keyword) turns the check off.
     """
 
-    def __init__(self, a, L, *args, **kwargs):
+    def __init__(self, a, L, *args, residual_tol: float | None = 1e-6, **kwargs):
+        ok = isinstance(residual_tol, float | int) and not isinstance(residual_tol, bool)
+        if residual_tol is not None and not (ok and residual_tol > 0):
+            raise ValueError(
+                f"residual_tol must be a positive number or None, got {residual_tol!r}"
+            )
+        self._residual_tol = None if residual_tol is None else float(residual_tol)
+        self._check_swarm = None
+        if not isinstance(a, dolfinx.fem.Form) and has_swarm_integrals(a):
+            self._check_swarm = _swarm_of_form(a)
         opts = {k: kwargs.get(k) for k in ("form_compiler_options", "jit_options", "entity_maps")}
         dtype = _scalar_type()
         if kwargs.get("u") is None and not isinstance(L, dolfinx.fem.Form):
@@ -414,6 +430,23 @@ class LinearProblem(dolfinx.fem.petsc.LinearProblem):
         if kwargs.get("P") is not None:
             kwargs["P"] = form(kwargs["P"], dtype, **opts)
         super().__init__(a, L, *args, **kwargs)
+
+    def solve(self):
+        """Solve, then check the solve (see the class). Collective.
+
+        Returns:
+            The solution function(s), as DOLFINx's ``solve``.
+
+        Raises:
+            RuntimeError: The KSP diverged, or a direct solve left a relative residual
+                above ``residual_tol``.
+        """
+        u = super().solve()
+        space = None if isinstance(u, Sequence) else u.function_space
+        check_solve(
+            self.solver, self.A, self.b, self.x, self._residual_tol, self._check_swarm, space
+        )
+        return u
 
 
 class NonlinearProblem(dolfinx.fem.petsc.NonlinearProblem):

@@ -259,3 +259,42 @@ def test_interior_facet_terms_with_particle_volume_terms():
         fem.assemble_scalar(fem.form(ufl.replace(sipg(ufl.dx(degree=2)), {u: w, v: w})))
     )
     assert abs(ep - eg) < 1e-12 * abs(eg)
+
+
+def _poisson_problem(degree, per_cell, **kwargs):
+    msh = mesh.create_unit_square(MPI.COMM_WORLD, 8, 8)
+    sw = Swarm.fill(msh, per_cell, layout="regular")
+    V = fem.functionspace(msh, ("Lagrange", degree))
+    u, v = ufl.TrialFunction(V), ufl.TestFunction(V)
+    facets = mesh.locate_entities_boundary(msh, 1, lambda x: np.full(x.shape[1], True))
+    bc = fem.dirichletbc(0.0, fem.locate_dofs_topological(V, 1, facets), V)
+    opts = {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
+    return mpic_fenicsx.LinearProblem(
+        ufl.inner(ufl.grad(u), ufl.grad(v)) * sw.dx,
+        fem.Constant(msh, 1.0) * v * sw.dx,
+        bcs=[bc],
+        petsc_options=opts,
+        petsc_options_prefix=f"sing{degree}{per_cell}_",
+        **kwargs,
+    )
+
+
+def test_linear_problem_refuses_a_singular_particle_stiffness():
+    # one centroid particle per triangle: the P2 gradient has rank 2 of 5 in every cell,
+    # the matrix is singular and MUMPS returns a "solution" of size 1e17 without an error
+    with pytest.raises(RuntimeError, match=r"singular.*128 cell\(s\) hold fewer than 3"):
+        _poisson_problem(2, 1).solve()
+    # the result is still there for whoever asks for it
+    uh = _poisson_problem(2, 1, residual_tol=None).solve()
+    assert np.all(np.isfinite(uh.x.array))
+    # P1 needs one point per cell: solved, and max u near the square's 0.0737
+    uh = _poisson_problem(1, 1).solve()
+    umax = MPI.COMM_WORLD.allreduce(float(np.abs(uh.x.array).max()), op=MPI.MAX)
+    assert 0.06 < umax < 0.08
+    # four particles per triangle suffice for P2
+    uh = _poisson_problem(2, 4).solve()
+    umax = MPI.COMM_WORLD.allreduce(float(np.abs(uh.x.array).max()), op=MPI.MAX)
+    assert abs(umax - 0.0737) < 2e-3
+    for bad in (0.0, -1.0, True, "1e-6"):
+        with pytest.raises(ValueError, match="residual_tol must be a positive number"):
+            _poisson_problem(1, 1, residual_tol=bad)
