@@ -142,8 +142,7 @@ def compare(comm, scene: str, size: str, repeat: int, schur: str | None = None) 
     }
     t1 = time.perf_counter()
     try:
-        if fs.schur != "al":  # configure_fieldsplit expects PCFieldSplit as the outer PC
-            configure_fieldsplit(fs)
+        configure_fieldsplit(fs)
         f_infos = [fs.solve_linear() for _ in range(repeat)]
     except RuntimeError as e:  # raised on every rank (the KSP reason is collective)
         info = fs.last_info or {}

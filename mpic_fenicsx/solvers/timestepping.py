@@ -156,13 +156,18 @@ def configure_fieldsplit(solver) -> None:
     assembles, creates the KSP, puts the options back, calls ``KSP.setUp`` and removes
     them again. A no-op for the direct solver. ``StokesSolver`` now calls
     ``KSP.setUp`` before removing its options itself; this stays harmless (the options
-    are applied again, unchanged) for solvers built before that fix.
+    are applied again, unchanged) for solvers built before that fix. Also a no-op for
+    ``schur="al"``, whose outer PC is the augmented Lagrangian's own (it sets up its
+    inner solvers when it is attached).
     """
     from petsc4py import PETSc
 
     if getattr(solver, "solver_type", None) != "fieldsplit" or getattr(
         solver, "_fieldsplit_configured", False
     ):
+        return
+    if getattr(solver, "schur", None) == "al":
+        solver._fieldsplit_configured = True
         return
     solver.assemble()
     if solver.ksp is None:

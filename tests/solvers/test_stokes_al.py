@@ -213,3 +213,39 @@ def test_unstable_pairs_and_bad_al_arguments_are_refused():
     swq.add_field("eta_eff", value=1.0)
     with pytest.raises(ValueError, match="not inf-sup stable"):
         StokesSolver(swq, bcs=walls, elements=(("Lagrange", 1), ("DPC", 0)), solver="direct")
+
+
+@pytest.mark.parametrize("elements", ["P2-P0", "P2-P1"])
+def test_time_loop_runs_the_augmented_lagrangian(elements):
+    """A TimeLoop step with schur="al" (its outer PC is not PCFieldSplit) gives the
+    direct solver's velocity."""
+    import warnings
+
+    from mpic_fenicsx.materials.composite import Material, Rheology
+    from mpic_fenicsx.solvers.timestepping import TimeLoop
+
+    msh = mesh.create_unit_square(COMM, 6, 6)
+    sw = Swarm.fill(msh, 8, seed=4)
+    rh = Rheology([Material("matrix", eta=1.0, rho=0.0), Material("blob", eta=10.0, rho=1.0)])
+    sw.add_field("material", dtype=np.int32)
+    sw.fields["material"][:] = (np.hypot(sw.x[:, 0] - 0.4, sw.x[:, 1] - 0.6) < 0.25).astype(
+        np.int32
+    )
+    rh.allocate(sw)
+    u = {}
+    for solver, kw in (("direct", {}), ("fieldsplit", {"schur": "al"})):
+        opts = {"ksp_rtol": 1e-12, "ksp_atol": 0.0} if solver == "fieldsplit" else None
+        S = StokesSolver(
+            sw,
+            bcs=[bcs.free_slip("all")],
+            solver=solver,
+            elements=elements,
+            petsc_options=opts,
+            **kw,
+        )
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            info = TimeLoop(S, rh, dt_max=0.01, progress=False).solve(0.01)
+        assert info["picard_converged"]
+        u[solver] = S.u
+    assert _rel(u["fieldsplit"], u["direct"]) < 1e-7
