@@ -227,13 +227,20 @@ BAND_MESHES = ((32, 8), (64, 16), (128, 32))
 BAND_PER_CELL, BAND_MAX_IT = 6, 40
 
 
-def main(argv=None) -> dict:
-    """Run the method comparison and the regularisation cases; print the JSON. Collective."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true")
-    args = ap.parse_args(argv)
+def method_table(quick: bool) -> tuple[dict, dict]:
+    """Iterations of every method at the three background viscosities. Collective.
+
+    Args:
+        quick: The coarse mesh (32 x 8 squares, 6 particles per triangle) instead of
+            64 x 16 with 12.
+
+    Returns:
+        (table, summary): eta_ref -> method -> run record, and the JSON keys
+        ``spiegelman_newton_max_its`` (None if a Newton variant did not converge),
+        ``spiegelman_newton_floor``, ``iters_table``, ``mesh``, ``particles_per_triangle``.
+    """
     nx, ny, per_cell, picard_cap, newton_cap = (
-        (32, 8, 6, 40, 40) if args.quick else (64, 16, 12, 150, 60)
+        (32, 8, 6, 40, 40) if quick else (64, 16, 12, 150, 60)
     )
     say(
         f"Spiegelman et al. (2016) brick: {nx} x {ny} squares (x4 triangles), P2-P1, {per_cell} "
@@ -264,6 +271,31 @@ def main(argv=None) -> dict:
             for m in METHODS
         ]
         say(f"{key:>15} | " + " | ".join(f"{c:>20}" for c in cells))
+    all_conv = all(table[k][m]["converged"] for k in table for m in ("newton", "picard_newton"))
+    max_its = max(table[k][m]["iterations"] for k in table for m in ("newton", "picard_newton"))
+    summary = {
+        "mesh": [nx, ny],
+        "particles_per_triangle": per_cell,
+        # the most iterations Newton or Picard-then-Newton took (all iterations counted);
+        # None if one of them did not converge
+        "spiegelman_newton_max_its": max_its if all_conv else None,
+        "spiegelman_newton_floor": 30,
+        "iters_table": {
+            k: {m: (row[m]["iterations"] if row[m]["converged"] else None) for m in METHODS}
+            for k, row in table.items()
+        },
+        "time_s": time.perf_counter() - t_start,
+    }
+    return table, summary
+
+
+def main(argv=None) -> dict:
+    """Run the method comparison and the regularisation cases; print the JSON. Collective."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args(argv)
+    t_start = time.perf_counter()
+    table, summary = method_table(args.quick)
     bands: dict = {}
     if not args.quick:
         say("")
@@ -288,23 +320,12 @@ def main(argv=None) -> dict:
                     f"{r['time_s']:.1f} s"
                 )
     newton_keys = [m for m in METHODS if m != "picard"]
-    all_conv = all(table[k][m]["converged"] for k in table for m in ("newton", "picard_newton"))
-    max_its = max(table[k][m]["iterations"] for k in table for m in ("newton", "picard_newton"))
     out = {
         "benchmark": "spiegelman",
         "quick": bool(args.quick),
-        "mesh": [nx, ny],
-        "particles_per_triangle": per_cell,
         "ranks": comm.size,
         "rtol": RTOL,
-        # the most iterations Newton or Picard-then-Newton took (all iterations counted);
-        # None if one of them did not converge
-        "spiegelman_newton_max_its": max_its if all_conv else None,
-        "spiegelman_newton_floor": 30,
-        "iters_table": {
-            k: {m: (row[m]["iterations"] if row[m]["converged"] else None) for m in METHODS}
-            for k, row in table.items()
-        },
+        **{k: v for k, v in summary.items() if k != "time_s"},
         "picard_final_relative_residual": {
             k: row["picard"]["final_relative_residual"] for k, row in table.items()
         },

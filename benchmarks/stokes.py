@@ -34,6 +34,10 @@ Usage: ``[mpiexec -n P] python benchmarks/stokes.py [--quick]``
 4. *Picard vs Newton*: the first step of the shear-band demo (``--size tiny``).
 5. *Bytes per particle*: all per-particle arrays of a viscous scene and of the
    viscoelastic-plastic shear-band scene, divided by the count.
+6. *Spiegelman brick* (:func:`spiegelman.method_table`): Picard, Newton,
+   Picard-then-Newton and the SPD variant at the three background viscosities, 64 x 16
+   squares (quick 32 x 8); ``spiegelman_newton_max_its`` (floor 30) and the table under
+   ``spiegelman``.
 
 Prints a table, then as the last line (rank 0) one JSON object. Keys of the solver
 sections: ``iters_table`` (configuration -> sinkers -> contrast -> iterations or null),
@@ -70,6 +74,7 @@ from mpic_fenicsx.solvers.stokes import StokesSolver
 from mpic_fenicsx.solvers.timestepping import TimeLoop
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import spiegelman
 import stokes_cases as cases
 
 comm = MPI.COMM_WORLD
@@ -465,6 +470,11 @@ def main(argv=None) -> dict:
         f"{bp['vep_field_names']})"
     )
 
+    say(
+        "== 6. Spiegelman, May & Wilson (2016) brick: iterations to 1e-8 (benchmarks/spiegelman.py)"
+    )
+    _, spg = spiegelman.method_table(args.quick)
+
     def growth(a, b):
         return None if a is None or b is None or a == 0 else b / a
 
@@ -518,6 +528,8 @@ def main(argv=None) -> dict:
             for r in mx
         },
         "picard_vs_newton": {k: v for k, v in pn.items() if k != "newton_residual_history"},
+        "spiegelman_newton_max_its": spg["spiegelman_newton_max_its"],
+        "spiegelman": spg,
         "bytes_per_particle_viscous": bp["viscous"],
         "bytes_per_particle_vep": bp["vep"],
         "bytes_per_particle_fields": {"viscous": bp["viscous_fields"], "vep": bp["vep_fields"]},
