@@ -43,6 +43,7 @@ in-plane volume average is reported beside the boundary formula as a check.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -154,6 +155,10 @@ class RVEResult:
         yielded: whether any micro particle flowed plastically in the last increment.
         eps_p_max: largest micro effective plastic strain.
         seconds: wall time of the solve; ``tangent_seconds`` of the tangent part.
+        weight_fallbacks: cells whose ``moment:k`` fit fell back to Voronoi weights in
+            the weights of the last solve (0 for other schemes).
+        phase_misses: cells with a phase that has volume but no weighted particle
+            (:mod:`~mpic_fenicsx.quadrature.phase_volumes`), in the same weights.
     """
 
     F: np.ndarray
@@ -167,6 +172,8 @@ class RVEResult:
     seconds: float = 0.0
     tangent_seconds: float = 0.0
     residuals: list = field(default_factory=list)
+    weight_fallbacks: int = 0
+    phase_misses: int = 0
 
     @property
     def tau(self) -> np.ndarray:
@@ -186,6 +193,19 @@ class RVEResult:
 
 
 # ------------------------------------------------------------ RVE
+def _complete_once(swarm: Swarm, mode: str) -> int:
+    """Moment completion of a fresh RVE swarm (its ids ordered as population control's).
+
+    Not collective (the RVE's swarm lives on ``MPI.COMM_SELF``). Returns the particles
+    added (``"add"``) or moved (``"move"``); 0 unless the weights are ``moment:k``.
+    """
+    from mpic_fenicsx.swarm.moment_completion import complete_moments
+    from mpic_fenicsx.swarm.population import _ordered_ids
+
+    with swarm._transaction():
+        return int(complete_moments(swarm, _ordered_ids, mode))
+
+
 class RVE:
     """A square plane-strain (or cubic 3D) unit cell of micro particles driven by F_macro.
 
@@ -220,6 +240,16 @@ class RVE:
             the weights so that every cell carries the exact volume of each phase
             (:func:`~mpic_fenicsx.multiscale.cells.cell_phase_fractions`,
             :mod:`~mpic_fenicsx.quadrature.phase_volumes`). Default True.
+        complete_moments: with random or regular particles and ``moment:k`` weights,
+            make every cell's fit feasible once, before the phases are assigned
+            (:mod:`~mpic_fenicsx.swarm.moment_completion`): ``"add"`` (default) adds
+            particles at the points of the cell's moment rule to the cells whose fit
+            has no non-negative solution, ``"move"`` moves their nearest particles
+            there; None keeps the fill as it is (those cells fall back to Voronoi
+            weights, counted in :attr:`weight_fallbacks`). Every particle, added or
+            moved, then takes its phase from ``phase`` at its position (completion
+            alone would copy the nearest particle's phase), and the exact phase
+            volumes are set for the completed layout.
         rtol, max_iterations, max_cutbacks: micro Newton controls.
 
     Raises:
@@ -245,6 +275,7 @@ class RVE:
         fractions: Sequence[float] | None = None,
         fraction_tol: float = 0.05,
         phase_volumes: bool = True,
+        complete_moments: str | None = "add",
         rtol: float = 1e-11,
         max_iterations: int = 25,
         max_cutbacks: int = 6,
@@ -255,6 +286,11 @@ class RVE:
         if particles not in ("random", "regular", "gauss"):
             raise ValueError(
                 f"particles must be 'random', 'regular' or 'gauss', got particles={particles!r}"
+            )
+        if complete_moments not in (None, "add", "move"):
+            raise ValueError(
+                "complete_moments must be None, 'add' or 'move', got "
+                f"complete_moments={complete_moments!r}"
             )
         self.bc, self.L, self.material = bc, float(L), material
         comm = MPI.COMM_SELF
@@ -288,8 +324,14 @@ class RVE:
                 fits = int(per_cell) >= moment_dimension(sw.locator.geom.basix_cell, 2)
                 weights = "moment:2" if fits else "voronoi"
             if weights:
-                sw.set_weights(weights)
+                with warnings.catch_warnings():
+                    if complete_moments is not None:  # the fallbacks are completed below
+                        warnings.simplefilter("ignore", RuntimeWarning)
+                    sw.set_weights(weights)
         self.swarm = sw
+        self.particles_completed = 0
+        if complete_moments is not None and particles != "gauss":
+            self.particles_completed = _complete_once(sw, complete_moments)
         nph = len(getattr(material, "phases", [None]))
         if cell_phase is not None:
             cp = np.asarray(cell_phase, dtype=np.int32)
@@ -315,8 +357,15 @@ class RVE:
             _ = sw.weights
             self.phase_misses = int(sw._attached.get("phase_misses", 0))
             ph = sw.fields["material"]
-        self.weight_fallbacks = int(sw._attached.get("weight_fallbacks", 0))
         self.fractions = phase_fractions(sw, nph)
+        self.weight_fallbacks = int(sw._attached.get("weight_fallbacks", 0))
+        if self.weight_fallbacks and complete_moments is not None:
+            warnings.warn(  # pragma: no cover - completion makes every fit feasible
+                f"RVE: {self.weight_fallbacks} cell(s) still fall back to Voronoi weights "
+                f"after complete_moments={complete_moments!r}",
+                RuntimeWarning,
+                stacklevel=2,
+            )
         self.count_fractions = np.bincount(ph, minlength=nph) / max(len(ph), 1)
         if fractions is not None:
             fr = np.asarray(fractions, dtype=np.float64)
@@ -538,6 +587,7 @@ class RVE:
         finally:
             s.guess = guess
         h = s.homog
+        _ = self.swarm.weights  # the weights of the converged state, for their counts
         out = RVEResult(
             F=F1,
             P=h["P"],
@@ -550,6 +600,8 @@ class RVE:
             seconds=time.perf_counter() - tic,
             tangent_seconds=h["tangent_seconds"],
             residuals=recs[-1].residuals,
+            weight_fallbacks=int(self.swarm._attached.get("weight_fallbacks", 0)),
+            phase_misses=int(self.swarm._attached.get("phase_misses", 0)),
         )
         if commit:
             self.F = F1.copy()

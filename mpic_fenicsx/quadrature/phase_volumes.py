@@ -13,9 +13,11 @@ of the swarm's scheme are corrected per cell and phase:
 Each phase then carries exactly ``phi_{K,i} W_K`` (its volume when the scheme sums to
 the cell volume, as every scheme does), the cell's total is unchanged, and weights stay
 non-negative. In cells of one phase nothing changes; in cut cells polynomial exactness
-beyond constants is traded for the phase volumes. A phase with volume in a cell but no
-weighted particle there cannot be represented: its volume goes to the cell's other
-phases in proportion (the total stays exact) and the cell is counted as a miss.
+beyond constants is traded for the phase volumes. A phase whose particles in a cell all
+carry weight 0 (a ``moment:k`` fit may set a particle's weight to 0) gets its volume in
+equal shares among them. A phase with volume in a cell but no particle there cannot be
+represented: its volume goes to the cell's other phases in proportion (the total stays
+exact) and the cell is counted as a miss.
 
 The fractions belong to the particle layout they were set for (the cell of each
 particle): a swarm whose particles move with the mesh (``geometry_changed(follow=True)``,
@@ -92,11 +94,13 @@ def clear_phase_fractions(swarm) -> None:
 
 
 def apply_phase_fractions(swarm, w: np.ndarray) -> tuple[np.ndarray, int]:
-    """The weights corrected for the phase fractions set on the swarm (local).
+    """The weights corrected for the phase fractions set on the swarm.
+
+    Not collective.
 
     Returns:
-        (weights, number of local cells with a phase that has volume but no weighted
-        particle). The weights are returned unchanged when no fractions are set.
+        (weights, number of local cells with a phase that has volume but no particle).
+        The weights are returned unchanged when no fractions are set.
     """
     spec = swarm._attached.get(_KEY)
     if spec is None:
@@ -119,6 +123,14 @@ def apply_phase_fractions(swarm, w: np.ndarray) -> tuple[np.ndarray, int]:
     key = cells.astype(np.int64) * nph + ph
     S = np.bincount(key, weights=w[:n], minlength=nown * nph).reshape(nown, nph)
     W = S.sum(axis=1)
+    # a phase whose particles in a cell all carry weight 0 (a moment fit may put a
+    # particle at 0) shares its volume among them equally
+    count = np.bincount(key, minlength=nown * nph).reshape(nown, nph)
+    zero = (S <= 0.0) & (count > 0) & (phi > 0.0) & (W > 0.0)[:, None]
+    base = np.array(w[:n], dtype=np.float64, copy=True)
+    if zero.any():
+        base = np.where(zero.reshape(-1)[key], 1.0, base)
+        S = np.bincount(key, weights=base, minlength=nown * nph).reshape(nown, nph)
     has = S > 0.0
     # volume of phases without a weighted particle goes to the present ones, in proportion
     present = np.where(has, phi, 0.0)
@@ -129,5 +141,5 @@ def apply_phase_fractions(swarm, w: np.ndarray) -> tuple[np.ndarray, int]:
     target = present * (scale * W)[:, None]
     factor = np.divide(target, S, out=np.ones_like(S), where=has)
     out = np.array(w, dtype=np.float64, copy=True)
-    out[:n] *= factor.reshape(-1)[key]
+    out[:n] = base * factor.reshape(-1)[key]
     return out, misses

@@ -16,8 +16,9 @@ weights closest to uniform among all the cell's particles. No particle is moved;
 ones are material particles like the others from then on (advected, deleted by population
 control where crowded).
 
-The alternative, ``mode="move"``, adds nothing: the cell's particle nearest to each
-rule point (distinct particles, rule points in order) is moved onto it. The fit is then
+The alternative, ``mode="move"``, adds particles only where a cell has fewer particles
+than the rule has points: the cell's particle nearest to each rule point (distinct
+particles, rule points in order) is moved onto it. The fit is then
 feasible just the same, but each moved particle's history is carried up to a cell size
 away from where the flow put it (``benchmarks/completion.py`` measures both).
 

@@ -204,3 +204,27 @@ def test_tangent_if_yielded():
     pl = rve.solve(F_PL, tangent="if_yielded", commit=False)
     full = rve.solve(F_PL, tangent=True, commit=False)
     assert pl.yielded and np.array_equal(pl.A, full.A) and np.array_equal(pl.P, full.P)
+
+
+def test_moment_completion_removes_every_weight_fallback():
+    """9 random particles per Q1 cell: moment:2 falls back to Voronoi weights in most
+    cells; completion makes every fit feasible while the exact phase volumes still hold,
+    and every solve reports the fallbacks of its weights."""
+    mat = J2Material([FERRITE, MARTENSITE])
+    kw = dict(phase=dp_unit_cell(), n=4, per_cell=9, seed=2, particles="random")
+    raw = RVE(mat, complete_moments=None, **kw)
+    assert raw.weight_fallbacks > 4 and raw.particles_completed == 0
+    grown = {}
+    for mode in ("add", "move"):
+        done = RVE(mat, complete_moments=mode, **kw)
+        assert done.weight_fallbacks == 0 and done.particles_completed > 0, mode
+        assert done.phase_misses == 0
+        assert np.abs(done.fractions - DP_FRACTIONS).max() < 1e-12
+        grown[mode] = done.swarm.num_local - raw.swarm.num_local
+        F2 = np.diag([1.01, 1 / 1.01])
+        assert done.solve(F2, tangent=False, commit=False).weight_fallbacks == 0
+    assert grown["add"] >= RVE(mat, complete_moments="add", **kw).particles_completed
+    assert 0 <= grown["move"] < grown["add"]  # moves where the cell has enough particles
+    assert raw.solve(F2, tangent=False, commit=False).weight_fallbacks == raw.weight_fallbacks
+    with pytest.raises(ValueError, match="complete_moments='grow'"):
+        RVE(mat, complete_moments="grow", **kw)

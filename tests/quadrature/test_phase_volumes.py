@@ -74,6 +74,29 @@ def test_missing_phase_goes_to_the_others_and_is_counted():
     assert np.allclose(np.bincount(s.cells, weights=w), W.cell_volumes(s), rtol=1e-13)
 
 
+def test_phase_of_zero_weight_particles_shares_its_volume_equally():
+    """A moment fit may put a particle at weight 0; a phase whose particles in a cell all
+    carry 0 still gets its volume there (equal shares), not a miss."""
+    from mpic_fenicsx.quadrature.phase_volumes import apply_phase_fractions
+
+    s = square(MPI.COMM_SELF, n=2, per_cell=4)
+    nown = s.locator.num_owned
+    s.fields["material"][:] = 0
+    first = np.flatnonzero(s.cells == 0)[:2]
+    s.fields["material"][first] = 1  # two martensite particles in cell 0
+    phi = np.tile([1.0, 0.0], (nown, 1))
+    phi[0] = [0.7, 0.3]
+    w = s.weights.copy()
+    set_phase_fractions(s, "material", phi)
+    w[first] = 0.0
+    out, misses = apply_phase_fractions(s, w)
+    total = np.bincount(s.cells, weights=w)  # what each cell's weights sum to
+    assert misses == 0
+    assert np.allclose(out[first], 0.5 * 0.3 * total[0], rtol=1e-13)
+    assert np.allclose(np.bincount(s.cells, weights=out), total, rtol=1e-13)
+    assert np.all(out >= 0)
+
+
 def test_fractions_of_another_layout_are_dropped_with_a_warning():
     s = square(comm)
     s.fields["material"][:] = dp_unit_cell()(s.x)
