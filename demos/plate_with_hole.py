@@ -160,7 +160,9 @@ def run(
         comm: The communicator of the mesh.
         complete_moments: With ``moment:k`` weights, add particles where a cell's fit is
             infeasible, so that every cell integrates degree k exactly (population
-            control's moment completion, applied once before the solve).
+            control's moment completion, applied before the solve and after every
+            increment: the mesh follows the body, and a cell whose fit was barely
+            feasible, e.g. 3 particles for the 3 moments of k = 1, can lose it).
 
     Returns:
         The solver, swarm and mesh, the force-displacement curve, the Newton iterations
@@ -172,13 +174,17 @@ def run(
     else:
         sw = Swarm.fill(msh, p["per_cell"], seed=seed)
         sw.set_weights(weights)
-        if complete_moments:
-            PopulationControl(1, 10**5, seed=seed, complete_moments=True).apply(sw)
+    completion = PopulationControl(1, 10**5, seed=seed, complete_moments=True)
+    complete = kind != "fem" and complete_moments
+    if complete:
+        completion.apply(sw)
     solver = SolidSolver(sw, material(), degree=2, mode="follow", bcs=boundary_conditions(stretch))
     disp, force = [0.0], [0.0]
     tic = time.perf_counter()
     for t in np.linspace(0, 1, p["steps"] + 1)[1:]:
         solver.step(t)
+        if complete:
+            completion.apply(sw)
         disp.append(stretch * L * t)
         force.append(solver.history[-1].reactions["top"][1])
     wall = time.perf_counter() - tic
