@@ -1,0 +1,312 @@
+"""Benchmark: accuracy of the DP/TRIP RVEs (MPIC and body-fitted FEM) against a fine reference.
+
+The Fig. 9 curves of ``demos/ahss_rve.py`` (von Mises of the homogenized Cauchy stress
+under the isochoric plane-strain stretch F = diag(1 + e, 1 / (1 + e)), two RVE
+increments per strain point) for the DP and the TRIP unit cell with linear and periodic
+BCs, solved by
+
+* MPIC RVEs: n x n Q1 grid, k random particles per cell (seed 2), ``moment:2`` weights,
+  exact phase volumes, with ``complete_moments`` None / ``"add"`` / ``"move"``;
+* body-fitted FEM RVEs (``meshes/*_unit_cell.geo``, gmsh, P1 triangles, Gauss degree 2)
+  at several mesh sizes h.
+
+For every run it records the curve, the displacement unknowns, the particles
+(integration points), the weight fallbacks, and the wall and CPU time. Against the
+finest FEM cell of the plan (and, where three FEM levels converge monotonically, its
+Richardson extrapolation) it reports ``max_rel_err`` = max over the strain points of
+|s - s_ref| / max s_ref, and ``mpic_vs_fem_max_rel_diff`` of each MPIC run against the
+FEM cell of its size (the demo's ``mpic_vs_fem_rel_diff``).
+
+Plans (``--plan``, repeatable; results are merged into ``--output`` and runs already
+there are skipped, so a plan can be resumed):
+
+* ``small``: the demo's ``small`` curves (8 points to 5 %): MPIC 8 x 8, 9 per cell
+  (none / add / move), FEM h = 0.1;
+* ``reference``: the same strains: FEM h = 0.05 and 0.025, MPIC 16 x 16 with 9 and 16
+  per cell (none / add) and 32 x 32 with 9 per cell (add);
+* ``paper``: the demo's ``paper`` curves (20 points to 10 %): MPIC 16 x 16, 16 per
+  cell (none / add), FEM h = 0.05;
+* ``fine``: FEM h = 0.0125 at the ``small`` strains (the reference then moves to it).
+* ``q2``: second-order displacements (``degree=2``) at the ``small`` strains: MPIC 4 x 4
+  with 16 per cell and 8 x 8 with 9 and 16 per cell (completion ``"add"``), and the
+  body-fitted P2 FEM cells at h = 0.1, 0.05, 0.025 (Gauss degree 2), a reference free of
+  the volumetric locking that makes the P1/Q1 cells converge slowly from above.
+* ``q2_fine``: MPIC 16 x 16 with Q2 displacements, 9 and 16 per cell.
+* ``q2_moment3``: MPIC 8 x 8, Q2, 16 per cell with ``moment:3`` weights (the others use
+  the RVE's default, ``moment:2``).
+
+Usage: ``python benchmarks/ahss_accuracy.py --plan small [--plan reference] [--cases DP/linear]``.
+Serial (every RVE lives on one process). Last stdout line: one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import warnings
+from pathlib import Path
+
+from mpi4py import MPI
+
+import numpy as np
+
+from mpic_fenicsx.materials.j2 import J2Material, J2Phase, SwiftHardening, von_mises
+from mpic_fenicsx.multiscale import RVE, dp_unit_cell, mesh_from_geo, trip_unit_cell
+
+E, NU = 210.0, 0.3
+FERRITE = J2Phase(E, NU, SwiftHardening(0.500, 93.0, 0.21))
+AUSTENITE = J2Phase(E, NU, SwiftHardening(0.780, 50.0, 0.22))
+MARTENSITE = J2Phase(E, NU, SwiftHardening(2.550, 800.0, 0.20))
+STRAINS = {
+    "small": [float(e) for e in np.linspace(0.002, 0.05, 8)],
+    "paper": [float(e) for e in np.linspace(0.002, 0.1, 20)],
+}
+CASES = ["DP/linear", "DP/periodic", "TRIP/linear", "TRIP/periodic"]
+
+
+def _mpic(
+    n: int, k: int, complete: str | None, strains: str, degree: int = 1, weights: str = "auto"
+) -> dict:
+    spec = {"method": "MPIC", "n": n, "k": k, "complete": complete, "strains": strains}
+    if weights != "auto":
+        spec["weights"] = weights
+    return {**spec, "degree": degree} if degree != 1 else spec
+
+
+def _fem(h: float, strains: str, degree: int = 1) -> dict:
+    spec = {"method": "FEM", "h": h, "strains": strains}
+    return {**spec, "degree": degree} if degree != 1 else spec
+
+
+PLANS = {
+    "small": [_mpic(8, 9, c, "small") for c in (None, "add", "move")] + [_fem(0.1, "small")],
+    "reference": [_fem(0.05, "small"), _fem(0.025, "small")]
+    + [_mpic(16, k, c, "small") for k in (9, 16) for c in (None, "add")]
+    + [_mpic(32, 9, "add", "small")],
+    "paper": [_mpic(16, 16, c, "paper") for c in (None, "add")] + [_fem(0.05, "paper")],
+    "fine": [_fem(0.0125, "small")],
+    "q2": [_mpic(n, k, "add", "small", degree=2) for n, k in ((4, 16), (8, 9), (8, 16))]
+    + [_fem(h, "small", degree=2) for h in (0.1, 0.05, 0.025)],
+    "q2_fine": [_mpic(16, k, "add", "small", degree=2) for k in (9, 16)],
+    "q2_moment3": [_mpic(8, 16, "add", "small", degree=2, weights="moment:3")],
+}
+
+
+def run_name(spec: dict) -> str:
+    """Key of a run in the output (method, resolution, completion, strains).
+
+    Not collective.
+    """
+    q = f"/degree={spec['degree']}" if spec.get("degree", 1) != 1 else ""
+    q += f"/weights={spec['weights']}" if "weights" in spec else ""
+    if spec["method"] == "FEM":
+        return f"FEM/h={spec['h']}{q}/{spec['strains']}"
+    return f"MPIC/n={spec['n']}/k={spec['k']}{q}/complete={spec['complete']}/{spec['strains']}"
+
+
+def material(steel: str):
+    """The J2 material and the phase map of the DP or TRIP cell.
+
+    Not collective.
+    """
+    if steel == "DP":
+        return J2Material([FERRITE, MARTENSITE]), dp_unit_cell()
+    if steel == "TRIP":
+        return J2Material([FERRITE, AUSTENITE, MARTENSITE]), trip_unit_cell()
+    raise ValueError(f"steel must be 'DP' or 'TRIP', got steel={steel!r}")
+
+
+def solve_curve(case: str, spec: dict) -> dict:
+    """One Fig. 9 curve of one cell, BC and RVE.
+
+    Not collective (the RVE lives on ``MPI.COMM_SELF``).
+
+    Returns:
+        The curve (von Mises, GPa, at each strain point), the unknowns, particles, weight
+        fallbacks (at construction and the most over the solves), wall and CPU seconds.
+    """
+    steel, bc = case.split("/")
+    mat, phase = material(steel)
+    tic, cpu = time.perf_counter(), time.process_time()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # fallbacks are counted below
+        if spec["method"] == "MPIC":
+            rve = RVE(
+                mat,
+                phase=phase,
+                n=spec["n"],
+                degree=spec.get("degree", 1),
+                weights=spec.get("weights", "auto"),
+                bc=bc,
+                particles="random",
+                per_cell=spec["k"],
+                seed=2,
+                complete_moments=spec["complete"],
+            )
+        else:
+            msh, cell_phase = mesh_from_geo(f"{steel.lower()}_unit_cell", h=spec["h"])
+            rve = RVE(
+                mat,
+                mesh=msh,
+                cell_phase=cell_phase,
+                bc=bc,
+                degree=spec.get("degree", 1),
+                particles="gauss",
+                per_cell=2,
+            )
+        vm, fallbacks = [], []
+        for e in STRAINS[spec["strains"]]:
+            res = rve.solve(np.diag([1 + e, 1 / (1 + e)]), tangent=False, nsteps=2)
+            vm.append(float(von_mises(res.cauchy[None])[0]))
+            fallbacks.append(res.weight_fallbacks)
+    V = rve.solver.V
+    return {
+        "case": case,
+        **spec,
+        "von_mises": vm,
+        "dofs": int(V.dofmap.index_map.size_global * V.dofmap.index_map_bs),
+        "particles": int(rve.swarm.num_local),
+        "particles_completed": int(getattr(rve, "particles_completed", 0)),
+        "weight_fallbacks_built": int(rve.weight_fallbacks),
+        "weight_fallbacks_max_solve": int(max(fallbacks)),
+        "fractions": rve.fractions.tolist(),
+        "seconds": time.perf_counter() - tic,
+        "cpu_seconds": time.process_time() - cpu,
+    }
+
+
+def rel_err(a: list, b: list) -> float:
+    """The largest |a - b| / max |b| along a curve (the demo's normalisation).
+
+    Not collective.
+    """
+    a, b = np.asarray(a), np.asarray(b)
+    return float(np.abs(a - b).max() / np.abs(b).max())
+
+
+def _references(fem: list) -> tuple[dict, list | None]:
+    """Reference curves of one FEM degree: its finest cell and their extrapolation.
+
+    The Richardson extrapolation needs three levels (h halves) that converge
+    monotonically. Not collective.
+    """
+    fem = sorted(fem, key=lambda r: -r["h"])
+    deg = fem[-1].get("degree", 1)
+    refs = {f"FEM P{deg} h={fem[-1]['h']}": np.asarray(fem[-1]["von_mises"])}
+    order = None
+    if len(fem) >= 3:
+        s1, s2, s3 = (np.asarray(f["von_mises"]) for f in fem[-3:])
+        d1, d2 = s1 - s2, s2 - s3
+        with np.errstate(divide="ignore", invalid="ignore"):
+            q = d1 / d2
+        ok = (q > 1.0) & np.isfinite(q)
+        p = np.log2(np.where(ok, q, 2.0))
+        # points without monotone convergence (elastic ones: differences at round-off)
+        # keep the finest value
+        refs[f"Richardson P{deg}"] = np.where(ok, s3 - d2 / (2.0**p - 1.0), s3)
+        order = [float(v) if o else None for v, o in zip(p, ok)]
+    return refs, order
+
+
+def analyse(runs: dict) -> dict:
+    """Errors against the FEM references of each degree; MPIC vs FEM of its size.
+
+    The MPIC-vs-FEM differences pair Q1 MPIC with the P1 FEM cell of the demo's sizes.
+    Not collective.
+    """
+    out = {}
+    fem_h_of_mpic = {8: 0.1, 16: 0.05}  # the demo's pairs (small, paper)
+    for case in CASES:
+        rs = {k.split("|", 1)[1]: r for k, r in runs.items() if k.startswith(case + "|")}
+        if not rs:
+            continue
+        res = {"errors": {}, "mpic_vs_fem_max_rel_diff": {}, "observed_order": {}}
+        res["reference_curves"] = {}
+        for strains in STRAINS:
+            fem = [r for r in rs.values() if r["method"] == "FEM" and r["strains"] == strains]
+            for name, r in rs.items():
+                if r["method"] != "MPIC" or r["strains"] != strains or "degree" in r:
+                    continue
+                h = fem_h_of_mpic.get(r["n"])
+                same = [f for f in fem if f["h"] == h and f.get("degree", 1) == 1]
+                if same:
+                    res["mpic_vs_fem_max_rel_diff"][name] = rel_err(
+                        r["von_mises"], same[0]["von_mises"]
+                    )
+            refs = {}
+            for deg in sorted({f.get("degree", 1) for f in fem}):
+                of_deg = [f for f in fem if f.get("degree", 1) == deg]
+                if len(of_deg) < 2 and deg == 1:
+                    continue
+                got, order = _references(of_deg)
+                refs.update(got)
+                if order is not None:
+                    res["observed_order"][f"P{deg}/{strains}"] = order
+            if not refs:
+                continue
+            res["reference_curves"].update({k: v.tolist() for k, v in refs.items()})
+            for name, r in rs.items():
+                if r["strains"] != strains:
+                    continue
+                res["errors"][name] = {
+                    "dofs": r["dofs"],
+                    "particles": r["particles"],
+                    "cpu_seconds": r["cpu_seconds"],
+                    **{
+                        f"max_rel_err_vs_{k}": rel_err(r["von_mises"], v.tolist())
+                        for k, v in refs.items()
+                    },
+                    **{
+                        f"rel_err_at_end_vs_{k}": float(
+                            abs(r["von_mises"][-1] - v[-1]) / abs(v[-1])
+                        )
+                        for k, v in refs.items()
+                    },
+                }
+        out[case] = res
+    return out
+
+
+def main(argv=None) -> dict:
+    """Run the plans, merge into the output JSON, print the analysis.
+
+    Not collective (run it on one process).
+    """
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--plan", action="append", choices=list(PLANS), default=None)
+    p.add_argument("--cases", nargs="*", default=CASES, choices=CASES)
+    p.add_argument("--output", default="output/ahss_accuracy/results.json")
+    args = p.parse_args(argv)
+    if MPI.COMM_WORLD.size != 1:
+        raise SystemExit("run benchmarks/ahss_accuracy.py on one process")
+    out = Path(args.output)
+    data = json.loads(out.read_text()) if out.is_file() else {"runs": {}}
+    for plan in args.plan or ["small"]:
+        for spec in PLANS[plan]:
+            for case in args.cases:
+                key = f"{case}|{run_name(spec)}"
+                if key in data["runs"]:
+                    continue
+                r = solve_curve(case, spec)
+                data["runs"][key] = r
+                print(
+                    f"{key}: dofs {r['dofs']}, particles {r['particles']}, fallbacks "
+                    f"{r['weight_fallbacks_built']}/{r['weight_fallbacks_max_solve']}, "
+                    f"{r['seconds']:.1f} s wall, {r['cpu_seconds']:.1f} s CPU, "
+                    f"end {r['von_mises'][-1]:.4f}",
+                    flush=True,
+                )
+                data["analysis"] = analyse(data["runs"])
+                out.parent.mkdir(parents=True, exist_ok=True)
+                out.write_text(json.dumps(data, indent=1))
+    data["analysis"] = analyse(data["runs"])
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(data, indent=1))
+    print(json.dumps(data["analysis"]))
+    return data
+
+
+if __name__ == "__main__":
+    sys.exit(0 if main() else 1)
