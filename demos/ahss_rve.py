@@ -25,6 +25,13 @@
 # time per macro increment without and with the reuse policies.  Outputs in
 # ``output/ahss_rve/``: ``summary.json`` and, for sizes above tiny, the PNG figures
 # (``fig9_curves.png``, ``fig8_von_mises.png``, ``fe2_strip.png``).
+#
+# The unit cells use second-order displacements from ``small`` up (Q2 on the MPIC grid,
+# P2 on the body-fitted mesh): under the isochoric plastic flow of the ferrite, Q1/P1
+# cells lock volumetrically and converge slowly from above (at 5 % strain the P1 FEM
+# cell at h = 0.1 is 38 % stiffer than the extrapolated P2 curve of the DP cell, and
+# still 4 % at h = 0.0125), while the Q2 MPIC cell on 8 x 8 is within 2-7 % of it
+# (``benchmarks/ahss_accuracy.py``, ``docs/ahss_rve.md``). ``tiny`` stays first order.
 
 # %%
 """Multiscale PIC for DP and TRIP steels: MPIC vs FEM unit-cell RVEs and an FE² strip."""
@@ -62,12 +69,19 @@ AUSTENITE = J2Phase(E, NU, SwiftHardening(0.780, 50.0, 0.22))
 MARTENSITE = J2Phase(E, NU, SwiftHardening(2.550, 800.0, 0.20))
 SIZES = {
     "tiny": dict(
-        n=4, per_cell=4, h=0.25, strains=[0.002, 0.01, 0.02], strip=1, strip_strains=[0.001, 0.004]
+        n=4,
+        per_cell=4,
+        h=0.25,
+        degree=1,
+        strains=[0.002, 0.01, 0.02],
+        strip=1,
+        strip_strains=[0.001, 0.004],
     ),
     "small": dict(
         n=8,
         per_cell=9,
         h=0.1,
+        degree=2,
         strains=list(np.linspace(0.002, 0.05, 8)),
         strip=4,
         strip_strains=[0.001, 0.002, 0.004, 0.006],
@@ -76,6 +90,7 @@ SIZES = {
         n=16,
         per_cell=16,
         h=0.05,
+        degree=2,
         strains=list(np.linspace(0.002, 0.1, 20)),
         strip=8,
         strip_strains=list(np.linspace(0.001, 0.01, 8)),
@@ -121,22 +136,25 @@ def curve(steel, bc, method, prm):
         bc: RVE boundary condition, ``"linear"`` or ``"periodic"``.
         method: ``"MPIC"`` (random particles on a regular grid) or ``"FEM"`` (Gauss points
             on the body-fitted gmsh mesh, or on the regular grid without gmsh).
-        prm: The size parameters (``n``, ``per_cell``, ``h``, ``strains``).
+        prm: The size parameters (``n``, ``per_cell``, ``h``, ``degree``, ``strains``).
 
     Returns:
         The curve (logarithmic strain, von Mises stress in GPa, phase fractions against
-        their targets) and the RVE.
+        their targets, the particles moment completion added and the most cells whose
+        ``moment:k`` fit fell back to Voronoi weights in any solve) and the RVE.
     """
     mat, phase, fr = (
         (J2Material([FERRITE, MARTENSITE]), dp_unit_cell(), DP_FRACTIONS)
         if steel == "DP"
         else (J2Material([FERRITE, AUSTENITE, MARTENSITE]), trip_unit_cell(), TRIP_FRACTIONS)
     )
+    degree = prm.get("degree", 1)
     if method == "MPIC":
         rve = RVE(
             mat,
             phase=phase,
             n=prm["n"],
+            degree=degree,
             bc=bc,
             particles="random",
             per_cell=prm["per_cell"],
@@ -144,18 +162,30 @@ def curve(steel, bc, method, prm):
         )
     elif body_fitted():
         msh, cell_phase = mesh_from_geo(f"{steel.lower()}_unit_cell", h=prm["h"])
-        rve = RVE(mat, mesh=msh, cell_phase=cell_phase, bc=bc, particles="gauss", per_cell=2)
+        rve = RVE(
+            mat,
+            mesh=msh,
+            cell_phase=cell_phase,
+            bc=bc,
+            degree=degree,
+            particles="gauss",
+            per_cell=2,
+        )
     else:
-        rve = RVE(mat, phase=phase, n=prm["n"], bc=bc, particles="gauss", per_cell=2)
-    out = []
+        rve = RVE(mat, phase=phase, n=prm["n"], degree=degree, bc=bc, particles="gauss", per_cell=2)
+    out, fallbacks = [], [rve.weight_fallbacks]
     for e in prm["strains"]:
         res = rve.solve(np.diag([1 + e, 1 / (1 + e)]), tangent=False, nsteps=2)
         out.append(float(von_mises(res.cauchy[None])[0]))
+        fallbacks.append(res.weight_fallbacks)
     return {
         "strain": [float(np.log(1 + e)) for e in prm["strains"]],
         "von_mises": out,
         "fractions": rve.fractions.tolist(),
         "target_fractions": list(fr),
+        "degree": degree,
+        "particles_completed": rve.particles_completed,
+        "weight_fallbacks_max": int(max(fallbacks)),
     }, rve
 
 
