@@ -35,7 +35,8 @@ there are skipped, so a plan can be resumed):
 * ``q2_moment3``: MPIC 8 x 8, Q2, 16 per cell with ``moment:3`` weights (the others use
   the RVE's default, ``moment:2``).
 
-Usage: ``python benchmarks/ahss_accuracy.py --plan small [--plan reference] [--cases DP/linear]``.
+Usage: ``python benchmarks/ahss_accuracy.py --plan small [--plan reference] [--cases DP/linear]``
+(``--quick``: the ``small`` plan into ``output/ahss_accuracy/quick.json``).
 Serial (every RVE lives on one process). Last stdout line: one JSON object.
 """
 
@@ -277,8 +278,15 @@ def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--plan", action="append", choices=list(PLANS), default=None)
     p.add_argument("--cases", nargs="*", default=CASES, choices=CASES)
-    p.add_argument("--output", default="output/ahss_accuracy/results.json")
+    p.add_argument("--output", default=None, help="default output/ahss_accuracy/results.json")
+    p.add_argument(
+        "--quick", action="store_true", help="the small plan alone, into its own output file"
+    )
     args = p.parse_args(argv)
+    if args.quick:
+        args.plan = ["small"]
+    if args.output is None:
+        args.output = f"output/ahss_accuracy/{'quick' if args.quick else 'results'}.json"
     if MPI.COMM_WORLD.size != 1:
         raise SystemExit("run benchmarks/ahss_accuracy.py on one process")
     out = Path(args.output)
