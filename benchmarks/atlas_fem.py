@@ -45,7 +45,7 @@ def make_swarm(
         return sw, 0, 0
     sw = mpic.Swarm.fill(msh, ppc, layout=layout, seed=seed)
     if cluster is not None:
-        v0 = msh.geometry.x[msh.geometry.dofmap[sw.cells, 0], : sw.x.shape[1]]
+        v0 = msh.geometry.x[msh.geometry.dofmaps[0][sw.cells, 0], : sw.x.shape[1]]
         sw.x = v0 + cluster ** (1.0 / msh.topology.dim) * (sw.x - v0)
         sw.relocate()
     complete = {"+c": "add", "+m": "move"}.get(weights[-2:])

@@ -174,7 +174,7 @@ def cell_phase_fractions(
         and _disjoint(boxes)
         and geom.basix_cell.name in ("quadrilateral", "hexahedron")
     ):
-        dm = msh.geometry.dofmap[:nown]
+        dm = msh.geometry.dofmaps[0][:nown]
         xs = msh.geometry.x[dm][:, :, : msh.geometry.dim]
         lo, hi = xs.min(axis=1), xs.max(axis=1)
         box_vol = np.prod(hi - lo, axis=1)

@@ -251,13 +251,6 @@ class SolidSolver:
         swarm.evaluate(self._grad_du)
 
     # ---------------------------------------------------------- material
-    def _f_at_particles(self) -> np.ndarray:
-        """Incremental deformation gradient I + grad(du) at the particles, (n, 3, 3)."""
-        g = self.swarm.evaluate(ufl.grad(self.du))
-        f = np.tile(np.eye(3), (g.shape[0], 1, 1))
-        f[:, : self.gdim, : self.gdim] += g
-        return f
-
     def _update_material(self) -> None:
         sw = self.swarm
         d = self.gdim
