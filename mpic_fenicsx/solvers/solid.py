@@ -21,7 +21,8 @@ the displacement of the grid nodes.
 Convergence: :math:`\lVert R_k\rVert \le` ``rtol`` :math:`\cdot\max(\lVert R_0\rVert,
 \lVert F_{int}\rVert, \lVert F_{ext}\rVert)` and the energy norm
 :math:`|dU_{k-1}\cdot R_{k-1}| \le` ``etol`` :math:`|dU_0\cdot R_0|`.  A failed increment
-(iteration limit, non-finite residual, inverted particle) is halved, up to
+(iteration limit, non-finite residual, inverted particle, a ``"follow"`` mesh motion
+that inverts a cell: :mod:`~mpic_fenicsx.solvers.mesh_motion`) is halved, up to
 ``max_cutbacks`` times; after ``regrow_after`` converged sub-increments the size doubles
 again (up to the requested one).  :meth:`SolidSolver.step` returns a
 :class:`~mpic_fenicsx.solvers.increments.StepResult`; on final failure it raises
@@ -76,6 +77,7 @@ from mpic_fenicsx.solvers.loads import (
     affine_increment,
     external_forms,
 )
+from mpic_fenicsx.solvers.mesh_motion import inverted_cells
 
 __all__ = [
     "BodyForce",
@@ -495,13 +497,35 @@ class SolidSolver:
             vals = self._ux.x.array.reshape(-1, d)
             x = self.mesh.geometry.x
             x0 = x[gx.ravel(), :d].copy()
-            x[gx.ravel(), :d] = x0 + vals[dl.ravel()]
+            x1 = x0 + vals[dl.ravel()]
+            self._refuse_folding(x0.reshape(gx.shape[0], -1, d), x1.reshape(gx.shape[0], -1, d))
+            x[gx.ravel(), :d] = x1
             sw.geometry_changed(follow=True)
         elif self.kin.moves:
             dxp = sw.evaluate(self.du)
             sw.x = sw.x + dxp
             sw.relocate(policy=self.relocate_policy)
         self.du.x.array[:] = 0.0
+
+    def _refuse_folding(self, x0: np.ndarray, x1: np.ndarray) -> None:
+        """Refuse a mesh motion x0 -> x1 (node positions per cell) that inverts a cell.
+
+        Collective: raises :class:`IncrementDiverged` on every rank if any rank's owned
+        cell is inverted.
+        """
+        msh = self.mesh
+        tdim, name = msh.topology.dim, msh.topology.cell_name()
+        nv = {"triangle": 3, "quadrilateral": 4, "tetrahedron": 4, "hexahedron": 8}.get(name)
+        if nv is None or self.gdim != tdim:
+            return
+        nown = msh.topology.index_map(tdim).size_local
+        bad = inverted_cells(name, x0[:nown, :nv], x1[:nown, :nv])
+        n = msh.comm.allreduce(len(bad), op=MPI.SUM)
+        if n:
+            raise IncrementDiverged(
+                f"the mesh motion of the converged increment inverts {n} cell(s) "
+                '(mode="follow": a corner Jacobian of the moved mesh changes sign)'
+            )
 
     # ---------------------------------------------------------- transactions
     def _save_state(self):
