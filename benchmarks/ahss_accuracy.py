@@ -34,6 +34,11 @@ there are skipped, so a plan can be resumed):
 * ``q2_fine``: MPIC 16 x 16 with Q2 displacements, 9 and 16 per cell.
 * ``q2_moment3``: MPIC 8 x 8, Q2, 16 per cell with ``moment:3`` weights (the others use
   the RVE's default, ``moment:2``).
+* ``large``: to 30 % stretch (15 points), MPIC 8 x 8 with 9 per cell and FEM h = 0.1,
+  first and second order, all with ``mode="follow"`` (the only mode of the RVE): where
+  the micro Newton fails, and how distorted the followed mesh is beyond the macro
+  stretch (:func:`mesh_quality`).
+* ``huge``: the same to 100 % stretch (20 points).
 
 Usage: ``python benchmarks/ahss_accuracy.py --plan small [--plan reference] [--cases DP/linear]``
 (``--quick``: the ``small`` plan into ``output/ahss_accuracy/quick.json``).
@@ -63,7 +68,12 @@ MARTENSITE = J2Phase(E, NU, SwiftHardening(2.550, 800.0, 0.20))
 STRAINS = {
     "small": [float(e) for e in np.linspace(0.002, 0.05, 8)],
     "paper": [float(e) for e in np.linspace(0.002, 0.1, 20)],
+    "large": [float(e) for e in np.linspace(0.02, 0.3, 15)],
+    "huge": [float(e) for e in np.linspace(0.05, 1.0, 20)],
 }
+#: corner neighbours (in the cell's vertex order) of each vertex: triangles, and
+#: DOLFINx's tensor-product quadrilateral order (0,0), (1,0), (0,1), (1,1)
+CORNERS = {3: [(0, 1, 2), (1, 2, 0), (2, 0, 1)], 4: [(0, 1, 2), (1, 3, 0), (3, 2, 1), (2, 0, 3)]}
 CASES = ["DP/linear", "DP/periodic", "TRIP/linear", "TRIP/periodic"]
 
 
@@ -92,6 +102,10 @@ PLANS = {
     + [_fem(h, "small", degree=2) for h in (0.1, 0.05, 0.025)],
     "q2_fine": [_mpic(16, k, "add", "small", degree=2) for k in (9, 16)],
     "q2_moment3": [_mpic(8, 16, "add", "small", degree=2, weights="moment:3")],
+    "large": [_mpic(8, 9, "add", "large", degree=d) for d in (1, 2)]
+    + [_fem(0.1, "large", degree=d) for d in (1, 2)],
+    "huge": [_mpic(8, 9, "add", "huge", degree=d) for d in (1, 2)]
+    + [_fem(0.1, "huge", degree=d) for d in (1, 2)],
 }
 
 
@@ -126,7 +140,9 @@ def solve_curve(case: str, spec: dict) -> dict:
 
     Returns:
         The curve (von Mises, GPa, at each strain point), the unknowns, particles, weight
-        fallbacks (at construction and the most over the solves), wall and CPU seconds.
+        fallbacks (at construction and the most over the solves), the followed mesh's
+        quality at each point (:func:`mesh_quality`), the strain and error where the
+        micro Newton failed (None if it did not), wall and CPU seconds.
     """
     steel, bc = case.split("/")
     mat, phase = material(steel)
@@ -157,11 +173,17 @@ def solve_curve(case: str, spec: dict) -> dict:
                 particles="gauss",
                 per_cell=2,
             )
-        vm, fallbacks = [], []
+        vm, fallbacks, quality, failed = [], [], [], None
+        x0 = rve.mesh.geometry.x[:, :2].copy()
         for e in STRAINS[spec["strains"]]:
-            res = rve.solve(np.diag([1 + e, 1 / (1 + e)]), tangent=False, nsteps=2)
+            try:
+                res = rve.solve(np.diag([1 + e, 1 / (1 + e)]), tangent=False, nsteps=2)
+            except RuntimeError as err:  # the micro Newton failed after every cut-back
+                failed = {"strain": e, "error": str(err)[:300]}
+                break
             vm.append(float(von_mises(res.cauchy[None])[0]))
             fallbacks.append(res.weight_fallbacks)
+            quality.append(mesh_quality(rve.mesh, x0, e))
     V = rve.solver.V
     return {
         "case": case,
@@ -171,11 +193,35 @@ def solve_curve(case: str, spec: dict) -> dict:
         "particles": int(rve.swarm.num_local),
         "particles_completed": int(getattr(rve, "particles_completed", 0)),
         "weight_fallbacks_built": int(rve.weight_fallbacks),
-        "weight_fallbacks_max_solve": int(max(fallbacks)),
+        "weight_fallbacks_max_solve": int(max(fallbacks, default=0)),
+        "mesh_quality": quality,
+        "failed": failed,
         "fractions": rve.fractions.tolist(),
         "seconds": time.perf_counter() - tic,
         "cpu_seconds": time.process_time() - cpu,
     }
+
+
+def mesh_quality(msh, x0: np.ndarray, e: float) -> dict:
+    """How far the followed mesh is from the affine image of the initial one.
+
+    For every cell corner, J is the corner's edge matrix now and J0 the same corner's
+    initially mapped by the macro stretch F = diag(1 + e, 1 / (1 + e)); the fluctuation
+    part G = J J0^-1 is the identity for an affinely deformed cell. Reported: the
+    smallest det G (0 or below: an inverted corner) and the largest condition number of
+    G (how distorted the worst corner is beyond the macro stretch). Not collective.
+    """
+    dm = msh.geometry.dofmaps[0]
+    x = msh.geometry.x[:, :2]
+    F = np.diag([1 + e, 1 / (1 + e)])
+    dets, conds = [], []
+    for a, b, c in CORNERS[dm.shape[1]]:
+        J = np.stack([x[dm[:, b]] - x[dm[:, a]], x[dm[:, c]] - x[dm[:, a]]], axis=2)
+        J0 = np.stack([x0[dm[:, b]] - x0[dm[:, a]], x0[dm[:, c]] - x0[dm[:, a]]], axis=2)
+        G = J @ np.linalg.inv(F @ J0)
+        dets.append(np.linalg.det(G))
+        conds.append(np.linalg.cond(G))
+    return {"min_det": float(np.min(dets)), "max_cond": float(np.max(conds))}
 
 
 def rel_err(a: list, b: list) -> float:
@@ -183,7 +229,10 @@ def rel_err(a: list, b: list) -> float:
 
     Not collective.
     """
-    a, b = np.asarray(a), np.asarray(b)
+    n = min(len(a), len(b))  # a curve stops where its micro Newton failed
+    if n == 0:
+        return float("nan")
+    a, b = np.asarray(a[:n]), np.asarray(b[:n])
     return float(np.abs(a - b).max() / np.abs(b).max())
 
 
@@ -264,6 +313,7 @@ def analyse(runs: dict) -> dict:
                             abs(r["von_mises"][-1] - v[-1]) / abs(v[-1])
                         )
                         for k, v in refs.items()
+                        if r["von_mises"] and len(r["von_mises"]) == len(v)
                     },
                 }
         out[case] = res
