@@ -498,7 +498,8 @@ class SolidSolver:
             x = self.mesh.geometry.x
             x0 = x[gx.ravel(), :d].copy()
             x1 = x0 + vals[dl.ravel()]
-            self._refuse_folding(x0.reshape(gx.shape[0], -1, d), x1.reshape(gx.shape[0], -1, d))
+            per_cell = (gx.shape[0], gx.shape[1], d)  # explicit: a rank may own no cell
+            self._refuse_folding(x0.reshape(per_cell), x1.reshape(per_cell))
             x[gx.ravel(), :d] = x1
             sw.geometry_changed(follow=True)
         elif self.kin.moves:
