@@ -431,6 +431,15 @@ class LinearProblem(dolfinx.fem.petsc.LinearProblem):
             kwargs["P"] = form(kwargs["P"], dtype, **opts)
         super().__init__(a, L, *args, **kwargs)
 
+    def __del__(self):
+        """Release DOLFINx's PETSc objects, if its constructor got to create them.
+
+        DOLFINx's ``__del__`` reads what its ``__init__`` sets; a ValueError raised
+        before it (a bad ``residual_tol``, a form error) leaves none of it. Local.
+        """
+        if hasattr(self, "_solver"):
+            super().__del__()
+
     def solve(self):
         """Solve, then check the solve (see the class). Collective.
 
