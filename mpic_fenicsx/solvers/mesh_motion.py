@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["inverted_cells"]
+__all__ = ["CELL_NAMES", "inverted_cells"]
 
 #: per cell type and dimension: the vertex, then its edge neighbours, of every corner
 _CORNERS = {
@@ -31,6 +31,10 @@ _CORNERS = {
     "quadrilateral": [(v, v ^ 1, v ^ 2) for v in range(4)],
     "hexahedron": [(v, v ^ 1, v ^ 2, v ^ 4) for v in range(8)],
 }
+
+
+#: the cell types :func:`inverted_cells` knows
+CELL_NAMES = tuple(sorted(_CORNERS))
 
 
 def _corner_dets(x: np.ndarray, corners: list[tuple[int, ...]]) -> np.ndarray:
@@ -50,9 +54,9 @@ def inverted_cells(cell_name: str, x_old: np.ndarray, x_new: np.ndarray) -> np.n
     Args:
         cell_name: The cell type (``"triangle"``, ``"quadrilateral"``,
             ``"tetrahedron"``, ``"hexahedron"``).
-        x_old: Vertex positions of every cell before the motion, shape (ncells,
-            nvertices, gdim), in DOLFINx's vertex order; gdim equals the topological
-            dimension.
+        x_old: Node positions of every cell before the motion, shape (ncells, nnodes,
+            gdim), in DOLFINx's geometry order (vertices first; higher-order nodes after
+            them are ignored); gdim equals the topological dimension.
         x_new: The same after the motion.
 
     Returns:
@@ -69,11 +73,18 @@ def inverted_cells(cell_name: str, x_old: np.ndarray, x_new: np.ndarray) -> np.n
         )
     nv, tdim = max(max(c) for c in corners) + 1, len(corners[0]) - 1
     x_old, x_new = np.asarray(x_old, dtype=np.float64), np.asarray(x_new, dtype=np.float64)
-    if x_old.shape != x_new.shape or x_old.ndim != 3 or x_old.shape[1:] != (nv, tdim):
+    if (
+        x_old.shape != x_new.shape
+        or x_old.ndim != 3
+        or x_old.shape[1] < nv
+        or x_old.shape[2] != tdim
+    ):
         raise ValueError(
             f"x_old and x_new must both have shape (ncells, {nv}, {tdim}) for "
-            f"{cell_name} cells, got {x_old.shape} and {x_new.shape}"
+            f"{cell_name} cells (or more nodes per cell after the vertices), got "
+            f"{x_old.shape} and {x_new.shape}"
         )
-    before, after = _corner_dets(x_old, corners), _corner_dets(x_new, corners)
+    before = _corner_dets(x_old[:, :nv], corners)
+    after = _corner_dets(x_new[:, :nv], corners)
     bad = (np.sign(after) != np.sign(before)) | (after == 0.0)
     return np.flatnonzero(bad.any(axis=1))

@@ -77,7 +77,7 @@ from mpic_fenicsx.solvers.loads import (
     affine_increment,
     external_forms,
 )
-from mpic_fenicsx.solvers.mesh_motion import inverted_cells
+from mpic_fenicsx.solvers.mesh_motion import CELL_NAMES, inverted_cells
 
 __all__ = [
     "BodyForce",
@@ -516,11 +516,10 @@ class SolidSolver:
         """
         msh = self.mesh
         tdim, name = msh.topology.dim, msh.topology.cell_name()
-        nv = {"triangle": 3, "quadrilateral": 4, "tetrahedron": 4, "hexahedron": 8}.get(name)
-        if nv is None or self.gdim != tdim:
+        if name not in CELL_NAMES or self.gdim != tdim:
             return
         nown = msh.topology.index_map(tdim).size_local
-        bad = inverted_cells(name, x0[:nown, :nv], x1[:nown, :nv])
+        bad = inverted_cells(name, x0[:nown], x1[:nown])
         n = msh.comm.allreduce(len(bad), op=MPI.SUM)
         if n:
             raise IncrementDiverged(
