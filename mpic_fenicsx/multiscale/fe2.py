@@ -84,7 +84,9 @@ class FE2Material:
             by more than this fraction of its previous change (slow contraction).
 
     Raises:
-        ValueError: RVE and macro mesh of different dimension, or ``refresh_ratio`` <= 0.
+        ValueError: RVE and macro mesh of different dimension, ``refresh_ratio`` <= 0, or
+            an RVE in ``mode="reset"`` that completes its moment fits (its particle count
+            then changes, and each macro particle stores a state of fixed size).
     """
 
     def __init__(
@@ -98,6 +100,13 @@ class FE2Material:
         refresh_ratio: float = 0.25,
     ):
         """Bind the RVE to the macro swarm; arguments as in the class docstring."""
+        if getattr(rve, "mode", "follow") == "reset" and rve.complete_moments is not None:
+            raise ValueError(
+                'an RVE in mode="reset" with complete_moments='
+                f"{rve.complete_moments!r} adds particles as it deforms, but each macro "
+                "particle stores an RVE state of fixed size: build it with "
+                'complete_moments=None, or use mode="follow"'
+            )
         self.rve = rve
         self.swarm = swarm
         self.skip_tol = None if skip_tol is None else float(skip_tol)

@@ -8,6 +8,16 @@ on the free reduced dofs *d*: :math:`K_{r,dd}\,\delta u_d = -f_{r,d}`, the presc
 dofs *b* carrying :math:`(F_M - I)X_b` exactly.  At convergence it stores the
 homogenized stress and, on request, the Schur-complement tangent in
 :attr:`MicroSolver.homog`.
+
+``mode="reset"`` (particle-in-cell): after a converged increment to :math:`F_{n+1}`
+the particles move by :math:`\Delta u(x_p)`, the grid is put back on the affine image
+:math:`F_{n+1} X` of the reference grid (a parallelogram, not the reference square:
+the cell keeps its macroscopic shape, only the fluctuation is discarded from the grid),
+and the particles are relocated in it; with periodic BCs a particle that left the
+parallelogram re-enters through the opposite face (wrapped by the lattice vectors
+:math:`F_{n+1} L e_k`), with linear BCs round-off outside it is clamped back. The
+owner's :attr:`MicroSolver.after_reset` then renews what belongs to the particle
+layout (moment completion, the phase volumes of each cell).
 """
 
 from __future__ import annotations
@@ -87,6 +97,9 @@ class MicroSolver(SolidSolver):
         self.F_of = None
         self.x_dofs = None  # current dof coordinates (n_nodes, d), refreshed by the RVE
         self.want_tangent: bool | str = True  # or "if_yielded"
+        self.lattice = None  # reset mode: (reference geometry, L, periodic), set by the RVE
+        self.after_reset = None  # reset mode: callable() renewing layout-bound data
+        self._t1 = None
         self.homog = None
         self.timing = {"assemble": 0.0, "factor_solve": 0.0, "material": 0.0, "iterations": 0}
 
@@ -126,6 +139,7 @@ class MicroSolver(SolidSolver):
             IncrementDiverged: non-finite residual, no convergence or a failed linear solve.
         """
         F0, F1 = self.F_of(t0), self.F_of(t1)
+        self._t1 = t1
         d = self.gdim
         self.x_dofs = self.V.tabulate_dof_coordinates()[:, :d]
         dF = (F1 - F0)[:d, :d]
@@ -142,12 +156,12 @@ class MicroSolver(SolidSolver):
         ura[self.rb] = target
         self._set_du_from_reduced()
         r0 = None
+        fr = None  # reduced forces of the current iterate when the line search has them
         for it in range(self.max_iterations + 1):
-            tic = time.perf_counter()
-            self.update_material()
-            self.assemble_residual()
-            fr = self._reduced_forces()
-            self.timing["material"] += time.perf_counter() - tic
+            if fr is None:
+                tic = time.perf_counter()
+                fr = self._forces_at_iterate()
+                self.timing["material"] += time.perf_counter() - tic
             rdn = float(np.linalg.norm(fr[self.rd]))
             rec.residuals.append(rdn)
             rec.iterations = it
@@ -178,9 +192,88 @@ class MicroSolver(SolidSolver):
                 )
             self.timing["factor_solve"] += time.perf_counter() - tic
             self.timing["iterations"] += 1
-            ura = self.ur.array
-            ura[self.rd] += sol.array
+            if self.line_search:
+                fr = self._backtrack(sol.array, rdn, rec)
+            else:
+                ura = self.ur.array
+                ura[self.rd] += sol.array
+                self._set_du_from_reduced()
+                fr = None
+
+    def _forces_at_iterate(self) -> np.ndarray:
+        """Material update and reduced forces at the current du (raises on a bad state)."""
+        self.update_material()
+        self.assemble_residual()
+        return self._reduced_forces().copy()
+
+    def _backtrack(self, step: np.ndarray, r_old: float, rec: IncrementRecord) -> np.ndarray:
+        """Halve the Newton step on the free dofs until the residual decreases.
+
+        Up to ``max_line_search`` halvings; an invalid particle state (an inverted
+        particle) counts as no decrease. Leaves du at the accepted point and returns
+        its reduced forces; with no decrease at all, the best valid trial is taken.
+
+        Raises:
+            IncrementDiverged: every trial step gave an invalid particle state.
+        """
+        base = self.ur.array[self.rd].copy()
+        best = None
+        alpha = 1.0
+        for _ in range(self.max_line_search + 1):
+            self.ur.array[self.rd] = base + alpha * step
             self._set_du_from_reduced()
+            try:
+                fr = self._forces_at_iterate()
+                r = float(np.linalg.norm(fr[self.rd]))
+            except IncrementDiverged:
+                r = np.inf
+            if np.isfinite(r):
+                if r <= (1.0 - 1e-4 * alpha) * r_old:
+                    rec.line_search.append(alpha)
+                    return fr
+                if best is None or r < best[1]:
+                    best = (alpha, r)
+            alpha *= 0.5
+        if best is None:
+            raise IncrementDiverged("line search: every trial step gave an invalid particle state")
+        self.ur.array[self.rd] = base + best[0] * step
+        self._set_du_from_reduced()
+        rec.line_search.append(best[0])
+        return self._forces_at_iterate()
+
+    # reset mode --------------------------------------------------------------
+    def _commit(self) -> None:
+        if self.mode != "reset":
+            super()._commit()
+            return
+        if self.lattice is None:  # pragma: no cover - the RVE sets it
+            raise RuntimeError("MicroSolver in reset mode needs its lattice")
+        X0, L, periodic = self.lattice
+        sw = self.swarm
+        d = self.gdim
+        self.kin.commit(sw, self._trial)
+        self.u.x.array[:] += self.du.x.array
+        x1 = sw.x[:, :d] + sw.evaluate(self.du)
+        F1 = self.F_of(self._t1)[:d, :d]
+        g = self.mesh.geometry.x
+        g[:, :d] = X0[:, :d] @ F1.T
+        xi = np.linalg.solve(F1, x1.T).T / L  # lattice coordinates of the new positions
+        xi = np.mod(xi, 1.0) if periodic else np.clip(xi, 0.0, 1.0)
+        x = sw.x.copy()
+        x[:, :d] = (L * xi) @ F1.T
+        sw.x = x
+        sw.locator.geometry_changed()
+        if self.after_reset is not None:
+            self.after_reset(before=True)
+        sw.relocate(policy="error")  # nothing is lost: wrapped or clamped into the cell
+        if self.after_reset is not None:
+            self.after_reset(before=False, complete=True)
+        self.du.x.array[:] = 0.0
+
+    def _restore_state(self, st) -> None:
+        super()._restore_state(st)
+        if self.mode == "reset" and self.after_reset is not None:
+            self.after_reset(before=False)
 
     def _homogenize(self, fr, t1):
 

@@ -64,7 +64,7 @@ from mpic_fenicsx.multiscale.cells import (
     trip_unit_cell,
 )
 from mpic_fenicsx.multiscale.micro import MicroSolver
-from mpic_fenicsx.quadrature.phase_volumes import set_phase_fractions
+from mpic_fenicsx.quadrature.phase_volumes import clear_phase_fractions, set_phase_fractions
 from mpic_fenicsx.quadrature.weights import moment_dimension
 from mpic_fenicsx.solvers.constraints import LinearConstraint
 from mpic_fenicsx.swarm import Swarm
@@ -251,10 +251,21 @@ class RVE:
             alone would copy the nearest particle's phase), and the exact phase
             volumes are set for the completed layout.
         rtol, max_iterations, max_cutbacks: micro Newton controls.
+        mode: ``"follow"`` (default): the grid moves with the micro displacement, as an
+            updated-Lagrangian FEM mesh does; ``"reset"`` (particle-in-cell, random or
+            regular particles only): after every converged increment the particles
+            move, the grid returns to the affine image ``F_macro X`` of the reference
+            grid and the particles are relocated in it (periodic BCs wrap them
+            through the cell's faces; :mod:`~mpic_fenicsx.multiscale.micro`). The
+            grid then never distorts beyond the macro deformation. Each particle
+            carries its reference volume (field ``"volume0"``), and each cell's phase
+            volumes are renewed after every relocation from the particles' current
+            volumes ``volume0 det F``.
 
     Raises:
-        ValueError: unknown ``bc``/``particles``/``cell``, a mesh not on COMM_SELF, a
-            phase map that does not fit the material, or fractions that do not match.
+        ValueError: unknown ``bc``/``particles``/``cell``/``mode``, a mesh not on
+            COMM_SELF, a phase map that does not fit the material, fractions that do
+            not match, or ``mode="reset"`` with Gauss points or per-cell phases.
     """
 
     def __init__(
@@ -279,6 +290,7 @@ class RVE:
         rtol: float = 1e-11,
         max_iterations: int = 25,
         max_cutbacks: int = 6,
+        mode: str = "follow",
     ):
         """Mesh, particles, phases, constraint and micro solver of the cell (see above)."""
         if bc not in ("periodic", "linear"):
@@ -292,7 +304,15 @@ class RVE:
                 "complete_moments must be None, 'add' or 'move', got "
                 f"complete_moments={complete_moments!r}"
             )
-        self.bc, self.L, self.material = bc, float(L), material
+        if mode not in ("follow", "reset"):
+            raise ValueError(f"mode must be 'follow' or 'reset', got mode={mode!r}")
+        if mode == "reset" and (particles == "gauss" or cell_phase is not None):
+            raise ValueError(
+                'mode="reset" moves the particles through the grid: it needs random or '
+                f"regular particles carrying their phase, got particles={particles!r}"
+                + (" with cell_phase" if cell_phase is not None else "")
+            )
+        self.bc, self.L, self.material, self.mode = bc, float(L), material, mode
         comm = MPI.COMM_SELF
         cells2 = {
             "quadrilateral": dmesh.CellType.quadrilateral,
@@ -382,15 +402,21 @@ class RVE:
                     f"{self.fractions.round(4).tolist()} (max error {err:.3g} > "
                     f"fraction_tol={fraction_tol})"
                 )
+        self._phase_volumes_set = "phase_fractions" in sw._attached
+        self.complete_moments = complete_moments if particles != "gauss" else None
+        if mode == "reset":
+            sw.add_field("volume0")
+            sw.fields["volume0"][:] = sw.weights
         self.solver = MicroSolver(
             sw,
             material,
             degree=degree,
-            mode="follow",
+            mode=mode,
             bcs=[],
             rtol=rtol,
             max_iterations=max_iterations,
             max_cutbacks=max_cutbacks,
+            line_search=mode == "reset",
         )
         self.dim = self.solver.gdim
         self.solver.V0 = self.L**self.dim
@@ -401,7 +427,45 @@ class RVE:
         self.F = np.eye(3)
         self._x0 = mesh.geometry.x.copy()
         self._fields = ("F", "be", "eps_p", "stress")
+        if mode == "reset":
+            self.solver.lattice = (self._x0, self.L, bc == "periodic")
+            self.solver.after_reset = self._renew_phase_volumes
         self._virgin = self.get_state()
+
+    def _renew_phase_volumes(self, before: bool = False, complete: bool = False) -> None:
+        """Reset mode: completion and each cell's phase volumes after a relocation.
+
+        Not collective. ``before=True`` (ahead of a relocation) drops the fractions of
+        the old layout. Afterwards, with ``complete``, the cells whose moment fit became
+        infeasible are completed (:attr:`complete_moments`; an added particle is a
+        quadrature point without material volume: ``volume0`` 0), and every owned cell
+        gets, per phase, the share of ``volume0 det F`` its particles carry.
+        """
+        sw = self.swarm
+        if before:
+            if self._phase_volumes_set:
+                clear_phase_fractions(sw)
+            return
+        if complete and self.complete_moments is not None:
+            first_new = int(sw._next_id)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # the fits being completed
+                got = _complete_once(sw, self.complete_moments)
+            self.particles_completed += got
+            sw.fields["volume0"][sw.ids >= first_new] = 0.0
+        if not self._phase_volumes_set:
+            return
+        nph = len(getattr(self.material, "phases", [None]))
+        nown = sw.locator.num_owned
+        v = sw.fields["volume0"] * np.linalg.det(sw.fields["F"].reshape(-1, 3, 3))
+        key = sw.cells.astype(np.int64) * nph + sw.fields["material"]
+        S = np.bincount(key, weights=v, minlength=nown * nph).reshape(nown, nph)
+        tot = S.sum(axis=1)
+        phi = np.zeros_like(S)
+        phi[:, 0] = 1.0  # empty cells: nothing to correct
+        full = tot > 0.0
+        phi[full] = S[full] / tot[full, None]
+        set_phase_fractions(sw, "material", phi)
 
     # -------------------------------------------------------- constraints
     def _build_constraints(self):
@@ -467,10 +531,14 @@ class RVE:
         Not collective.
         """
         n = self.swarm.num_local
-        return 9 + self.mesh.geometry.x.size + n * 28 + len(self.solver.full.array)
+        extra = n * (self.swarm.x.shape[1] + 3) if self.mode == "reset" else 0
+        return 9 + self.mesh.geometry.x.size + n * 28 + extra + len(self.solver.full.array)
 
     def get_state(self) -> np.ndarray:
         """Flat float64 state: F_macro, mesh geometry, micro F/be/eps_p/stress, last du.
+
+        In reset mode also the particle positions, ids, phases and reference volumes
+        (the particles move through the grid).
 
         Not collective.
         """
@@ -480,9 +548,21 @@ class RVE:
             if self.solver.guess is not None
             else np.zeros(len(self.solver.full.array))
         )
+        sw = self.swarm
+        moving = (
+            [
+                sw.x.ravel(),
+                sw.ids.astype(np.float64),
+                f["material"].astype(np.float64),
+                f["volume0"],
+            ]
+            if self.mode == "reset"
+            else []
+        )
         return np.concatenate(
             [self.F.ravel(), self.mesh.geometry.x.ravel()]
             + [f[k].ravel() for k in self._fields]
+            + moving
             + [guess]
         )
 
@@ -504,13 +584,32 @@ class RVE:
         g = self.mesh.geometry.x
         g[:] = s[o : o + g.size].reshape(g.shape)
         o += g.size
-        f = self.swarm.fields
-        for k, sz in zip(self._fields, (9, 9, 1, 9)):
-            f[k][:] = s[o : o + n * sz].reshape(f[k].shape)
-            o += n * sz
+        sw = self.swarm
+        f = sw.fields
+        if self.mode == "reset":
+            vals = {k: v.copy() for k, v in f.items()}
+            for k, sz in zip(self._fields, (9, 9, 1, 9)):
+                vals[k] = s[o : o + n * sz].reshape(f[k].shape).copy()
+                o += n * sz
+            gd = sw.x.shape[1]
+            x = s[o : o + n * gd].reshape(n, gd).copy()
+            o += n * gd
+            ids = np.rint(s[o : o + n]).astype(np.int64)
+            vals["material"] = np.rint(s[o + n : o + 2 * n]).astype(np.int32)
+            vals["volume0"] = s[o + 2 * n : o + 3 * n].copy()
+            o += 3 * n
+            self._renew_phase_volumes(before=True)
+            sw._set_state(x, sw.cells.copy(), sw.X.copy(), ids, vals)
+            sw.locator.geometry_changed()
+            sw.relocate(policy="error")
+            self._renew_phase_volumes()
+        else:
+            for k, sz in zip(self._fields, (9, 9, 1, 9)):
+                f[k][:] = s[o : o + n * sz].reshape(f[k].shape)
+                o += n * sz
+            sw.geometry_changed(follow=True)
         gs = s[o:]
         self.solver.guess = gs.copy() if np.any(gs) else None
-        self.swarm.geometry_changed(follow=True)
 
     def reset(self) -> None:
         """Back to the virgin, undeformed state.

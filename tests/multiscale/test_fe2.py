@@ -101,6 +101,35 @@ def test_one_phase_fe2_equals_direct_j2():
     assert np.allclose(S, Sd, rtol=0, atol=1e-8 * np.abs(Sd).max())
 
 
+def test_reset_rve_close_to_follow_at_small_strain():
+    """FE² with particle-in-cell RVEs: at 0.6 % the grid has hardly moved, so moving the
+    particles instead of the grid changes the reactions only through the re-fitted
+    weights; a completing reset RVE is refused (its state would change size)."""
+
+    def dp(mode):
+        return lambda sw: FE2Material(
+            RVE(
+                J2Material([FERRITE, MARTENSITE]),
+                phase=dp_unit_cell(),
+                n=4,
+                particles="regular",
+                per_cell=9,
+                mode=mode,
+                complete_moments=None,
+            ),
+            sw,
+        )
+
+    R0, _, _, _ = macro_strip(dp("follow"))
+    R1, _, _, m1 = macro_strip(dp("reset"))
+    assert np.abs(R1 - R0).max() < 1e-5 * np.abs(R0).max(), (R0, R1)
+    assert comm.allreduce(m1.stats["solves"]) > 0
+    msh = mesh.create_rectangle(MPI.COMM_SELF, [[0, 0], [1, 1]], [1, 1], mesh.CellType.triangle)
+    rve = RVE(J2Material([FERRITE]), n=2, per_cell=9, mode="reset")
+    with pytest.raises(ValueError, match="fixed size"):
+        FE2Material(rve, Swarm.gauss(msh, 1))
+
+
 @pytest.mark.parametrize(
     "policy",
     [dict(skip_tol=2e-3), dict(shared_elastic_tangent=True), dict(modified_newton=True)],
