@@ -60,6 +60,19 @@ def test_one_phase_reset_equals_follow(bc):
         assert np.abs(rr.A - rf.A).max() < 1e-8 * np.abs(rf.A).max()
 
 
+def test_one_phase_reset_equals_follow_3d():
+    F = np.diag([1.1, 1.0 / 1.1, 1.0])
+    F[0, 1] = 0.05
+    out = {}
+    for mode in ("follow", "reset"):
+        rve = RVE(J2Material([FERRITE]), n=2, cell="hexahedron", per_cell=12, seed=1, mode=mode)
+        out[mode] = rve.solve(F, nsteps=2)
+    rf, rr = out["follow"], out["reset"]
+    assert rr.yielded
+    assert np.abs(rr.P - rf.P).max() < 1e-9 * np.abs(rf.P).max()
+    assert np.abs(rr.A - rf.A).max() < 1e-8 * np.abs(rf.A).max()
+
+
 @pytest.mark.filterwarnings("ignore:weights of the particle layout:RuntimeWarning")
 def test_reset_periodic_wraps_particles_and_keeps_volumes():
     """Periodic DP cell: particles pushed out of the parallelogram re-enter through the
