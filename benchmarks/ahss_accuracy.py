@@ -35,10 +35,16 @@ there are skipped, so a plan can be resumed):
 * ``q2_moment3``: MPIC 8 x 8, Q2, 16 per cell with ``moment:3`` weights (the others use
   the RVE's default, ``moment:2``).
 * ``large``: to 30 % stretch (15 points), MPIC 8 x 8 with 9 per cell and FEM h = 0.1,
-  first and second order, all with ``mode="follow"`` (the only mode of the RVE): where
-  the micro Newton fails, and how distorted the followed mesh is beyond the macro
-  stretch (:func:`mesh_quality`).
-* ``huge``: the same to 100 % stretch (20 points).
+  first and second order; MPIC with ``mode="follow"`` (the grid moves with the
+  particles, as the FEM mesh does) and ``mode="reset"`` (the grid returns to the affine
+  image of the reference grid after every increment, the particles move through it):
+  where the micro Newton fails, and how distorted the followed mesh is beyond the macro
+  stretch (:func:`mesh_quality`; 1 for a reset grid).
+* ``large_reference``: the ``large`` strains with P2 FEM at h = 0.05 (the reference of
+  that plan) and Q2 MPIC 16 x 16 with 9 per cell in both modes.
+* ``huge``: the same as ``large`` to 100 % stretch (20 points).
+* ``huge_reference``: the ``huge`` strains with P2 FEM at h = 0.05 and Q2 MPIC 16 x 16
+  (9 per cell) in reset mode.
 
 Usage: ``python benchmarks/ahss_accuracy.py --plan small [--plan reference] [--cases DP/linear]``
 (``--quick``: the ``small`` plan into ``output/ahss_accuracy/quick.json``).
@@ -78,11 +84,19 @@ CASES = ["DP/linear", "DP/periodic", "TRIP/linear", "TRIP/periodic"]
 
 
 def _mpic(
-    n: int, k: int, complete: str | None, strains: str, degree: int = 1, weights: str = "auto"
+    n: int,
+    k: int,
+    complete: str | None,
+    strains: str,
+    degree: int = 1,
+    weights: str = "auto",
+    mode: str = "follow",
 ) -> dict:
     spec = {"method": "MPIC", "n": n, "k": k, "complete": complete, "strains": strains}
     if weights != "auto":
         spec["weights"] = weights
+    if mode != "follow":
+        spec["mode"] = mode
     return {**spec, "degree": degree} if degree != 1 else spec
 
 
@@ -91,6 +105,7 @@ def _fem(h: float, strains: str, degree: int = 1) -> dict:
     return {**spec, "degree": degree} if degree != 1 else spec
 
 
+MODES = ("follow", "reset")
 PLANS = {
     "small": [_mpic(8, 9, c, "small") for c in (None, "add", "move")] + [_fem(0.1, "small")],
     "reference": [_fem(0.05, "small"), _fem(0.025, "small")]
@@ -102,10 +117,13 @@ PLANS = {
     + [_fem(h, "small", degree=2) for h in (0.1, 0.05, 0.025)],
     "q2_fine": [_mpic(16, k, "add", "small", degree=2) for k in (9, 16)],
     "q2_moment3": [_mpic(8, 16, "add", "small", degree=2, weights="moment:3")],
-    "large": [_mpic(8, 9, "add", "large", degree=d) for d in (1, 2)]
+    "large": [_mpic(8, 9, "add", "large", degree=d, mode=m) for m in MODES for d in (1, 2)]
     + [_fem(0.1, "large", degree=d) for d in (1, 2)],
-    "huge": [_mpic(8, 9, "add", "huge", degree=d) for d in (1, 2)]
+    "large_reference": [_fem(0.05, "large", degree=2)]
+    + [_mpic(16, 9, "add", "large", degree=2, mode=m) for m in MODES],
+    "huge": [_mpic(8, 9, "add", "huge", degree=d, mode=m) for m in MODES for d in (1, 2)]
     + [_fem(0.1, "huge", degree=d) for d in (1, 2)],
+    "huge_reference": [_fem(0.05, "huge", degree=2), _mpic(16, 9, "add", "huge", 2, mode="reset")],
 }
 
 
@@ -116,6 +134,7 @@ def run_name(spec: dict) -> str:
     """
     q = f"/degree={spec['degree']}" if spec.get("degree", 1) != 1 else ""
     q += f"/weights={spec['weights']}" if "weights" in spec else ""
+    q += f"/mode={spec['mode']}" if "mode" in spec else ""
     if spec["method"] == "FEM":
         return f"FEM/h={spec['h']}{q}/{spec['strains']}"
     return f"MPIC/n={spec['n']}/k={spec['k']}{q}/complete={spec['complete']}/{spec['strains']}"
@@ -161,6 +180,7 @@ def solve_curve(case: str, spec: dict) -> dict:
                 per_cell=spec["k"],
                 seed=2,
                 complete_moments=spec["complete"],
+                mode=spec.get("mode", "follow"),
             )
         else:
             msh, cell_phase = mesh_from_geo(f"{steel.lower()}_unit_cell", h=spec["h"])
