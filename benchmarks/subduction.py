@@ -1,6 +1,9 @@
 """Subduction benchmark (demos/subduction.py): cost per step and what accuracy it buys.
 
-Usage: ``[mpiexec -n P] python benchmarks/subduction.py [--quick]``
+Usage: ``[mpiexec -n P] python benchmarks/subduction.py [--quick] [--meshes 144x24,288x48
+--skip-ppc]`` (``--meshes``: the mesh sweep's meshes instead of the default ones, e.g.
+the paper's 288 x 48; ``--skip-ppc``: only the mesh sweep, whose base is then its
+first mesh)
 
 1. **Step-time split** at the base setting (case f, 16 particles per cell): the time
    per step in the Stokes linear solve (MUMPS), the assembly (matrix + vector +
@@ -137,6 +140,10 @@ def main(argv=None) -> dict:
     """Run the step-time split and the accuracy tables; print the JSON. Collective."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true")
+    p.add_argument(
+        "--meshes", default=None, help="comma-separated NXxNY of the mesh sweep (e.g. 288x48)"
+    )
+    p.add_argument("--skip-ppc", action="store_true", help="only the mesh sweep")
     a = p.parse_args(argv)
     comm = MPI.COMM_WORLD
     dt_e = sub.case_parameters("f")["dt_e"]
@@ -149,11 +156,20 @@ def main(argv=None) -> dict:
             8 * dt_e,
             5,
         )
+    if a.meshes:
+        try:
+            meshes = [tuple(int(v) for v in m.lower().split("x")) for m in a.meshes.split(",")]
+        except ValueError:
+            raise SystemExit(f"--meshes must be NXxNY[,NXxNY...], got {a.meshes!r}") from None
+        if any(len(m) != 2 or min(m) < 1 for m in meshes):
+            raise SystemExit(f"--meshes must be NXxNY[,NXxNY...], got {a.meshes!r}")
+    if a.skip_ppc:
+        base = meshes[0]
     tmp = comm.bcast(
         tempfile.mkdtemp(prefix="bench_subduction_") if comm.rank == 0 else None, root=0
     )
     ppc_rows = []
-    for k, ppc in enumerate((8, 16, 32, 64)):
+    for k, ppc in enumerate((16,) if a.skip_ppc else (8, 16, 32, 64)):
         ppc_rows.append(measure(comm, *base, ppc, t_fix, timed, Path(tmp) / f"ppc{ppc}"))
     # the mesh sweep and the time split at 16 particles per triangle, the demo's default
     # (at 8, 7 % of the cells lose their moment:1 weights and the tip depth moves by 48 km)
@@ -220,6 +236,7 @@ def main(argv=None) -> dict:
             "tip_depth_sensitivity": sens,
             "ranks": comm.size,
             "quick": a.quick,
+            "skip_ppc": a.skip_ppc,
         }
         print(json.dumps(result))
         return result
