@@ -141,11 +141,16 @@ class DirichletConditions:
         dofs assigned to each BC.
         """
         arr = b.array_r
-        out: dict = {}
+        names: dict = {}
+        for entry in self.entries:
+            names.setdefault(entry[5], len(names))
+        local = np.zeros((len(names), self.gdim))
         for _, comp, _, _, _, name, _, react in self.entries:
-            r = out.setdefault(name, np.zeros(self.gdim))
-            r[comp] += float(arr[react].sum()) if len(react) else 0.0
-        return {name: self.comm.allreduce(r, op=MPI.SUM).tolist() for name, r in out.items()}
+            if len(react):
+                local[names[name], comp] += float(arr[react].sum())
+        total = np.empty_like(local)
+        self.comm.Allreduce(local, total, op=MPI.SUM)  # one buffer reduction, no pickling
+        return {name: total[k].tolist() for name, k in names.items()}
 
 
 def affine_increment(F_of_t: Callable[[float], np.ndarray]) -> Callable:
