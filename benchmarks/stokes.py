@@ -22,6 +22,10 @@ Usage: ``[mpiexec -n P] python benchmarks/stokes.py [--quick]``
    same systems at 1e4 (quick 1e2; ``time_vs_mumps``).
 2c. *3D multi-sinker*: 8 spheres of radius 0.1, P2-P0 tetrahedra on 8^3 and 16^3
    (quick 4^3, 8^3), the AL at contrasts 1, 1e4, 1e8 and MUMPS at 1e4.
+2d. *w-BFBT and smoothness* (``wbfbt_smoothness``): 8 sinkers of radius 0.1 with a
+   sharp edge and with a logistic edge of width 0.02, ``cell_mean`` and ``wbfbt`` with
+   exact sub-solves, 32 and 64 cells per side (quick 16), contrasts 1 to 1e6 (quick 1,
+   1e4).
 2b. *Circular inclusion* (:func:`stokes_cases.inclusion_solution`, Schmid &
    Podladchikov 2003): P2-P1 on [-1, 1]^2 with the analytic velocity on the boundary,
    inclusion/matrix viscosity 1e3, 1e6, 1e10 (quick 1e3), 32, 64, 128 cells per side
@@ -276,6 +280,46 @@ def bytes_per_particle() -> dict:
     }
 
 
+SMOOTH_WIDTH = 0.02
+EXACT_SUBSOLVES = {
+    "fieldsplit_u_ksp_type": "preonly",
+    "fieldsplit_u_pc_type": "lu",
+    "fieldsplit_u_pc_factor_mat_solver_type": "mumps",
+}
+EXACT_LSC = {
+    "fieldsplit_p_lsc_ksp_type": "preonly",
+    "fieldsplit_p_lsc_pc_type": "lu",
+    "fieldsplit_p_lsc_pc_factor_mat_solver_type": "mumps",
+}
+
+
+def wbfbt_smoothness(quick: bool) -> dict:
+    """FGMRES iterations of ``cell_mean`` and ``wbfbt``, sharp and smooth sinkers.
+
+    Returns edge width -> schur -> n -> contrast -> iterations (None: failed).
+    Collective. With exact sub-solves only the Schur approximation is measured.
+    """
+    ns = (16,) if quick else (32, 64)
+    cs = (1.0, 1e4) if quick else (1.0, 1e2, 1e4, 1e6)
+    out: dict = {}
+    say(f"{'edge':>6} {'schur':>10} {'n':>4} " + " ".join(f"{c:>7.0e}" for c in cs))
+    for width in (0.0, SMOOTH_WIDTH):
+        for schur in ("cell_mean", "wbfbt"):
+            for n in ns:
+                opts = {"ksp_max_it": 500, **EXACT_SUBSOLVES}
+                if schur == "wbfbt":
+                    opts.update(EXACT_LSC)
+                row = {}
+                for c in cs:
+                    r = cases.multi_sinker(
+                        n, 8, c, schur=schur, radius=0.1, width=width, petsc_options=opts
+                    )
+                    row[f"{c:.0e}"] = r["iterations"]
+                out.setdefault(f"{width:g}", {}).setdefault(schur, {})[str(n)] = row
+                say(f"{width:6g} {schur:>10} {n:4d} " + " ".join(f"{v!s:>7}" for v in row.values()))
+    return out
+
+
 def main(argv=None) -> dict:
     """Run the five parts, print their tables and the JSON result on rank 0. Collective."""
     p = argparse.ArgumentParser(description="Stokes solver benchmark")
@@ -419,6 +463,13 @@ def main(argv=None) -> dict:
             )
 
     say(
+        "== 2d. w-BFBT and the smoothness of the viscosity: 8 sinkers of radius 0.1, P2-P1, "
+        "exact sub-solves (MUMPS for the velocity and for B D^-1 B^T); sharp discs and "
+        f"discs with a logistic edge of width {SMOOTH_WIDTH}"
+    )
+    smooth = wbfbt_smoothness(args.quick)
+
+    say(
         "== 2b. Circular inclusion (Schmid & Podladchikov 2003), MUMPS: relative L2 errors and "
         "rates"
     )
@@ -506,6 +557,7 @@ def main(argv=None) -> dict:
         "iters_by_h": by_h,
         "iters_by_h_3d": by_h_3d,
         "time_vs_mumps_3d": tvm_3d,
+        "wbfbt_smoothness": smooth,
         "capped_inner_solves": int(sum(r["capped_inner_solves"] for r in runs)),
         "capped_inner_solves_by_config": {
             lab: int(sum(r["capped_inner_solves"] for r in runs if r["config"] == lab))

@@ -152,13 +152,17 @@ def multi_sinker(
     per_cell: int = 16,
     elements: str = "P2-P1",
     dim: int = 2,
+    width: float = 0.0,
     **solver_kwargs,
 ) -> dict:
     """One solve of the k-sinker problem with the element pair ``elements``.
 
     The mesh has n x n (x n for ``dim=3``) simplices; ``solver_kwargs`` go to
-    :class:`StokesSolver`. Returns iterations, inner-solve counts, time and whether it
-    converged (a failure is recorded with its message, never a number).
+    :class:`StokesSolver`. With ``width`` > 0 the sinkers' edge is smooth: the indicator
+    ``phi = 1 / (1 + exp((d - radius) / width))`` of the distance d to the nearest
+    centre gives ``eta = contrast**phi`` and ``rho = phi`` (0: the sharp disc). Returns
+    iterations, inner-solve counts, time and whether it converged (a failure is recorded
+    with its message, never a number).
     """
     if dim == 3:
         msh = dolfinx.mesh.create_unit_cube(comm, n, n, n)
@@ -172,11 +176,15 @@ def multi_sinker(
         if len(sw.x)
         else np.zeros(0)
     )
-    inside = d2 < radius**2
+    if width > 0.0:
+        z = np.clip((np.sqrt(d2) - radius) / width, -700.0, 700.0)
+        phi = 1.0 / (1.0 + np.exp(z))
+    else:
+        phi = (d2 < radius**2).astype(float)
     sw.add_field("eta_eff")
-    sw.fields["eta_eff"][:] = np.where(inside, contrast, 1.0)
+    sw.fields["eta_eff"][:] = np.where(phi == 1.0, contrast, contrast**phi)
     sw.add_field("rho")
-    sw.fields["rho"][:] = inside.astype(float)
+    sw.fields["rho"][:] = phi
     opts = {"ksp_max_it": 500, "ksp_rtol": 1e-8}
     opts.update(petsc_options or {})
     st = StokesSolver(
@@ -198,6 +206,7 @@ def multi_sinker(
         "schur": st.schur if solver == "fieldsplit" else None,
         "elements": elements,
         "dim": dim,
+        "width": width,
         "dofs": int(st.constraint.layout.n_global),
     }
     try:
