@@ -110,8 +110,25 @@ def parse(argv=None) -> argparse.Namespace:
         description="DP/TRIP unit cells: MPIC vs FEM RVEs, linear and periodic BCs, FE2 strip"
     )
     p.add_argument("--size", choices=list(SIZES), default="tiny")
+    p.add_argument(
+        "--rve-mode",
+        choices=("follow", "reset"),
+        default="follow",
+        help="mode of the MPIC unit cells: the grid follows the particles, or it returns "
+        "to the affine image F X after every increment while the particles move",
+    )
+    p.add_argument(
+        "--max-strain",
+        type=float,
+        default=None,
+        help="run the unit-cell curves to this stretch e (F = diag(1 + e, 1/(1 + e))) in "
+        "steps of at most 0.05 instead of the size's strains",
+    )
     p.add_argument("--output", default="output/ahss_rve")
-    return p.parse_args(argv)
+    a = p.parse_args(argv)
+    if a.max_strain is not None and not (0.0 < a.max_strain <= 5.0):
+        p.error(f"--max-strain must be in (0, 5], got {a.max_strain}")
+    return a
 
 
 # %% [markdown]
@@ -128,7 +145,7 @@ def body_fitted() -> bool:
     return (MESHES_DIR / "dp_unit_cell.geo").is_file()
 
 
-def curve(steel, bc, method, prm):
+def curve(steel, bc, method, prm, mode="follow"):
     """Effective von Mises stress-strain curve of one unit cell under isochoric stretch.
 
     Args:
@@ -137,11 +154,13 @@ def curve(steel, bc, method, prm):
         method: ``"MPIC"`` (random particles on a regular grid) or ``"FEM"`` (Gauss points
             on the body-fitted gmsh mesh, or on the regular grid without gmsh).
         prm: The size parameters (``n``, ``per_cell``, ``h``, ``degree``, ``strains``).
+        mode: The MPIC cell's ``RVE(mode=...)`` (the FEM cell always follows).
 
     Returns:
         The curve (logarithmic strain, von Mises stress in GPa, phase fractions against
-        their targets, the particles moment completion added and the most cells whose
-        ``moment:k`` fit fell back to Voronoi weights in any solve) and the RVE.
+        their targets, the particles moment completion added, the most cells whose
+        ``moment:k`` fit fell back to Voronoi weights in any solve, and where the micro
+        Newton failed, None if it did not; the curve stops there) and the RVE.
     """
     mat, phase, fr = (
         (J2Material([FERRITE, MARTENSITE]), dp_unit_cell(), DP_FRACTIONS)
@@ -159,6 +178,7 @@ def curve(steel, bc, method, prm):
             particles="random",
             per_cell=prm["per_cell"],
             seed=2,
+            mode=mode,
         )
     elif body_fitted():
         msh, cell_phase = mesh_from_geo(f"{steel.lower()}_unit_cell", h=prm["h"])
@@ -173,14 +193,20 @@ def curve(steel, bc, method, prm):
         )
     else:
         rve = RVE(mat, phase=phase, n=prm["n"], degree=degree, bc=bc, particles="gauss", per_cell=2)
-    out, fallbacks = [], [rve.weight_fallbacks]
+    out, fallbacks, failed = [], [rve.weight_fallbacks], None
     for e in prm["strains"]:
-        res = rve.solve(np.diag([1 + e, 1 / (1 + e)]), tangent=False, nsteps=2)
+        try:
+            res = rve.solve(np.diag([1 + e, 1 / (1 + e)]), tangent=False, nsteps=2)
+        except RuntimeError as err:  # e.g. a body-fitted cell that folds at large strain
+            failed = {"stretch": float(e), "error": str(err)[:400]}
+            break
         out.append(float(von_mises(res.cauchy[None])[0]))
         fallbacks.append(res.weight_fallbacks)
     return {
-        "strain": [float(np.log(1 + e)) for e in prm["strains"]],
+        "strain": [float(np.log(1 + e)) for e in prm["strains"][: len(out)]],
         "von_mises": out,
+        "mode": mode if method == "MPIC" else "follow",
+        "failed": failed,
         "fractions": rve.fractions.tolist(),
         "target_fractions": list(fr),
         "degree": degree,
@@ -339,7 +365,10 @@ def plot(out: Path, curves: dict, rves: dict, strip: dict) -> None:
 def main(argv=None) -> dict:
     """Collective. Run the demo, write ``summary.json`` (and figures), return the summary."""
     args = parse(argv)
-    prm = SIZES[args.size]
+    prm = dict(SIZES[args.size])
+    if args.max_strain is not None:
+        npts = max(len(prm["strains"]), int(np.ceil(args.max_strain / 0.05 - 1e-9)))
+        prm["strains"] = list(np.linspace(args.max_strain / npts, args.max_strain, npts))
     comm = MPI.COMM_WORLD
     out = Path(args.output)
     curves, rves = {}, {}
@@ -349,7 +378,7 @@ def main(argv=None) -> dict:
             for method in ("MPIC", "FEM"):
                 key = f"{steel}/{bc}/{method}"
                 tic = time.perf_counter()
-                curves[key], rves[key] = curve(steel, bc, method, prm)
+                curves[key], rves[key] = curve(steel, bc, method, prm, args.rve_mode)
                 # the cost of the curve: the RVE build and its solves (every rank runs it)
                 curves[key]["seconds"] = comm.allreduce(time.perf_counter() - tic, op=MPI.MAX)
                 curves[key]["particles"] = rves[key].swarm.num_local
@@ -363,7 +392,10 @@ def main(argv=None) -> dict:
         for bc in ("linear", "periodic"):
             a = np.array(curves[f"{steel}/{bc}/MPIC"]["von_mises"])
             b = np.array(curves[f"{steel}/{bc}/FEM"]["von_mises"])
-            diff[f"{steel}/{bc}"] = float(np.abs(a - b).max() / np.abs(b).max())
+            m = min(len(a), len(b))  # up to where both converged
+            diff[f"{steel}/{bc}"] = (
+                float(np.abs(a[:m] - b[:m]).max() / np.abs(b[:m]).max()) if m else None
+            )
     strips = {}
     for name in POLICIES:
         tic = time.perf_counter()
@@ -399,6 +431,7 @@ def main(argv=None) -> dict:
         "fem_mesh": "body-fitted gmsh" if body_fitted() else "regular grid",
         "parameters": {
             "size": args.size,
+            "rve_mode": args.rve_mode,
             **{k: v for k, v in prm.items() if k != "strains"},
             "strains": [float(e) for e in prm["strains"]],
             "E_GPa": E,
