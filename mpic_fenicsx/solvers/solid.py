@@ -57,6 +57,7 @@ from dolfinx import fem
 
 from mpic_fenicsx.parallel import agree
 from mpic_fenicsx.quadrature.forms import form as pform
+from mpic_fenicsx.quadrature.solve_check import _swarm_hint
 from mpic_fenicsx.solvers.increments import (
     IncrementDiverged,
     IncrementFailed,
@@ -600,6 +601,8 @@ class SolidSolver:
                         f"failed ({e}); last residual norm {last:.6e}; reached t = {self.t:g} "
                         f"with {len(result.committed)} sub-increment(s) committed, the "
                         f"particles and the mesh are those at t = {self.t:g}"
+                        # collective, as the failure is agreed on every rank
+                        + _swarm_hint(self.swarm, self.V)
                     )
                     if raise_on_failure:
                         raise IncrementFailed(

@@ -72,3 +72,32 @@ def test_follow_mode_refuses_a_folding_increment():
     with pytest.raises(RuntimeError, match=r"mesh motion of the converged increment inverts"):
         rve.solve(np.diag([1.9, 1 / 1.9]), tangent=False, nsteps=6)
     assert inverted_cells("triangle", x_start, rve.mesh.geometry.x[dm][:, :, :2]).size == 0
+
+
+def test_one_particle_per_hexahedron_fails_naming_the_particle_count():
+    """One point per trilinear hexahedron leaves hourglass modes: the increment folds
+    cells, and the final error says which cells hold too few particles for the element."""
+    from mpi4py import MPI
+
+    from dolfinx import mesh
+
+    from mpic_fenicsx import Swarm
+    from mpic_fenicsx.materials.j2 import J2Material, J2Phase
+    from mpic_fenicsx.solvers.solid import DisplacementBC, IncrementFailed, SolidSolver
+
+    msh = mesh.create_box(
+        MPI.COMM_WORLD, [[0, 0, 0], [1, 1, 1]], [3, 3, 3], mesh.CellType.hexahedron
+    )
+
+    def pull(x, t0, t1):
+        return np.vstack([np.full(x.shape[1], (t1 - t0) * 0.01), *np.zeros((2, x.shape[1]))])
+
+    bcs = [
+        DisplacementBC(lambda x: np.isclose(x[0], 0.0), None, name="left"),
+        DisplacementBC(lambda x: np.isclose(x[0], 1.0), pull, components=[0], name="right"),
+    ]
+    s = SolidSolver(
+        Swarm.gauss(msh, 1), J2Material(J2Phase(1.0, 0.3, 1e12)), bcs=bcs, max_cutbacks=1
+    )
+    with pytest.raises(IncrementFailed, match=r"27 cell\(s\) hold fewer than 3 particle"):
+        s.step(1.0)
