@@ -18,6 +18,9 @@ parallelogram re-enters through the opposite face (wrapped by the lattice vector
 :math:`F_{n+1} L e_k`), with linear BCs round-off outside it is clamped back. The
 owner's :attr:`MicroSolver.after_reset` then renews what belongs to the particle
 layout (moment completion, the phase volumes of each cell).
+
+With ``line_search`` (the RVE's default) each Newton step on the free dofs is halved
+until the residual norm decreases (:meth:`MicroSolver._backtrack`).
 """
 
 from __future__ import annotations

@@ -262,6 +262,12 @@ class RVE:
             volumes are renewed after every relocation from the particles' current
             volumes ``volume0 det F``.
 
+    The micro Newton iteration backtracks its step (halving until the residual norm
+    decreases) in both modes: on the periodic Q2 cells of ``benchmarks/ahss_accuracy.py``
+    it cuts the iterations of a curve to 5 % from 740 to 111 (DP) and from 370 to 89
+    (TRIP), with the same curve; in reset mode a relocation leaves out-of-balance
+    forces that no cut-back of the load removes.
+
     Raises:
         ValueError: unknown ``bc``/``particles``/``cell``/``mode``, a mesh not on
             COMM_SELF, a phase map that does not fit the material, fractions that do
@@ -416,7 +422,7 @@ class RVE:
             rtol=rtol,
             max_iterations=max_iterations,
             max_cutbacks=max_cutbacks,
-            line_search=mode == "reset",
+            line_search=True,
         )
         self.dim = self.solver.gdim
         self.solver.V0 = self.L**self.dim
