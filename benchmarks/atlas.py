@@ -106,7 +106,9 @@ def replot(out: Path) -> dict:
 def main(argv=None) -> dict:
     """Run (or replot) the atlas studies, write their JSON and figures. Collective."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--quick", action="store_true", help="CI size (about 1 minute serially on a quiet machine)")
+    p.add_argument(
+        "--quick", action="store_true", help="CI size (about 1 minute serially on a quiet machine)"
+    )
     p.add_argument("--only", default=None, help="comma-separated study names (and 'extremes')")
     p.add_argument("--output", default="output/atlas")
     p.add_argument(
