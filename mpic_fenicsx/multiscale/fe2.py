@@ -100,7 +100,7 @@ class FE2Material:
         refresh_ratio: float = 0.25,
     ):
         """Bind the RVE to the macro swarm; arguments as in the class docstring."""
-        if getattr(rve, "mode", "follow") == "reset" and rve.complete_moments is not None:
+        if rve.mode == "reset" and rve.complete_moments is not None:
             raise ValueError(
                 'an RVE in mode="reset" with complete_moments='
                 f"{rve.complete_moments!r} adds particles as it deforms, but each macro "

@@ -34,8 +34,10 @@ import dolfinx
 import dolfinx.fem.petsc
 import numpy as np
 
+from mpic_fenicsx.quadrature.phase_volumes import clear_phase_fractions
 from mpic_fenicsx.solvers.constraints import LinearConstraint
-from mpic_fenicsx.solvers.solid import IncrementDiverged, IncrementRecord, SolidSolver
+from mpic_fenicsx.solvers.increments import IncrementRecord, backtrack
+from mpic_fenicsx.solvers.solid import IncrementDiverged, SolidSolver
 
 __all__ = ["MicroSolver"]
 
@@ -101,7 +103,7 @@ class MicroSolver(SolidSolver):
         self.x_dofs = None  # current dof coordinates (n_nodes, d), refreshed by the RVE
         self.want_tangent: bool | str = True  # or "if_yielded"
         self.lattice = None  # reset mode: (reference geometry, L, periodic), set by the RVE
-        self.after_reset = None  # reset mode: callable() renewing layout-bound data
+        self.after_reset = None  # reset mode: callable(complete) renewing layout-bound data
         self._t1 = None
         self.homog = None
         self.timing = {"assemble": 0.0, "factor_solve": 0.0, "material": 0.0, "iterations": 0}
@@ -212,50 +214,32 @@ class MicroSolver(SolidSolver):
     def _backtrack(self, step: np.ndarray, r_old: float, rec: IncrementRecord) -> np.ndarray:
         """Halve the Newton step on the free dofs until the residual decreases.
 
-        Up to ``max_line_search`` halvings; an invalid particle state (an inverted
-        particle) counts as no decrease. Leaves du at the accepted point and returns
-        its reduced forces; with no decrease at all, the best valid trial is taken.
+        :func:`~mpic_fenicsx.solvers.increments.backtrack` with the reduced forces on the
+        free dofs; leaves du at the accepted point and returns its reduced forces.
 
         Raises:
             IncrementDiverged: every trial step gave an invalid particle state.
         """
         base = self.ur.array[self.rd].copy()
-        best = None
-        alpha = 1.0
-        for _ in range(self.max_line_search + 1):
+
+        def apply(alpha: float) -> None:
             self.ur.array[self.rd] = base + alpha * step
             self._set_du_from_reduced()
-            try:
-                fr = self._forces_at_iterate()
-                r = float(np.linalg.norm(fr[self.rd]))
-            except IncrementDiverged:
-                r = np.inf
-            if np.isfinite(r):
-                if r <= (1.0 - 1e-4 * alpha) * r_old:
-                    rec.line_search.append(alpha)
-                    return fr
-                if best is None or r < best[1]:
-                    best = (alpha, r)
-            alpha *= 0.5
-        if best is None:
-            raise IncrementDiverged("line search: every trial step gave an invalid particle state")
-        self.ur.array[self.rd] = base + best[0] * step
-        self._set_du_from_reduced()
-        rec.line_search.append(best[0])
-        return self._forces_at_iterate()
+
+        def evaluate():
+            fr = self._forces_at_iterate()
+            return fr, float(np.linalg.norm(fr[self.rd]))
+
+        return backtrack(apply, evaluate, r_old, self.max_line_search, rec)
 
     # reset mode --------------------------------------------------------------
-    def _commit(self) -> None:
-        if self.mode != "reset":
-            super()._commit()
-            return
+    def _move_particles(self) -> None:
+        """Reset mode: particles by du, grid to F_{n+1} X, wrap or clamp, relocate."""
         if self.lattice is None:  # pragma: no cover - the RVE sets it
             raise RuntimeError("MicroSolver in reset mode needs its lattice")
         X0, L, periodic = self.lattice
         sw = self.swarm
         d = self.gdim
-        self.kin.commit(sw, self._trial)
-        self.u.x.array[:] += self.du.x.array
         x1 = sw.x[:, :d] + sw.evaluate(self.du)
         F1 = self.F_of(self._t1)[:d, :d]
         g = self.mesh.geometry.x
@@ -266,17 +250,15 @@ class MicroSolver(SolidSolver):
         x[:, :d] = (L * xi) @ F1.T
         sw.x = x
         sw.locator.geometry_changed()
-        if self.after_reset is not None:
-            self.after_reset(before=True)
+        clear_phase_fractions(sw)  # they belong to the old layout
         sw.relocate(policy="error")  # nothing is lost: wrapped or clamped into the cell
         if self.after_reset is not None:
-            self.after_reset(before=False, complete=True)
-        self.du.x.array[:] = 0.0
+            self.after_reset(complete=True)
 
     def _restore_state(self, st) -> None:
         super()._restore_state(st)
         if self.mode == "reset" and self.after_reset is not None:
-            self.after_reset(before=False)
+            self.after_reset(complete=False)
 
     def _homogenize(self, fr, t1):
 

@@ -358,7 +358,7 @@ class RVE:
         self.particles_completed = 0
         if complete_moments is not None and particles != "gauss":
             self.particles_completed = _complete_once(sw, complete_moments)
-        nph = len(getattr(material, "phases", [None]))
+        nph = self._nphases = len(getattr(material, "phases", [None]))
         if cell_phase is not None:
             cp = np.asarray(cell_phase, dtype=np.int32)
             ph = cp[sw.cells]
@@ -438,20 +438,15 @@ class RVE:
             self.solver.after_reset = self._renew_phase_volumes
         self._virgin = self.get_state()
 
-    def _renew_phase_volumes(self, before: bool = False, complete: bool = False) -> None:
+    def _renew_phase_volumes(self, complete: bool = False) -> None:
         """Reset mode: completion and each cell's phase volumes after a relocation.
 
-        Not collective. ``before=True`` (ahead of a relocation) drops the fractions of
-        the old layout. Afterwards, with ``complete``, the cells whose moment fit became
-        infeasible are completed (:attr:`complete_moments`; an added particle is a
-        quadrature point without material volume: ``volume0`` 0), and every owned cell
-        gets, per phase, the share of ``volume0 det F`` its particles carry.
+        Not collective. With ``complete``, the cells whose moment fit became infeasible
+        are completed (:attr:`complete_moments`; an added particle is a quadrature point
+        without material volume: ``volume0`` 0). Then every owned cell gets, per phase,
+        the share of ``volume0 det F`` its particles carry.
         """
         sw = self.swarm
-        if before:
-            if self._phase_volumes_set:
-                clear_phase_fractions(sw)
-            return
         if complete and self.complete_moments is not None:
             first_new = int(sw._next_id)
             with warnings.catch_warnings():
@@ -461,7 +456,7 @@ class RVE:
             sw.fields["volume0"][sw.ids >= first_new] = 0.0
         if not self._phase_volumes_set:
             return
-        nph = len(getattr(self.material, "phases", [None]))
+        nph = self._nphases
         nown = sw.locator.num_owned
         v = sw.fields["volume0"] * np.linalg.det(sw.fields["F"].reshape(-1, 3, 3))
         key = sw.cells.astype(np.int64) * nph + sw.fields["material"]
@@ -604,7 +599,7 @@ class RVE:
             vals["material"] = np.rint(s[o + n : o + 2 * n]).astype(np.int32)
             vals["volume0"] = s[o + 2 * n : o + 3 * n].copy()
             o += 3 * n
-            self._renew_phase_volumes(before=True)
+            clear_phase_fractions(sw)  # they belong to the layout being replaced
             sw._set_state(x, sw.cells.copy(), sw.X.copy(), ids, vals)
             sw.locator.geometry_changed()
             sw.relocate(policy="error")

@@ -7,8 +7,8 @@ the assembled matrix has spurious zero-energy modes. A direct solver then return
 ``|b - A x| / |b|`` after the solve and raises where it is not small, with a hint that
 counts the cells with too few particles for the element.
 
-Collective: :func:`check_solve` (norms and counts are global). Not collective:
-:func:`min_particles_for_gradient`.
+Collective: :func:`check_solve` and :func:`particle_count_hint` (norms and counts are
+global). Not collective: :func:`min_particles_for_gradient`.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from mpi4py import MPI
 
 import numpy as np
 
-__all__ = ["check_solve", "min_particles_for_gradient"]
+__all__ = ["check_solve", "min_particles_for_gradient", "particle_count_hint"]
 
 
 def min_particles_for_gradient(element_dim: int, tdim: int) -> int:
@@ -40,8 +40,11 @@ def min_particles_for_gradient(element_dim: int, tdim: int) -> int:
     return max(1, math.ceil((element_dim - 1) / tdim))
 
 
-def _swarm_hint(swarm, space) -> str:
-    """What the swarm's particle counts say about the element (collective)."""
+def particle_count_hint(swarm, space) -> str:
+    """What the swarm's particle counts say about the element's rank ("" if enough).
+
+    Collective (the counts are global).
+    """
     comm = swarm.mesh.comm
     tdim = swarm.mesh.topology.dim
     elem = space.ufl_element()
@@ -89,7 +92,7 @@ def check_solve(ksp, A, b, x, tol: float | None, swarm=None, space=None) -> None
         raise RuntimeError(
             f"LinearProblem.solve: the KSP did not converge (reason {reason}, "
             f"{ksp.getIterationNumber()} iterations)"
-            + (_swarm_hint(swarm, space) if swarm is not None and space is not None else "")
+            + (particle_count_hint(swarm, space) if swarm is not None and space is not None else "")
         )
     if ksp.getType() != "preonly":
         return
@@ -104,6 +107,6 @@ def check_solve(ksp, A, b, x, tol: float | None, swarm=None, space=None) -> None
             f"LinearProblem.solve: the direct solve left a relative residual "
             f"|b - Ax|/|b| = {rel:.3e} (tolerance {tol:.1e}): the matrix is singular or "
             "nearly so"
-            + (_swarm_hint(swarm, space) if swarm is not None and space is not None else "")
+            + (particle_count_hint(swarm, space) if swarm is not None and space is not None else "")
             + "; pass residual_tol=None to accept the result"
         )

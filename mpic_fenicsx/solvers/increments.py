@@ -10,12 +10,13 @@ The solver is :class:`~mpic_fenicsx.solvers.solid.SolidSolver`.
   :class:`IncrementFailed` - the step gave up after every cut-back;
 * :func:`save_state` / :func:`restore_state` - the bitwise copy of everything an
   increment may change (particles, every particle field, the mesh nodes, the trial
-  state), put back after a failed increment.
+  state), put back after a failed increment;
+* :func:`backtrack` - the backtracking line search of a Newton step.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,6 +26,7 @@ __all__ = [
     "IncrementFailed",
     "IncrementRecord",
     "StepResult",
+    "backtrack",
     "newton_rates",
     "restore_state",
     "save_state",
@@ -166,6 +168,57 @@ class IncrementFailed(RuntimeError):
         self.t_reached = t_reached
         self.committed = committed
         self.result = result
+
+
+def backtrack(
+    apply: Callable[[float], None],
+    evaluate: Callable[[], tuple],
+    r_old: float,
+    max_halvings: int,
+    rec: IncrementRecord,
+):
+    """Backtracking line search along a Newton step: alpha = 1, 1/2, 1/4, ...
+
+    Collective exactly when ``evaluate`` is (the decisions depend only on its norms).
+
+    Args:
+        apply: ``apply(alpha)`` puts the iterate at the step's start plus ``alpha`` times
+            the step.
+        evaluate: Material update and residual at the current iterate: returns
+            ``(result, norm)``; raises :class:`IncrementDiverged` on an invalid particle
+            state, which counts as no decrease.
+        r_old: The residual norm at the step's start.
+        max_halvings: Halvings tried after the full step.
+        rec: The increment's record; the accepted alpha is appended to its
+            ``line_search``.
+
+    Returns:
+        ``result`` at the accepted point: the first alpha with
+        ``norm <= (1 - 1e-4 alpha) r_old``, else the valid trial of smallest norm.
+
+    Raises:
+        IncrementDiverged: every trial gave an invalid particle state.
+    """
+    best = None
+    alpha = 1.0
+    for _ in range(max_halvings + 1):
+        apply(alpha)
+        try:
+            out, r = evaluate()
+        except IncrementDiverged:
+            out, r = None, np.inf
+        if out is not None and np.isfinite(r):
+            if r <= (1.0 - 1e-4 * alpha) * r_old:
+                rec.line_search.append(alpha)
+                return out
+            if best is None or r < best[1]:
+                best = (alpha, r)
+        alpha *= 0.5
+    if best is None:
+        raise IncrementDiverged("line search: every trial step gave an invalid particle state")
+    apply(best[0])
+    rec.line_search.append(best[0])
+    return evaluate()[0]
 
 
 def newton_rates(residuals: Sequence[float], floor: float = 1e-13) -> list[float]:

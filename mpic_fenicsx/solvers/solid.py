@@ -57,12 +57,13 @@ from dolfinx import fem
 
 from mpic_fenicsx.parallel import agree
 from mpic_fenicsx.quadrature.forms import form as pform
-from mpic_fenicsx.quadrature.solve_check import _swarm_hint
+from mpic_fenicsx.quadrature.solve_check import particle_count_hint
 from mpic_fenicsx.solvers.increments import (
     IncrementDiverged,
     IncrementFailed,
     IncrementRecord,
     StepResult,
+    backtrack,
     newton_rates,
     restore_state,
     save_state,
@@ -400,36 +401,23 @@ class SolidSolver:
         return fint, fext, reactions, self.b.norm()
 
     def _line_search(self, r_old: float, rec: IncrementRecord):
-        """Backtrack along dU from the current du.
+        """Backtrack along dU from the current du (:func:`~.increments.backtrack`).
 
         Leaves du at the accepted point and :attr:`b` holding its residual.
         """
         du = self.du.x.petsc_vec
         u0 = du.copy()
-        best = None
-        alpha = 1.0
-        for _ in range(self.max_line_search + 1):
+
+        def apply(alpha: float) -> None:
             u0.copy(du)
             du.axpy(alpha, self.dU)
             self.du.x.scatter_forward()
-            try:
-                out = self._residual_at()
-            except IncrementDiverged:
-                out = None
-            if out is not None and np.isfinite(out[3]):
-                if out[3] <= (1.0 - 1e-4 * alpha) * r_old:
-                    rec.line_search.append(alpha)
-                    return out
-                if best is None or out[3] < best[1]:
-                    best = (alpha, out[3])
-            alpha *= 0.5
-        if best is None:
-            raise IncrementDiverged("line search: every trial step gave an invalid particle state")
-        u0.copy(du)
-        du.axpy(best[0], self.dU)
-        self.du.x.scatter_forward()
-        rec.line_search.append(best[0])
-        return self._residual_at()
+
+        def evaluate():
+            out = self._residual_at()
+            return out, out[3]
+
+        return backtrack(apply, evaluate, r_old, self.max_line_search, rec)
 
     def _increment(self, t0: float, t1: float, rec: IncrementRecord) -> None:
         """Newton iterations of one increment.
@@ -504,10 +492,17 @@ class SolidSolver:
             x[gx.ravel(), :d] = x1
             sw.geometry_changed(follow=True)
         elif self.kin.moves:
-            dxp = sw.evaluate(self.du)
-            sw.x = sw.x + dxp
-            sw.relocate(policy=self.relocate_policy)
+            self._move_particles()
         self.du.x.array[:] = 0.0
+
+    def _move_particles(self) -> None:
+        """Reset mode: the particles move by du at their positions (collective).
+
+        The override point of solvers whose grid also changes (the RVE's affine reset).
+        """
+        sw = self.swarm
+        sw.x = sw.x + sw.evaluate(self.du)
+        sw.relocate(policy=self.relocate_policy)
 
     def _refuse_folding(self, x0: np.ndarray, x1: np.ndarray) -> None:
         """Refuse a mesh motion x0 -> x1 (node positions per cell) that inverts a cell.
@@ -602,7 +597,7 @@ class SolidSolver:
                         f"with {len(result.committed)} sub-increment(s) committed, the "
                         f"particles and the mesh are those at t = {self.t:g}"
                         # collective, as the failure is agreed on every rank
-                        + _swarm_hint(self.swarm, self.V)
+                        + particle_count_hint(self.swarm, self.V)
                     )
                     if raise_on_failure:
                         raise IncrementFailed(
