@@ -151,6 +151,13 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--picard-rtol", type=float, default=1e-2)
     p.add_argument("--picard-max-it", type=int, default=15)
     p.add_argument(
+        "--picard-acceleration",
+        choices=["none", "anderson"],
+        default="none",
+        help="Anderson acceleration of the Picard iterations (TimeLoop picard_acceleration)",
+    )
+    p.add_argument("--anderson-depth", type=int, default=2)
+    p.add_argument(
         "--nonlinear",
         choices=["picard", "newton"],
         default="picard",
@@ -601,6 +608,8 @@ def main(argv=None) -> dict:
         relocate_policy="clamp",
         picard_rtol=args.picard_rtol,
         picard_max_it=args.picard_max_it,
+        picard_acceleration=getattr(args, "picard_acceleration", "none"),
+        anderson_depth=getattr(args, "anderson_depth", 2),
         nonlinear=args.nonlinear,
         output=out,
         output_times=snaps,

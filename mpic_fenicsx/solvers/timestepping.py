@@ -50,6 +50,7 @@ import dolfinx.mesh
 import numpy as np
 import ufl
 
+from mpic_fenicsx.solvers.anderson import AndersonMixer
 from mpic_fenicsx.solvers.bcs import Periodic
 
 __all__ = [
@@ -200,6 +201,18 @@ def restart_swarm(path: str | os.PathLike, mesh: dolfinx.mesh.Mesh):
     return Swarm.restart(str(Path(path) / "swarm"), mesh)
 
 
+def _change_scales(comm: MPI.Comm, solver) -> list[float]:
+    """``[max|u|, max|p|]`` over all ranks (the scales of the Picard change measure).
+
+    Collective.
+    """
+    out = []
+    for f in (solver.u, solver.p):
+        a = f.x.array
+        out.append(comm.allreduce(float(np.abs(a).max()) if a.size else 0.0, op=MPI.MAX))
+    return out
+
+
 # -------------------------------------------------------------------- loop
 class TimeLoop:
     """Time stepping of a :class:`~mpic_fenicsx.solvers.stokes.StokesSolver` scene.
@@ -226,6 +239,14 @@ class TimeLoop:
             pressure level in a closed box (before commit bb886e6 the re-assembled
             residual had a floor of 1e-3..1e-1 there, from the zero-mean shift of p
             with particle weights that do not integrate ``div v`` exactly).
+        picard_acceleration: ``"none"`` (default: the next iterate is the last solution)
+            or ``"anderson"``: Anderson acceleration of the Picard iterations stopped by
+            the solution measure (:class:`~mpic_fenicsx.solvers.anderson.AndersonMixer`;
+            the next iterate combines the last ``anderson_depth + 1`` solutions, and the
+            particle fields are evaluated at it). The stopping test is the same: the
+            relative change from the input of a solve to its solution. Ignored with
+            ``picard_norm="residual"`` and with Newton.
+        anderson_depth: Number of residual differences the Anderson mixer keeps.
         on_picard_fail: ``"warn"`` (record ``picard_converged=False``, continue with the
             last iterate) or ``"raise"``. A diverged linear solve always raises.
         nonlinear: ``"picard"`` (default) or ``"newton"``: each step is solved by
@@ -268,6 +289,8 @@ class TimeLoop:
         picard_rtol: float = 1e-3,
         picard_max_it: int = 25,
         picard_norm: str = "solution",
+        picard_acceleration: str = "none",
+        anderson_depth: int = 5,
         on_picard_fail: str = "warn",
         nonlinear: str = "picard",
         newton_options: Mapping[str, Any] | None = None,
@@ -323,6 +346,14 @@ class TimeLoop:
         if picard_norm not in ("solution", "residual"):
             raise ValueError(f"picard_norm={picard_norm!r}: expected 'solution' or 'residual'")
         self.picard_norm = picard_norm
+        if picard_acceleration not in ("none", "anderson"):
+            raise ValueError(
+                f"picard_acceleration={picard_acceleration!r}: expected 'none' or 'anderson'"
+            )
+        self.picard_acceleration = picard_acceleration
+        self._mixer = (
+            AndersonMixer(self.comm, anderson_depth) if picard_acceleration == "anderson" else None
+        )
         if nonlinear not in ("picard", "newton"):
             raise ValueError(f"nonlinear={nonlinear!r}: expected 'picard' or 'newton'")
         self.nonlinear = nonlinear
@@ -561,7 +592,10 @@ class TimeLoop:
 
         Collective. The change is
         ``max(||u_k - u_{k-1}||_inf / ||u_k||_inf, ||p_k - p_{k-1}||_inf / ||p_k||_inf)``;
-        the rheology fields are updated after each linear solve.
+        the rheology fields are updated after each linear solve. With Anderson
+        acceleration they are updated at the mixed iterate, the next solve's input, and
+        at the solution where the iteration stops; a mixed iterate whose solution changed
+        more than the previous one restarts the mixer (a plain Picard step).
         """
         st = self.solver
         hist, its = [], []
@@ -569,18 +603,31 @@ class TimeLoop:
         u_old = st.u.x.array.copy()
         p_old = st.p.x.array.copy()
         names = [n for n in getattr(st, "field_names", {}).values() if n in self.swarm.fields]
+        mixer = self._mixer
+        if mixer is not None:
+            mixer.reset()
+            owned = [
+                f.function_space.dofmap.index_map.size_local * f.function_space.dofmap.index_map_bs
+                for f in (st.u, st.p)
+            ]
+            weights = None
         for k in range(1, self.picard_max_it + 1):
             info = st.solve_linear()  # raises on a diverged linear solve
             its.append(int(info["ksp_iterations"]))
-            before = [self.swarm.fields[n].copy() for n in names]
-            update(st.u, st.p)
-            # the fields the solver reads did not change (a linear problem): the next
-            # solve would repeat this one, so the step is converged after one solve
-            same = all(np.array_equal(b, self.swarm.fields[n]) for b, n in zip(before, names))
-            if names and self.comm.allreduce(int(same), op=MPI.MIN):
-                hist.append(0.0)
-                converged = True
-                break
+            # with mixing, the fields at a solution are needed only where the iteration
+            # stops (and at the first, to detect a linear problem): the next solve's
+            # input is the mixed iterate
+            lazy = mixer is not None and k > 1
+            if not lazy:
+                before = [self.swarm.fields[n].copy() for n in names]
+                update(st.u, st.p)
+                # the fields the solver reads did not change (a linear problem): the next
+                # solve would repeat this one, so the step is converged after one solve
+                same = all(np.array_equal(b, self.swarm.fields[n]) for b, n in zip(before, names))
+                if names and self.comm.allreduce(int(same), op=MPI.MIN):
+                    hist.append(0.0)
+                    converged = True
+                    break
             ch = []
             for new, old in ((st.u.x.array, u_old), (st.p.x.array, p_old)):
                 num = self.comm.allreduce(
@@ -590,11 +637,26 @@ class TimeLoop:
                 ch.append(num / den if den > 0 else 0.0)
             # the first iterate is measured against the previous step's solution
             hist.append(max(ch))
-            u_old[:] = st.u.x.array
-            p_old[:] = st.p.x.array
-            if hist[-1] < self.picard_rtol:
-                converged = True
+            converged = hist[-1] < self.picard_rtol
+            if lazy and (converged or k == self.picard_max_it):
+                update(st.u, st.p)
+            if converged:
                 break
+            if mixer is not None and k < self.picard_max_it:
+                if len(hist) > 1 and hist[-1] > hist[-2]:
+                    mixer.reset()  # the mixed iterate did worse: a plain step, fresh history
+                if weights is None:  # the first solution's scales, fixed over the step
+                    weights = [1.0 / d**2 if d > 0 else 1.0 for d in _change_scales(self.comm, st)]
+                x_new = mixer.mix([u_old, p_old], [st.u.x.array, st.p.x.array], owned, weights)
+                u_old[:] = x_new[0]
+                p_old[:] = x_new[1]
+                st.u.x.array[:] = x_new[0]
+                st.p.x.array[:] = x_new[1]
+                if lazy or mixer.last_gamma.size:
+                    update(st.u, st.p)
+            else:
+                u_old[:] = st.u.x.array
+                p_old[:] = st.p.x.array
         out = dict(st.last_info)
         out.update(
             picard_iterations=k,
