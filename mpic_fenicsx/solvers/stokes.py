@@ -552,6 +552,10 @@ class StokesSolver(NullSpaceMixin):
         """
         t0 = time.perf_counter()
         Ar, br = self.assemble()
+        return self._solve_assembled(Ar, br, t0)
+
+    def _solve_assembled(self, Ar, br, t0: float) -> dict:
+        """:meth:`solve_linear` on the system assembled last (``Ar``, ``br``). Collective."""
         ns_res = self._pressure_nullspace_residual() if self.pressure_nullspace else None
         if self.ksp is None:
             self._setup_ksp()
@@ -691,7 +695,13 @@ class StokesSolver(NullSpaceMixin):
         ksp_its = []
         t0 = time.perf_counter()
         for k in range(1, max_it + 1):
-            info = self.solve_linear()
+            # the residual of the last iterate assembled the system with the current
+            # fields: the next solve uses it instead of assembling the same matrix again
+            info = (
+                self.solve_linear()
+                if k == 1
+                else self._solve_assembled(self._Ar, self._br, time.perf_counter())
+            )
             ksp_its.append(info["ksp_iterations"])
             update_viscosity(self.u, self.p)
             res = self.residual()

@@ -462,7 +462,17 @@ def test_picard_and_newton_power_law():
     def update(u, p):
         sw.fields["eta_eff"][:] = sw.evaluate(viscosity(ufl.sym(ufl.grad(u))))
 
+    calls = []
+    assemble = Sp.assemble
+
+    def counted():
+        calls.append(1)
+        return assemble()
+
+    Sp.assemble = counted
     ip = Sp.solve(update_viscosity=update, rtol=1e-7, max_it=60)
+    # one assembly per iterate's residual; the next solve reuses it (not a second one)
+    assert len(calls) == ip["picard_iterations"] + 1
     Sn = StokesSolver(sw, bcs=shear, solver="direct")
     sw.fields["eta_eff"][:] = 1.0
     Sn.solve()  # Newton from the Newtonian solution
