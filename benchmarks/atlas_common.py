@@ -9,14 +9,14 @@ is recorded with its exception class and message, never as a number.
 from __future__ import annotations
 
 import contextlib
-import importlib.util
 import math
-import sys
 import time
 import warnings
 from pathlib import Path
 
 from mpi4py import MPI
+
+from loader import load_module  # noqa: F401  (re-exported to the atlas modules)
 
 ROOT = Path(__file__).resolve().parents[1]
 RUNS = {
@@ -30,17 +30,6 @@ def say(*a) -> None:
     """Print on rank 0 only, flushed."""
     if comm.rank == 0:
         print(*a, flush=True)
-
-
-def load_module(name: str, rel: str):
-    """Import a demo or benchmark file by path (demos/ is not a package)."""
-    if name in sys.modules:
-        return sys.modules[name]
-    spec = importlib.util.spec_from_file_location(name, ROOT / rel)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod
-    spec.loader.exec_module(mod)
-    return mod
 
 
 @contextlib.contextmanager

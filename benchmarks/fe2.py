@@ -404,11 +404,9 @@ def fig9_curves(size: str, refine_fem: bool) -> dict:
     curve (and, with ``refine_fem``, the FEM cell again at half the mesh size, to show
     how converged that reference is).
     """
-    import importlib.util
+    from loader import load_demo
 
-    spec = importlib.util.spec_from_file_location("ahss_rve", ROOT / "demos" / "ahss_rve.py")
-    demo = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(demo)
+    demo = load_demo("ahss_rve")
     prm = dict(demo.SIZES[size])
     out = {
         "size": size,

@@ -21,33 +21,24 @@ subduction ``medium`` (cases f and b) and shear bands ``small``, 8 steps, caps 8
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import time
 import warnings
-from pathlib import Path
 
 from mpi4py import MPI
 
 import numpy as np
+from loader import load_demo
 
 from mpic_fenicsx.solvers.bcs import periodic_x, simple_shear
 from mpic_fenicsx.solvers.stokes import StokesSolver
 from mpic_fenicsx.solvers.timestepping import TimeLoop
 
-DEMOS = Path(__file__).resolve().parents[1] / "demos"
 MODES = (("none", 0), ("anderson", 2), ("anderson", 5))
 
 
-def _demo(name: str):
-    spec = importlib.util.spec_from_file_location(f"demo_{name}_picard", DEMOS / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def _subduction_loop(comm, size: str, case: str, rtol: float, cap: int, mode: str, depth: int):
-    mod = _demo("subduction")
+    mod = load_demo("subduction")
     argv = ["--size", size, "--case", case, "--picard-rtol", str(rtol)]
     argv += ["--picard-max-it", str(cap), "--picard-acceleration", mode]
     argv += ["--anderson-depth", str(max(depth, 1))]
@@ -57,7 +48,7 @@ def _subduction_loop(comm, size: str, case: str, rtol: float, cap: int, mode: st
 
 
 def _shear_bands_loop(comm, size: str, rtol: float, cap: int, mode: str, depth: int):
-    mod = _demo("shear_bands")
+    mod = load_demo("shear_bands")
     args = mod.parse(["--size", size])
     cfg = dict(mod.SIZES[size])
     mesh = mod.make_mesh(comm, cfg)

@@ -30,35 +30,26 @@ The last line of stdout is one JSON object.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import statistics
 import time
 import warnings
-from pathlib import Path
 
 from mpi4py import MPI
 
 import numpy as np
+from loader import load_demo
 
 from mpic_fenicsx.solvers.bcs import free_slip, periodic_x, simple_shear
 from mpic_fenicsx.solvers.stokes import StokesSolver
 from mpic_fenicsx.solvers.timestepping import TimeLoop, configure_fieldsplit
 
-DEMOS = Path(__file__).resolve().parents[1] / "demos"
 SCENES = ("shear_bands", "subduction")
-
-
-def _demo(name: str):
-    spec = importlib.util.spec_from_file_location(f"demo_{name}_solvers", DEMOS / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def _shear_bands_state(comm, size: str):
     """The shear-band scene after its first Picard-converged step on MUMPS."""
-    mod = _demo("shear_bands")
+    mod = load_demo("shear_bands")
     args = mod.parse(["--size", size])
     cfg = dict(mod.SIZES[size], solver="direct")
     mesh = mod.make_mesh(comm, cfg)
@@ -80,7 +71,7 @@ def _shear_bands_state(comm, size: str):
 
 def _subduction_state(comm, size: str):
     """Subduction case f after its first Picard-converged step (dt = dt_e) on MUMPS."""
-    mod = _demo("subduction")
+    mod = load_demo("subduction")
     args = mod.parse(["--size", size, "--case", "f"])
     cfg = dict(mod.SIZES[size], solver="direct")
     par = mod.case_parameters("f")

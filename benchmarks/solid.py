@@ -48,7 +48,6 @@ Usage: ``python benchmarks/solid.py [--quick] [--case all|plate|cylinder] [--rou
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import math
 import time
@@ -57,23 +56,9 @@ from pathlib import Path
 from mpi4py import MPI
 
 import numpy as np
+from loader import load_demo, load_module
 
-_DEMO = Path(__file__).resolve().parents[1] / "demos" / "plate_with_hole.py"
 _TESTS = Path(__file__).resolve().parents[1] / "tests" / "solid"
-
-
-def _demo():
-    spec = importlib.util.spec_from_file_location("plate_with_hole_demo", _DEMO)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def _load(name: str, path: Path):
-    spec = importlib.util.spec_from_file_location(name, path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def _cylinder_solver(comm, cyl, nr, nt, p, q=4):
@@ -142,7 +127,7 @@ def _plain_tl_cylinder(comm, cyl, nr, nt, p, times, q=4) -> dict:
     import ufl
     from dolfinx import fem
 
-    psi = _load("solid_fem_equivalence", _TESTS / "test_fem_equivalence.py")._hencky_psi
+    psi = load_module("solid_fem_equivalence", _TESTS / "test_fem_equivalence.py")._hencky_psi
     msh, tags = cyl.quarter_annulus(comm, 1.0, 2.0, nr, nt)
     V = fem.functionspace(msh, ("Lagrange", 2, (2,)))
     u, v = fem.Function(V), ufl.TestFunction(V)
@@ -224,7 +209,7 @@ def cylinder(comm, quick: bool, rounds: int = 5) -> dict:
     """Lame error, follower Newton rate and time per Newton iteration vs plain DOLFINx."""
     from mpic_fenicsx.solvers.solid import newton_rates
 
-    cyl = _load("solid_cylinder", _TESTS / "cylinder.py")
+    cyl = load_module("solid_cylinder", _TESTS / "cylinder.py")
     n_lame = (12, 12) if quick else (24, 24)
     p = 1e-6
     s = _cylinder_solver(comm, cyl, *n_lame, p)
@@ -290,7 +275,7 @@ def cylinder(comm, quick: bool, rounds: int = 5) -> dict:
 
 def _plate(comm, args) -> dict:
     """Plate with a hole: particle counts and weight schemes against Gauss FEM."""
-    demo = _demo()
+    demo = load_demo("plate_with_hole")
     if args.quick:
         p = {"nr": 3, "nt": 4, "steps": 4}
         ppcs, schemes = (3, 6, 12), ("volume", "moment:1")

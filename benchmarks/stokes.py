@@ -57,7 +57,6 @@ Findings: ``docs/theory_stokes.md`` ("Solver").
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import itertools
 import json
 import math
@@ -70,6 +69,7 @@ from mpi4py import MPI
 import dolfinx
 import numpy as np
 import ufl
+from loader import load_demo
 
 from mpic_fenicsx import Swarm
 from mpic_fenicsx.materials.composite import Material, Rheology
@@ -165,22 +165,13 @@ def maxwell(ratio: float, steps: int = 3) -> dict:
 
 
 # ---------------------------------------------------------------------- 4
-def _demo():
-    path = Path(__file__).resolve().parents[1] / "demos" / "shear_bands.py"
-    spec = importlib.util.spec_from_file_location("demo_shear_bands", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["demo_shear_bands"] = mod
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def shear_scene():
     """The tiny shear-band scene of ``demos/shear_bands.py``. Collective.
 
     Returns:
         The demo module, its size configuration, the swarm and the rheology.
     """
-    demo = _demo()
+    demo = load_demo("shear_bands")
     args = demo.parse(["--size", "tiny"])
     cfg = demo.SIZES["tiny"]
     mesh = demo.make_mesh(comm, cfg)

@@ -24,7 +24,6 @@ Prints a table, then as the last line (rank 0) one JSON object
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import os
 import tempfile
@@ -36,18 +35,9 @@ from pathlib import Path
 from mpi4py import MPI
 
 import numpy as np
+from loader import load_demo
 
-DEMO = Path(__file__).resolve().parents[1] / "demos" / "subduction.py"
-
-
-def _demo():
-    spec = importlib.util.spec_from_file_location("demo_subduction_bench", DEMO)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-sub = _demo()
+sub = load_demo("subduction")
 
 
 def _wrap(obj, name: str, acc: dict, key: str) -> None:

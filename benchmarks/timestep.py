@@ -157,13 +157,9 @@ def box_loop(comm, n: int, per_cell: int, steps: int) -> dict:
 # --------------------------------------------------------------- subduction step
 def subduction_step(comm, size: str, steps: int) -> dict:
     """Per-step split of demos/subduction.py case f at a size, from the loop's records."""
-    import importlib.util
+    from loader import load_demo
 
-    spec = importlib.util.spec_from_file_location(
-        "demo_subduction_ts", ROOT / "demos" / "subduction.py"
-    )
-    sub = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(sub)
+    sub = load_demo("subduction")
     from mpic_fenicsx.quadrature.state import quadrature_state
 
     args = sub.parse(["--case", "f", "--size", size])
