@@ -244,8 +244,8 @@ class TimeLoop:
             the solution measure (:class:`~mpic_fenicsx.solvers.anderson.AndersonMixer`;
             the next iterate combines the last ``anderson_depth + 1`` solutions, and the
             particle fields are evaluated at it). The stopping test is the same: the
-            relative change from the input of a solve to its solution. Ignored with
-            ``picard_norm="residual"`` and with Newton.
+            relative change from the input of a solve to its solution. Needs
+            ``picard_norm="solution"`` and ``nonlinear="picard"`` (ValueError otherwise).
         anderson_depth: Number of residual differences the Anderson mixer keeps.
         on_picard_fail: ``"warn"`` (record ``picard_converged=False``, continue with the
             last iterate) or ``"raise"``. A diverged linear solve always raises.
@@ -349,6 +349,14 @@ class TimeLoop:
         if picard_acceleration not in ("none", "anderson"):
             raise ValueError(
                 f"picard_acceleration={picard_acceleration!r}: expected 'none' or 'anderson'"
+            )
+        if picard_acceleration == "anderson" and (
+            picard_norm != "solution" or nonlinear != "picard"
+        ):
+            raise ValueError(
+                f"picard_acceleration='anderson' accelerates the Picard iterations stopped by "
+                f"the solution change: it needs picard_norm='solution' and nonlinear='picard' "
+                f"(got picard_norm={picard_norm!r}, nonlinear={nonlinear!r})"
             )
         self.picard_acceleration = picard_acceleration
         self._mixer = (

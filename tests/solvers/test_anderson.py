@@ -142,3 +142,7 @@ def test_picard_acceleration_bad_input():
         _loop(picard_acceleration="aitken")
     with pytest.raises(ValueError, match="depth=0"):
         _loop(picard_acceleration="anderson", anderson_depth=0)
+    with pytest.raises(ValueError, match="picard_norm='residual'"):
+        _loop(picard_acceleration="anderson", picard_norm="residual")
+    with pytest.raises(ValueError, match="nonlinear='newton'"):
+        _loop(picard_acceleration="anderson", nonlinear="newton")
