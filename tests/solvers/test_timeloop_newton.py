@@ -6,54 +6,16 @@ from mpi4py import MPI
 
 import numpy as np
 import pytest
-from dolfinx import mesh
+from shear_box import shear_box_loop
 
-from mpic_fenicsx import Swarm
-from mpic_fenicsx.materials import Material, Rheology
-from mpic_fenicsx.solvers import StokesSolver, bcs
 from mpic_fenicsx.solvers.timestepping import TimeLoop
 
 COMM = MPI.COMM_WORLD
 
 
 def _loop(eta_vp=2.0, **kw):
-    """Viscoelastic-plastic (Drucker-Prager, softening, regularised) shear box with a weak disc."""
-    msh = mesh.create_rectangle(
-        COMM, [[0, 0], [4, 1]], [16, 4], mesh.CellType.triangle, diagonal=mesh.DiagonalType.crossed
-    )
-    sw = Swarm.fill(msh, 12, seed=5)
-    sw.set_weights("moment:1")
-    vep = dict(
-        eta=100.0,
-        rho=20.0,
-        mu=2e4,
-        friction=0.3,
-        softening=0.2,
-        eps_0=0.0,
-        eps_1=1.0,
-        eta_vp=eta_vp,
-    )
-    rh = Rheology(
-        [Material("sample", cohesion=90.0, **vep), Material("seed", cohesion=36.0, **vep)]
-    )
-    sw.add_field("material", dtype=np.int32)
-    x = sw.x
-    sw.fields["material"][:] = ((x[:, 0] - 2.0) ** 2 + (x[:, 1] - 0.5) ** 2 < 0.15**2).astype(
-        np.int32
-    )
-    rh.allocate(sw)
-    st = StokesSolver(sw, [bcs.simple_shear(0.5), bcs.periodic_x()], solver="direct")
-    return TimeLoop(
-        st,
-        rh,
-        courant=0.25,
-        dt_max=0.01,
-        dt_e=0.01,
-        relocate_policy="clamp",
-        progress=False,
-        nonlinear="newton",
-        **kw,
-    )
+    """The regularised yielding shear box (``shear_box``) solved by Newton."""
+    return shear_box_loop(eta_vp=eta_vp, nonlinear="newton", **kw)
 
 
 def test_newton_steps_converge_and_stress_history_builds():
