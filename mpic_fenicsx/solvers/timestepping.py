@@ -201,18 +201,6 @@ def restart_swarm(path: str | os.PathLike, mesh: dolfinx.mesh.Mesh):
     return Swarm.restart(str(Path(path) / "swarm"), mesh)
 
 
-def _change_scales(comm: MPI.Comm, solver) -> list[float]:
-    """``[max|u|, max|p|]`` over all ranks (the scales of the Picard change measure).
-
-    Collective.
-    """
-    out = []
-    for f in (solver.u, solver.p):
-        a = f.x.array
-        out.append(comm.allreduce(float(np.abs(a).max()) if a.size else 0.0, op=MPI.MAX))
-    return out
-
-
 # -------------------------------------------------------------------- loop
 class TimeLoop:
     """Time stepping of a :class:`~mpic_fenicsx.solvers.stokes.StokesSolver` scene.
@@ -636,13 +624,14 @@ class TimeLoop:
                     hist.append(0.0)
                     converged = True
                     break
-            ch = []
+            ch, scales = [], []
             for new, old in ((st.u.x.array, u_old), (st.p.x.array, p_old)):
                 num = self.comm.allreduce(
                     float(np.abs(new - old).max()) if new.size else 0.0, op=MPI.MAX
                 )
                 den = self.comm.allreduce(float(np.abs(new).max()) if new.size else 0.0, op=MPI.MAX)
                 ch.append(num / den if den > 0 else 0.0)
+                scales.append(den)
             # the first iterate is measured against the previous step's solution
             hist.append(max(ch))
             converged = hist[-1] < self.picard_rtol
@@ -654,7 +643,7 @@ class TimeLoop:
                 if len(hist) > 1 and hist[-1] > hist[-2]:
                     mixer.reset()  # the mixed iterate did worse: a plain step, fresh history
                 if weights is None:  # the first solution's scales, fixed over the step
-                    weights = [1.0 / d**2 if d > 0 else 1.0 for d in _change_scales(self.comm, st)]
+                    weights = [1.0 / d**2 if d > 0 else 1.0 for d in scales]
                 x_new = mixer.mix([u_old, p_old], [st.u.x.array, st.p.x.array], owned, weights)
                 u_old[:] = x_new[0]
                 p_old[:] = x_new[1]

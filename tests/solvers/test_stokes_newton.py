@@ -11,11 +11,10 @@ from mpi4py import MPI
 import numpy as np
 import pytest
 import ufl
-from dolfinx import fem, mesh
+from dolfinx import fem
+from shear_box import shear_box_solver
 
-from mpic_fenicsx import Swarm
-from mpic_fenicsx.materials import Material, Rheology
-from mpic_fenicsx.solvers import StokesSolver, bcs
+from mpic_fenicsx.materials import Material
 
 COMM = MPI.COMM_WORLD
 
@@ -30,23 +29,12 @@ def _max(a):
 
 
 def _problem(eta_vp: float):
-    msh = mesh.create_rectangle(
-        COMM, [[0, 0], [4, 1]], [16, 4], mesh.CellType.triangle, diagonal=mesh.DiagonalType.crossed
+    sw, rh, st = shear_box_solver(
+        [
+            Material("sample", eta=100.0, rho=20.0, cohesion=90.0, friction=0.3, eta_vp=eta_vp),
+            Material("seed", eta=100.0, rho=20.0, cohesion=36.0, friction=0.3, eta_vp=eta_vp),
+        ]
     )
-    sw = Swarm.fill(msh, 12, seed=5)
-    sw.set_weights("moment:1")
-    mats = [
-        Material("sample", eta=100.0, rho=20.0, cohesion=90.0, friction=0.3, eta_vp=eta_vp),
-        Material("seed", eta=100.0, rho=20.0, cohesion=36.0, friction=0.3, eta_vp=eta_vp),
-    ]
-    rh = Rheology(mats)
-    sw.add_field("material", dtype=np.int32)
-    x = sw.x
-    sw.fields["material"][:] = ((x[:, 0] - 2.0) ** 2 + (x[:, 1] - 0.5) ** 2 < 0.15**2).astype(
-        np.int32
-    )
-    rh.allocate(sw)
-    st = StokesSolver(sw, [bcs.simple_shear(0.5), bcs.periodic_x()], solver="direct")
     coeffs = {"material": sw.ufl_field("material"), "p": st.p}
     st.solve()  # the viscous solution: the common initial guess
     return sw, rh, st, lambda D: rh.ufl_viscosity(D, coeffs)
