@@ -90,7 +90,8 @@ def test_anderson_picard_reaches_the_plain_solution_in_fewer_iterations():
     its_p = sum(r["picard_iterations"] for r in rp)
     its_a = sum(r["picard_iterations"] for r in ra)
     # measured (serial): plain 167, Anderson 57 Picard iterations over the three steps
-    # (1 + 41 + 125 and 1 + 18 + 38; at rtol 1e-5 plain Picard stalls at 2.3e-5 in step 3)
+    # (1 + 41 + 125 and 1 + 18 + 38; at rtol 1e-5 plain Picard does not converge in 200
+    # iterations of step 3, Anderson takes 1 + 23 + 61)
     assert its_a < 0.5 * its_p
     # both stop at a change of 1e-4 from a slow contraction, so they differ by more than
     # that: measured 5.1e-4 in u, 2.8e-3 in eta_eff, 1.7e-5 in ||u||
