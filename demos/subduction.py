@@ -168,13 +168,16 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--t-end", type=float, default=None, help="time cap [t0]")
     p.add_argument("--solver", choices=["direct", "fieldsplit"], default=None)
     p.add_argument("--courant", type=float, default=0.25)
-    p.add_argument("--picard-rtol", type=float, default=1e-2)
-    p.add_argument("--picard-max-it", type=int, default=8)
+    # 1e-2 biases the steady rates (v_P +10 %, v_T halved in case f); from 1e-3 on they
+    # agree to 1 %, and Anderson mixing makes 1e-3 cost 0.6-0.8 of plain Picard's time
+    p.add_argument("--picard-rtol", type=float, default=1e-3)
+    p.add_argument("--picard-max-it", type=int, default=40)
     p.add_argument(
         "--picard-acceleration",
         choices=["none", "anderson"],
-        default="none",
-        help="Anderson acceleration of the Picard iterations (TimeLoop picard_acceleration)",
+        default="anderson",
+        help="Anderson acceleration of the Picard iterations (TimeLoop picard_acceleration; "
+        "none: plain Picard)",
     )
     p.add_argument("--anderson-depth", type=int, default=2)
     p.add_argument(
@@ -345,9 +348,9 @@ class Scene:
             population=self.pc,
             picard_rtol=args.picard_rtol,
             picard_max_it=args.picard_max_it,
-            picard_acceleration=getattr(args, "picard_acceleration", "none"),
-            anderson_depth=getattr(args, "anderson_depth", 2),
-            nonlinear=getattr(args, "nonlinear", "picard"),
+            picard_acceleration=args.picard_acceleration,
+            anderson_depth=args.anderson_depth,
+            nonlinear=args.nonlinear,
             output=out,
             output_every=0,
             relocate_policy="clamp",

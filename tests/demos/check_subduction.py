@@ -4,21 +4,21 @@ import itertools
 import math
 
 # Measured on 1, 2 and 3 ranks (36 x 6 squares x 4 P2-P1 triangles, 8 particles per
-# triangle, dt = dt_e = 2.22 t0); they agree to 1e-12. The divergence terms are
-# integrated by Gauss (StokesSolver's default), so the constant pressure is an exact
-# null vector of the closed box. While div v was integrated at the particles it was
-# not, the pinned solution carried an artefact next to the pin, and the numbers were
-# tip depth 0.27394403782, trench 4.2152849786, Wi 2.4164886658, v_plate 8.9913210262e-04,
-# v_trench 1.5380862588e-03.
-TIP_DEPTH = (0.25115139382, 0.27331295027)  # initial, after 4 steps
+# triangle, dt = dt_e = 2.22 t0, Anderson-mixed Picard to a solution change of 1e-3);
+# they agree to 1e-12. The divergence terms are integrated by Gauss (StokesSolver's
+# default), so the constant pressure is an exact null vector of the closed box. With
+# plain Picard to 1e-2 (the earlier default) the numbers were tip depth 0.27331295027,
+# trench 4.2147075084, Wi 2.0618968677, v_plate 9.3519494528e-04, v_trench
+# 1.6356750234e-03: the tip and Wi move by 1e-3 and 2e-3, the trench rate by 3 %.
+TIP_DEPTH = (0.25115139382, 0.27302820215)  # initial, after 4 steps
 TRENCH_X = (
     4.2294565917,
-    4.2147075084,
+    4.2150607240,
 )  # slab at 125 km depth: the bent tip steepens, the trench retreats
-WI_CORE_MAX = 2.0618968677
-V_PLATE = 9.3519494528e-04  # mean over the window (4 steps)
-V_TRENCH = 1.6356750234e-03  # retreat: minus the least-squares slope of x_T over the window
-RTOL = 1e-8  # round-off, amplified by Picard stopping at a solution change of 1e-2
+WI_CORE_MAX = 2.0577921391
+V_PLATE = 9.3537633488e-04  # mean over the window (4 steps)
+V_TRENCH = 1.5855881293e-03  # retreat: minus the least-squares slope of x_T over the window
+RTOL = 1e-8  # round-off, amplified by Picard stopping at a solution change of 1e-3
 
 
 def check(s: dict) -> None:
