@@ -30,10 +30,6 @@ from mpi4py import MPI
 import numpy as np
 from loader import load_demo
 
-from mpic_fenicsx.solvers.bcs import periodic_x, simple_shear
-from mpic_fenicsx.solvers.stokes import StokesSolver
-from mpic_fenicsx.solvers.timestepping import TimeLoop
-
 MODES = (("none", 0), ("anderson", 2), ("anderson", 5))
 
 
@@ -49,27 +45,13 @@ def _subduction_loop(comm, size: str, case: str, rtol: float, cap: int, mode: st
 
 def _shear_bands_loop(comm, size: str, rtol: float, cap: int, mode: str, depth: int):
     mod = load_demo("shear_bands")
-    args = mod.parse(["--size", size])
+    argv = ["--size", size, "--picard-rtol", str(rtol), "--picard-max-it", str(cap)]
+    argv += ["--picard-acceleration", mode, "--anderson-depth", str(max(depth, 1))]
+    args = mod.parse(argv)
     cfg = dict(mod.SIZES[size])
     mesh = mod.make_mesh(comm, cfg)
     sw, rheology, _ = mod.build_scene(mesh, args, cfg, mod.LX / cfg["nx"])
-    solver = StokesSolver(
-        sw, [simple_shear(mod.LY / 2), periodic_x()], elements="P2-P1", solver=cfg["solver"]
-    )
-    return TimeLoop(
-        solver,
-        rheology,
-        courant=args.courant,
-        dt_max=cfg["dt_max"],
-        dt_e=cfg["dt_max"],
-        order=2,
-        relocate_policy="clamp",
-        picard_rtol=rtol,
-        picard_max_it=cap,
-        picard_acceleration=mode,
-        anderson_depth=max(depth, 1),
-        progress=False,
-    )
+    return mod.make_loop(mod.make_solver(sw, cfg), rheology, args, cfg)
 
 
 def _gmax(comm, a: np.ndarray) -> float:

@@ -40,9 +40,8 @@ from mpi4py import MPI
 import numpy as np
 from loader import load_demo
 
-from mpic_fenicsx.solvers.bcs import free_slip, periodic_x, simple_shear
 from mpic_fenicsx.solvers.stokes import StokesSolver
-from mpic_fenicsx.solvers.timestepping import TimeLoop, configure_fieldsplit
+from mpic_fenicsx.solvers.timestepping import configure_fieldsplit
 
 SCENES = ("shear_bands", "subduction")
 
@@ -54,17 +53,9 @@ def _shear_bands_state(comm, size: str):
     cfg = dict(mod.SIZES[size], solver="direct")
     mesh = mod.make_mesh(comm, cfg)
     sw, rheology, _ = mod.build_scene(mesh, args, cfg, mod.LX / cfg["nx"])
-    bcs = [simple_shear(mod.LY / 2), periodic_x()]
-    direct = StokesSolver(sw, bcs, elements="P2-P1", solver="direct")
-    loop = TimeLoop(
-        direct,
-        rheology,
-        dt_max=cfg["dt_max"],
-        dt_e=cfg["dt_max"],
-        picard_rtol=args.picard_rtol,
-        picard_max_it=args.picard_max_it,
-        progress=False,
-    )
+    direct = mod.make_solver(sw, cfg)
+    bcs = direct.bcs
+    loop = mod.make_loop(direct, rheology, args, cfg)
     info = loop.solve(cfg["dt_max"])
     return sw, bcs, direct, info, int(mesh.topology.index_map(2).size_global)
 
@@ -78,7 +69,7 @@ def _subduction_state(comm, size: str):
     scene = mod.Scene(comm, cfg, par, args, None)
     info = scene.loop.solve(par["dt_e"])
     cells = int(scene.mesh.topology.index_map(2).size_global)
-    return scene.swarm, [free_slip("all")], scene.solver, info, cells
+    return scene.swarm, scene.solver.bcs, scene.solver, info, cells
 
 
 def _gmax(comm, a: np.ndarray) -> float:

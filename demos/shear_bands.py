@@ -299,6 +299,46 @@ def build_scene(mesh, args, cfg, h: float, restart: str | None = None):
     return sw, rheology, scene
 
 
+def make_solver(swarm, cfg) -> StokesSolver:
+    """The scene's Stokes solver: simple shear between the walls, periodic in x.
+
+    The walls at +-LY/2 move so that the mean velocity gradient is 1.
+    """
+    bcs = [simple_shear(LY / 2), periodic_x()]
+    return StokesSolver(swarm, bcs, elements="P2-P1", solver=cfg["solver"])
+
+
+# %% [markdown]
+# The elastic time step equals the largest time step (``mu dt_e / eta = 10^6 · dt /
+# 100 >= 20``: the sample is nearly viscous before yielding, as in the paper). The
+# Courant number is small because the bands localise the velocity jumps.
+
+
+# %%
+def make_loop(solver: StokesSolver, rheology: Rheology, args, cfg, **options) -> TimeLoop:
+    """The scene's time loop from the parsed options.
+
+    ``options`` add to or override the TimeLoop arguments (population control, output,
+    progress).
+    """
+    kw = dict(
+        courant=args.courant,
+        dt_max=cfg["dt_max"],
+        dt_e=cfg["dt_max"],
+        order=2,
+        # a particle that an RK stage carries across a wall stays in the box
+        relocate_policy="clamp",
+        picard_rtol=args.picard_rtol,
+        picard_max_it=args.picard_max_it,
+        picard_acceleration=args.picard_acceleration,
+        anderson_depth=args.anderson_depth,
+        nonlinear=args.nonlinear,
+        progress=False,
+    )
+    kw.update(options)
+    return TimeLoop(solver, rheology, **kw)
+
+
 # %% [markdown]
 # ## Band orientation
 #
@@ -570,9 +610,7 @@ def main(argv=None) -> dict:
             demo_state = json.loads((Path(args.restart) / "shear_bands.json").read_text())
             store = demo_state["snapshots"]
         n0 = comm.bcast(demo_state["particles_initial"] if demo_state else None, root=0)
-    # mean velocity gradient 1: walls at +-LY/2
-    bcs = [simple_shear(LY / 2), periodic_x()]
-    solver = StokesSolver(swarm, bcs, elements="P2-P1", solver=cfg["solver"])
+    solver = make_solver(swarm, cfg)
     pc = PopulationControl(cfg["per_cell"] * 3 // 4, 2 * cfg["per_cell"], seed=args.seed)
     snaps = sorted(s for s in args.snapshots if s <= strain_end * (1 + 1e-9))
 
@@ -590,27 +628,12 @@ def main(argv=None) -> dict:
             (ck / "shear_bands.json").write_text(json.dumps(state))
         comm.barrier()
 
-    # %% [markdown]
-    # The elastic time step equals the largest time step (``mu dt_e / eta = 10^6 · dt /
-    # 100 >= 20``: the sample is nearly viscous before yielding, as in the paper). The
-    # Courant number is small because the bands localise the velocity jumps.
-
-    # %%
-    loop = TimeLoop(
+    loop = make_loop(
         solver,
         rheology,
-        courant=args.courant,
-        dt_max=cfg["dt_max"],
-        dt_e=cfg["dt_max"],
-        order=2,
+        args,
+        cfg,
         population=pc,
-        # a particle that an RK stage carries across a wall stays in the box
-        relocate_policy="clamp",
-        picard_rtol=args.picard_rtol,
-        picard_max_it=args.picard_max_it,
-        picard_acceleration=getattr(args, "picard_acceleration", "none"),
-        anderson_depth=getattr(args, "anderson_depth", 2),
-        nonlinear=args.nonlinear,
         output=out,
         output_times=snaps,
         on_output=[on_output],
