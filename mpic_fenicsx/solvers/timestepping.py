@@ -894,68 +894,118 @@ class TimeLoop:
     def _pc(self):
         return self.population if self.population is not None else self.swarm.population_control
 
-    def checkpoint(self, path: str | os.PathLike) -> Path:
+    def checkpoint(self, path: str | os.PathLike, user_data: dict | None = None) -> Path:
         """Save the whole state to directory ``path`` (collective).
 
         Files: ``swarm/`` (every particle and field, exactly: one file per rank and an
-        index, see :mod:`mpic_fenicsx.swarm.checkpoint`), ``state.npz`` (rank 0: u and p
-        keyed by dof coordinates, time, step count, population-control counters,
-        records).
+        index, see :mod:`mpic_fenicsx.swarm.checkpoint`), ``state_<token>.npz`` (rank 0:
+        u and p keyed by dof coordinates, time, step count, population-control
+        counters, records, ``user_data``). The swarm's index names the state file and
+        is replaced last, atomically, so a checkpoint overwritten in place is either
+        the old one or the new one whole, whenever the run is stopped; the old state
+        file is deleted after that.
+
+        Args:
+            path: The checkpoint directory (created if needed).
+            user_data: JSON-serialisable data of the caller (a demo's diagnostics),
+                saved with the state and returned by :meth:`restore`.
+
+        Returns:
+            The checkpoint directory.
+
+        Raises:
+            OSError: (on every rank) a file could not be written.
+            TypeError: (on every rank) ``user_data`` is not a JSON-serialisable dict.
         """
+        import secrets
+
+        from mpic_fenicsx.parallel import agreed
+
         path = Path(path)
-        if self.comm.rank == 0:
-            path.mkdir(parents=True, exist_ok=True)
-        self.comm.barrier()
-        self.swarm.checkpoint(str(path / "swarm"))
+        comm = self.comm
+        token = comm.bcast(secrets.token_hex(6) if comm.rank == 0 else None, root=0)
+        name = f"state_{token}.npz"
         du = function_by_coordinates(self.solver.u)
         dp = function_by_coordinates(self.solver.p)
         pc = self._pc()
-        if self.comm.rank == 0:
-            from mpic_fenicsx.compat import versions
+        with agreed(comm, f"TimeLoop.checkpoint({str(path)!r})"):
+            if comm.rank == 0:
+                from mpic_fenicsx.compat import versions
 
-            meta = {
-                "state_version": _STATE_VERSION,
-                "t": self.t,
-                "step_count": self.step_count,
-                "solved": self._solved,
-                "population": None
-                if pc is None
-                else {"calls": pc.calls, "totals": dict(pc.totals)},
-                "records": self.records,
-                "outputs": self.outputs,
-                "ranks": self.comm.size,
-                "versions": versions(),
-            }
-            tmp = path / "state.tmp.npz"
-            np.savez(
-                tmp,
-                meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8),
-                u_coords=du["coords"],
-                u_values=du["values"],
-                p_coords=dp["coords"],
-                p_values=dp["values"],
-            )
-            os.replace(tmp, path / "state.npz")
-        self.comm.barrier()
+                if user_data is not None and not isinstance(user_data, dict):
+                    raise TypeError(f"user_data must be a dict, got {type(user_data).__name__}")
+                meta = {
+                    "state_version": _STATE_VERSION,
+                    "t": self.t,
+                    "step_count": self.step_count,
+                    "solved": self._solved,
+                    "population": None
+                    if pc is None
+                    else {"calls": pc.calls, "totals": dict(pc.totals)},
+                    "records": self.records,
+                    "outputs": self.outputs,
+                    "ranks": comm.size,
+                    "versions": versions(),
+                    "user_data": user_data,
+                }
+                try:
+                    blob = json.dumps(meta).encode()
+                except (TypeError, ValueError) as e:
+                    raise TypeError(f"user_data is not JSON-serialisable: {e}") from e
+                path.mkdir(parents=True, exist_ok=True)
+                tmp = path / f"state_{token}.tmp.npz"
+                np.savez(
+                    tmp,
+                    meta=np.frombuffer(blob, dtype=np.uint8),
+                    u_coords=du["coords"],
+                    u_values=du["values"],
+                    p_coords=dp["coords"],
+                    p_values=dp["values"],
+                )
+                os.replace(tmp, path / name)
+        try:
+            self.swarm.checkpoint(str(path / "swarm"), extra={"loop_state": name})
+        except BaseException:
+            if comm.rank == 0:
+                (path / name).unlink(missing_ok=True)
+            raise
+        if comm.rank == 0:  # the index names the new state file now
+            for old in path.glob("state*.npz"):
+                if old.name != name:
+                    old.unlink(missing_ok=True)
+        comm.barrier()
         return path
 
-    def restore(self, path: str | os.PathLike) -> None:
+    def restore(self, path: str | os.PathLike) -> dict | None:
         """Load u, p, time, step count, population counters and records of :meth:`checkpoint`.
 
         Collective. The loop must be built on the restored swarm.
+
+        Returns:
+            The ``user_data`` given to :meth:`checkpoint` (None if none), on every rank.
         """
         path = Path(path)
         data = None
         err = None
+        state = path / "state.npz"  # the name before the swarm index named it
         if self.comm.rank == 0:
+            from mpic_fenicsx.swarm.checkpoint import read_extra
+
             try:
-                with np.load(path / "state.npz") as f:
+                extra = read_extra(path / "swarm") or {}
+                if "loop_state" in extra:
+                    state = path / str(extra["loop_state"])
+                with np.load(state) as f:
                     data = {k: f[k] for k in f.files}
-            except FileNotFoundError as e:
+            except Exception as e:  # raised on every rank below, not on rank 0 alone
                 err = e
-        err = self.comm.bcast(err, root=0)
+        state, err = self.comm.bcast((state, err), root=0)
+        if isinstance(err, FileNotFoundError):
+            raise FileNotFoundError(f"no time-loop checkpoint at {state}") from err
         if err is not None:
-            raise FileNotFoundError(f"no time-loop checkpoint at {path / 'state.npz'}") from err
+            raise ValueError(
+                f"time-loop checkpoint {state} cannot be read ({type(err).__name__}: {err})"
+            ) from err
         meta = json.loads(data.pop("meta").tobytes().decode()) if self.comm.rank == 0 else None
         meta = self.comm.bcast(meta, root=0)
         if meta.get("state_version") != _STATE_VERSION:
@@ -986,6 +1036,7 @@ class TimeLoop:
                 )
             pc.calls = int(meta["population"]["calls"])
             pc.totals.update(dict(meta["population"]["totals"]))
+        return meta.get("user_data")
 
     # ------------------------------------------------------------ summary
     def summary(self) -> dict[str, Any]:

@@ -51,6 +51,7 @@ __all__ = [
     "INDEX_NAME",
     "checkpoint",
     "mesh_fingerprint",
+    "read_extra",
     "restart",
 ]
 
@@ -178,7 +179,7 @@ def _old_pieces(d: Path) -> list[str]:
 
 
 # ------------------------------------------------------------- checkpoint
-def checkpoint(swarm, path: str | os.PathLike) -> Path:
+def checkpoint(swarm, path: str | os.PathLike, extra: dict | None = None) -> Path:
     """Save every particle and field exactly: one file per rank and an index.
 
     Collective. Every rank writes its own particles (no rank holds more); rank 0
@@ -194,18 +195,30 @@ def checkpoint(swarm, path: str | os.PathLike) -> Path:
     Args:
         swarm: The swarm.
         path: The checkpoint directory (created if needed; rank 0's path is used).
+        extra: JSON-serialisable data stored in the index (rank 0's), so that it becomes
+            current together with the particles (:func:`read_extra`); files that belong
+            to the checkpoint can be named here and written before it.
 
     Returns:
         The checkpoint directory, the same on every rank.
 
     Raises:
         OSError: (or a subclass, on every rank) a file could not be written.
+        TypeError: (on every rank) ``extra`` is not a JSON-serialisable dict.
         ValueError: the ranks hold different particle fields.
     """
     from mpic_fenicsx.compat import versions
 
     comm = swarm.comm
     d = Path(comm.bcast(str(Path(path)) if comm.rank == 0 else None, root=0)).absolute()
+    with agreed(comm, "checkpoint extra"):
+        if comm.rank == 0 and extra is not None:
+            if not isinstance(extra, dict):
+                raise TypeError(f"extra must be a dict, got {type(extra).__name__}")
+            try:
+                json.dumps(extra)
+            except (TypeError, ValueError) as e:
+                raise TypeError(f"extra is not JSON-serialisable: {e}") from e
     swarm._check_same_fields("checkpoint")
     swarm._agree_removed()
     fp = mesh_fingerprint(swarm.mesh)
@@ -248,6 +261,7 @@ def checkpoint(swarm, path: str | os.PathLike) -> Path:
                     "ranks": comm.size,
                     "weight_scheme": swarm._attached.get("weight_scheme"),
                     "population_control": _population_spec(swarm.population_control),
+                    "extra": extra,
                 }
                 old = _old_pieces(d)
                 write_atomically(d / INDEX_NAME, json.dumps(meta, indent=1) + "\n")
@@ -262,6 +276,25 @@ def checkpoint(swarm, path: str | os.PathLike) -> Path:
                 (d / name).unlink(missing_ok=True)
     comm.barrier()
     return d
+
+
+def read_extra(path: str | os.PathLike) -> dict | None:
+    """The ``extra`` data of the checkpoint at ``path`` (None if it has none).
+
+    Not collective: it reads the index on the calling rank.
+
+    Raises:
+        FileNotFoundError: no checkpoint at ``path``.
+        ValueError: the index is not JSON.
+    """
+    index = _resolve(path) / INDEX_NAME
+    if not index.exists():
+        raise FileNotFoundError(f"no checkpoint at {index.parent}: it has no {INDEX_NAME}")
+    try:
+        meta = json.loads(index.read_text())
+    except (UnicodeDecodeError, ValueError) as e:
+        raise ValueError(f"{index} is not a checkpoint index: {e}") from e
+    return meta.get("extra") if isinstance(meta, dict) else None
 
 
 # ----------------------------------------------------------------- restart

@@ -574,12 +574,17 @@ class Swarm(SwarmRelocation):
 
         return write_vtx(self, path, t, engine=engine)
 
-    def checkpoint(self, path: str):
+    def checkpoint(self, path: str, extra: dict | None = None):
         """Save every particle and field exactly: one file per rank and an index.
 
         Collective (it also agrees :attr:`removed_total`, so that the checkpoint counts
         the particles removed by local :meth:`remove` calls). See
         :func:`mpic_fenicsx.swarm.checkpoint.checkpoint`.
+
+        Args:
+            path: The checkpoint directory.
+            extra: JSON-serialisable data stored in the index
+                (:func:`mpic_fenicsx.swarm.checkpoint.read_extra`).
 
         Returns:
             The checkpoint directory.
@@ -587,7 +592,7 @@ class Swarm(SwarmRelocation):
         from mpic_fenicsx.swarm.checkpoint import checkpoint
 
         self._agree_removed()
-        return checkpoint(self, path)
+        return checkpoint(self, path, extra=extra)
 
     @classmethod
     def restart(cls, path: str, mesh: dolfinx.mesh.Mesh) -> Swarm:

@@ -200,6 +200,49 @@ def test_restart_equals_continuous_run(tmp_path):
         assert np.allclose(got_u["values"], ref_u["values"], rtol=0, atol=1e-10)
 
 
+def test_checkpoint_in_place_is_old_or_new_whole(tmp_path, monkeypatch):
+    """Overwriting a checkpoint: the new one replaces the old whole (one state file,
+    user_data returned); a write stopped after the state file and before the swarm's
+    index (a full disk on the last rank) raises on every rank and leaves the old
+    checkpoint restorable with its own step count, data and particles."""
+    path = comm.bcast(tmp_path, root=0) / "ckpt"
+    mesh = _mesh()
+    swarm, _, loop = _scene(mesh, population=False)
+    loop.run(steps=1)
+    loop.checkpoint(path, user_data={"history": [1.5]})
+    x1 = _by_id(swarm, [])["x"]
+    loop.run(steps=1)
+    loop.checkpoint(path, user_data={"history": [1.5, 2.5]})
+    if comm.rank == 0:
+        assert len(list(path.glob("state*.npz"))) == 1
+    _, _, loop2 = _scene(mesh, swarm=restart_swarm(path, mesh), population=False)
+    assert loop2.restore(path) == {"history": [1.5, 2.5]} and loop2.step_count == 2
+
+    loop.run(steps=1)
+    bad = comm.size - 1
+    if comm.rank == bad:
+
+        def full_disk(file, *args, **kwargs):
+            raise OSError(28, "No space left on device")
+
+        monkeypatch.setattr(np, "save", full_disk)
+    with pytest.raises(OSError, match="No space left on device"):
+        loop.checkpoint(path, user_data={"history": [1.5, 2.5, 3.5]})
+    monkeypatch.undo()
+    comm.barrier()
+    if comm.rank == 0:
+        assert len(list(path.glob("state*.npz"))) == 1  # the new state file is gone
+    sw3 = restart_swarm(path, mesh)
+    _, _, loop3 = _scene(mesh, swarm=sw3, population=False)
+    assert loop3.restore(path) == {"history": [1.5, 2.5]} and loop3.step_count == 2
+    assert not np.array_equal(_by_id(sw3, [])["x"], x1)  # step 2's particles, not step 1's
+
+    with pytest.raises(TypeError, match="JSON"):
+        loop.checkpoint(path, user_data={"f": object()})
+    _, _, loop4 = _scene(mesh, swarm=restart_swarm(path, mesh), population=False)
+    assert loop4.restore(path)["history"] == [1.5, 2.5]
+
+
 def test_bad_arguments():
     mesh = _mesh()
     _swarm, solver, _ = _scene(mesh, population=False)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from mpic_fenicsx.swarm import Swarm
-from mpic_fenicsx.swarm.io import checkpoint, restart, write
+from mpic_fenicsx.swarm.io import checkpoint, read_extra, restart, write
 
 comm = MPI.COMM_WORLD
 
@@ -297,6 +297,20 @@ def test_checkpoint_replaces_the_previous_one(shared_tmp):
         assert len(now) == comm.size and not set(now) & set(first)
     for a, b in zip(all_by_id(restart(d, s.mesh)), all_by_id(s)):
         assert np.array_equal(a, b)
+
+
+def test_checkpoint_extra_is_in_the_index(shared_tmp):
+    """``extra`` comes back from read_extra on every rank; one that JSON cannot hold
+    raises TypeError on every rank and leaves the checkpoint as it was."""
+    s = make_swarm(comm)
+    d = checkpoint(s, shared_tmp / "extra", extra={"state": "s_1.npz", "n": [1, 2]})
+    assert read_extra(d) == {"state": "s_1.npz", "n": [1, 2]}
+    with pytest.raises(TypeError, match="JSON-serialisable"):
+        checkpoint(s, d, extra={"bad": {1, 2}})
+    with pytest.raises(TypeError, match="must be a dict"):
+        checkpoint(s, d, extra=[1])
+    assert read_extra(d) == {"state": "s_1.npz", "n": [1, 2]}
+    assert read_extra(checkpoint(s, shared_tmp / "no_extra")) is None
 
 
 @pytest.mark.parametrize(
