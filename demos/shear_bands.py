@@ -602,14 +602,7 @@ def main(argv=None) -> dict:
     h = LX / cfg["nx"]
     swarm, rheology, scene = build_scene(mesh, args, cfg, h, restart=args.restart)
     n0 = swarm.num_global
-    store: list = []
-    if args.restart is not None:
-        # the snapshots so far and the initial particle count (rank 0 keeps the store)
-        demo_state = None
-        if comm.rank == 0:
-            demo_state = json.loads((Path(args.restart) / "shear_bands.json").read_text())
-            store = demo_state["snapshots"]
-        n0 = comm.bcast(demo_state["particles_initial"] if demo_state else None, root=0)
+    store: list = []  # the snapshots so far (rank 0's are the store)
     solver = make_solver(swarm, cfg)
     pc = PopulationControl(cfg["per_cell"] * 3 // 4, 2 * cfg["per_cell"], seed=args.seed)
     snaps = sorted(s for s in args.snapshots if s <= strain_end * (1 + 1e-9))
@@ -622,11 +615,9 @@ def main(argv=None) -> dict:
                 (out / "snapshots_partial.json").write_text(json.dumps(store))
 
     def checkpoint(loop):
-        ck = loop.checkpoint(out / "checkpoint")
-        if comm.rank == 0:
-            state = {"snapshots": store, "particles_initial": n0}
-            (ck / "shear_bands.json").write_text(json.dumps(state))
-        comm.barrier()
+        # rank 0 holds the snapshots; the state is saved with the loop's, in one commit
+        state = {"snapshots": store, "particles_initial": n0} if comm.rank == 0 else None
+        loop.checkpoint(out / "checkpoint", user_data=state)
 
     loop = make_loop(
         solver,
@@ -642,7 +633,16 @@ def main(argv=None) -> dict:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # unconverged Picard steps are counted
         if args.restart is not None:
-            loop.restore(args.restart)
+            demo_state = loop.restore(args.restart)
+            if demo_state is None:  # written before the state was saved with the loop's
+                demo_state = comm.bcast(
+                    json.loads((Path(args.restart) / "shear_bands.json").read_text())
+                    if comm.rank == 0
+                    else None,
+                    root=0,
+                )
+            store = demo_state["snapshots"] if comm.rank == 0 else []
+            n0 = demo_state["particles_initial"]
         if args.checkpoint_every:
             while loop.run(t_end=strain_end, steps=args.checkpoint_every, desc="shear_bands"):
                 checkpoint(loop)

@@ -206,6 +206,13 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument(
         "--checkpoint-at", type=int, default=None, help="write a checkpoint after this step"
     )
+    p.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=0,
+        help="write OUTPUT/<case>/checkpoint every this many steps, in place (0: never); "
+        "continue a stopped run with --restart OUTPUT/<case>/checkpoint",
+    )
     p.add_argument("--restart", default=None, help="continue from a checkpoint directory")
     p.add_argument("--no-figures", action="store_true")
     p.add_argument(
@@ -221,7 +228,10 @@ def parse(argv=None) -> argparse.Namespace:
     )
     p.add_argument("--output", default="output/subduction")
     p.add_argument("--no-progress", action="store_true")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.checkpoint_every < 0:
+        raise ValueError(f"--checkpoint-every={args.checkpoint_every} must be >= 0")
+    return args
 
 
 # %% [markdown]
@@ -356,8 +366,8 @@ class Scene:
             relocate_policy="clamp",
             progress=False,
         )
-        if restart is not None:
-            self.loop.restore(restart)
+        #: what the checkpoint's caller saved with it (the diagnostics history)
+        self.restored = self.loop.restore(restart) if restart is not None else None
 
 
 # %% [markdown]
@@ -884,12 +894,15 @@ def run_case(case: str, cfg: dict, args, out: Path, comm=MPI.COMM_WORLD) -> dict
     loop, sw = scene.loop, scene.swarm
     history: list[dict] = []
     if args.restart:
-        history = (
-            json.loads((Path(args.restart) / "diagnostics.json").read_text())
-            if comm.rank == 0
-            else None
-        )
-        history = comm.bcast(history, root=0)
+        if scene.restored is not None and "history" in scene.restored:
+            history = scene.restored["history"]
+        else:  # a checkpoint of --checkpoint-at before the history was saved with the state
+            history = (
+                json.loads((Path(args.restart) / "diagnostics.json").read_text())
+                if comm.rank == 0
+                else None
+            )
+            history = comm.bcast(history, root=0)
     n0 = sw.num_global if not args.restart else history[0]["num_particles"]
     window = args.window if args.window is not None else 5 * par["dt_e"]
     if not history:
@@ -910,7 +923,15 @@ def run_case(case: str, cfg: dict, args, out: Path, comm=MPI.COMM_WORLD) -> dict
             unit="step",
             leave=False,
         )
-    log = open(out / "steps.jsonl", "a" if args.restart else "w") if comm.rank == 0 else None
+    log = None
+    if comm.rank == 0:
+        steps_log = out / "steps.jsonl"
+        if args.restart and steps_log.exists():
+            # a stopped run logged steps after its last checkpoint: they are redone
+            lines = steps_log.read_text().splitlines()
+            kept = [ln for ln in lines if ln and json.loads(ln)["step"] <= loop.step_count]
+            steps_log.write_text("".join(ln + "\n" for ln in kept))
+        log = open(steps_log, "a" if args.restart else "w")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # unconverged Picard steps are counted
         while loop.step_count < cfg["max_steps"] and loop.t < cfg["t_end"] * (1 - 1e-12):
@@ -939,12 +960,10 @@ def run_case(case: str, cfg: dict, args, out: Path, comm=MPI.COMM_WORLD) -> dict
                 bar.set_postfix(
                     t=f"{loop.t:.4g}", tip=f"{d['tip_depth']:.3f}", picard=rec["picard_iterations"]
                 )
-            if args.checkpoint_at is not None and loop.step_count == args.checkpoint_at:
-                ck = out / "checkpoint"
-                loop.checkpoint(ck)
-                if comm.rank == 0:
-                    (ck / "diagnostics.json").write_text(json.dumps(history))
-                comm.barrier()
+            if loop.step_count == args.checkpoint_at or (
+                args.checkpoint_every and loop.step_count % args.checkpoint_every == 0
+            ):
+                loop.checkpoint(out / "checkpoint", user_data={"history": history})
             ss = steady_state(history, R, window, args.rate_tol, only_last=True)
             if ss is not None:
                 break

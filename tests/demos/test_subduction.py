@@ -1,6 +1,7 @@
 """Scene tests of demos/subduction.py (paper §5.2): restart, elastic limit, particle count."""
 
 import importlib.util
+import json
 import math
 from pathlib import Path
 
@@ -57,6 +58,25 @@ def test_restart_equals_uninterrupted_run(base, tmp_path):
     assert base["history"][-1]["tip_depth"] > base["history"][0]["tip_depth"] + 1e-3
     assert got["population"] == base["population"]
     assert got["particles_final"] == base["particles_final"]
+
+
+def test_checkpoint_every_continues_in_place(base, tmp_path):
+    """A run that wrote a checkpoint every 3 steps, continued from it into the same
+    output with a checkpoint every step (overwriting the one it started from): the
+    uninterrupted history, and steps.jsonl lists every step once."""
+    out = comm.bcast(tmp_path, root=0)
+    _run(out, "--case", "f", "--checkpoint-every", "3")
+    ck = out / "f" / "checkpoint"
+    got = _run(out, "--case", "f", "--restart", str(ck), "--checkpoint-every", "1")
+    assert got["steps"] == 4 and len(got["history"]) == 5
+    for hg, hb in zip(got["history"], base["history"]):
+        for k in ("t", "tip_depth", "trench_x", "v_plate", "wi_core_max"):
+            assert _close(hg[k], hb[k], 1e-8, 1e-12), (k, hg[k], hb[k])
+    if comm.rank == 0:
+        lines = (out / "f" / "steps.jsonl").read_text().splitlines()
+        assert [json.loads(ln)["step"] for ln in lines] == [1, 2, 3, 4]
+    with pytest.raises(ValueError, match="checkpoint-every"):
+        sub.parse(["--checkpoint-every", "-2"])
 
 
 def test_huge_modulus_equals_viscous_core(tmp_path):
