@@ -1,6 +1,6 @@
 """Nonlinear solvers on the Spiegelman, May & Wilson (2016) brick.
 
-The solvers: Picard, Newton, Picard-then-Newton.
+The solvers: Picard (plain and Anderson-mixed), Newton, Picard-then-Newton.
 
 A 120 x 30 km box of incompressible material, shortened from both sides at
 ``U0 = 2.5 cm/yr`` (``u_x = +U0`` on the left wall, ``-U0`` on the right one, the
@@ -31,7 +31,8 @@ viscosity in the upper layer; the relative residual is ``||F_r(x_k)|| / ||F_r(x_
 of the full nonlinear residual, the iteration stops at 1e-8.
 
 Methods (:func:`mpic_fenicsx.solvers.stokes_newton.solve_newton`): Picard (defect
-correction with the frozen viscosity, full steps), Newton (consistent tangent including
+correction with the frozen viscosity, full steps), Picard with Anderson mixing of depth 5
+(``picard_acceleration="anderson"``), Newton (consistent tangent including
 ``d eta/dp``, backtracking line search), Picard-then-Newton (5 Picard iterations first,
 as in the benchmark's reproductions), and the same with the SPD tangent of Fraters et
 al. (2019) with safety factor 0.9.
@@ -157,6 +158,7 @@ def scene(
 
 METHODS = {
     "picard": dict(picard_it=10**6),
+    "picard_anderson": dict(picard_it=10**6, picard_acceleration="anderson", anderson_depth=5),
     "newton": dict(picard_it=0),
     "picard_newton": dict(picard_it=PICARD_START),
     "picard_newton_spd0.9": dict(picard_it=PICARD_START, spd=0.9),
@@ -253,7 +255,7 @@ def method_table(quick: bool) -> tuple[dict, dict]:
         key = f"{eta_ref:.0e}"
         table[key] = {}
         for method in METHODS:
-            cap = picard_cap if method == "picard" else newton_cap
+            cap = newton_cap if "newton" in method else picard_cap
             r = run_case(nx, ny, per_cell, eta_ref, method, cap)
             table[key][method] = r
             its = r["iterations"] if r["converged"] else f">{r['iterations']}"
@@ -319,7 +321,7 @@ def main(argv=None) -> dict:
                     f"participation area {r['participation_area_km2']:8.1f} km^2  "
                     f"{r['time_s']:.1f} s"
                 )
-    newton_keys = [m for m in METHODS if m != "picard"]
+    newton_keys = [m for m in METHODS if "newton" in m]
     out = {
         "benchmark": "spiegelman",
         "quick": bool(args.quick),

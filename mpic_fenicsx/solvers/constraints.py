@@ -402,6 +402,17 @@ class LinearConstraint:
         idx = self._roff + np.flatnonzero(sel)
         return PETSc.IS().createGeneral(idx.astype(PETSc.IntType), comm=self.comm)
 
+    def reduced_block_sizes(self) -> list[int]:
+        """Per block, how many of this rank's reduced entries belong to it.
+
+        The reduced entries of a rank are ordered by block, so block ``b`` is the slice
+        ``sum(sizes[:b]) : sum(sizes[:b + 1])`` of a reduced vector's local array.
+        Collective on first use (finalize), then local.
+        """
+        self.finalize()
+        offs = self.layout.block_offsets
+        return np.diff(np.searchsorted(self._free_local, offs)).astype(int).tolist()
+
     def restrict(self, x: PETSc.Vec, out: PETSc.Vec | None = None) -> PETSc.Vec:
         """Injection full -> reduced (the free entries of x; owned data only).
 

@@ -12,6 +12,10 @@ One iteration solves ``J_r dx = -F_r`` and updates ``x_r <- x_r + lambda dx``:
   current iterate (``J_P = 2 eta(D(u_k)) D(du):D(v) - dp div v - q div du``) and
   ``lambda = 1``: exactly the Picard iteration ``A(x_k) x_{k+1} = b`` written as a defect
   correction.
+  With ``picard_acceleration="anderson"`` each Picard image ``x_k + dx`` is mixed with
+  the previous ones (:class:`~mpic_fenicsx.solvers.anderson.AndersonMixer`, velocity
+  and pressure weighted by ``1/max|u|^2`` and ``1/max|p|^2`` of the first image); the
+  residual is that of the mixed iterate, and a residual that grows drops the history.
 * **Newton** iterations: ``J = ufl.derivative(F)`` (the consistent tangent, including
   the pressure dependence of a Drucker-Prager yield stress), optionally with the
   viscosity-derivative term made symmetric positive definite (Fraters et al. 2019,
@@ -50,6 +54,7 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
+from mpi4py import MPI
 from petsc4py import PETSc
 
 import dolfinx.fem.petsc
@@ -66,6 +71,12 @@ __all__ = ["solve_newton"]
 _ARMIJO = 1e-4
 
 
+def _weight(comm, a: np.ndarray) -> float:
+    """``1/max|a|^2`` over all ranks (1 for a zero block)."""
+    m = comm.allreduce(float(np.abs(a).max()) if a.size else 0.0, op=MPI.MAX)
+    return 1.0 / m**2 if m > 0 else 1.0
+
+
 def _check_args(
     solver,
     viscosity,
@@ -77,7 +88,18 @@ def _check_args(
     spd,
     max_backtracks,
     on_fail,
+    picard_acceleration="none",
+    anderson_depth=2,
 ):
+    if picard_acceleration not in ("none", "anderson"):
+        raise ValueError(
+            f"picard_acceleration={picard_acceleration!r}: expected 'none' or 'anderson'"
+        )
+    if picard_acceleration == "anderson" and picard_it == 0:
+        raise ValueError(
+            "picard_acceleration='anderson' accelerates the Picard iterations: it needs "
+            "picard_it > 0"
+        )
     if linear_solver not in ("direct", "fieldsplit"):
         raise ValueError(f"linear_solver={linear_solver!r}: expected 'direct' or 'fieldsplit'")
     if linear_solver == "direct" and solver._attach_ns:
@@ -270,6 +292,8 @@ def solve_newton(
     max_backtracks: int = 8,
     residual_reference: float | str | None = None,
     on_fail: str = "raise",
+    picard_acceleration: str = "none",
+    anderson_depth: int = 2,
 ) -> dict:
     """Newton on the reduced system for a strain-rate (and pressure) dependent viscosity.
 
@@ -310,6 +334,10 @@ def solve_newton(
             ``"zero"`` (the residual of the zero state, ``x_r = 0``: the load, which
             suits a time loop whose initial guess is the previous step's solution).
         on_fail: ``"raise"`` (RuntimeError when not converged) or ``"return"``.
+        picard_acceleration: ``"none"`` or ``"anderson"``: Anderson mixing of the first
+            ``picard_it`` iterations (module docstring; not of the Picard fallback of a
+            failed line search).
+        anderson_depth: Residual differences the Anderson mixer keeps (>= 1).
 
     Returns:
         dict: ``converged``, ``hit_cap`` (stopped at ``max_it``), ``reason``,
@@ -334,7 +362,14 @@ def solve_newton(
         spd,
         max_backtracks,
         on_fail,
+        picard_acceleration,
+        anderson_depth,
     )
+    mixer = None
+    if picard_acceleration == "anderson":
+        from mpic_fenicsx.solvers.anderson import AndersonMixer
+
+        mixer = AndersonMixer(solver.comm, anderson_depth)  # checks the depth
     if not (np.isfinite(rtol) and rtol >= 0 and np.isfinite(atol) and atol >= 0):
         raise ValueError(f"rtol={rtol!r}, atol={atol!r} must be finite and >= 0")
     if residual_reference is None:
@@ -501,6 +536,10 @@ def solve_newton(
                 den = 1.0 - m_r.dot(y_r)
                 dx.axpy(m_r.dot(dx) / den, y_r)
 
+    if mixer is not None:
+        owned_r = c.reduced_block_sizes()
+        nu_r = owned_r[0]
+        weights = None
     k = 0
     try:
         while not reason and k < max_it:
@@ -509,8 +548,19 @@ def solve_newton(
             if k <= picard_it:
                 direction(picard_op)
                 n_picard += 1
-                x.axpy(1.0, dx)
+                if mixer is None:
+                    x.axpy(1.0, dx)
+                else:
+                    x_in = x.array.copy()
+                    x.axpy(1.0, dx)  # the Picard image
+                    g = x.array
+                    xs, gs = [x_in[:nu_r], x_in[nu_r:]], [g[:nu_r], g[nu_r:]]
+                    if weights is None:  # the first image's scales, fixed over the solve
+                        weights = [_weight(solver.comm, b) for b in gs]
+                    x.array[:] = np.concatenate(mixer.mix(xs, gs, owned_r, weights))
                 hist.append(residual(x, F))
+                if mixer is not None and hist[-1] > hist[-2]:
+                    mixer.reset()  # the mixed iterate did worse: a plain step next
                 steps.append(1.0)
             else:
                 set_state(x)

@@ -72,6 +72,28 @@ def test_newton_converges_where_picard_stalls():
     assert st.last_info is pic
 
 
+def test_anderson_picard_converges_to_the_newton_solution():
+    """Anderson-mixed Picard (depth 2) on the regularised problem reaches 1e-8 in <= 100
+    iterations (measured 85 on 1 and 2 ranks, 93 on 3; plain Picard is at 3.1e-4 after
+    150) at Newton's solution."""
+    _sw, _rh, st, visc = _problem(2.0)
+    st.solve_newton(visc, rtol=1e-10, max_it=15, picard_it=2)
+    u_newton = st.u.x.array.copy()
+    _sw, _rh, st, visc = _problem(2.0)
+    aa = st.solve_newton(visc, rtol=1e-8, max_it=100, picard_it=100, picard_acceleration="anderson")
+    assert aa["converged"] and aa["picard_iterations"] == aa["newton_iterations"] <= 100
+    assert _max(st.u.x.array - u_newton) <= 1e-7 * _max(u_newton)  # measured 5e-9 to 6e-9
+    _sw, _rh, st, visc = _problem(2.0)
+    plain = st.solve_newton(visc, rtol=1e-8, max_it=100, picard_it=100, on_fail="return")
+    assert plain["hit_cap"] and plain["relative_residual_history"][-1] > 1e-5
+    with pytest.raises(ValueError, match="picard_acceleration='aitken'"):
+        st.solve_newton(visc, picard_it=2, picard_acceleration="aitken")
+    with pytest.raises(ValueError, match="needs picard_it > 0"):
+        st.solve_newton(visc, picard_acceleration="anderson")
+    with pytest.raises(ValueError, match="depth=0"):
+        st.solve_newton(visc, picard_it=2, picard_acceleration="anderson", anderson_depth=0)
+
+
 def test_unregularised_and_spd_tangent():
     """Without regularisation Newton still converges on this problem (semismooth, the
     last step quadratic); the SPD tangent (Fraters et al.) with safety factor 1 reaches
