@@ -23,17 +23,17 @@ One :meth:`TimeLoop.step` of length ``dt`` (seed paper §3.4; Moresi et al. 2003
 Every step appends a record (time, dt, Picard and Krylov iterations, residuals, wall
 times, relocation and population counts, rheology statistics) to :attr:`TimeLoop.records`.
 
-Checkpoint / restart: :meth:`TimeLoop.checkpoint` writes the swarm
-(:meth:`Swarm.checkpoint`), the velocity and pressure keyed by their dof coordinates
-(independent of the partition), the time, the step count, the population-control
-counters (they key its random draws) and the records. Rebuild the scene on the restored
-swarm (:func:`restart_swarm`), construct a new loop and call :meth:`TimeLoop.restore`:
-the continued run equals the uninterrupted one to round-off.
+Checkpoint / restart (:mod:`mpic_fenicsx.solvers.loop_state`): :meth:`TimeLoop.checkpoint`
+writes the swarm (:meth:`Swarm.checkpoint`), the velocity and pressure keyed by their dof
+coordinates (independent of the partition), the time, the step count, the
+population-control counters (they key its random draws), the records and the caller's
+data. Rebuild the scene on the restored swarm (:func:`restart_swarm`), construct a new
+loop and call :meth:`TimeLoop.restore`: the continued run equals the uninterrupted one to
+round-off.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import time
@@ -50,8 +50,14 @@ import dolfinx.mesh
 import numpy as np
 import ufl
 
+from mpic_fenicsx.solvers import loop_state
 from mpic_fenicsx.solvers.anderson import AndersonMixer
 from mpic_fenicsx.solvers.bcs import Periodic
+from mpic_fenicsx.solvers.loop_state import (
+    function_by_coordinates,
+    restart_swarm,
+    set_function_by_coordinates,
+)
 
 __all__ = [
     "TimeLoop",
@@ -60,8 +66,6 @@ __all__ = [
     "restart_swarm",
     "set_function_by_coordinates",
 ]
-
-_STATE_VERSION = 1
 
 
 def _finite_positive(name: str, v, allow_inf: bool = False) -> float:
@@ -74,74 +78,6 @@ def _finite_positive(name: str, v, allow_inf: bool = False) -> float:
             f"{name}={v!r} must be a positive {'number' if allow_inf else 'finite number'}"
         )
     return f
-
-
-# ------------------------------------------------------------ mesh functions
-def _coordinate_keys(coords: np.ndarray, scale: float) -> np.ndarray:
-    """Integer keys of dof coordinates (rounded to 1e-9 of the domain size)."""
-    return np.round(coords / (scale * 1e-9)).astype(np.int64)
-
-
-def function_by_coordinates(f: dolfinx.fem.Function) -> dict[str, np.ndarray] | None:
-    """Owned dof coordinates and values of ``f``, gathered on rank 0 (collective).
-
-    Returns:
-        On rank 0 ``{"coords": (N, 3), "values": (N, bs)}`` sorted by coordinates
-        (independent of the partition); ``None`` on the other ranks.
-    """
-    V = f.function_space
-    bs = V.dofmap.index_map_bs
-    nown = V.dofmap.index_map.size_local
-    x = V.tabulate_dof_coordinates()[:nown]
-    vals = f.x.array.reshape(-1, bs)[:nown]
-    comm = V.mesh.comm
-    gx = comm.gather(x, root=0)
-    gv = comm.gather(vals, root=0)
-    if comm.rank != 0:
-        return None
-    x, vals = np.concatenate(gx), np.concatenate(gv)
-    order = np.lexsort(tuple(x[:, i] for i in range(x.shape[1] - 1, -1, -1)))
-    return {"coords": x[order], "values": vals[order]}
-
-
-def set_function_by_coordinates(
-    f: dolfinx.fem.Function, data: dict[str, np.ndarray] | None
-) -> None:
-    """Inverse of :func:`function_by_coordinates` on any partition (collective).
-
-    ``data`` is read on rank 0 and broadcast; every local (owned and ghost) dof of ``f``
-    takes the value saved at its coordinates.
-
-    Raises:
-        ValueError: a local dof has no saved value (another mesh or element).
-    """
-    V = f.function_space
-    comm = V.mesh.comm
-    data = comm.bcast(data, root=0)
-    bs = V.dofmap.index_map_bs
-    x = V.tabulate_dof_coordinates()
-    scale = max(1.0, float(np.abs(data["coords"]).max()) if len(data["coords"]) else 1.0)
-    ks = _coordinate_keys(data["coords"], scale)
-    kl = _coordinate_keys(x, scale)
-    allk = np.concatenate([ks, kl])
-    _, inv = np.unique(allk, axis=0, return_inverse=True)
-    inv = inv.reshape(-1)
-    ids_s, ids_l = inv[: len(ks)], inv[len(ks) :]
-    lookup = np.full(int(inv.max()) + 1 if len(inv) else 0, -1, dtype=np.int64)
-    lookup[ids_s] = np.arange(len(ks))
-    src = lookup[ids_l]
-    bad = int(comm.allreduce(int((src < 0).sum()), op=MPI.SUM))
-    if bad:
-        raise ValueError(
-            f"{bad} dof(s) of {f.name!r} have no saved value at their coordinates: the checkpoint "
-            "was written for another mesh or element"
-        )
-    if data["values"].shape[1] != bs:
-        raise ValueError(
-            f"saved values of {f.name!r} have block size {data['values'].shape[1]}, "
-            f"the space has {bs}"
-        )
-    f.x.array.reshape(-1, bs)[: len(src)] = data["values"][src]
 
 
 def configure_fieldsplit(solver) -> None:
@@ -187,18 +123,6 @@ def configure_fieldsplit(solver) -> None:
         for k in solver.petsc_options:
             opts.delValue(pre + k)
     solver._fieldsplit_configured = True
-
-
-def restart_swarm(path: str | os.PathLike, mesh: dolfinx.mesh.Mesh):
-    """Restore the swarm of a :meth:`TimeLoop.checkpoint` directory on ``mesh``.
-
-    Collective on the mesh's communicator. Set the swarm's weight scheme and rebuild the
-    solver on it before :meth:`TimeLoop.restore` (the weight scheme is not part of the
-    swarm checkpoint).
-    """
-    from mpic_fenicsx.swarm import Swarm
-
-    return Swarm.restart(str(Path(path) / "swarm"), mesh)
 
 
 # -------------------------------------------------------------------- loop
@@ -917,64 +841,7 @@ class TimeLoop:
             OSError: (on every rank) a file could not be written.
             TypeError: (on every rank) ``user_data`` is not a JSON-serialisable dict.
         """
-        import secrets
-
-        from mpic_fenicsx.parallel import agreed
-
-        path = Path(path)
-        comm = self.comm
-        token = comm.bcast(secrets.token_hex(6) if comm.rank == 0 else None, root=0)
-        name = f"state_{token}.npz"
-        du = function_by_coordinates(self.solver.u)
-        dp = function_by_coordinates(self.solver.p)
-        pc = self._pc()
-        with agreed(comm, f"TimeLoop.checkpoint({str(path)!r})"):
-            if comm.rank == 0:
-                from mpic_fenicsx.compat import versions
-
-                if user_data is not None and not isinstance(user_data, dict):
-                    raise TypeError(f"user_data must be a dict, got {type(user_data).__name__}")
-                meta = {
-                    "state_version": _STATE_VERSION,
-                    "t": self.t,
-                    "step_count": self.step_count,
-                    "solved": self._solved,
-                    "population": None
-                    if pc is None
-                    else {"calls": pc.calls, "totals": dict(pc.totals)},
-                    "records": self.records,
-                    "outputs": self.outputs,
-                    "ranks": comm.size,
-                    "versions": versions(),
-                    "user_data": user_data,
-                }
-                try:
-                    blob = json.dumps(meta).encode()
-                except (TypeError, ValueError) as e:
-                    raise TypeError(f"user_data is not JSON-serialisable: {e}") from e
-                path.mkdir(parents=True, exist_ok=True)
-                tmp = path / f"state_{token}.tmp.npz"
-                np.savez(
-                    tmp,
-                    meta=np.frombuffer(blob, dtype=np.uint8),
-                    u_coords=du["coords"],
-                    u_values=du["values"],
-                    p_coords=dp["coords"],
-                    p_values=dp["values"],
-                )
-                os.replace(tmp, path / name)
-        try:
-            self.swarm.checkpoint(str(path / "swarm"), extra={"loop_state": name})
-        except BaseException:
-            if comm.rank == 0:
-                (path / name).unlink(missing_ok=True)
-            raise
-        if comm.rank == 0:  # the index names the new state file now
-            for old in path.glob("state*.npz"):
-                if old.name != name:
-                    old.unlink(missing_ok=True)
-        comm.barrier()
-        return path
+        return loop_state.save(self, path, user_data)
 
     def restore(self, path: str | os.PathLike) -> dict | None:
         """Load u, p, time, step count, population counters and records of :meth:`checkpoint`.
@@ -984,59 +851,7 @@ class TimeLoop:
         Returns:
             The ``user_data`` given to :meth:`checkpoint` (None if none), on every rank.
         """
-        path = Path(path)
-        data = None
-        err = None
-        state = path / "state.npz"  # the name before the swarm index named it
-        if self.comm.rank == 0:
-            from mpic_fenicsx.swarm.checkpoint import read_extra
-
-            try:
-                extra = read_extra(path / "swarm") or {}
-                if "loop_state" in extra:
-                    state = path / str(extra["loop_state"])
-                with np.load(state) as f:
-                    data = {k: f[k] for k in f.files}
-            except Exception as e:  # raised on every rank below, not on rank 0 alone
-                err = e
-        state, err = self.comm.bcast((state, err), root=0)
-        if isinstance(err, FileNotFoundError):
-            raise FileNotFoundError(f"no time-loop checkpoint at {state}") from err
-        if err is not None:
-            raise ValueError(
-                f"time-loop checkpoint {state} cannot be read ({type(err).__name__}: {err})"
-            ) from err
-        meta = json.loads(data.pop("meta").tobytes().decode()) if self.comm.rank == 0 else None
-        meta = self.comm.bcast(meta, root=0)
-        if meta.get("state_version") != _STATE_VERSION:
-            raise ValueError(
-                f"checkpoint state_version={meta.get('state_version')}, "
-                f"this code reads {_STATE_VERSION}"
-            )
-        r0 = self.comm.rank == 0
-        set_function_by_coordinates(
-            self.solver.u, {"coords": data["u_coords"], "values": data["u_values"]} if r0 else None
-        )
-        set_function_by_coordinates(
-            self.solver.p, {"coords": data["p_coords"], "values": data["p_values"]} if r0 else None
-        )
-        self.solver.u.x.scatter_forward()
-        self.solver.p.x.scatter_forward()
-        self.t = float(meta["t"])
-        self.step_count = int(meta["step_count"])
-        self._solved = bool(meta["solved"])
-        self.records = list(meta["records"])
-        self.outputs = list(meta["outputs"])
-        pc = self._pc()
-        if meta["population"] is not None:
-            if pc is None:
-                raise ValueError(
-                    "the checkpoint has population-control counters but this loop has no "
-                    "population control"
-                )
-            pc.calls = int(meta["population"]["calls"])
-            pc.totals.update(dict(meta["population"]["totals"]))
-        return meta.get("user_data")
+        return loop_state.load(self, path)
 
     # ------------------------------------------------------------ summary
     def summary(self) -> dict[str, Any]:
