@@ -51,7 +51,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 
-from mpi4py import MPI  # noqa: F401  (MPI before PETSc)
+from mpi4py import MPI
 from petsc4py import PETSc
 
 import basix.ufl
@@ -654,13 +654,20 @@ class StokesSolver(NullSpaceMixin):
         rtol: float = 1e-6,
         max_it: int = 50,
         on_fail: str = "raise",
+        acceleration: str = "none",
+        anderson_depth: int = 2,
     ) -> dict:
         """Solve; with ``update_viscosity`` run Picard iterations.
 
         ``update_viscosity(u, p)`` refreshes the particle fields (e.g. ``eta_eff`` from
         the strain rate at the particles). After each linear solve the fields are
         updated and the residual of the current state is assembled with them; the
-        iteration stops when it is below ``rtol``.
+        iteration stops when it is below ``rtol``. With ``acceleration="anderson"`` the
+        solution of each solve from the second on is mixed with the previous ones
+        (:class:`~mpic_fenicsx.solvers.anderson.AndersonMixer` on the reduced state,
+        velocity and pressure weighted by ``1/max^2`` of the first solution) before the
+        fields are updated, so the residual tested is that of the mixed state; a
+        residual that grows drops the history.
 
         Collective.
 
@@ -671,6 +678,8 @@ class StokesSolver(NullSpaceMixin):
             max_it: Most Picard iterations (>= 1).
             on_fail: ``"raise"`` (RuntimeError when Picard stops at ``max_it``) or
                 ``"return"`` (the info says so: ``converged`` False, ``hit_cap`` True).
+            acceleration: ``"none"`` (plain Picard) or ``"anderson"``.
+            anderson_depth: Residual differences the Anderson mixer keeps (>= 1).
 
         Returns:
             ``last_info``, with ``picard_iterations``, ``residual_history``,
@@ -681,6 +690,13 @@ class StokesSolver(NullSpaceMixin):
         """
         if on_fail not in ("raise", "return"):
             raise ValueError(f"on_fail={on_fail!r}: expected 'raise' or 'return'")
+        if acceleration not in ("none", "anderson"):
+            raise ValueError(f"acceleration={acceleration!r}: expected 'none' or 'anderson'")
+        mixer = None
+        if acceleration == "anderson":
+            from mpic_fenicsx.solvers.anderson import AndersonMixer
+
+            mixer = AndersonMixer(self.comm, anderson_depth)  # checks the depth
         if update_viscosity is None:
             info = self.solve_linear()
             info.update(picard_iterations=1, residual_history=[], converged=True, hit_cap=False)
@@ -693,6 +709,7 @@ class StokesSolver(NullSpaceMixin):
             raise ValueError(f"max_it={max_it!r} must be >= 1")
         hist = []
         ksp_its = []
+        x_prev = weights = None
         t0 = time.perf_counter()
         for k in range(1, max_it + 1):
             # the residual of the last iterate assembled the system with the current
@@ -703,11 +720,15 @@ class StokesSolver(NullSpaceMixin):
                 else self._solve_assembled(self._Ar, self._br, time.perf_counter())
             )
             ksp_its.append(info["ksp_iterations"])
+            if mixer is not None:
+                x_prev, weights = self._anderson_mix(mixer, k, x_prev, weights)
             update_viscosity(self.u, self.p)
             res = self.residual()
             hist.append(res)
             if res < rtol:
                 break
+            if mixer is not None and len(hist) > 1 and hist[-1] > hist[-2]:
+                mixer.reset()  # the mixed state did worse: a plain step next
         info = dict(self.last_info)
         info.update(
             picard_iterations=k,
@@ -724,6 +745,27 @@ class StokesSolver(NullSpaceMixin):
                 f"residual {hist[-1]:.3e} >= rtol={rtol:g}"
             )
         return info
+
+    def _anderson_mix(self, mixer, k: int, x_prev, weights):
+        """Mix the solution in ``x_r`` with the earlier ones; expand it to u, p.
+
+        The first solution is only recorded (its input is not a state of the
+        iteration). Returns the new ``x_prev`` and the block weights. Collective.
+        """
+        sizes = self.constraint.reduced_block_sizes()
+        g = self.x_r.array
+        blocks = [g[: sizes[0]], g[sizes[0] :]]
+        if k == 1:
+            return [b.copy() for b in blocks], None
+        if weights is None:
+            weights = []
+            for b in x_prev:
+                m = self.comm.allreduce(float(np.abs(b).max()) if b.size else 0.0, op=MPI.MAX)
+                weights.append(1.0 / m**2 if m > 0 else 1.0)
+        new = mixer.mix(x_prev, blocks, sizes, weights)
+        self.x_r.array[:] = np.concatenate(new)
+        self._expand()
+        return new, weights
 
     # ------------------------------------------------------------- Newton
     def solve_newton(

@@ -473,6 +473,16 @@ def test_picard_and_newton_power_law():
     ip = Sp.solve(update_viscosity=update, rtol=1e-7, max_it=60)
     # one assembly per iterate's residual; the next solve reuses it (not a second one)
     assert len(calls) == ip["picard_iterations"] + 1
+    # Anderson-mixed Picard: the same solution in fewer iterations (measured 11 against 18)
+    sw.fields["eta_eff"][:] = 1.0
+    Sa = StokesSolver(sw, bcs=shear, solver="direct")
+    ia = Sa.solve(update_viscosity=update, rtol=1e-7, max_it=60, acceleration="anderson")
+    assert ia["converged"] and ia["picard_iterations"] <= 0.75 * ip["picard_iterations"]
+    assert _l2(msh, Sa.u - Sp.u) < 1e-6 * _l2(msh, Sp.u)
+    with pytest.raises(ValueError, match="acceleration='aitken'"):
+        Sa.solve(update_viscosity=update, acceleration="aitken")
+    with pytest.raises(ValueError, match="depth=0"):
+        Sa.solve(update_viscosity=update, acceleration="anderson", anderson_depth=0)
     Sn = StokesSolver(sw, bcs=shear, solver="direct")
     sw.fields["eta_eff"][:] = 1.0
     Sn.solve()  # Newton from the Newtonian solution
