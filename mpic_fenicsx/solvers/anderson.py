@@ -29,7 +29,20 @@ from mpi4py import MPI
 
 import numpy as np
 
-__all__ = ["AndersonMixer"]
+__all__ = ["AndersonMixer", "max_norm_weights"]
+
+
+def max_norm_weights(comm: MPI.Comm, blocks: Sequence[np.ndarray]) -> list[float]:
+    """Per block ``1 / max|b|^2`` over all ranks (1 for a zero block).
+
+    Least-squares weights under which blocks of different units count alike.
+    Collective (one reduction per block).
+    """
+    out = []
+    for b in blocks:
+        m = comm.allreduce(float(np.abs(b).max()) if b.size else 0.0, op=MPI.MAX)
+        out.append(1.0 / m**2 if m > 0 else 1.0)
+    return out
 
 
 class AndersonMixer:

@@ -51,7 +51,6 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 
-from mpi4py import MPI
 from petsc4py import PETSc
 
 import basix.ufl
@@ -63,6 +62,7 @@ import ufl
 
 from mpic_fenicsx.parallel import agreed
 from mpic_fenicsx.quadrature.forms import form as _form
+from mpic_fenicsx.solvers.anderson import AndersonMixer, max_norm_weights
 from mpic_fenicsx.solvers.bcs import BoundaryCondition, Periodic
 from mpic_fenicsx.solvers.constraints import LinearConstraint, periodic_constraint
 from mpic_fenicsx.solvers.schur import (
@@ -694,8 +694,6 @@ class StokesSolver(NullSpaceMixin):
             raise ValueError(f"acceleration={acceleration!r}: expected 'none' or 'anderson'")
         mixer = None
         if acceleration == "anderson":
-            from mpic_fenicsx.solvers.anderson import AndersonMixer
-
             mixer = AndersonMixer(self.comm, anderson_depth)  # checks the depth
         if update_viscosity is None:
             info = self.solve_linear()
@@ -758,10 +756,7 @@ class StokesSolver(NullSpaceMixin):
         if k == 1:
             return [b.copy() for b in blocks], None
         if weights is None:
-            weights = []
-            for b in x_prev:
-                m = self.comm.allreduce(float(np.abs(b).max()) if b.size else 0.0, op=MPI.MAX)
-                weights.append(1.0 / m**2 if m > 0 else 1.0)
+            weights = max_norm_weights(self.comm, x_prev)
         new = mixer.mix(x_prev, blocks, sizes, weights)
         self.x_r.array[:] = np.concatenate(new)
         self._expand()

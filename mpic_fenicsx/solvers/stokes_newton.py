@@ -54,7 +54,6 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
-from mpi4py import MPI
 from petsc4py import PETSc
 
 import dolfinx.fem.petsc
@@ -62,6 +61,7 @@ import numpy as np
 import ufl
 
 from mpic_fenicsx.quadrature.forms import form as _form
+from mpic_fenicsx.solvers.anderson import AndersonMixer, max_norm_weights
 
 if TYPE_CHECKING:
     from mpic_fenicsx.solvers.stokes import StokesSolver
@@ -69,12 +69,6 @@ if TYPE_CHECKING:
 __all__ = ["solve_newton"]
 
 _ARMIJO = 1e-4
-
-
-def _weight(comm, a: np.ndarray) -> float:
-    """``1/max|a|^2`` over all ranks (1 for a zero block)."""
-    m = comm.allreduce(float(np.abs(a).max()) if a.size else 0.0, op=MPI.MAX)
-    return 1.0 / m**2 if m > 0 else 1.0
 
 
 def _check_args(
@@ -367,8 +361,6 @@ def solve_newton(
     )
     mixer = None
     if picard_acceleration == "anderson":
-        from mpic_fenicsx.solvers.anderson import AndersonMixer
-
         mixer = AndersonMixer(solver.comm, anderson_depth)  # checks the depth
     if not (np.isfinite(rtol) and rtol >= 0 and np.isfinite(atol) and atol >= 0):
         raise ValueError(f"rtol={rtol!r}, atol={atol!r} must be finite and >= 0")
@@ -556,7 +548,7 @@ def solve_newton(
                     g = x.array
                     xs, gs = [x_in[:nu_r], x_in[nu_r:]], [g[:nu_r], g[nu_r:]]
                     if weights is None:  # the first image's scales, fixed over the solve
-                        weights = [_weight(solver.comm, b) for b in gs]
+                        weights = max_norm_weights(solver.comm, gs)
                     x.array[:] = np.concatenate(mixer.mix(xs, gs, owned_r, weights))
                 hist.append(residual(x, F))
                 if mixer is not None and hist[-1] > hist[-2]:
