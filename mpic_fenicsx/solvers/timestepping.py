@@ -832,7 +832,8 @@ class TimeLoop:
         Args:
             path: The checkpoint directory (created if needed).
             user_data: JSON-serialisable data of the caller (a demo's diagnostics),
-                saved with the state and returned by :meth:`restore`.
+                saved with the state and returned by :meth:`restore` on every rank;
+                rank 0's is saved (the other ranks may pass None).
 
         Returns:
             The checkpoint directory.
