@@ -623,7 +623,9 @@ class StokesSolver(NullSpaceMixin):
         if self._attach_ns and hasattr(self, "_ns"):
             self._ns.remove(r)
         nb = br.norm()
-        return float(r.norm() / (nb if nb > 0 else 1.0))
+        out = float(r.norm() / (nb if nb > 0 else 1.0))
+        r.destroy()  # petsc4py does not free a parallel Vec when it is garbage collected
+        return out
 
     def _expand(self):
         self.constraint.expand_to_functions(self.x_r, [self.u, self.p])

@@ -336,6 +336,9 @@ class AugmentedLagrangian:
         self.Sp = Sp
         if Weta_inv is not Wpen_inv:
             Weta_inv.destroy()
+        # petsc4py does not free parallel objects when they are garbage collected
+        is_p.destroy()
+        all_.destroy()
 
     def transform(self, r: PETSc.Vec, out: PETSc.Vec) -> None:
         """``out = r + g [B^T W^{-1} r_p; 0]``, applied to a residual ``r``.

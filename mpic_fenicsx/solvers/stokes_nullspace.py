@@ -271,6 +271,8 @@ class NullSpaceMixin:
             r = c.create_reduced_vector()
             c.P.multTranspose(y, r)
             out.append(r.norm())
+            for vec in (full, y, r):  # parallel Vecs are not freed by the garbage collector
+                vec.destroy()
         rel = float(out[0] / out[1]) if out[1] > 0 else 0.0
         if rel > 1e-8 and not getattr(self, "_warned_nullspace", False):
             self._warned_nullspace = True

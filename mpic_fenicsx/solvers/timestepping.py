@@ -43,6 +43,7 @@ from pathlib import Path
 from typing import Any
 
 from mpi4py import MPI
+from petsc4py import PETSc
 
 import dolfinx
 import dolfinx.fem
@@ -97,8 +98,6 @@ def configure_fieldsplit(solver) -> None:
     ``schur="al"``, whose outer PC is the augmented Lagrangian's own (it sets up its
     inner solvers when it is attached).
     """
-    from petsc4py import PETSc
-
     if getattr(solver, "solver_type", None) != "fieldsplit" or getattr(
         solver, "_fieldsplit_configured", False
     ):
@@ -655,6 +654,10 @@ class TimeLoop:
         rec["time_output"] = time.perf_counter() - t5
         rec["wall_time"] = time.perf_counter() - t_start
         self.records.append(rec)
+        # petsc4py queues parallel objects that Python drops (their destruction is
+        # collective) instead of freeing them; without this a long parallel run grows by
+        # the temporaries of every step (12 GiB per rank after 122 steps at 288 x 48)
+        PETSc.garbage_cleanup(self.comm)
         return rec
 
     def _predictor_corrector(self, dt: float):

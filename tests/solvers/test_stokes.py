@@ -1,5 +1,7 @@
 """StokesSolver: particle-field viscosity, constraints (periodicity), solvers, Picard/Newton."""
 
+import re
+
 from mpi4py import MPI
 
 import numpy as np
@@ -661,3 +663,47 @@ def test_unstable_pairs_and_bad_viscosity_are_refused():
         sw.fields["eta_eff"][0] = -2.5
     with pytest.raises(ValueError, match=r"must be finite and >= 0.*-2.5"):
         S.solve()
+
+
+def _petsc_garbage(comm, capfd) -> int:
+    """Entries on petsc4py's garbage list of ``comm`` (this rank): the parallel objects
+    Python dropped, which PETSc frees only at a collective ``garbage_cleanup``."""
+    import gc
+
+    from petsc4py import PETSc
+
+    gc.collect()
+    capfd.readouterr()
+    PETSc.garbage_view(comm)
+    out = capfd.readouterr().out
+    return sum(int(n) for n in re.findall(r"Rank \d+:: Total entries: (\d+)", out))
+
+
+def test_solves_leave_no_parallel_garbage(capfd):
+    """A closed-box solve (null-space check, true residual) frees its parallel temporaries
+    itself: before, every solve queued 7 Vecs that petsc4py never freed, and a 2-rank run
+    at 288 x 48 grew to 12 GiB per rank after 122 steps (0.4 MB per solve at 72 x 12).
+    So does a Picard solve and a time step."""
+    from petsc4py import PETSc
+
+    from mpic_fenicsx.materials import Material, Rheology
+    from mpic_fenicsx.solvers.timestepping import TimeLoop
+
+    msh = mesh.create_unit_square(COMM, 8, 8)
+    sw = Swarm.fill(msh, 8, seed=2)
+    sw.set_weights("moment:1")
+    sw.add_field("material", dtype=np.int32)
+    sw.fields["material"][:] = (sw.x[:, 1] > 0.6).astype(np.int32)
+    rh = Rheology([Material("a", eta=1.0, rho=0.0), Material("b", eta=10.0, rho=1.0)])
+    rh.allocate(sw)
+    st = StokesSolver(sw, [bcs.free_slip("all")], solver="direct")
+    assert st.pressure_nullspace
+    st.solve_linear()
+    PETSc.garbage_cleanup(st.comm)  # what the set-up dropped (once per solver)
+    st.solve_linear()
+    st.solve_linear()
+    assert _petsc_garbage(st.comm, capfd) == 0
+    loop = TimeLoop(st, rh, dt_max=0.01, courant=0.25, progress=False)
+    loop.step()
+    loop.step()
+    assert _petsc_garbage(st.comm, capfd) == 0
