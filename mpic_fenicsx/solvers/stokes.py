@@ -390,6 +390,8 @@ class StokesSolver(NullSpaceMixin):
             if (solver == "fieldsplit" and schur == "al")
             else None
         )
+        # the set-up's parallel temporaries (petsc4py frees them only collectively)
+        PETSc.garbage_cleanup(self.comm)
 
     # ------------------------------------------------------------- pieces
     def _rhs_terms(self, v) -> list:
@@ -557,7 +559,8 @@ class StokesSolver(NullSpaceMixin):
     def _solve_assembled(self, Ar, br, t0: float) -> dict:
         """:meth:`solve_linear` on the system assembled last (``Ar``, ``br``). Collective."""
         ns_res = self._pressure_nullspace_residual() if self.pressure_nullspace else None
-        if self.ksp is None:
+        first = self.ksp is None
+        if first:
             self._setup_ksp()
         else:
             self.ksp.setOperators(Ar, self._Pr if self._Pr is not None else Ar)
@@ -613,6 +616,8 @@ class StokesSolver(NullSpaceMixin):
                 "extreme viscosity contrast?)"
             )
         self._expand()
+        if first:  # what the KSP set-up dropped
+            PETSc.garbage_cleanup(self.comm)
         return info
 
     def _relative_residual(self, Ar, br, x) -> float:

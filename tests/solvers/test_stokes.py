@@ -684,8 +684,6 @@ def test_solves_leave_no_parallel_garbage(capfd):
     itself: before, every solve queued 7 Vecs that petsc4py never freed, and a 2-rank run
     at 288 x 48 grew to 12 GiB per rank after 122 steps (0.4 MB per solve at 72 x 12).
     So does a Picard solve and a time step."""
-    from petsc4py import PETSc
-
     from mpic_fenicsx.materials import Material, Rheology
     from mpic_fenicsx.solvers.timestepping import TimeLoop
 
@@ -698,8 +696,9 @@ def test_solves_leave_no_parallel_garbage(capfd):
     rh.allocate(sw)
     st = StokesSolver(sw, [bcs.free_slip("all")], solver="direct")
     assert st.pressure_nullspace
+    assert _petsc_garbage(st.comm, capfd) == 0  # the construction's temporaries
     st.solve_linear()
-    PETSc.garbage_cleanup(st.comm)  # what the set-up dropped (once per solver)
+    assert _petsc_garbage(st.comm, capfd) == 0  # the KSP set-up's
     st.solve_linear()
     st.solve_linear()
     assert _petsc_garbage(st.comm, capfd) == 0
