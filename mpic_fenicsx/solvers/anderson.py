@@ -79,6 +79,16 @@ class AndersonMixer:
         self._g = None
         self.last_gamma = np.zeros(0)
 
+    def mix_flat(
+        self, x: np.ndarray, g: np.ndarray, sizes: Sequence[int], weights: Sequence[float]
+    ) -> np.ndarray:
+        """:meth:`mix` on flat owned arrays of consecutive blocks of ``sizes`` entries.
+
+        For a reduced state (velocity, then pressure). Collective.
+        """
+        cut = np.cumsum(sizes)[:-1]
+        return np.concatenate(self.mix(np.split(x, cut), np.split(g, cut), sizes, weights))
+
     def mix(
         self,
         x: Sequence[np.ndarray],

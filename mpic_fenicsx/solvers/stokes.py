@@ -759,13 +759,12 @@ class StokesSolver(NullSpaceMixin):
         """
         sizes = self.constraint.reduced_block_sizes()
         g = self.x_r.array
-        blocks = [g[: sizes[0]], g[sizes[0] :]]
         if k == 1:
-            return [b.copy() for b in blocks], None
+            return g.copy(), None
         if weights is None:
-            weights = max_norm_weights(self.comm, x_prev)
-        new = mixer.mix(x_prev, blocks, sizes, weights)
-        self.x_r.array[:] = np.concatenate(new)
+            weights = max_norm_weights(self.comm, np.split(x_prev, [sizes[0]]))
+        new = mixer.mix_flat(x_prev, g, sizes, weights)
+        self.x_r.array[:] = new
         self._expand()
         return new, weights
 

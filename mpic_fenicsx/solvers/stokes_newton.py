@@ -545,11 +545,9 @@ def solve_newton(
                 else:
                     x_in = x.array.copy()
                     x.axpy(1.0, dx)  # the Picard image
-                    g = x.array
-                    xs, gs = [x_in[:nu_r], x_in[nu_r:]], [g[:nu_r], g[nu_r:]]
                     if weights is None:  # the first image's scales, fixed over the solve
-                        weights = max_norm_weights(solver.comm, gs)
-                    x.array[:] = np.concatenate(mixer.mix(xs, gs, owned_r, weights))
+                        weights = max_norm_weights(solver.comm, np.split(x.array, [nu_r]))
+                    x.array[:] = mixer.mix_flat(x_in, x.array, owned_r, weights)
                 hist.append(residual(x, F))
                 if mixer is not None and hist[-1] > hist[-2]:
                     mixer.reset()  # the mixed iterate did worse: a plain step next
